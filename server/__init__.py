@@ -1,0 +1,1 @@
+"""evohil server: the FastAPI shell around the pure evolution core."""

@@ -1,0 +1,1 @@
+"""Thin HTTP routers: parse, authorise, call the service, shape the response."""

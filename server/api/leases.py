@@ -1,0 +1,83 @@
+"""Robot endpoints: lease a trial, heartbeat, post a result or a failure."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, Response, status
+
+from evohil.kinds import get_kind
+from server import schemas
+from server.api.deps import get_db, get_policy, require_robot
+from server.service import queue
+from server.service.queue import QueuePolicy
+from server.store.db import Database
+from server.store.models import Robot, utcnow
+
+router = APIRouter(prefix="/api/v1/leases", tags=["robots"])
+
+
+@router.post(
+    "",
+    response_model=schemas.LeaseGranted,
+    responses={204: {"description": "no trial is waiting for a robot of this kind"}},
+    summary="Lease the next trial for my kind",
+)
+def lease_trial(
+    robot_id: int = Depends(require_robot), db: Database = Depends(get_db), policy: QueuePolicy = Depends(get_policy)
+) -> schemas.LeaseGranted | Response:
+    with db.write() as session:
+        leased = queue.lease_next_trial(session, session.get(Robot, robot_id), policy, utcnow())
+        if leased is None:
+            return Response(status_code=status.HTTP_204_NO_CONTENT)
+        kind = get_kind(leased.trial.robot_kind)
+        return schemas.LeaseGranted(
+            lease_id=leased.lease.id,
+            trial_id=leased.trial.id,
+            run_id=leased.run.id,
+            attempt=leased.lease.attempt,
+            robot_kind=kind.name,
+            genome=leased.individual.genome,
+            decoded=kind.decode(leased.individual.genome),
+            trial_seconds=leased.trial.trial_seconds,
+            trial_seed=leased.trial.trial_seed,
+            lease_deadline=leased.lease.deadline,
+            lease_seconds=policy.lease_seconds,
+            heartbeat_seconds=policy.heartbeat_seconds,
+        )
+
+
+@router.post("/{lease_id}/heartbeat", response_model=schemas.HeartbeatAck, summary="Extend my lease")
+def heartbeat(
+    lease_id: int,
+    body: schemas.Heartbeat,
+    robot_id: int = Depends(require_robot),
+    db: Database = Depends(get_db),
+    policy: QueuePolicy = Depends(get_policy),
+) -> schemas.HeartbeatAck:
+    with db.write() as session:
+        lease, abort = queue.heartbeat(session, session.get(Robot, robot_id), lease_id, body.progress, policy, utcnow())
+        return schemas.HeartbeatAck(lease_id=lease.id, lease_deadline=lease.deadline, abort=abort)
+
+
+@router.post("/{lease_id}/result", response_model=schemas.ResultAck, summary="Post the measured fitness")
+def post_result(
+    lease_id: int, body: schemas.TrialResult, robot_id: int = Depends(require_robot), db: Database = Depends(get_db)
+) -> schemas.ResultAck:
+    with db.write() as session:
+        recorded = queue.record_result(session, session.get(Robot, robot_id), lease_id, body, utcnow())
+        return schemas.ResultAck(
+            lease_id=recorded.lease.id,
+            trial_id=recorded.trial.id,
+            state=recorded.trial.state.value,
+            fitness=recorded.trial.fitness,
+            late=recorded.late,
+            recorded_at=recorded.lease.ended_at,
+        )
+
+
+@router.post("/{lease_id}/failure", response_model=schemas.FailureAck, summary="Report that the trial could not be run")
+def post_failure(
+    lease_id: int, body: schemas.TrialFailure, robot_id: int = Depends(require_robot), db: Database = Depends(get_db)
+) -> schemas.FailureAck:
+    with db.write() as session:
+        lease, trial = queue.record_failure(session, session.get(Robot, robot_id), lease_id, body.reason, utcnow())
+        return schemas.FailureAck(lease_id=lease.id, trial_id=trial.id, trial_state=trial.state.value, recorded_at=lease.ended_at)

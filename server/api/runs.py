@@ -1,0 +1,72 @@
+"""Operator endpoints for runs."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends, status
+
+from server import schemas
+from server.api.deps import get_db, get_settings, require_operator
+from server.service import runs as run_service
+from server.service import views
+from server.settings import Settings
+from server.store.db import Database
+
+router = APIRouter(prefix="/api/v1/runs", tags=["runs"], dependencies=[Depends(require_operator)])
+
+
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunView, summary="Create and start a run")
+def create_run(
+    config: schemas.RunConfig, db: Database = Depends(get_db), settings: Settings = Depends(get_settings)
+) -> schemas.RunView:
+    with db.write() as session:
+        run = run_service.create_run(session, config, settings.max_trial_attempts)
+        return views.run_view(session, run)
+
+
+@router.get("", response_model=list[schemas.RunView], summary="List runs")
+def list_runs(db: Database = Depends(get_db)) -> list[schemas.RunView]:
+    with db.read() as session:
+        return views.list_runs(session)
+
+
+@router.get("/{run_id}", response_model=schemas.RunView, summary="Show a run")
+def show_run(run_id: int, db: Database = Depends(get_db)) -> schemas.RunView:
+    with db.read() as session:
+        return views.run_view(session, run_service.get_run(session, run_id))
+
+
+@router.get("/{run_id}/generations", response_model=list[schemas.GenerationStats], summary="Per-generation statistics")
+def generations(run_id: int, db: Database = Depends(get_db)) -> list[schemas.GenerationStats]:
+    with db.read() as session:
+        return views.generation_stats(session, run_id)
+
+
+@router.get(
+    "/{run_id}/generations/{generation}/individuals",
+    response_model=list[schemas.IndividualView],
+    summary="Individuals of a generation, genomes decoded",
+)
+def individuals(run_id: int, generation: int, db: Database = Depends(get_db)) -> list[schemas.IndividualView]:
+    with db.read() as session:
+        return views.generation_individuals(session, run_id, generation)
+
+
+def _transition(run_id: int, db: Database, change) -> schemas.RunView:
+    with db.write() as session:
+        run = change(session, run_id)
+        return views.run_view(session, run)
+
+
+@router.post("/{run_id}/pause", response_model=schemas.RunView, summary="Pause: no new trials are leased")
+def pause(run_id: int, db: Database = Depends(get_db)) -> schemas.RunView:
+    return _transition(run_id, db, run_service.pause_run)
+
+
+@router.post("/{run_id}/resume", response_model=schemas.RunView, summary="Resume a paused run")
+def resume(run_id: int, db: Database = Depends(get_db)) -> schemas.RunView:
+    return _transition(run_id, db, run_service.resume_run)
+
+
+@router.post("/{run_id}/cancel", response_model=schemas.RunView, summary="Cancel: queued trials are dropped, running ones told to abort")
+def cancel(run_id: int, db: Database = Depends(get_db)) -> schemas.RunView:
+    return _transition(run_id, db, run_service.cancel_run)

@@ -1,0 +1,109 @@
+"""The FastAPI application: wiring, error mapping and the lease reaper."""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse
+
+from evohil import __version__
+from evohil.kinds import UnknownKindError
+from evohil.kinds.rcx_wallfollower import GenomeError
+from server.api import leases, robots, runs
+from server.service import errors
+from server.service.queue import QueuePolicy, reap_expired_leases
+from server.service.tokens import hash_token
+from server.settings import Settings
+from server.store import migrate
+from server.store.db import Database
+from server.store.models import utcnow
+from server.store.states import IllegalTransition
+
+log = logging.getLogger("evohil.server")
+
+# Every domain error maps to one status here and nowhere else.
+ERROR_STATUS: dict[type[Exception], int] = {
+    errors.Unauthenticated: 401,
+    errors.Forbidden: 403,
+    errors.NotFound: 404,
+    errors.Conflict: 409,
+    IllegalTransition: 409,
+    errors.InvalidInput: 422,
+    GenomeError: 422,
+    UnknownKindError: 422,
+}
+
+
+class LeaseReaper:
+    """Expires leases whose robots went silent, even when no robot is asking for work."""
+
+    def __init__(self, db: Database, interval_seconds: float) -> None:
+        self._db, self._interval = db, interval_seconds
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name="lease-reaper", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self._interval):
+            try:
+                with self._db.write() as session:
+                    reaped = reap_expired_leases(session, utcnow())
+                if reaped:
+                    log.info("expired %d lease(s)", reaped)
+            except Exception:  # keep reaping; one bad pass must not stop expiry for good
+                log.exception("lease reaper pass failed")
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    if not settings.operator_token:
+        raise RuntimeError("EVOHIL_OPERATOR_TOKEN is not set: the server refuses to start with anonymous operator access")
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        migrate.upgrade(settings.database_url)
+        db = Database(settings.database_url)
+        app.state.db = db
+        reaper = LeaseReaper(db, settings.reap_interval_seconds)
+        reaper.start()
+        try:
+            yield
+        finally:
+            reaper.stop()
+            db.dispose()
+
+    app = FastAPI(
+        title="evohil",
+        version=__version__,
+        description="Hardware-in-the-loop evolution server: operators run evolutions, robots lease timed trials and post fitness.",
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.operator_token_digest = hash_token(settings.operator_token)
+    app.state.queue_policy = QueuePolicy(lease_seconds=settings.lease_seconds)
+
+    def handle(request: Request, exc: Exception) -> JSONResponse:
+        status_code = next(code for cls, code in ERROR_STATUS.items() if isinstance(exc, cls))
+        headers = {"WWW-Authenticate": "Bearer"} if status_code == 401 else None
+        return JSONResponse(status_code=status_code, content={"detail": str(exc)}, headers=headers)
+
+    for cls in ERROR_STATUS:
+        app.add_exception_handler(cls, handle)
+
+    @app.get("/healthz", tags=["meta"], summary="Liveness")
+    def healthz() -> dict:
+        return {"status": "ok", "version": __version__}
+
+    app.include_router(runs.router)
+    app.include_router(robots.router)
+    app.include_router(leases.router)
+    return app

@@ -1,0 +1,215 @@
+"""Pydantic models at the API edge: request bodies and responses."""
+
+from __future__ import annotations
+
+import datetime as dt
+import math
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from evohil.kinds import KINDS
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+# ---- run configuration -----------------------------------------------------------------
+
+
+class GASettings(_Strict):
+    """Bit-string GA settings; the defaults are the seed's (section 6)."""
+
+    population_size: int = Field(10, ge=2, le=10_000)
+    generations: int = Field(20, ge=1, le=100_000)
+    crossover_probability: float = Field(0.7, ge=0.0, le=1.0)
+    mutation_probability: float = Field(0.01, ge=0.0, le=1.0, description="per bit")
+    scaling_multiplier: float = Field(2.0, gt=1.0, le=10.0, description="expected copies of the best individual")
+    elitism: int = Field(0, ge=0, description="best individuals copied unchanged; off in the seed")
+
+
+class RunConfig(_Strict):
+    name: str = Field("", max_length=200)
+    robot_kind: str = Field("rcx-wallfollower", description=f"one of: {', '.join(sorted(KINDS))}")
+    optimizer: Literal["bitstring-ga"] = "bitstring-ga"
+    ga: GASettings = Field(default_factory=GASettings)
+    trial_seconds: float | None = Field(None, gt=0, le=24 * 3600, description="default: the kind's trial length")
+    seed: int = Field(0, ge=0, le=2**31 - 1)
+    target_fitness: float | None = Field(None, allow_inf_nan=False, description="stop once a real trial reaches this")
+    max_trial_attempts: int | None = Field(None, ge=1, le=100, description="default: the server setting")
+    on_trial_failed: Literal["requeue", "give_up"] = Field(
+        "requeue", description="after a trial used up its attempts: queue a fresh copy, or give the individual up"
+    )
+    max_requeues: int = Field(2, ge=0, le=100, description="fresh copies per individual before giving up")
+
+    @field_validator("robot_kind")
+    @classmethod
+    def _known_kind(cls, value: str) -> str:
+        if value not in KINDS:
+            raise ValueError(f"unknown robot kind {value!r}; known kinds: {', '.join(sorted(KINDS))}")
+        return value
+
+
+# ---- runs ---------------------------------------------------------------------------
+
+
+class TrialCounts(BaseModel):
+    queued: int = 0
+    leased: int = 0
+    done: int = 0
+    failed: int = 0
+    cancelled: int = 0
+
+
+class BestIndividual(BaseModel):
+    individual_id: int
+    generation: int
+    genome: str
+    fitness: float
+
+
+class RunView(BaseModel):
+    id: int
+    name: str
+    robot_kind: str
+    optimizer: str
+    state: str
+    generation: int
+    generations: int
+    seed: int
+    trial_seconds: float
+    target_fitness: float | None
+    end_reason: str | None
+    best: BestIndividual | None = Field(None, description="best REAL fitness; predicted fitness never counts")
+    trials: TrialCounts
+    real_trials: int
+    individuals_bred: int
+    created_at: dt.datetime
+    finished_at: dt.datetime | None
+    config: dict[str, Any]
+
+
+class GenerationStats(BaseModel):
+    generation: int
+    individuals: int
+    evaluated: int
+    max: float | None
+    mean: float | None
+    min: float | None
+    real_trials: int = Field(description="trials that produced a measured result")
+    attempts: int = Field(description="leases granted, including expired and failed ones")
+
+
+class IndividualView(BaseModel):
+    id: int
+    generation: int
+    index: int
+    genome: str
+    decoded: list[dict[str, Any]]
+    operator: str
+    parent_ids: list[int]
+    status: str
+    fitness: float | None
+    fitness_source: str | None
+    real_trials: int
+
+
+# ---- robots ---------------------------------------------------------------------------
+
+
+class RobotCreate(_Strict):
+    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$")
+    kind: str
+
+    @field_validator("kind")
+    @classmethod
+    def _known_kind(cls, value: str) -> str:
+        if value not in KINDS:
+            raise ValueError(f"unknown robot kind {value!r}; known kinds: {', '.join(sorted(KINDS))}")
+        return value
+
+
+class RobotCreated(BaseModel):
+    id: int
+    name: str
+    kind: str
+    token: str = Field(description="shown once; the server keeps only its hash")
+
+
+class RobotView(BaseModel):
+    id: int
+    name: str
+    kind: str
+    created_at: dt.datetime
+    last_seen_at: dt.datetime | None
+
+
+# ---- leases ---------------------------------------------------------------------------
+
+
+class LeaseGranted(BaseModel):
+    lease_id: int
+    trial_id: int
+    run_id: int
+    attempt: int
+    robot_kind: str
+    genome: str
+    decoded: list[dict[str, Any]]
+    trial_seconds: float
+    trial_seed: int
+    lease_deadline: dt.datetime
+    lease_seconds: float
+    heartbeat_seconds: float = Field(description="heartbeat at least this often to keep the lease")
+
+
+class Heartbeat(_Strict):
+    progress: dict[str, Any] | None = Field(None, description="free-form, e.g. elapsed seconds and count so far")
+
+
+class HeartbeatAck(BaseModel):
+    lease_id: int
+    lease_deadline: dt.datetime
+    abort: bool = Field(description="true when the run was cancelled: stop the trial and post a failure")
+
+
+class TrialResult(_Strict):
+    fitness: float = Field(allow_inf_nan=False)
+    raw: dict[str, Any] = Field(default_factory=dict, description="raw measurements, kept with the trial")
+
+    @field_validator("raw")
+    @classmethod
+    def _finite_raw(cls, value: dict[str, Any]) -> dict[str, Any]:
+        # NaN is not JSON; refusing it here keeps the stored raw result portable.
+        def walk(v: Any) -> None:
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError("raw measurements must not contain NaN or infinity")
+            if isinstance(v, dict):
+                for item in v.values():
+                    walk(item)
+            elif isinstance(v, list):
+                for item in v:
+                    walk(item)
+
+        walk(value)
+        return value
+
+
+class ResultAck(BaseModel):
+    lease_id: int
+    trial_id: int
+    state: str
+    fitness: float
+    late: bool = Field(description="the lease had expired, but nobody had taken the trial over, so the result counts")
+    recorded_at: dt.datetime
+
+
+class TrialFailure(_Strict):
+    reason: str = Field(min_length=1, max_length=2000)
+
+
+class FailureAck(BaseModel):
+    lease_id: int
+    trial_id: int
+    trial_state: str
+    recorded_at: dt.datetime

@@ -1,0 +1,1 @@
+"""The run service: connects the pure evolution core to the store.  No HTTP here."""

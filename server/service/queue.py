@@ -1,0 +1,242 @@
+"""The trial queue: lease, heartbeat, result, failure, expiry.
+
+The rules (each pinned by a test in tests/test_queue_rules.py):
+
+* Leasing is one atomic ``UPDATE ... WHERE state='queued' ... RETURNING``
+  inside a ``BEGIN IMMEDIATE`` transaction, so two robots never hold the same
+  trial (optuna #820/#4002 ran one trial twice).
+* A lease not heartbeated before its deadline expires; its trial goes back
+  to the queue and the next lease is attempt + 1.  After ``max_attempts``
+  leases that expired or failed the trial is failed and the run's policy
+  decides (fresh copy or give up), recorded as an event either way.
+* A result is accepted on an active lease, and also on an expired lease
+  whose trial nobody has leased since: a measurement costs robot time, and
+  throwing it away is what hurt Optuna users (#2574, #3198).  Once another
+  robot holds or finished the trial, the late result is a 409 that changes
+  nothing.
+* Posting the same result twice returns the same answer and stores it once;
+  a different result on a completed lease is a 409.
+* A robot can only touch its own leases (403).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+from dataclasses import dataclass
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+
+from evohil.kinds import get_kind
+from server.schemas import TrialResult
+from server.service import runs as run_service
+from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
+from server.store.models import Individual, Lease, Robot, Run, Trial
+from server.store.states import FitnessSource, IndividualStatus, LeaseState, RunState, TrialState
+
+
+@dataclass(frozen=True)
+class QueuePolicy:
+    lease_seconds: float
+
+    @property
+    def heartbeat_seconds(self) -> float:
+        # Three chances to get a heartbeat through before the lease expires.
+        return self.lease_seconds / 3.0
+
+
+@dataclass
+class LeasedTrial:
+    lease: Lease
+    trial: Trial
+    individual: Individual
+    run: Run
+
+
+@dataclass
+class RecordedResult:
+    lease: Lease
+    trial: Trial
+    late: bool
+
+
+def result_digest(result: TrialResult) -> str:
+    canonical = json.dumps({"fitness": result.fitness, "raw": result.raw}, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()
+
+
+# ---- leasing ---------------------------------------------------------------------------
+
+
+def lease_next_trial(session: Session, robot: Robot, policy: QueuePolicy, now: dt.datetime) -> LeasedTrial | None:
+    reap_expired_leases(session, now)
+    robot.last_seen_at = now
+    deadline = now + dt.timedelta(seconds=policy.lease_seconds)
+    next_queued = (
+        select(Trial.id)
+        .join(Run, Run.id == Trial.run_id)
+        .where(Trial.state == TrialState.QUEUED, Trial.robot_kind == robot.kind, Run.state == RunState.RUNNING)
+        .order_by(Trial.id)
+        .limit(1)
+        .scalar_subquery()
+    )
+    claimed = session.execute(
+        update(Trial)
+        # The state test is repeated outside the subquery so that on a server
+        # without BEGIN IMMEDIATE (PostgreSQL) a concurrent claim updates 0 rows.
+        .where(Trial.id == next_queued, Trial.state == TrialState.QUEUED)
+        .values(state=TrialState.LEASED, robot_id=robot.id, attempt=Trial.attempt + 1, lease_deadline=deadline, leased_at=now)
+        .returning(Trial.id)
+        .execution_options(synchronize_session=False)
+    ).scalar_one_or_none()
+    if claimed is None:
+        return None
+    trial = session.get(Trial, claimed, populate_existing=True)
+    lease = Lease(trial_id=trial.id, robot_id=robot.id, attempt=trial.attempt, state=LeaseState.ACTIVE, granted_at=now, deadline=deadline)
+    session.add(lease)
+    session.flush()
+    run = session.get(Run, trial.run_id)
+    run_service.record_event(session, run, "leased", {"robot_id": robot.id, "attempt": trial.attempt}, trial=trial, lease_id=lease.id)
+    return LeasedTrial(lease, trial, session.get(Individual, trial.individual_id), run)
+
+
+def _own_lease(session: Session, robot: Robot, lease_id: int) -> Lease:
+    lease = session.get(Lease, lease_id)
+    if lease is None:
+        raise NotFound(f"lease {lease_id} does not exist")
+    if lease.robot_id != robot.id:
+        raise Forbidden(f"lease {lease_id} belongs to another robot")
+    robot.last_seen_at = run_service.utcnow()
+    return lease
+
+
+def heartbeat(session: Session, robot: Robot, lease_id: int, progress: dict | None, policy: QueuePolicy, now: dt.datetime) -> tuple[Lease, bool]:
+    """Extend an active lease.  Returns (lease, abort) where abort means the run was cancelled."""
+    lease = _own_lease(session, robot, lease_id)
+    if lease.state == LeaseState.ACTIVE and lease.deadline < now:
+        _expire(session, lease, now)  # a heartbeat after the deadline is too late, as the reaper would say
+    if lease.state != LeaseState.ACTIVE:
+        raise Conflict(f"lease {lease_id} is {lease.state.value}; it can no longer be extended")
+    trial = session.get(Trial, lease.trial_id)
+    run = session.get(Run, trial.run_id)
+    lease.deadline = now + dt.timedelta(seconds=policy.lease_seconds)
+    lease.last_heartbeat_at = now
+    if progress is not None:
+        lease.progress = progress
+    trial.lease_deadline = lease.deadline
+    return lease, run.state == RunState.CANCELLED
+
+
+# ---- results ---------------------------------------------------------------------------
+
+
+def record_result(session: Session, robot: Robot, lease_id: int, result: TrialResult, now: dt.datetime) -> RecordedResult:
+    lease = _own_lease(session, robot, lease_id)
+    trial = session.get(Trial, lease.trial_id)
+    run = run_service.get_run(session, trial.run_id, for_update=True)
+    kind = get_kind(trial.robot_kind)
+    if not kind.fitness_min <= result.fitness <= kind.fitness_max:
+        raise InvalidInput(
+            f"fitness {result.fitness:g} is outside the range [{kind.fitness_min:g}, {kind.fitness_max:g}] "
+            f"declared by robot kind {kind.name}"
+        )
+    digest = result_digest(result)
+
+    if lease.state == LeaseState.COMPLETED:
+        if lease.result_digest == digest:
+            return RecordedResult(lease, trial, late=_was_late(lease))
+        raise Conflict(f"lease {lease_id} already has a different result; the first one stands")
+    if lease.state == LeaseState.FAILED:
+        raise Conflict(f"lease {lease_id} was reported as failed; a result cannot follow")
+    late = lease.state == LeaseState.EXPIRED
+    if late and not (trial.state == TrialState.QUEUED and trial.attempt == lease.attempt):
+        raise Conflict(
+            f"lease {lease_id} expired and trial {trial.id} has since been {_taken_over(trial)}; this result is stale"
+        )
+    if lease.state == LeaseState.ACTIVE and lease.deadline < now:
+        late = True  # past its deadline, but nobody reaped it yet: the same rule applies
+
+    lease.state = lease.state.check_transition(LeaseState.COMPLETED)
+    lease.result_digest = digest
+    lease.ended_at = now
+    trial.state = trial.state.check_transition(TrialState.DONE)
+    trial.fitness = result.fitness
+    trial.raw_result = result.raw
+    trial.robot_id = robot.id
+    trial.lease_deadline = None
+    trial.finished_at = now
+    individual = session.get(Individual, trial.individual_id)
+    individual.fitness = result.fitness
+    individual.fitness_source = FitnessSource.REAL
+    individual.status = IndividualStatus.EVALUATED
+    run_service.record_event(session, run, "result", {"fitness": result.fitness, "late": late}, trial=trial, lease_id=lease.id)
+    run_service.advance_if_generation_complete(session, run)
+    return RecordedResult(lease, trial, late)
+
+
+def _was_late(lease: Lease) -> bool:
+    return lease.ended_at is not None and lease.ended_at > lease.deadline
+
+
+def _taken_over(trial: Trial) -> str:
+    if trial.state == TrialState.LEASED:
+        return f"leased again (attempt {trial.attempt})"
+    return {TrialState.DONE: "completed by another lease", TrialState.QUEUED: "leased and released again"}.get(
+        trial.state, trial.state.value
+    )
+
+
+def record_failure(session: Session, robot: Robot, lease_id: int, reason: str, now: dt.datetime) -> tuple[Lease, Trial]:
+    lease = _own_lease(session, robot, lease_id)
+    trial = session.get(Trial, lease.trial_id)
+    run = run_service.get_run(session, trial.run_id, for_update=True)
+    if lease.state == LeaseState.FAILED:
+        if lease.failure_reason == reason:
+            return lease, trial
+        raise Conflict(f"lease {lease_id} was already reported as failed")
+    if lease.state != LeaseState.ACTIVE:
+        raise Conflict(f"lease {lease_id} is {lease.state.value}; a failure cannot be reported on it")
+    lease.state = lease.state.check_transition(LeaseState.FAILED)
+    lease.ended_at = now
+    lease.failure_reason = reason
+    trial.failure_reason = reason
+    run_service.record_event(session, run, "robot-failure", {"reason": reason, "attempt": lease.attempt}, trial=trial, lease_id=lease.id)
+    _release(session, run, trial, now)
+    return lease, trial
+
+
+# ---- expiry ----------------------------------------------------------------------------
+
+
+def reap_expired_leases(session: Session, now: dt.datetime) -> int:
+    expired = session.scalars(select(Lease).where(Lease.state == LeaseState.ACTIVE, Lease.deadline < now).order_by(Lease.id)).all()
+    for lease in expired:
+        _expire(session, lease, now)
+    return len(expired)
+
+
+def _expire(session: Session, lease: Lease, now: dt.datetime) -> None:
+    lease.state = lease.state.check_transition(LeaseState.EXPIRED)
+    lease.ended_at = now
+    trial = session.get(Trial, lease.trial_id)
+    run = session.get(Run, trial.run_id)
+    run_service.record_event(session, run, "lease-expired", {"attempt": lease.attempt, "robot_id": lease.robot_id}, trial=trial, lease_id=lease.id)
+    _release(session, run, trial, now)
+
+
+def _release(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None:
+    """The trial's current lease ended without a result: back to the queue, or failed."""
+    trial.lease_deadline = None
+    if trial.attempt >= trial.max_attempts:
+        trial.state = trial.state.check_transition(TrialState.FAILED)
+        trial.finished_at = now
+        run_service.record_event(session, run, "trial-failed", {"attempts": trial.attempt}, trial=trial)
+        run_service.handle_failed_trial(session, run, trial)
+    elif run.state.is_finished():
+        trial.state = trial.state.check_transition(TrialState.CANCELLED)
+        trial.finished_at = now
+    else:
+        trial.state = trial.state.check_transition(TrialState.QUEUED)
+        run_service.record_event(session, run, "requeued", {"next_attempt": trial.attempt + 1}, trial=trial)

@@ -1,0 +1,196 @@
+"""Run lifecycle: create a run, breed generations, end it.  Connects the GA to the store.
+
+Every function takes an open write session; the caller owns the transaction,
+so "the last result of generation g arrives" and "generation g+1 is bred and
+queued" commit together or not at all.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+
+from evohil.kinds import get_kind
+from server.evolution import BitStringGA, GAConfig, Offspring
+from server.schemas import RunConfig
+from server.service.errors import Conflict, NotFound
+from server.store.models import Individual, Run, Trial, TrialEvent, utcnow
+from server.store.states import FitnessSource, IndividualStatus, RunState, TrialState
+
+
+def trial_seed(run_seed: int, generation: int, index: int, copy: int = 0) -> int:
+    """Start-pose seed of one trial, reproducible from the run seed alone."""
+    state = np.random.SeedSequence([run_seed, generation, index, copy]).generate_state(1)
+    return int(state[0] & 0x7FFFFFFF)
+
+
+def optimizer_for(run: Run) -> BitStringGA:
+    return BitStringGA.from_state_dict(run.optimizer_state)
+
+
+def create_run(session: Session, config: RunConfig, default_max_attempts: int) -> Run:
+    kind = get_kind(config.robot_kind)
+    ga = BitStringGA(GAConfig(**config.ga.model_dump()), kind.genome_bits, config.seed)
+    filled = config.model_copy(
+        update={
+            "trial_seconds": config.trial_seconds or kind.trial_seconds_default,
+            "max_trial_attempts": config.max_trial_attempts or default_max_attempts,
+        }
+    )
+    run = Run(
+        name=filled.name,
+        robot_kind=kind.name,
+        optimizer=filled.optimizer,
+        config=filled.model_dump(mode="json"),
+        optimizer_state=ga.state_dict(),
+        state=RunState.RUNNING,
+        generation=0,
+        seed=filled.seed,
+        trial_seconds=filled.trial_seconds,
+        target_fitness=filled.target_fitness,
+    )
+    session.add(run)
+    session.flush()
+    _enqueue_generation(session, run, 0, ga.initial_population(), parent_ids=[])
+    record_event(session, run, "run-created", {"population_size": ga.config.population_size})
+    return run
+
+
+def get_run(session: Session, run_id: int, *, for_update: bool = False) -> Run:
+    run = session.get(Run, run_id, with_for_update=for_update)
+    if run is None:
+        raise NotFound(f"run {run_id} does not exist")
+    return run
+
+
+def _enqueue_generation(session: Session, run: Run, generation: int, offspring: list[Offspring], parent_ids: list[int]) -> None:
+    def parent(index: int | None) -> int | None:
+        return None if index is None else parent_ids[index]
+
+    for index, child in enumerate(offspring):
+        individual = Individual(
+            run_id=run.id,
+            generation=generation,
+            index_in_generation=index,
+            genome=child.genome,
+            parent_a_id=parent(child.parent_a),
+            parent_b_id=parent(child.parent_b),
+            operator=child.operator,
+            status=IndividualStatus.PENDING,
+        )
+        session.add(individual)
+        session.flush()
+        enqueue_trial(session, run, individual, copy=0)
+
+
+def enqueue_trial(session: Session, run: Run, individual: Individual, copy: int, replaces: Trial | None = None) -> Trial:
+    trial = Trial(
+        run_id=run.id,
+        individual_id=individual.id,
+        robot_kind=run.robot_kind,
+        state=TrialState.QUEUED,
+        attempt=0,
+        max_attempts=run.config["max_trial_attempts"],
+        trial_seed=trial_seed(run.seed, individual.generation, individual.index_in_generation, copy),
+        trial_seconds=run.trial_seconds,
+        replaces_trial_id=replaces.id if replaces else None,
+    )
+    session.add(trial)
+    session.flush()
+    return trial
+
+
+def record_event(session: Session, run: Run, event: str, detail: dict | None = None, trial: Trial | None = None, lease_id: int | None = None) -> None:
+    session.add(TrialEvent(run_id=run.id, trial_id=trial.id if trial else None, lease_id=lease_id, event=event, detail=detail))
+
+
+
+
+def handle_failed_trial(session: Session, run: Run, trial: Trial) -> None:
+    """A trial used up its attempts: apply the run's policy, and record what was decided."""
+    individual = session.get(Individual, trial.individual_id)
+    copies = session.scalar(select(func.count()).select_from(Trial).where(Trial.individual_id == individual.id))
+    policy = run.config["on_trial_failed"]
+    if policy == "requeue" and copies - 1 < run.config["max_requeues"] and not run.state.is_finished():
+        fresh = enqueue_trial(session, run, individual, copy=copies, replaces=trial)
+        record_event(session, run, "requeued-fresh-copy", {"new_trial_id": fresh.id, "copy": copies}, trial=trial)
+        return
+    individual.status = IndividualStatus.GIVEN_UP
+    record_event(session, run, "individual-given-up", {"individual_id": individual.id, "policy": policy, "copies": copies}, trial=trial)
+    advance_if_generation_complete(session, run)
+
+
+def advance_if_generation_complete(session: Session, run: Run) -> None:
+    """When every individual of the current generation is settled, end the run or breed the next one."""
+    if run.state.is_finished():
+        return
+    individuals = session.scalars(
+        select(Individual).where(Individual.run_id == run.id, Individual.generation == run.generation).order_by(Individual.index_in_generation)
+    ).all()
+    if any(ind.status == IndividualStatus.PENDING for ind in individuals):
+        return
+    evaluated = [ind for ind in individuals if ind.status == IndividualStatus.EVALUATED and ind.fitness is not None]
+    ga = optimizer_for(run)
+    best_real = best_real_fitness(session, run.id)
+    if not evaluated:
+        _finish(session, run, RunState.FAILED, f"generation {run.generation} has no evaluated individual: every trial failed")
+    elif run.target_fitness is not None and best_real is not None and best_real >= run.target_fitness:
+        _finish(session, run, RunState.COMPLETED, f"target fitness {run.target_fitness:g} reached ({best_real:g})")
+    elif run.generation + 1 >= ga.config.generations:
+        _finish(session, run, RunState.COMPLETED, f"generation limit {ga.config.generations} reached")
+    else:
+        offspring = ga.next_generation(run.generation, [i.genome for i in evaluated], [i.fitness for i in evaluated])
+        run.generation += 1
+        _enqueue_generation(session, run, run.generation, offspring, parent_ids=[i.id for i in evaluated])
+        record_event(session, run, "generation-bred", {"generation": run.generation, "parents": len(evaluated)})
+
+
+def best_real_fitness(session: Session, run_id: int) -> float | None:
+    return session.scalar(
+        select(func.max(Individual.fitness)).where(Individual.run_id == run_id, Individual.fitness_source == FitnessSource.REAL)
+    )
+
+
+def _finish(session: Session, run: Run, state: RunState, reason: str) -> None:
+    run.state = run.state.check_transition(state)
+    run.end_reason = reason
+    run.finished_at = utcnow()
+    _cancel_queued_trials(session, run)
+    record_event(session, run, f"run-{state.value}", {"reason": reason})
+
+
+def _cancel_queued_trials(session: Session, run: Run) -> None:
+    session.execute(
+        update(Trial)
+        .where(Trial.run_id == run.id, Trial.state == TrialState.QUEUED)
+        .values(state=TrialState.CANCELLED, finished_at=utcnow())
+    )
+
+
+def pause_run(session: Session, run_id: int) -> Run:
+    return _change_state(session, run_id, RunState.PAUSED)
+
+
+def resume_run(session: Session, run_id: int) -> Run:
+    return _change_state(session, run_id, RunState.RUNNING)
+
+
+def cancel_run(session: Session, run_id: int) -> Run:
+    """Queued trials are cancelled; trials on a robot right now are told to abort at their next heartbeat."""
+    run = get_run(session, run_id, for_update=True)
+    if not run.state.can_become(RunState.CANCELLED):
+        raise Conflict(f"run {run_id} is {run.state.value} and cannot be cancelled")
+    _finish(session, run, RunState.CANCELLED, "cancelled by operator")
+    return run
+
+
+def _change_state(session: Session, run_id: int, new: RunState) -> Run:
+    run = get_run(session, run_id, for_update=True)
+    if run.state == new:
+        return run  # pausing a paused run is not an error; the answer is the same
+    if not run.state.can_become(new):
+        raise Conflict(f"run {run_id} is {run.state.value} and cannot become {new.value}")
+    run.state = new
+    record_event(session, run, f"run-{new.value}")
+    return run

@@ -1,0 +1,127 @@
+"""Read-side queries that shape runs, generations and individuals for the API and CLI."""
+
+from __future__ import annotations
+
+from collections import defaultdict
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from evohil.kinds import get_kind
+from server import schemas
+from server.service.runs import get_run
+from server.store.models import Individual, Lease, Robot, Run, Trial
+from server.store.states import FitnessSource, TrialState
+
+
+def run_view(session: Session, run: Run) -> schemas.RunView:
+    counts = dict(session.execute(select(Trial.state, func.count()).where(Trial.run_id == run.id).group_by(Trial.state)).all())
+    best = session.scalars(
+        select(Individual)
+        .where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL)
+        .order_by(Individual.fitness.desc(), Individual.id)
+        .limit(1)
+    ).first()
+    bred = session.scalar(select(func.count()).select_from(Individual).where(Individual.run_id == run.id))
+    return schemas.RunView(
+        id=run.id,
+        name=run.name,
+        robot_kind=run.robot_kind,
+        optimizer=run.optimizer,
+        state=run.state.value,
+        generation=run.generation,
+        generations=run.config["ga"]["generations"],
+        seed=run.seed,
+        trial_seconds=run.trial_seconds,
+        target_fitness=run.target_fitness,
+        end_reason=run.end_reason,
+        best=schemas.BestIndividual(individual_id=best.id, generation=best.generation, genome=best.genome, fitness=best.fitness)
+        if best
+        else None,
+        trials=schemas.TrialCounts(**{state.value: n for state, n in counts.items()}),
+        real_trials=counts.get(TrialState.DONE, 0),
+        individuals_bred=bred,
+        created_at=run.created_at,
+        finished_at=run.finished_at,
+        config=run.config,
+    )
+
+
+def list_runs(session: Session) -> list[schemas.RunView]:
+    return [run_view(session, run) for run in session.scalars(select(Run).order_by(Run.id)).all()]
+
+
+def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationStats]:
+    get_run(session, run_id)
+    individuals = session.scalars(select(Individual).where(Individual.run_id == run_id)).all()
+    done_by_gen = dict(
+        session.execute(
+            select(Individual.generation, func.count())
+            .join(Trial, Trial.individual_id == Individual.id)
+            .where(Individual.run_id == run_id, Trial.state == TrialState.DONE)
+            .group_by(Individual.generation)
+        ).all()
+    )
+    leases_by_gen = dict(
+        session.execute(
+            select(Individual.generation, func.count())
+            .join(Trial, Trial.individual_id == Individual.id)
+            .join(Lease, Lease.trial_id == Trial.id)
+            .where(Individual.run_id == run_id)
+            .group_by(Individual.generation)
+        ).all()
+    )
+    by_gen: dict[int, list[Individual]] = defaultdict(list)
+    for ind in individuals:
+        by_gen[ind.generation].append(ind)
+    stats = []
+    for gen in sorted(by_gen):
+        real = [i.fitness for i in by_gen[gen] if i.fitness_source == FitnessSource.REAL]
+        stats.append(
+            schemas.GenerationStats(
+                generation=gen,
+                individuals=len(by_gen[gen]),
+                evaluated=len(real),
+                max=max(real) if real else None,
+                mean=sum(real) / len(real) if real else None,
+                min=min(real) if real else None,
+                real_trials=done_by_gen.get(gen, 0),
+                attempts=leases_by_gen.get(gen, 0),
+            )
+        )
+    return stats
+
+
+def generation_individuals(session: Session, run_id: int, generation: int) -> list[schemas.IndividualView]:
+    run = get_run(session, run_id)
+    kind = get_kind(run.robot_kind)
+    individuals = session.scalars(
+        select(Individual).where(Individual.run_id == run_id, Individual.generation == generation).order_by(Individual.index_in_generation)
+    ).all()
+    real_trials = dict(
+        session.execute(
+            select(Trial.individual_id, func.count())
+            .where(Trial.run_id == run_id, Trial.state == TrialState.DONE)
+            .group_by(Trial.individual_id)
+        ).all()
+    )
+    return [
+        schemas.IndividualView(
+            id=ind.id,
+            generation=ind.generation,
+            index=ind.index_in_generation,
+            genome=ind.genome,
+            decoded=kind.decode(ind.genome),
+            operator=ind.operator,
+            parent_ids=[p for p in (ind.parent_a_id, ind.parent_b_id) if p is not None],
+            status=ind.status.value,
+            fitness=ind.fitness,
+            fitness_source=ind.fitness_source.value if ind.fitness_source else None,
+            real_trials=real_trials.get(ind.id, 0),
+        )
+        for ind in individuals
+    ]
+
+
+def robot_view(robot: Robot) -> schemas.RobotView:
+    return schemas.RobotView(id=robot.id, name=robot.name, kind=robot.kind, created_at=robot.created_at, last_seen_at=robot.last_seen_at)

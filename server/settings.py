@@ -1,0 +1,24 @@
+"""Server settings from the environment (prefix EVOHIL_), via pydantic-settings."""
+
+from __future__ import annotations
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="EVOHIL_", extra="ignore")
+
+    database_url: str = "sqlite:///./evohil.db"
+    # Operators authenticate with this bearer token.  Empty means no operator
+    # can write: the server refuses to start without one (see app.create_app).
+    operator_token: str = ""
+    # A lease not heartbeated for this long expires and its trial is re-queued.
+    lease_seconds: float = Field(default=30.0, gt=0)
+    # How often the server looks for expired leases on its own (they are also
+    # reaped whenever a robot asks for work).
+    reap_interval_seconds: float = Field(default=2.0, gt=0)
+    # Leases a trial may use up (expired or failed) before it is marked failed.
+    max_trial_attempts: int = Field(default=3, ge=1)
+    host: str = "127.0.0.1"
+    port: int = 8000

@@ -1,0 +1,1 @@
+"""Persistence: ORM models, state machines and the database handle."""

@@ -1,0 +1,163 @@
+"""All ORM models, in one file; the Alembic migrations in migrations/ sit beside them."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any
+
+from sqlalchemy import JSON, DateTime, Enum, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, UniqueConstraint
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+from server.store.states import FitnessSource, IndividualStatus, LeaseState, RunState, TrialState
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+class UTCDateTime(TypeDecorator):
+    """Timestamps are stored and returned as aware UTC (SQLite keeps no zone)."""
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
+        if value is not None and value.tzinfo is not None:
+            value = value.astimezone(dt.timezone.utc)
+            if dialect.name == "sqlite":
+                value = value.replace(tzinfo=None)
+        return value
+
+    def process_result_value(self, value: dt.datetime | None, dialect: Any) -> dt.datetime | None:
+        if value is not None and value.tzinfo is None:
+            value = value.replace(tzinfo=dt.timezone.utc)
+        return value
+
+
+def _enum(cls: type) -> Enum:
+    # Store the values ("queued"), not the member names; no native DB enum so
+    # adding a state is a plain migration on SQLite and PostgreSQL alike.
+    return Enum(cls, values_callable=lambda e: [m.value for m in e], native_enum=False, length=16, validate_strings=True)
+
+
+class Base(DeclarativeBase):
+    type_annotation_map = {dict[str, Any]: JSON}
+
+
+class Robot(Base):
+    __tablename__ = "robots"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(100), unique=True)
+    kind: Mapped[str] = mapped_column(String(64))
+    # sha256 of the robot's bearer token; the token itself is shown once.
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    last_seen_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+
+
+class Run(Base):
+    __tablename__ = "runs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(200), default="")
+    robot_kind: Mapped[str] = mapped_column(String(64))
+    optimizer: Mapped[str] = mapped_column(String(32))
+    # The whole validated run config, as the operator sent it (with defaults filled in).
+    config: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # The optimizer's serialized state (for the GA: config, genome length, seed).
+    optimizer_state: Mapped[dict[str, Any]] = mapped_column(JSON)
+    state: Mapped[RunState] = mapped_column(_enum(RunState), default=RunState.RUNNING)
+    generation: Mapped[int] = mapped_column(Integer, default=0)
+    seed: Mapped[int] = mapped_column(Integer)
+    trial_seconds: Mapped[float] = mapped_column(Float)
+    target_fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
+    end_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow, onupdate=utcnow)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+
+    individuals: Mapped[list["Individual"]] = relationship(back_populates="run", order_by="Individual.id")
+
+
+class Individual(Base):
+    __tablename__ = "individuals"
+    __table_args__ = (UniqueConstraint("run_id", "generation", "index_in_generation"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), index=True)
+    generation: Mapped[int] = mapped_column(Integer)
+    index_in_generation: Mapped[int] = mapped_column(Integer)
+    genome: Mapped[str] = mapped_column(Text)
+    parent_a_id: Mapped[int | None] = mapped_column(ForeignKey("individuals.id"), nullable=True)
+    parent_b_id: Mapped[int | None] = mapped_column(ForeignKey("individuals.id"), nullable=True)
+    operator: Mapped[str] = mapped_column(String(64))
+    status: Mapped[IndividualStatus] = mapped_column(_enum(IndividualStatus), default=IndividualStatus.PENDING)
+    fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
+    fitness_source: Mapped[FitnessSource | None] = mapped_column(_enum(FitnessSource), nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
+
+    run: Mapped[Run] = relationship(back_populates="individuals")
+
+
+class Trial(Base):
+    __tablename__ = "trials"
+    __table_args__ = (Index("ix_trials_state_kind", "state", "robot_kind"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), index=True)
+    individual_id: Mapped[int] = mapped_column(ForeignKey("individuals.id"), index=True)
+    # Denormalised so the lease query needs no join.
+    robot_kind: Mapped[str] = mapped_column(String(64))
+    state: Mapped[TrialState] = mapped_column(_enum(TrialState), default=TrialState.QUEUED)
+    # Leases granted so far; the trial fails when it reaches max_attempts
+    # leases that expired or failed.
+    attempt: Mapped[int] = mapped_column(Integer, default=0)
+    max_attempts: Mapped[int] = mapped_column(Integer)
+    robot_id: Mapped[int | None] = mapped_column(ForeignKey("robots.id"), nullable=True)
+    lease_deadline: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # Seed for the start pose of a simulated trial; a real robot ignores it.
+    trial_seed: Mapped[int] = mapped_column(Integer)
+    trial_seconds: Mapped[float] = mapped_column(Float)
+    # A fresh copy queued after this trial failed points back to it.
+    replaces_trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id"), nullable=True)
+    fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
+    raw_result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    failure_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    leased_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+
+
+class Lease(Base):
+    """One robot's claim on one trial attempt."""
+
+    __tablename__ = "leases"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id"), index=True)
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id"), index=True)
+    attempt: Mapped[int] = mapped_column(Integer)
+    state: Mapped[LeaseState] = mapped_column(_enum(LeaseState), default=LeaseState.ACTIVE)
+    granted_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    deadline: Mapped[dt.datetime] = mapped_column(UTCDateTime())
+    last_heartbeat_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    progress: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # sha256 of the canonical result body, so a repeated post is recognised.
+    result_digest: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    failure_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+
+
+class TrialEvent(Base):
+    """Append-only history: every lease, expiry, requeue, result and failure."""
+
+    __tablename__ = "trial_events"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), index=True)
+    trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id"), nullable=True, index=True)
+    lease_id: Mapped[int | None] = mapped_column(ForeignKey("leases.id"), nullable=True)
+    at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
+    event: Mapped[str] = mapped_column(String(32))
+    detail: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)

@@ -1,0 +1,86 @@
+"""State machines of runs, trials and leases: the allowed transitions, in one place."""
+
+from __future__ import annotations
+
+import enum
+
+
+class IllegalTransition(RuntimeError):
+    pass
+
+
+class _StateMachine(str, enum.Enum):
+    """A str enum whose members know which states may follow them."""
+
+    def can_become(self, new: "_StateMachine") -> bool:
+        return new in _TRANSITIONS[type(self)][self]
+
+    def check_transition(self, new: "_StateMachine") -> "_StateMachine":
+        if not self.can_become(new):
+            raise IllegalTransition(f"{type(self).__name__} {self.value} cannot become {new.value}")
+        return new
+
+    def is_finished(self) -> bool:
+        return not _TRANSITIONS[type(self)][self]
+
+
+class RunState(_StateMachine):
+    RUNNING = "running"
+    PAUSED = "paused"
+    COMPLETED = "completed"
+    CANCELLED = "cancelled"
+    FAILED = "failed"
+
+
+class TrialState(_StateMachine):
+    QUEUED = "queued"
+    LEASED = "leased"
+    DONE = "done"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class LeaseState(_StateMachine):
+    ACTIVE = "active"
+    COMPLETED = "completed"  # the robot posted a result
+    FAILED = "failed"  # the robot posted a failure
+    EXPIRED = "expired"  # not heartbeated before its deadline
+
+
+class FitnessSource(str, enum.Enum):
+    REAL = "real"  # measured on a robot (or a simulated one standing in for it)
+    PREDICTED = "predicted"  # from a surrogate model; never trains it, never "best"
+
+
+class IndividualStatus(str, enum.Enum):
+    PENDING = "pending"  # waiting for its trial
+    EVALUATED = "evaluated"
+    GIVEN_UP = "given_up"  # every trial failed and the run chose not to retry
+
+
+_TRANSITIONS: dict[type, dict] = {
+    RunState: {
+        RunState.RUNNING: {RunState.PAUSED, RunState.COMPLETED, RunState.CANCELLED, RunState.FAILED},
+        RunState.PAUSED: {RunState.RUNNING, RunState.CANCELLED},
+        RunState.COMPLETED: set(),
+        RunState.CANCELLED: set(),
+        RunState.FAILED: set(),
+    },
+    TrialState: {
+        # QUEUED -> DONE: a late result from an expired lease whose trial
+        # nobody has leased again yet; robot time is too dear to throw away.
+        TrialState.QUEUED: {TrialState.LEASED, TrialState.DONE, TrialState.CANCELLED},
+        # LEASED -> CANCELLED: the run was cancelled while a robot held the trial.
+        TrialState.LEASED: {TrialState.DONE, TrialState.QUEUED, TrialState.FAILED, TrialState.CANCELLED},
+        TrialState.DONE: set(),
+        TrialState.FAILED: set(),
+        TrialState.CANCELLED: set(),
+    },
+    LeaseState: {
+        # EXPIRED -> COMPLETED: the late result above.
+        LeaseState.ACTIVE: {LeaseState.COMPLETED, LeaseState.FAILED, LeaseState.EXPIRED},
+        LeaseState.EXPIRED: {LeaseState.COMPLETED},
+        LeaseState.COMPLETED: set(),
+        LeaseState.FAILED: set(),
+    },
+}
