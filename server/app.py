@@ -3,10 +3,13 @@
 from __future__ import annotations
 
 import contextlib
+import datetime as dt
 import logging
 import threading
+from typing import Callable
 
 from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 
 from evohil import __version__
@@ -40,8 +43,8 @@ ERROR_STATUS: dict[type[Exception], int] = {
 class LeaseReaper:
     """Expires leases whose robots went silent, even when no robot is asking for work."""
 
-    def __init__(self, db: Database, interval_seconds: float) -> None:
-        self._db, self._interval = db, interval_seconds
+    def __init__(self, db: Database, interval_seconds: float, clock: Callable[[], dt.datetime]) -> None:
+        self._db, self._interval, self._clock = db, interval_seconds, clock
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name="lease-reaper", daemon=True)
 
@@ -56,14 +59,14 @@ class LeaseReaper:
         while not self._stop.wait(self._interval):
             try:
                 with self._db.write() as session:
-                    reaped = reap_expired_leases(session, utcnow())
+                    reaped = reap_expired_leases(session, self._clock())
                 if reaped:
                     log.info("expired %d lease(s)", reaped)
             except Exception:  # keep reaping; one bad pass must not stop expiry for good
                 log.exception("lease reaper pass failed")
 
 
-def create_app(settings: Settings | None = None) -> FastAPI:
+def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime] = utcnow) -> FastAPI:
     settings = settings or Settings()
     if not settings.operator_token:
         raise RuntimeError("EVOHIL_OPERATOR_TOKEN is not set: the server refuses to start with anonymous operator access")
@@ -73,7 +76,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         migrate.upgrade(settings.database_url)
         db = Database(settings.database_url)
         app.state.db = db
-        reaper = LeaseReaper(db, settings.reap_interval_seconds)
+        reaper = LeaseReaper(db, settings.reap_interval_seconds, clock)
         reaper.start()
         try:
             yield
@@ -88,6 +91,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         lifespan=lifespan,
     )
     app.state.settings = settings
+    app.state.clock = clock
     app.state.operator_token_digest = hash_token(settings.operator_token)
     app.state.queue_policy = QueuePolicy(lease_seconds=settings.lease_seconds)
 
@@ -98,6 +102,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     for cls in ERROR_STATUS:
         app.add_exception_handler(cls, handle)
+
+    def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # FastAPI's default echoes the input back, and a NaN in it cannot be
+        # encoded as JSON (the client would get a 500).  Location and message
+        # say everything the client needs.
+        errors_out = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+        return JSONResponse(status_code=422, content={"detail": errors_out})
+
+    app.add_exception_handler(RequestValidationError, invalid_request)
 
     @app.get("/healthz", tags=["meta"], summary="Liveness")
     def healthz() -> dict:

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import hmac
+from typing import Callable
 
 from fastapi import Depends, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
@@ -23,6 +25,11 @@ def get_db(request: Request) -> Database:
 
 def get_settings(request: Request) -> Settings:
     return request.app.state.settings
+
+
+def get_clock(request: Request) -> Callable[[], dt.datetime]:
+    """The server's clock; tests replace it to move time without sleeping."""
+    return request.app.state.clock
 
 
 def get_policy(request: Request) -> QueuePolicy:

@@ -6,11 +6,11 @@ from fastapi import APIRouter, Depends, Response, status
 
 from evohil.kinds import get_kind
 from server import schemas
-from server.api.deps import get_db, get_policy, require_robot
+from server.api.deps import get_clock, get_db, get_policy, require_robot
 from server.service import queue
 from server.service.queue import QueuePolicy
 from server.store.db import Database
-from server.store.models import Robot, utcnow
+from server.store.models import Robot
 
 router = APIRouter(prefix="/api/v1/leases", tags=["robots"])
 
@@ -22,10 +22,13 @@ router = APIRouter(prefix="/api/v1/leases", tags=["robots"])
     summary="Lease the next trial for my kind",
 )
 def lease_trial(
-    robot_id: int = Depends(require_robot), db: Database = Depends(get_db), policy: QueuePolicy = Depends(get_policy)
+    robot_id: int = Depends(require_robot),
+    db: Database = Depends(get_db),
+    policy: QueuePolicy = Depends(get_policy),
+    clock=Depends(get_clock),
 ) -> schemas.LeaseGranted | Response:
     with db.write() as session:
-        leased = queue.lease_next_trial(session, session.get(Robot, robot_id), policy, utcnow())
+        leased = queue.lease_next_trial(session, session.get(Robot, robot_id), policy, clock())
         if leased is None:
             return Response(status_code=status.HTTP_204_NO_CONTENT)
         kind = get_kind(leased.trial.robot_kind)
@@ -52,18 +55,23 @@ def heartbeat(
     robot_id: int = Depends(require_robot),
     db: Database = Depends(get_db),
     policy: QueuePolicy = Depends(get_policy),
+    clock=Depends(get_clock),
 ) -> schemas.HeartbeatAck:
     with db.write() as session:
-        lease, abort = queue.heartbeat(session, session.get(Robot, robot_id), lease_id, body.progress, policy, utcnow())
+        lease, abort = queue.heartbeat(session, session.get(Robot, robot_id), lease_id, body.progress, policy, clock())
         return schemas.HeartbeatAck(lease_id=lease.id, lease_deadline=lease.deadline, abort=abort)
 
 
 @router.post("/{lease_id}/result", response_model=schemas.ResultAck, summary="Post the measured fitness")
 def post_result(
-    lease_id: int, body: schemas.TrialResult, robot_id: int = Depends(require_robot), db: Database = Depends(get_db)
+    lease_id: int,
+    body: schemas.TrialResult,
+    robot_id: int = Depends(require_robot),
+    db: Database = Depends(get_db),
+    clock=Depends(get_clock),
 ) -> schemas.ResultAck:
     with db.write() as session:
-        recorded = queue.record_result(session, session.get(Robot, robot_id), lease_id, body, utcnow())
+        recorded = queue.record_result(session, session.get(Robot, robot_id), lease_id, body, clock())
         return schemas.ResultAck(
             lease_id=recorded.lease.id,
             trial_id=recorded.trial.id,
@@ -76,8 +84,12 @@ def post_result(
 
 @router.post("/{lease_id}/failure", response_model=schemas.FailureAck, summary="Report that the trial could not be run")
 def post_failure(
-    lease_id: int, body: schemas.TrialFailure, robot_id: int = Depends(require_robot), db: Database = Depends(get_db)
+    lease_id: int,
+    body: schemas.TrialFailure,
+    robot_id: int = Depends(require_robot),
+    db: Database = Depends(get_db),
+    clock=Depends(get_clock),
 ) -> schemas.FailureAck:
     with db.write() as session:
-        lease, trial = queue.record_failure(session, session.get(Robot, robot_id), lease_id, body.reason, utcnow())
+        lease, trial = queue.record_failure(session, session.get(Robot, robot_id), lease_id, body.reason, clock())
         return schemas.FailureAck(lease_id=lease.id, trial_id=trial.id, trial_state=trial.state.value, recorded_at=lease.ended_at)

@@ -102,19 +102,19 @@ def lease_next_trial(session: Session, robot: Robot, policy: QueuePolicy, now: d
     return LeasedTrial(lease, trial, session.get(Individual, trial.individual_id), run)
 
 
-def _own_lease(session: Session, robot: Robot, lease_id: int) -> Lease:
+def _own_lease(session: Session, robot: Robot, lease_id: int, now: dt.datetime) -> Lease:
     lease = session.get(Lease, lease_id)
     if lease is None:
         raise NotFound(f"lease {lease_id} does not exist")
     if lease.robot_id != robot.id:
         raise Forbidden(f"lease {lease_id} belongs to another robot")
-    robot.last_seen_at = run_service.utcnow()
+    robot.last_seen_at = now
     return lease
 
 
 def heartbeat(session: Session, robot: Robot, lease_id: int, progress: dict | None, policy: QueuePolicy, now: dt.datetime) -> tuple[Lease, bool]:
     """Extend an active lease.  Returns (lease, abort) where abort means the run was cancelled."""
-    lease = _own_lease(session, robot, lease_id)
+    lease = _own_lease(session, robot, lease_id, now)
     if lease.state == LeaseState.ACTIVE and lease.deadline < now:
         _expire(session, lease, now)  # a heartbeat after the deadline is too late, as the reaper would say
     if lease.state != LeaseState.ACTIVE:
@@ -133,7 +133,7 @@ def heartbeat(session: Session, robot: Robot, lease_id: int, progress: dict | No
 
 
 def record_result(session: Session, robot: Robot, lease_id: int, result: TrialResult, now: dt.datetime) -> RecordedResult:
-    lease = _own_lease(session, robot, lease_id)
+    lease = _own_lease(session, robot, lease_id, now)
     trial = session.get(Trial, lease.trial_id)
     run = run_service.get_run(session, trial.run_id, for_update=True)
     kind = get_kind(trial.robot_kind)
@@ -146,17 +146,14 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
 
     if lease.state == LeaseState.COMPLETED:
         if lease.result_digest == digest:
-            return RecordedResult(lease, trial, late=_was_late(lease))
+            return RecordedResult(lease, trial, late=_was_late(lease))  # the same answer, stored once
         raise Conflict(f"lease {lease_id} already has a different result; the first one stands")
     if lease.state == LeaseState.FAILED:
         raise Conflict(f"lease {lease_id} was reported as failed; a result cannot follow")
-    late = lease.state == LeaseState.EXPIRED
-    if late and not (trial.state == TrialState.QUEUED and trial.attempt == lease.attempt):
+    if lease.state == LeaseState.EXPIRED and not (trial.state == TrialState.QUEUED and trial.attempt == lease.attempt):
         raise Conflict(
             f"lease {lease_id} expired and trial {trial.id} has since been {_taken_over(trial)}; this result is stale"
         )
-    if lease.state == LeaseState.ACTIVE and lease.deadline < now:
-        late = True  # past its deadline, but nobody reaped it yet: the same rule applies
 
     lease.state = lease.state.check_transition(LeaseState.COMPLETED)
     lease.result_digest = digest
@@ -171,12 +168,14 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     individual.fitness = result.fitness
     individual.fitness_source = FitnessSource.REAL
     individual.status = IndividualStatus.EVALUATED
+    late = _was_late(lease)
     run_service.record_event(session, run, "result", {"fitness": result.fitness, "late": late}, trial=trial, lease_id=lease.id)
     run_service.advance_if_generation_complete(session, run)
     return RecordedResult(lease, trial, late)
 
 
 def _was_late(lease: Lease) -> bool:
+    # Past the deadline, whether or not the reaper had noticed yet.
     return lease.ended_at is not None and lease.ended_at > lease.deadline
 
 
@@ -189,7 +188,7 @@ def _taken_over(trial: Trial) -> str:
 
 
 def record_failure(session: Session, robot: Robot, lease_id: int, reason: str, now: dt.datetime) -> tuple[Lease, Trial]:
-    lease = _own_lease(session, robot, lease_id)
+    lease = _own_lease(session, robot, lease_id, now)
     trial = session.get(Trial, lease.trial_id)
     run = run_service.get_run(session, trial.run_id, for_update=True)
     if lease.state == LeaseState.FAILED:

@@ -1,0 +1,3 @@
+from evohil.cli import main
+
+raise SystemExit(main())

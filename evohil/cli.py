@@ -1,0 +1,232 @@
+"""The ``evohil`` command line."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import signal
+import sys
+from pathlib import Path
+
+DEFAULT_SERVER = "http://127.0.0.1:8000"
+
+
+def _operator_client(args: argparse.Namespace):
+    from evohil.operator_client import OperatorClient
+
+    token = args.token or os.environ.get("EVOHIL_OPERATOR_TOKEN")
+    if not token:
+        raise SystemExit("error: no operator token: pass --token or set EVOHIL_OPERATOR_TOKEN")
+    return OperatorClient(args.server, token)
+
+
+# ---- server and database ------------------------------------------------------------------
+
+
+def cmd_server(args: argparse.Namespace) -> int:
+    import uvicorn
+
+    from server.app import create_app
+    from server.settings import Settings
+
+    overrides = {k: v for k, v in {"database_url": args.database_url, "host": args.host, "port": args.port}.items() if v is not None}
+    settings = Settings(**overrides)
+    if not settings.operator_token:
+        raise SystemExit("error: set EVOHIL_OPERATOR_TOKEN to the operator's bearer token before starting the server")
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level)
+    return 0
+
+
+def cmd_db_upgrade(args: argparse.Namespace) -> int:
+    from server.settings import Settings
+    from server.store.migrate import upgrade
+
+    url = args.database_url or Settings().database_url
+    upgrade(url)
+    print(f"database at {url} is at the latest schema")
+    return 0
+
+
+# ---- runs -------------------------------------------------------------------------------
+
+
+def cmd_run_create(args: argparse.Namespace) -> int:
+    try:
+        config = json.loads(Path(args.config).read_text())
+    except (OSError, json.JSONDecodeError) as exc:
+        raise SystemExit(f"error: cannot read run config {args.config}: {exc}") from exc
+    run = _operator_client(args).create_run(config)
+    print(f"run {run['id']} created: {run['robot_kind']}, {run['optimizer']}, state {run['state']}")
+    return 0
+
+
+def cmd_run_show(args: argparse.Namespace) -> int:
+    from evohil.report import format_run
+
+    client = _operator_client(args)
+    run = client.run(args.run_id)
+    generations = client.generations(args.run_id)
+    if args.json:
+        print(json.dumps({"run": run, "generations": generations}, indent=2))
+    else:
+        print(format_run(run, generations))
+    return 0
+
+
+def cmd_run_list(args: argparse.Namespace) -> int:
+    for run in _operator_client(args).list_runs():
+        best = run["best"]["fitness"] if run["best"] else None
+        print(f"{run['id']:>4}  {run['state']:<10} gen {run['generation'] + 1:>3}/{run['generations']:<3} best {best}  {run['name']}")
+    return 0
+
+
+def cmd_run_state(args: argparse.Namespace) -> int:
+    run = _operator_client(args).change_state(args.run_id, args.action)
+    print(f"run {run['id']} is {run['state']}")
+    return 0
+
+
+# ---- robots -----------------------------------------------------------------------------
+
+
+def cmd_robot_register(args: argparse.Namespace) -> int:
+    robot = _operator_client(args).register_robot(args.name, args.kind)
+    print(f"robot {robot['id']} {robot['name']} ({robot['kind']}) registered.")
+    print(f"token (shown once, store it now): {robot['token']}")
+    return 0
+
+
+def _parse_options(pairs: list[str]) -> dict[str, str]:
+    options = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise SystemExit(f"error: backend option {pair!r} is not KEY=VALUE")
+        options[key.replace("-", "_")] = value
+    return options
+
+
+def cmd_robot_run(args: argparse.Namespace) -> int:
+    from robot_clients.backends import UnknownBackendError, create_backend
+    from robot_clients.daemon import FatalDaemonError, RobotDaemon, TrialProgressDisplay, default_outbox_dir
+    from robot_clients.outbox import Outbox
+    from robot_clients.server_client import ServerClient
+
+    token = args.token or os.environ.get("EVOHIL_ROBOT_TOKEN")
+    if not token:
+        raise SystemExit("error: no robot token: pass --token or set EVOHIL_ROBOT_TOKEN")
+    try:
+        backend = create_backend(args.backend, _parse_options(args.option))
+    except (UnknownBackendError, TypeError, ValueError) as exc:
+        raise SystemExit(f"error: {exc}") from exc
+    outbox = Outbox(Path(args.outbox) if args.outbox else default_outbox_dir(token))
+    client = ServerClient(args.server, token)
+    daemon = RobotDaemon(client, backend, outbox, idle_poll_seconds=args.poll_seconds, display=TrialProgressDisplay(None if not args.no_progress else False))
+
+    def stop(signum, _frame):
+        logging.getLogger("evohil.robot").info("signal %d: stopping after the current trial", signum)
+        daemon.stop_requested.set()
+
+    signal.signal(signal.SIGTERM, stop)
+    signal.signal(signal.SIGINT, stop)
+    try:
+        stats = daemon.run(max_trials=args.max_trials, exit_when_idle=args.exit_when_idle)
+    except FatalDaemonError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        client.close()
+    logging.getLogger("evohil.robot").info("stopped: %s", stats)
+    return 0
+
+
+# ---- demo -------------------------------------------------------------------------------
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from evohil.demo import run_demo
+
+    return run_demo(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="evohil", description="Hardware-in-the-loop evolution server for real robots.")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def operator_args(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER), help="server URL (env EVOHIL_SERVER)")
+        p.add_argument("--token", help="operator token (env EVOHIL_OPERATOR_TOKEN)")
+
+    p = sub.add_parser("server", help="run the evolution server (settings from EVOHIL_* environment variables)")
+    p.add_argument("--host")
+    p.add_argument("--port", type=int)
+    p.add_argument("--database-url", help="SQLAlchemy URL (env EVOHIL_DATABASE_URL; default sqlite:///./evohil.db)")
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=cmd_server)
+
+    db = sub.add_parser("db", help="database maintenance").add_subparsers(dest="db_command", required=True)
+    p = db.add_parser("upgrade", help="apply the Alembic migrations")
+    p.add_argument("--database-url")
+    p.set_defaults(func=cmd_db_upgrade)
+
+    run = sub.add_parser("run", help="create and inspect runs").add_subparsers(dest="run_command", required=True)
+    p = run.add_parser("create", help="create and start a run from a JSON config")
+    p.add_argument("config", help="path of a JSON run config (see README)")
+    operator_args(p)
+    p.set_defaults(func=cmd_run_create)
+    p = run.add_parser("show", help="state, best real fitness and per-generation statistics")
+    p.add_argument("run_id", type=int)
+    p.add_argument("--json", action="store_true", help="print the raw JSON")
+    operator_args(p)
+    p.set_defaults(func=cmd_run_show)
+    p = run.add_parser("list", help="list runs")
+    operator_args(p)
+    p.set_defaults(func=cmd_run_list)
+    for action in ("pause", "resume", "cancel"):
+        p = run.add_parser(action, help=f"{action} a run")
+        p.add_argument("run_id", type=int)
+        operator_args(p)
+        p.set_defaults(func=cmd_run_state, action=action)
+
+    robot = sub.add_parser("robot", help="register robots and run the robot daemon").add_subparsers(dest="robot_command", required=True)
+    p = robot.add_parser("register", help="register a robot; prints its token once")
+    p.add_argument("name")
+    p.add_argument("--kind", default="rcx-wallfollower")
+    operator_args(p)
+    p.set_defaults(func=cmd_robot_register)
+    p = robot.add_parser("run", help="the robot daemon: lease, run, post, repeat")
+    p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER))
+    p.add_argument("--token", help="this robot's token (env EVOHIL_ROBOT_TOKEN)")
+    p.add_argument("--backend", default="sim-maze", help="robot backend by name, e.g. sim-maze")
+    p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable")
+    p.add_argument("--outbox", help="directory for results not yet posted (default under $XDG_STATE_HOME/evohil)")
+    p.add_argument("--poll-seconds", type=float, default=1.0, help="wait between lease requests when the queue is empty")
+    p.add_argument("--max-trials", type=int, help="stop after this many trials")
+    p.add_argument("--exit-when-idle", action="store_true", help="stop when the queue is empty")
+    p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
+    p.set_defaults(func=cmd_robot_run)
+
+    p = sub.add_parser("demo", help="server + simulated robots on SQLite, running the seed's GA (10 x 20)")
+    p.add_argument("--generations", type=int, default=20)
+    p.add_argument("--population", type=int, default=10)
+    p.add_argument("--robots", type=int, default=2)
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
+    p.add_argument("--database", metavar="PATH", help="SQLite file to keep (default: a temporary one)")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from evohil.operator_client import OperatorError
+
+    try:
+        return args.func(args)
+    except OperatorError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1

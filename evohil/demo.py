@@ -1,0 +1,165 @@
+"""``evohil demo``: the whole product on one machine.
+
+A real server process on SQLite, real robot-daemon processes with the
+simulated maze backend, and the seed's GA (10 x 20).  It prints progress per
+generation, then the seed's Fig. 3 as a table and the best genome as Table 1,
+and compares with the hand-designed controller on the same start poses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import httpx
+
+from evohil.operator_client import OperatorClient
+from evohil.report import format_best, format_generation_table
+
+# Start poses used to re-measure controllers honestly (a lucky single trial is not a score).
+REMEASURE_SEEDS = range(10_000, 10_020)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_until_healthy(url: str, process: subprocess.Popen, timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process.poll() is not None:
+            raise RuntimeError(f"server exited with code {process.returncode} before becoming healthy")
+        try:
+            if httpx.get(f"{url}/healthz", timeout=1.0).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.1)
+    raise RuntimeError(f"server at {url} did not become healthy within {timeout:.0f} s")
+
+
+def mean_over_poses(genome: str) -> float:
+    from sim_fallback.maze import simulate_trial
+
+    counts = [simulate_trial(genome, seed=s).rotation_count for s in REMEASURE_SEEDS]
+    return sum(counts) / len(counts)
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    from sim_fallback.maze import HAND_DESIGNED_GENOME
+    from server.service.tokens import new_operator_token
+
+    workdir = Path(tempfile.mkdtemp(prefix="evohil-demo-"))
+    db_path = Path(args.database).resolve() if args.database else workdir / "evohil.db"
+    token = new_operator_token()
+    port = free_port()
+    url = f"http://127.0.0.1:{port}"
+    env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": token, "EVOHIL_DATABASE_URL": f"sqlite:///{db_path}"}
+    processes: list[subprocess.Popen] = []
+    logs = []
+    succeeded = False
+    try:
+        server_log = open(workdir / "server.log", "w")
+        logs.append(server_log)
+        server = subprocess.Popen(
+            [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+            env=env, stdout=server_log, stderr=subprocess.STDOUT,
+        )
+        processes.append(server)
+        wait_until_healthy(url, server)
+        client = OperatorClient(url, token)
+        print(f"server {url} on {db_path}")
+
+        for i in range(1, args.robots + 1):
+            robot = client.register_robot(f"demo-sim-{i}", "rcx-wallfollower")
+            robot_log = open(workdir / f"robot-{i}.log", "w")
+            logs.append(robot_log)
+            processes.append(
+                subprocess.Popen(
+                    [sys.executable, "-m", "evohil", "robot", "run", "--server", url, "--token", robot["token"],
+                     "--backend", "sim-maze", "--outbox", str(workdir / f"outbox-{i}"), "--poll-seconds", "0.05", "--no-progress"],
+                    env=env, stdout=robot_log, stderr=subprocess.STDOUT,
+                )
+            )
+        print(f"{args.robots} simulated robot daemon(s) started (logs in {workdir})")
+
+        run = client.create_run(
+            {"name": "demo: seed GA on the simulated maze", "robot_kind": "rcx-wallfollower", "seed": args.seed,
+             "ga": {"population_size": args.population, "generations": args.generations}}
+        )
+        print(f"run {run['id']}: population {args.population}, {args.generations} generations, seed {args.seed}\n")
+
+        shown = 0
+        started = time.monotonic()
+        while True:
+            run = client.run(run["id"])
+            generations = client.generations(run["id"])
+            complete = [g for g in generations if g["evaluated"] == g["individuals"] or run["state"] != "running"]
+            for g in complete[shown:]:
+                if g["max"] is not None:
+                    print(f"  generation {g['generation']:>3}: max {g['max']:>6.0f}  mean {g['mean']:>7.1f}  ({time.monotonic() - started:5.1f} s)", flush=True)
+            shown = len(complete)
+            if run["state"] not in ("running", "paused"):
+                break
+            for p in processes:
+                if p.poll() is not None:
+                    raise RuntimeError(f"a demo process exited early with code {p.returncode}; see {workdir}")
+            time.sleep(0.2)
+
+        elapsed = time.monotonic() - started
+        print(f"\nrun {run['id']} {run['state']}: {run['end_reason']} after {elapsed:.1f} s, {run['real_trials']} real trials\n")
+        print(format_generation_table(generations))
+        print()
+        print(format_best(run))
+
+        best = run["best"]
+        initial_best = generations[0]["max"]
+        hand_mean = mean_over_poses(HAND_DESIGNED_GENOME)
+        best_mean = mean_over_poses(best["genome"])
+        print(
+            f"\nrotation counts, {len(REMEASURE_SEEDS)} fresh start poses each:\n"
+            f"  best of the random initial population  {initial_best:7.0f}   (single trial; seed paper: 288)\n"
+            f"  hand-designed wall-follower            {hand_mean:7.1f}   (mean; seed paper: ~470)\n"
+            f"  evolved best                           {best['fitness']:7.0f}   (its single trial; seed paper: 589)\n"
+            f"  evolved best, re-measured              {best_mean:7.1f}   (mean)"
+        )
+        if args.json:
+            figures = {
+                "run_id": run["id"],
+                "seed": args.seed,
+                "population": args.population,
+                "robots": args.robots,
+                "wall_seconds": round(elapsed, 2),
+                "real_trials": run["real_trials"],
+                "generations": [
+                    {k: g[k] for k in ("generation", "max", "mean", "min", "real_trials")} for g in generations
+                ],
+                "best": {"genome": best["genome"], "fitness": best["fitness"], "generation": best["generation"], "remeasured_mean": best_mean},
+                "reference": {"hand_designed_mean": hand_mean, "remeasure_poses": len(REMEASURE_SEEDS), "initial_population_best": initial_best},
+            }
+            Path(args.json).write_text(json.dumps(figures, indent=2))
+            print(f"\nfigures written to {args.json}")
+        succeeded = run["state"] == "completed"
+        return 0 if succeeded else 1
+    finally:
+        for p in reversed(processes):
+            p.terminate()
+        for p in processes:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for fh in logs:
+            fh.close()
+        if succeeded and not args.database:
+            shutil.rmtree(workdir, ignore_errors=True)  # logs are kept when something went wrong

@@ -1,0 +1,51 @@
+"""Plain-text rendering of runs for the terminal: the seed's Fig. 3 and Table 1."""
+
+from __future__ import annotations
+
+from evohil.kinds import get_kind
+
+CHART_WIDTH = 40
+
+
+def format_generation_table(generations: list[dict]) -> str:
+    """Max / mean / min per generation with a bar chart, like the seed's Fig. 3.
+
+    In the bars, '#' runs to the mean and '=' on to the max.
+    """
+    finished = [g for g in generations if g["max"] is not None]
+    top = max((g["max"] for g in finished), default=0.0)
+    scale = CHART_WIDTH / top if top > 0 else 0.0
+    lines = [f"{'gen':>4} {'max':>8} {'mean':>8} {'min':>8} {'trials':>7}  fitness ('#' mean, '=' max)"]
+    for g in generations:
+        if g["max"] is None:
+            lines.append(f"{g['generation']:>4} {'-':>8} {'-':>8} {'-':>8} {g['real_trials']:>7}")
+            continue
+        mean_len = max(0, round(g["mean"] * scale))
+        max_len = max(0, round(g["max"] * scale))
+        bar = "#" * mean_len + "=" * max(0, max_len - mean_len)
+        lines.append(f"{g['generation']:>4} {g['max']:>8.0f} {g['mean']:>8.1f} {g['min']:>8.0f} {g['real_trials']:>7}  {bar}")
+    return "\n".join(lines)
+
+
+def format_best(run: dict) -> str:
+    best = run.get("best")
+    if not best:
+        return "no individual has a measured fitness yet"
+    kind = get_kind(run["robot_kind"])
+    header = f"best individual {best['individual_id']} (generation {best['generation']}), fitness {best['fitness']:g}\ngenome {best['genome']}\n"
+    return header + kind.module.format_table(best["genome"])
+
+
+def format_run(run: dict, generations: list[dict]) -> str:
+    counts = ", ".join(f"{n} {state}" for state, n in run["trials"].items() if n)
+    lines = [
+        f"run {run['id']} {run['name']!r}: {run['state']}" + (f" ({run['end_reason']})" if run["end_reason"] else ""),
+        f"kind {run['robot_kind']}, optimizer {run['optimizer']}, seed {run['seed']}, {run['trial_seconds']:g} s trials",
+        f"generation {run['generation']} of {run['generations']} (numbered from 0); real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
+        f"trials: {counts or 'none'}",
+        "",
+        format_generation_table(generations),
+        "",
+        format_best(run),
+    ]
+    return "\n".join(lines)

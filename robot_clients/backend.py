@@ -1,0 +1,67 @@
+"""The one interface every robot backend implements, hardware and simulators alike.
+
+Like python-can's ``BusABC``: the daemon talks only to :class:`RobotBackend`;
+each backend lives in its own module under ``robot_clients/backends/`` and is
+chosen by name (see :mod:`robot_clients.backends`).  A backend knows how to
+get a genome onto its robot, run one timed trial and read the fitness back;
+it knows nothing about the server, leases or retries.
+"""
+
+from __future__ import annotations
+
+import abc
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable, ClassVar
+
+# (elapsed trial seconds, measurements so far, e.g. {"rotation_count": 123})
+ProgressCallback = Callable[[float, dict[str, Any]], None]
+
+
+@dataclass(frozen=True)
+class TrialSpec:
+    """What a backend needs to run one trial; filled from the server's lease."""
+
+    trial_id: int
+    lease_id: int
+    robot_kind: str
+    genome: str
+    trial_seconds: float
+    trial_seed: int
+    decoded: list[dict[str, Any]] = field(default_factory=list)
+
+
+@dataclass(frozen=True)
+class TrialOutcome:
+    fitness: float
+    raw: dict[str, Any] = field(default_factory=dict)
+
+
+class TrialFailed(Exception):
+    """The trial could not be completed (robot reset, cable pulled, battery low).
+
+    The daemon reports it to the server, which re-queues the trial.  A backend
+    must raise this rather than return a fitness it does not trust.
+    """
+
+
+class TrialAborted(TrialFailed):
+    """The daemon asked the backend to stop (run cancelled, daemon shutting down)."""
+
+
+class RobotBackend(abc.ABC):
+    #: the name users select with ``--backend``
+    name: ClassVar[str]
+    #: robot kinds this backend can run trials for
+    kinds: ClassVar[tuple[str, ...]]
+
+    @abc.abstractmethod
+    def connect(self) -> dict[str, Any]:
+        """Open the link and check the robot answers; returns a description for the log."""
+
+    @abc.abstractmethod
+    def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
+        """Run one timed trial.  Call ``progress`` now and then; stop early when ``abort`` is set."""
+
+    def close(self) -> None:
+        """Release the link.  Safe to call more than once."""

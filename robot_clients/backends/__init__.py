@@ -1,0 +1,33 @@
+"""Backend registry: backends are chosen by name and imported only when chosen.
+
+The daemon never imports a specific backend, so a lab PC with only a serial
+tower needs no CAN stack installed, and the other way round.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from robot_clients.backend import RobotBackend
+
+BACKENDS: dict[str, str] = {
+    "sim-maze": "robot_clients.backends.sim_maze:SimMazeBackend",
+}
+
+
+class UnknownBackendError(LookupError):
+    pass
+
+
+def backend_class(name: str) -> type[RobotBackend]:
+    try:
+        target = BACKENDS[name]
+    except KeyError:
+        raise UnknownBackendError(f"unknown backend {name!r}; available: {', '.join(sorted(BACKENDS))}") from None
+    module_name, _, class_name = target.partition(":")
+    return getattr(importlib.import_module(module_name), class_name)
+
+
+def create_backend(name: str, options: dict[str, Any] | None = None) -> RobotBackend:
+    return backend_class(name)(**(options or {}))

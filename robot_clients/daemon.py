@@ -1,0 +1,265 @@
+"""The robot daemon: lease -> run the trial (heartbeating) -> post -> next.
+
+It never loses a measured result: every report goes through the on-disk
+:class:`~robot_clients.outbox.Outbox` and is re-posted, with back-off, until
+the server answers it.  Transient server trouble (refused connections, 5xx)
+only makes the daemon wait; a server that refuses a report for good (409 on a
+stale lease) gets it filed under ``rejected/`` with the reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from robot_clients.backend import RobotBackend, TrialAborted, TrialFailed, TrialSpec
+from robot_clients.outbox import Outbox, PendingReport
+from robot_clients.server_client import ServerClient, ServerRejected, ServerUnavailable
+
+log = logging.getLogger("evohil.robot")
+
+
+class FatalDaemonError(RuntimeError):
+    """The daemon cannot go on (bad token, robot kind the backend cannot run)."""
+
+
+class Backoff:
+    """Exponential back-off with full jitter, capped."""
+
+    def __init__(self, initial: float = 0.25, cap: float = 15.0, rng: random.Random | None = None) -> None:
+        self.initial, self.cap = initial, cap
+        self._rng = rng or random.Random()
+        self._failures = 0
+
+    def next_delay(self) -> float:
+        self._failures += 1
+        return self._rng.uniform(0, min(self.cap, self.initial * 2 ** (self._failures - 1)))
+
+    def reset(self) -> None:
+        self._failures = 0
+
+
+@dataclass
+class DaemonStats:
+    trials_run: int = 0
+    results_delivered: int = 0
+    failures_delivered: int = 0
+    reports_rejected: int = 0
+
+
+class TrialProgressDisplay:
+    """A progress bar per trial on a terminal, plain log lines otherwise."""
+
+    def __init__(self, use_bar: bool | None = None) -> None:
+        self.use_bar = sys.stderr.isatty() if use_bar is None else use_bar
+
+    def start(self, trial: TrialSpec) -> Callable[[float, dict[str, Any]], None]:
+        label = f"trial {trial.trial_id}"
+        if self.use_bar:
+            from tqdm import tqdm
+
+            bar = tqdm(total=trial.trial_seconds, desc=label, unit="s", leave=False, bar_format="{l_bar}{bar}| {n:.0f}/{total:.0f} s {postfix}")
+            self._close = bar.close
+
+            def update(elapsed: float, measured: dict[str, Any]) -> None:
+                bar.n = min(elapsed, trial.trial_seconds)
+                bar.set_postfix(measured, refresh=True)
+
+            return update
+
+        self._close = lambda: None
+        next_report = [0.0]
+
+        def log_line(elapsed: float, measured: dict[str, Any]) -> None:
+            if elapsed >= next_report[0]:
+                log.info("%s: %.0f/%.0f s %s", label, elapsed, trial.trial_seconds, measured)
+                next_report[0] = elapsed + max(trial.trial_seconds / 5, 1.0)
+
+        return log_line
+
+    def finish(self) -> None:
+        self._close()
+
+
+class Heartbeater:
+    """Keeps the lease alive from a background thread while the backend runs the trial."""
+
+    def __init__(self, client: ServerClient, lease_id: int, interval: float, abort: threading.Event) -> None:
+        self._client, self._lease_id, self._interval, self._abort = client, lease_id, interval, abort
+        self._stop = threading.Event()
+        self._progress: dict[str, Any] = {}
+        self.lease_lost: str | None = None
+        self._thread = threading.Thread(target=self._loop, name=f"heartbeat-{lease_id}", daemon=True)
+
+    def update(self, elapsed: float, measured: dict[str, Any]) -> None:
+        self._progress = {"elapsed_s": round(elapsed, 3), **measured}
+
+    def __enter__(self) -> "Heartbeater":
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self._interval):
+            try:
+                ack = self._client.heartbeat(self._lease_id, self._progress)
+            except ServerUnavailable as exc:
+                log.warning("heartbeat for lease %d failed (%s); the trial goes on", self._lease_id, exc)
+                continue
+            except ServerRejected as exc:
+                # The lease is gone (expired).  Keep measuring: if nobody takes the
+                # trial over, the server still accepts the late result.
+                self.lease_lost = exc.detail
+                log.warning("lease %d lost: %s; finishing the trial anyway", self._lease_id, exc.detail)
+                return
+            if ack.get("abort"):
+                log.warning("server asks to abort lease %d (run cancelled)", self._lease_id)
+                self._abort.set()
+                return
+
+
+class RobotDaemon:
+    def __init__(
+        self,
+        client: ServerClient,
+        backend: RobotBackend,
+        outbox: Outbox,
+        *,
+        idle_poll_seconds: float = 1.0,
+        display: TrialProgressDisplay | None = None,
+        backoff: Backoff | None = None,
+        sleep: Callable[[float], bool] | None = None,
+    ) -> None:
+        self.client, self.backend, self.outbox = client, backend, outbox
+        self.idle_poll_seconds = idle_poll_seconds
+        self.display = display or TrialProgressDisplay()
+        self.backoff = backoff or Backoff()
+        self.stop_requested = threading.Event()
+        self._sleep = sleep or self.stop_requested.wait
+        self.stats = DaemonStats()
+
+    # ---- main loop -------------------------------------------------------------------
+
+    def run(self, max_trials: int | None = None, exit_when_idle: bool = False) -> DaemonStats:
+        info = self.backend.connect()
+        log.info("backend connected: %s", info)
+        try:
+            while not self.stop_requested.is_set():
+                self.flush_outbox()
+                if max_trials is not None and self.stats.trials_run >= max_trials:
+                    break
+                try:
+                    lease = self.client.lease()
+                except ServerUnavailable as exc:
+                    self._wait_after_trouble(f"lease request failed: {exc}")
+                    continue
+                except ServerRejected as exc:
+                    raise FatalDaemonError(f"server refuses this robot: {exc}") from exc
+                self.backoff.reset()
+                if lease is None:
+                    if exit_when_idle:
+                        break
+                    self._sleep(self.idle_poll_seconds)
+                    continue
+                self.run_leased_trial(lease)
+        finally:
+            self.backend.close()
+        return self.stats
+
+    def _wait_after_trouble(self, why: str) -> None:
+        delay = self.backoff.next_delay()
+        log.warning("%s; retrying in %.2f s", why, delay)
+        self._sleep(delay)
+
+    # ---- one trial -------------------------------------------------------------------
+
+    def run_leased_trial(self, lease: dict[str, Any]) -> None:
+        trial = TrialSpec(
+            trial_id=lease["trial_id"],
+            lease_id=lease["lease_id"],
+            robot_kind=lease["robot_kind"],
+            genome=lease["genome"],
+            trial_seconds=lease["trial_seconds"],
+            trial_seed=lease["trial_seed"],
+            decoded=lease.get("decoded", []),
+        )
+        if trial.robot_kind not in self.backend.kinds:
+            self._report(self.outbox.put(trial.lease_id, "failure", {"reason": f"backend {self.backend.name} cannot run kind {trial.robot_kind}"}))
+            raise FatalDaemonError(f"backend {self.backend.name} cannot run robot kind {trial.robot_kind}")
+        log.info("leased trial %d (lease %d, attempt %d, %.0f s)", trial.trial_id, trial.lease_id, lease["attempt"], trial.trial_seconds)
+        abort = threading.Event()
+        show = self.display.start(trial)
+        with Heartbeater(self.client, trial.lease_id, lease["heartbeat_seconds"], abort) as heart:
+
+            def progress(elapsed: float, measured: dict[str, Any]) -> None:
+                heart.update(elapsed, measured)
+                show(elapsed, measured)
+
+            try:
+                outcome = self.backend.run_trial(trial, progress, abort)
+            except TrialAborted as exc:
+                report = self.outbox.put(trial.lease_id, "failure", {"reason": f"aborted: {exc}"})
+            except TrialFailed as exc:
+                report = self.outbox.put(trial.lease_id, "failure", {"reason": str(exc)})
+            else:
+                # On disk before the first post: from here on the result cannot be lost.
+                report = self.outbox.put(trial.lease_id, "result", {"fitness": outcome.fitness, "raw": outcome.raw})
+            finally:
+                self.display.finish()
+        self.stats.trials_run += 1
+        self._report(report)
+
+    # ---- delivery --------------------------------------------------------------------
+
+    def flush_outbox(self) -> None:
+        for report in self.outbox.pending():
+            if self.stop_requested.is_set():
+                return
+            self._report(report)
+
+    def _report(self, report: PendingReport) -> None:
+        """Post until the server answers; leave it in the outbox if we are asked to stop."""
+        while True:
+            try:
+                if report.kind == "result":
+                    ack = self.client.post_result(report.lease_id, report.body["fitness"], report.body.get("raw", {}))
+                    self.stats.results_delivered += 1
+                    log.info("lease %d: fitness %g recorded%s", report.lease_id, ack["fitness"], " (late)" if ack.get("late") else "")
+                else:
+                    self.client.post_failure(report.lease_id, report.body["reason"])
+                    self.stats.failures_delivered += 1
+                    log.info("lease %d: failure reported: %s", report.lease_id, report.body["reason"])
+            except ServerUnavailable as exc:
+                if self.stop_requested.is_set():
+                    log.warning("stopping with the %s for lease %d still in the outbox (%s)", report.kind, report.lease_id, exc)
+                    return
+                self._wait_after_trouble(f"posting {report.kind} for lease {report.lease_id} failed: {exc}")
+                continue
+            except ServerRejected as exc:
+                if exc.status_code in (401, 403):
+                    raise FatalDaemonError(f"server refuses this robot's reports: {exc}") from exc
+                where = self.outbox.rejected(report, str(exc))
+                self.stats.reports_rejected += 1
+                log.error("lease %d: server rejected the %s (%s); kept in %s", report.lease_id, report.kind, exc, where)
+                return
+            self.backoff.reset()
+            self.outbox.delivered(report)
+            return
+
+
+def default_outbox_dir(token: str) -> Path:
+    """One outbox per robot token under the XDG state directory."""
+    import hashlib
+    import os
+
+    base = Path(os.environ.get("XDG_STATE_HOME", Path.home() / ".local" / "state"))
+    return base / "evohil" / "outbox" / hashlib.sha256(token.encode()).hexdigest()[:12]

@@ -1,0 +1,62 @@
+"""HTTP client for the robot endpoints of the evohil server."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import httpx
+
+
+class ServerUnavailable(Exception):
+    """Transient: connection refused or reset, timeout, 5xx or 429.  Retry later."""
+
+
+class ServerRejected(Exception):
+    """Permanent: the server understood the request and refused it (4xx)."""
+
+    def __init__(self, status_code: int, detail: str) -> None:
+        super().__init__(f"HTTP {status_code}: {detail}")
+        self.status_code = status_code
+        self.detail = detail
+
+
+class ServerClient:
+    def __init__(self, base_url: str, token: str, timeout: float = 10.0, transport: httpx.BaseTransport | None = None) -> None:
+        self.base_url = base_url.rstrip("/")
+        self._http = httpx.Client(
+            base_url=self.base_url,
+            headers={"Authorization": f"Bearer {token}", "User-Agent": "evohil-robot"},
+            timeout=timeout,
+            transport=transport,
+        )
+
+    def close(self) -> None:
+        self._http.close()
+
+    def _post(self, path: str, body: dict[str, Any] | None = None) -> httpx.Response:
+        try:
+            response = self._http.post(path, json=body if body is not None else {})
+        except httpx.TransportError as exc:  # connect errors, resets, timeouts
+            raise ServerUnavailable(f"{type(exc).__name__}: {exc}") from exc
+        if response.status_code >= 500 or response.status_code == 429:
+            raise ServerUnavailable(f"HTTP {response.status_code}")
+        if response.status_code >= 400:
+            try:
+                detail = response.json().get("detail", response.text)
+            except ValueError:
+                detail = response.text
+            raise ServerRejected(response.status_code, str(detail))
+        return response
+
+    def lease(self) -> dict[str, Any] | None:
+        response = self._post("/api/v1/leases")
+        return None if response.status_code == 204 else response.json()
+
+    def heartbeat(self, lease_id: int, progress: dict[str, Any] | None) -> dict[str, Any]:
+        return self._post(f"/api/v1/leases/{lease_id}/heartbeat", {"progress": progress}).json()
+
+    def post_result(self, lease_id: int, fitness: float, raw: dict[str, Any]) -> dict[str, Any]:
+        return self._post(f"/api/v1/leases/{lease_id}/result", {"fitness": fitness, "raw": raw}).json()
+
+    def post_failure(self, lease_id: int, reason: str) -> dict[str, Any]:
+        return self._post(f"/api/v1/leases/{lease_id}/failure", {"reason": reason}).json()
