@@ -125,11 +125,17 @@ def advance_if_generation_complete(session: Session, run: Run) -> None:
     """When every individual of the current generation is settled, end the run or breed the next one."""
     if run.state.is_finished():
         return
+    # Called on every result: answer "not yet" with one indexed count, not by loading the generation.
+    pending = session.scalar(
+        select(func.count())
+        .select_from(Individual)
+        .where(Individual.run_id == run.id, Individual.generation == run.generation, Individual.status == IndividualStatus.PENDING)
+    )
+    if pending:
+        return
     individuals = session.scalars(
         select(Individual).where(Individual.run_id == run.id, Individual.generation == run.generation).order_by(Individual.index_in_generation)
     ).all()
-    if any(ind.status == IndividualStatus.PENDING for ind in individuals):
-        return
     evaluated = [ind for ind in individuals if ind.status == IndividualStatus.EVALUATED and ind.fitness is not None]
     ga = optimizer_for(run)
     best_real = best_real_fitness(session, run.id)

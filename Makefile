@@ -1,0 +1,27 @@
+# The two set-up commands of README.md: `make demo` and `make test`.
+# Each creates the virtual environment it needs from pyproject.toml.
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+
+.PHONY: demo test bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	touch $@
+
+demo: $(VENV)/.installed
+	$(PY) -m evohil demo $(DEMO_ARGS)
+
+test: $(VENV)/.installed
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+bench: $(VENV)/.installed
+	mkdir -p out
+	$(PY) bench/sim_trial.py --json out/sim_trial.json
+	$(PY) bench/api_roundtrip.py --json out/api_roundtrip.json
+
+clean:
+	rm -rf $(VENV) *.egg-info out

@@ -1,0 +1,46 @@
+# Server on a SQLite volume plus two simulated robots.
+#   EVOHIL_OPERATOR_TOKEN=evo_... docker compose up
+# Register the robots once (evohil robot register sim-1 ...) and put their
+# tokens in SIM1_TOKEN / SIM2_TOKEN.  PostgreSQL arrives with the multi-server issue.
+services:
+  server:
+    build: .
+    command: ["server", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      EVOHIL_OPERATOR_TOKEN: ${EVOHIL_OPERATOR_TOKEN:?set EVOHIL_OPERATOR_TOKEN}
+      EVOHIL_DATABASE_URL: sqlite:////data/evohil.db
+    volumes:
+      - evohil-data:/data
+    ports:
+      - "127.0.0.1:8000:8000"
+    healthcheck:
+      test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8000/healthz').raise_for_status()"]
+      interval: 5s
+      retries: 10
+
+  sim-robot-1:
+    build: .
+    command: ["robot", "run", "--server", "http://server:8000", "--backend", "sim-maze", "--no-progress", "--outbox", "/outbox"]
+    environment:
+      EVOHIL_ROBOT_TOKEN: ${SIM1_TOKEN:?register sim-1 and set SIM1_TOKEN}
+    volumes:
+      - sim1-outbox:/outbox
+    depends_on:
+      server:
+        condition: service_healthy
+
+  sim-robot-2:
+    build: .
+    command: ["robot", "run", "--server", "http://server:8000", "--backend", "sim-maze", "--no-progress", "--outbox", "/outbox"]
+    environment:
+      EVOHIL_ROBOT_TOKEN: ${SIM2_TOKEN:?register sim-2 and set SIM2_TOKEN}
+    volumes:
+      - sim2-outbox:/outbox
+    depends_on:
+      server:
+        condition: service_healthy
+
+volumes:
+  evohil-data:
+  sim1-outbox:
+  sim2-outbox:

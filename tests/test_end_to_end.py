@@ -1,0 +1,138 @@
+"""End to end: a real uvicorn server process and real robot-daemon processes on 127.0.0.1.
+
+The server is killed with SIGKILL in the middle of the run and started again
+on the same SQLite file.  Nothing posted may be lost, nothing may be stored
+twice, and every stored fitness must be the one its genome and start pose
+really produce (no result credited to the wrong trial).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from evohil.demo import free_port, wait_until_healthy
+from evohil.operator_client import OperatorClient
+from sim_fallback.maze import simulate_trial
+
+pytestmark = pytest.mark.e2e
+
+OPERATOR_TOKEN = "evo_e2e-operator"
+
+
+class ServerProcess:
+    def __init__(self, tmp_path: Path) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.db_path = tmp_path / "e2e.db"
+        self.log = open(tmp_path / "server.log", "a")
+        self.env = {
+            **os.environ,
+            "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN,
+            "EVOHIL_DATABASE_URL": f"sqlite:///{self.db_path}",
+            "EVOHIL_LEASE_SECONDS": "6",
+            "EVOHIL_REAP_INTERVAL_SECONDS": "0.5",
+        }
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
+            env=self.env, stdout=self.log, stderr=subprocess.STDOUT,
+        )
+        wait_until_healthy(self.url, self.process, timeout=60)
+
+    def kill(self) -> None:
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(timeout=10)
+
+    def stop(self) -> None:
+        if self.process and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+        self.log.close()
+
+
+def start_daemon(server: ServerProcess, token: str, outbox: Path, log_path: Path) -> subprocess.Popen:
+    return subprocess.Popen(
+        [sys.executable, "-m", "evohil", "robot", "run", "--server", server.url, "--token", token, "--backend", "sim-maze",
+         "-o", "realtime_factor=100", "--outbox", str(outbox), "--poll-seconds", "0.05", "--no-progress"],
+        env=server.env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT,
+    )
+
+
+def done_results(db_path: Path) -> set[tuple[int, float]]:
+    with sqlite3.connect(db_path) as con:
+        return set(con.execute("select id, fitness from trials where state='done'").fetchall())
+
+
+def wait_for(predicate, timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+@pytest.fixture
+def server(tmp_path):
+    proc = ServerProcess(tmp_path)
+    proc.start()
+    yield proc
+    proc.stop()
+
+
+def test_two_daemons_complete_a_run_through_a_server_sigkill(server, tmp_path):
+    client = OperatorClient(server.url, OPERATOR_TOKEN)
+    daemons = []
+    try:
+        for i in range(2):
+            token = client.register_robot(f"sim-{i}", "rcx-wallfollower")["token"]
+            daemons.append(start_daemon(server, token, tmp_path / f"outbox-{i}", tmp_path / f"robot-{i}.log"))
+        run = client.create_run({"name": "e2e", "seed": 4, "ga": {"population_size": 6, "generations": 3}})
+        client.close()
+
+        wait_for(lambda: len(done_results(server.db_path)) >= 4, 120, "the first results")
+        server.kill()
+        acknowledged_before_kill = done_results(server.db_path)
+        time.sleep(1.5)  # the daemons finish their trials against a dead server: results go to their outboxes
+        server.start()
+
+        client = OperatorClient(server.url, OPERATOR_TOKEN)
+        wait_for(lambda: client.run(run["id"])["state"] == "completed", 180, "the run to complete")
+        shown = client.run(run["id"])
+        client.close()
+    finally:
+        for d in daemons:
+            d.terminate()
+        for d in daemons:
+            d.wait(timeout=20)
+
+    after = done_results(server.db_path)
+    assert acknowledged_before_kill <= after, "a result acknowledged before the kill was lost"
+    with sqlite3.connect(server.db_path) as con:
+        per_individual = con.execute(
+            "select i.id, i.genome, i.fitness, count(t.id), max(t.trial_seed), max(t.trial_seconds) "
+            "from individuals i join trials t on t.individual_id = i.id and t.state = 'done' group by i.id"
+        ).fetchall()
+        individuals = con.execute("select count(*) from individuals").fetchone()[0]
+        result_events = con.execute("select count(*) from trial_events where event = 'result'").fetchone()[0]
+    assert shown["state"] == "completed" and individuals == 18
+    assert len(per_individual) == 18, "every individual has a measured trial"
+    assert all(count == 1 for _, _, _, count, _, _ in per_individual), "no individual was credited twice"
+    assert result_events == len(after) == 18
+    for _, genome, fitness, _, seed, seconds in per_individual:
+        assert fitness == simulate_trial(genome, seed=seed, duration_s=seconds).rotation_count
+    for i in range(2):
+        assert list((tmp_path / f"outbox-{i}").glob("lease-*.json")) == [], "an undelivered report was left behind"

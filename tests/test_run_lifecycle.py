@@ -1,0 +1,143 @@
+"""Runs end to end through the API with a stand-in fitness: breeding, ending, restarting."""
+
+from __future__ import annotations
+
+import sqlite3
+
+from fastapi.testclient import TestClient
+
+from server.app import create_app
+
+
+def ones(genome: str) -> float:
+    return float(genome.count("1"))
+
+
+def drain(api, token: str, fitness=ones, limit: int = 10_000) -> int:
+    """Play a perfect robot until the queue is empty; returns trials run."""
+    for n in range(limit):
+        response = api.lease(token)
+        if response.status_code == 204:
+            return n
+        lease = response.json()
+        assert api.result(token, lease["lease_id"], fitness(lease["genome"])).status_code == 200
+    raise AssertionError("queue never drained")
+
+
+def test_run_breeds_each_generation_and_completes_at_the_limit(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 6, "generations": 4}, seed=3)
+    assert drain(api, token) == 24
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and "generation limit" in shown["end_reason"]
+    assert shown["real_trials"] == 24 and shown["individuals_bred"] == 24
+    stats = api.client.get(f"/api/v1/runs/{run['id']}/generations", headers=api.operator).json()
+    assert [g["generation"] for g in stats] == [0, 1, 2, 3]
+    assert all(g["real_trials"] == g["attempts"] == 6 for g in stats)
+    assert shown["best"]["fitness"] == max(g["max"] for g in stats)
+    # every bred individual names parents from the previous generation
+    rows = api.sql(
+        "select c.generation, p.generation from individuals c join individuals p on p.id in (c.parent_a_id, c.parent_b_id)"
+    )
+    assert rows and all(child == parent + 1 for child, parent in rows)
+
+
+def test_individuals_endpoint_decodes_genomes(api):
+    token = api.register_robot("r1")
+    run = api.create_run()
+    drain(api, token)
+    individuals = api.client.get(f"/api/v1/runs/{run['id']}/generations/1/individuals", headers=api.operator).json()
+    assert len(individuals) == 4
+    first = individuals[0]
+    assert first["fitness_source"] == "real" and first["real_trials"] == 1 and first["parent_ids"]
+    assert len(first["decoded"]) == 9 and first["decoded"][0]["label"] == "no contact"
+
+
+def test_run_ends_early_at_the_target_fitness(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 50}, target_fitness=10.0)
+    drain(api, token)
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and "target fitness" in shown["end_reason"]
+    assert shown["generation"] == 0
+
+
+def test_bad_run_configs_get_422_with_a_clear_message(api):
+    for config, fragment in [
+        ({"robot_kind": "toaster"}, "unknown robot kind"),
+        ({"ga": {"population_size": 1}}, "greater than or equal to 2"),
+        ({"populaton": 10}, "extra inputs"),
+        ({"target_fitness": float("inf")}, "finite"),
+    ]:
+        response = api.client.post("/api/v1/runs", json=config, headers=api.operator) if "target_fitness" not in config else api.client.post(
+            "/api/v1/runs", content='{"target_fitness": Infinity}', headers={**api.operator, "Content-Type": "application/json"}
+        )
+        assert response.status_code == 422, config
+        assert fragment in response.text.lower(), response.text
+    assert api.sql("select count(*) from runs") == [(0,)]
+
+
+def test_unknown_run_is_404(api):
+    assert api.client.get("/api/v1/runs/77", headers=api.operator).status_code == 404
+
+
+def test_a_restarted_server_continues_the_same_search(settings, clock, tmp_path):
+    """Kill the app mid-run, start a new one on the same file: same genomes as an uninterrupted run."""
+    from conftest import Api
+
+    def genomes(db_path):
+        with sqlite3.connect(db_path) as con:
+            return con.execute("select generation, index_in_generation, genome from individuals order by id").fetchall()
+
+    # interrupted: two generations, then a new app instance finishes
+    with TestClient(create_app(settings, clock=clock)) as client:
+        api = Api(client, tmp_path / "evohil.db", clock)
+        token = api.register_robot("r1")
+        run = api.create_run(ga={"population_size": 5, "generations": 4}, seed=9)
+        for _ in range(10):
+            lease = api.lease_ok(token)
+            api.result(token, lease["lease_id"], ones(lease["genome"]))
+    with TestClient(create_app(settings, clock=clock)) as client:
+        api = Api(client, tmp_path / "evohil.db", clock)
+        assert drain(api, token) == 10
+        assert api.run(run["id"])["state"] == "completed"
+    interrupted = genomes(tmp_path / "evohil.db")
+
+    # uninterrupted, in another file
+    other = settings.model_copy(update={"database_url": f"sqlite:///{tmp_path / 'other.db'}"})
+    with TestClient(create_app(other, clock=clock)) as client:
+        api = Api(client, tmp_path / "other.db", clock)
+        token = api.register_robot("r1")
+        api.create_run(ga={"population_size": 5, "generations": 4}, seed=9)
+        drain(api, token)
+    assert genomes(tmp_path / "other.db") == interrupted
+
+
+def test_openapi_documents_every_endpoint(api):
+    spec = api.client.get("/openapi.json").json()
+    paths = set(spec["paths"])
+    assert {
+        "/api/v1/runs", "/api/v1/runs/{run_id}", "/api/v1/runs/{run_id}/generations",
+        "/api/v1/runs/{run_id}/generations/{generation}/individuals", "/api/v1/runs/{run_id}/pause",
+        "/api/v1/runs/{run_id}/resume", "/api/v1/runs/{run_id}/cancel", "/api/v1/robots", "/api/v1/leases",
+        "/api/v1/leases/{lease_id}/heartbeat", "/api/v1/leases/{lease_id}/result", "/api/v1/leases/{lease_id}/failure",
+    } <= paths
+    assert "HTTPBearer" in spec["components"]["securitySchemes"]
+    assert api.client.get("/docs").status_code == 200
+
+
+def test_the_migration_builds_exactly_the_models_schema(tmp_path):
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+    from sqlalchemy import create_engine
+
+    from server.store.migrate import upgrade
+    from server.store.models import Base
+
+    url = f"sqlite:///{tmp_path / 'm.db'}"
+    upgrade(url)
+    engine = create_engine(url)
+    with engine.connect() as connection:
+        assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
+        assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+    engine.dispose()
