@@ -107,3 +107,43 @@ def settings(tmp_path: Path) -> Settings:
 def api(settings: Settings, clock: FakeClock, tmp_path: Path):
     with TestClient(create_app(settings, clock=clock)) as client:
         yield Api(client, tmp_path / "evohil.db", clock)
+
+
+class LiveServer:
+    """The real app under uvicorn on a free 127.0.0.1 port, in a background thread."""
+
+    def __init__(self, settings: Settings, clock: FakeClock | None = None) -> None:
+        import socket
+        import threading
+
+        import uvicorn
+
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            self.port = s.getsockname()[1]
+        self.url = f"http://127.0.0.1:{self.port}"
+        app = create_app(settings, clock=clock) if clock else create_app(settings)
+        self.app = app
+        self._server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on"))
+        self._thread = threading.Thread(target=self._server.run, daemon=True)
+
+    def __enter__(self) -> "LiveServer":
+        import time
+
+        self._thread.start()
+        deadline = time.monotonic() + 30
+        while not self._server.started:
+            if time.monotonic() > deadline or not self._thread.is_alive():
+                raise RuntimeError("uvicorn did not start")
+            time.sleep(0.02)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._server.should_exit = True
+        self._thread.join(timeout=15)
+
+
+@pytest.fixture
+def live_server(settings: Settings):
+    with LiveServer(settings) as server:
+        yield server

@@ -5,40 +5,51 @@ Options (``-o key=value`` on the command line):
 * ``realtime_factor`` — 0 (default) runs as fast as the CPU allows; 10 runs a
   50 s trial in 5 s of wall time, which lets tests and demos watch trials in
   flight, kill servers mid-trial, and exercise heartbeats.
+* ``fail_probability`` — fault injection: this fraction of trials fails
+  half-way, as a robot that tips over or loses its cable would (default 0).
+* ``fault_seed`` — seed of the fault draws, so a faulty run is repeatable.
 """
 
 from __future__ import annotations
 
+import random
 import threading
 import time
 from typing import Any
 
 from evohil.kinds import rcx_wallfollower
-from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialOutcome, TrialSpec
+from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 
 
 class SimMazeBackend(RobotBackend):
     name = "sim-maze"
     kinds = (rcx_wallfollower.KIND_NAME,)
 
-    def __init__(self, realtime_factor: float | str = 0.0) -> None:
+    def __init__(self, realtime_factor: float | str = 0.0, fail_probability: float | str = 0.0, fault_seed: int | str = 0) -> None:
         self.realtime_factor = float(realtime_factor)
+        self.fail_probability = float(fail_probability)
         if self.realtime_factor < 0:
             raise ValueError("realtime_factor must be >= 0")
+        if not 0.0 <= self.fail_probability <= 1.0:
+            raise ValueError("fail_probability must be in [0, 1]")
+        self._faults = random.Random(int(fault_seed))
 
     def connect(self) -> dict[str, Any]:
         from sim_fallback.maze import MazeWorld  # noqa: F401  (fail at connect, not mid-trial)
 
-        return {"backend": self.name, "realtime_factor": self.realtime_factor}
+        return {"backend": self.name, "realtime_factor": self.realtime_factor, "fail_probability": self.fail_probability}
 
     def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
         from sim_fallback.maze import simulate_trial
 
         started = time.monotonic()
+        fail_at = trial.trial_seconds / 2 if self._faults.random() < self.fail_probability else None
 
         def on_progress(sim_seconds: float, rotation_count: int) -> None:
             if abort.is_set():
                 raise TrialAborted("trial aborted on request")
+            if fail_at is not None and sim_seconds >= fail_at:
+                raise TrialFailed(f"injected fault at {sim_seconds:.1f} s (sim-maze fail_probability={self.fail_probability})")
             if self.realtime_factor > 0:
                 # Pace the simulation: sim time may not run ahead of wall time * factor.
                 ahead = sim_seconds / self.realtime_factor - (time.monotonic() - started)

@@ -1,0 +1,157 @@
+"""The robot daemon against the real server under uvicorn on 127.0.0.1, with the sim-maze backend."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import httpx
+import pytest
+
+from conftest import OPERATOR_TOKEN, FakeClock, LiveServer
+from evohil.operator_client import OperatorClient
+from robot_clients.backends import UnknownBackendError, create_backend
+from robot_clients.daemon import Backoff, RobotDaemon, TrialProgressDisplay
+from robot_clients.outbox import Outbox
+from robot_clients.server_client import ServerClient
+from sim_fallback.maze import simulate_trial
+
+
+def make_daemon(url: str, token: str, outbox_dir, stop_after_failed_posts: int | None = None, **backend_options) -> RobotDaemon:
+    """A daemon whose waits return at once; optionally it stops after N waits (a dead server)."""
+    waits = []
+
+    daemon = None
+
+    def no_wait(seconds: float) -> bool:
+        waits.append(seconds)
+        if stop_after_failed_posts is not None and len(waits) >= stop_after_failed_posts:
+            daemon.stop_requested.set()
+        return daemon.stop_requested.is_set()
+
+    daemon = RobotDaemon(
+        ServerClient(url, token, timeout=5),
+        create_backend("sim-maze", backend_options),
+        Outbox(outbox_dir),
+        idle_poll_seconds=0.01,
+        display=TrialProgressDisplay(use_bar=False),
+        sleep=no_wait,
+    )
+    daemon.waits = waits
+    return daemon
+
+
+def operator(url: str) -> OperatorClient:
+    return OperatorClient(url, OPERATOR_TOKEN)
+
+
+def test_daemon_runs_a_whole_run_and_posts_true_fitness(live_server, tmp_path):
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    run = op.create_run({"ga": {"population_size": 4, "generations": 2}, "seed": 2})
+    stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+    assert stats.trials_run == stats.results_delivered == 8
+    shown = op.run(run["id"])
+    assert shown["state"] == "completed"
+    for individual in op.individuals(run["id"], 1):
+        assert individual["fitness_source"] == "real"
+    best = shown["best"]
+    assert best["fitness"] == max(g["max"] for g in op.generations(run["id"]))
+
+
+def test_a_result_measured_while_the_server_is_down_is_kept_and_posted_later(settings, tmp_path):
+    with LiveServer(settings) as server:
+        op = operator(server.url)
+        token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+        op.create_run({"ga": {"population_size": 2, "generations": 1}})
+        lease = ServerClient(server.url, token).lease()
+    # The server is gone: the trial runs, the post fails, the result stays on disk.
+    daemon = make_daemon(server.url, token, tmp_path / "outbox", stop_after_failed_posts=3)
+    daemon.run_leased_trial(lease)
+    pending = daemon.outbox.pending()
+    assert [p.lease_id for p in pending] == [lease["lease_id"]]
+    expected = simulate_trial(lease["genome"], seed=lease["trial_seed"]).rotation_count
+    assert pending[0].body["fitness"] == expected
+    # Back up (a new process on the same database): the outbox is flushed first.
+    with LiveServer(settings) as server:
+        make_daemon(server.url, token, tmp_path / "outbox").flush_outbox()
+        assert Outbox(tmp_path / "outbox").pending() == []
+        individuals = operator(server.url).individuals(1, 0)
+        assert expected in [i["fitness"] for i in individuals]
+
+
+def test_a_report_the_server_refuses_is_kept_with_the_reason(settings, tmp_path):
+    clock = FakeClock()
+    with LiveServer(settings, clock) as server:
+        op = operator(server.url)
+        slow = op.register_robot("slow", "rcx-wallfollower")["token"]
+        fast = op.register_robot("fast", "rcx-wallfollower")["token"]
+        op.create_run({"ga": {"population_size": 2, "generations": 1}})
+        stale = ServerClient(server.url, slow).lease()
+        clock.advance(settings.lease_seconds + 1)
+        assert ServerClient(server.url, fast).lease()["trial_id"] == stale["trial_id"]
+        daemon = make_daemon(server.url, slow, tmp_path / "outbox")
+        daemon.run_leased_trial(stale)
+    assert daemon.stats.reports_rejected == 1
+    (kept,) = (tmp_path / "outbox" / "rejected").glob("lease-*.json")
+    record = json.loads(kept.read_text())
+    assert "HTTP 409" in record["rejected_because"] and record["body"]["fitness"] is not None
+
+
+def test_an_injected_robot_fault_is_reported_and_the_trial_requeued(live_server, tmp_path):
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    run = op.create_run({"ga": {"population_size": 2, "generations": 1}})
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox", fail_probability=1.0)
+    daemon.run(max_trials=1)
+    assert daemon.stats.failures_delivered == 1
+    assert op.run(run["id"])["trials"]["queued"] == 2  # the failed one is back in the queue
+
+
+def test_progress_is_heartbeated_to_the_server_during_a_paced_trial(live_server, tmp_path):
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    op.create_run({"ga": {"population_size": 2, "generations": 1}, "trial_seconds": 3})
+    lease = ServerClient(live_server.url, token).lease()
+    lease["heartbeat_seconds"] = 0.2
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox", realtime_factor=3)  # 3 s trial in 1 s
+    daemon.run_leased_trial(lease)
+    import sqlite3
+
+    with sqlite3.connect(tmp_path / "evohil.db") as con:
+        (progress, heartbeat_at) = con.execute("select progress, last_heartbeat_at from leases where id=?", (lease["lease_id"],)).fetchone()
+    assert heartbeat_at is not None
+    assert "rotation_count" in json.loads(progress)
+
+
+def test_the_daemon_imports_no_backend_until_one_is_chosen():
+    code = "import sys, robot_clients.daemon, robot_clients.backends; print([m for m in sys.modules if m.startswith(('robot_clients.backends.', 'sim_fallback'))])"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    assert out == "[]"
+
+
+def test_unknown_backend_is_a_clear_error():
+    with pytest.raises(UnknownBackendError, match="available: sim-maze"):
+        create_backend("lego-nxt")
+
+
+def test_backoff_grows_and_is_capped():
+    import random
+
+    backoff = Backoff(initial=0.5, cap=4.0, rng=random.Random(1))
+    delays = [backoff.next_delay() for _ in range(12)]
+    assert all(0 <= d <= 4.0 for d in delays)
+    assert max(delays[6:]) > 0.5  # it grew past the first step
+    backoff.reset()
+    assert backoff.next_delay() <= 0.5
+
+
+def test_robot_cli_refuses_a_missing_token(monkeypatch):
+    monkeypatch.delenv("EVOHIL_ROBOT_TOKEN", raising=False)
+    result = subprocess.run([sys.executable, "-m", "evohil", "robot", "run", "--backend", "sim-maze"], capture_output=True, text=True)
+    assert result.returncode != 0 and "no robot token" in result.stderr
+
+
+def test_healthz_over_real_http(live_server):
+    assert httpx.get(f"{live_server.url}/healthz").json()["status"] == "ok"
