@@ -1,0 +1,209 @@
+"""The simulated tactile RCX robot (sim_fallback.maze) against the seed's
+numbers and against its own physics (see sim_fallback/maze/robot.py)."""
+
+from __future__ import annotations
+
+import math
+import random
+
+import numpy as np
+import pytest
+
+from evohil.kinds.rcx_wallfollower import (
+    MotorCommand,
+    MotorDirection,
+    SensorState,
+    StateAction,
+    controller_table,
+)
+from sim_fallback.maze import (
+    ALL_FORWARD_GENOME,
+    ALL_REVERSE_GENOME,
+    HAND_DESIGNED_GENOME,
+    MazeTrialResult,
+    MazeWorld,
+    default_maze,
+    perceive,
+    run_controller,
+    simulate_trial,
+    trial_conditions,
+)
+from sim_fallback.maze.robot import outline_in_world
+
+F, R = MotorDirection.FORWARD, MotorDirection.REVERSE
+BOX_HALF = 50.0  # the test box has walls at x = +-50 and y = +-50
+
+
+@pytest.fixture(scope="module")
+def maze() -> MazeWorld:
+    return default_maze()
+
+
+@pytest.fixture(scope="module")
+def open_field() -> MazeWorld:
+    return MazeWorld.open_field()
+
+
+@pytest.fixture(scope="module")
+def box() -> MazeWorld:
+    """A 1 m square room: straight walls to place the robot against."""
+    h = BOX_HALF
+    return MazeWorld("box", [(h, -h), (h, h), (-h, h), (-h, -h)])
+
+
+def fixed_action_table(left: MotorDirection, right: MotorDirection) -> dict[SensorState, StateAction]:
+    """Every state, S1 included, runs the same command (not a genome: S1 is
+    always forward there)."""
+    row = (MotorCommand(left, 0), MotorCommand(right, 0))
+    return {state: StateAction(state, *row) for state in SensorState}
+
+
+def random_genome(rng: random.Random) -> str:
+    return "".join(rng.choice("01") for _ in range(64))
+
+
+def test_straight_driving_in_the_open_field_counts_about_1000_in_50_s(open_field):
+    # seed 5.2: ~1000 rotations for 50 s straight, obstacle-free driving.
+    exact = run_controller(open_field, controller_table(ALL_FORWARD_GENOME), (0.0, 0.0, 0.3), 50.0)
+    assert exact.rotation_count == 1000
+    assert exact.collisions == 0
+    for seed in range(5):  # per-trial motor gains (+-2 %) may shave a little off
+        result = simulate_trial(ALL_FORWARD_GENOME, seed, world=open_field)
+        assert 970 <= result.rotation_count <= 1030
+        assert result.state_ticks["S1"] == 5000
+
+
+def test_reversing_decrements_the_rotation_count(open_field):
+    result = run_controller(open_field, fixed_action_table(R, R), (0.0, 0.0, 0.0), 50.0)
+    assert -1001 <= result.rotation_count <= -990
+
+
+def test_all_reverse_genome_facing_a_wall_ends_with_a_negative_count(box):
+    # Front bumper pressed at the start; reversing in every contact state backs
+    # off until the antennas come free, then S1 creeps forward again.
+    start = (BOX_HALF - 8.0, 0.0, 0.0)  # 5 mm gap: the bumper is pressed
+    result = run_controller(box, controller_table(ALL_REVERSE_GENOME), start, 50.0)
+    assert result.rotation_count < -5
+    assert result.end_pose[0] < start[0]
+
+
+def test_start_pose_inside_a_wall_is_refused(box):
+    with pytest.raises(ValueError):
+        run_controller(box, controller_table(HAND_DESIGNED_GENOME), (BOX_HALF - 7.0, 0.0, 0.0), 1.0)
+
+
+def test_spinning_on_the_spot_barely_moves_the_count(open_field):
+    trace: list = []
+    result = run_controller(open_field, fixed_action_table(F, R), (0.0, 0.0, 0.0), 20.0, trace=trace)
+    turned = abs(result.end_pose[2])
+    assert turned > 6 * math.pi  # more than three full turns at 75 deg/s
+    assert abs(result.rotation_count) <= 1  # the tail wheel only slides sideways
+    assert math.hypot(result.end_pose[0], result.end_pose[1]) < 1e-6
+
+
+def test_same_seed_and_genome_give_the_identical_result(maze):
+    genome = random_genome(random.Random(3))
+    for g in (HAND_DESIGNED_GENOME, genome):
+        assert simulate_trial(g, 17, world=maze).as_dict() == simulate_trial(g, 17, world=maze).as_dict()
+
+
+def test_different_seeds_start_from_different_poses_in_free_corridor(maze):
+    poses = {simulate_trial(HAND_DESIGNED_GENOME, seed, duration_s=0.1).start_pose for seed in range(10)}
+    assert len(poses) == 10
+    for pose in poses:
+        xs, ys = zip(*outline_in_world(pose))
+        assert float(np.min(maze.exact_sdf(np.array(xs), np.array(ys)))) >= 1.0
+
+
+def test_start_pose_changes_the_fitness_of_the_same_genome(maze):
+    counts = {simulate_trial(HAND_DESIGNED_GENOME, seed, world=maze).rotation_count for seed in range(6)}
+    assert len(counts) > 1
+
+
+def test_body_never_penetrates_walls_or_cans_along_trajectories(maze):
+    # The outline is sampled every 0.75 cm against a conservative grid; between
+    # two samples a convex wall corner may reach in by at most ~0.2 cm.
+    rng = random.Random(5)
+    genomes = [HAND_DESIGNED_GENOME, ALL_FORWARD_GENOME] + [random_genome(rng) for _ in range(4)]
+    worst = math.inf
+    poses = 0
+    for i, genome in enumerate(genomes):
+        start, gains = trial_conditions(maze, 100 + i)
+        trace: list = []
+        run_controller(maze, controller_table(genome), start, 20.0, gains, trace=trace)
+        for _, x, y, th, _ in trace[::3]:
+            xs, ys = zip(*outline_in_world((x, y, th), step_cm=0.25))
+            worst = min(worst, float(np.min(maze.exact_sdf(np.array(xs), np.array(ys)))))
+            poses += 1
+    assert poses > 1000
+    assert worst >= -0.2
+
+
+def test_blocked_robot_stalls_without_turning_the_tail_wheel(box):
+    # Pushing both motors forward into a wall: the front bumper is pressed and
+    # the all-forward genome keeps pushing, so the robot freezes for good.
+    result = run_controller(box, controller_table(ALL_FORWARD_GENOME), (BOX_HALF - 9.0, 0.0, 0.0), 50.0)
+    assert 1 <= result.rotation_count <= 2  # the last 1.0-1.5 cm to the wall, then nothing
+    assert result.fixed_point_at_s is not None and result.fixed_point_at_s < 1.0
+    assert result.collisions == 1
+    assert result.state_ticks["S2"] > 4900
+
+
+@pytest.mark.parametrize(
+    "pose, expected, why",
+    [
+        ((BOX_HALF - 7.6, 0.0, 0.0), SensorState.FRONT_BUMPER, "head-on, touching: centre bumper presses both"),
+        ((BOX_HALF - 8.9, 0.0, math.radians(-15)), SensorState.LEFT_BUMPER, "turned right: front-left corner touches"),
+        ((BOX_HALF - 8.9, 0.0, math.radians(15)), SensorState.RIGHT_BUMPER, "turned left: front-right corner touches"),
+        ((BOX_HALF - 15.0, 0.0, 0.0), SensorState.BOTH_ANTENNAS_OUTWARD, "wall 7.5 cm ahead: both pushed back"),
+        ((BOX_HALF - 18.5, 0.0, math.radians(-10)), SensorState.LEFT_ANTENNA_OUTWARD, "wall ahead, nearer left"),
+        ((BOX_HALF - 18.5, 0.0, math.radians(10)), SensorState.RIGHT_ANTENNA_OUTWARD, "wall ahead, nearer right"),
+        ((0.0, BOX_HALF - 8.0, 0.0), SensorState.LEFT_ANTENNA_INWARD, "wall alongside on the left, 2 cm off"),
+        ((0.0, -BOX_HALF + 8.0, 0.0), SensorState.RIGHT_ANTENNA_INWARD, "wall alongside on the right, 2 cm off"),
+        ((0.0, 0.0, 1.0), SensorState.NO_CONTACT, "middle of the room"),
+    ],
+)
+def test_touch_sensors_classify_hand_placed_poses(box, pose, expected, why):
+    assert perceive(box, pose) == expected, why
+
+
+def test_progress_reports_about_once_per_simulated_second(maze):
+    calls: list[tuple[float, int]] = []
+    result = simulate_trial(HAND_DESIGNED_GENOME, 2, world=maze, progress=lambda t, n: calls.append((t, n)))
+    times = [t for t, _ in calls]
+    assert 45 <= len(calls) <= 55
+    assert times == sorted(times) and times[-1] == pytest.approx(50.0)
+    assert calls[-1][1] == result.rotation_count
+
+
+def test_hand_designed_wall_follower_beats_driving_blindly_forward(maze):
+    seeds = range(8)
+    hand = [simulate_trial(HAND_DESIGNED_GENOME, s, world=maze).rotation_count for s in seeds]
+    forward = [simulate_trial(ALL_FORWARD_GENOME, s, world=maze).rotation_count for s in seeds]
+    assert np.mean(hand) > 3 * np.mean(forward)
+    assert np.mean(hand) < 1000  # the maze always costs some turning
+
+
+def test_result_is_json_able_and_reports_the_fitness(maze):
+    import json
+
+    result = simulate_trial(HAND_DESIGNED_GENOME, 1, world=maze)
+    assert isinstance(result, MazeTrialResult)
+    data = json.loads(json.dumps(result.as_dict()))
+    assert data["rotation_count"] == result.rotation_count
+    assert sum(data["state_ticks"].values()) == 5000
+    assert data["distance_m"] == pytest.approx(result.rotation_count * 0.0059)
+
+
+def test_speed_ups_give_exactly_what_plain_tick_by_tick_stepping_gives(maze):
+    rng = random.Random(11)
+    for i, genome in enumerate([HAND_DESIGNED_GENOME, ALL_REVERSE_GENOME] + [random_genome(rng) for _ in range(4)]):
+        start, gains = trial_conditions(maze, 200 + i)
+        table = controller_table(genome)
+        fast = run_controller(maze, table, start, 50.0, gains)
+        plain = run_controller(maze, table, start, 50.0, gains, shortcuts=False)
+        assert (fast.rotation_count, fast.collisions, fast.state_ticks) == (
+            plain.rotation_count,
+            plain.collisions,
+            plain.state_ticks,
+        )
