@@ -29,6 +29,22 @@ class GASettings(_Strict):
     elitism: int = Field(0, ge=0, description="best individuals copied unchanged; off in the seed")
 
 
+class SurrogateSettings(_Strict):
+    """The LWR sampling strategy of seed section 3.  Off by default: the seed's plain GA stays reproducible."""
+
+    enabled: bool = False
+    real_per_generation: int = Field(3, ge=1, description="k: individuals with the largest f̂ + ê that get real trials")
+    full_real_every: int = Field(5, ge=1, description="M: every M-th generation is measured in full")
+    warmup_samples: int = Field(20, ge=1, description="N: real trials only until the model has this many samples")
+    adaptive: bool = Field(False, description="grow k until Kendall tau between model and truth reaches tau_target")
+    tau_target: float = Field(0.85, ge=-1.0, le=1.0)
+    adaptive_initial: int = Field(2, ge=1, description="real trials to start an adaptive generation with")
+    adaptive_batch: int = Field(1, ge=1, description="real trials added while tau is below target")
+    on_duplicate: Literal["reuse", "remeasure"] = Field(
+        "reuse", description="a genome measured before: reuse its mean measurement, or measure it again (noise)"
+    )
+
+
 class RunConfig(_Strict):
     name: str = Field("", max_length=200)
     robot_kind: str = Field("rcx-wallfollower", description=f"one of: {', '.join(sorted(KINDS))}")
@@ -42,6 +58,7 @@ class RunConfig(_Strict):
         "requeue", description="after a trial used up its attempts: queue a fresh copy, or give the individual up"
     )
     max_requeues: int = Field(2, ge=0, le=100, description="fresh copies per individual before giving up")
+    surrogate: SurrogateSettings = Field(default_factory=SurrogateSettings)
 
     @field_validator("robot_kind")
     @classmethod
@@ -112,7 +129,9 @@ class IndividualView(BaseModel):
     status: str
     fitness: float | None
     fitness_source: str | None
-    real_trials: int
+    predicted_fitness: float | None = Field(None, description="the surrogate's f̂ when it was consulted")
+    predicted_error: float | None = Field(None, description="the surrogate's ê where the fitness is predicted")
+    real_trials: int = Field(description="real measurements behind the fitness (reused ones included)")
 
 
 # ---- robots ---------------------------------------------------------------------------

@@ -167,6 +167,8 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     individual = session.get(Individual, trial.individual_id)
     individual.fitness = result.fitness
     individual.fitness_source = FitnessSource.REAL
+    individual.fitness_trials = 1
+    individual.predicted_error = None  # no longer a prediction; predicted_fitness stays for accuracy
     individual.status = IndividualStatus.EVALUATED
     late = _was_late(lease)
     run_service.record_event(session, run, "result", {"fitness": result.fitness, "late": late}, trial=trial, lease_id=lease.id)

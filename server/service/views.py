@@ -98,13 +98,6 @@ def generation_individuals(session: Session, run_id: int, generation: int) -> li
     individuals = session.scalars(
         select(Individual).where(Individual.run_id == run_id, Individual.generation == generation).order_by(Individual.index_in_generation)
     ).all()
-    real_trials = dict(
-        session.execute(
-            select(Trial.individual_id, func.count())
-            .where(Trial.run_id == run_id, Trial.state == TrialState.DONE)
-            .group_by(Trial.individual_id)
-        ).all()
-    )
     return [
         schemas.IndividualView(
             id=ind.id,
@@ -117,7 +110,9 @@ def generation_individuals(session: Session, run_id: int, generation: int) -> li
             status=ind.status.value,
             fitness=ind.fitness,
             fitness_source=ind.fitness_source.value if ind.fitness_source else None,
-            real_trials=real_trials.get(ind.id, 0),
+            predicted_fitness=ind.predicted_fitness,
+            predicted_error=ind.predicted_error,
+            real_trials=ind.fitness_trials,
         )
         for ind in individuals
     ]

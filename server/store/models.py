@@ -95,6 +95,13 @@ class Individual(Base):
     status: Mapped[IndividualStatus] = mapped_column(_enum(IndividualStatus), default=IndividualStatus.PENDING)
     fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
     fitness_source: Mapped[FitnessSource | None] = mapped_column(_enum(FitnessSource), nullable=True)
+    # Real measurements averaged into ``fitness`` (more than one when a
+    # genome measured before is reused); 0 while predicted or pending.
+    fitness_trials: Mapped[int] = mapped_column(Integer, default=0)
+    # What the surrogate predicted when it was consulted, kept after a real
+    # measurement replaces it so the model's accuracy can be judged.
+    predicted_fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
+    predicted_error: Mapped[float | None] = mapped_column(Float, nullable=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     run: Mapped[Run] = relationship(back_populates="individuals")
