@@ -12,6 +12,7 @@ lets those readers run beside a writer.
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -52,10 +53,18 @@ def make_engine(url: str, *, immediate: bool = True) -> Engine:
 
 
 class Database:
-    """Write sessions serialise (BEGIN IMMEDIATE); read sessions do not."""
+    """Write sessions serialise (BEGIN IMMEDIATE); read sessions do not.
+
+    Inside one server process, writers also queue on a lock before BEGIN.
+    SQLite's own busy handler polls with sleeps that grow to 100 ms, so under
+    contention a waiting writer can sleep long after the lock was freed (seen
+    as multi-second p99 round trips with 8 robots); a Python lock wakes the
+    next writer at once.  BEGIN IMMEDIATE still guards against other processes.
+    """
 
     def __init__(self, url: str) -> None:
         self.url = url
+        self._write_lock = threading.Lock()
         self.write_engine = make_engine(url, immediate=True)
         self.read_engine = make_engine(url, immediate=False)
         self._write_sessions = sessionmaker(self.write_engine, expire_on_commit=False)
@@ -68,7 +77,7 @@ class Database:
     @contextlib.contextmanager
     def write(self) -> Iterator[Session]:
         """One transaction: committed on success, rolled back on any error."""
-        with self._write_sessions() as session, session.begin():
+        with self._write_lock, self._write_sessions() as session, session.begin():
             yield session
 
     @contextlib.contextmanager
