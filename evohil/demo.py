@@ -104,7 +104,7 @@ def run_demo(args: argparse.Namespace) -> int:
         while True:
             run = client.run(run["id"])
             generations = client.generations(run["id"])
-            complete = [g for g in generations if g["evaluated"] == g["individuals"] or run["state"] != "running"]
+            complete = [g for g in generations if g["evaluated"] + g["predicted"] == g["individuals"] or run["state"] != "running"]
             for g in complete[shown:]:
                 if g["max"] is not None:
                     print(f"  generation {g['generation']:>3}: max {g['max']:>6.0f}  mean {g['mean']:>7.1f}  ({time.monotonic() - started:5.1f} s)", flush=True)

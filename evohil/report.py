@@ -15,7 +15,7 @@ def format_generation_table(generations: list[dict]) -> str:
     finished = [g for g in generations if g["max"] is not None]
     top = max((g["max"] for g in finished), default=0.0)
     scale = CHART_WIDTH / top if top > 0 else 0.0
-    lines = [f"{'gen':>4} {'max':>8} {'mean':>8} {'min':>8} {'trials':>7}  fitness ('#' mean, '=' max)"]
+    lines = [f"{'gen':>4} {'max':>8} {'mean':>8} {'min':>8} {'trials':>7}  real fitness ('#' mean, '=' max)"]
     for g in generations:
         if g["max"] is None:
             lines.append(f"{g['generation']:>4} {'-':>8} {'-':>8} {'-':>8} {g['real_trials']:>7}")
@@ -36,6 +36,16 @@ def format_best(run: dict) -> str:
     return header + kind.module.format_table(best["genome"])
 
 
+def format_surrogate(status: dict) -> str:
+    if not status["enabled"]:
+        return "surrogate: off (every individual gets a real trial)"
+    tau = f"{status['rank_tau']:.2f}" if status["rank_tau"] is not None else "n/a"
+    return (
+        f"surrogate: on{' (adaptive k)' if status['adaptive'] else ''}; {status['predicted_individuals']} predicted, "
+        f"{status['reused_individuals']} reused; recent accuracy Kendall tau {tau} over {status['rank_pairs']} later-measured predictions"
+    )
+
+
 def format_run(run: dict, generations: list[dict]) -> str:
     counts = ", ".join(f"{n} {state}" for state, n in run["trials"].items() if n)
     lines = [
@@ -43,6 +53,7 @@ def format_run(run: dict, generations: list[dict]) -> str:
         f"kind {run['robot_kind']}, optimizer {run['optimizer']}, seed {run['seed']}, {run['trial_seconds']:g} s trials",
         f"generation {run['generation']} of {run['generations']} (numbered from 0); real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
         f"trials: {counts or 'none'}",
+        format_surrogate(run["surrogate"]),
         "",
         format_generation_table(generations),
         "",

@@ -86,6 +86,15 @@ class BestIndividual(BaseModel):
     fitness: float
 
 
+class SurrogateStatus(BaseModel):
+    enabled: bool
+    adaptive: bool
+    predicted_individuals: int = Field(description="individuals whose fitness came from the model")
+    reused_individuals: int = Field(description="individuals that reused an earlier measurement of their genome")
+    rank_tau: float | None = Field(None, description="Kendall tau of predicted against later-measured fitness (recent pairs)")
+    rank_pairs: int = Field(0, description="pairs behind rank_tau")
+
+
 class RunView(BaseModel):
     id: int
     name: str
@@ -100,8 +109,9 @@ class RunView(BaseModel):
     end_reason: str | None
     best: BestIndividual | None = Field(None, description="best REAL fitness; predicted fitness never counts")
     trials: TrialCounts
-    real_trials: int
+    real_trials: int = Field(description="trials that produced a measured result: the robot time used")
     individuals_bred: int
+    surrogate: SurrogateStatus
     created_at: dt.datetime
     finished_at: dt.datetime | None
     config: dict[str, Any]
@@ -110,7 +120,8 @@ class RunView(BaseModel):
 class GenerationStats(BaseModel):
     generation: int
     individuals: int
-    evaluated: int
+    evaluated: int = Field(description="individuals with a real fitness")
+    predicted: int = Field(0, description="individuals with a predicted fitness")
     max: float | None
     mean: float | None
     min: float | None

@@ -170,6 +170,7 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     individual.fitness_trials = 1
     individual.predicted_error = None  # no longer a prediction; predicted_fitness stays for accuracy
     individual.status = IndividualStatus.EVALUATED
+    run_service.settle_twins(session, individual)
     late = _was_late(lease)
     run_service.record_event(session, run, "result", {"fitness": result.fitness, "late": late}, trial=trial, lease_id=lease.id)
     run_service.advance_if_generation_complete(session, run)

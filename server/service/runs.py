@@ -13,6 +13,8 @@ from sqlalchemy.orm import Session
 
 from evohil.kinds import get_kind
 from server.evolution import BitStringGA, GAConfig, Offspring
+from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
+from server.evolution.surrogate import HammingDistance
 from server.schemas import RunConfig
 from server.service.errors import Conflict, NotFound
 from server.store.models import Individual, Run, Trial, TrialEvent, utcnow
@@ -68,8 +70,8 @@ def _enqueue_generation(session: Session, run: Run, generation: int, offspring: 
     def parent(index: int | None) -> int | None:
         return None if index is None else parent_ids[index]
 
-    for index, child in enumerate(offspring):
-        individual = Individual(
+    individuals = [
+        Individual(
             run_id=run.id,
             generation=generation,
             index_in_generation=index,
@@ -79,9 +81,121 @@ def _enqueue_generation(session: Session, run: Run, generation: int, offspring: 
             operator=child.operator,
             status=IndividualStatus.PENDING,
         )
-        session.add(individual)
-        session.flush()
+        for index, child in enumerate(offspring)
+    ]
+    session.add_all(individuals)
+    session.flush()
+    settings = sampling_settings(run)
+    if not settings.enabled:
+        # The seed's plain GA: every individual gets its own real trial.
+        for individual in individuals:
+            enqueue_trial(session, run, individual, copy=0)
+        return
+    plan = plan_generation(generation, [i.genome for i in individuals], real_measurements(session, run.id), settings, distance_for(run))
+    _apply_plan(session, run, individuals, plan)
+
+
+def sampling_settings(run: Run) -> SamplingSettings:
+    return SamplingSettings(**run.config.get("surrogate", {}))
+
+
+def distance_for(run: Run) -> HammingDistance:
+    return HammingDistance(get_kind(run.robot_kind).genome_bits)
+
+
+def real_measurements(session: Session, run_id: int) -> dict[str, list[float]]:
+    """Genome -> every fitness a robot measured for it in this run (the surrogate's only training data)."""
+    rows = session.execute(
+        select(Individual.genome, Trial.fitness)
+        .join(Trial, Trial.individual_id == Individual.id)
+        .where(Trial.run_id == run_id, Trial.state == TrialState.DONE)
+        .order_by(Trial.id)
+    ).all()
+    measured: dict[str, list[float]] = {}
+    for genome, fitness in rows:
+        measured.setdefault(genome, []).append(fitness)
+    return measured
+
+
+def _apply_plan(session: Session, run: Run, individuals: list[Individual], plan: GenerationPlan) -> None:
+    for index, (mean, _error) in plan.predicted.items():
+        individuals[index].predicted_fitness = mean
+    for index in plan.real:
+        enqueue_trial(session, run, individuals[index], copy=0)
+    for index, (mean, count) in plan.reused.items():
+        _set_fitness(individuals[index], mean, FitnessSource.REAL, count)
+    for index in plan.predicted_only:
+        individual = individuals[index]
+        mean, error = plan.predicted[index]
+        _set_fitness(individual, mean, FitnessSource.PREDICTED, 0)
+        individual.predicted_error = error
+    record_event(
+        session,
+        run,
+        "sampling-plan",
+        {
+            "generation": individuals[0].generation,
+            "fully_real": plan.fully_real,
+            "real": len(plan.real),
+            "predicted": len(plan.predicted_only),
+            "reused": len(plan.reused),
+            "twins": len(plan.twins),
+        },
+    )
+
+
+def _set_fitness(individual: Individual, fitness: float, source: FitnessSource, trials: int) -> None:
+    individual.fitness = fitness
+    individual.fitness_source = source
+    individual.fitness_trials = trials
+    individual.status = IndividualStatus.EVALUATED
+
+
+def settle_twins(session: Session, individual: Individual) -> None:
+    """Copies of a genome in the same generation wait for its one measurement, then share it."""
+    twins = session.scalars(
+        select(Individual).where(
+            Individual.run_id == individual.run_id,
+            Individual.generation == individual.generation,
+            Individual.genome == individual.genome,
+            Individual.status == IndividualStatus.PENDING,
+            Individual.id != individual.id,
+            ~select(Trial.id).where(Trial.individual_id == Individual.id).exists(),
+        )
+    ).all()
+    for twin in twins:
+        if individual.status == IndividualStatus.GIVEN_UP:
+            twin.status = IndividualStatus.GIVEN_UP
+        else:
+            _set_fitness(twin, individual.fitness, individual.fitness_source, individual.fitness_trials)
+
+
+def _request_more_real_trials(session: Session, run: Run, individuals: list[Individual]) -> bool:
+    """Adaptive k: while the model ranks this generation poorly, measure the next ones in model order."""
+    settings = sampling_settings(run)
+    if not (settings.enabled and settings.adaptive):
+        return False
+    measured_ids = set(
+        session.scalars(
+            select(Trial.individual_id).where(
+                Trial.run_id == run.id, Trial.state == TrialState.DONE, Trial.individual_id.in_([i.id for i in individuals])
+            )
+        )
+    )
+    pairs = [(i.predicted_fitness, i.fitness) for i in individuals if i.id in measured_ids and i.predicted_fitness is not None]
+    predicted_only = [i for i in individuals if i.fitness_source == FitnessSource.PREDICTED]
+    predicted = {i.index_in_generation: (i.predicted_fitness, i.predicted_error) for i in predicted_only}
+    remaining = acquisition_order(predicted, list(predicted))
+    batch = next_adaptive_batch(pairs, remaining, settings)
+    if not batch:
+        return False
+    by_index = {i.index_in_generation: i for i in individuals}
+    for index in batch:
+        individual = by_index[index]
+        individual.fitness, individual.fitness_source, individual.status = None, None, IndividualStatus.PENDING
         enqueue_trial(session, run, individual, copy=0)
+    record_event(session, run, "adaptive-more-real", {"generation": run.generation, "added": len(batch), "pairs": len(pairs)})
+    return True
 
 
 def enqueue_trial(session: Session, run: Run, individual: Individual, copy: int, replaces: Trial | None = None) -> Trial:
@@ -117,6 +231,7 @@ def handle_failed_trial(session: Session, run: Run, trial: Trial) -> None:
         record_event(session, run, "requeued-fresh-copy", {"new_trial_id": fresh.id, "copy": copies}, trial=trial)
         return
     individual.status = IndividualStatus.GIVEN_UP
+    settle_twins(session, individual)
     record_event(session, run, "individual-given-up", {"individual_id": individual.id, "policy": policy, "copies": copies}, trial=trial)
     advance_if_generation_complete(session, run)
 
@@ -136,6 +251,8 @@ def advance_if_generation_complete(session: Session, run: Run) -> None:
     individuals = session.scalars(
         select(Individual).where(Individual.run_id == run.id, Individual.generation == run.generation).order_by(Individual.index_in_generation)
     ).all()
+    if _request_more_real_trials(session, run, individuals):
+        return
     evaluated = [ind for ind in individuals if ind.status == IndividualStatus.EVALUATED and ind.fitness is not None]
     ga = optimizer_for(run)
     best_real = best_real_fitness(session, run.id)

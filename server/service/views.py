@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections import defaultdict
 
 from sqlalchemy import func, select
@@ -9,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from evohil.kinds import get_kind
 from server import schemas
+from server.evolution.surrogate import kendall_tau
 from server.service.runs import get_run
 from server.store.models import Individual, Lease, Robot, Run, Trial
 from server.store.states import FitnessSource, TrialState
@@ -23,6 +25,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         .limit(1)
     ).first()
     bred = session.scalar(select(func.count()).select_from(Individual).where(Individual.run_id == run.id))
+    done_trials = counts.get(TrialState.DONE, 0)
     return schemas.RunView(
         id=run.id,
         name=run.name,
@@ -39,11 +42,43 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         if best
         else None,
         trials=schemas.TrialCounts(**{state.value: n for state, n in counts.items()}),
-        real_trials=counts.get(TrialState.DONE, 0),
+        real_trials=done_trials,
         individuals_bred=bred,
+        surrogate=surrogate_status(session, run),
         created_at=run.created_at,
         finished_at=run.finished_at,
         config=run.config,
+    )
+
+
+RANK_PAIRS = 50  # recent prediction/measurement pairs behind the reported accuracy
+
+
+def surrogate_status(session: Session, run: Run) -> schemas.SurrogateStatus:
+    settings = run.config.get("surrogate", {})
+    by_source = dict(
+        session.execute(
+            select(Individual.fitness_source, func.count()).where(Individual.run_id == run.id).group_by(Individual.fitness_source)
+        ).all()
+    )
+    own_trial = select(Trial.id).where(Trial.individual_id == Individual.id, Trial.state == TrialState.DONE).exists()
+    reused = session.scalar(
+        select(func.count()).select_from(Individual).where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL, ~own_trial)
+    )
+    pairs = session.execute(
+        select(Individual.predicted_fitness, Individual.fitness)
+        .where(Individual.run_id == run.id, Individual.predicted_fitness.is_not(None), Individual.fitness_source == FitnessSource.REAL, own_trial)
+        .order_by(Individual.id.desc())
+        .limit(RANK_PAIRS)
+    ).all()
+    tau = kendall_tau([p for p, _ in pairs], [f for _, f in pairs]) if len(pairs) >= 2 else float("nan")
+    return schemas.SurrogateStatus(
+        enabled=bool(settings.get("enabled", False)),
+        adaptive=bool(settings.get("adaptive", False)),
+        predicted_individuals=by_source.get(FitnessSource.PREDICTED, 0),
+        reused_individuals=reused,
+        rank_tau=tau if math.isfinite(tau) else None,
+        rank_pairs=len(pairs),
     )
 
 
@@ -77,11 +112,13 @@ def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationSt
     stats = []
     for gen in sorted(by_gen):
         real = [i.fitness for i in by_gen[gen] if i.fitness_source == FitnessSource.REAL]
+        predicted = sum(1 for i in by_gen[gen] if i.fitness_source == FitnessSource.PREDICTED)
         stats.append(
             schemas.GenerationStats(
                 generation=gen,
                 individuals=len(by_gen[gen]),
                 evaluated=len(real),
+                predicted=predicted,
                 max=max(real) if real else None,
                 mean=sum(real) / len(real) if real else None,
                 min=min(real) if real else None,
