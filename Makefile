@@ -19,9 +19,12 @@ test: $(VENV)/.installed
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 bench: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e '.[test,bench]'
 	mkdir -p out
 	$(PY) bench/sim_trial.py --json out/sim_trial.json
 	$(PY) bench/api_roundtrip.py --json out/api_roundtrip.json
+	$(PY) bench/surrogate_predict.py --json out/surrogate_predict.json
+	$(PY) bench/surrogate.py --json out/surrogate.json --plot docs/surrogate.png
 
 clean:
 	rm -rf $(VENV) *.egg-info out
