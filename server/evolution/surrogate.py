@@ -34,15 +34,17 @@ there is no model and predict() raises ValueError.
 
 Reproducibility: the leave-one-out sums sum_{i != j} K(d_ij) f_i and
 sum_{i != j} K(d_ij) are folded strictly in sample order i = 0, 1, ..., n-1
-(np.add.accumulate, never pairwise summation), and each term K(d_ij) f_i is
-computed elementwise, so adding samples in any batches gives bit-for-bit the
-same state as from_samples() on all of them: a restarted server that rebuilds
-the model from the stored trials continues the same search.  Adding m samples
-to n costs O(m (n + m)).
+(elementwise adds, never np.sum's pairwise summation), and each term
+K(d_ij) f_i is computed elementwise, so adding samples in any batches gives
+bit-for-bit the same state as from_samples() on all of them: a restarted
+server that rebuilds the model from the stored trials continues the same
+search.  Adding m samples to n costs O(m (n + m)).
 
 predict() accumulates the kernel sums in float32 on fitness values centred on
 their mean and scaled to unit peak deviation (relative error ~1e-6 of the
-fitness spread), chunked so the query x sample blocks stay in cache.
+fitness spread), chunked so the query x sample blocks stay in cache.  It is
+a pure function of the stored samples, so it too is reproducible on one
+machine (BLAS may round differently on another).
 """
 
 from __future__ import annotations
@@ -56,6 +58,7 @@ import numpy as np
 # Elements per block of a query x sample (or sample x sample) matrix: the
 # distance, kernel and product blocks then fit in one core's L2 cache.
 _BLOCK_ELEMENTS = 1 << 17
+_SAMPLES_PER_BLOCK = 16384
 _FOLD_BLOCK_ELEMENTS = 1 << 18
 
 
@@ -91,7 +94,13 @@ def _genome_list(genomes: Sequence, what: str) -> list:
 
 
 class HammingDistance(Distance):
-    """Seed eq. 2 on '0'/'1' strings, bit-packed into uint64 words: XOR, then popcount."""
+    """Seed eq. 2 on '0'/'1' strings, bit-packed into uint64 words: XOR, then popcount.
+
+    The kernel of these integer distances is computed (cast, square, add,
+    divide) rather than looked up: a 65-entry table with np.take measured twice
+    as slow, numpy's gather not being vectorised.  The distances are exact
+    integers, so the values are the ones a table would hold.
+    """
 
     def __init__(self, genome_bits: int) -> None:
         if genome_bits < 1:
@@ -135,6 +144,8 @@ class ScaledEuclideanDistance(Distance):
 
     The scale is what "one unit apart" means for that coordinate: the search
     range, or CMA-ES's sigma times the coordinate's standard deviation.
+    Keep scaled distances far below 1e18: beyond that the float32 kernel of
+    predict() underflows to 0 and f^ becomes NaN.
     """
 
     def __init__(self, scales: Sequence[float]) -> None:
@@ -167,6 +178,15 @@ class ScaledEuclideanDistance(Distance):
         return np.sqrt(squared)
 
 
+class PredictedFitness(np.ndarray):
+    """Fitness values the model made up.  add_real_samples() refuses them.
+
+    A plain ndarray subclass: slices and arithmetic (f^ + e) keep the mark, so
+    passing predictions back as training data fails instead of silently
+    teaching the model its own guesses.
+    """
+
+
 @dataclass(frozen=True)
 class SurrogatePrediction:
     """One row per query: f^ (seed eq. 1), e (LOO error, fitness units), distance to the nearest real sample."""
@@ -193,19 +213,27 @@ def rank_for_real_trials(prediction: SurrogatePrediction, k: int) -> np.ndarray:
 
 
 def _validate_fitness(fitness: Sequence[float], count: int) -> np.ndarray:
-    if isinstance(fitness, SurrogatePrediction):
-        raise TypeError("the model learns from real trials only, not from its own predictions")
-    f = np.array(fitness, dtype=float).reshape(-1) if np.ndim(fitness) <= 1 else None
-    if f is None:
-        raise ValueError("fitness must be a 1-D sequence of numbers")
+    if isinstance(fitness, (SurrogatePrediction, PredictedFitness)):
+        raise TypeError("add_real_samples takes measured fitness of real trials, not the surrogate's predictions")
+    f = np.array(fitness, dtype=float)
+    if f.ndim != 1:
+        raise ValueError("fitness must be a 1-D sequence of numbers, one per genome")
     if f.size != count:
         raise ValueError(f"got {count} genomes but {f.size} fitness values")
     if not np.all(np.isfinite(f)):
         raise ValueError("fitness values must be finite (no NaN or inf)")
-    return f + 0.0  # turns -0.0 into +0.0, so folded sums never depend on the sign of zero
+    return f
 
 
-def _fold_loo_terms(distance: Distance, encoded, fitness, weighted, weight, rows: tuple[int, int], cols: tuple[int, int]) -> None:
+def _fold_loo_terms(
+    distance: Distance,
+    encoded: np.ndarray,
+    fitness: np.ndarray,
+    weighted: np.ndarray,
+    weight: np.ndarray,
+    rows: tuple[int, int],
+    cols: tuple[int, int],
+) -> None:
     """Add K(d_ij) f_i and K(d_ij) of samples i in rows to the sums of samples j in cols, i in order.
 
     Both branches are a strict left-to-right fold continued from the current
@@ -261,6 +289,7 @@ class LWRSurrogate:
 
     def add_real_samples(self, genomes: Sequence, fitness: Sequence[float]) -> None:
         """Add measured fitness values of real trials; the only way the model learns."""
+        genomes = _genome_list(genomes, "genomes")
         new_encoded = self.distance.encode(genomes)
         new_fitness = _validate_fitness(fitness, new_encoded.shape[0])
         old, added = len(self), new_fitness.size
@@ -275,7 +304,7 @@ class LWRSurrogate:
         # new sums, then the new samples' terms into all sums.
         _fold_loo_terms(self.distance, encoded, fitness_all, weighted, weight, rows=(0, old), cols=(old, total))
         _fold_loo_terms(self.distance, encoded, fitness_all, weighted, weight, rows=(old, total), cols=(0, total))
-        self._genomes.extend(g if isinstance(g, str) else np.array(g, dtype=float) for g in _genome_list(genomes, "genomes"))
+        self._genomes.extend(g if isinstance(g, str) else np.array(g, dtype=float) for g in genomes)
         self._encoded, self._fitness = encoded, fitness_all
         self._loo_weighted_fitness, self._loo_weight = weighted, weight
         self._prediction_columns = None
@@ -308,14 +337,13 @@ class LWRSurrogate:
             error = scale * np.sqrt(sums[:, 1] / sums[:, 2])
         else:
             error = np.full(encoded.shape[0], np.inf)  # no residual exists: error unknown
-        arrays = [mean, error, nearest]
-        for array in arrays:
+        for array in (mean, error, nearest):
             array.flags.writeable = False
-        return SurrogatePrediction(*arrays)
+        return SurrogatePrediction(mean.view(PredictedFitness), error.view(PredictedFitness), nearest)
 
     def _kernel_sums(self, queries: np.ndarray, columns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = len(self)
-        samples_per_block = min(n, 16384)
+        samples_per_block = min(n, _SAMPLES_PER_BLOCK)
         queries_per_block = max(1, _BLOCK_ELEMENTS // samples_per_block)
         sums = np.zeros((queries.shape[0], 3))
         nearest = np.full(queries.shape[0], np.inf)
