@@ -1,0 +1,60 @@
+"""The evohil command line against a live server on 127.0.0.1."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+from conftest import OPERATOR_TOKEN
+from evohil.operator_client import OperatorClient
+from test_robot_daemon import make_daemon
+
+
+def evohil(*args: str, env_extra: dict | None = None) -> subprocess.CompletedProcess:
+    env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN, **(env_extra or {})}
+    return subprocess.run([sys.executable, "-m", "evohil", *args], capture_output=True, text=True, env=env, timeout=120)
+
+
+def test_run_create_and_show_through_the_cli(live_server, tmp_path):
+    config = tmp_path / "run.json"
+    config.write_text(json.dumps({"name": "cli", "ga": {"population_size": 4, "generations": 2}, "surrogate": {"enabled": True, "warmup_samples": 4}}))
+    created = evohil("run", "create", str(config), "--server", live_server.url)
+    assert created.returncode == 0, created.stderr
+    assert "run 1 created" in created.stdout
+
+    registered = evohil("robot", "register", "cli-robot", "--server", live_server.url)
+    token = registered.stdout.strip().split()[-1]
+    assert token.startswith("evr_")
+    make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+
+    shown = evohil("run", "show", "1", "--server", live_server.url)
+    assert shown.returncode == 0, shown.stderr
+    assert "completed" in shown.stdout and "real trials" in shown.stdout
+    assert "surrogate: on" in shown.stdout and "Kendall tau" in shown.stdout
+    assert "S9: left & right antenna outward" in shown.stdout  # the best genome as the seed's Table 1
+
+
+def test_a_surrogate_run_completes_end_to_end_through_the_daemon(live_server, tmp_path):
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    run = op.create_run({"ga": {"population_size": 6, "generations": 4}, "seed": 3,
+                         "surrogate": {"enabled": True, "real_per_generation": 2, "full_real_every": 3, "warmup_samples": 6}})
+    stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+    shown = op.run(run["id"])
+    assert shown["state"] == "completed"
+    assert shown["real_trials"] == stats.results_delivered < shown["individuals_bred"]
+    assert shown["surrogate"]["predicted_individuals"] > 0
+    assert shown["best"]["fitness"] == max(g["max"] for g in op.generations(run["id"]) if g["max"] is not None)
+
+
+def test_cli_errors_are_clear(live_server, tmp_path):
+    missing = evohil("run", "create", str(tmp_path / "nope.json"), "--server", live_server.url)
+    assert missing.returncode != 0 and "cannot read run config" in missing.stderr
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"ga": {"population_size": 1}}')
+    refused = evohil("run", "create", str(bad), "--server", live_server.url)
+    assert refused.returncode == 1 and "HTTP 422" in refused.stderr
+    wrong = evohil("run", "list", "--server", live_server.url, "--token", "evo_wrong")
+    assert wrong.returncode == 1 and "HTTP 401" in wrong.stderr
