@@ -4,11 +4,20 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
 
 from evohil.kinds import KINDS
+
+
+def _known_kind(value: str) -> str:
+    if value not in KINDS:
+        raise ValueError(f"unknown robot kind {value!r}; known kinds: {', '.join(sorted(KINDS))}")
+    return value
+
+
+KnownKind = Annotated[str, AfterValidator(_known_kind)]
 
 
 class _Strict(BaseModel):
@@ -47,7 +56,7 @@ class SurrogateSettings(_Strict):
 
 class RunConfig(_Strict):
     name: str = Field("", max_length=200)
-    robot_kind: str = Field("rcx-wallfollower", description=f"one of: {', '.join(sorted(KINDS))}")
+    robot_kind: KnownKind = Field("rcx-wallfollower", description=f"one of: {', '.join(sorted(KINDS))}")
     optimizer: Literal["bitstring-ga"] = "bitstring-ga"
     ga: GASettings = Field(default_factory=GASettings)
     trial_seconds: float | None = Field(None, gt=0, le=24 * 3600, description="default: the kind's trial length")
@@ -59,13 +68,6 @@ class RunConfig(_Strict):
     )
     max_requeues: int = Field(2, ge=0, le=100, description="fresh copies per individual before giving up")
     surrogate: SurrogateSettings = Field(default_factory=SurrogateSettings)
-
-    @field_validator("robot_kind")
-    @classmethod
-    def _known_kind(cls, value: str) -> str:
-        if value not in KINDS:
-            raise ValueError(f"unknown robot kind {value!r}; known kinds: {', '.join(sorted(KINDS))}")
-        return value
 
 
 # ---- runs ---------------------------------------------------------------------------
@@ -150,14 +152,7 @@ class IndividualView(BaseModel):
 
 class RobotCreate(_Strict):
     name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$")
-    kind: str
-
-    @field_validator("kind")
-    @classmethod
-    def _known_kind(cls, value: str) -> str:
-        if value not in KINDS:
-            raise ValueError(f"unknown robot kind {value!r}; known kinds: {', '.join(sorted(KINDS))}")
-        return value
+    kind: KnownKind
 
 
 class RobotCreated(BaseModel):
