@@ -51,7 +51,7 @@ def format_run(run: dict, generations: list[dict]) -> str:
     lines = [
         f"run {run['id']} {run['name']!r}: {run['state']}" + (f" ({run['end_reason']})" if run["end_reason"] else ""),
         f"kind {run['robot_kind']}, optimizer {run['optimizer']}, seed {run['seed']}, {run['trial_seconds']:g} s trials",
-        f"generation {run['generation']} of {run['generations']} (numbered from 0); real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
+        f"at generation {run['generation']} of 0..{run['generations'] - 1}; real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
         f"trials: {counts or 'none'}",
         format_surrogate(run["surrogate"]),
         "",
