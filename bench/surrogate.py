@@ -164,8 +164,17 @@ def main() -> None:
 
     started = time.perf_counter()
     jobs = [(variant, seed) for seed in range(1, args.seeds + 1) for variant in VARIANTS]
+    results = []
     with multiprocessing.get_context("fork").Pool(args.workers) as pool:
-        results = pool.map(run_once, jobs)
+        for result in pool.imap_unordered(run_once, jobs):
+            results.append(result)
+            print(
+                f"[{len(results):>3}/{len(jobs)}] {result['variant']:<10} seed {result['seed']:>3}: "
+                f"{result['real_trials']:>3} real trials, score {result['final_score']:6.1f}",
+                file=sys.stderr,
+                flush=True,
+            )
+    results.sort(key=lambda r: (r["seed"], list(VARIANTS).index(r["variant"])))
     hand_mean = score(HAND_DESIGNED_GENOME)
 
     plain = [r for r in results if r["variant"] == "plain"]
