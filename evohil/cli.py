@@ -142,6 +142,54 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_robot_flash(args: argparse.Namespace) -> int:
+    from robot_clients.backends.rcx import flash_bridge
+
+    def progress(done: int, total: int) -> None:
+        print(f"  downloaded {done}/{total} bytes", flush=True)
+
+    try:
+        info = flash_bridge(args.port, target=args.target, progress=progress)
+    except Exception as exc:  # noqa: BLE001 - any failure here is the operator's to read, not a traceback
+        print(f"error: flashing the bridge on {args.port} failed: {exc}", file=sys.stderr)
+        return 1
+    print(f"bridge flashed to {args.port} ({info['bytes']} bytes, battery {info['battery_mv']} mV) and started")
+    return 0
+
+
+# ---- export ------------------------------------------------------------------------------
+
+
+def cmd_export_nqc(args: argparse.Namespace) -> int:
+    from robot_clients.rcx.export import export_nqc
+
+    client = _operator_client(args)
+    if args.individual is not None:
+        individual = client.individual(args.run_id, args.individual)
+        genome, label = individual["genome"], f"individual {individual['id']} of run {args.run_id}"
+    else:
+        best = client.run(args.run_id)["best"]
+        if best is None:
+            raise SystemExit(f"error: run {args.run_id} has no measured individual yet")
+        genome, label = best["genome"], f"best individual {best['individual_id']} of run {args.run_id} (fitness {best['fitness']:g})"
+    source = export_nqc(genome, duration_s=args.duration, title=f"evohil: {label}")
+    if args.output:
+        Path(args.output).write_text(source)
+        print(f"wrote {args.output}: {label}; compile and download with `nqc -TRCX -d {args.output}`")
+    else:
+        sys.stdout.write(source)
+    return 0
+
+
+# ---- simulators ----------------------------------------------------------------------------
+
+
+def cmd_sim_rcx(args: argparse.Namespace) -> int:
+    from sim_fallback.rcx.cli import main as rcx_emulator_main
+
+    return rcx_emulator_main(args.emulator_args)
+
+
 # ---- demo -------------------------------------------------------------------------------
 
 
@@ -208,6 +256,25 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exit-when-idle", action="store_true", help="stop when the queue is empty")
     p.add_argument("--no-progress", action="store_true", help="log lines instead of a progress bar")
     p.set_defaults(func=cmd_robot_run)
+
+    p = robot.add_parser("flash", help="compile the NQC bridge with nqc and download it to an RCX")
+    p.add_argument("--port", required=True, help="tower device (/dev/ttyUSB0), usb, or an emulator pty")
+    p.add_argument("--target", default="RCX", choices=["RCX", "RCX2"], help="nqc -T target")
+    p.set_defaults(func=cmd_robot_flash)
+
+    export = sub.add_parser("export", help="export evolved behaviours").add_subparsers(dest="export_command", required=True)
+    p = export.add_parser("nqc", help="a standalone NQC program with an evolved behaviour baked in")
+    p.add_argument("run_id", type=int)
+    p.add_argument("--individual", type=int, help="individual id (default: the run's best real individual)")
+    p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
+    p.add_argument("-o", "--output", help="write here instead of standard output")
+    operator_args(p)
+    p.set_defaults(func=cmd_export_nqc)
+
+    sim = sub.add_parser("sim", help="simulated robots").add_subparsers(dest="sim_command", required=True)
+    p = sim.add_parser("rcx", help="RCX emulator on a new pseudo-terminal (its path is the first line printed)", add_help=False)
+    p.add_argument("emulator_args", nargs=argparse.REMAINDER, help="options of the emulator (see evohil sim rcx --help)")
+    p.set_defaults(func=cmd_sim_rcx)
 
     p = sub.add_parser("demo", help="server + simulated robots on SQLite, running the seed's GA (10 x 20)")
     p.add_argument("--generations", type=int, default=20)

@@ -49,6 +49,9 @@ class OperatorClient:
     def individuals(self, run_id: int, generation: int) -> list[dict]:
         return self._call("GET", f"/api/v1/runs/{run_id}/generations/{generation}/individuals")
 
+    def individual(self, run_id: int, individual_id: int) -> dict:
+        return self._call("GET", f"/api/v1/runs/{run_id}/individuals/{individual_id}")
+
     def change_state(self, run_id: int, action: str) -> dict:
         if action not in ("pause", "resume", "cancel"):
             raise ValueError(action)

@@ -13,6 +13,7 @@ from robot_clients.backend import RobotBackend
 
 BACKENDS: dict[str, str] = {
     "sim-maze": "robot_clients.backends.sim_maze:SimMazeBackend",
+    "rcx": "robot_clients.backends.rcx:RcxBackend",
 }
 
 

@@ -51,6 +51,12 @@ def individuals(run_id: int, generation: int, db: Database = Depends(get_db)) ->
         return views.generation_individuals(session, run_id, generation)
 
 
+@router.get("/{run_id}/individuals/{individual_id}", response_model=schemas.IndividualView, summary="One individual, genome decoded")
+def individual(run_id: int, individual_id: int, db: Database = Depends(get_db)) -> schemas.IndividualView:
+    with db.read() as session:
+        return views.one_individual(session, run_id, individual_id)
+
+
 def _transition(run_id: int, db: Database, change) -> schemas.RunView:
     with db.write() as session:
         run = change(session, run_id)

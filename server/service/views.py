@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 from evohil.kinds import get_kind
 from server import schemas
 from server.evolution.surrogate import kendall_tau
+from server.service.errors import NotFound
 from server.service.runs import get_run
 from server.store.models import Individual, Lease, Robot, Run, Trial
 from server.store.states import FitnessSource, TrialState
@@ -131,17 +132,27 @@ def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationSt
 
 def generation_individuals(session: Session, run_id: int, generation: int) -> list[schemas.IndividualView]:
     run = get_run(session, run_id)
-    kind = get_kind(run.robot_kind)
     individuals = session.scalars(
         select(Individual).where(Individual.run_id == run_id, Individual.generation == generation).order_by(Individual.index_in_generation)
     ).all()
-    return [
-        schemas.IndividualView(
+    return [individual_view(run, ind) for ind in individuals]
+
+
+def one_individual(session: Session, run_id: int, individual_id: int) -> schemas.IndividualView:
+    run = get_run(session, run_id)
+    individual = session.get(Individual, individual_id)
+    if individual is None or individual.run_id != run_id:
+        raise NotFound(f"run {run_id} has no individual {individual_id}")
+    return individual_view(run, individual)
+
+
+def individual_view(run: Run, ind: Individual) -> schemas.IndividualView:
+    return schemas.IndividualView(
             id=ind.id,
             generation=ind.generation,
             index=ind.index_in_generation,
             genome=ind.genome,
-            decoded=kind.decode(ind.genome),
+            decoded=get_kind(run.robot_kind).decode(ind.genome),
             operator=ind.operator,
             parent_ids=[p for p in (ind.parent_a_id, ind.parent_b_id) if p is not None],
             status=ind.status.value,
@@ -151,8 +162,6 @@ def generation_individuals(session: Session, run_id: int, generation: int) -> li
             predicted_error=ind.predicted_error,
             real_trials=ind.fitness_trials,
         )
-        for ind in individuals
-    ]
 
 
 def robot_view(robot: Robot) -> schemas.RobotView:

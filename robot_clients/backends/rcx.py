@@ -1,0 +1,188 @@
+"""Backend ``rcx``: a LEGO RCX behind an IR tower, running the NQC bridge (firmware/rcx/bridge.nqc).
+
+Options (``-o key=value``):
+
+* ``port`` — serial device of the tower (``/dev/ttyUSB0``), ``usb`` for the USB
+  tower, or a pseudo-terminal of the emulator (``evohil sim rcx``);
+* ``min_battery_mv`` — refuse trials below this (default 7000: six AA cells
+  at 1.17 V; battery drift changes fitness, so every result reports it);
+* ``poll_seconds`` — how often the brick is polled during a trial (default 1;
+  each poll costs ~0.3 s of IR time at 2400 baud);
+* ``tries`` — link-layer tries per command (default 4, as nqc).
+
+Per trial: write the genome, the duration and a fresh tag, start, poll
+(progress, abort), then read the count and credit it only if the bridge says
+done, status OK and the tag is the one written.  A brick that reset reads
+version 0 / status NONE: the trial fails cleanly and the server re-queues it.
+No fitness is ever taken from a packet that failed its checks: the link
+layer raises instead of returning it.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import tempfile
+import threading
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from evohil.kinds import rcx_wallfollower
+from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
+from robot_clients.rcx.bridge_map import BRIDGE_SOURCE, BridgeMap, load_bridge_map
+from robot_clients.rcx.commands import Rcx
+from robot_clients.rcx.link import LinkError, RcxError, RcxLink
+from robot_clients.rcx.rcxfile import load_rcx
+
+# How many consecutive failed polls mean the brick is gone (not a noisy byte).
+LOST_CONTACT_POLLS = 3
+
+
+class BridgeNotInstalled(RuntimeError):
+    pass
+
+
+def compile_bridge(target: str = "RCX", source: Path = BRIDGE_SOURCE) -> bytes:
+    """The bridge's bytecode, compiled by the real nqc."""
+    nqc = shutil.which("nqc")
+    if nqc is None:
+        raise RuntimeError("nqc is not installed (Debian package nqc)")
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "bridge.rcx"
+        result = subprocess.run([nqc, f"-T{target}", f"-O{out}", str(source)], capture_output=True, text=True)
+        if result.returncode != 0:
+            raise RuntimeError(f"nqc failed: {result.stderr.strip() or result.stdout.strip()}")
+        return out.read_bytes()
+
+
+def flash_bridge(port: str, target: str = "RCX", progress=None) -> dict[str, Any]:
+    """Download the compiled bridge into program slot 1 and start it."""
+    image = load_rcx(compile_bridge(target))
+    with RcxLink(port) as link:
+        rcx = Rcx(link)
+        rcx.download_program(image, program=0, progress=progress)
+        rcx.start_task(0)
+        return {"bytes": image.code_size, "battery_mv": rcx.battery_mv(), "link": asdict(link.stats)}
+
+
+class RcxBackend(RobotBackend):
+    name = "rcx"
+    kinds = (rcx_wallfollower.KIND_NAME,)
+
+    def __init__(self, port: str = "/dev/ttyUSB0", min_battery_mv: int | str = 7000, poll_seconds: float | str = 1.0, tries: int | str = 4) -> None:
+        self.port = port
+        self.min_battery_mv = int(min_battery_mv)
+        self.poll_seconds = float(poll_seconds)
+        self.tries = int(tries)
+        self.bridge: BridgeMap = load_bridge_map()
+        self._link: RcxLink | None = None
+        self._rcx: Rcx | None = None
+        self._tag = int(time.time()) % 20000  # tags differ across daemon restarts too
+
+    # ---- connection --------------------------------------------------------------------
+
+    def connect(self) -> dict[str, Any]:
+        self._link = RcxLink(self.port, tries=self.tries)
+        self._rcx = Rcx(self._link)
+        self._rcx.alive()
+        self._ensure_bridge_running()
+        return {"backend": self.name, "port": self.port, "bridge_version": self.bridge.version, "battery_mv": self._rcx.battery_mv()}
+
+    def _ensure_bridge_running(self) -> None:
+        rcx = self._rcx
+        status = rcx.get_variable(self.bridge.var("status"))
+        if status == self.bridge.Status.NONE:
+            rcx.start_task(0)  # a brick that reset keeps its program but runs nothing
+            deadline = time.monotonic() + 5.0
+            while rcx.get_variable(self.bridge.var("status")) == self.bridge.Status.NONE:
+                if time.monotonic() > deadline:
+                    raise BridgeNotInstalled(f"the bridge does not start on {self.port}; run `evohil robot flash --port {self.port}`")
+                time.sleep(0.05)
+        version = rcx.get_variable(self.bridge.var("version"))
+        if version != self.bridge.version:
+            raise BridgeNotInstalled(
+                f"brick on {self.port} runs bridge version {version}, this daemon speaks {self.bridge.version}; "
+                f"run `evohil robot flash --port {self.port}`"
+            )
+
+    def close(self) -> None:
+        if self._link is not None:
+            self._link.close()
+            self._link = self._rcx = None
+
+    # ---- one trial ---------------------------------------------------------------------
+
+    def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
+        if self._rcx is None:
+            raise TrialFailed("backend is not connected")
+        try:
+            return self._run(trial, progress, abort)
+        except LinkError as exc:
+            raise TrialFailed(f"IR link failed: {exc}") from exc
+        except RcxError as exc:
+            raise TrialFailed(f"brick refused a command: {exc}") from exc
+
+    def _run(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
+        rcx, bridge = self._rcx, self.bridge
+        stats_before = asdict(self._link.stats)
+        battery_before = rcx.battery_mv()
+        if battery_before < self.min_battery_mv:
+            raise TrialFailed(f"battery at {battery_before} mV, below the {self.min_battery_mv} mV minimum: change the batteries")
+        self._ensure_bridge_running()
+        self._tag = self._tag % 30000 + 1
+        tag = self._tag
+
+        t0 = time.monotonic()
+        for variable, value in bridge.genome_bytes(trial.genome).items():
+            rcx.set_variable(variable, value)
+        rcx.set_variable(bridge.var("duration"), bridge.duration_units(trial.trial_seconds))
+        rcx.set_variable(bridge.var("trial_tag"), tag)
+        rcx.set_variable(bridge.var("command"), bridge.Command.START)
+        download_s = time.monotonic() - t0
+
+        started = time.monotonic()
+        failed_polls = 0
+        while True:
+            if abort.is_set():
+                rcx.set_variable(bridge.var("command"), bridge.Command.ABORT)
+                raise TrialAborted("trial aborted on request; the brick was told to stop")
+            try:
+                done = rcx.get_variable(bridge.var("done"))
+                status = rcx.get_variable(bridge.var("status"))
+                failed_polls = 0
+            except LinkError:
+                failed_polls += 1
+                if failed_polls >= LOST_CONTACT_POLLS:
+                    raise
+                continue
+            if status == bridge.Status.NONE:
+                raise TrialFailed("the brick reset during the trial (bridge status NONE); the trial must be run again")
+            if done == 1 and rcx.get_variable(bridge.var("result_tag")) == tag:
+                break
+            if status == bridge.Status.RUNNING:
+                progress(time.monotonic() - started, {"rotation_count": rcx.get_variable(bridge.var("rotation"))})
+            abort.wait(self.poll_seconds)
+
+        t1 = time.monotonic()
+        rotation = rcx.get_variable(bridge.var("rotation"))
+        status = bridge.Status(rcx.get_variable(bridge.var("status")))
+        if status != bridge.Status.OK:
+            raise TrialFailed(f"the bridge ended the trial with status {status.name}")
+        read_s = time.monotonic() - t1
+        battery_after = rcx.battery_mv()
+        progress(trial.trial_seconds, {"rotation_count": rotation})
+        stats_after = asdict(self._link.stats)
+        return TrialOutcome(
+            fitness=float(rotation),
+            raw={
+                "backend": self.name,
+                "rotation_count": rotation,
+                "battery_mv_before": battery_before,
+                "battery_mv_after": battery_after,
+                "bridge_status": status.name,
+                "overhead_s": {"download_and_start": round(download_s, 4), "result_read": round(read_s, 4)},
+                "link": {k: stats_after[k] - stats_before.get(k, 0) for k in stats_after},
+            },
+        )
