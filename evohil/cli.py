@@ -184,12 +184,6 @@ def cmd_export_nqc(args: argparse.Namespace) -> int:
 # ---- simulators ----------------------------------------------------------------------------
 
 
-def cmd_sim_rcx(args: argparse.Namespace) -> int:
-    from sim_fallback.rcx.cli import main as rcx_emulator_main
-
-    return rcx_emulator_main(args.emulator_args)
-
-
 # ---- demo -------------------------------------------------------------------------------
 
 
@@ -272,9 +266,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_export_nqc)
 
     sim = sub.add_parser("sim", help="simulated robots").add_subparsers(dest="sim_command", required=True)
-    p = sim.add_parser("rcx", help="RCX emulator on a new pseudo-terminal (its path is the first line printed)", add_help=False)
-    p.add_argument("emulator_args", nargs=argparse.REMAINDER, help="options of the emulator (see evohil sim rcx --help)")
-    p.set_defaults(func=cmd_sim_rcx)
+    # Listed for --help only: main() hands `sim rcx ...` to the emulator's own parser.
+    sim.add_parser("rcx", help="RCX emulator on a new pseudo-terminal (its path is the first line printed); see evohil sim rcx --help")
 
     p = sub.add_parser("demo", help="server + simulated robots on SQLite, running the seed's GA (10 x 20)")
     p.add_argument("--generations", type=int, default=20)
@@ -288,6 +281,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:2] == ["sim", "rcx"]:
+        # The emulator owns its options (argparse's REMAINDER cannot pass on leading --flags).
+        from sim_fallback.rcx.cli import main as rcx_emulator_main
+
+        return rcx_emulator_main(argv[2:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not args.verbose:

@@ -34,7 +34,7 @@ from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, 
 from robot_clients.rcx.bridge_map import BRIDGE_SOURCE, BridgeMap, load_bridge_map
 from robot_clients.rcx.commands import Rcx
 from robot_clients.rcx.link import LinkError, RcxError, RcxLink
-from robot_clients.rcx.rcxfile import load_rcx
+from robot_clients.rcx.rcxfile import parse_rcx
 
 # How many consecutive failed polls mean the brick is gone (not a noisy byte).
 LOST_CONTACT_POLLS = 3
@@ -59,7 +59,7 @@ def compile_bridge(target: str = "RCX", source: Path = BRIDGE_SOURCE) -> bytes:
 
 def flash_bridge(port: str, target: str = "RCX", progress=None) -> dict[str, Any]:
     """Download the compiled bridge into program slot 1 and start it."""
-    image = load_rcx(compile_bridge(target))
+    image = parse_rcx(compile_bridge(target))
     with RcxLink(port) as link:
         rcx = Rcx(link)
         rcx.download_program(image, program=0, progress=progress)

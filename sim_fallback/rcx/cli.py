@@ -1,0 +1,60 @@
+"""``evohil sim rcx`` / ``python -m sim_fallback.rcx``: an emulated RCX on a new
+pseudo-terminal.  The first line printed is the pty path; it serves until
+SIGTERM or SIGINT."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from . import brick as bk
+from .faults import ByteFaults, ResetPlan
+from .server import RcxEmulator
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="evohil sim rcx", description=__doc__.splitlines()[0])
+    parser.add_argument("--maze-seed", type=int, default=0, help="start pose / motor gains as simulate_trial(genome, SEED)")
+    parser.add_argument("--no-echo", action="store_true", help="behave like the USB tower: no echo of sent bytes")
+    parser.add_argument("--drop-rate", type=float, default=0.0, help="fraction of IR bytes lost")
+    parser.add_argument("--corrupt-rate", type=float, default=0.0, help="fraction of IR bytes corrupted")
+    parser.add_argument("--fault-seed", type=int, default=None, help="seed of the fault injection")
+    parser.add_argument("--reset-after", type=float, default=None, metavar="SECONDS",
+                        help="reset the brick once, SECONDS of virtual time after the first task start")
+    parser.add_argument("--reset-wipes-program", action="store_true", help="the reset also loses program memory")
+    parser.add_argument("--speed", type=float, default=None,
+                        help="cap virtual time at this multiple of wall time while a task runs (default: CPU speed)")
+    parser.add_argument("--instruction-us", type=int, default=bk.DEFAULT_INSTRUCTION_US,
+                        help="virtual time charged per bytecode instruction")
+    parser.add_argument("--battery-mv", type=int, default=bk.DEFAULT_BATTERY_MV)
+    parser.add_argument("-v", "--verbose", action="store_true")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    reset = None if args.reset_after is None else ResetPlan(args.reset_after, keep_programs=not args.reset_wipes_program)
+    emulator = RcxEmulator.for_maze(
+        args.maze_seed,
+        instruction_us=args.instruction_us,
+        battery_mv=args.battery_mv,
+        echo=not args.no_echo,
+        faults=ByteFaults(args.drop_rate, args.corrupt_rate, args.fault_seed),
+        reset=reset,
+        speed=args.speed,
+    )
+    path = emulator.open_pty()
+    print(path, flush=True)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        emulator.serve(stop)
+    finally:
+        emulator.close()
+    return 0
