@@ -9,6 +9,7 @@ import logging
 import signal
 import sys
 import threading
+from pathlib import Path
 
 from . import brick as bk
 from .faults import ByteFaults, ResetPlan
@@ -30,8 +31,21 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--instruction-us", type=int, default=bk.DEFAULT_INSTRUCTION_US,
                         help="virtual time charged per bytecode instruction")
     parser.add_argument("--battery-mv", type=int, default=bk.DEFAULT_BATTERY_MV)
+    parser.add_argument("--preload", metavar="FILE.rcx",
+                        help="start with this nqc-compiled program in slot 1, as a brick flashed earlier keeps it")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
+
+
+def preload_program(brick: bk.Brick, rcx_image: bytes, slot: int = 0) -> None:
+    """Put an .rcx image into program memory without a download (flash once, keep it)."""
+    from robot_clients.rcx.rcxfile import FragmentKind, parse_rcx
+
+    image = parse_rcx(rcx_image)
+    brick.programs[slot] = bk.Program(
+        tasks={f.index: f.code for f in image.fragments if f.kind == FragmentKind.TASK},
+        subs={f.index: f.code for f in image.fragments if f.kind == FragmentKind.SUB},
+    )
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -48,6 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         reset=reset,
         speed=args.speed,
     )
+    if args.preload:
+        preload_program(emulator.brick, Path(args.preload).read_bytes())
     path = emulator.open_pty()
     print(path, flush=True)
     stop = threading.Event()

@@ -1,0 +1,186 @@
+"""The rcx backend on the RCX emulator's pseudo-terminal, with the real bridge bytecode.
+
+The bridge is compiled by the real nqc and downloaded over the emulator's pty
+(by the stock nqc once, by our own link layer otherwise); the emulator runs
+that bytecode against the maze simulator.
+"""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+
+from evohil.kinds.rcx_wallfollower import GENOME_BITS
+from evohil.operator_client import OperatorClient
+from robot_clients.backend import TrialFailed, TrialSpec
+from robot_clients.backends.rcx import BridgeNotInstalled, RcxBackend, compile_bridge, flash_bridge
+from robot_clients.rcx.bridge_map import BRIDGE_SOURCE
+from sim_fallback.maze import HAND_DESIGNED_GENOME, simulate_trial
+from test_end_to_end import OPERATOR_TOKEN, ServerProcess, wait_for
+
+pytestmark = pytest.mark.skipif(shutil.which("nqc") is None, reason="nqc is not installed (apt-get install nqc; .ci/run does)")
+
+
+class Emulator:
+    """`evohil sim rcx` in its own process; the first line it prints is the pty path."""
+
+    def __init__(self, *options: str) -> None:
+        self.process = subprocess.Popen([sys.executable, "-m", "evohil", "sim", "rcx", *options], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.pty = self.process.stdout.readline().strip()
+        assert self.pty.startswith("/dev/"), self.process.stderr.read()
+
+    def stop(self) -> str:
+        self.process.send_signal(signal.SIGTERM)
+        try:
+            _, err = self.process.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.process.kill()
+            _, err = self.process.communicate()
+        return err
+
+
+@pytest.fixture
+def emulator_factory():
+    started: list[Emulator] = []
+
+    def start(*options: str) -> Emulator:
+        emulator = Emulator(*options)
+        started.append(emulator)
+        return emulator
+
+    yield start
+    for emulator in started:
+        emulator.stop()
+
+
+@pytest.fixture(scope="module")
+def bridge_rcx(tmp_path_factory):
+    """The bridge compiled once by the real nqc, for bricks that were flashed before the test."""
+    path = tmp_path_factory.mktemp("bridge") / "bridge.rcx"
+    path.write_bytes(compile_bridge())
+    return path
+
+
+def run_one(backend: RcxBackend, genome: str, seconds: float = 50.0):
+    return backend.run_trial(TrialSpec(1, 1, "rcx-wallfollower", genome, seconds, 0), lambda *_: None, threading.Event())
+
+
+RANDOM_GENOMES = ["0110100111010010101101001011010010011010111001010010110101001011", "1" * GENOME_BITS]
+
+
+@pytest.mark.parametrize("genome, maze_seed", [(HAND_DESIGNED_GENOME, 2), (RANDOM_GENOMES[0], 3), (RANDOM_GENOMES[1], 5)])
+def test_the_emulated_bridge_reproduces_the_maze_simulator(emulator_factory, genome, maze_seed):
+    """Same genome, same start pose: the count through nqc bytecode equals simulate_trial's exactly.
+
+    The tolerance is zero at the emulator's default 50 us per bytecode
+    instruction; a slower assumed instruction time lets a control tick spill
+    into the next one, which moved counts by about 2 in the emulator's tests.
+    """
+    emulator = emulator_factory("--maze-seed", str(maze_seed))
+    flash_bridge(emulator.pty)
+    backend = RcxBackend(port=emulator.pty, poll_seconds=0.02)
+    backend.connect()
+    outcome = run_one(backend, genome)
+    backend.close()
+    assert outcome.fitness == simulate_trial(genome, seed=maze_seed).rotation_count
+    assert outcome.raw["bridge_status"] == "OK" and outcome.raw["battery_mv_before"] > 0
+
+
+def test_stock_nqc_downloads_the_bridge_and_the_backend_runs_it(emulator_factory):
+    emulator = emulator_factory("--maze-seed", "2")
+    download = subprocess.run(["nqc", "-TRCX", f"-S{emulator.pty}", "-d", str(BRIDGE_SOURCE)], capture_output=True, text=True, timeout=60)
+    assert download.returncode == 0, download.stdout + download.stderr
+    backend = RcxBackend(port=emulator.pty, poll_seconds=0.02)
+    assert backend.connect()["bridge_version"] == backend.bridge.version  # connect starts task 0 itself
+    assert run_one(backend, HAND_DESIGNED_GENOME).fitness == simulate_trial(HAND_DESIGNED_GENOME, seed=2).rotation_count
+    backend.close()
+
+
+def test_a_brick_without_the_bridge_is_refused_with_the_fix(emulator_factory):
+    emulator = emulator_factory()
+    backend = RcxBackend(port=emulator.pty)
+    with pytest.raises(BridgeNotInstalled, match="evohil robot flash"):
+        backend.connect()
+    backend.close()
+
+
+def test_low_battery_refuses_the_trial(emulator_factory):
+    emulator = emulator_factory("--battery-mv", "6500")
+    flash_bridge(emulator.pty)
+    backend = RcxBackend(port=emulator.pty, min_battery_mv=7000)
+    backend.connect()
+    with pytest.raises(TrialFailed, match="battery at 6500 mV"):
+        run_one(backend, HAND_DESIGNED_GENOME)
+    backend.close()
+
+
+def test_a_reset_mid_trial_fails_the_trial_and_no_count_is_taken(emulator_factory):
+    emulator = emulator_factory("--maze-seed", "2", "--speed", "50", "--reset-after", "4")
+    flash_bridge(emulator.pty)
+    backend = RcxBackend(port=emulator.pty, poll_seconds=0.05)
+    backend.connect()
+    with pytest.raises(TrialFailed, match="reset"):
+        run_one(backend, HAND_DESIGNED_GENOME, seconds=20)
+    # the brick is back: the next trial restarts the bridge and completes
+    assert run_one(backend, HAND_DESIGNED_GENOME, seconds=5).raw["bridge_status"] == "OK"
+    backend.close()
+
+
+def test_corrupted_bytes_are_retried_and_never_become_a_fitness(emulator_factory, bridge_rcx):
+    # 2 % corrupted and 1 % dropped, both ways: a 22-byte exchange survives
+    # only ~50 % of tries, so this link needs more than nqc's 4 tries.
+    emulator = emulator_factory("--maze-seed", "2", "--corrupt-rate", "0.02", "--drop-rate", "0.01", "--fault-seed", "7", "--preload", str(bridge_rcx))
+    backend = RcxBackend(port=emulator.pty, poll_seconds=0.02, tries=16)
+    backend.connect()
+    outcome = run_one(backend, HAND_DESIGNED_GENOME, seconds=10)
+    backend.close()
+    assert outcome.raw["link"]["retries"] > 0, "the fault injection was exercised"
+    assert outcome.fitness == simulate_trial(HAND_DESIGNED_GENOME, seed=2, duration_s=10).rotation_count
+
+
+def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, emulator_factory, bridge_rcx):
+    """2 % of bytes corrupted and one brick reset: every individual credited once, nothing lost.
+
+    The brick holds the bridge from an earlier flash (--preload): a program
+    download over a link that garbles 2 % of bytes fails as it would for nqc.
+    """
+    emulator = emulator_factory(
+        "--maze-seed", "4", "--corrupt-rate", "0.02", "--fault-seed", "3", "--speed", "40", "--reset-after", "15", "--preload", str(bridge_rcx)
+    )
+    server = ServerProcess(tmp_path)
+    server.start()
+    daemon = None
+    try:
+        client = OperatorClient(server.url, OPERATOR_TOKEN)
+        token = client.register_robot("rcx-1", "rcx-wallfollower")["token"]
+        run = client.create_run({"name": "rcx e2e", "seed": 2, "trial_seconds": 10, "ga": {"population_size": 4, "generations": 2}})
+        daemon = subprocess.Popen(
+            [sys.executable, "-m", "evohil", "robot", "run", "--server", server.url, "--token", token, "--backend", "rcx",
+             "-o", f"port={emulator.pty}", "-o", "poll_seconds=0.05", "-o", "tries=8", "--outbox", str(tmp_path / "outbox"), "--poll-seconds", "0.05", "--no-progress"],
+            stdout=open(tmp_path / "robot.log", "w"), stderr=subprocess.STDOUT,
+        )
+        wait_for(lambda: client.run(run["id"])["state"] == "completed", 240, "the rcx run to complete")
+    finally:
+        if daemon:
+            daemon.terminate()
+            daemon.wait(timeout=20)
+        server.stop()
+    with sqlite3.connect(server.db_path) as con:
+        per_individual = con.execute(
+            "select i.id, count(t.id) from individuals i left join trials t on t.individual_id = i.id and t.state = 'done' group by i.id"
+        ).fetchall()
+        failures = [r for (r,) in con.execute("select detail from trial_events where event = 'robot-failure'")]
+        raws = [r for (r,) in con.execute("select raw_result from trials where state = 'done'")]
+    assert len(per_individual) == 8 and all(n == 1 for _, n in per_individual)
+    assert any("reset" in f for f in failures), f"the injected reset failed a trial cleanly: {failures}"
+    assert all('"bridge_status": "OK"' in raw for raw in raws)
+    assert sum(int(__import__("json").loads(raw)["link"]["retries"]) for raw in raws) > 0
+    assert list((tmp_path / "outbox").glob("lease-*.json")) == []
