@@ -136,6 +136,7 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
     except FatalDaemonError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
+
     finally:
         client.close()
     logging.getLogger("evohil.robot").info("stopped: %s", stats)

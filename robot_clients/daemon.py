@@ -150,7 +150,11 @@ class RobotDaemon:
     # ---- main loop -------------------------------------------------------------------
 
     def run(self, max_trials: int | None = None, exit_when_idle: bool = False) -> DaemonStats:
-        info = self.backend.connect()
+        try:
+            info = self.backend.connect()
+        except Exception as exc:  # no port, no brick, no bridge: the operator must act
+            self.backend.close()
+            raise FatalDaemonError(f"backend {self.backend.name} could not connect to its robot: {exc}") from exc
         log.info("backend connected: %s", info)
         try:
             while not self.stop_requested.is_set():

@@ -132,7 +132,7 @@ def test_the_daemon_imports_no_backend_until_one_is_chosen():
 
 
 def test_unknown_backend_is_a_clear_error():
-    with pytest.raises(UnknownBackendError, match="available: sim-maze"):
+    with pytest.raises(UnknownBackendError, match="available: rcx, sim-maze"):
         create_backend("lego-nxt")
 
 
@@ -155,3 +155,13 @@ def test_robot_cli_refuses_a_missing_token(monkeypatch):
 
 def test_healthz_over_real_http(live_server):
     assert httpx.get(f"{live_server.url}/healthz").json()["status"] == "ok"
+
+
+def test_a_backend_that_cannot_reach_its_robot_stops_the_daemon_with_a_clear_error(tmp_path):
+    result = subprocess.run(
+        [sys.executable, "-m", "evohil", "robot", "run", "--token", "evr_x", "--backend", "rcx", "-o", "port=/dev/nonexistent-tower",
+         "--outbox", str(tmp_path / "outbox")],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert result.returncode == 2
+    assert "backend rcx could not connect to its robot" in result.stderr and "nonexistent-tower" in result.stderr

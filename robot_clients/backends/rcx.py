@@ -20,6 +20,7 @@ layer raises instead of returning it.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import subprocess
 import tempfile
@@ -38,6 +39,7 @@ from robot_clients.rcx.rcxfile import parse_rcx
 
 # How many consecutive failed polls mean the brick is gone (not a noisy byte).
 LOST_CONTACT_POLLS = 3
+CONNECT_ATTEMPTS = 3
 
 
 class BridgeNotInstalled(RuntimeError):
@@ -86,9 +88,16 @@ class RcxBackend(RobotBackend):
     def connect(self) -> dict[str, Any]:
         self._link = RcxLink(self.port, tries=self.tries)
         self._rcx = Rcx(self._link)
-        self._rcx.alive()
-        self._ensure_bridge_running()
-        return {"backend": self.name, "port": self.port, "bridge_version": self.bridge.version, "battery_mv": self._rcx.battery_mv()}
+        for attempt in range(1, CONNECT_ATTEMPTS + 1):
+            try:
+                self._rcx.alive()
+                self._ensure_bridge_running()
+                return {"backend": self.name, "port": self.port, "bridge_version": self.bridge.version, "battery_mv": self._rcx.battery_mv()}
+            except LinkError:
+                if attempt == CONNECT_ATTEMPTS:
+                    raise
+                time.sleep(0.5)  # a noisy or waking link: try the whole handshake again
+        raise AssertionError("unreachable")
 
     def _ensure_bridge_running(self) -> None:
         rcx = self._rcx
@@ -126,7 +135,6 @@ class RcxBackend(RobotBackend):
 
     def _run(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
         rcx, bridge = self._rcx, self.bridge
-        stats_before = asdict(self._link.stats)
         battery_before = rcx.battery_mv()
         if battery_before < self.min_battery_mv:
             raise TrialFailed(f"battery at {battery_before} mV, below the {self.min_battery_mv} mV minimum: change the batteries")
@@ -134,13 +142,12 @@ class RcxBackend(RobotBackend):
         self._tag = self._tag % 30000 + 1
         tag = self._tag
 
-        t0 = time.monotonic()
-        for variable, value in bridge.genome_bytes(trial.genome).items():
-            rcx.set_variable(variable, value)
-        rcx.set_variable(bridge.var("duration"), bridge.duration_units(trial.trial_seconds))
-        rcx.set_variable(bridge.var("trial_tag"), tag)
-        rcx.set_variable(bridge.var("command"), bridge.Command.START)
-        download_s = time.monotonic() - t0
+        with self._phase() as download:
+            for variable, value in bridge.genome_bytes(trial.genome).items():
+                rcx.set_variable(variable, value)
+            rcx.set_variable(bridge.var("duration"), bridge.duration_units(trial.trial_seconds))
+            rcx.set_variable(bridge.var("trial_tag"), tag)
+            rcx.set_variable(bridge.var("command"), bridge.Command.START)
 
         started = time.monotonic()
         failed_polls = 0
@@ -148,41 +155,64 @@ class RcxBackend(RobotBackend):
             if abort.is_set():
                 rcx.set_variable(bridge.var("command"), bridge.Command.ABORT)
                 raise TrialAborted("trial aborted on request; the brick was told to stop")
-            try:
-                done = rcx.get_variable(bridge.var("done"))
-                status = rcx.get_variable(bridge.var("status"))
-                failed_polls = 0
-            except LinkError:
-                failed_polls += 1
-                if failed_polls >= LOST_CONTACT_POLLS:
-                    raise
-                continue
-            if status == bridge.Status.NONE:
-                raise TrialFailed("the brick reset during the trial (bridge status NONE); the trial must be run again")
-            if done == 1 and rcx.get_variable(bridge.var("result_tag")) == tag:
-                break
+            with self._phase() as result_read:
+                try:
+                    # The bridge writes VAR_DONE last, so a status read after done == 1 is final.
+                    done = rcx.get_variable(bridge.var("done"))
+                    status = rcx.get_variable(bridge.var("status"))
+                    failed_polls = 0
+                except LinkError:
+                    failed_polls += 1
+                    if failed_polls >= LOST_CONTACT_POLLS:
+                        raise
+                    continue
+                if status == bridge.Status.NONE:
+                    raise TrialFailed("the brick reset during the trial (bridge status NONE); the trial must be run again")
+                if done == 1 and rcx.get_variable(bridge.var("result_tag")) == tag:
+                    rotation = rcx.get_variable(bridge.var("rotation"))
+                    break
             if status == bridge.Status.RUNNING:
                 progress(time.monotonic() - started, {"rotation_count": rcx.get_variable(bridge.var("rotation"))})
             abort.wait(self.poll_seconds)
 
-        t1 = time.monotonic()
-        rotation = rcx.get_variable(bridge.var("rotation"))
-        status = bridge.Status(rcx.get_variable(bridge.var("status")))
+        status = bridge.Status(status)
         if status != bridge.Status.OK:
             raise TrialFailed(f"the bridge ended the trial with status {status.name}")
-        read_s = time.monotonic() - t1
         battery_after = rcx.battery_mv()
         progress(trial.trial_seconds, {"rotation_count": rotation})
-        stats_after = asdict(self._link.stats)
         return TrialOutcome(
             fitness=float(rotation),
             raw={
                 "backend": self.name,
                 "rotation_count": rotation,
+                "trial_tag": tag,
                 "battery_mv_before": battery_before,
                 "battery_mv_after": battery_after,
                 "bridge_status": status.name,
-                "overhead_s": {"download_and_start": round(download_s, 4), "result_read": round(read_s, 4)},
-                "link": {k: stats_after[k] - stats_before.get(k, 0) for k in stats_after},
+                # The per-trial link cost (issue: keep it small): genome + start, and the final poll.
+                "overhead": {"download_and_start": download.figures, "result_read": result_read.figures},
+                "link": asdict(self._link.stats),
             },
         )
+
+    @contextlib.contextmanager
+    def _phase(self):
+        phase = _LinkPhase(self._link)
+        try:
+            yield phase
+        finally:
+            phase.finish()
+
+
+class _LinkPhase:
+    """Wall time and IR bytes of one part of a trial."""
+
+    def __init__(self, link: RcxLink) -> None:
+        self._link = link
+        self._before = asdict(link.stats)
+        self._t0 = time.monotonic()
+        self.figures: dict[str, float] = {}
+
+    def finish(self) -> None:
+        after = asdict(self._link.stats)
+        self.figures = {"seconds": round(time.monotonic() - self._t0, 5), **{k: after[k] - self._before[k] for k in ("exchanges", "retries", "bytes_sent", "bytes_received")}}
