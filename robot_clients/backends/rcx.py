@@ -8,7 +8,9 @@ Options (``-o key=value``):
   at 1.17 V; battery drift changes fitness, so every result reports it);
 * ``poll_seconds`` — how often the brick is polled during a trial (default 1;
   each poll costs ~0.3 s of IR time at 2400 baud);
-* ``tries`` — link-layer tries per command (default 4, as nqc).
+* ``tries`` — link-layer tries per command (default 4, as nqc);
+* ``echo`` — ``auto`` (default: the serial tower echoes, the USB tower does
+  not), ``on`` or ``off``.
 
 Per trial: write the genome, the duration and a fresh tag, start, poll
 (progress, abort), then read the count and credit it only if the bridge says
@@ -73,7 +75,18 @@ class RcxBackend(RobotBackend):
     name = "rcx"
     kinds = (rcx_wallfollower.KIND_NAME,)
 
-    def __init__(self, port: str = "/dev/ttyUSB0", min_battery_mv: int | str = 7000, poll_seconds: float | str = 1.0, tries: int | str = 4) -> None:
+    def __init__(
+        self,
+        port: str = "/dev/ttyUSB0",
+        min_battery_mv: int | str = 7000,
+        poll_seconds: float | str = 1.0,
+        tries: int | str = 4,
+        echo: str | bool = "auto",
+    ) -> None:
+        echo_modes = {"auto": None, "on": True, "off": False, True: True, False: False}
+        if echo not in echo_modes:
+            raise ValueError(f"echo must be auto, on or off, not {echo!r}")
+        self.echo = echo_modes[echo]
         self.port = port
         self.min_battery_mv = int(min_battery_mv)
         self.poll_seconds = float(poll_seconds)
@@ -86,7 +99,7 @@ class RcxBackend(RobotBackend):
     # ---- connection --------------------------------------------------------------------
 
     def connect(self) -> dict[str, Any]:
-        self._link = RcxLink(self.port, tries=self.tries)
+        self._link = RcxLink(self.port, tries=self.tries, echo=self.echo)
         self._rcx = Rcx(self._link)
         for attempt in range(1, CONNECT_ATTEMPTS + 1):
             try:
