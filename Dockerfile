@@ -1,4 +1,6 @@
 FROM python:3.11-slim
+# nqc: the rcx backend compiles the bridge before flashing it
+RUN apt-get update && apt-get install -y --no-install-recommends nqc && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY pyproject.toml README.md alembic.ini ./
 COPY evohil evohil
@@ -6,5 +8,6 @@ COPY server server
 COPY robot_clients robot_clients
 COPY sim_fallback sim_fallback
 COPY migrations migrations
+COPY firmware firmware
 RUN pip install --no-cache-dir -e .
 ENTRYPOINT ["evohil"]

@@ -7,6 +7,7 @@ that bytecode against the maze simulator.
 
 from __future__ import annotations
 
+import json
 import shutil
 import signal
 import sqlite3
@@ -181,6 +182,8 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
         raws = [r for (r,) in con.execute("select raw_result from trials where state = 'done'")]
     assert len(per_individual) == 8 and all(n == 1 for _, n in per_individual)
     assert any("reset" in f for f in failures), f"the injected reset failed a trial cleanly: {failures}"
-    assert all('"bridge_status": "OK"' in raw for raw in raws)
-    assert sum(int(__import__("json").loads(raw)["link"]["retries"]) for raw in raws) > 0
+    results = [json.loads(raw) for raw in raws]
+    assert all(r["bridge_status"] == "OK" for r in results)
+    assert len({r["trial_tag"] for r in results}) == len(results), "each result was read back under its own trial's tag"
+    assert sum(r["overhead"]["download_and_start"]["retries"] + r["overhead"]["result_read"]["retries"] for r in results) > 0
     assert list((tmp_path / "outbox").glob("lease-*.json")) == []
