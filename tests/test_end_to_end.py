@@ -76,11 +76,15 @@ def done_results(db_path: Path) -> set[tuple[int, float]]:
         return set(con.execute("select id, fitness from trials where state='done'").fetchall())
 
 
-def wait_for(predicate, timeout: float, what: str) -> None:
+def wait_for(predicate, timeout: float, what: str, processes: tuple = ()) -> None:
+    """Poll until ``predicate()``; fail at once if one of ``processes`` has died."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if predicate():
             return
+        for process in processes:
+            if process.poll() is not None:
+                raise AssertionError(f"a process exited with code {process.returncode} while waiting for {what}")
         time.sleep(0.1)
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
@@ -103,14 +107,14 @@ def test_two_daemons_complete_a_run_through_a_server_sigkill(server, tmp_path):
         run = client.create_run({"name": "e2e", "seed": 4, "ga": {"population_size": 6, "generations": 3}})
         client.close()
 
-        wait_for(lambda: len(done_results(server.db_path)) >= 4, 120, "the first results")
+        wait_for(lambda: len(done_results(server.db_path)) >= 4, 120, "the first results", processes=tuple(daemons))
         server.kill()
         acknowledged_before_kill = done_results(server.db_path)
         time.sleep(1.5)  # the daemons finish their trials against a dead server: results go to their outboxes
         server.start()
 
         client = OperatorClient(server.url, OPERATOR_TOKEN)
-        wait_for(lambda: client.run(run["id"])["state"] == "completed", 180, "the run to complete")
+        wait_for(lambda: client.run(run["id"])["state"] == "completed", 180, "the run to complete", processes=tuple(daemons))
         shown = client.run(run["id"])
         client.close()
     finally:

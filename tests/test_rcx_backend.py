@@ -13,6 +13,7 @@ import signal
 import sqlite3
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 
@@ -34,18 +35,26 @@ class Emulator:
     """`evohil sim rcx` in its own process; the first line it prints is the pty path."""
 
     def __init__(self, *options: str) -> None:
-        self.process = subprocess.Popen([sys.executable, "-m", "evohil", "sim", "rcx", *options], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        # stderr to a file: an undrained pipe would block a chatty emulator
+        self.log = tempfile.TemporaryFile(mode="w+")
+        self.process = subprocess.Popen([sys.executable, "-m", "evohil", "sim", "rcx", *options], stdout=subprocess.PIPE, stderr=self.log, text=True)
         self.pty = self.process.stdout.readline().strip()
-        assert self.pty.startswith("/dev/"), self.process.stderr.read()
+        assert self.pty.startswith("/dev/"), self.read_log()
+
+    def read_log(self) -> str:
+        self.log.seek(0)
+        return self.log.read()
 
     def stop(self) -> str:
         self.process.send_signal(signal.SIGTERM)
         try:
-            _, err = self.process.communicate(timeout=10)
+            self.process.wait(timeout=10)
         except subprocess.TimeoutExpired:
             self.process.kill()
-            _, err = self.process.communicate()
-        return err
+            self.process.wait()
+        log = self.read_log()
+        self.log.close()
+        return log
 
 
 @pytest.fixture
@@ -168,7 +177,7 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
              "-o", f"port={emulator.pty}", "-o", "poll_seconds=0.05", "-o", "tries=8", "--outbox", str(tmp_path / "outbox"), "--poll-seconds", "0.05", "--no-progress"],
             stdout=open(tmp_path / "robot.log", "w"), stderr=subprocess.STDOUT,
         )
-        wait_for(lambda: client.run(run["id"])["state"] == "completed", 240, "the rcx run to complete")
+        wait_for(lambda: client.run(run["id"])["state"] == "completed", 240, "the rcx run to complete", processes=(daemon, emulator.process))
     finally:
         if daemon:
             daemon.terminate()

@@ -112,22 +112,33 @@ class RcxBackend(RobotBackend):
                 time.sleep(0.5)  # a noisy or waking link: try the whole handshake again
         raise AssertionError("unreachable")
 
-    def _ensure_bridge_running(self) -> None:
-        rcx = self._rcx
-        status = rcx.get_variable(self.bridge.var("status"))
-        if status == self.bridge.Status.NONE:
-            rcx.start_task(0)  # a brick that reset keeps its program but runs nothing
-            deadline = time.monotonic() + 5.0
-            while rcx.get_variable(self.bridge.var("status")) == self.bridge.Status.NONE:
-                if time.monotonic() > deadline:
-                    raise BridgeNotInstalled(f"the bridge does not start on {self.port}; run `evohil robot flash --port {self.port}`")
-                time.sleep(0.05)
-        version = rcx.get_variable(self.bridge.var("version"))
-        if version != self.bridge.version:
-            raise BridgeNotInstalled(
-                f"brick on {self.port} runs bridge version {version}, this daemon speaks {self.bridge.version}; "
-                f"run `evohil robot flash --port {self.port}`"
-            )
+    def _ensure_bridge_running(self, timeout_s: float = 5.0) -> None:
+        """Make sure task 0 of the bridge runs and speaks our version.
+
+        A brick that reset keeps its program but runs nothing (status NONE),
+        and it may reset again while we look, so start the task again when it
+        still is not up a second later.
+        """
+        rcx, bridge = self._rcx, self.bridge
+        deadline = time.monotonic() + timeout_s
+        last_start = float("-inf")
+        while True:
+            if rcx.get_variable(bridge.var("status")) != bridge.Status.NONE:
+                version = rcx.get_variable(bridge.var("version"))
+                if version == bridge.version:
+                    return
+                if version != 0:
+                    raise BridgeNotInstalled(
+                        f"brick on {self.port} runs bridge version {version}, this daemon speaks {bridge.version}; "
+                        f"run `evohil robot flash --port {self.port}`"
+                    )
+                # version 0 under a live status: the brick reset between the two reads
+            elif time.monotonic() - last_start > 1.0:
+                rcx.start_task(0)
+                last_start = time.monotonic()
+            if time.monotonic() > deadline:
+                raise BridgeNotInstalled(f"the bridge does not start on {self.port}; run `evohil robot flash --port {self.port}`")
+            time.sleep(0.05)
 
     def close(self) -> None:
         if self._link is not None:
