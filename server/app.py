@@ -6,11 +6,12 @@ import contextlib
 import datetime as dt
 import logging
 import threading
+from pathlib import Path
 from typing import Callable
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse
 
 from evohil import __version__
 from evohil.kinds import UnknownKindError
@@ -111,6 +112,13 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         return JSONResponse(status_code=422, content={"detail": errors_out})
 
     app.add_exception_handler(RequestValidationError, invalid_request)
+
+    dashboard = (Path(__file__).parent / "web" / "index.html").read_text()
+
+    @app.get("/", include_in_schema=False)
+    def dashboard_page() -> HTMLResponse:
+        # Static page; every figure on it is fetched from the API with the operator's token.
+        return HTMLResponse(dashboard)
 
     @app.get("/healthz", tags=["meta"], summary="Liveness")
     def healthz() -> dict:
