@@ -9,6 +9,8 @@ next to the physical minimum of the same exchange:
 
     11 SetVariable (8 genome states, duration, tag, start) + 4 GetValue,
     each request and reply framed as the link frames them, 11 bits a byte.
+    The backend adds one confirmation read of "done" after the rotation,
+    so its expected ratio to the minimum is (15 + 1) / 15 exchanges' bytes.
 
 The serial tower's echo costs no wire time (the tower hears its own IR as it
 sends), so it is left out of the wire time.
@@ -37,6 +39,9 @@ from sim_fallback.maze import HAND_DESIGNED_GENOME  # noqa: E402
 GENOME_STATES = 8
 SET_VARIABLES = GENOME_STATES + 3  # genome, duration, tag, start command
 GET_VALUES = 4  # done, status, tag, rotation
+# The backend reads done once more after the rotation: a brick that reset
+# between the reads would otherwise hand over a rotation of 0.
+CONFIRMATION_READS = 1
 
 
 def exchange_bytes(request: bytes, reply: bytes) -> int:
@@ -52,6 +57,7 @@ def physical_minimum() -> dict:
         "get_value_bytes": get_value,
         "bytes": total,
         "seconds_at_2400_baud": round(total * BYTE_SECONDS, 4),
+        "with_confirmation_read_bytes": total + CONFIRMATION_READS * get_value,
     }
 
 

@@ -88,6 +88,8 @@ def run_once(job: tuple[str, int]) -> dict:
         with db.read() as s:
             shown = views.run_view(s, run_service.get_run(s, run_id))
         db.dispose()
+    if shown.state != "completed":  # a stalled run would fake a saving (review finding)
+        raise RuntimeError(f"{variant} seed {seed} ended {shown.state} at generation {shown.generation} with the queue empty")
     return {
         "variant": variant,
         "seed": seed,

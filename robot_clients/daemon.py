@@ -121,6 +121,9 @@ class Heartbeater:
                 self.lease_lost = exc.detail
                 log.warning("lease %d lost: %s; finishing the trial anyway", self._lease_id, exc.detail)
                 return
+            except Exception:  # never let the heartbeat die silently while the trial runs on
+                log.exception("heartbeat for lease %d failed unexpectedly; retrying", self._lease_id)
+                continue
             if ack.get("abort"):
                 log.warning("server asks to abort lease %d (run cancelled)", self._lease_id)
                 self._abort.set()
@@ -167,7 +170,10 @@ class RobotDaemon:
                     self._wait_after_trouble(f"lease request failed: {exc}")
                     continue
                 except ServerRejected as exc:
-                    raise FatalDaemonError(f"server refuses this robot: {exc}") from exc
+                    if exc.status_code in (401, 403):
+                        raise FatalDaemonError(f"server refuses this robot: {exc}") from exc
+                    self._wait_after_trouble(f"lease request refused: {exc}")
+                    continue
                 self.backoff.reset()
                 if lease is None:
                     if exit_when_idle:

@@ -18,7 +18,7 @@ from evohil.kinds import UnknownKindError
 from evohil.kinds.rcx_wallfollower import GenomeError
 from server.api import leases, robots, runs
 from server.service import errors
-from server.service.queue import QueuePolicy, reap_expired_leases
+from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases
 from server.service.tokens import hash_token
 from server.settings import Settings
 from server.store import migrate
@@ -77,6 +77,10 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         migrate.upgrade(settings.database_url)
         db = Database(settings.database_url)
         app.state.db = db
+        with db.write() as session:
+            extended = grant_restart_grace(session, clock(), settings.lease_seconds)
+        if extended:
+            log.info("gave %d lease(s) in flight a fresh %g s after the restart", extended, settings.lease_seconds)
         reaper = LeaseReaper(db, settings.reap_interval_seconds, clock)
         reaper.start()
         try:

@@ -110,7 +110,9 @@ def test_two_daemons_complete_a_run_through_a_server_sigkill(server, tmp_path):
         wait_for(lambda: len(done_results(server.db_path)) >= 4, 120, "the first results", processes=tuple(daemons))
         server.kill()
         acknowledged_before_kill = done_results(server.db_path)
-        time.sleep(1.5)  # the daemons finish their trials against a dead server: results go to their outboxes
+        # The daemons finish their trials against a dead server: results go to their outboxes.
+        wait_for(lambda: "Connection refused" in "".join(
+            (tmp_path / f"robot-{i}.log").read_text() for i in range(2)), 60, "a post to the dead server", processes=tuple(daemons))
         server.start()
 
         client = OperatorClient(server.url, OPERATOR_TOKEN)
@@ -140,3 +142,5 @@ def test_two_daemons_complete_a_run_through_a_server_sigkill(server, tmp_path):
         assert fitness == simulate_trial(genome, seed=seed, duration_s=seconds).rotation_count
     for i in range(2):
         assert list((tmp_path / f"outbox-{i}").glob("lease-*.json")) == [], "an undelivered report was left behind"
+    logs = "".join((tmp_path / f"robot-{i}.log").read_text() for i in range(2))
+    assert "Connection refused" in logs, "no result had to wait in an outbox while the server was down"

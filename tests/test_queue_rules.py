@@ -40,7 +40,12 @@ def test_empty_queue_answers_204(api):
 
 
 def test_two_robots_never_hold_the_same_trial(tmp_path):
-    """Eight threads race for 40 trials on one SQLite file: every trial is leased exactly once."""
+    """Eight threads race for 40 trials on one SQLite file: every trial is leased exactly once.
+
+    Half the threads use a second Database handle, as a second server process
+    would: its writers do not share the first handle's in-process lock, so
+    only SQLite's BEGIN IMMEDIATE keeps the claims apart.
+    """
     url = f"sqlite:///{tmp_path / 'race.db'}"
     from server.store.migrate import upgrade
 
@@ -56,10 +61,13 @@ def test_two_robots_never_hold_the_same_trial(tmp_path):
     lock = threading.Lock()
     start = threading.Barrier(len(robot_ids))
 
+    other_process = Database(url)
+    handles = {rid: (db if n % 2 else other_process) for n, rid in enumerate(robot_ids)}
+
     def robot_loop(robot_id: int) -> None:
         start.wait()
         while True:
-            with db.write() as s:
+            with handles[robot_id].write() as s:
                 leased = queue.lease_next_trial(s, s.get(Robot, robot_id), policy, utcnow())
                 trial_id = leased.trial.id if leased else None
             if trial_id is None:
@@ -75,6 +83,7 @@ def test_two_robots_never_hold_the_same_trial(tmp_path):
     assert len(claimed) == 40
     assert len(set(claimed)) == 40
     db.dispose()
+    other_process.dispose()
 
 
 # ---- expiry ----------------------------------------------------------------------------
@@ -301,3 +310,33 @@ def test_cancelled_run_drops_queued_trials_and_tells_running_robots_to_abort(api
     assert api.client.post(f"/api/v1/runs/{run['id']}/resume", headers=api.operator).status_code == 409
     counts = api.run(run["id"])["trials"]
     assert counts["cancelled"] == 3 and counts["leased"] == 1
+
+
+def test_a_result_posted_while_the_run_is_paused_counts_and_can_end_the_run(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 2, "generations": 1})
+    first = api.lease_ok(token)
+    api.result(token, first["lease_id"], 10.0)
+    last = api.lease_ok(token)
+    api.client.post(f"/api/v1/runs/{run['id']}/pause", headers=api.operator)
+    response = api.result(token, last["lease_id"], 20.0)
+    assert response.status_code == 200, response.text
+    assert api.run(run["id"])["state"] == "completed"
+
+
+def test_leases_in_flight_get_a_fresh_period_after_a_server_restart(settings, clock, tmp_path):
+    from fastapi.testclient import TestClient
+
+    from conftest import Api
+    from server.app import create_app
+
+    with TestClient(create_app(settings, clock=clock)) as client:
+        api = Api(client, tmp_path / "evohil.db", clock)
+        token = api.register_robot("r1")
+        api.create_run()
+        lease = api.lease_ok(token)
+    clock.advance(settings.lease_seconds + 5)  # the server was down longer than a lease
+    with TestClient(create_app(settings, clock=clock)) as client:
+        api = Api(client, tmp_path / "evohil.db", clock)
+        assert api.reap() == 0
+        assert api.heartbeat(token, lease["lease_id"]).status_code == 200

@@ -196,3 +196,38 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
     assert len({r["trial_tag"] for r in results}) == len(results), "each result was read back under its own trial's tag"
     assert sum(r["overhead"]["download_and_start"]["retries"] + r["overhead"]["result_read"]["retries"] for r in results) > 0
     assert list((tmp_path / "outbox").glob("lease-*.json")) == []
+
+
+def test_a_trial_given_up_half_way_is_stopped_on_the_brick_and_the_next_one_runs(emulator_factory, bridge_rcx):
+    """Review finding: an abandoned trial kept running, and the next trial waited for its own tag forever."""
+    emulator = emulator_factory("--maze-seed", "2", "--speed", "20", "--preload", str(bridge_rcx))
+    backend = RcxBackend(port=emulator.pty, poll_seconds=0.02)
+    backend.connect()
+
+    def crash(*_):
+        raise RuntimeError("the daemon's progress display broke")
+
+    spec = TrialSpec(1, 1, "rcx-wallfollower", HAND_DESIGNED_GENOME, 50.0, 0)
+    with pytest.raises(RuntimeError):
+        backend.run_trial(spec, crash, threading.Event())
+    wait_for(lambda: backend._rcx.get_variable(backend.bridge.var("status")) != backend.bridge.Status.RUNNING, 5, "the bridge to take the abort")
+    started = time.monotonic()
+    assert run_one(backend, HAND_DESIGNED_GENOME, seconds=2).raw["bridge_status"] == "OK"
+    assert time.monotonic() - started < 30
+    backend.close()
+
+
+def test_a_result_that_never_comes_fails_the_trial_at_its_deadline(emulator_factory, bridge_rcx, monkeypatch):
+    import robot_clients.backends.rcx as rcx_backend
+
+    monkeypatch.setattr(rcx_backend, "RESULT_DEADLINE_FACTOR", 0.0)
+    monkeypatch.setattr(rcx_backend, "RESULT_DEADLINE_MARGIN_S", 0.3)
+    emulator = emulator_factory("--maze-seed", "2", "--speed", "1", "--preload", str(bridge_rcx))  # real time: 50 s
+    backend = RcxBackend(port=emulator.pty, poll_seconds=0.05)
+    backend.connect()
+    with pytest.raises(TrialFailed, match="no result from the brick"):
+        run_one(backend, HAND_DESIGNED_GENOME)
+    status = lambda: backend._rcx.get_variable(backend.bridge.var("status"))  # noqa: E731
+    wait_for(lambda: status() != backend.bridge.Status.RUNNING, 5, "the bridge to take the abort")
+    assert status() == backend.bridge.Status.ABORTED
+    backend.close()

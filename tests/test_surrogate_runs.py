@@ -133,3 +133,27 @@ def test_turning_the_surrogate_off_changes_nothing(api):
 
     assert history(plain["id"]) == history(off["id"])
     assert api.sql("select count(*) from trial_events where event = 'sampling-plan'") == [(0,)]
+
+
+def test_fixed_k_runs_that_reuse_duplicates_always_complete(api):
+    """Copies of a genome the model did not pick share its prediction instead of waiting forever (review finding)."""
+    token = api.register_robot("r1")
+    for seed in range(4):
+        run = api.create_run(ga={"population_size": 10, "generations": 8}, seed=seed, surrogate=SURROGATE)
+        drain(api, token)
+        shown = api.run(run["id"])
+        assert shown["state"] == "completed", f"seed {seed} stalled at generation {shown['generation']}"
+        assert api.sql("select count(*) from individuals where run_id = ? and status = 'pending'", run["id"]) == [(0,)]
+
+
+def test_adaptive_runs_that_reuse_duplicates_always_complete(api):
+    token = api.register_robot("r1")
+    settings = {**SURROGATE, "adaptive": True, "adaptive_initial": 2, "adaptive_batch": 2}
+    for seed in range(3):
+        run = api.create_run(ga={"population_size": 10, "generations": 6}, seed=seed, surrogate=settings)
+        drain(api, token)
+        assert api.run(run["id"])["state"] == "completed", f"seed {seed} stalled"
+        (genomes, trials) = api.sql(
+            "select count(distinct i.genome), count(t.id) from trials t join individuals i on i.id = t.individual_id where t.run_id = ?", run["id"]
+        )[0]
+        assert genomes == trials, "no genome was measured twice"

@@ -42,6 +42,9 @@ from robot_clients.rcx.rcxfile import parse_rcx
 # How many consecutive failed polls mean the brick is gone (not a noisy byte).
 LOST_CONTACT_POLLS = 3
 CONNECT_ATTEMPTS = 3
+# Give up on a result after trial length x factor + margin.
+RESULT_DEADLINE_FACTOR = 1.5
+RESULT_DEADLINE_MARGIN_S = 15.0
 
 
 class BridgeNotInstalled(RuntimeError):
@@ -154,7 +157,7 @@ class RcxBackend(RobotBackend):
             return self._run(trial, progress, abort)
         except LinkError as exc:
             raise TrialFailed(f"IR link failed: {exc}") from exc
-        except RcxError as exc:
+        except (RcxError, BridgeNotInstalled) as exc:
             raise TrialFailed(f"brick refused a command: {exc}") from exc
 
     def _run(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
@@ -163,6 +166,7 @@ class RcxBackend(RobotBackend):
         if battery_before < self.min_battery_mv:
             raise TrialFailed(f"battery at {battery_before} mV, below the {self.min_battery_mv} mV minimum: change the batteries")
         self._ensure_bridge_running()
+        self._stop_leftover_trial()
         self._tag = self._tag % 30000 + 1
         tag = self._tag
 
@@ -171,33 +175,18 @@ class RcxBackend(RobotBackend):
                 rcx.set_variable(variable, value)
             rcx.set_variable(bridge.var("duration"), bridge.duration_units(trial.trial_seconds))
             rcx.set_variable(bridge.var("trial_tag"), tag)
-            rcx.set_variable(bridge.var("command"), bridge.Command.START)
-
-        started = time.monotonic()
-        failed_polls = 0
-        while True:
-            if abort.is_set():
-                rcx.set_variable(bridge.var("command"), bridge.Command.ABORT)
-                raise TrialAborted("trial aborted on request; the brick was told to stop")
-            with self._phase() as result_read:
-                try:
-                    # The bridge writes VAR_DONE last, so a status read after done == 1 is final.
-                    done = rcx.get_variable(bridge.var("done"))
-                    status = rcx.get_variable(bridge.var("status"))
-                    failed_polls = 0
-                except LinkError:
-                    failed_polls += 1
-                    if failed_polls >= LOST_CONTACT_POLLS:
-                        raise
-                    continue
-                if status == bridge.Status.NONE:
-                    raise TrialFailed("the brick reset during the trial (bridge status NONE); the trial must be run again")
-                if done == 1 and rcx.get_variable(bridge.var("result_tag")) == tag:
-                    rotation = rcx.get_variable(bridge.var("rotation"))
-                    break
-            if status == bridge.Status.RUNNING:
-                progress(time.monotonic() - started, {"rotation_count": rcx.get_variable(bridge.var("rotation"))})
-            abort.wait(self.poll_seconds)
+            try:
+                rcx.set_variable(bridge.var("command"), bridge.Command.START)
+            except LinkError:
+                self._abort_quietly()  # the START may have arrived even though its reply did not
+                raise
+        try:
+            rotation, status, result_read = self._await_result(trial, tag, progress, abort)
+        except BaseException:
+            # Whatever ends the wait early, the brick must not go on driving a
+            # trial nobody will read: the next one would wait for it.
+            self._abort_quietly()
+            raise
 
         status = bridge.Status(status)
         if status != bridge.Status.OK:
@@ -218,6 +207,58 @@ class RcxBackend(RobotBackend):
                 "link": asdict(self._link.stats),
             },
         )
+
+    def _await_result(self, trial: TrialSpec, tag: int, progress: ProgressCallback, abort: threading.Event):
+        """Poll until the bridge has finished *this* trial; returns (rotation, status, link figures of the last poll)."""
+        rcx, bridge = self._rcx, self.bridge
+        started = time.monotonic()
+        # The bridge times the trial itself; past this the brick is not doing what we asked.
+        deadline = started + trial.trial_seconds * RESULT_DEADLINE_FACTOR + RESULT_DEADLINE_MARGIN_S
+        failed_polls = 0
+        while True:
+            if abort.is_set():
+                raise TrialAborted("trial aborted on request; the brick was told to stop")
+            if time.monotonic() > deadline:
+                raise TrialFailed(f"no result from the brick {time.monotonic() - started:.0f} s after the start of a {trial.trial_seconds:g} s trial")
+            with self._phase() as poll:
+                try:
+                    # The bridge writes VAR_DONE last, so a status read after done == 1 is final.
+                    done = rcx.get_variable(bridge.var("done"))
+                    status = rcx.get_variable(bridge.var("status"))
+                    if status == bridge.Status.NONE:
+                        raise TrialFailed("the brick reset during the trial (bridge status NONE); the trial must be run again")
+                    if done == 1 and rcx.get_variable(bridge.var("result_tag")) == tag:
+                        rotation = rcx.get_variable(bridge.var("rotation"))
+                        # A reset between the reads above would leave rotation 0: done must still be 1.
+                        if rcx.get_variable(bridge.var("done")) != 1:
+                            raise TrialFailed("the brick reset while its result was read; the trial must be run again")
+                        return rotation, status, poll
+                    if status == bridge.Status.RUNNING:
+                        progress(time.monotonic() - started, {"rotation_count": rcx.get_variable(bridge.var("rotation"))})
+                    failed_polls = 0
+                except LinkError:
+                    failed_polls += 1
+                    if failed_polls >= LOST_CONTACT_POLLS:
+                        raise
+            abort.wait(self.poll_seconds)
+
+    def _stop_leftover_trial(self, timeout_s: float = 5.0) -> None:
+        """A trial still running on the brick (one we gave up on) is stopped before a new one starts."""
+        rcx, bridge = self._rcx, self.bridge
+        if rcx.get_variable(bridge.var("status")) != bridge.Status.RUNNING:
+            return
+        rcx.set_variable(bridge.var("command"), bridge.Command.ABORT)
+        deadline = time.monotonic() + timeout_s
+        while rcx.get_variable(bridge.var("status")) == bridge.Status.RUNNING:
+            if time.monotonic() > deadline:
+                raise TrialFailed("the brick keeps running an earlier trial and does not stop")
+            time.sleep(0.05)
+
+    def _abort_quietly(self) -> None:
+        try:
+            self._rcx.set_variable(self.bridge.var("command"), self.bridge.Command.ABORT)
+        except RcxError:
+            pass  # best effort; _stop_leftover_trial checks again before the next trial
 
     @contextlib.contextmanager
     def _phase(self):

@@ -105,6 +105,13 @@ def plan_generation(
         return plan
     k = settings.adaptive_initial if settings.adaptive else settings.real_per_generation
     plan.real = acquisition_order(plan.predicted, candidates)[:k]
+    # A twin waits for its first copy's measurement only if that copy is
+    # measured; otherwise it shares the first copy's prediction.
+    measured = set(plan.real)
+    for index, first in list(plan.twins.items()):
+        if first not in measured:
+            del plan.twins[index]
+            plan.predicted[index] = plan.predicted[first]
     return plan
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import datetime as dt
 import hashlib
 import json
+import logging
 from dataclasses import dataclass
 
 from sqlalchemy import select, update
@@ -35,6 +36,9 @@ from server.service import runs as run_service
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
 from server.store.models import Individual, Lease, Robot, Run, Trial
 from server.store.states import FitnessSource, IndividualStatus, LeaseState, RunState, TrialState
+
+
+log = logging.getLogger("evohil.queue")
 
 
 @dataclass(frozen=True)
@@ -116,7 +120,8 @@ def heartbeat(session: Session, robot: Robot, lease_id: int, progress: dict | No
     """Extend an active lease.  Returns (lease, abort) where abort means the run was cancelled."""
     lease = _own_lease(session, robot, lease_id, now)
     if lease.state == LeaseState.ACTIVE and lease.deadline < now:
-        _expire(session, lease, now)  # a heartbeat after the deadline is too late, as the reaper would say
+        # Too late, as the reaper will say; it records the expiry (this transaction rolls back).
+        raise Conflict(f"lease {lease_id} expired at {lease.deadline.isoformat()}; it can no longer be extended")
     if lease.state != LeaseState.ACTIVE:
         raise Conflict(f"lease {lease_id} is {lease.state.value}; it can no longer be extended")
     trial = session.get(Trial, lease.trial_id)
@@ -213,10 +218,33 @@ def record_failure(session: Session, robot: Robot, lease_id: int, reason: str, n
 
 
 def reap_expired_leases(session: Session, now: dt.datetime) -> int:
+    """Expire every lease past its deadline; one lease that cannot be expired does not block the others."""
     expired = session.scalars(select(Lease).where(Lease.state == LeaseState.ACTIVE, Lease.deadline < now).order_by(Lease.id)).all()
+    reaped = 0
     for lease in expired:
-        _expire(session, lease, now)
-    return len(expired)
+        try:
+            with session.begin_nested():
+                _expire(session, lease, now)
+            reaped += 1
+        except Exception:  # logged and retried next pass; every other run's queue keeps moving
+            log.exception("could not expire lease %d", lease.id)
+    return reaped
+
+
+def grant_restart_grace(session: Session, now: dt.datetime, seconds: float) -> int:
+    """After a server restart, robots get a full lease period to heartbeat again.
+
+    While the server was down nobody could heartbeat, so every active lease
+    looks silent; expiring them at once would cost each trial in flight an
+    attempt and risk a second robot taking it while the first is still
+    measuring.
+    """
+    grace = now + dt.timedelta(seconds=seconds)
+    leases = session.scalars(select(Lease).where(Lease.state == LeaseState.ACTIVE, Lease.deadline < grace)).all()
+    for lease in leases:
+        lease.deadline = grace
+        session.get(Trial, lease.trial_id).lease_deadline = grace
+    return len(leases)
 
 
 def _expire(session: Session, lease: Lease, now: dt.datetime) -> None:

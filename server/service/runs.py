@@ -185,15 +185,21 @@ def _request_more_real_trials(session: Session, run: Run, individuals: list[Indi
     pairs = [(i.predicted_fitness, i.fitness) for i in individuals if i.id in measured_ids and i.predicted_fitness is not None]
     predicted_only = [i for i in individuals if i.fitness_source == FitnessSource.PREDICTED]
     predicted = {i.index_in_generation: (i.predicted_fitness, i.predicted_error) for i in predicted_only}
-    remaining = acquisition_order(predicted, list(predicted))
+    by_index = {i.index_in_generation: i for i in individuals}
+    remaining, genomes_seen = [], set()
+    for index in acquisition_order(predicted, list(predicted)):
+        if by_index[index].genome not in genomes_seen:  # one trial per genome; copies become twins
+            genomes_seen.add(by_index[index].genome)
+            remaining.append(index)
     batch = next_adaptive_batch(pairs, remaining, settings)
     if not batch:
         return False
-    by_index = {i.index_in_generation: i for i in individuals}
     for index in batch:
-        individual = by_index[index]
-        individual.fitness, individual.fitness_source, individual.status = None, None, IndividualStatus.PENDING
-        enqueue_trial(session, run, individual, copy=0)
+        measured = by_index[index]
+        enqueue_trial(session, run, measured, copy=0)
+        for individual in predicted_only:
+            if individual.genome == measured.genome:  # the measured one, and its twins waiting for it
+                individual.fitness, individual.fitness_source, individual.status = None, None, IndividualStatus.PENDING
     record_event(session, run, "adaptive-more-real", {"generation": run.generation, "added": len(batch), "pairs": len(pairs)})
     return True
 
@@ -217,8 +223,6 @@ def enqueue_trial(session: Session, run: Run, individual: Individual, copy: int,
 
 def record_event(session: Session, run: Run, event: str, detail: dict | None = None, trial: Trial | None = None, lease_id: int | None = None) -> None:
     session.add(TrialEvent(run_id=run.id, trial_id=trial.id if trial else None, lease_id=lease_id, event=event, detail=detail))
-
-
 
 
 def handle_failed_trial(session: Session, run: Run, trial: Trial) -> None:

@@ -61,7 +61,9 @@ class IndividualStatus(str, enum.Enum):
 _TRANSITIONS: dict[type, dict] = {
     RunState: {
         RunState.RUNNING: {RunState.PAUSED, RunState.COMPLETED, RunState.CANCELLED, RunState.FAILED},
-        RunState.PAUSED: {RunState.RUNNING, RunState.CANCELLED},
+        # PAUSED -> COMPLETED/FAILED: results of trials already on a robot when
+        # the operator paused still count, and the last one may end the run.
+        RunState.PAUSED: {RunState.RUNNING, RunState.CANCELLED, RunState.COMPLETED, RunState.FAILED},
         RunState.COMPLETED: set(),
         RunState.CANCELLED: set(),
         RunState.FAILED: set(),
