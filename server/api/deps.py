@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import datetime as dt
-import hmac
 from typing import Callable
 
 from fastapi import Depends, Request
@@ -12,7 +11,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from server.service.errors import Forbidden, Unauthenticated
 from server.service.queue import QueuePolicy
 from server.service.robots import robot_for_token
-from server.service.tokens import hash_token
+from server.service.tokens import same_token
 from server.settings import Settings
 from server.store.db import Database
 
@@ -43,7 +42,7 @@ def _token(credentials: HTTPAuthorizationCredentials | None) -> str:
 
 
 def _is_operator(request: Request, token: str) -> bool:
-    return hmac.compare_digest(hash_token(token), request.app.state.operator_token_digest)
+    return same_token(token, request.app.state.operator_token_digest)
 
 
 def require_operator(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:

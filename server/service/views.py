@@ -148,20 +148,20 @@ def one_individual(session: Session, run_id: int, individual_id: int) -> schemas
 
 def individual_view(run: Run, ind: Individual) -> schemas.IndividualView:
     return schemas.IndividualView(
-            id=ind.id,
-            generation=ind.generation,
-            index=ind.index_in_generation,
-            genome=ind.genome,
-            decoded=get_kind(run.robot_kind).decode(ind.genome),
-            operator=ind.operator,
-            parent_ids=[p for p in (ind.parent_a_id, ind.parent_b_id) if p is not None],
-            status=ind.status.value,
-            fitness=ind.fitness,
-            fitness_source=ind.fitness_source.value if ind.fitness_source else None,
-            predicted_fitness=ind.predicted_fitness,
-            predicted_error=ind.predicted_error,
-            real_trials=ind.fitness_trials,
-        )
+        id=ind.id,
+        generation=ind.generation,
+        index=ind.index_in_generation,
+        genome=ind.genome,
+        decoded=get_kind(run.robot_kind).decode(ind.genome),
+        operator=ind.operator,
+        parent_ids=[p for p in (ind.parent_a_id, ind.parent_b_id) if p is not None],
+        status=ind.status.value,
+        fitness=ind.fitness,
+        fitness_source=ind.fitness_source.value if ind.fitness_source else None,
+        predicted_fitness=ind.predicted_fitness,
+        predicted_error=ind.predicted_error,
+        real_trials=ind.fitness_trials,
+    )
 
 
 def robot_view(robot: Robot) -> schemas.RobotView:
