@@ -87,6 +87,21 @@ class Api:
             return con.execute(query, params).fetchall()
 
 
+@pytest.fixture(scope="session")
+def maze():
+    """The seed's hexagonal maze, built once (about half a second)."""
+    from sim_fallback.maze import default_maze
+
+    return default_maze()
+
+
+@pytest.fixture(scope="session")
+def open_field():
+    from sim_fallback.maze import MazeWorld
+
+    return MazeWorld.open_field()
+
+
 @pytest.fixture
 def clock() -> FakeClock:
     return FakeClock()

@@ -22,7 +22,6 @@ from sim_fallback.maze import (
     HAND_DESIGNED_GENOME,
     MazeTrialResult,
     MazeWorld,
-    default_maze,
     perceive,
     run_controller,
     simulate_trial,
@@ -32,16 +31,6 @@ from sim_fallback.maze.robot import outline_in_world
 
 F, R = MotorDirection.FORWARD, MotorDirection.REVERSE
 BOX_HALF = 50.0  # the test box has walls at x = +-50 and y = +-50
-
-
-@pytest.fixture(scope="module")
-def maze() -> MazeWorld:
-    return default_maze()
-
-
-@pytest.fixture(scope="module")
-def open_field() -> MazeWorld:
-    return MazeWorld.open_field()
 
 
 @pytest.fixture(scope="module")

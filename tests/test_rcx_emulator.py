@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from evohil.kinds.rcx_wallfollower import TouchReadings, classify, controller_table
-from sim_fallback.maze import HAND_DESIGNED_GENOME, MazeWorld, default_maze, run_controller, simulate_trial, trial_conditions
+from sim_fallback.maze import HAND_DESIGNED_GENOME, MazeWorld, run_controller, simulate_trial, trial_conditions
 from sim_fallback.maze import robot as rb
 from sim_fallback.maze.physics import MazeRobot
 from sim_fallback.rcx import ByteFaults, RcxEmulator, ResetPlan, wiring
@@ -131,16 +131,6 @@ class Running(PtyClient):
 
 
 REPLY_LENGTH = {p.GET_VALUE: 2, p.BATTERY: 2}
-
-
-@pytest.fixture(scope="module")
-def maze() -> MazeWorld:
-    return default_maze()
-
-
-@pytest.fixture(scope="module")
-def open_field() -> MazeWorld:
-    return MazeWorld.open_field()
 
 
 @pytest.fixture

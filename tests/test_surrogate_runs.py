@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from test_run_lifecycle import drain, ones
+from test_run_lifecycle import drain
 
 SURROGATE = {"enabled": True, "real_per_generation": 2, "full_real_every": 3, "warmup_samples": 6}
 
