@@ -35,7 +35,9 @@ class SimMazeBackend(RobotBackend):
         self._faults = random.Random(int(fault_seed))
 
     def connect(self) -> dict[str, Any]:
-        from sim_fallback.maze import MazeWorld  # noqa: F401  (fail at connect, not mid-trial)
+        from sim_fallback.maze import default_maze
+
+        default_maze()  # build the maze now (about 0.5 s), not inside the first trial
 
         return {"backend": self.name, "realtime_factor": self.realtime_factor, "fail_probability": self.fail_probability}
 
