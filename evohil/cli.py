@@ -117,8 +117,11 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
     token = args.token or os.environ.get("EVOHIL_ROBOT_TOKEN")
     if not token:
         raise SystemExit("error: no robot token: pass --token or set EVOHIL_ROBOT_TOKEN")
+    options = _parse_options(args.option)
+    if args.port:
+        options["port"] = args.port  # the common case of -o port=...
     try:
-        backend = create_backend(args.backend, _parse_options(args.option))
+        backend = create_backend(args.backend, options)
     except (UnknownBackendError, TypeError, ValueError) as exc:
         raise SystemExit(f"error: {exc}") from exc
     outbox = Outbox(Path(args.outbox) if args.outbox else default_outbox_dir(token))
@@ -245,6 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token", help="this robot's token (env EVOHIL_ROBOT_TOKEN)")
     p.add_argument("--backend", default="sim-maze", help="robot backend by name, e.g. sim-maze")
     p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable")
+    p.add_argument("--port", help="robot link for hardware backends: /dev/ttyUSB0, usb (rcx), an emulator pty; same as -o port=...")
     p.add_argument("--outbox", help="directory for results not yet posted (default under $XDG_STATE_HOME/evohil)")
     p.add_argument("--poll-seconds", type=float, default=1.0, help="wait between lease requests when the queue is empty")
     p.add_argument("--max-trials", type=int, help="stop after this many trials")

@@ -174,7 +174,7 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
         run = client.create_run({"name": "rcx e2e", "seed": 2, "trial_seconds": 10, "ga": {"population_size": 4, "generations": 2}})
         daemon = subprocess.Popen(
             [sys.executable, "-m", "evohil", "robot", "run", "--server", server.url, "--token", token, "--backend", "rcx",
-             "-o", f"port={emulator.pty}", "-o", "poll_seconds=0.05", "-o", "tries=8", "--outbox", str(tmp_path / "outbox"), "--poll-seconds", "0.05", "--no-progress"],
+             "--port", emulator.pty, "-o", "poll_seconds=0.05", "-o", "tries=8", "--outbox", str(tmp_path / "outbox"), "--poll-seconds", "0.05", "--no-progress"],
             stdout=open(tmp_path / "robot.log", "w"), stderr=subprocess.STDOUT,
         )
         wait_for(lambda: client.run(run["id"])["state"] == "completed", 240, "the rcx run to complete", processes=(daemon, emulator.process))
