@@ -129,7 +129,12 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
     daemon = RobotDaemon(client, backend, outbox, idle_poll_seconds=args.poll_seconds, display=TrialProgressDisplay(None if not args.no_progress else False))
 
     def stop(signum, _frame):
-        logging.getLogger("evohil.robot").info("signal %d: stopping after the current trial", signum)
+        log = logging.getLogger("evohil.robot")
+        if daemon.stop_requested.is_set():
+            log.warning("signal %d again: aborting the current trial (it will be re-queued)", signum)
+            daemon.abort_current_trial()
+            return
+        log.info("signal %d: stopping after the current trial (send it again to abort the trial)", signum)
         daemon.stop_requested.set()
 
     signal.signal(signal.SIGTERM, stop)

@@ -147,6 +147,7 @@ class RobotDaemon:
         self.backoff = backoff or Backoff()
         self.stop_requested = threading.Event()
         self._sleep = sleep or self.stop_requested.wait
+        self._trial_abort: threading.Event | None = None
         self.stats = DaemonStats()
 
     # ---- main loop -------------------------------------------------------------------
@@ -205,7 +206,7 @@ class RobotDaemon:
             self._report(self.outbox.put(trial.lease_id, "failure", {"reason": f"backend {self.backend.name} cannot run kind {trial.robot_kind}"}))
             raise FatalDaemonError(f"backend {self.backend.name} cannot run robot kind {trial.robot_kind}")
         log.info("leased trial %d (lease %d, attempt %d, %.0f s)", trial.trial_id, trial.lease_id, lease["attempt"], trial.trial_seconds)
-        abort = threading.Event()
+        abort = self._trial_abort = threading.Event()
         show = self.display.start(trial)
         with Heartbeater(self.client, trial.lease_id, lease["heartbeat_seconds"], abort) as heart:
 
@@ -226,6 +227,11 @@ class RobotDaemon:
                 self.display.finish()
         self.stats.trials_run += 1
         self._report(report)
+
+    def abort_current_trial(self) -> None:
+        """Stop the trial on the robot now; the daemon reports it as a failure and the server re-queues it."""
+        if self._trial_abort is not None:
+            self._trial_abort.set()
 
     # ---- delivery --------------------------------------------------------------------
 

@@ -165,3 +165,28 @@ def test_a_backend_that_cannot_reach_its_robot_stops_the_daemon_with_a_clear_err
     )
     assert result.returncode == 2
     assert "backend rcx could not connect to its robot" in result.stderr and "nonexistent-tower" in result.stderr
+
+
+def test_a_second_signal_aborts_the_running_trial_and_it_is_reported(live_server, tmp_path):
+    import signal
+    import time
+
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    run = op.create_run({"ga": {"population_size": 2, "generations": 1}})
+    daemon = subprocess.Popen(
+        [sys.executable, "-m", "evohil", "robot", "run", "--server", live_server.url, "--token", token, "-o", "realtime_factor=1",
+         "--outbox", str(tmp_path / "outbox"), "--no-progress"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    deadline = time.monotonic() + 30
+    while op.run(run["id"])["trials"]["leased"] == 0:  # a 50 s trial at real time is now running
+        assert time.monotonic() < deadline, "the daemon never leased a trial"
+        time.sleep(0.1)
+    daemon.send_signal(signal.SIGINT)
+    time.sleep(0.3)
+    daemon.send_signal(signal.SIGINT)
+    out, _ = daemon.communicate(timeout=30)
+    assert daemon.returncode == 0, out
+    assert "aborting the current trial" in out and "failure reported: aborted" in out
+    assert op.run(run["id"])["trials"]["queued"] == 2  # the aborted trial is back in the queue
