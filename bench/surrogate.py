@@ -37,7 +37,7 @@ from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
 from server.store.migrate import upgrade  # noqa: E402
 from server.store.models import Robot, utcnow  # noqa: E402
-from sim_fallback.maze import HAND_DESIGNED_GENOME, simulate_trial  # noqa: E402
+from sim_fallback.maze import HAND_DESIGNED_GENOME, mean_rotation_count, simulate_trial  # noqa: E402
 
 SCORE_POSES = 20
 SCORE_SEED_BASE = 7_000_000  # fresh start poses, apart from the trials' own seeds
@@ -54,7 +54,7 @@ VARIANTS: dict[str, dict] = {
 @lru_cache(maxsize=None)
 def score(genome: str) -> float:
     """Mean rotation count over 20 fresh start poses: what a genome is really worth."""
-    return statistics.fmean(simulate_trial(genome, seed=SCORE_SEED_BASE + i).rotation_count for i in range(SCORE_POSES))
+    return mean_rotation_count(genome, range(SCORE_SEED_BASE, SCORE_SEED_BASE + SCORE_POSES))
 
 
 def run_once(job: tuple[str, int]) -> dict:

@@ -126,7 +126,7 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
         raise SystemExit(f"error: {exc}") from exc
     outbox = Outbox(Path(args.outbox) if args.outbox else default_outbox_dir(token))
     client = ServerClient(args.server, token)
-    daemon = RobotDaemon(client, backend, outbox, idle_poll_seconds=args.poll_seconds, display=TrialProgressDisplay(None if not args.no_progress else False))
+    daemon = RobotDaemon(client, backend, outbox, idle_poll_seconds=args.poll_seconds, display=TrialProgressDisplay(use_bar=False if args.no_progress else None))
 
     def stop(signum, _frame):
         log = logging.getLogger("evohil.robot")

@@ -48,15 +48,8 @@ def wait_until_healthy(url: str, process: subprocess.Popen, timeout: float = 60.
     raise RuntimeError(f"server at {url} did not become healthy within {timeout:.0f} s")
 
 
-def mean_over_poses(genome: str) -> float:
-    from sim_fallback.maze import simulate_trial
-
-    counts = [simulate_trial(genome, seed=s).rotation_count for s in REMEASURE_SEEDS]
-    return sum(counts) / len(counts)
-
-
 def run_demo(args: argparse.Namespace) -> int:
-    from sim_fallback.maze import HAND_DESIGNED_GENOME
+    from sim_fallback.maze import HAND_DESIGNED_GENOME, mean_rotation_count
     from server.service.tokens import new_operator_token
 
     workdir = Path(tempfile.mkdtemp(prefix="evohil-demo-"))
@@ -124,8 +117,8 @@ def run_demo(args: argparse.Namespace) -> int:
 
         best = run["best"]
         initial_best = generations[0]["max"]
-        hand_mean = mean_over_poses(HAND_DESIGNED_GENOME)
-        best_mean = mean_over_poses(best["genome"])
+        hand_mean = mean_rotation_count(HAND_DESIGNED_GENOME, REMEASURE_SEEDS)
+        best_mean = mean_rotation_count(best["genome"], REMEASURE_SEEDS)
         print(
             f"\nrotation counts, {len(REMEASURE_SEEDS)} fresh start poses each:\n"
             f"  best of the random initial population  {initial_best:7.0f}   (single trial; seed paper: 288)\n"

@@ -196,3 +196,13 @@ def test_speed_ups_give_exactly_what_plain_tick_by_tick_stepping_gives(maze):
             plain.collisions,
             plain.state_ticks,
         )
+
+
+def test_mean_rotation_count_is_the_mean_over_the_given_start_poses():
+    from sim_fallback.maze import mean_rotation_count
+
+    seeds = [3, 4, 5]
+    counts = [simulate_trial(HAND_DESIGNED_GENOME, seed=s).rotation_count for s in seeds]
+    assert mean_rotation_count(HAND_DESIGNED_GENOME, seeds) == sum(counts) / 3
+    with pytest.raises(ValueError, match="at least one"):
+        mean_rotation_count(HAND_DESIGNED_GENOME, [])

@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import random
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Iterable
 
 from evohil.kinds.rcx_wallfollower import (
     DEFAULT_ACTION,
@@ -514,3 +514,15 @@ def simulate_trial(
     result.genome = genome
     result.seed = seed
     return result
+
+
+def mean_rotation_count(genome: str, seeds: Iterable[int], duration_s: float = 50.0, world: MazeWorld | None = None) -> float:
+    """Mean count over several start poses: what a genome is really worth.
+
+    One trial is dominated by where the robot starts (it gets stuck or it
+    does not), so a reported best is judged by this mean, never by its luckiest trial.
+    """
+    counts = [simulate_trial(genome, seed=seed, duration_s=duration_s, world=world).rotation_count for seed in seeds]
+    if not counts:
+        raise ValueError("need at least one start-pose seed")
+    return sum(counts) / len(counts)
