@@ -6,6 +6,7 @@ import os
 import shutil
 import subprocess
 import threading
+import time
 import tty
 
 import pytest
@@ -204,6 +205,17 @@ class FakeBrick(threading.Thread):
         self._last_opcode: int | None = None
         self._stop = threading.Event()
 
+    def wait_for_bytes(self, count: int, timeout: float = 5.0) -> bytes:
+        """What the brick has received once it holds ``count`` bytes (or at the timeout).
+
+        A sender without a reply to wait for (nqc -msg, SetMessage) may return
+        before this thread has read its last bytes off the pty.
+        """
+        deadline = time.monotonic() + timeout
+        while len(self.received) < count and time.monotonic() < deadline:
+            time.sleep(0.005)
+        return bytes(self.received)
+
     def run(self) -> None:
         buffer = bytearray()
         while not self._stop.is_set():
@@ -211,14 +223,16 @@ class FakeBrick(threading.Thread):
                 chunk = os.read(self.master, 256)
             except OSError:
                 return
+            # Record before echoing: a command without a reply (SetMessage)
+            # returns on its echo, and the test then reads ``received``.
+            buffer += chunk
+            self.received += chunk
             if self.echo:
                 echoed = bytearray(chunk)
                 if self.corrupt_echoes and echoed.startswith(b"\x55"):
                     self.corrupt_echoes -= 1
                     echoed[-1] ^= 0x01
                 os.write(self.master, bytes(echoed))
-            buffer += chunk
-            self.received += chunk
             while (payload := self._take_packet(buffer)) is not None:
                 self._answer(payload)
 
@@ -345,14 +359,15 @@ def test_our_bytes_equal_the_real_nqcs_for_raw_and_msg(brick, rcx):
     for args in (["-raw", "1403020500"], ["-msg", "5"]):
         result = subprocess.run([NQC, "-TRCX", f"-S{brick.path}", *args], capture_output=True, text=True, timeout=20)
         assert result.returncode == 0, result.stdout + result.stderr
-    nqc_bytes = bytes(brick.received)
-    assert nqc_bytes == bytes.fromhex("55ff0010ef10ef" "55ff0014eb03fc02fd05fa00ff1ee1" "55ff00f70805fafc03")
+    expected = bytes.fromhex("55ff0010ef10ef" "55ff0014eb03fc02fd05fa00ff1ee1" "55ff00f70805fafc03")
+    nqc_bytes = brick.wait_for_bytes(len(expected))
+    assert nqc_bytes == expected
     brick.received.clear()
     rcx.link.wake_tower = False
     rcx.alive()
     rcx.set_variable(3, 5)
     rcx.set_message(5)
-    assert bytes(brick.received) == nqc_bytes
+    assert brick.wait_for_bytes(len(expected)) == nqc_bytes
 
 
 # -- .rcx files and download ---------------------------------------------------
