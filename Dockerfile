@@ -1,8 +1,9 @@
 FROM python:3.11-slim
 # nqc: the rcx backend compiles the bridge before flashing it
-RUN apt-get update && apt-get install -y --no-install-recommends nqc && rm -rf /var/lib/apt/lists/*
+# gcc, libc6-dev: setup.py compiles the maze simulator's stepping loop (optional, ~13x faster)
+RUN apt-get update && apt-get install -y --no-install-recommends nqc gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
-COPY pyproject.toml README.md alembic.ini ./
+COPY pyproject.toml setup.py README.md alembic.ini ./
 COPY evohil evohil
 COPY server server
 COPY robot_clients robot_clients

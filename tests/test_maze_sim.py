@@ -131,11 +131,19 @@ def test_body_never_penetrates_walls_or_cans_along_trajectories(maze):
 def test_blocked_robot_stalls_without_turning_the_tail_wheel(box):
     # Pushing both motors forward into a wall: the front bumper is pressed and
     # the all-forward genome keeps pushing, so the robot freezes for good.
-    result = run_controller(box, controller_table(ALL_FORWARD_GENOME), (BOX_HALF - 9.0, 0.0, 0.0), 50.0)
+    # The Python loop notices the fixed point and skips the rest of the trial.
+    result = run_controller(box, controller_table(ALL_FORWARD_GENOME), (BOX_HALF - 9.0, 0.0, 0.0), 50.0, engine="python")
     assert 1 <= result.rotation_count <= 2  # the last 1.0-1.5 cm to the wall, then nothing
     assert result.fixed_point_at_s is not None and result.fixed_point_at_s < 1.0
     assert result.collisions == 1
     assert result.state_ticks["S2"] > 4900
+    compiled = run_controller(box, controller_table(ALL_FORWARD_GENOME), (BOX_HALF - 9.0, 0.0, 0.0), 50.0, engine="compiled")
+    assert (compiled.rotation_count, compiled.collisions, compiled.state_ticks, compiled.stalled_seconds) == (
+        result.rotation_count,
+        result.collisions,
+        result.state_ticks,
+        result.stalled_seconds,
+    )
 
 
 @pytest.mark.parametrize(
@@ -189,8 +197,8 @@ def test_speed_ups_give_exactly_what_plain_tick_by_tick_stepping_gives(maze):
     for i, genome in enumerate([HAND_DESIGNED_GENOME, ALL_REVERSE_GENOME] + [random_genome(rng) for _ in range(4)]):
         start, gains = trial_conditions(maze, 200 + i)
         table = controller_table(genome)
-        fast = run_controller(maze, table, start, 50.0, gains)
-        plain = run_controller(maze, table, start, 50.0, gains, shortcuts=False)
+        fast = run_controller(maze, table, start, 50.0, gains, engine="python")
+        plain = run_controller(maze, table, start, 50.0, gains, engine="python", shortcuts=False)
         assert (fast.rotation_count, fast.collisions, fast.state_ticks) == (
             plain.rotation_count,
             plain.collisions,
@@ -206,3 +214,89 @@ def test_mean_rotation_count_is_the_mean_over_the_given_start_poses():
     assert mean_rotation_count(HAND_DESIGNED_GENOME, seeds) == sum(counts) / 3
     with pytest.raises(ValueError, match="at least one"):
         mean_rotation_count(HAND_DESIGNED_GENOME, [])
+
+
+# -- the compiled plain stepper (_plainstep.c) ---------------------------------
+
+
+def test_the_compiled_stepper_is_built():
+    # setup.py marks it optional so an install without a compiler still works;
+    # here, where gcc exists, a silent fall-back to Python would hide a broken build.
+    from sim_fallback.maze import sim
+
+    assert sim._plainstep is not None
+
+
+def _full(result: MazeTrialResult) -> tuple:
+    return (
+        result.end_pose,
+        result.rotation_count,
+        result.path_m,
+        result.collisions,
+        result.stalled_seconds,
+        result.state_ticks,
+    )
+
+
+def test_compiled_stepping_gives_the_very_doubles_of_the_python_plain_loop(maze, box):
+    rng = random.Random(12)
+    genomes = [HAND_DESIGNED_GENOME, ALL_REVERSE_GENOME, ALL_FORWARD_GENOME] + [random_genome(rng) for _ in range(9)]
+    for i, genome in enumerate(genomes):
+        start, gains = trial_conditions(maze, 300 + i)
+        table = controller_table(genome)
+        compiled = run_controller(maze, table, start, 50.0, gains, engine="compiled")
+        plain = run_controller(maze, table, start, 50.0, gains, engine="python", shortcuts=False)
+        assert _full(compiled) == _full(plain), genome
+    # A spin against the walls of a box, with float on one side.
+    table = fixed_action_table(F, MotorDirection.FLOAT)
+    compiled = run_controller(box, table, (40.0, 0.0, 0.3), 20.0, (1.01, 0.99), engine="compiled")
+    plain = run_controller(box, table, (40.0, 0.0, 0.3), 20.0, (1.01, 0.99), engine="python", shortcuts=False)
+    assert compiled.collisions > 0
+    assert _full(compiled) == _full(plain)
+
+
+def test_compiled_stepping_reports_progress_as_the_python_plain_loop_does(maze):
+    start, gains = trial_conditions(maze, 7)
+    table = controller_table(HAND_DESIGNED_GENOME)
+    calls: dict[str, list] = {"compiled": [], "python": []}
+    for engine, sink in calls.items():
+        run_controller(maze, table, start, 50.0, gains, progress=lambda t, n, sink=sink: sink.append((t, n)), engine=engine, shortcuts=False)
+    assert len(calls["compiled"]) == 50
+    assert calls["compiled"] == calls["python"]
+
+
+def test_the_default_engine_is_the_compiled_one_unless_a_trace_is_asked_for(maze):
+    start, gains = trial_conditions(maze, 8)
+    table = controller_table(HAND_DESIGNED_GENOME)
+    default = run_controller(maze, table, start, 50.0, gains)
+    assert default.cycle_skipped_s == 0.0 and default.fixed_point_at_s is None  # no Python shortcut ran
+    trace: list = []
+    traced = run_controller(maze, table, start, 50.0, gains, trace=trace)
+    assert trace and traced.rotation_count == default.rotation_count
+    with pytest.raises(ValueError, match="keeps no trace"):
+        run_controller(maze, table, start, 1.0, gains, trace=[], engine="compiled")
+    with pytest.raises(ValueError, match="engine must be"):
+        run_controller(maze, table, start, 1.0, gains, engine="numba")
+
+
+def test_the_compiled_stepper_refuses_wrong_tables_and_never_reads_outside_the_grid(maze):
+    from array import array
+
+    from sim_fallback.maze import sim
+
+    cells, points, offsets, reals_head = sim._world_tables(maze)
+    rows = [code for row in sim._rows(controller_table(HAND_DESIGNED_GENOME)) for code in row]
+    ints = array("i", [*offsets, *rows, *sim._CLASSIFY, *map(int, sim._ANTENNAS_MATTER), maze.grid_w, maze.grid_h])
+    reals = array("d", [*reals_head, *(m for row in sim._motion_table((1.0, 1.0)) for m in row)])
+    state = array("d", [0.0] * sim._plainstep.STATE_LEN)
+    with pytest.raises(ValueError, match="sizes"):
+        sim._plainstep.run(cells, points, ints[:-1], reals, state, 10)
+    with pytest.raises(ValueError, match="wrong size"):
+        sim._plainstep.run(cells[:-8], points, ints, reals, state, 10)
+    # A pose far outside the maze: Python would wrap a negative index around,
+    # the C loop must stop and say so.
+    state[0], state[1] = -1e4, -1e4
+    before = bytes(state)
+    with pytest.raises(IndexError, match="outside the world's grid"):
+        sim._plainstep.run(cells, points, ints, reals, state, 10)
+    assert bytes(state) == before

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import random
+from array import array
 from dataclasses import dataclass, field
 from typing import Callable, Iterable
 
@@ -50,6 +51,11 @@ from evohil.kinds.rcx_wallfollower import (
 
 from . import robot as rb
 from .world import MazeWorld, default_maze
+
+try:  # the compiled plain stepper (setup.py builds it; optional)
+    from . import _plainstep
+except ImportError:  # pragma: no cover - exercised only where no C compiler was found
+    _plainstep = None
 
 MOTOR_GAIN_SPREAD = 0.02
 START_CLEARANCE_CM = 1.0
@@ -153,6 +159,18 @@ class _Groups:
         self.threshold = [rb.BUMPER_TRIGGER_CM] * 3 + [0.0] * (len(self.OUTLINE_NAMES) - 3) + [rb.ANTENNA_TRIGGER_CM] * 2
 
 
+def _check_start_pose(world: MazeWorld, groups: _Groups, pose: tuple[float, float, float]) -> None:
+    """ValueError if the body outline at ``pose`` reads as inside an obstacle on the grid."""
+    x, y, th = pose
+    c, s = math.cos(th), math.sin(th)
+    ih = 1.0 / world.cell_cm
+    xb, yb = (x - world.grid_x0) * ih, (y - world.grid_y0) * ih
+    cells, w = world.cells, world.grid_w
+    for g in _Groups.OUTLINE:
+        if min([cells[int(yb + s * px + c * py) * w + int(xb + c * px - s * py)] for px, py in groups.points[g]]) < 0.0:
+            raise ValueError(f"start pose {pose} puts the body into an obstacle")
+
+
 def random_start_pose(world: MazeWorld, rng: random.Random) -> tuple[float, float, float]:
     """Uniform position over the free space (body at least 1 cm clear of any
     obstacle), uniform heading."""
@@ -181,6 +199,7 @@ def run_controller(
     trace: list | None = None,
     check_start: bool = True,
     shortcuts: bool = True,
+    engine: str = "auto",
 ) -> MazeTrialResult:
     """Run a controller table (S1..S9 -> StateAction) from a given pose.
 
@@ -195,7 +214,21 @@ def run_controller(
     ``trace``, if given, receives (tick, x, y, heading, state) after every
     executed step (jumps add one entry at their end); it is for tests and
     plots and slows the run down.
+
+    ``engine``: "compiled" steps plainly in C (_plainstep.c), giving the very
+    doubles the Python plain loop gives; "python" runs the loop below;
+    "auto" (the default) takes the compiled one when it is built and no
+    trace is asked for.  Rotation counts, collisions and state ticks are the
+    same whichever runs.
     """
+    if engine not in ("auto", "compiled", "python"):
+        raise ValueError(f"engine must be 'auto', 'compiled' or 'python', not {engine!r}")
+    if engine == "compiled" and _plainstep is None:
+        raise RuntimeError("the compiled maze stepper (sim_fallback.maze._plainstep) is not built; reinstall with a C compiler")
+    if engine == "compiled" or (engine == "auto" and _plainstep is not None and trace is None):
+        if trace is not None:
+            raise ValueError("the compiled engine keeps no trace; use engine='python'")
+        return _compiled_plain_run(world, table, start_pose, duration_s, motor_gains, progress, check_start)
     G = _Groups(world.cell_cm)
     cells, W = world.cells, world.grid_w
     ih = 1.0 / world.cell_cm
@@ -205,23 +238,8 @@ def run_controller(
     points, reach, thr = G.points, G.reach, G.threshold
     dt = rb.TICK_S
 
-    # rows[state] = (left drive, left hold ticks, right drive, right hold ticks)
-    rows: list[tuple[int, int, int, int]] = [(rb.FWD, 1, rb.FWD, 1)] * 10
-    for st, row in table.items():
-        rows[int(st)] = (
-            rb.DRIVE_CODE[row.left.direction],
-            max(1, row.left.delay_ms // 10),
-            rb.DRIVE_CODE[row.right.direction],
-            max(1, row.right.delay_ms // 10),
-        )
-
-    # motion[dl*3+dr] = (v, omega, dx, dy, dtheta per tick, |v| dt, |omega| dt)
-    motion = []
-    for dl_ in (rb.FWD, rb.REV, rb.FLT):
-        for dr_ in (rb.FWD, rb.REV, rb.FLT):
-            v, om = rb.body_twist(*rb.side_speeds(dl_, dr_, *motor_gains))
-            mdx, mdy, mdth = rb.arc_step(v, om, dt)
-            motion.append((v, om, mdx, mdy, mdth, abs(v) * dt, abs(om) * dt))
+    rows = _rows(table)
+    motion = _motion_table(motor_gains)
     max_hold = max(max(r[1], r[3]) for r in rows)
     arcs = [[rb.arc_step(m[0], m[1], k * dt) for k in range(max_hold + 1)] for m in motion]
 
@@ -280,10 +298,7 @@ def run_controller(
         return _CLASSIFY[bits]
 
     if check_start:
-        xb0, yb0 = (x - gx0) * ih, (y - gy0) * ih
-        for g in G.OUTLINE:
-            if group_min(g, xb0, yb0, c, s) < 0.0:
-                raise ValueError(f"start pose {start_pose} puts the body into an obstacle")
+        _check_start_pose(world, G, start_pose)
 
     n_ticks = int(round(duration_s / dt))
     tick = 0
@@ -479,6 +494,102 @@ def run_controller(
     )
 
 
+def _rows(table: dict[SensorState, StateAction]) -> list[tuple[int, int, int, int]]:
+    """rows[state] = (left drive, left hold ticks, right drive, right hold ticks);
+    a 0 ms delay lasts one tick, S1 and unlisted states drive forward."""
+    rows: list[tuple[int, int, int, int]] = [(rb.FWD, 1, rb.FWD, 1)] * 10
+    for st, row in table.items():
+        rows[int(st)] = (
+            rb.DRIVE_CODE[row.left.direction],
+            max(1, row.left.delay_ms // 10),
+            rb.DRIVE_CODE[row.right.direction],
+            max(1, row.right.delay_ms // 10),
+        )
+    return rows
+
+
+def _motion_table(motor_gains: tuple[float, float]) -> list[tuple[float, ...]]:
+    """motion[dl*3+dr] = (v, omega, dx, dy, dtheta per tick, |v| dt, |omega| dt)."""
+    motion = []
+    for dl_ in (rb.FWD, rb.REV, rb.FLT):
+        for dr_ in (rb.FWD, rb.REV, rb.FLT):
+            v, om = rb.body_twist(*rb.side_speeds(dl_, dr_, *motor_gains))
+            mdx, mdy, mdth = rb.arc_step(v, om, rb.TICK_S)
+            motion.append((v, om, mdx, mdy, mdth, abs(v) * rb.TICK_S, abs(om) * rb.TICK_S))
+    return motion
+
+
+# State vector layout shared with _plainstep.c (see its header comment).
+_ST_X, _ST_Y, _ST_TH, _ST_TAIL, _ST_PATH, _ST_COLLISIONS, _ST_STALLED_TICKS, _ST_TICK = range(8)
+_ST_TL, _ST_TR, _ST_DL, _ST_DR, _ST_STATE, _ST_STALLED, _ST_STATE_TICKS = range(8, 15)
+
+
+def _world_tables(world: MazeWorld) -> tuple[bytes, bytes, list[int], list[float]]:
+    """The world's grid and the robot's sample points as C buffers, built once per world."""
+    cached = getattr(world, "_plainstep_tables", None)
+    if cached is None:
+        groups = _Groups(world.cell_cm)
+        offsets = [0]
+        flat: list[float] = []
+        for pts in groups.points:
+            for px, py in pts:
+                flat += (px, py)
+            offsets.append(offsets[-1] + len(pts))
+        ants = [coord for u in groups.antenna_dir for coord in u]
+        cached = (
+            array("d", world.cells).tobytes(),
+            array("d", flat).tobytes(),
+            offsets,
+            [world.grid_x0, world.grid_y0, 1.0 / world.cell_cm, rb.TICK_S, *groups.threshold, *ants],
+        )
+        world._plainstep_tables = cached
+    return cached
+
+
+def _compiled_plain_run(
+    world: MazeWorld,
+    table: dict[SensorState, StateAction],
+    start_pose: tuple[float, float, float],
+    duration_s: float,
+    motor_gains: tuple[float, float],
+    progress: ProgressCallback | None,
+    check_start: bool,
+) -> MazeTrialResult:
+    """run_controller's plain loop in C; progress is reported between 1 s chunks."""
+    cells, points, offsets, reals_head = _world_tables(world)
+    if check_start:
+        _check_start_pose(world, _Groups(world.cell_cm), start_pose)
+    rows = [code for row in _rows(table) for code in row]
+    ints = array("i", [*offsets, *rows, *_CLASSIFY, *map(int, _ANTENNAS_MATTER), world.grid_w, world.grid_h])
+    reals = array("d", [*reals_head, *(m for row in _motion_table(motor_gains) for m in row)])
+    x, y, th = start_pose
+    st = array("d", [x, y, th, 0.0, 0.0, 0, 0, 0, 0, 0, rb.FWD, rb.FWD, 1, 0] + [0] * 10)
+    n_ticks = int(round(duration_s / rb.TICK_S))
+    if progress is None:
+        _plainstep.run(cells, points, ints, reals, st, n_ticks)
+    else:
+        for until in range(TICKS_PER_PROGRESS, n_ticks + TICKS_PER_PROGRESS, TICKS_PER_PROGRESS):
+            _plainstep.run(cells, points, ints, reals, st, min(until, n_ticks))
+            progress(st[_ST_TICK] * rb.TICK_S, math.floor(st[_ST_TAIL] / rb.CM_PER_COUNT + 1e-6))
+    count = math.floor(st[_ST_TAIL] / rb.CM_PER_COUNT + 1e-6)
+    state_ticks = st[_ST_STATE_TICKS:]
+    return MazeTrialResult(
+        genome=None,
+        seed=None,
+        rotation_count=count,
+        sim_seconds=n_ticks * rb.TICK_S,
+        distance_m=count * rb.CM_PER_COUNT / 100.0,
+        path_m=st[_ST_PATH] / 100.0,
+        collisions=int(st[_ST_COLLISIONS]),
+        stalled_seconds=int(st[_ST_STALLED_TICKS]) * rb.TICK_S,
+        start_pose=tuple(start_pose),
+        end_pose=(st[_ST_X], st[_ST_Y], st[_ST_TH]),
+        motor_gains=tuple(motor_gains),
+        state_ticks={f"S{i}": int(state_ticks[i]) for i in range(1, 10)},
+        world=world.name,
+    )
+
+
 def perceive(world: MazeWorld, pose: tuple[float, float, float]) -> SensorState:
     """The sensor state the robot reads standing at ``pose``: one tick of the
     real control loop, so it exercises exactly the simulator's sensing."""
@@ -504,13 +615,14 @@ def simulate_trial(
     duration_s: float = 50.0,
     world: MazeWorld | None = None,
     progress: ProgressCallback | None = None,
+    engine: str = "auto",
 ) -> MazeTrialResult:
     """One trial of ``genome`` (64-bit rcx-wallfollower string); the fitness is
-    ``result.rotation_count``."""
+    ``result.rotation_count``.  ``engine`` as for run_controller."""
     world = world if world is not None else default_maze()
     table = controller_table(genome)
     pose, gains = trial_conditions(world, seed)
-    result = run_controller(world, table, pose, duration_s, gains, progress)
+    result = run_controller(world, table, pose, duration_s, gains, progress, engine=engine)
     result.genome = genome
     result.seed = seed
     return result
