@@ -6,7 +6,8 @@ PY := $(VENV)/bin/python
 
 .PHONY: demo test bench clean
 
-$(VENV)/.installed: pyproject.toml
+# setup.py builds the maze simulator's C loop: editing it must reinstall.
+$(VENV)/.installed: pyproject.toml setup.py sim_fallback/maze/_plainstep.c
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'

@@ -293,10 +293,49 @@ def test_the_compiled_stepper_refuses_wrong_tables_and_never_reads_outside_the_g
         sim._plainstep.run(cells, points, ints[:-1], reals, state, 10)
     with pytest.raises(ValueError, match="wrong size"):
         sim._plainstep.run(cells[:-8], points, ints, reals, state, 10)
-    # A pose far outside the maze: Python would wrap a negative index around,
-    # the C loop must stop and say so.
-    state[0], state[1] = -1e4, -1e4
-    before = bytes(state)
-    with pytest.raises(IndexError, match="outside the world's grid"):
-        sim._plainstep.run(cells, points, ints, reals, state, 10)
-    assert bytes(state) == before
+    # Values used as indexes are checked, not trusted (found by review: each
+    # of these crashed the interpreter before).
+    n_off = sim._plainstep.N_GROUPS + 1
+    bad_tables = {
+        "offsets": (n_off - 2, ints[n_off - 1] + 1),  # an inner offset past its successor
+        "sensor state": (n_off + 40, 50),  # classify[0] = 50
+        "drive code": (n_off, 7),  # rows[0] left drive = 7
+    }
+    for what, (index, value) in bad_tables.items():
+        wrong = array("i", ints)
+        wrong[index] = value
+        with pytest.raises(ValueError, match="offsets|sensor state|drive code"):
+            sim._plainstep.run(cells, points, wrong, reals, state, 10)
+    for index, value in ((12, 5e7), (10, 5e7), (8, -1.0), (12, math.nan)):
+        wrong_state = array("d", state)
+        wrong_state[index] = value
+        with pytest.raises(ValueError, match="state"):
+            sim._plainstep.run(cells, points, ints, reals, wrong_state, 10)
+    wrong_reals = array("d", reals)
+    wrong_reals[4] = math.nan
+    with pytest.raises(ValueError, match="threshold"):
+        sim._plainstep.run(cells, points, ints, wrong_reals, state, 10)
+    # A pose far outside the maze, or not a number: Python would wrap a
+    # negative index around, the C loop must stop and say so.
+    for x in (-1e4, 1e300, math.nan):
+        state[0], state[1] = x, 0.0
+        before = bytes(state)
+        with pytest.raises(IndexError, match="outside the world's grid"):
+            sim._plainstep.run(cells, points, ints, reals, state, 10)
+        assert bytes(state) == before
+
+
+def test_a_world_whose_grid_is_replaced_gets_fresh_compiled_tables(box):
+    import copy
+
+    from sim_fallback.maze import sim
+
+    world = copy.copy(box)
+    table = fixed_action_table(F, F)
+    free = run_controller(world, table, (0.0, 0.0, 0.0), 10.0, engine="compiled")
+    world.cells = [-1.0 if abs(i % world.grid_w - world.grid_w // 2) < 4 else v for i, v in enumerate(box.cells)]
+    assert sim._world_tables(world)[0] != sim._world_tables(box)[0]
+    walled = run_controller(world, table, (-20.0, 0.0, 0.0), 10.0, engine="compiled")
+    python = run_controller(world, table, (-20.0, 0.0, 0.0), 10.0, engine="python", shortcuts=False)
+    assert walled.collisions == 1 and walled.rotation_count < free.rotation_count
+    assert _full(walled) == _full(python)

@@ -385,9 +385,10 @@ def test_maze_robot_stepped_by_a_controller_reproduces_the_plain_simulator(maze)
                     dr, tr = rb.DRIVE_CODE[row.right.direction], max(1, row.right.delay_ms // 10)
             robot.step(dl, dr)
             tl, tr = tl - 1, tr - 1
-        plain = run_controller(maze, table, pose, 15.0, gains, shortcuts=False)
-        assert robot.rotation_count() == plain.rotation_count
-        assert robot.pose == plain.end_pose
+        for engine in ("python", "compiled"):
+            plain = run_controller(maze, table, pose, 15.0, gains, shortcuts=False, engine=engine)
+            assert robot.rotation_count() == plain.rotation_count
+            assert robot.pose == plain.end_pose
 
 
 def test_touch_inputs_read_the_published_resistor_levels():

@@ -52,13 +52,17 @@ typedef struct {
 } Grid;
 
 static inline double cell_at(Grid *g, double fx, double fy, Py_ssize_t *ix_out, Py_ssize_t *iy_out) {
-    /* Python int() truncates toward zero, as a C cast does. */
-    Py_ssize_t ix = (Py_ssize_t)fx, iy = (Py_ssize_t)fy;
-    if (ix_out) { *ix_out = ix; *iy_out = iy; }
-    if (ix < 1 || iy < 1 || ix >= g->w - 1 || iy >= g->h - 1) {
+    /* Range-check the double before casting (a cast of NaN or of a huge value
+     * is undefined).  Inside [1, w-1) the cast truncates toward zero, as
+     * Python's int() does, and leaves ix in [1, w-2], so the antenna's
+     * gradient reads at ix +- 1 stay inside the grid too. */
+    if (!(fx >= 1.0 && fx < (double)(g->w - 1) && fy >= 1.0 && fy < (double)(g->h - 1))) {
         g->out_of_grid = 1;
+        if (ix_out) { *ix_out = 1; *iy_out = 1; }
         return -INFINITY;
     }
+    Py_ssize_t ix = (Py_ssize_t)fx, iy = (Py_ssize_t)fy;
+    if (ix_out) { *ix_out = ix; *iy_out = iy; }
     return g->cells[iy * g->w + ix];
 }
 
@@ -119,6 +123,30 @@ static PyObject *run(PyObject *self, PyObject *args) {
     if (g.w * g.h * (Py_ssize_t)sizeof(double) != cells_b.len ||
         g.offsets[N_GROUPS] * 2 * (Py_ssize_t)sizeof(double) != points_b.len) {
         PyErr_SetString(PyExc_ValueError, "_plainstep.run: grid or point buffer has the wrong size");
+        goto done;
+    }
+    /* Every value used as an index is checked here, so no table or state,
+     * however wrong, makes the loop read or write outside its buffers. */
+    const char *bad = NULL;
+    if (g.w < 3 || g.h < 3) bad = "grid smaller than 3 x 3";
+    for (int i = 0; !bad && i < N_GROUPS; i++)
+        if (g.offsets[i] < 0 || g.offsets[i + 1] <= g.offsets[i]) bad = "group offsets not strictly increasing from 0";
+    for (int i = 0; !bad && i < 10; i++)
+        if (rows[4 * i] < 0 || rows[4 * i] > 2 || rows[4 * i + 2] < 0 || rows[4 * i + 2] > 2 || rows[4 * i + 1] < 1 || rows[4 * i + 3] < 1)
+            bad = "a row has a drive code outside 0..2 or a hold under 1 tick";
+    for (int i = 0; !bad && i < 64; i++)
+        if (classify[i] < 0 || classify[i] > 9) bad = "a sensor state outside 0..9";
+    for (int i = 0; !bad && i < N_GROUPS; i++)
+        if (!isfinite(reals[4 + i])) bad = "a threshold is not finite";
+    {
+        const double *st0 = (const double *)state_b.buf;
+        if (!bad && !(st0[10] >= 0 && st0[10] <= 2 && st0[11] >= 0 && st0[11] <= 2 && st0[12] >= 0 && st0[12] <= 9))
+            bad = "state: drive code outside 0..2 or sensor state outside 0..9";
+        if (!bad && !(st0[7] >= 0 && st0[8] >= 0 && st0[9] >= 0 && st0[7] < 1e15 && st0[8] < 1e15 && st0[9] < 1e15))
+            bad = "state: tick or hold counter negative or not a count";
+    }
+    if (bad) {
+        PyErr_Format(PyExc_ValueError, "_plainstep.run: %s", bad);
         goto done;
     }
     g.gx0 = reals[0];

@@ -209,7 +209,9 @@ def run_controller(
 
     ``shortcuts`` False turns off every speed-up (clearance budgets, S1 jumps,
     held-command arcs, fixed-point and limit-cycle skipping) and steps plainly
-    tick by tick; it exists to check that the speed-ups change nothing.
+    tick by tick; it exists to check that the speed-ups change nothing.  It
+    applies to the Python engine only: the compiled engine always steps
+    plainly, so its results never report a fixed point or a skipped cycle.
 
     ``trace``, if given, receives (tick, x, y, heading, state) after every
     executed step (jumps add one entry at their end); it is for tests and
@@ -525,9 +527,14 @@ _ST_TL, _ST_TR, _ST_DL, _ST_DR, _ST_STATE, _ST_STALLED, _ST_STATE_TICKS = range(
 
 
 def _world_tables(world: MazeWorld) -> tuple[bytes, bytes, list[int], list[float]]:
-    """The world's grid and the robot's sample points as C buffers, built once per world."""
-    cached = getattr(world, "_plainstep_tables", None)
-    if cached is None:
+    """The world's grid and the robot's sample points as C buffers, built once per world.
+
+    Keyed on the grid itself, so a world whose grid is replaced afterwards
+    gets fresh buffers instead of silently stepping in the old one.
+    """
+    key = (len(world.cells), world.grid_w, world.grid_h, world.grid_x0, world.grid_y0, world.cell_cm)
+    cached_cells, cached_key, cached = getattr(world, "_plainstep_tables", (None, None, None))
+    if cached_cells is not world.cells or cached_key != key:
         groups = _Groups(world.cell_cm)
         offsets = [0]
         flat: list[float] = []
@@ -542,7 +549,7 @@ def _world_tables(world: MazeWorld) -> tuple[bytes, bytes, list[int], list[float
             offsets,
             [world.grid_x0, world.grid_y0, 1.0 / world.cell_cm, rb.TICK_S, *groups.threshold, *ants],
         )
-        world._plainstep_tables = cached
+        world._plainstep_tables = (world.cells, key, cached)
     return cached
 
 
