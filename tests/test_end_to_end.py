@@ -3,7 +3,8 @@
 The server is killed with SIGKILL in the middle of the run and started again
 on the same SQLite file.  Nothing posted may be lost, nothing may be stored
 twice, and every stored fitness must be the one its genome and start pose
-really produce (no result credited to the wrong trial).
+really produce (no result credited to the wrong trial).  A robot's PC killed
+with SIGKILL in the middle of a trial costs that trial's attempt, not the run.
 """
 
 from __future__ import annotations
@@ -63,10 +64,10 @@ class ServerProcess:
         self.log.close()
 
 
-def start_daemon(server: ServerProcess, token: str, outbox: Path, log_path: Path) -> subprocess.Popen:
+def start_daemon(server: ServerProcess, token: str, outbox: Path, log_path: Path, realtime_factor: float = 100) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "evohil", "robot", "run", "--server", server.url, "--token", token, "--backend", "sim-maze",
-         "-o", "realtime_factor=100", "--outbox", str(outbox), "--poll-seconds", "0.05", "--no-progress"],
+         "-o", f"realtime_factor={realtime_factor}", "--outbox", str(outbox), "--poll-seconds", "0.05", "--no-progress"],
         env=server.env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT,
     )
 
@@ -144,3 +145,56 @@ def test_two_daemons_complete_a_run_through_a_server_sigkill(server, tmp_path):
         assert list((tmp_path / f"outbox-{i}").glob("lease-*.json")) == [], "an undelivered report was left behind"
     logs = "".join((tmp_path / f"robot-{i}.log").read_text() for i in range(2))
     assert "Connection refused" in logs, "no result had to wait in an outbox while the server was down"
+
+
+def test_a_robot_killed_mid_trial_costs_one_attempt_and_another_robot_finishes_the_run(server, tmp_path):
+    client = OperatorClient(server.url, OPERATOR_TOKEN)
+    slow_token = client.register_robot("dies", "rcx-wallfollower")["token"]
+    fast_token = client.register_robot("survives", "rcx-wallfollower")["token"]
+    run = client.create_run({"name": "robot-dies", "seed": 5, "ga": {"population_size": 4, "generations": 2}})
+    # 50 s at 5x real time: 10 s per trial, long enough to be caught mid-trial.
+    doomed = start_daemon(server, slow_token, tmp_path / "outbox-dies", tmp_path / "robot-dies.log", realtime_factor=5)
+    survivor = None
+    db = server.db_path
+
+    def heartbeated_lease() -> tuple | None:
+        with sqlite3.connect(db) as con:
+            return con.execute(
+                "select l.id, l.trial_id from leases l join robots r on r.id = l.robot_id "
+                "where r.name = 'dies' and l.state = 'active' and l.progress is not null"
+            ).fetchone()
+
+    try:
+        wait_for(lambda: heartbeated_lease() is not None, 60, "the doomed robot to report progress", processes=(doomed,))
+        lease_id, trial_id = heartbeated_lease()
+        doomed.send_signal(signal.SIGKILL)  # the lab PC loses power: no failure report, no goodbye
+        doomed.wait(timeout=10)
+        survivor = start_daemon(server, fast_token, tmp_path / "outbox-survives", tmp_path / "robot-survives.log")
+        wait_for(lambda: client.run(run["id"])["state"] == "completed", 180, "the run to complete", processes=(survivor,))
+    finally:
+        for process in (doomed, survivor):
+            if process is not None and process.poll() is None:
+                process.terminate()
+                process.wait(timeout=20)
+        client.close()
+
+    with sqlite3.connect(db) as con:
+        lease_state = con.execute("select state from leases where id = ?", (lease_id,)).fetchone()[0]
+        trial = con.execute(
+            "select t.state, t.attempt, r.name, t.fitness, t.trial_seed, t.trial_seconds, i.genome from trials t "
+            "join robots r on r.id = t.robot_id join individuals i on i.id = t.individual_id where t.id = ?",
+            (trial_id,),
+        ).fetchone()
+        events = [e for (e,) in con.execute("select event from trial_events where trial_id = ? order by id", (trial_id,))]
+        credited = con.execute(
+            "select count(*), count(distinct individual_id) from trials where run_id = ? and state = 'done'", (run["id"],)
+        ).fetchone()
+        individuals = con.execute("select count(*) from individuals where run_id = ?", (run["id"],)).fetchone()[0]
+    assert lease_state == "expired", "the dead robot's lease ran out"
+    state, attempt, robot, fitness, seed, seconds, genome = trial
+    assert (state, robot) == ("done", "survives") and attempt >= 2, "the same trial was run again, by the other robot"
+    assert events[:3] == ["leased", "lease-expired", "requeued"] and events.count("result") == 1
+    assert fitness == simulate_trial(genome, seed=seed, duration_s=seconds).rotation_count
+    assert credited == (individuals, individuals) == (8, 8), "every individual credited once, none twice"
+    outbox = tmp_path / "outbox-dies"
+    assert outbox.is_dir() and not list(outbox.glob("lease-*.json")), "the dead robot had measured nothing to keep"
