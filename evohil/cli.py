@@ -68,10 +68,11 @@ def cmd_run_show(args: argparse.Namespace) -> int:
     client = _operator_client(args)
     run = client.run(args.run_id)
     generations = client.generations(args.run_id)
+    in_flight = client.in_flight(args.run_id)
     if args.json:
-        print(json.dumps({"run": run, "generations": generations}, indent=2))
+        print(json.dumps({"run": run, "generations": generations, "in_flight": in_flight}, indent=2))
     else:
-        print(format_run(run, generations))
+        print(format_run(run, generations, in_flight))
     return 0
 
 

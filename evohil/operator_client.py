@@ -46,6 +46,9 @@ class OperatorClient:
     def generations(self, run_id: int) -> list[dict]:
         return self._call("GET", f"/api/v1/runs/{run_id}/generations")
 
+    def in_flight(self, run_id: int) -> list[dict]:
+        return self._call("GET", f"/api/v1/runs/{run_id}/in-flight")
+
     def individuals(self, run_id: int, generation: int) -> list[dict]:
         return self._call("GET", f"/api/v1/runs/{run_id}/generations/{generation}/individuals")
 

@@ -46,7 +46,22 @@ def format_surrogate(status: dict) -> str:
     )
 
 
-def format_run(run: dict, generations: list[dict]) -> str:
+def format_in_flight(in_flight: list[dict]) -> str:
+    """One line per trial on a robot now: robot, trial, attempt and progress."""
+    if not in_flight:
+        return "on robots now: none"
+    lines = ["on robots now:"]
+    for t in in_flight:
+        done = "no heartbeat yet" if t["elapsed_s"] is None else f"{t['elapsed_s']:.0f}/{t['trial_seconds']:g} s"
+        extra = {k: v for k, v in (t["progress"] or {}).items() if k != "elapsed_s"}
+        lines.append(
+            f"  {t['robot']}: trial {t['trial_id']} (individual {t['individual_id']}, generation {t['generation']}), "
+            f"attempt {t['attempt']}, {done}" + (f" {extra}" if extra else "")
+        )
+    return "\n".join(lines)
+
+
+def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None = None) -> str:
     counts = ", ".join(f"{n} {state}" for state, n in run["trials"].items() if n)
     lines = [
         f"run {run['id']} {run['name']!r}: {run['state']}" + (f" ({run['end_reason']})" if run["end_reason"] else ""),
@@ -54,6 +69,7 @@ def format_run(run: dict, generations: list[dict]) -> str:
         f"at generation {run['generation']} of 0..{run['generations'] - 1}; real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
         f"trials: {counts or 'none'}",
         format_surrogate(run["surrogate"]),
+        *([format_in_flight(in_flight)] if in_flight is not None else []),
         "",
         format_generation_table(generations),
         "",

@@ -162,6 +162,24 @@ class RobotCreated(BaseModel):
     token: str = Field(description="shown once; the server keeps only its hash")
 
 
+class TrialInFlight(BaseModel):
+    """A trial a robot holds right now, with what its last heartbeat said."""
+
+    lease_id: int
+    trial_id: int
+    individual_id: int
+    generation: int
+    robot_id: int
+    robot: str
+    attempt: int
+    trial_seconds: float
+    granted_at: dt.datetime
+    last_heartbeat_at: dt.datetime | None
+    lease_deadline: dt.datetime
+    elapsed_s: float | None = Field(None, description="trial seconds done, as the robot last reported")
+    progress: dict[str, Any] | None = Field(None, description="the robot's last heartbeated progress, as sent")
+
+
 class RobotView(BaseModel):
     id: int
     name: str

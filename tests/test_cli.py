@@ -7,6 +7,8 @@ import os
 import subprocess
 import sys
 
+import httpx
+
 from conftest import OPERATOR_TOKEN
 from evohil.operator_client import OperatorClient
 from test_robot_daemon import make_daemon
@@ -27,11 +29,22 @@ def test_run_create_and_show_through_the_cli(live_server, tmp_path):
     registered = evohil("robot", "register", "cli-robot", "--server", live_server.url)
     token = registered.stdout.strip().split()[-1]
     assert token.startswith("evr_")
+
+    # A trial on the robot shows in `run show` with what its heartbeat said.
+    with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {token}"}) as robot:
+        lease = robot.post("/api/v1/leases").json()
+        robot.post(f"/api/v1/leases/{lease['lease_id']}/heartbeat", json={"progress": {"elapsed_s": 30, "rotation_count": 222}})
+        live = evohil("run", "show", "1", "--server", live_server.url)
+        assert live.returncode == 0, live.stderr
+        assert f"cli-robot: trial {lease['trial_id']}" in live.stdout and "30/50 s {'rotation_count': 222}" in live.stdout
+        as_json = json.loads(evohil("run", "show", "1", "--json", "--server", live_server.url).stdout)
+        assert [t["lease_id"] for t in as_json["in_flight"]] == [lease["lease_id"]]
+        robot.post(f"/api/v1/leases/{lease['lease_id']}/failure", json={"reason": "handed back by the test"})
     make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
 
     shown = evohil("run", "show", "1", "--server", live_server.url)
     assert shown.returncode == 0, shown.stderr
-    assert "completed" in shown.stdout and "real trials" in shown.stdout
+    assert "completed" in shown.stdout and "real trials" in shown.stdout and "on robots now: none" in shown.stdout
     assert "surrogate: on" in shown.stdout and "Kendall tau" in shown.stdout
     assert "S9: left & right antenna outward" in shown.stdout  # the best genome as the seed's Table 1
 

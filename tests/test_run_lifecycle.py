@@ -119,7 +119,8 @@ def test_openapi_documents_every_endpoint(api):
     assert {
         "/api/v1/runs", "/api/v1/runs/{run_id}", "/api/v1/runs/{run_id}/generations",
         "/api/v1/runs/{run_id}/generations/{generation}/individuals", "/api/v1/runs/{run_id}/pause",
-        "/api/v1/runs/{run_id}/resume", "/api/v1/runs/{run_id}/cancel", "/api/v1/robots", "/api/v1/leases",
+        "/api/v1/runs/{run_id}/resume", "/api/v1/runs/{run_id}/cancel", "/api/v1/runs/{run_id}/in-flight",
+        "/api/v1/robots", "/api/v1/leases",
         "/api/v1/leases/{lease_id}/heartbeat", "/api/v1/leases/{lease_id}/result", "/api/v1/leases/{lease_id}/failure",
     } <= paths
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
@@ -141,3 +142,38 @@ def test_the_migration_builds_exactly_the_models_schema(tmp_path):
         assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
         assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
     engine.dispose()
+
+
+def test_in_flight_shows_what_each_robot_holds_and_its_last_progress(api):
+    alpha, beta = api.register_robot("alpha"), api.register_robot("beta")
+    run = api.create_run(ga={"population_size": 4, "generations": 2}, seed=3)
+    other = api.create_run(ga={"population_size": 4, "generations": 2}, seed=4)
+    url = f"/api/v1/runs/{run['id']}/in-flight"
+    assert api.client.get(url, headers=api.operator).json() == []
+
+    first = api.lease_ok(alpha)
+    second = api.lease_ok(beta)
+    assert {first["run_id"], second["run_id"]} <= {run["id"], other["id"]}
+    api.clock.advance(3)
+    assert api.heartbeat(alpha, first["lease_id"], {"elapsed_s": 12.5, "rotation_count": 40}).status_code == 200
+    assert api.heartbeat(beta, second["lease_id"], {"elapsed_s": "soon"}).status_code == 200
+
+    def shown(run_id: int) -> dict[str, dict]:
+        response = api.client.get(f"/api/v1/runs/{run_id}/in-flight", headers=api.operator)
+        assert response.status_code == 200, response.text
+        return {t["robot"]: t for t in response.json()}
+
+    both = {**shown(run["id"]), **shown(other["id"])}
+    assert set(both) == {"alpha", "beta"}
+    held = both["alpha"]
+    assert (held["lease_id"], held["trial_id"], held["attempt"]) == (first["lease_id"], first["trial_id"], 1)
+    assert held["elapsed_s"] == 12.5 and held["progress"] == {"elapsed_s": 12.5, "rotation_count": 40}
+    assert held["trial_seconds"] == 50.0 and held["generation"] == 0 and held["last_heartbeat_at"] is not None
+    assert both["beta"]["elapsed_s"] is None, "a progress value that is not a number is shown, not trusted as time"
+
+    assert api.result(alpha, first["lease_id"], 321).status_code == 200
+    assert "alpha" not in {**shown(run["id"]), **shown(other["id"])}, "a finished trial leaves the list"
+
+    assert api.client.get("/api/v1/runs/999/in-flight", headers=api.operator).status_code == 404
+    assert api.client.get(url).status_code == 401
+    assert api.client.get(url, headers=api.bearer(alpha)).status_code == 403

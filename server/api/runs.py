@@ -57,6 +57,16 @@ def individual(run_id: int, individual_id: int, db: Database = Depends(get_db)) 
         return views.one_individual(session, run_id, individual_id)
 
 
+@router.get(
+    "/{run_id}/in-flight",
+    response_model=list[schemas.TrialInFlight],
+    summary="Trials on robots now, with their last heartbeated progress",
+)
+def in_flight(run_id: int, db: Database = Depends(get_db)) -> list[schemas.TrialInFlight]:
+    with db.read() as session:
+        return views.trials_in_flight(session, run_id)
+
+
 def _transition(run_id: int, db: Database, change) -> schemas.RunView:
     with db.write() as session:
         run = change(session, run_id)

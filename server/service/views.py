@@ -14,7 +14,7 @@ from server.evolution.surrogate import kendall_tau
 from server.service.errors import NotFound
 from server.service.runs import get_run
 from server.store.models import Individual, Lease, Robot, Run, Trial
-from server.store.states import FitnessSource, TrialState
+from server.store.states import FitnessSource, LeaseState, TrialState
 
 
 def run_view(session: Session, run: Run) -> schemas.RunView:
@@ -162,6 +162,41 @@ def individual_view(run: Run, ind: Individual) -> schemas.IndividualView:
         predicted_error=ind.predicted_error,
         real_trials=ind.fitness_trials,
     )
+
+
+def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFlight]:
+    """Active leases of a run, oldest first: what every robot is doing now."""
+    get_run(session, run_id)
+    rows = session.execute(
+        select(Lease, Trial, Robot.name, Individual.generation)
+        .join(Trial, Trial.id == Lease.trial_id)
+        .join(Robot, Robot.id == Lease.robot_id)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run_id, Lease.state == LeaseState.ACTIVE)
+        .order_by(Lease.granted_at, Lease.id)
+    ).all()
+    in_flight = []
+    for lease, trial, robot_name, generation in rows:
+        elapsed = (lease.progress or {}).get("elapsed_s")
+        in_flight.append(
+            schemas.TrialInFlight(
+                lease_id=lease.id,
+                trial_id=trial.id,
+                individual_id=trial.individual_id,
+                generation=generation,
+                robot_id=lease.robot_id,
+                robot=robot_name,
+                attempt=lease.attempt,
+                trial_seconds=trial.trial_seconds,
+                granted_at=lease.granted_at,
+                last_heartbeat_at=lease.last_heartbeat_at,
+                lease_deadline=lease.deadline,
+                # progress is the robot's free-form dict: only a finite number counts as elapsed time
+                elapsed_s=float(elapsed) if isinstance(elapsed, (int, float)) and not isinstance(elapsed, bool) and math.isfinite(elapsed) else None,
+                progress=lease.progress,
+            )
+        )
+    return in_flight
 
 
 def robot_view(robot: Robot) -> schemas.RobotView:
