@@ -107,8 +107,14 @@ class Heartbeater:
         self._stop.set()
         self._thread.join(timeout=5)
 
+    # The first beat goes out this soon after the trial starts, so the operator
+    # sees the trial running (and its first progress) at once, not an interval later.
+    FIRST_BEAT_S = 1.0
+
     def _loop(self) -> None:
-        while not self._stop.wait(self._interval):
+        wait = min(self.FIRST_BEAT_S, self._interval)
+        while not self._stop.wait(wait):
+            wait = self._interval
             try:
                 ack = self._client.heartbeat(self._lease_id, self._progress)
             except ServerUnavailable as exc:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import threading
 
 import httpx
 import pytest
@@ -12,7 +13,7 @@ import pytest
 from conftest import OPERATOR_TOKEN, FakeClock, LiveServer
 from evohil.operator_client import OperatorClient
 from robot_clients.backends import UnknownBackendError, create_backend
-from robot_clients.daemon import Backoff, RobotDaemon, TrialProgressDisplay
+from robot_clients.daemon import Backoff, Heartbeater, RobotDaemon, TrialProgressDisplay
 from robot_clients.outbox import Outbox
 from robot_clients.server_client import ServerClient
 from sim_fallback.maze import simulate_trial
@@ -190,3 +191,24 @@ def test_a_second_signal_aborts_the_running_trial_and_it_is_reported(live_server
     assert daemon.returncode == 0, out
     assert "aborting the current trial" in out and "failure reported: aborted" in out
     assert op.run(run["id"])["trials"]["queued"] == 2  # the aborted trial is back in the queue
+
+
+def test_the_first_heartbeat_goes_out_soon_after_the_trial_starts_not_an_interval_later():
+    class RecordingClient:
+        def __init__(self) -> None:
+            self.beats: list[tuple[int, dict]] = []
+            self.first = threading.Event()
+
+        def heartbeat(self, lease_id: int, progress: dict) -> dict:
+            self.beats.append((lease_id, dict(progress)))
+            self.first.set()
+            return {"abort": False}
+
+    client = RecordingClient()
+    heart = Heartbeater(client, 7, interval=3600.0, abort=threading.Event())
+    heart.update(0.4, {"rotation_count": 3})
+    with heart:
+        # An hour-long interval: only the early first beat can arrive within the wait.
+        assert client.first.wait(timeout=Heartbeater.FIRST_BEAT_S + 20)
+    assert client.beats[0] == (7, {"elapsed_s": 0.4, "rotation_count": 3})
+    assert len(client.beats) == 1
