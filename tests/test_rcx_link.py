@@ -196,6 +196,7 @@ class FakeBrick(threading.Thread):
         self.echo = echo
         self.corrupt_echoes = 0
         self.drop_replies = 0
+        self.reply_delay = 0.0  # seconds between echo and reply (a slow brick, or a loaded PC)
         self.applied: list[bytes] = []  # payloads the brick acted on (not ignored as repeats)
         self.variables = [0] * 32
         self.packets: list[bytes] = []  # payloads received, opcode first
@@ -282,6 +283,8 @@ class FakeBrick(threading.Thread):
         if self.drop_replies:
             self.drop_replies -= 1
             return
+        if self.reply_delay:
+            time.sleep(self.reply_delay)
         os.write(self.master, encode_packet(bytes((~opcode & 0xFF,)) + data))
 
     def close(self) -> None:
@@ -300,7 +303,7 @@ def brick():
 
 @pytest.fixture
 def rcx(brick):
-    link = RcxLink(brick.path, reply_timeout=0.1)
+    link = RcxLink(brick.path, reply_timeout=0.5)  # generous: a stall under load must not add a retry the test counts
     yield Rcx(link)
     link.close()
 
@@ -323,11 +326,23 @@ def test_a_garbled_echo_is_detected_and_the_packet_resent(brick, rcx):
         rcx.alive()
 
 
+def test_a_reply_still_in_flight_after_a_garbled_echo_is_not_read_as_the_retry_s_echo(brick, rcx):
+    # The brick got the packet although its echo was garbled, and answers a
+    # little later.  The link must swallow that reply before it retries;
+    # before it did, the retry read the reply as its own echo (CI under load).
+    rcx.alive()
+    brick.reply_delay = 0.1
+    brick.corrupt_echoes = 1
+    rcx.set_variable(4, 78)
+    assert rcx.get_variable(4) == 78
+    assert rcx.link.stats.retries == 1
+
+
 def test_the_usb_tower_has_no_echo():
     fake = FakeBrick(echo=False)
     fake.start()
     try:
-        with RcxLink(fake.path, echo=False, reply_timeout=0.1) as link:
+        with RcxLink(fake.path, echo=False, reply_timeout=0.5) as link:
             rcx = Rcx(link)
             rcx.set_variable(2, 9)
             assert rcx.get_variable(2) == 9
@@ -425,7 +440,7 @@ def test_download_sends_the_same_packets_as_nqc_d(bridge_image):
             [NQC, "-TRCX", f"-S{theirs.path}", "-d", str(BRIDGE_SOURCE)], capture_output=True, text=True, timeout=60
         )
         assert result.returncode == 0, result.stdout + result.stderr
-        with RcxLink(ours.path, reply_timeout=0.1) as link:
+        with RcxLink(ours.path, reply_timeout=0.5) as link:
             Rcx(link).download_program(image)
         assert ours.packets == theirs.packets[: len(ours.packets)]
         assert theirs.packets[len(ours.packets) :] == [b"\x30"]  # nqc ends by reading the battery

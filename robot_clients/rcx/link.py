@@ -352,6 +352,10 @@ class RcxLink:
         if echoed != packet:
             if not echoed:
                 raise NoReply("the serial tower echoed nothing (asleep, unplugged, or echo=False needed?)")
+            # A garbled echo does not mean the brick missed the packet: its reply
+            # may still be on the way.  Swallow it now, or the retry would read
+            # it as its own echo and fail again (seen under load).
+            self.stats.bytes_received += len(self.port.read(256, time.monotonic() + self.reply_timeout))
             raise EchoMismatch(f"sent {packet.hex(' ')}, tower echoed {echoed.hex(' ')}")
 
     def _write(self, data: bytes) -> None:
