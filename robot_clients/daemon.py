@@ -154,6 +154,9 @@ class RobotDaemon:
         self.stop_requested = threading.Event()
         self._sleep = sleep or self.stop_requested.wait
         self._trial_abort: threading.Event | None = None
+        # Set by abort_current_trial(); a trial leased after it (the request was
+        # already on its way) starts aborted instead of running to its end.
+        self._abort_requested = False
         self.stats = DaemonStats()
 
     # ---- main loop -------------------------------------------------------------------
@@ -213,6 +216,8 @@ class RobotDaemon:
             raise FatalDaemonError(f"backend {self.backend.name} cannot run robot kind {trial.robot_kind}")
         log.info("leased trial %d (lease %d, attempt %d, %.0f s)", trial.trial_id, trial.lease_id, lease["attempt"], trial.trial_seconds)
         abort = self._trial_abort = threading.Event()
+        if self._abort_requested:
+            abort.set()
         show = self.display.start(trial)
         with Heartbeater(self.client, trial.lease_id, lease["heartbeat_seconds"], abort) as heart:
 
@@ -235,7 +240,12 @@ class RobotDaemon:
         self._report(report)
 
     def abort_current_trial(self) -> None:
-        """Stop the trial on the robot now; the daemon reports it as a failure and the server re-queues it."""
+        """Stop the trial on the robot now; the daemon reports it as a failure and the server re-queues it.
+
+        Also holds for a trial the daemon is just leasing: a signal between the
+        lease and the start of the trial must not be lost.
+        """
+        self._abort_requested = True
         if self._trial_abort is not None:
             self._trial_abort.set()
 

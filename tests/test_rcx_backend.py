@@ -133,7 +133,7 @@ def test_low_battery_refuses_the_trial(emulator_factory):
 
 
 def test_a_reset_mid_trial_fails_the_trial_and_no_count_is_taken(emulator_factory):
-    emulator = emulator_factory("--maze-seed", "2", "--speed", "50", "--reset-after", "4")
+    emulator = emulator_factory("--maze-seed", "2", "--speed", "10", "--reset-after", "4")  # slow enough that the reset lands mid-trial under load
     flash_bridge(emulator.pty)
     backend = RcxBackend(port=emulator.pty, poll_seconds=0.05)
     backend.connect()
@@ -163,7 +163,7 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
     download over a link that garbles 2 % of bytes fails as it would for nqc.
     """
     emulator = emulator_factory(
-        "--maze-seed", "4", "--corrupt-rate", "0.02", "--fault-seed", "3", "--speed", "40", "--reset-after", "15", "--preload", str(bridge_rcx)
+        "--maze-seed", "4", "--corrupt-rate", "0.02", "--fault-seed", "3", "--speed", "10", "--reset-after", "15", "--preload", str(bridge_rcx)
     )
     server = ServerProcess(tmp_path)
     server.start()

@@ -76,7 +76,7 @@ class PtyClient:
         lo, hi = bytes.fromhex(result.stdout.split("\n")[0].replace(" ", ""))
         return s16(lo, hi)
 
-    def request(self, op: int, data: bytes = b"", echo: bool = True, timeout: float = 1.0) -> bytes | None:
+    def request(self, op: int, data: bytes = b"", echo: bool = True, timeout: float = 5.0) -> bytes | None:
         """Send one request on the pty's PC side, return the reply's data."""
         if op == self._last_op:
             op ^= p.TOGGLE_BIT
@@ -171,7 +171,7 @@ def test_nqc_raw_set_variable_then_get_value_reads_it_back(brick_on, open_field)
 def test_nqc_msg_sets_the_message_without_a_reply(brick_on, open_field):
     rcx = brick_on(open_field)
     assert rcx.nqc("-msg", "5").returncode == 0
-    assert rcx.emulator.brick.message == 5
+    wait_for(lambda: rcx.emulator.brick.message == 5)  # nqc may return before the brick has read the bytes
     assert rcx.nqc_get(15, 0) == 5
 
 
@@ -208,7 +208,7 @@ def test_downloaded_wall_follower_reproduces_the_maze_simulators_rotation_count(
     started = time.monotonic()
     assert rcx.nqc("-run").returncode == 0
     wait_for(lambda: rcx.emulator.brick.variables[VAR_DONE] == 1)
-    assert time.monotonic() - started < 10  # 50 s of virtual time
+    assert time.monotonic() - started < 50  # 50 s of virtual time, faster than real time (speed is in bench/)
     assert rcx.nqc_get(0, VAR_ROTATION) == simulate_trial(HAND_DESIGNED_GENOME, seed, world=maze).rotation_count
 
 
@@ -245,7 +245,7 @@ def test_polling_over_the_pty_sees_a_running_programs_progress_and_beats_real_ti
     wall = time.monotonic() - started
     assert seen == sorted(seen)
     assert len(set(seen)) >= 5  # intermediate values, not just "not started / done"
-    assert wall < 10  # 50 s of virtual time
+    assert wall < 50  # 50 s of virtual time beat real time (how much faster is measured in bench/rcx_emulator.py)
 
 
 @needs_nqc

@@ -116,7 +116,7 @@ def test_progress_is_heartbeated_to_the_server_during_a_paced_trial(live_server,
     op.create_run({"ga": {"population_size": 2, "generations": 1}, "trial_seconds": 3})
     lease = ServerClient(live_server.url, token).lease()
     lease["heartbeat_seconds"] = 0.2
-    daemon = make_daemon(live_server.url, token, tmp_path / "outbox", realtime_factor=3)  # 3 s trial in 1 s
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox", realtime_factor=1.5)  # 3 s trial in 2 s
     daemon.run_leased_trial(lease)
     import sqlite3
 
@@ -191,6 +191,20 @@ def test_a_second_signal_aborts_the_running_trial_and_it_is_reported(live_server
     assert daemon.returncode == 0, out
     assert "aborting the current trial" in out and "failure reported: aborted" in out
     assert op.run(run["id"])["trials"]["queued"] == 2  # the aborted trial is back in the queue
+
+
+def test_an_abort_asked_for_between_lease_and_trial_start_is_not_lost(live_server, tmp_path):
+    # The second signal can land while the lease request is still on its way
+    # (found by a flake audit): the trial must start aborted, not run 50 s.
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    run = op.create_run({"ga": {"population_size": 2, "generations": 1}})
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox", realtime_factor=1)  # 50 s at real time
+    lease = ServerClient(live_server.url, token).lease()
+    daemon.abort_current_trial()
+    daemon.run_leased_trial(lease)
+    assert (daemon.stats.failures_delivered, daemon.stats.results_delivered) == (1, 0)
+    assert op.run(run["id"])["trials"]["queued"] == 2, "the aborted trial is back in the queue"
 
 
 def test_the_first_heartbeat_goes_out_soon_after_the_trial_starts_not_an_interval_later():
