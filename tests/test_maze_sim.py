@@ -284,11 +284,9 @@ def test_the_compiled_stepper_refuses_wrong_tables_and_never_reads_outside_the_g
 
     from sim_fallback.maze import sim
 
-    cells, points, offsets, reals_head = sim._world_tables(maze)
-    rows = [code for row in sim._rows(controller_table(HAND_DESIGNED_GENOME)) for code in row]
-    ints = array("i", [*offsets, *rows, *sim._CLASSIFY, *map(int, sim._ANTENNAS_MATTER), maze.grid_w, maze.grid_h])
-    reals = array("d", [*reals_head, *(m for row in sim._motion_table((1.0, 1.0)) for m in row)])
-    state = array("d", [0.0] * sim._plainstep.STATE_LEN)
+    cells, points, ints, reals = sim._step_tables(maze, controller_table(HAND_DESIGNED_GENOME), (1.0, 1.0))
+    state = sim._initial_state((0.0, 0.0, 0.0))
+    assert len(state) == sim._plainstep.STATE_LEN
     with pytest.raises(ValueError, match="sizes"):
         sim._plainstep.run(cells, points, ints[:-1], reals, state, 10)
     with pytest.raises(ValueError, match="wrong size"):

@@ -172,4 +172,4 @@ class MazeRobot:
 
     def rotation_count(self) -> int:
         """The maze simulator's reading of the tail wheel (5.9 mm a count)."""
-        return math.floor(self.tail_cm / rb.CM_PER_COUNT + 1e-6)
+        return rb.rotation_count(self.tail_cm)

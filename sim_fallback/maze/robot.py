@@ -79,6 +79,12 @@ FWD, REV, FLT = 0, 1, 2
 DRIVE_CODE = {MotorDirection.FORWARD: FWD, MotorDirection.REVERSE: REV, MotorDirection.FLOAT: FLT}
 
 
+def rotation_count(tail_cm: float) -> int:
+    """The rotation sensor's count for a signed tail-wheel travel (whole counts;
+    the 1e-6 keeps a travel of exactly n counts from reading n - 1 by float noise)."""
+    return math.floor(tail_cm / CM_PER_COUNT + 1e-6)
+
+
 def _steps(a: float, b: float, step: float) -> list[float]:
     n = int(math.ceil(round((b - a) / step, 9)))
     return [a + (b - a) * i / n for i in range(n + 1)]

@@ -398,7 +398,7 @@ def run_controller(
                     if trace is not None:
                         trace.append((tick, x, y, th, 1))
                     if progress is not None and tick >= next_progress:
-                        progress(tick * dt, math.floor(tail_cm / rb.CM_PER_COUNT + 1e-6))
+                        progress(tick * dt, rb.rotation_count(tail_cm))
                         next_progress = (tick // TICKS_PER_PROGRESS + 1) * TICKS_PER_PROGRESS
                     continue
 
@@ -471,10 +471,10 @@ def run_controller(
         if trace is not None:
             trace.append((tick, x, y, th, state))
         if progress is not None and tick >= next_progress:
-            progress(tick * dt, math.floor(tail_cm / rb.CM_PER_COUNT + 1e-6))
+            progress(tick * dt, rb.rotation_count(tail_cm))
             next_progress = (tick // TICKS_PER_PROGRESS + 1) * TICKS_PER_PROGRESS
 
-    count = math.floor(tail_cm / rb.CM_PER_COUNT + 1e-6)
+    count = rb.rotation_count(tail_cm)
     if progress is not None and next_progress - TICKS_PER_PROGRESS < n_ticks:
         progress(n_ticks * dt, count)
     return MazeTrialResult(
@@ -553,6 +553,24 @@ def _world_tables(world: MazeWorld) -> tuple[bytes, bytes, list[int], list[float
     return cached
 
 
+def _step_tables(
+    world: MazeWorld, table: dict[SensorState, StateAction], motor_gains: tuple[float, float]
+) -> tuple[bytes, bytes, array, array]:
+    """(cells, points, ints, reals): every input of _plainstep.run but the state."""
+    cells, points, offsets, reals_head = _world_tables(world)
+    rows = [code for row in _rows(table) for code in row]
+    ints = array("i", [*offsets, *rows, *_CLASSIFY, *map(int, _ANTENNAS_MATTER), world.grid_w, world.grid_h])
+    reals = array("d", [*reals_head, *(m for row in _motion_table(motor_gains) for m in row)])
+    return cells, points, ints, reals
+
+
+def _initial_state(start_pose: tuple[float, float, float]) -> array:
+    """The state the Python loop starts from: at the pose, nothing held (so the
+    first tick senses), both motors forward, state S1, not stalled, no ticks."""
+    x, y, th = start_pose
+    return array("d", [x, y, th, 0.0, 0.0, 0, 0, 0, 0, 0, rb.FWD, rb.FWD, 1, 0] + [0] * 10)
+
+
 def _compiled_plain_run(
     world: MazeWorld,
     table: dict[SensorState, StateAction],
@@ -563,22 +581,18 @@ def _compiled_plain_run(
     check_start: bool,
 ) -> MazeTrialResult:
     """run_controller's plain loop in C; progress is reported between 1 s chunks."""
-    cells, points, offsets, reals_head = _world_tables(world)
     if check_start:
         _check_start_pose(world, _Groups(world.cell_cm), start_pose)
-    rows = [code for row in _rows(table) for code in row]
-    ints = array("i", [*offsets, *rows, *_CLASSIFY, *map(int, _ANTENNAS_MATTER), world.grid_w, world.grid_h])
-    reals = array("d", [*reals_head, *(m for row in _motion_table(motor_gains) for m in row)])
-    x, y, th = start_pose
-    st = array("d", [x, y, th, 0.0, 0.0, 0, 0, 0, 0, 0, rb.FWD, rb.FWD, 1, 0] + [0] * 10)
+    cells, points, ints, reals = _step_tables(world, table, motor_gains)
+    st = _initial_state(start_pose)
     n_ticks = int(round(duration_s / rb.TICK_S))
     if progress is None:
         _plainstep.run(cells, points, ints, reals, st, n_ticks)
     else:
         for until in range(TICKS_PER_PROGRESS, n_ticks + TICKS_PER_PROGRESS, TICKS_PER_PROGRESS):
             _plainstep.run(cells, points, ints, reals, st, min(until, n_ticks))
-            progress(st[_ST_TICK] * rb.TICK_S, math.floor(st[_ST_TAIL] / rb.CM_PER_COUNT + 1e-6))
-    count = math.floor(st[_ST_TAIL] / rb.CM_PER_COUNT + 1e-6)
+            progress(st[_ST_TICK] * rb.TICK_S, rb.rotation_count(st[_ST_TAIL]))
+    count = rb.rotation_count(st[_ST_TAIL])
     state_ticks = st[_ST_STATE_TICKS:]
     return MazeTrialResult(
         genome=None,
