@@ -243,8 +243,10 @@ class RobotDaemon:
         """Stop the trial on the robot now; the daemon reports it as a failure and the server re-queues it.
 
         Also holds for a trial the daemon is just leasing: a signal between the
-        lease and the start of the trial must not be lost.
+        lease and the start of the trial must not be lost.  Aborting implies
+        stopping: the daemon leases nothing after it.
         """
+        self.stop_requested.set()
         self._abort_requested = True
         if self._trial_abort is not None:
             self._trial_abort.set()
