@@ -157,3 +157,23 @@ def test_adaptive_runs_that_reuse_duplicates_always_complete(api):
             "select count(distinct i.genome), count(t.id) from trials t join individuals i on i.id = t.individual_id where t.run_id = ?", run["id"]
         )[0]
         assert genomes == trials, "no genome was measured twice"
+
+
+def test_a_generation_made_only_of_genomes_measured_before_does_not_stall_the_run(api):
+    """Found by the surrogate bench at 60 seeds: a generation whose every genome
+    was measured before queues no trial, so no result would ever advance it."""
+    token = api.register_robot("r1")
+    # No crossover, no mutation: every child copies a parent, so from generation 1
+    # on every genome is one measured in generation 0 and is reused.
+    run = api.create_run(
+        ga={"population_size": 4, "generations": 5, "crossover_probability": 0.0, "mutation_probability": 0.0},
+        seed=1,
+        surrogate={**SURROGATE, "on_duplicate": "reuse"},
+    )
+    assert drain(api, token) == 4, "only generation 0 costs trials"
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and shown["generation"] == 4, shown
+    assert shown["real_trials"] == 4 and shown["individuals_bred"] == 20
+    assert shown["surrogate"]["reused_individuals"] == 16
+    bred = [e for (e,) in api.sql("select detail from trial_events where run_id = ? and event = 'generation-bred'", run["id"])]
+    assert len(bred) == 4

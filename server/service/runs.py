@@ -241,9 +241,22 @@ def handle_failed_trial(session: Session, run: Run, trial: Trial) -> None:
 
 
 def advance_if_generation_complete(session: Session, run: Run) -> None:
-    """When every individual of the current generation is settled, end the run or breed the next one."""
+    """When every individual of the current generation is settled, end the run or breed the next one.
+
+    A generation can be settled the moment it is bred: with ``on_duplicate:
+    reuse`` every genome may have been measured before, so it queues no trial
+    and no result will ever arrive to advance it.  So keep advancing until a
+    generation waits for a trial or the run ends (the bench found a run
+    stalled at generation 16 this way).
+    """
+    while _advance_once(session, run):
+        pass
+
+
+def _advance_once(session: Session, run: Run) -> bool:
+    """One step of advance_if_generation_complete; True if it bred a generation to look at again."""
     if run.state.is_finished():
-        return
+        return False
     # Called on every result: answer "not yet" with one indexed count, not by loading the generation.
     pending = session.scalar(
         select(func.count())
@@ -251,12 +264,12 @@ def advance_if_generation_complete(session: Session, run: Run) -> None:
         .where(Individual.run_id == run.id, Individual.generation == run.generation, Individual.status == IndividualStatus.PENDING)
     )
     if pending:
-        return
+        return False
     individuals = session.scalars(
         select(Individual).where(Individual.run_id == run.id, Individual.generation == run.generation).order_by(Individual.index_in_generation)
     ).all()
     if _request_more_real_trials(session, run, individuals):
-        return
+        return False
     evaluated = [ind for ind in individuals if ind.status == IndividualStatus.EVALUATED and ind.fitness is not None]
     ga = optimizer_for(run)
     best_real = best_real_fitness(session, run.id)
@@ -271,6 +284,8 @@ def advance_if_generation_complete(session: Session, run: Run) -> None:
         run.generation += 1
         _enqueue_generation(session, run, run.generation, offspring, parent_ids=[i.id for i in evaluated])
         record_event(session, run, "generation-bred", {"generation": run.generation, "parents": len(evaluated)})
+        return True
+    return False
 
 
 def best_real_fitness(session: Session, run_id: int) -> float | None:
