@@ -1,6 +1,6 @@
 FROM python:3.11-slim
 # nqc: the rcx backend compiles the bridge before flashing it
-# gcc, libc6-dev: setup.py compiles the maze simulator's stepping loop (optional, ~13x faster)
+# gcc, libc6-dev: setup.py compiles the maze simulator's stepping loop (optional, about 15x faster)
 RUN apt-get update && apt-get install -y --no-install-recommends nqc gcc libc6-dev && rm -rf /var/lib/apt/lists/*
 WORKDIR /app
 COPY pyproject.toml setup.py README.md alembic.ini ./

@@ -48,6 +48,10 @@ typedef struct {
     const double *points;
     const int *offsets;
     double gx0, gy0, ih;
+    /* A body centre (in grid units) inside [safe_lo, safe_x] x [safe_lo, safe_y]
+     * puts every sample point well inside the grid, so group_min can skip the
+     * per-point check there: one test per group instead of one per point. */
+    double safe_lo, safe_x, safe_y;
     int out_of_grid;
 } Grid;
 
@@ -70,10 +74,20 @@ static inline double cell_at(Grid *g, double fx, double fy, Py_ssize_t *ix_out, 
 static double group_min(Grid *g, int group, double xb, double yb, double c, double s, int *arg) {
     double m = INFINITY;
     int best = -1;
-    for (int i = g->offsets[group]; i < g->offsets[group + 1]; i++) {
-        double px = g->points[2 * i], py = g->points[2 * i + 1];
-        double v = cell_at(g, xb + c * px - s * py, yb + s * px + c * py, NULL, NULL);
-        if (best < 0 || v < m) { m = v; best = i; }
+    if (xb >= g->safe_lo && xb <= g->safe_x && yb >= g->safe_lo && yb <= g->safe_y) {
+        for (int i = g->offsets[group]; i < g->offsets[group + 1]; i++) {
+            double px = g->points[2 * i], py = g->points[2 * i + 1];
+            /* the same expressions as cell_at's callers: the same doubles */
+            Py_ssize_t ix = (Py_ssize_t)(xb + c * px - s * py), iy = (Py_ssize_t)(yb + s * px + c * py);
+            double v = g->cells[iy * g->w + ix];
+            if (best < 0 || v < m) { m = v; best = i; }
+        }
+    } else {
+        for (int i = g->offsets[group]; i < g->offsets[group + 1]; i++) {
+            double px = g->points[2 * i], py = g->points[2 * i + 1];
+            double v = cell_at(g, xb + c * px - s * py, yb + s * px + c * py, NULL, NULL);
+            if (best < 0 || v < m) { m = v; best = i; }
+        }
     }
     if (arg) *arg = best;
     return m;
@@ -149,6 +163,16 @@ static PyObject *run(PyObject *self, PyObject *args) {
         PyErr_Format(PyExc_ValueError, "_plainstep.run: %s", bad);
         goto done;
     }
+    /* |c px - s py| <= |px| + |py| for |c|, |s| <= 1; 2 cells to spare on each side.
+     * A NaN or infinite point makes every comparison false: always checked. */
+    double reach = 0.0;
+    for (Py_ssize_t i = 0; i < 2 * (Py_ssize_t)g.offsets[N_GROUPS]; i += 2) {
+        double r = fabs(g.points[i]) + fabs(g.points[i + 1]);
+        reach = (r > reach || r != r) ? r : reach;
+    }
+    g.safe_lo = reach + 2.0;
+    g.safe_x = (double)(g.w - 2) - reach - 2.0;
+    g.safe_y = (double)(g.h - 2) - reach - 2.0;
     g.gx0 = reals[0];
     g.gy0 = reals[1];
     g.ih = reals[2];

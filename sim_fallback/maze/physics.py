@@ -30,7 +30,7 @@ import random
 from evohil.kinds.rcx_wallfollower import TouchReadings
 
 from . import robot as rb
-from .sim import _Groups, trial_conditions
+from .sim import _Groups, _groups_for, trial_conditions
 from .world import MazeWorld
 
 FWD, REV, FLT = rb.FWD, rb.REV, rb.FLT
@@ -49,7 +49,7 @@ class MazeRobot:
     ) -> None:
         self.world = world
         self.motor_gains = motor_gains
-        self._groups = _Groups(world.cell_cm)
+        self._groups = _groups_for(world.cell_cm)
         self._cells, self._w = world.cells, world.grid_w
         self._ih = 1.0 / world.cell_cm
         self._motion: dict[tuple[int, int, int, int], tuple[float, float, float, float, float]] = {}

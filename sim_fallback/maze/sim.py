@@ -38,6 +38,7 @@ import math
 import random
 from array import array
 from dataclasses import dataclass, field
+from functools import lru_cache
 from typing import Callable, Iterable
 
 from evohil.kinds.rcx_wallfollower import (
@@ -159,6 +160,12 @@ class _Groups:
         self.threshold = [rb.BUMPER_TRIGGER_CM] * 3 + [0.0] * (len(self.OUTLINE_NAMES) - 3) + [rb.ANTENNA_TRIGGER_CM] * 2
 
 
+@lru_cache(maxsize=8)
+def _groups_for(cell_cm: float) -> _Groups:
+    """The sample-point groups for a grid cell size, built once (nobody mutates them)."""
+    return _Groups(cell_cm)
+
+
 def _check_start_pose(world: MazeWorld, groups: _Groups, pose: tuple[float, float, float]) -> None:
     """ValueError if the body outline at ``pose`` reads as inside an obstacle on the grid."""
     x, y, th = pose
@@ -174,7 +181,7 @@ def _check_start_pose(world: MazeWorld, groups: _Groups, pose: tuple[float, floa
 def random_start_pose(world: MazeWorld, rng: random.Random) -> tuple[float, float, float]:
     """Uniform position over the free space (body at least 1 cm clear of any
     obstacle), uniform heading."""
-    groups = _Groups(world.cell_cm)
+    groups = _groups_for(world.cell_cm)
     x_min, y_min, x_max, y_max = world.start_region()
     outline = [p for g in _Groups.OUTLINE for p in groups.points[g]]
     h = world.cell_cm
@@ -231,7 +238,7 @@ def run_controller(
         if trace is not None:
             raise ValueError("the compiled engine keeps no trace; use engine='python'")
         return _compiled_plain_run(world, table, start_pose, duration_s, motor_gains, progress, check_start)
-    G = _Groups(world.cell_cm)
+    G = _groups_for(world.cell_cm)
     cells, W = world.cells, world.grid_w
     ih = 1.0 / world.cell_cm
     gx0, gy0 = world.grid_x0, world.grid_y0
@@ -535,7 +542,7 @@ def _world_tables(world: MazeWorld) -> tuple[bytes, bytes, list[int], list[float
     key = (len(world.cells), world.grid_w, world.grid_h, world.grid_x0, world.grid_y0, world.cell_cm)
     cached_cells, cached_key, cached = getattr(world, "_plainstep_tables", (None, None, None))
     if cached_cells is not world.cells or cached_key != key:
-        groups = _Groups(world.cell_cm)
+        groups = _groups_for(world.cell_cm)
         offsets = [0]
         flat: list[float] = []
         for pts in groups.points:
@@ -582,7 +589,7 @@ def _compiled_plain_run(
 ) -> MazeTrialResult:
     """run_controller's plain loop in C; progress is reported between 1 s chunks."""
     if check_start:
-        _check_start_pose(world, _Groups(world.cell_cm), start_pose)
+        _check_start_pose(world, _groups_for(world.cell_cm), start_pose)
     cells, points, ints, reals = _step_tables(world, table, motor_gains)
     st = _initial_state(start_pose)
     n_ticks = int(round(duration_s / rb.TICK_S))
