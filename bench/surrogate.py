@@ -30,7 +30,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402
 
-from server.schemas import RunConfig, TrialResult  # noqa: E402
+from server.schemas import TrialResult, parse_run_config  # noqa: E402
 from server.service import queue, views  # noqa: E402
 from server.service import runs as run_service  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
@@ -66,7 +66,7 @@ def run_once(job: tuple[str, int]) -> dict:
         db = Database(url)
         policy = queue.QueuePolicy(lease_seconds=3600)
         with db.write() as s:
-            run_id = run_service.create_run(s, RunConfig(seed=seed, surrogate=VARIANTS[variant]), default_max_attempts=3).id
+            run_id = run_service.create_run(s, parse_run_config({"seed": seed, "surrogate": VARIANTS[variant]}), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-sim", "rcx-wallfollower")[0].id
         curve: list[tuple[int, float]] = []
         last_best = None

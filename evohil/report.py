@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from evohil.kinds import get_kind
+from robot_kinds import get_kind
 
 CHART_WIDTH = 40
 

@@ -14,9 +14,10 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 
 from evohil import __version__
-from evohil.kinds import UnknownKindError
-from evohil.kinds.rcx_wallfollower import GenomeError
-from server.api import leases, robots, runs
+from robot_kinds import UnknownKindError
+from server.api import kinds, leases, robots, runs
+from server.evolution.genomes import GenomeError
+from server.evolution.registry import UnknownOptimizerError
 from server.service import errors
 from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases
 from server.service.tokens import hash_token
@@ -38,6 +39,7 @@ ERROR_STATUS: dict[type[Exception], int] = {
     errors.InvalidInput: 422,
     GenomeError: 422,
     UnknownKindError: 422,
+    UnknownOptimizerError: 422,
 }
 
 
@@ -108,6 +110,16 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     for cls in ERROR_STATUS:
         app.add_exception_handler(cls, handle)
 
+    def invalid_genome(request: Request, exc: GenomeError) -> JSONResponse:
+        # The same shape as a request validation error, so clients read one format:
+        # "genome[3]" becomes loc ["body", "genome", 3].
+        loc: list[str | int] = ["body"]
+        for part in exc.field.replace("]", "").replace("[", ".").split("."):
+            loc.append(int(part) if part.isdigit() else part)
+        return JSONResponse(status_code=422, content={"detail": [{"loc": loc, "msg": exc.reason, "type": "genome"}]})
+
+    app.add_exception_handler(GenomeError, invalid_genome)
+
     def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
         # FastAPI's default echoes the input back, and a NaN in it cannot be
         # encoded as JSON (the client would get a 500).  Location and message
@@ -128,6 +140,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     def healthz() -> dict:
         return {"status": "ok", "version": __version__}
 
+    app.include_router(kinds.router)
     app.include_router(runs.router)
     app.include_router(robots.router)
     app.include_router(leases.router)

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 import datetime as dt
 import math
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationInfo, create_model, field_validator
 
-from evohil.kinds import KINDS
+from robot_kinds import KINDS, get_kind
+from server.evolution.registry import OPTIMIZERS
+from server.evolution.sampling import SamplingSettings
 
 
 def _known_kind(value: str) -> str:
@@ -25,49 +27,73 @@ class _Strict(BaseModel):
 
 
 # ---- run configuration -----------------------------------------------------------------
+#
+# A run config is one model per optimizer, keyed on "optimizer" (a pydantic
+# discriminated union, built from the optimizer registry).  Each optimizer's
+# settings are its own frozen dataclass in server/evolution/, validated here
+# as they are: defined once.
+
+DEFAULT_OPTIMIZER = "bitstring-ga"
 
 
-class GASettings(_Strict):
-    """Bit-string GA settings; the defaults are the seed's (section 6)."""
-
-    population_size: int = Field(10, ge=2, le=10_000)
-    generations: int = Field(20, ge=1, le=100_000)
-    crossover_probability: float = Field(0.7, ge=0.0, le=1.0)
-    mutation_probability: float = Field(0.01, ge=0.0, le=1.0, description="per bit")
-    scaling_multiplier: float = Field(2.0, gt=1.0, le=10.0, description="expected copies of the best individual")
-    elitism: int = Field(0, ge=0, description="best individuals copied unchanged; off in the seed")
-
-
-class SurrogateSettings(_Strict):
-    """The LWR sampling strategy of seed section 3.  Off by default: the seed's plain GA stays reproducible."""
-
-    enabled: bool = False
-    real_per_generation: int = Field(3, ge=1, description="k: individuals with the largest f̂ + ê that get real trials")
-    full_real_every: int = Field(5, ge=1, description="M: every M-th generation is measured in full")
-    warmup_samples: int = Field(20, ge=1, description="N: real trials only until the model has this many samples")
-    adaptive: bool = Field(False, description="grow k until Kendall tau between model and truth reaches tau_target")
-    tau_target: float = Field(0.85, ge=-1.0, le=1.0)
-    adaptive_initial: int = Field(2, ge=1, description="real trials to start an adaptive generation with")
-    adaptive_batch: int = Field(1, ge=1, description="real trials added while tau is below target")
-    on_duplicate: Literal["reuse", "remeasure"] = Field(
-        "reuse", description="a genome measured before: reuse its mean measurement, or measure it again (noise)"
-    )
-
-
-class RunConfig(_Strict):
+class RunConfigBase(_Strict):
     name: str = Field("", max_length=200)
     robot_kind: KnownKind = Field("rcx-wallfollower", description=f"one of: {', '.join(sorted(KINDS))}")
-    optimizer: Literal["bitstring-ga"] = "bitstring-ga"
-    ga: GASettings = Field(default_factory=GASettings)
+    kind_options: dict[str, Any] = Field(default_factory=dict, description="the robot kind's experiment options (e.g. function-nd's function and dimension)")
     trial_seconds: float | None = Field(None, gt=0, le=24 * 3600, description="default: the kind's trial length")
     seed: int = Field(0, ge=0, le=2**31 - 1)
-    target_fitness: float | None = Field(None, allow_inf_nan=False, description="stop once a real trial reaches this")
+    target_fitness: float | None = Field(
+        None, allow_inf_nan=False, description="stop once a real trial reaches this (at or above when maximising, at or below when minimising)"
+    )
     max_trial_attempts: int | None = Field(None, ge=1, le=100, description="default: the server setting")
     on_trial_failed: Literal["requeue", "give_up"] = Field(
         "requeue", description="after a trial used up its attempts: queue a fresh copy, or give the individual up"
     )
     max_requeues: int = Field(2, ge=0, le=100, description="fresh copies per individual before giving up")
-    surrogate: SurrogateSettings = Field(default_factory=SurrogateSettings)
+    surrogate: SamplingSettings = Field(default_factory=SamplingSettings)
+
+    @field_validator("kind_options")
+    @classmethod
+    def _kind_options(cls, value: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        kind = info.data.get("robot_kind")
+        return get_kind(kind).parse_options(value) if kind in KINDS else value
+
+
+def _run_config_model(optimizer: type) -> type[RunConfigBase]:
+    words = "".join(part.capitalize() for part in optimizer.name.replace("-", " ").split())
+    return create_model(
+        f"{words}RunConfig",
+        __base__=RunConfigBase,
+        __doc__=f"A run with optimizer {optimizer.name}; its settings under {optimizer.settings_field!r}.",
+        optimizer=(Literal[optimizer.name], optimizer.name),
+        **{optimizer.settings_field: (optimizer.settings_type, Field(default_factory=optimizer.settings_type))},
+    )
+
+
+RUN_CONFIG_MODELS: dict[str, type[RunConfigBase]] = {name: _run_config_model(cls) for name, cls in OPTIMIZERS.items()}
+
+
+def _optimizer_tag(value: Any) -> str | None:
+    # "optimizer" may be left out: the default is the seed's GA.
+    if isinstance(value, dict):
+        return value.get("optimizer", DEFAULT_OPTIMIZER)
+    return getattr(value, "optimizer", None)
+
+
+RunConfig = Annotated[
+    Union[tuple(Annotated[model, Tag(name)] for name, model in RUN_CONFIG_MODELS.items())],  # type: ignore[misc]
+    Discriminator(_optimizer_tag, custom_error_type="unknown_optimizer", custom_error_message=f"optimizer must be one of: {', '.join(sorted(OPTIMIZERS))}"),
+]
+_run_config_adapter: TypeAdapter = TypeAdapter(RunConfig)
+
+
+def parse_run_config(body: dict[str, Any]) -> RunConfigBase:
+    """Validate a run config outside a request (CLI, benchmarks, tests)."""
+    return _run_config_adapter.validate_python(body)
+
+
+def optimizer_settings(config: RunConfigBase) -> Any:
+    return getattr(config, OPTIMIZERS[config.optimizer].settings_field)
 
 
 # ---- runs ---------------------------------------------------------------------------
@@ -84,7 +110,7 @@ class TrialCounts(BaseModel):
 class BestIndividual(BaseModel):
     individual_id: int
     generation: int
-    genome: str
+    genome: Any = Field(description="the kind's canonical JSON form: a bit string, a list of floats, ...")
     fitness: float
 
 
@@ -101,15 +127,17 @@ class RunView(BaseModel):
     id: int
     name: str
     robot_kind: str
+    kind_options: dict[str, Any]
     optimizer: str
+    direction: Literal["maximize", "minimize"] = Field(description="whether larger or smaller fitness is better; best, curves and target follow it")
     state: str
     generation: int
-    generations: int
+    generations: int | None = Field(description="the optimizer's generation limit, where it has one")
     seed: int
     trial_seconds: float
     target_fitness: float | None
     end_reason: str | None
-    best: BestIndividual | None = Field(None, description="best REAL fitness; predicted fitness never counts")
+    best: BestIndividual | None = Field(None, description="best REAL fitness by the run's direction; predicted fitness never counts")
     trials: TrialCounts
     real_trials: int = Field(description="trials that produced a measured result: the robot time used")
     individuals_bred: int
@@ -127,6 +155,7 @@ class GenerationStats(BaseModel):
     max: float | None
     mean: float | None
     min: float | None
+    best: float | None = Field(None, description="max or min, by the run's direction")
     real_trials: int = Field(description="trials that produced a measured result")
     attempts: int = Field(description="leases granted, including expired and failed ones")
 
@@ -135,7 +164,8 @@ class IndividualView(BaseModel):
     id: int
     generation: int
     index: int
-    genome: str
+    number: int = Field(description="the optimizer's candidate number")
+    genome: Any = Field(description="the kind's canonical JSON form")
     decoded: list[dict[str, Any]]
     operator: str
     parent_ids: list[int]
@@ -145,6 +175,34 @@ class IndividualView(BaseModel):
     predicted_fitness: float | None = Field(None, description="the surrogate's f̂ when it was consulted")
     predicted_error: float | None = Field(None, description="the surrogate's ê where the fitness is predicted")
     real_trials: int = Field(description="real measurements behind the fitness (reused ones included)")
+    told: bool = Field(description="its fitness (or 'given up') has been told to the optimizer")
+
+
+# ---- robot kinds ---------------------------------------------------------------------------
+
+
+class KindView(BaseModel):
+    name: str
+    description: str
+    kind_options: dict[str, Any] = Field(description="the options this description is for (the kind's defaults unless given)")
+    genome: dict[str, Any] = Field(description="the genome space: representation and size")
+    direction: Literal["maximize", "minimize"]
+    fitness_min: float
+    fitness_max: float
+    trial_seconds_default: float
+    display_columns: list[dict[str, str]] = Field(description="key and label of the decoded rows' columns")
+
+
+class GenomeCheck(_Strict):
+    genome: Any = Field(description="a genome in the kind's canonical JSON form")
+    kind_options: dict[str, Any] = Field(default_factory=dict)
+
+
+class GenomeDecoded(BaseModel):
+    kind: str
+    genome: Any = Field(description="the genome, normalised")
+    key: str = Field(description="its canonical text, as stored")
+    decoded: list[dict[str, Any]]
 
 
 # ---- robots ---------------------------------------------------------------------------
@@ -197,7 +255,8 @@ class LeaseGranted(BaseModel):
     run_id: int
     attempt: int
     robot_kind: str
-    genome: str
+    kind_options: dict[str, Any] = Field(description="the run's options for the kind (e.g. function-nd's function and dimension)")
+    genome: Any = Field(description="the kind's canonical JSON form, validated by the kind")
     decoded: list[dict[str, Any]]
     trial_seconds: float
     trial_seed: int

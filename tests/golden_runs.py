@@ -12,7 +12,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-from server.schemas import RunConfig, TrialResult
+from server.schemas import TrialResult, parse_run_config
 from server.service import queue, views
 from server.service import runs as run_service
 from server.service.robots import register_robot
@@ -47,7 +47,7 @@ def run_golden(config: dict) -> dict:
         db = Database(url)
         policy = queue.QueuePolicy(lease_seconds=3600)
         with db.write() as s:
-            run_id = run_service.create_run(s, RunConfig(robot_kind="rcx-wallfollower", **config), default_max_attempts=3).id
+            run_id = run_service.create_run(s, parse_run_config({"robot_kind": "rcx-wallfollower", **config}), default_max_attempts=3).id
             robot_id = register_robot(s, "golden-sim", "rcx-wallfollower")[0].id
         while True:
             with db.write() as s:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -19,6 +21,9 @@ from server.evolution.bitstring_ga import (
     to_genome,
     two_point_crossover,
 )
+from server.evolution.direction import Direction
+from server.evolution.genomes import BitStrings
+from server.evolution.optimizer import Evaluation
 
 
 def test_seed_defaults():
@@ -102,32 +107,82 @@ def test_genome_bit_conversions_round_trip():
     assert to_genome(to_bits(genome)) == genome
 
 
+def _ga(seed: int, direction: Direction = Direction.MAXIMIZE, **settings) -> BitStringGA:
+    return BitStringGA(GAConfig(**settings), BitStrings(64), direction, seed)
+
+
+def _tell_all(ga: BitStringGA, candidates, fitness) -> None:
+    ga.tell([Evaluation(c.number, f) for c, f in zip(candidates, fitness)])
+
+
 def test_same_seed_breeds_the_same_generations():
-    ga1, ga2 = BitStringGA(GAConfig(), 64, seed=11), BitStringGA(GAConfig(), 64, seed=11)
-    pop = [o.genome for o in ga1.initial_population()]
-    assert pop == [o.genome for o in ga2.initial_population()]
-    fitness = list(range(10))
-    assert ga1.next_generation(0, pop, fitness) == ga2.next_generation(0, pop, fitness)
-    assert pop != [o.genome for o in BitStringGA(GAConfig(), 64, seed=12).initial_population()]
+    ga1, ga2 = _ga(11), _ga(11)
+    pop1, pop2 = ga1.ask(10), ga2.ask(10)
+    assert pop1 == pop2
+    _tell_all(ga1, pop1, range(10))
+    _tell_all(ga2, pop2, range(10))
+    assert ga1.ask(10) == ga2.ask(10)
+    assert [c.genome for c in pop1] != [c.genome for c in _ga(12).ask(10)]
 
 
-def test_state_dict_restores_an_identical_optimizer():
-    ga = BitStringGA(GAConfig(population_size=6, elitism=1), 64, seed=5)
-    again = BitStringGA.from_state_dict(ga.state_dict())
-    pop = [o.genome for o in ga.initial_population()]
-    assert again.next_generation(3, pop, [1, 2, 3, 4, 5, 6]) == ga.next_generation(3, pop, [1, 2, 3, 4, 5, 6])
+def test_a_generation_is_one_batch_bred_only_after_all_of_it_is_told():
+    ga = _ga(3, population_size=4)
+    first = ga.ask(1)
+    assert len(first) == 4 and {c.generation for c in first} == {0} and [c.index for c in first] == [0, 1, 2, 3]
+    ga.tell([Evaluation(first[0].number, 5.0)])
+    assert ga.ask(4) == []  # three still untold
+    ga.tell([Evaluation(c.number, 1.0) for c in first[1:]])
+    second = ga.ask(4)
+    assert [c.generation for c in second] == [1] * 4 and second[0].number == 4
 
 
-def test_offspring_record_their_parents_and_operator():
-    ga = BitStringGA(GAConfig(population_size=10, elitism=1), 64, seed=1)
-    pop = [o.genome for o in ga.initial_population()]
-    children = ga.next_generation(0, pop, [float(i) for i in range(10)])
+def test_state_dict_restores_an_identical_optimizer_mid_generation():
+    ga = _ga(5, population_size=6, elitism=1)
+    pop = ga.ask(6)
+    ga.tell([Evaluation(c.number, float(c.index)) for c in pop[:3]])
+    again = BitStringGA.from_state_dict(json.loads(json.dumps(ga.state_dict())), BitStrings(64))
+    for optimizer in (ga, again):
+        optimizer.tell([Evaluation(c.number, float(c.index)) for c in pop[3:]])
+    assert again.ask(6) == ga.ask(6)
+
+
+def test_offspring_record_their_parents_by_candidate_number_and_operator():
+    ga = _ga(1, population_size=10, elitism=1)
+    pop = ga.ask(10)
+    _tell_all(ga, pop, [float(i) for i in range(10)])
+    children = ga.ask(10)
     assert len(children) == 10
-    assert children[0].operator == OPERATOR_ELITE and children[0].genome == pop[9]
+    assert children[0].operator == OPERATOR_ELITE and children[0].genome == pop[9].genome and children[0].parents == (pop[9].number,)
     for child in children[1:]:
         assert child.operator in (OPERATOR_CROSSOVER, OPERATOR_COPY)
-        assert 0 <= child.parent_a < 10
-        assert (child.parent_b is None) == (child.operator == OPERATOR_COPY)
+        assert all(0 <= p < 10 for p in child.parents)
+        assert (len(child.parents) == 1) == (child.operator == OPERATOR_COPY)
+
+
+def test_minimising_elite_is_the_smallest_fitness():
+    ga = _ga(1, Direction.MINIMIZE, population_size=10, elitism=1)
+    pop = ga.ask(10)
+    _tell_all(ga, pop, [float(i) for i in range(10)])
+    assert ga.ask(10)[0].genome == pop[0].genome
+
+
+def test_given_up_individuals_are_left_out_of_breeding_and_a_generation_of_them_fails_the_run():
+    ga = _ga(2, population_size=4)
+    pop = ga.ask(4)
+    ga.tell([Evaluation(pop[0].number, None), *[Evaluation(c.number, 1.0) for c in pop[1:]]])
+    assert all(pop[0].number not in c.parents for c in ga.ask(4))
+    ga2 = _ga(2, population_size=4)
+    pop = ga2.ask(4)
+    ga2.tell([Evaluation(c.number, None) for c in pop])
+    assert ga2.stop() is not None and ga2.stop().failed and ga2.ask(4) == []
+
+
+def test_the_generation_limit_stops_the_ga():
+    ga = _ga(4, population_size=2, generations=2)
+    for _ in range(2):
+        assert ga.stop() is None
+        _tell_all(ga, ga.ask(2), [1.0, 2.0])
+    assert str(ga.stop()) == "generation limit 2 reached" and not ga.stop().failed
 
 
 def test_bad_settings_are_refused():

@@ -9,7 +9,7 @@ import random
 import numpy as np
 import pytest
 
-from evohil.kinds.rcx_wallfollower import (
+from robot_kinds.rcx_wallfollower import (
     MotorCommand,
     MotorDirection,
     SensorState,

@@ -10,7 +10,7 @@ from server.service import queue
 from server.store.db import Database
 from server.store.models import Robot
 from server.service.robots import register_robot
-from server.schemas import RunConfig
+from server.schemas import parse_run_config
 from server.service.runs import create_run
 
 GENOME_FREE = "0" * 64
@@ -52,7 +52,7 @@ def test_two_robots_never_hold_the_same_trial(tmp_path):
     upgrade(url)
     db = Database(url)
     with db.write() as s:
-        create_run(s, RunConfig(ga={"population_size": 40, "generations": 1}), default_max_attempts=3)
+        create_run(s, parse_run_config({"ga": {"population_size": 40, "generations": 1}}), default_max_attempts=3)
         robot_ids = [register_robot(s, f"robot-{i}", "rcx-wallfollower")[0].id for i in range(8)]
     policy = queue.QueuePolicy(lease_seconds=60)
     from server.store.models import utcnow

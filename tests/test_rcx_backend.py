@@ -20,7 +20,7 @@ import time
 import pytest
 
 
-from evohil.kinds.rcx_wallfollower import GENOME_BITS
+from robot_kinds.rcx_wallfollower import GENOME_BITS
 from evohil.operator_client import OperatorClient
 from robot_clients.backend import TrialFailed, TrialSpec
 from robot_clients.backends.rcx import BridgeNotInstalled, RcxBackend, compile_bridge, flash_bridge

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from evohil.kinds.rcx_wallfollower import TouchReadings, classify, controller_table
+from robot_kinds.rcx_wallfollower import TouchReadings, classify, controller_table
 from sim_fallback.maze import HAND_DESIGNED_GENOME, MazeWorld, run_controller, simulate_trial, trial_conditions
 from sim_fallback.maze import robot as rb
 from sim_fallback.maze.physics import MazeRobot

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from evohil.kinds.rcx_wallfollower import (
+from robot_kinds.rcx_wallfollower import (
     DEFAULT_ACTION,
     GENOME_STATES,
     SensorState as S,

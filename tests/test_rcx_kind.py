@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from evohil.kinds import get_kind
-from evohil.kinds.rcx_wallfollower import (
+from robot_kinds import get_kind
+from robot_kinds.rcx_wallfollower import (
     MOTOR_ACTIONS,
     GenomeError,
     MotorDirection as D,

@@ -13,9 +13,9 @@ from server.evolution.surrogate import (
     LWRSurrogate,
     ScaledEuclideanDistance,
     kendall_tau,
-    rank_for_real_trials,
-    spearman_rho,
 )
+from server.evolution.direction import Direction
+from server.evolution.sampling import acquisition_order
 
 # K(d) = 1/(1+d^2): K(0)=1, K(1)=1/2, K(2)=1/5, K(3)=1/10, K(4)=1/17.
 HAND_GENOMES = ["0000", "0001", "0011"]
@@ -157,15 +157,26 @@ def test_the_model_works_unchanged_on_real_vectors_with_a_euclidean_distance():
     assert np.array_equal(batched.predict([[1.0], [2.0]]).mean, prediction.mean)
 
 
-def test_rank_for_real_trials_picks_the_largest_expected_fitness_plus_error(hand_model):
+def _predicted(prediction) -> dict[int, tuple[float, float]]:
+    return {i: (float(m), float(e)) for i, (m, e) in enumerate(zip(prediction.mean, prediction.error))}
+
+
+def test_acquisition_order_puts_the_largest_expected_fitness_plus_error_first_when_maximising(hand_model):
     prediction = hand_model.predict(["0000", "0011", "0111", "1111"])
-    expected = np.argsort(-(np.asarray(prediction.mean) + np.asarray(prediction.error)), kind="stable")[:2]
-    assert rank_for_real_trials(prediction, 2).tolist() == expected.tolist()
+    expected = np.argsort(-(np.asarray(prediction.mean) + np.asarray(prediction.error)), kind="stable")
+    assert acquisition_order(_predicted(prediction), range(4), Direction.MAXIMIZE) == expected.tolist()
 
 
-def test_with_one_sample_all_queries_tie_at_infinite_acquisition_and_keep_their_order():
+def test_acquisition_order_puts_the_smallest_expected_fitness_minus_error_first_when_minimising(hand_model):
+    prediction = hand_model.predict(["0000", "0011", "0111", "1111"])
+    expected = np.argsort(np.asarray(prediction.mean) - np.asarray(prediction.error), kind="stable")
+    assert acquisition_order(_predicted(prediction), range(4), Direction.MINIMIZE) == expected.tolist()
+
+
+@pytest.mark.parametrize("direction", list(Direction))
+def test_with_one_sample_all_queries_tie_at_infinite_error_and_keep_their_order(direction):
     model = LWRSurrogate.from_samples(HammingDistance(2), ["00"], [1.0])
-    assert rank_for_real_trials(model.predict(["01", "00", "11"]), 5).tolist() == [0, 1, 2]
+    assert acquisition_order(_predicted(model.predict(["01", "00", "11"])), range(3), direction) == [0, 1, 2]
 
 
 def test_predictions_cannot_be_fed_back_as_real_samples(hand_model):
@@ -179,20 +190,15 @@ def test_predictions_cannot_be_fed_back_as_real_samples(hand_model):
 
 def test_rank_statistics_on_known_cases():
     assert kendall_tau([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
-    assert spearman_rho([1, 2, 3, 4], [10, 20, 30, 40]) == pytest.approx(1.0)
     assert kendall_tau([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
-    assert spearman_rho([1, 2, 3, 4], [4, 3, 2, 1]) == pytest.approx(-1.0)
     # a = 1,2,2,3 vs b = 1,2,3,4: of 6 pairs 5 concordant, 0 discordant, 1 tied in a only.
     #   tau_b = (5 - 0) / sqrt((6 - 1) * (6 - 0)) = 5 / sqrt(30) = 0.91287
     assert kendall_tau([1, 2, 2, 3], [1, 2, 3, 4]) == pytest.approx(5 / math.sqrt(30))
-    # Average ranks 1, 2.5, 2.5, 4 vs 1, 2, 3, 4; centred: (-1.5, 0, 0, 1.5) and (-1.5, -0.5, 0.5, 1.5).
-    #   rho = 4.5 / sqrt(4.5 * 5) = sqrt(0.9) = 0.94868
-    assert spearman_rho([1, 2, 2, 3], [1, 2, 3, 4]) == pytest.approx(math.sqrt(0.9))
 
 
 @pytest.mark.parametrize("a, b", [([], []), ([1.0], [2.0]), ([3.0, 3.0, 3.0], [1.0, 2.0, 3.0])])
 def test_rank_statistics_are_nan_without_rank_information(a, b):
-    assert math.isnan(kendall_tau(a, b)) and math.isnan(spearman_rho(a, b))
+    assert math.isnan(kendall_tau(a, b))
 
 
 @pytest.mark.parametrize(

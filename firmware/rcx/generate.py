@@ -41,7 +41,7 @@ def _drive_sub(side: str, output: str, directions: list[str]) -> str:
 
 
 def motor_action_block() -> str:
-    from evohil.kinds.rcx_wallfollower import MOTOR_ACTIONS
+    from robot_kinds.rcx_wallfollower import MOTOR_ACTIONS
 
     left = [action[0].value for action in MOTOR_ACTIONS]
     right = [action[1].value for action in MOTOR_ACTIONS]

@@ -32,7 +32,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from evohil.kinds import rcx_wallfollower
+from robot_kinds import rcx_wallfollower
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 from robot_clients.rcx.bridge_map import BRIDGE_SOURCE, BridgeMap, load_bridge_map
 from robot_clients.rcx.commands import Rcx

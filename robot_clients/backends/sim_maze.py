@@ -17,7 +17,7 @@ import threading
 import time
 from typing import Any
 
-from evohil.kinds import rcx_wallfollower
+from robot_kinds import rcx_wallfollower
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 
 

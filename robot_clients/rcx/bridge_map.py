@@ -14,7 +14,7 @@ import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from evohil.kinds.rcx_wallfollower import (
+from robot_kinds.rcx_wallfollower import (
     BITS_PER_STATE,
     GENOME_STATES,
     SensorState,

@@ -9,7 +9,7 @@ it with ``nqc -TRCX -d behaviour.nqc`` and press Run.
 
 from __future__ import annotations
 
-from evohil.kinds.rcx_wallfollower import (
+from robot_kinds.rcx_wallfollower import (
     BITS_PER_STATE,
     DEFAULT_ACTION,
     GENOME_STATES,

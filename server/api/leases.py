@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from fastapi import APIRouter, Depends, Response, status
 
-from evohil.kinds import get_kind
 from server import schemas
 from server.api.deps import get_clock, get_db, get_policy, require_robot
 from server.service import queue
+from server.service.runs import run_kind
 from server.service.queue import QueuePolicy
 from server.store.db import Database
 from server.store.models import Robot
@@ -31,15 +31,16 @@ def lease_trial(
         leased = queue.lease_next_trial(session, session.get(Robot, robot_id), policy, clock())
         if leased is None:
             return Response(status_code=status.HTTP_204_NO_CONTENT)
-        kind = get_kind(leased.trial.robot_kind)
+        rk = run_kind(leased.run)
         return schemas.LeaseGranted(
             lease_id=leased.lease.id,
             trial_id=leased.trial.id,
             run_id=leased.run.id,
             attempt=leased.lease.attempt,
-            robot_kind=kind.name,
-            genome=leased.individual.genome,
-            decoded=kind.decode(leased.individual.genome),
+            robot_kind=rk.kind.name,
+            kind_options=rk.options,
+            genome=rk.genome_value(leased.individual.genome),
+            decoded=rk.decode(leased.individual.genome),
             trial_seconds=leased.trial.trial_seconds,
             trial_seed=leased.trial.trial_seed,
             lease_deadline=leased.lease.deadline,

@@ -1,5 +1,1 @@
-"""The pure evolution core: genomes, operators, optimizers.  numpy + stdlib only, no I/O."""
-
-from server.evolution.bitstring_ga import BitStringGA, GAConfig, Offspring
-
-__all__ = ["BitStringGA", "GAConfig", "Offspring"]
+"""The pure evolution core: genome spaces, directions, optimizers, the surrogate.  numpy, pycma and stdlib only, no I/O."""

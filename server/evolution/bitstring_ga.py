@@ -1,20 +1,25 @@
 """Generational bit-string GA of the seed (rcx-tactile-wall-following-ga-lwr.txt, section 6).
 
-Pure code: numpy and the standard library only, no I/O.  The GA is an
-ask/tell object in the style of pycma: it proposes a generation and takes the
-fitness values back; it knows nothing about robots or databases.
+Pure code: numpy and the standard library only, no I/O.  :class:`BitStringGA`
+is an :class:`~server.evolution.optimizer.Optimizer`: its generation is one
+batch of ``population_size``; it breeds the next one once every member of
+the current one has been told.
 
 Randomness is derived from (run seed, generation), never from hidden state,
-so a restarted server that re-reads generation g from the database breeds
-exactly the same generation g+1 as the server that died.
+so a restarted server that reloads the state breeds exactly the same
+generation g+1 as the server that died.
 """
 
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
+
+from server.evolution.direction import Direction
+from server.evolution.genomes import BitStrings, GenomeSpace
+from server.evolution.optimizer import Candidate, Evaluation, Optimizer, StopReason, check_tells
 
 OPERATOR_RANDOM = "random-init"
 OPERATOR_CROSSOVER = "two-point-crossover+mutation"
@@ -24,28 +29,39 @@ OPERATOR_ELITE = "elite"
 
 @dataclass(frozen=True)
 class GAConfig:
-    """Defaults are the seed's settings (section 6)."""
+    """Bit-string GA settings (run config key ``ga``); the defaults are the seed's (section 6).
+
+    This dataclass is the only definition: the API validates run configs
+    against it directly, so a limit written here is the API's limit too.
+    """
+
+    # Read by pydantic at the API edge (the field docstrings become the OpenAPI descriptions).
+    __pydantic_config__ = {"use_attribute_docstrings": True, "extra": "forbid"}
 
     population_size: int = 10
+    """individuals per generation (2-10,000)"""
     generations: int = 20
+    """the run stops after this many generations"""
     crossover_probability: float = 0.7
-    mutation_probability: float = 0.01  # per bit
-    # Goldberg's linear-scaling multiplier: the best individual expects this
-    # many copies in the mating pool, the average individual one.
+    """chance that a pair of parents is recombined by two-point crossover"""
+    mutation_probability: float = 0.01
+    """chance that a bit flips, per bit"""
     scaling_multiplier: float = 2.0
-    elitism: int = 0  # best individuals copied unchanged; off as in the seed
+    """Goldberg's linear scaling: copies of the best individual expected in the mating pool (the average one expects 1)"""
+    elitism: int = 0
+    """best individuals copied unchanged into the next generation; off in the seed"""
 
     def __post_init__(self) -> None:
-        if self.population_size < 2:
-            raise ValueError("population_size must be at least 2")
-        if self.generations < 1:
-            raise ValueError("generations must be at least 1")
+        if not 2 <= self.population_size <= 10_000:
+            raise ValueError("population_size must be in [2, 10000]")
+        if not 1 <= self.generations <= 100_000:
+            raise ValueError("generations must be in [1, 100000]")
         if not 0.0 <= self.crossover_probability <= 1.0:
             raise ValueError("crossover_probability must be in [0, 1]")
         if not 0.0 <= self.mutation_probability <= 1.0:
             raise ValueError("mutation_probability must be in [0, 1]")
-        if self.scaling_multiplier <= 1.0:
-            raise ValueError("scaling_multiplier must be greater than 1")
+        if not 1.0 < self.scaling_multiplier <= 10.0:
+            raise ValueError("scaling_multiplier must be in (1, 10]")
         if not 0 <= self.elitism < self.population_size:
             raise ValueError("elitism must be in [0, population_size)")
 
@@ -55,7 +71,7 @@ class GAConfig:
 
 @dataclass(frozen=True)
 class Offspring:
-    """A proposed individual and how it was made (indices into the parent generation)."""
+    """A bred genome and how it was made (indices into the parent generation)."""
 
     genome: str
     operator: str
@@ -135,63 +151,136 @@ def to_genome(bits: np.ndarray) -> str:
     return (bits.astype(np.uint8) + ord("0")).tobytes().decode("ascii")
 
 
-class BitStringGA:
-    """Ask/tell generational GA over fixed-length bit strings."""
+def breed(config: GAConfig, seed: int, generation: int, parents: np.ndarray, scores: np.ndarray) -> list[Offspring]:
+    """Breed generation ``generation + 1`` from the evaluated parents of ``generation``.
 
-    def __init__(self, config: GAConfig, genome_bits: int, seed: int) -> None:
-        if genome_bits < 2:
+    ``scores`` is larger-is-better (the fitness turned by the run's
+    direction); linear scaling is shift-invariant, so a minimised fitness
+    works as its negation.
+    """
+    rng = generation_rng(seed, generation + 1)
+    children: list[Offspring] = []
+    for idx in np.argsort(-scores, kind="stable")[: config.elitism]:
+        children.append(Offspring(to_genome(parents[idx]), OPERATOR_ELITE, int(idx)))
+
+    probabilities = selection_probabilities(scores, config.scaling_multiplier)
+    while len(children) < config.population_size:
+        ia, ib = (int(i) for i in roulette_select(rng, probabilities, 2))
+        if rng.random() < config.crossover_probability:
+            ca, cb = two_point_crossover(rng, parents[ia], parents[ib])
+            operator = OPERATOR_CROSSOVER
+        else:
+            ca, cb = parents[ia].copy(), parents[ib].copy()
+            operator = OPERATOR_COPY
+        for child, first, second in ((ca, ia, ib), (cb, ib, ia)):
+            if len(children) == config.population_size:
+                break
+            mutated = bit_flip_mutation(rng, child, config.mutation_probability)
+            if operator == OPERATOR_COPY:
+                children.append(Offspring(to_genome(mutated), operator, first))
+            else:
+                children.append(Offspring(to_genome(mutated), operator, first, second))
+    return children
+
+
+class BitStringGA(Optimizer):
+    """Generational GA over fixed-length bit strings: one generation is one batch.
+
+    State between generations is just the evaluated parents of the last
+    generation told; given-up individuals are left out of breeding.
+    """
+
+    name = "bitstring-ga"
+    settings_field = "ga"
+    settings_type = GAConfig
+    spaces = (BitStrings,)
+
+    def __init__(self, settings: GAConfig, space: GenomeSpace, direction: Direction, seed: int) -> None:
+        super().__init__(settings, space, direction, seed)
+        if space.length < 2:
             raise ValueError("genome_bits must be at least 2 for two-point crossover")
-        self.config = config
-        self.genome_bits = genome_bits
-        self.seed = seed
+        self._generation = 0
+        self._next_number = 0
+        self._waiting: dict[int, dict[str, Any]] = {}  # number -> {"genome", "index"} of the batch out
+        self._told: dict[int, float | None] = {}
+        self._parents: list[tuple[int, str, float]] = []  # (number, genome, fitness) of the last generation told
+        self._stop: StopReason | None = None
 
-    def state_dict(self) -> dict:
-        """All the state there is: the rest lives in the stored population."""
-        return {"optimizer": "bitstring-ga", "config": self.config.to_dict(), "genome_bits": self.genome_bits, "seed": self.seed}
+    @property
+    def config(self) -> GAConfig:
+        return self.settings
+
+    @property
+    def generation(self) -> int:
+        return self._generation
 
     @classmethod
-    def from_state_dict(cls, state: dict) -> "BitStringGA":
-        return cls(GAConfig(**state["config"]), state["genome_bits"], state["seed"])
+    def generation_limit_of(cls, settings) -> int:
+        return settings.generations
 
-    def initial_population(self) -> list[Offspring]:
-        rng = generation_rng(self.seed, 0)
-        bits = rng.integers(0, 2, size=(self.config.population_size, self.genome_bits), dtype=np.uint8)
-        return [Offspring(to_genome(row), OPERATOR_RANDOM) for row in bits]
+    def ask(self, n: int) -> list[Candidate]:
+        if self._stop is not None or self._waiting:
+            return []
+        if self._generation == 0:
+            rng = generation_rng(self.seed, 0)
+            bits = rng.integers(0, 2, size=(self.settings.population_size, self.space.length), dtype=np.uint8)
+            bred = [Offspring(to_genome(row), OPERATOR_RANDOM) for row in bits]
+        else:
+            numbers = [p[0] for p in self._parents]
+            parents = np.stack([to_bits(p[1]) for p in self._parents])
+            bred = breed(self.settings, self.seed, self._generation - 1, parents, self.direction.scores([p[2] for p in self._parents]))
+        candidates = []
+        for index, child in enumerate(bred):
+            parent_numbers = tuple(numbers[p] for p in (child.parent_a, child.parent_b) if p is not None) if self._generation else ()
+            candidates.append(Candidate(self._next_number, child.genome, child.operator, self._generation, index, parent_numbers))
+            self._waiting[self._next_number] = {"genome": child.genome, "index": index}
+            self._next_number += 1
+        return candidates
 
-    def next_generation(self, generation: int, genomes: Sequence[str], fitness: Sequence[float]) -> list[Offspring]:
-        """Breed generation ``generation + 1`` from generation ``generation``.
+    def tell(self, results: Sequence[Evaluation]) -> None:
+        check_tells(results, set(self._waiting) - set(self._told))
+        for r in results:
+            self._told[r.number] = r.fitness
+        if len(self._told) < len(self._waiting):
+            return
+        # The whole generation is in: it becomes the parents (in index order, as bred).
+        ordered = sorted(self._waiting.items(), key=lambda item: item[1]["index"])
+        self._parents = [(number, entry["genome"], self._told[number]) for number, entry in ordered if self._told[number] is not None]
+        told_generation = self._generation
+        self._waiting, self._told = {}, {}
+        self._generation += 1
+        if not self._parents:
+            self._stop = StopReason(f"generation {told_generation} has no evaluated individual: every trial failed", failed=True)
+        elif self._generation >= self.settings.generations:
+            self._stop = StopReason(f"generation limit {self.settings.generations} reached")
 
-        ``genomes`` and ``fitness`` are the evaluated parents; an individual
-        whose trial was given up is simply left out by the caller.
-        """
-        if len(genomes) != len(fitness) or not genomes:
-            raise ValueError("need one fitness value per genome, and at least one genome")
-        cfg = self.config
-        rng = generation_rng(self.seed, generation + 1)
-        parents = np.stack([to_bits(g) for g in genomes])
-        if parents.shape[1] != self.genome_bits:
-            raise ValueError(f"genomes must have {self.genome_bits} bits")
-        f = np.asarray(fitness, dtype=float)
+    def stop(self) -> StopReason | None:
+        return self._stop
 
-        children: list[Offspring] = []
-        for idx in np.argsort(-f, kind="stable")[: cfg.elitism]:
-            children.append(Offspring(genomes[idx], OPERATOR_ELITE, int(idx)))
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "optimizer": self.name,
+            "settings": asdict(self.settings),
+            "genome_bits": self.space.length,
+            "direction": self.direction.value,
+            "seed": self.seed,
+            "generation": self._generation,
+            "next_number": self._next_number,
+            "waiting": {str(k): v for k, v in self._waiting.items()},
+            "told": {str(k): v for k, v in self._told.items()},
+            "parents": [list(p) for p in self._parents],
+            "stop": None if self._stop is None else {"message": self._stop.message, "failed": self._stop.failed},
+        }
 
-        probabilities = selection_probabilities(f, cfg.scaling_multiplier)
-        while len(children) < cfg.population_size:
-            ia, ib = (int(i) for i in roulette_select(rng, probabilities, 2))
-            if rng.random() < cfg.crossover_probability:
-                ca, cb = two_point_crossover(rng, parents[ia], parents[ib])
-                operator = OPERATOR_CROSSOVER
-            else:
-                ca, cb = parents[ia].copy(), parents[ib].copy()
-                operator = OPERATOR_COPY
-            for child, first, second in ((ca, ia, ib), (cb, ib, ia)):
-                if len(children) == cfg.population_size:
-                    break
-                mutated = bit_flip_mutation(rng, child, cfg.mutation_probability)
-                if operator == OPERATOR_COPY:
-                    children.append(Offspring(to_genome(mutated), operator, first))
-                else:
-                    children.append(Offspring(to_genome(mutated), operator, first, second))
-        return children
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any], space: GenomeSpace) -> "BitStringGA":
+        ga = cls(GAConfig(**state["settings"]), space, Direction(state["direction"]), state["seed"])
+        if space.length != state["genome_bits"]:
+            raise ValueError(f"state is for {state['genome_bits']}-bit genomes, the space has {space.length}")
+        ga._generation = state["generation"]
+        ga._next_number = state["next_number"]
+        ga._waiting = {int(k): v for k, v in state["waiting"].items()}
+        ga._told = {int(k): v for k, v in state["told"].items()}
+        ga._parents = [(int(n), g, float(f)) for n, g, f in state["parents"]]
+        ga._stop = StopReason(**state["stop"]) if state["stop"] else None
+        return ga

@@ -14,7 +14,7 @@ The model never trains on predictions: it is rebuilt from the real
 measurements alone each time it is consulted.
 
 Fixed k (the seed): the k candidates with the largest f̂ + ê go to real
-trials.  Adaptive k (after lq-CMA-ES, peers.md): start with a few in that
+trials (smallest f̂ - ê for a minimised fitness).  Adaptive k (after lq-CMA-ES, peers.md): start with a few in that
 order and keep adding real trials in model order until Kendall's tau between
 the model's predictions and the measurements of this generation reaches the
 target (at least three pairs are needed before tau is believed).
@@ -23,10 +23,12 @@ target (at least three pairs are needed before tau is believed).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
+from server.evolution.direction import Direction
+from server.evolution.genomes import GenomeSpace
 from server.evolution.surrogate import Distance, LWRSurrogate, kendall_tau
 
 MIN_PAIRS_FOR_TAU = 3
@@ -34,15 +36,41 @@ MIN_PAIRS_FOR_TAU = 3
 
 @dataclass(frozen=True)
 class SamplingSettings:
+    """The LWR sampling strategy of seed section 3 (run config key ``surrogate``).
+
+    Off by default, so the seed's plain GA stays reproducible.  This dataclass
+    is the only definition: the API validates run configs against it.
+    """
+
+    __pydantic_config__ = {"use_attribute_docstrings": True, "extra": "forbid"}
+
     enabled: bool = False
+    """let the model decide which individuals of a generation get real trials"""
     real_per_generation: int = 3
+    """k: individuals with the best f̂ ± ê that get real trials"""
     full_real_every: int = 5
+    """M: every M-th generation is measured in full"""
     warmup_samples: int = 20
+    """N: real trials only until the model has this many samples"""
     adaptive: bool = False
+    """grow k until Kendall tau between model and truth reaches tau_target"""
     tau_target: float = 0.85
+    """the rank agreement adaptive k stops at"""
     adaptive_initial: int = 2
+    """real trials to start an adaptive generation with"""
     adaptive_batch: int = 1
-    on_duplicate: str = "reuse"
+    """real trials added while tau is below target"""
+    on_duplicate: Literal["reuse", "remeasure"] = "reuse"
+    """a genome measured before: reuse its mean measurement, or measure it again (noise)"""
+
+    def __post_init__(self) -> None:
+        for name in ("real_per_generation", "full_real_every", "warmup_samples", "adaptive_initial", "adaptive_batch"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1")
+        if not -1.0 <= self.tau_target <= 1.0:
+            raise ValueError("tau_target must be in [-1, 1]")
+        if self.on_duplicate not in ("reuse", "remeasure"):
+            raise ValueError("on_duplicate must be 'reuse' or 'remeasure'")
 
 
 @dataclass
@@ -59,8 +87,8 @@ class GenerationPlan:
         return [i for i in self.predicted if i not in settled]
 
 
-def build_model(distance: Distance, measurements: dict[str, list[float]]) -> LWRSurrogate | None:
-    genomes = [g for g, values in measurements.items() for _ in values]
+def build_model(distance: Distance, space: GenomeSpace, measurements: dict[str, list[float]]) -> LWRSurrogate | None:
+    genomes = [space.from_key(key) for key, values in measurements.items() for _ in values]
     fitness = [v for values in measurements.values() for v in values]
     if len(genomes) < 2:
         return None
@@ -73,8 +101,10 @@ def plan_generation(
     measurements: dict[str, list[float]],
     settings: SamplingSettings,
     distance: Distance,
+    space: GenomeSpace,
+    direction: Direction,
 ) -> GenerationPlan:
-    """``measurements``: genome -> every real fitness measured for it so far in this run."""
+    """``genomes``: the batch's genome keys (``space.key``); ``measurements``: key -> every real fitness measured for it so far."""
     plan = GenerationPlan()
     first_copy: dict[str, int] = {}
     candidates: list[int] = []
@@ -89,9 +119,9 @@ def plan_generation(
             candidates.append(index)
 
     samples = sum(len(v) for v in measurements.values())
-    model = build_model(distance, measurements)
+    model = build_model(distance, space, measurements)
     if model is not None and candidates:
-        prediction = model.predict([genomes[i] for i in candidates])
+        prediction = model.predict([space.from_key(genomes[i]) for i in candidates])
         for i, mean, error in zip(candidates, prediction.mean, prediction.error):
             plan.predicted[i] = (float(mean), float(error))
 
@@ -104,7 +134,7 @@ def plan_generation(
         plan.real = candidates
         return plan
     k = settings.adaptive_initial if settings.adaptive else settings.real_per_generation
-    plan.real = acquisition_order(plan.predicted, candidates)[:k]
+    plan.real = acquisition_order(plan.predicted, candidates, direction)[:k]
     # A twin waits for its first copy's measurement only if that copy is
     # measured; otherwise it shares the first copy's prediction.
     measured = set(plan.real)
@@ -115,9 +145,13 @@ def plan_generation(
     return plan
 
 
-def acquisition_order(predicted: dict[int, tuple[float, float]], indices: Sequence[int]) -> list[int]:
-    """Largest f̂ + ê first (seed section 3); an infinite ê (no nearby residual) sorts first."""
-    return sorted(indices, key=lambda i: (-(predicted[i][0] + predicted[i][1]), i))
+def acquisition_order(predicted: dict[int, tuple[float, float]], indices: Sequence[int], direction: Direction) -> list[int]:
+    """Most promising first: largest f̂ + ê when maximising (seed section 3), smallest f̂ - ê when minimising.
+
+    An infinite ê (no nearby residual) sorts first either way.
+    """
+    sign = direction.sign
+    return sorted(indices, key=lambda i: (-(sign * predicted[i][0] + predicted[i][1]), i))
 
 
 def next_adaptive_batch(

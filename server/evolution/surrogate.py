@@ -201,17 +201,6 @@ class SurrogatePrediction:
         return self.mean + self.error
 
 
-def rank_for_real_trials(prediction: SurrogatePrediction, k: int) -> np.ndarray:
-    """Indices of the k queries with the largest f^ + e, best first (seed section 3).
-
-    Ties (e.g. every e = +inf with a single sample) go to the larger f^, then the lower index.
-    """
-    if k < 0:
-        raise ValueError("k must be non-negative")
-    order = np.lexsort((np.arange(prediction.mean.size), -prediction.mean, -prediction.acquisition))
-    return order[:k]
-
-
 def _validate_fitness(fitness: Sequence[float], count: int) -> np.ndarray:
     if isinstance(fitness, (SurrogatePrediction, PredictedFitness)):
         raise TypeError("add_real_samples takes measured fitness of real trials, not the surrogate's predictions")
@@ -380,30 +369,3 @@ def kendall_tau(a: Sequence[float], b: Sequence[float]) -> float:
     # Over all ordered pairs every unordered pair counts twice, which cancels.
     denominator = np.sqrt(np.abs(sx).sum() * np.abs(sy).sum())
     return float((sx * sy).sum() / denominator) if denominator > 0 else float("nan")
-
-
-def _average_ranks(x: np.ndarray) -> np.ndarray:
-    order = np.argsort(x, kind="stable")
-    sorted_x = x[order]
-    group_starts = np.flatnonzero(np.r_[True, sorted_x[1:] != sorted_x[:-1]])
-    group_ends = np.r_[group_starts[1:], x.size]
-    # Tied values share the mean of the 1-based ranks they span.
-    group_rank = (group_starts + group_ends + 1) / 2.0
-    ranks = np.empty(x.size)
-    ranks[order] = np.repeat(group_rank, group_ends - group_starts)
-    return ranks
-
-
-def spearman_rho(a: Sequence[float], b: Sequence[float]) -> float:
-    """Spearman's rho: Pearson correlation of the average ranks (ties share their mean rank).
-
-    NaN means "no rank information": fewer than 2 values, or all of a (or b) tied.
-    """
-    x, y = _check_pair(a, b)
-    if x.size < 2:
-        return float("nan")
-    rx, ry = _average_ranks(x), _average_ranks(y)
-    rx -= rx.mean()
-    ry -= ry.mean()
-    denominator = np.sqrt((rx * rx).sum() * (ry * ry).sum())
-    return float((rx * ry).sum() / denominator) if denominator > 0 else float("nan")

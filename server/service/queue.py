@@ -10,10 +10,12 @@ The rules (each pinned by a test in tests/test_queue_rules.py):
   leases that expired or failed the trial is failed and the run's policy
   decides (fresh copy or give up), recorded as an event either way.
 * A result is accepted on an active lease, and also on an expired lease
-  whose trial nobody has leased since: a measurement costs robot time, and
-  throwing it away is what hurt Optuna users (#2574, #3198).  Once another
-  robot holds or finished the trial, the late result is a 409 that changes
-  nothing.
+  whose trial nobody has leased since, even when that expiry used up the
+  trial's last attempt: a measurement costs robot time, and throwing it away
+  is what hurt Optuna users (#2574, #3198).  Once another robot holds or
+  finished the trial (or a fresh copy of it), the late result is a 409 that
+  changes nothing.  A late result for a candidate the optimizer was already
+  told about (as given up) is stored and shown, never told again.
 * Posting the same result twice returns the same answer and stores it once;
   a different result on a completed lease is a 409.
 * A robot can only touch its own leases (403).
@@ -30,7 +32,6 @@ from dataclasses import dataclass
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from evohil.kinds import get_kind
 from server.schemas import TrialResult
 from server.service import runs as run_service
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
@@ -141,12 +142,10 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     lease = _own_lease(session, robot, lease_id, now)
     trial = session.get(Trial, lease.trial_id)
     run = run_service.get_run(session, trial.run_id, for_update=True)
-    kind = get_kind(trial.robot_kind)
-    if not kind.fitness_min <= result.fitness <= kind.fitness_max:
-        raise InvalidInput(
-            f"fitness {result.fitness:g} is outside the range [{kind.fitness_min:g}, {kind.fitness_max:g}] "
-            f"declared by robot kind {kind.name}"
-        )
+    rk = run_service.run_kind(run)
+    low, high = rk.kind.fitness_range(rk.options)
+    if not low <= result.fitness <= high:
+        raise InvalidInput(f"fitness {result.fitness:g} is outside the range [{low:g}, {high:g}] declared by robot kind {rk.kind.name}")
     digest = result_digest(result)
 
     if lease.state == LeaseState.COMPLETED:
@@ -155,10 +154,9 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
         raise Conflict(f"lease {lease_id} already has a different result; the first one stands")
     if lease.state == LeaseState.FAILED:
         raise Conflict(f"lease {lease_id} was reported as failed; a result cannot follow")
-    if lease.state == LeaseState.EXPIRED and not (trial.state == TrialState.QUEUED and trial.attempt == lease.attempt):
-        raise Conflict(
-            f"lease {lease_id} expired and trial {trial.id} has since been {_taken_over(trial)}; this result is stale"
-        )
+    fresh_copies: list[Trial] = []
+    if lease.state == LeaseState.EXPIRED:
+        fresh_copies = _late_result_allowed(session, lease, trial)
 
     lease.state = lease.state.check_transition(LeaseState.COMPLETED)
     lease.result_digest = digest
@@ -169,17 +167,42 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     trial.robot_id = robot.id
     trial.lease_deadline = None
     trial.finished_at = now
+    for copy in fresh_copies:  # queued after the expiry failed this trial; the late result makes them moot
+        copy.state = copy.state.check_transition(TrialState.CANCELLED)
+        copy.finished_at = now
     individual = session.get(Individual, trial.individual_id)
     individual.fitness = result.fitness
     individual.fitness_source = FitnessSource.REAL
     individual.fitness_trials = 1
     individual.predicted_error = None  # no longer a prediction; predicted_fitness stays for accuracy
     individual.status = IndividualStatus.EVALUATED
-    run_service.settle_twins(session, individual)
     late = _was_late(lease)
     run_service.record_event(session, run, "result", {"fitness": result.fitness, "late": late}, trial=trial, lease_id=lease.id)
-    run_service.advance_if_generation_complete(session, run)
+    if individual.told:
+        # The optimizer was told "given up" already; the measurement is kept and
+        # shown (and counts for the run's best), but never told a second time.
+        run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
+        return RecordedResult(lease, trial, late)
+    run_service.settle_twins(session, individual)
+    run_service.advance(session, run)
     return RecordedResult(lease, trial, late)
+
+
+def _late_result_allowed(session: Session, lease: Lease, trial: Trial) -> list[Trial]:
+    """A result on an expired lease counts if nobody has taken the trial over since; else 409.
+
+    Taken over means leased again, or done.  When the expiry used up the
+    trial's last attempt the trial is failed; the result still counts then,
+    and any fresh copy still waiting in the queue is returned to be cancelled.
+    """
+    ours = trial.attempt == lease.attempt
+    if ours and trial.state == TrialState.QUEUED:
+        return []
+    if ours and trial.state == TrialState.FAILED:
+        copies = session.scalars(select(Trial).where(Trial.individual_id == trial.individual_id, Trial.id != trial.id)).all()
+        if all(c.state in (TrialState.QUEUED, TrialState.CANCELLED, TrialState.FAILED) and c.attempt == 0 for c in copies):
+            return [c for c in copies if c.state == TrialState.QUEUED]
+    raise Conflict(f"lease {lease.id} expired and trial {trial.id} has since been {_taken_over(trial)}; this result is stale")
 
 
 def _was_late(lease: Lease) -> bool:
@@ -190,7 +213,11 @@ def _was_late(lease: Lease) -> bool:
 def _taken_over(trial: Trial) -> str:
     if trial.state == TrialState.LEASED:
         return f"leased again (attempt {trial.attempt})"
-    return {TrialState.DONE: "completed by another lease", TrialState.QUEUED: "leased and released again"}.get(
+    return {
+        TrialState.DONE: "completed by another lease",
+        TrialState.QUEUED: "leased and released again",
+        TrialState.FAILED: "failed, and a fresh copy of it leased or measured",
+    }.get(
         trial.state, trial.state.value
     )
 

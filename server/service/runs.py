@@ -1,24 +1,45 @@
-"""Run lifecycle: create a run, breed generations, end it.  Connects the GA to the store.
+"""Run lifecycle: create a run, ask the optimizer for batches, tell it the outcomes, end the run.
 
-Every function takes an open write session; the caller owns the transaction,
-so "the last result of generation g arrives" and "generation g+1 is bred and
-queued" commit together or not at all.
+Connects any optimizer (``server/evolution/registry.py``) and any robot kind
+(``robot_kinds``) to the store.  Every function takes an open write session;
+the caller owns the transaction, so "the last result of a batch arrives",
+"the optimizer is told and its state saved" and "the next batch is queued"
+commit together or not at all.
+
+The flow for one batch:
+
+1. ``optimizer.ask(n)`` proposes candidates; each becomes an individual
+   (``number`` = the optimizer's number, ``batch`` = the ask's first number).
+2. The sampling plan decides who gets a real trial; trials are queued.
+3. Results settle individuals (measured, reused, predicted, or given up).
+4. When every individual of a batch is settled, the batch is told in one
+   ``tell``, the optimizer's state is saved, and the run either ends (the
+   optimizer's ``stop()``, or ``target_fitness`` by the run's direction) or
+   asks for more.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
-from sqlalchemy import func, select, update
+from sqlalchemy import case, func, select, update
 from sqlalchemy.orm import Session
 
-from evohil.kinds import get_kind
-from server.evolution import BitStringGA, GAConfig, Offspring
+from robot_kinds import RobotKind, get_kind
+from server.evolution.direction import Direction
+from server.evolution.genomes import GenomeSpace
+from server.evolution.optimizer import Candidate, Evaluation, Optimizer
+from server.evolution.registry import optimizer_class
 from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
-from server.evolution.surrogate import HammingDistance
-from server.schemas import RunConfig
-from server.service.errors import Conflict, NotFound
-from server.store.models import Individual, Run, Trial, TrialEvent, utcnow
+from server.service.errors import Conflict, InvalidInput, NotFound
+from server.store.models import Individual, Robot, Run, Trial, TrialEvent, utcnow
 from server.store.states import FitnessSource, IndividualStatus, RunState, TrialState
+
+OPTIMIZER_CACHE_KEY = "optimizer_cache"
 
 
 def trial_seed(run_seed: int, generation: int, index: int, copy: int = 0) -> int:
@@ -27,13 +48,73 @@ def trial_seed(run_seed: int, generation: int, index: int, copy: int = 0) -> int
     return int(state[0] & 0x7FFFFFFF)
 
 
-def optimizer_for(run: Run) -> BitStringGA:
-    return BitStringGA.from_state_dict(run.optimizer_state)
+@dataclass(frozen=True)
+class RunKind:
+    """A run's robot kind with the run's kind options: everything genome- and fitness-shaped."""
+
+    kind: RobotKind
+    options: dict[str, Any]
+
+    @property
+    def space(self) -> GenomeSpace:
+        return self.kind.genome_space(self.options)
+
+    def genome_value(self, key: str) -> Any:
+        """The stored genome text as its canonical JSON form."""
+        return self.space.from_key(key)
+
+    def decode(self, key: str) -> list[dict]:
+        return self.kind.decode(self.space.from_key(key), self.options)
 
 
-def create_run(session: Session, config: RunConfig, default_max_attempts: int) -> Run:
+def run_kind(run: Run) -> RunKind:
+    return RunKind(get_kind(run.robot_kind), run.config.get("kind_options", {}))
+
+
+# ---- the optimizer's state ---------------------------------------------------------------
+
+
+def load_optimizer(session: Session, run: Run) -> Optimizer:
+    """The run's optimizer as of its stored state.
+
+    Rebuilding CMA-ES replays every tell (see server/evolution/cmaes.py), so
+    live optimizers are kept in the database handle's cache, keyed by the
+    digest of the exact state they are in: a state from a rolled-back
+    transaction or another server process can never be mistaken for this one.
+    """
+    cache = session.info.get(OPTIMIZER_CACHE_KEY)
+    digest = _state_digest(run.optimizer_state)
+    optimizer = cache.take((run.id, digest)) if cache is not None else None
+    if optimizer is None:
+        optimizer = optimizer_class(run.optimizer).from_state_dict(run.optimizer_state, run_kind(run).space)
+    return optimizer
+
+
+def save_optimizer(session: Session, run: Run, optimizer: Optimizer) -> None:
+    state = optimizer.state_dict()
+    run.optimizer_state = state
+    cache = session.info.get(OPTIMIZER_CACHE_KEY)
+    if cache is not None:
+        cache.put((run.id, _state_digest(state)), optimizer)
+
+
+def _state_digest(state: dict) -> str:
+    return hashlib.sha256(json.dumps(state, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+# ---- creating a run ------------------------------------------------------------------------
+
+
+def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
+    """``config`` is a validated run config (server.schemas.RunConfig)."""
     kind = get_kind(config.robot_kind)
-    ga = BitStringGA(GAConfig(**config.ga.model_dump()), kind.genome_bits, config.seed)
+    options = config.kind_options
+    direction = kind.direction(options)
+    optimizer_type = optimizer_class(config.optimizer)
+    try:
+        optimizer = optimizer_type(getattr(config, optimizer_type.settings_field), kind.genome_space(options), direction, config.seed)
+    except ValueError as exc:  # e.g. a GA asked to search real vectors, x0 outside the box
+        raise InvalidInput(f"{config.optimizer} cannot run robot kind {kind.name}: {exc}") from exc
     filled = config.model_copy(
         update={
             "trial_seconds": config.trial_seconds or kind.trial_seconds_default,
@@ -45,7 +126,8 @@ def create_run(session: Session, config: RunConfig, default_max_attempts: int) -
         robot_kind=kind.name,
         optimizer=filled.optimizer,
         config=filled.model_dump(mode="json"),
-        optimizer_state=ga.state_dict(),
+        optimizer_state={},
+        direction=direction,
         state=RunState.RUNNING,
         generation=0,
         seed=filled.seed,
@@ -54,8 +136,9 @@ def create_run(session: Session, config: RunConfig, default_max_attempts: int) -
     )
     session.add(run)
     session.flush()
-    _enqueue_generation(session, run, 0, ga.initial_population(), parent_ids=[])
-    record_event(session, run, "run-created", {"population_size": ga.config.population_size})
+    _ask_and_enqueue(session, run, optimizer)
+    save_optimizer(session, run, optimizer)
+    record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": direction.value})
     return run
 
 
@@ -66,32 +149,76 @@ def get_run(session: Session, run_id: int, *, for_update: bool = False) -> Run:
     return run
 
 
-def _enqueue_generation(session: Session, run: Run, generation: int, offspring: list[Offspring], parent_ids: list[int]) -> None:
-    def parent(index: int | None) -> int | None:
-        return None if index is None else parent_ids[index]
+# ---- asking: candidates become individuals and trials ------------------------------------
 
-    individuals = [
-        Individual(
-            run_id=run.id,
-            generation=generation,
-            index_in_generation=index,
-            genome=child.genome,
-            parent_a_id=parent(child.parent_a),
-            parent_b_id=parent(child.parent_b),
-            operator=child.operator,
-            status=IndividualStatus.PENDING,
+
+def _robot_capacity(session: Session, run: Run) -> int:
+    """How many trials the run could have on robots at once: its kind's robots, less what is already out."""
+    robots = session.scalar(select(func.count()).select_from(Robot).where(Robot.kind == run.robot_kind)) or 0
+    out = session.scalar(
+        select(func.count()).select_from(Trial).where(Trial.run_id == run.id, Trial.state.in_([TrialState.QUEUED, TrialState.LEASED]))
+    )
+    return max(1, robots - out)
+
+
+def _ask_and_enqueue(session: Session, run: Run, optimizer: Optimizer) -> bool:
+    """Ask for as much work as the robots can take; False if the optimizer had nothing to give."""
+    candidates = optimizer.ask(_robot_capacity(session, run))
+    if not candidates:
+        return False
+    individuals = _store_candidates(session, run, candidates)
+    run.generation = max(run.generation, max(c.generation for c in candidates))
+    _enqueue_batch(session, run, individuals)
+    record_event(session, run, "batch-asked", {"generation": candidates[0].generation, "candidates": len(candidates), "first_number": candidates[0].number})
+    return True
+
+
+def _store_candidates(session: Session, run: Run, candidates: list[Candidate]) -> list[Individual]:
+    space = run_kind(run).space
+    wanted = {p for c in candidates for p in c.parents}
+    parent_ids = dict(
+        session.execute(select(Individual.number, Individual.id).where(Individual.run_id == run.id, Individual.number.in_(wanted))).all()
+    ) if wanted else {}
+    batch = candidates[0].number
+    individuals = []
+    for c in candidates:
+        parents = [parent_ids[p] for p in c.parents]
+        individuals.append(
+            Individual(
+                run_id=run.id,
+                number=c.number,
+                batch=batch,
+                generation=c.generation,
+                index_in_generation=c.index,
+                genome=space.key(space.validate(c.genome)),
+                parent_a_id=parents[0] if parents else None,
+                parent_b_id=parents[1] if len(parents) > 1 else None,
+                operator=c.operator,
+                status=IndividualStatus.PENDING,
+            )
         )
-        for index, child in enumerate(offspring)
-    ]
     session.add_all(individuals)
     session.flush()
+    return individuals
+
+
+def _enqueue_batch(session: Session, run: Run, individuals: list[Individual]) -> None:
     settings = sampling_settings(run)
     if not settings.enabled:
         # The seed's plain GA: every individual gets its own real trial.
         for individual in individuals:
             enqueue_trial(session, run, individual, copy=0)
         return
-    plan = plan_generation(generation, [i.genome for i in individuals], real_measurements(session, run.id), settings, distance_for(run))
+    rk = run_kind(run)
+    plan = plan_generation(
+        individuals[0].generation,
+        [i.genome for i in individuals],
+        real_measurements(session, run.id),
+        settings,
+        rk.kind.surrogate_distance(rk.options),
+        rk.space,
+        run.direction,
+    )
     _apply_plan(session, run, individuals, plan)
 
 
@@ -99,12 +226,8 @@ def sampling_settings(run: Run) -> SamplingSettings:
     return SamplingSettings(**run.config.get("surrogate", {}))
 
 
-def distance_for(run: Run) -> HammingDistance:
-    return HammingDistance(get_kind(run.robot_kind).genome_bits)
-
-
 def real_measurements(session: Session, run_id: int) -> dict[str, list[float]]:
-    """Genome -> every fitness a robot measured for it in this run (the surrogate's only training data)."""
+    """Genome key -> every fitness a robot measured for it in this run (the surrogate's only training data)."""
     rows = session.execute(
         select(Individual.genome, Trial.fitness)
         .join(Trial, Trial.individual_id == Individual.id)
@@ -152,11 +275,11 @@ def _set_fitness(individual: Individual, fitness: float, source: FitnessSource, 
 
 
 def settle_twins(session: Session, individual: Individual) -> None:
-    """Copies of a genome in the same generation wait for its one measurement, then share it."""
+    """Copies of a genome in the same batch wait for its one measurement, then share it."""
     twins = session.scalars(
         select(Individual).where(
             Individual.run_id == individual.run_id,
-            Individual.generation == individual.generation,
+            Individual.batch == individual.batch,
             Individual.genome == individual.genome,
             Individual.status == IndividualStatus.PENDING,
             Individual.id != individual.id,
@@ -171,7 +294,7 @@ def settle_twins(session: Session, individual: Individual) -> None:
 
 
 def _request_more_real_trials(session: Session, run: Run, individuals: list[Individual]) -> bool:
-    """Adaptive k: while the model ranks this generation poorly, measure the next ones in model order."""
+    """Adaptive k: while the model ranks this batch poorly, measure the next ones in model order."""
     settings = sampling_settings(run)
     if not (settings.enabled and settings.adaptive):
         return False
@@ -187,7 +310,7 @@ def _request_more_real_trials(session: Session, run: Run, individuals: list[Indi
     predicted = {i.index_in_generation: (i.predicted_fitness, i.predicted_error) for i in predicted_only}
     by_index = {i.index_in_generation: i for i in individuals}
     remaining, genomes_seen = [], set()
-    for index in acquisition_order(predicted, list(predicted)):
+    for index in acquisition_order(predicted, list(predicted), run.direction):
         if by_index[index].genome not in genomes_seen:  # one trial per genome; copies become twins
             genomes_seen.add(by_index[index].genome)
             remaining.append(index)
@@ -200,7 +323,7 @@ def _request_more_real_trials(session: Session, run: Run, individuals: list[Indi
         for individual in predicted_only:
             if individual.genome == measured.genome:  # the measured one, and its twins waiting for it
                 individual.fitness, individual.fitness_source, individual.status = None, None, IndividualStatus.PENDING
-    record_event(session, run, "adaptive-more-real", {"generation": run.generation, "added": len(batch), "pairs": len(pairs)})
+    record_event(session, run, "adaptive-more-real", {"generation": individuals[0].generation, "added": len(batch), "pairs": len(pairs)})
     return True
 
 
@@ -237,60 +360,86 @@ def handle_failed_trial(session: Session, run: Run, trial: Trial) -> None:
     individual.status = IndividualStatus.GIVEN_UP
     settle_twins(session, individual)
     record_event(session, run, "individual-given-up", {"individual_id": individual.id, "policy": policy, "copies": copies}, trial=trial)
-    advance_if_generation_complete(session, run)
+    advance(session, run)
 
 
-def advance_if_generation_complete(session: Session, run: Run) -> None:
-    """When every individual of the current generation is settled, end the run or breed the next one.
+# ---- telling: settled batches go back to the optimizer -----------------------------------
 
-    A generation can be settled the moment it is bred: with ``on_duplicate:
+
+def advance(session: Session, run: Run) -> None:
+    """Tell the optimizer every batch that is settled, then end the run or ask for more.
+
+    A batch can be settled the moment it is asked: with ``on_duplicate:
     reuse`` every genome may have been measured before, so it queues no trial
-    and no result will ever arrive to advance it.  So keep advancing until a
-    generation waits for a trial or the run ends (the bench found a run
-    stalled at generation 16 this way).
+    and no result will ever arrive to move it on.  So keep going until a batch
+    waits for a trial or the run ends (the bench found a run stalled at
+    generation 16 this way).
     """
     while _advance_once(session, run):
         pass
 
 
+def _settled_batches(session: Session, run: Run) -> list[int]:
+    # Called on every result: one grouped, indexed query answers "nothing to tell yet".
+    pending = func.sum(case((Individual.status == IndividualStatus.PENDING, 1), else_=0))
+    return list(
+        session.scalars(
+            select(Individual.batch)
+            .where(Individual.run_id == run.id, Individual.told.is_(False))
+            .group_by(Individual.batch)
+            .having(pending == 0)
+            .order_by(Individual.batch)
+        )
+    )
+
+
 def _advance_once(session: Session, run: Run) -> bool:
-    """One step of advance_if_generation_complete; True if it bred a generation to look at again."""
+    """One step of advance(); True if it asked for a batch to look at again."""
     if run.state.is_finished():
         return False
-    # Called on every result: answer "not yet" with one indexed count, not by loading the generation.
-    pending = session.scalar(
-        select(func.count())
-        .select_from(Individual)
-        .where(Individual.run_id == run.id, Individual.generation == run.generation, Individual.status == IndividualStatus.PENDING)
-    )
-    if pending:
+    batches = _settled_batches(session, run)
+    if not batches:
         return False
-    individuals = session.scalars(
-        select(Individual).where(Individual.run_id == run.id, Individual.generation == run.generation).order_by(Individual.index_in_generation)
-    ).all()
-    if _request_more_real_trials(session, run, individuals):
+    optimizer = None
+    for batch in batches:
+        individuals = session.scalars(
+            select(Individual).where(Individual.run_id == run.id, Individual.batch == batch).order_by(Individual.number)
+        ).all()
+        if _request_more_real_trials(session, run, individuals):
+            continue
+        optimizer = optimizer or load_optimizer(session, run)
+        optimizer.tell([Evaluation(i.number, told_fitness(i)) for i in individuals])
+        for individual in individuals:
+            individual.told = True
+    if optimizer is None:
         return False
-    evaluated = [ind for ind in individuals if ind.status == IndividualStatus.EVALUATED and ind.fitness is not None]
-    ga = optimizer_for(run)
-    best_real = best_real_fitness(session, run.id)
-    if not evaluated:
-        _finish(session, run, RunState.FAILED, f"generation {run.generation} has no evaluated individual: every trial failed")
-    elif run.target_fitness is not None and best_real is not None and best_real >= run.target_fitness:
-        _finish(session, run, RunState.COMPLETED, f"target fitness {run.target_fitness:g} reached ({best_real:g})")
-    elif run.generation + 1 >= ga.config.generations:
-        _finish(session, run, RunState.COMPLETED, f"generation limit {ga.config.generations} reached")
+    save_optimizer(session, run, optimizer)
+    stop = optimizer.stop()
+    best = best_real_fitness(session, run)
+    if stop is not None and stop.failed:
+        _finish(session, run, RunState.FAILED, stop.message)
+    elif run.target_fitness is not None and best is not None and run.direction.reaches(best, run.target_fitness):
+        _finish(session, run, RunState.COMPLETED, f"target fitness {run.target_fitness:g} reached ({best:g})")
+    elif stop is not None:
+        _finish(session, run, RunState.COMPLETED, stop.message)
     else:
-        offspring = ga.next_generation(run.generation, [i.genome for i in evaluated], [i.fitness for i in evaluated])
-        run.generation += 1
-        _enqueue_generation(session, run, run.generation, offspring, parent_ids=[i.id for i in evaluated])
-        record_event(session, run, "generation-bred", {"generation": run.generation, "parents": len(evaluated)})
-        return True
+        asked = _ask_and_enqueue(session, run, optimizer)
+        save_optimizer(session, run, optimizer)
+        return asked
     return False
 
 
-def best_real_fitness(session: Session, run_id: int) -> float | None:
+def told_fitness(individual: Individual) -> float | None:
+    """What the optimizer is told: the settled fitness (measured, reused or predicted), or None when given up."""
+    if individual.status == IndividualStatus.EVALUATED and individual.fitness is not None:
+        return individual.fitness
+    return None
+
+
+def best_real_fitness(session: Session, run: Run) -> float | None:
+    best = func.max if run.direction is Direction.MAXIMIZE else func.min
     return session.scalar(
-        select(func.max(Individual.fitness)).where(Individual.run_id == run_id, Individual.fitness_source == FitnessSource.REAL)
+        select(best(Individual.fitness)).where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL)
     )
 
 

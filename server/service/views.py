@@ -8,38 +8,43 @@ from collections import defaultdict
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
-from evohil.kinds import get_kind
 from server import schemas
+from server.evolution.direction import Direction
+from server.evolution.registry import optimizer_class
 from server.evolution.surrogate import kendall_tau
 from server.service.errors import NotFound
-from server.service.runs import get_run
+from server.service.runs import RunKind, get_run, run_kind
 from server.store.models import Individual, Lease, Robot, Run, Trial
 from server.store.states import FitnessSource, LeaseState, TrialState
 
 
 def run_view(session: Session, run: Run) -> schemas.RunView:
     counts = dict(session.execute(select(Trial.state, func.count()).where(Trial.run_id == run.id).group_by(Trial.state)).all())
+    best_first = Individual.fitness.desc() if run.direction is Direction.MAXIMIZE else Individual.fitness.asc()
     best = session.scalars(
         select(Individual)
         .where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL)
-        .order_by(Individual.fitness.desc(), Individual.id)
+        .order_by(best_first, Individual.id)
         .limit(1)
     ).first()
+    rk = run_kind(run)
     bred = session.scalar(select(func.count()).select_from(Individual).where(Individual.run_id == run.id))
     done_trials = counts.get(TrialState.DONE, 0)
     return schemas.RunView(
         id=run.id,
         name=run.name,
         robot_kind=run.robot_kind,
+        kind_options=rk.options,
         optimizer=run.optimizer,
+        direction=run.direction.value,
         state=run.state.value,
         generation=run.generation,
-        generations=run.config["ga"]["generations"],
+        generations=generation_limit(run),
         seed=run.seed,
         trial_seconds=run.trial_seconds,
         target_fitness=run.target_fitness,
         end_reason=run.end_reason,
-        best=schemas.BestIndividual(individual_id=best.id, generation=best.generation, genome=best.genome, fitness=best.fitness)
+        best=schemas.BestIndividual(individual_id=best.id, generation=best.generation, genome=rk.genome_value(best.genome), fitness=best.fitness)
         if best
         else None,
         trials=schemas.TrialCounts(**{state.value: n for state, n in counts.items()}),
@@ -50,6 +55,11 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         finished_at=run.finished_at,
         config=run.config,
     )
+
+
+def generation_limit(run: Run) -> int | None:
+    optimizer = optimizer_class(run.optimizer)
+    return optimizer.generation_limit_of(optimizer.settings_type(**run.config[optimizer.settings_field]))
 
 
 RANK_PAIRS = 50  # recent prediction/measurement pairs behind the reported accuracy
@@ -88,7 +98,7 @@ def list_runs(session: Session) -> list[schemas.RunView]:
 
 
 def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationStats]:
-    get_run(session, run_id)
+    run = get_run(session, run_id)
     individuals = session.scalars(select(Individual).where(Individual.run_id == run_id)).all()
     done_by_gen = dict(
         session.execute(
@@ -123,6 +133,7 @@ def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationSt
                 max=max(real) if real else None,
                 mean=sum(real) / len(real) if real else None,
                 min=min(real) if real else None,
+                best=run.direction.best(real),
                 real_trials=done_by_gen.get(gen, 0),
                 attempts=leases_by_gen.get(gen, 0),
             )
@@ -135,7 +146,8 @@ def generation_individuals(session: Session, run_id: int, generation: int) -> li
     individuals = session.scalars(
         select(Individual).where(Individual.run_id == run_id, Individual.generation == generation).order_by(Individual.index_in_generation)
     ).all()
-    return [individual_view(run, ind) for ind in individuals]
+    rk = run_kind(run)
+    return [individual_view(rk, ind) for ind in individuals]
 
 
 def one_individual(session: Session, run_id: int, individual_id: int) -> schemas.IndividualView:
@@ -143,16 +155,17 @@ def one_individual(session: Session, run_id: int, individual_id: int) -> schemas
     individual = session.get(Individual, individual_id)
     if individual is None or individual.run_id != run_id:
         raise NotFound(f"run {run_id} has no individual {individual_id}")
-    return individual_view(run, individual)
+    return individual_view(run_kind(run), individual)
 
 
-def individual_view(run: Run, ind: Individual) -> schemas.IndividualView:
+def individual_view(rk: RunKind, ind: Individual) -> schemas.IndividualView:
     return schemas.IndividualView(
         id=ind.id,
         generation=ind.generation,
         index=ind.index_in_generation,
-        genome=ind.genome,
-        decoded=get_kind(run.robot_kind).decode(ind.genome),
+        number=ind.number,
+        genome=rk.genome_value(ind.genome),
+        decoded=rk.decode(ind.genome),
         operator=ind.operator,
         parent_ids=[p for p in (ind.parent_a_id, ind.parent_b_id) if p is not None],
         status=ind.status.value,
@@ -161,6 +174,7 @@ def individual_view(run: Run, ind: Individual) -> schemas.IndividualView:
         predicted_fitness=ind.predicted_fitness,
         predicted_error=ind.predicted_error,
         real_trials=ind.fitness_trials,
+        told=ind.told,
     )
 
 

@@ -13,8 +13,10 @@ from __future__ import annotations
 
 import contextlib
 import threading
-from collections.abc import Iterator
+from collections import OrderedDict
+from collections.abc import Hashable, Iterator
 from pathlib import Path
+from typing import Any
 
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
@@ -52,6 +54,32 @@ def make_engine(url: str, *, immediate: bool = True) -> Engine:
     return create_engine(url, pool_pre_ping=True)
 
 
+class LiveObjectCache:
+    """A small LRU of live objects that are expensive to rebuild from their stored state.
+
+    The run service keeps optimizers here (CMA-ES rebuilds by replaying every
+    tell), keyed by the digest of the state they are in, so a key can only
+    ever find an object in exactly that state.  ``take`` removes the entry:
+    the caller mutates the object and ``put``s it back under its new key.
+    """
+
+    def __init__(self, max_entries: int = 64) -> None:
+        self._entries: OrderedDict[Hashable, Any] = OrderedDict()
+        self._max_entries = max_entries
+        self._lock = threading.Lock()
+
+    def take(self, key: Hashable) -> Any | None:
+        with self._lock:
+            return self._entries.pop(key, None)
+
+    def put(self, key: Hashable, value: Any) -> None:
+        with self._lock:
+            self._entries[key] = value
+            self._entries.move_to_end(key)
+            while len(self._entries) > self._max_entries:
+                self._entries.popitem(last=False)
+
+
 class Database:
     """Write sessions serialise (BEGIN IMMEDIATE); read sessions do not.
 
@@ -67,7 +95,9 @@ class Database:
         self._write_lock = threading.Lock()
         self.write_engine = make_engine(url, immediate=True)
         self.read_engine = make_engine(url, immediate=False)
-        self._write_sessions = sessionmaker(self.write_engine, expire_on_commit=False)
+        # Write sessions carry the process's live optimizers (see LiveObjectCache).
+        self.optimizer_cache = LiveObjectCache()
+        self._write_sessions = sessionmaker(self.write_engine, expire_on_commit=False, info={"optimizer_cache": self.optimizer_cache})
         self._read_sessions = sessionmaker(self.read_engine, expire_on_commit=False)
 
     @property

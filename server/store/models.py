@@ -5,9 +5,10 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import JSON, DateTime, Enum, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, UniqueConstraint
+from sqlalchemy import JSON, Boolean, DateTime, Enum, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, UniqueConstraint
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from server.evolution.direction import Direction
 from server.store.states import FitnessSource, IndividualStatus, LeaseState, RunState, TrialState
 
 
@@ -65,8 +66,11 @@ class Run(Base):
     optimizer: Mapped[str] = mapped_column(String(32))
     # The whole validated run config, as the operator sent it (with defaults filled in).
     config: Mapped[dict[str, Any]] = mapped_column(JSON)
-    # The optimizer's serialized state (for the GA: config, genome length, seed).
+    # The optimizer's state_dict(), rewritten after every tell in the same
+    # transaction as the result that caused it (plain JSON, never pickle).
     optimizer_state: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # Whether larger or smaller fitness is better: "best", curves, sampling order and target follow it.
+    direction: Mapped[Direction] = mapped_column(_enum(Direction), default=Direction.MAXIMIZE)
     state: Mapped[RunState] = mapped_column(_enum(RunState), default=RunState.RUNNING)
     generation: Mapped[int] = mapped_column(Integer, default=0)
     seed: Mapped[int] = mapped_column(Integer)
@@ -81,13 +85,24 @@ class Run(Base):
 
 
 class Individual(Base):
+    """One candidate the optimizer asked for."""
+
     __tablename__ = "individuals"
-    __table_args__ = (UniqueConstraint("run_id", "generation", "index_in_generation"),)
+    __table_args__ = (
+        UniqueConstraint("run_id", "generation", "index_in_generation"),
+        UniqueConstraint("run_id", "number", name="uq_individuals_run_number"),
+        Index("ix_individuals_run_batch", "run_id", "batch"),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), index=True)
+    # The optimizer's candidate number, and the ask it came from (the number of
+    # the ask's first candidate): a batch is told when all of it is settled.
+    number: Mapped[int] = mapped_column(Integer)
+    batch: Mapped[int] = mapped_column(Integer)
     generation: Mapped[int] = mapped_column(Integer)
     index_in_generation: Mapped[int] = mapped_column(Integer)
+    # The genome space's canonical text (GenomeSpace.key): bits as they are, vectors as JSON.
     genome: Mapped[str] = mapped_column(Text)
     parent_a_id: Mapped[int | None] = mapped_column(ForeignKey("individuals.id"), nullable=True)
     parent_b_id: Mapped[int | None] = mapped_column(ForeignKey("individuals.id"), nullable=True)
@@ -102,6 +117,9 @@ class Individual(Base):
     # measurement replaces it so the model's accuracy can be judged.
     predicted_fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
     predicted_error: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # Its fitness (or "given up") has been told to the optimizer; a result
+    # arriving after that is stored and shown, never told again.
+    told: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     run: Mapped[Run] = relationship(back_populates="individuals")

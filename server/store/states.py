@@ -75,7 +75,9 @@ _TRANSITIONS: dict[type, dict] = {
         # LEASED -> CANCELLED: the run was cancelled while a robot held the trial.
         TrialState.LEASED: {TrialState.DONE, TrialState.QUEUED, TrialState.FAILED, TrialState.CANCELLED},
         TrialState.DONE: set(),
-        TrialState.FAILED: set(),
+        # FAILED -> DONE: the late result of the lease whose expiry used up the
+        # last attempt, when nobody has measured the individual since.
+        TrialState.FAILED: {TrialState.DONE},
         TrialState.CANCELLED: set(),
     },
     LeaseState: {

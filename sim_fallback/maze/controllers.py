@@ -3,7 +3,7 @@ encode_genome() so they stay valid whatever the genome layout becomes."""
 
 from __future__ import annotations
 
-from evohil.kinds.rcx_wallfollower import GENOME_STATES, MotorDirection, SensorState, encode_genome
+from robot_kinds.rcx_wallfollower import GENOME_STATES, MotorDirection, SensorState, encode_genome
 
 F, R, X = MotorDirection.FORWARD, MotorDirection.REVERSE, MotorDirection.FLOAT
 S = SensorState

@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import random
 
-from evohil.kinds.rcx_wallfollower import TouchReadings
+from robot_kinds.rcx_wallfollower import TouchReadings
 
 from . import robot as rb
 from .sim import _Groups, _groups_for, trial_conditions

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import math
 
-from evohil.kinds.rcx_wallfollower import MotorDirection, TRIAL_SECONDS_DEFAULT
+from robot_kinds.rcx_wallfollower import MotorDirection, TRIAL_SECONDS_DEFAULT
 
 BODY_LENGTH_CM = 15.0
 BODY_WIDTH_CM = 12.0

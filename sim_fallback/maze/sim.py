@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 from typing import Callable, Iterable
 
-from evohil.kinds.rcx_wallfollower import (
+from robot_kinds.rcx_wallfollower import (
     DEFAULT_ACTION,
     SensorState,
     StateAction,

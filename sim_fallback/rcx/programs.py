@@ -13,7 +13,7 @@ the genome is compiled in rather than written by the PC.
 
 from __future__ import annotations
 
-from evohil.kinds.rcx_wallfollower import MotorDirection, SensorState, controller_table
+from robot_kinds.rcx_wallfollower import MotorDirection, SensorState, controller_table
 
 from . import wiring
 

@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import math
 
-from evohil.kinds.rcx_wallfollower import TouchReadings
+from robot_kinds.rcx_wallfollower import TouchReadings
 from robot_clients.rcx.bridge_map import load_bridge_map
 from sim_fallback.maze.robot import CM_PER_COUNT
 

@@ -1,9 +1,10 @@
 """Robot kind ``rcx-wallfollower``: the tactile LEGO RCX of the seed
 (rcx-tactile-wall-following-ga-lwr.txt, sections 4-6).
 
-This module is the single definition of the kind.  The server, the robot
-daemon, the simulators and (later) the NQC exporter import it; none of them
-keeps a copy of the layout.
+This module is the single definition of the kind (``KIND`` at the bottom keeps
+the :class:`~robot_kinds.base.RobotKind` contract).  The server, the robot
+daemon, the simulators, the firmware map and the NQC exporter import it; none
+of them keeps a copy of the layout.
 
 Genome layout (64 bits, a string of '0'/'1', index 0 first):
 
@@ -46,6 +47,12 @@ from __future__ import annotations
 
 import enum
 from dataclasses import dataclass
+from typing import Any
+
+from robot_kinds.base import Options, RobotKind
+from server.evolution.direction import Direction
+from server.evolution.genomes import BitStrings, GenomeError
+from server.evolution.surrogate import Distance, HammingDistance
 
 KIND_NAME = "rcx-wallfollower"
 
@@ -58,7 +65,8 @@ TRIAL_SECONDS_DEFAULT = 50.0  # seed section 6: "a period of 50 seconds"
 # forwards or backwards, so anything beyond +/-1500 is a corrupted report.
 FITNESS_MIN = -1500.0
 FITNESS_MAX = 1500.0
-FITNESS_IS_MAXIMISED = True
+DIRECTION = Direction.MAXIMIZE  # the tail wheel's count: further along the wall is better
+GENOME_SPACE = BitStrings(GENOME_BITS)
 
 
 class MotorDirection(enum.Enum):
@@ -193,19 +201,8 @@ DEFAULT_ACTION = StateAction(
 )
 
 
-class GenomeError(ValueError):
-    """A genome that is not a valid rcx-wallfollower bit string."""
-
-
 def validate_genome(genome: str) -> str:
-    if not isinstance(genome, str):
-        raise GenomeError(f"genome must be a string of '0'/'1', got {type(genome).__name__}")
-    if len(genome) != GENOME_BITS:
-        raise GenomeError(f"genome must have {GENOME_BITS} bits, got {len(genome)}")
-    bad = set(genome) - {"0", "1"}
-    if bad:
-        raise GenomeError(f"genome may contain only '0' and '1', found {sorted(bad)!r}")
-    return genome
+    return GENOME_SPACE.validate(genome)
 
 
 def delays_ms(s4: int, s5: int, s6: int, s7: int, s8: int) -> tuple[int, int]:
@@ -277,3 +274,38 @@ def format_table(genome: str) -> str:
             f"{row.right.direction.value:<6}{row.right.delay_ms:>5} ms"
         )
     return "\n".join(lines)
+
+
+class RcxWallFollower(RobotKind):
+    name = KIND_NAME
+    description = "LEGO RCX tactile wall-follower: 64-bit sensor-state -> motor-action table, tail-wheel rotation count after the trial"
+    trial_seconds_default = TRIAL_SECONDS_DEFAULT
+    display_columns = (
+        ("state", "state"),
+        ("label", "sensor state"),
+        ("left_direction", "left"),
+        ("left_delay_ms", "left ms"),
+        ("right_direction", "right"),
+        ("right_delay_ms", "right ms"),
+    )
+
+    def genome_space(self, options: Options) -> BitStrings:
+        return GENOME_SPACE
+
+    def direction(self, options: Options) -> Direction:
+        return DIRECTION
+
+    def fitness_range(self, options: Options) -> tuple[float, float]:
+        return FITNESS_MIN, FITNESS_MAX
+
+    def surrogate_distance(self, options: Options) -> Distance:
+        return HammingDistance(GENOME_BITS)  # seed eq. 2
+
+    def decode(self, genome: Any, options: Options) -> list[dict[str, Any]]:
+        return [row.as_row() for row in decode_genome(genome)]
+
+    def format_table(self, genome: Any, options: Options) -> str:
+        return format_table(genome)
+
+
+KIND = RcxWallFollower()

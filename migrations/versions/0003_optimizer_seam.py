@@ -1,0 +1,93 @@
+"""optimizer seam: run direction, candidate number and batch, told flag; GA state in the new form
+
+Revision ID: 0003
+Revises: 0002
+Create Date: 2026-12-16
+
+Runs written before this revision are bit-string GA runs, maximised.  Their
+individuals get number = their place in (generation, index) order and batch
+= the number of their generation's first individual; every generation before
+the run's current one has been told.  The GA's stored state is rewritten in
+the new form (the evaluated parents of the last generation told, the
+generation out waiting), so a run in progress carries on breeding exactly
+what it would have bred.
+"""
+from alembic import op
+import sqlalchemy as sa
+
+revision = "0003"
+down_revision = "0002"
+branch_labels = None
+depends_on = None
+
+
+def upgrade() -> None:
+    with op.batch_alter_table("runs", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("direction", sa.Enum("maximize", "minimize", name="direction", native_enum=False, length=16), nullable=False, server_default="maximize"))
+    with op.batch_alter_table("individuals", schema=None) as batch_op:
+        batch_op.add_column(sa.Column("number", sa.Integer(), nullable=False, server_default="0"))
+        batch_op.add_column(sa.Column("batch", sa.Integer(), nullable=False, server_default="0"))
+        batch_op.add_column(sa.Column("told", sa.Boolean(), nullable=False, server_default=sa.false()))
+    _backfill(op.get_bind())
+    with op.batch_alter_table("individuals", schema=None) as batch_op:
+        batch_op.create_unique_constraint("uq_individuals_run_number", ["run_id", "number"])
+        batch_op.create_index("ix_individuals_run_batch", ["run_id", "batch"], unique=False)
+
+
+def _backfill(bind) -> None:
+    runs = bind.execute(sa.text("SELECT id, generation, optimizer_state, state FROM runs")).all()
+    for run_id, current, state, run_state in runs:
+        rows = bind.execute(
+            sa.text("SELECT id, generation, index_in_generation, genome, status, fitness FROM individuals WHERE run_id = :r ORDER BY generation, index_in_generation"),
+            {"r": run_id},
+        ).all()
+        first_of: dict[int, int] = {}
+        for number, (ind_id, generation, _index, _genome, _status, _fitness) in enumerate(rows):
+            first_of.setdefault(generation, number)
+            told = generation < current
+            bind.execute(
+                sa.text("UPDATE individuals SET number = :n, batch = :b, told = :t WHERE id = :i"),
+                {"n": number, "b": first_of[generation], "t": told, "i": ind_id},
+            )
+        _rewrite_ga_state(bind, run_id, current, state, rows, run_state)
+
+
+def _rewrite_ga_state(bind, run_id, current, state, rows, run_state) -> None:
+    import json
+
+    state = json.loads(state) if isinstance(state, str) else state
+    if not state or "settings" in state:
+        return
+    numbered = list(enumerate(rows))
+    parents = [
+        [number, genome, fitness]
+        for number, (_i, generation, _x, genome, status, fitness) in numbered
+        if generation == current - 1 and status == "evaluated" and fitness is not None
+    ]
+    waiting = {str(number): {"genome": genome, "index": index} for number, (_i, generation, index, genome, _s, _f) in numbered if generation == current}
+    finished = run_state in ("completed", "cancelled", "failed")
+    new = {
+        "optimizer": "bitstring-ga",
+        "settings": state["config"],
+        "genome_bits": state["genome_bits"],
+        "direction": "maximize",
+        "seed": state["seed"],
+        "generation": current,
+        "next_number": len(rows),
+        "waiting": {} if finished else waiting,
+        "told": {},
+        "parents": parents,
+        "stop": {"message": "run ended before the optimizer seam", "failed": False} if finished else None,
+    }
+    bind.execute(sa.text("UPDATE runs SET optimizer_state = :s WHERE id = :r"), {"s": json.dumps(new), "r": run_id})
+
+
+def downgrade() -> None:
+    with op.batch_alter_table("individuals", schema=None) as batch_op:
+        batch_op.drop_index("ix_individuals_run_batch")
+        batch_op.drop_constraint("uq_individuals_run_number", type_="unique")
+        batch_op.drop_column("told")
+        batch_op.drop_column("batch")
+        batch_op.drop_column("number")
+    with op.batch_alter_table("runs", schema=None) as batch_op:
+        batch_op.drop_column("direction")

@@ -1,0 +1,97 @@
+"""The contract every robot kind keeps.  A kind is defined once, in its own module.
+
+The server, the robot daemon, the simulators, the exporters, the CLI and the
+web page all take what a kind is from its :class:`RobotKind`; none of them
+keeps a copy.  A kind imports only the pure evolution core beneath it
+(genome spaces, distances, directions), never the server, the clients or
+the CLI above it.
+
+Rules for a kind:
+
+* ``name`` is the kind's id in the API and the registry (``robot_kinds.KINDS``).
+* ``parse_options(raw)`` validates the run's ``kind_options`` (an experiment
+  preset, a problem size) and returns them in canonical form; everything
+  else takes the canonical options.  An unknown or bad option raises
+  ``ValueError`` naming it.  A kind without options accepts only ``{}``.
+* ``genome_space(options)`` is the genome's space; its canonical JSON form is
+  what the API shows and what a robot receives.  ``validate_genome`` raises
+  :class:`~server.evolution.genomes.GenomeError` naming the bad field.
+* ``direction(options)`` says whether the fitness is maximised or
+  minimised, and ``fitness_range(options)`` the finite range a real
+  measurement can have; a report outside it is corrupt and refused.
+* ``surrogate_distance(options)`` is the LWR model's distance over genomes.
+* ``decode(genome, options)`` gives rows for display (a list of dicts whose
+  keys are ``display_columns``); ``format_table`` the same as plain text.
+* Methods are pure: no I/O, no global state.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any, ClassVar, Mapping
+
+from server.evolution.direction import Direction
+from server.evolution.genomes import GenomeSpace
+from server.evolution.surrogate import Distance
+
+Options = Mapping[str, Any]
+
+
+class RobotKind(ABC):
+    name: ClassVar[str]
+    #: one line for operators
+    description: ClassVar[str]
+    trial_seconds_default: ClassVar[float]
+    #: (key, label) of the columns of decode()'s rows, in display order
+    display_columns: ClassVar[tuple[tuple[str, str], ...]]
+
+    def parse_options(self, raw: Options | None) -> dict[str, Any]:
+        if raw:
+            raise ValueError(f"robot kind {self.name} takes no kind_options, got {', '.join(sorted(raw))}")
+        return {}
+
+    @abstractmethod
+    def genome_space(self, options: Options) -> GenomeSpace: ...
+
+    @abstractmethod
+    def direction(self, options: Options) -> Direction: ...
+
+    @abstractmethod
+    def fitness_range(self, options: Options) -> tuple[float, float]: ...
+
+    @abstractmethod
+    def surrogate_distance(self, options: Options) -> Distance: ...
+
+    @abstractmethod
+    def decode(self, genome: Any, options: Options) -> list[dict[str, Any]]: ...
+
+    def validate_genome(self, genome: Any, options: Options, field: str = "genome") -> Any:
+        return self.genome_space(options).validate(genome, field)
+
+    def format_table(self, genome: Any, options: Options) -> str:
+        """Plain-text table of decode()'s rows."""
+        rows = self.decode(genome, options)
+        cells = [[label for _, label in self.display_columns]] + [[_cell(row.get(key)) for key, _ in self.display_columns] for row in rows]
+        widths = [max(len(line[i]) for line in cells) for i in range(len(self.display_columns))]
+        lines = ["  ".join(c.ljust(w) for c, w in zip(line, widths)).rstrip() for line in cells]
+        lines.insert(1, "-" * len(lines[0]))
+        return "\n".join(lines)
+
+    def describe(self, options: Options) -> dict[str, Any]:
+        low, high = self.fitness_range(options)
+        return {
+            "name": self.name,
+            "description": self.description,
+            "genome": self.genome_space(options).describe(),
+            "direction": self.direction(options).value,
+            "fitness_min": low,
+            "fitness_max": high,
+            "trial_seconds_default": self.trial_seconds_default,
+            "display_columns": [{"key": k, "label": label} for k, label in self.display_columns],
+        }
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    return "" if value is None else str(value)

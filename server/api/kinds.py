@@ -1,0 +1,51 @@
+"""Robot kinds: what each kind's genome, fitness and display look like; checking a genome against a kind."""
+
+from __future__ import annotations
+
+import json
+
+from fastapi import APIRouter, Depends, Query
+
+from robot_kinds import KINDS, get_kind
+from server import schemas
+from server.api.deps import require_operator
+from server.service.errors import InvalidInput
+
+router = APIRouter(prefix="/api/v1/kinds", tags=["kinds"], dependencies=[Depends(require_operator)])
+
+
+def _view(name: str, raw_options: dict) -> schemas.KindView:
+    kind = get_kind(name)
+    try:
+        options = kind.parse_options(raw_options)
+    except ValueError as exc:
+        raise InvalidInput(str(exc)) from exc
+    return schemas.KindView(kind_options=options, **kind.describe(options))
+
+
+@router.get("", response_model=list[schemas.KindView], summary="Robot kinds, with their default options")
+def list_kinds() -> list[schemas.KindView]:
+    return [_view(name, {}) for name in sorted(KINDS)]
+
+
+@router.get("/{name}", response_model=schemas.KindView, summary="One robot kind")
+def show_kind(name: str, kind_options: str = Query("{}", description="the kind's options as JSON, e.g. {\"dimension\": 7}")) -> schemas.KindView:
+    try:
+        raw = json.loads(kind_options)
+    except json.JSONDecodeError as exc:
+        raise InvalidInput(f"kind_options is not JSON: {exc}") from exc
+    if not isinstance(raw, dict):
+        raise InvalidInput("kind_options must be a JSON object")
+    return _view(name, raw)
+
+
+@router.post("/{name}/decode", response_model=schemas.GenomeDecoded, summary="Check a genome against a kind and decode it")
+def decode_genome(name: str, body: schemas.GenomeCheck) -> schemas.GenomeDecoded:
+    """A malformed genome gets 422 naming the field that is wrong (``genome[3]: must be finite``)."""
+    kind = get_kind(name)
+    try:
+        options = kind.parse_options(body.kind_options)
+    except ValueError as exc:
+        raise InvalidInput(str(exc)) from exc
+    genome = kind.validate_genome(body.genome, options)
+    return schemas.GenomeDecoded(kind=kind.name, genome=genome, key=kind.genome_space(options).key(genome), decoded=kind.decode(genome, options))

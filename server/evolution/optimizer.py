@@ -1,0 +1,123 @@
+"""The optimizer seam: ask/tell over any genome space, in the style of pycma's ``OOOptimizer``.
+
+Pure code, no I/O.  The run service is the only caller; it stores what the
+optimizer asks for, runs trials, and tells it the outcome.  The rules every
+optimizer keeps (tests/test_optimizers.py checks them for each one):
+
+* ``ask(n)`` proposes new candidates.  ``n`` is how many the service could
+  put on robots now; an optimizer with a natural batch (a GA's generation,
+  CMA-ES's lambda) returns its whole batch, or nothing while the last batch
+  has not been told.  A steady-state optimizer may return one or two.
+* Every candidate is told exactly once, with its fitness or as given up
+  (``Evaluation(number, None)``: every trial of it failed).  Tells may come
+  in any order and in parts.  Telling an unknown or already told candidate
+  raises ``ValueError`` and changes nothing.
+* ``stop()`` is ``None`` while the optimizer wants to go on, else a
+  :class:`StopReason`; after it, ``ask`` returns nothing.
+* Fitness is compared by the optimizer's :class:`Direction`.
+* ``state_dict()`` is plain JSON (no pickle: loading a database row must
+  never run code).  ``from_state_dict(state, space)`` rebuilds an optimizer
+  whose every future ask equals the original's, bit for bit.  The service
+  saves the state after every tell, in the transaction of the result that
+  caused it.
+* Randomness comes only from the seed given at construction.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar, Sequence
+
+from server.evolution.direction import Direction
+from server.evolution.genomes import GenomeSpace
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One proposed genome and how it was made."""
+
+    number: int  # the optimizer's running number, unique within a run (0, 1, 2, ...)
+    genome: Any  # the space's canonical JSON form
+    operator: str
+    generation: int  # the optimizer's generation, for curves; a steady-state optimizer counts its own
+    index: int  # position within that generation
+    parents: tuple[int, ...] = ()  # numbers of earlier candidates
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    number: int
+    fitness: float | None  # None: given up
+
+    @property
+    def given_up(self) -> bool:
+        return self.fitness is None
+
+
+@dataclass(frozen=True)
+class StopReason:
+    message: str
+    failed: bool = False  # the run cannot go on (e.g. every candidate given up), as opposed to done
+
+    def __str__(self) -> str:
+        return self.message
+
+
+class Optimizer(ABC):
+    #: the name a run config selects it by (``"optimizer": "cmaes"``)
+    name: ClassVar[str]
+    #: the run config key holding its settings (``"cmaes": {...}``), and their frozen dataclass
+    settings_field: ClassVar[str]
+    settings_type: ClassVar[type]
+    #: the genome spaces it can search
+    spaces: ClassVar[tuple[type[GenomeSpace], ...]]
+
+    def __init__(self, settings: Any, space: GenomeSpace, direction: Direction, seed: int) -> None:
+        if not isinstance(space, self.spaces):
+            accepted = ", ".join(s.representation for s in self.spaces)
+            raise ValueError(f"optimizer {self.name} searches {accepted} genomes, not {space.representation}")
+        self.settings, self.space, self.direction, self.seed = settings, space, direction, seed
+
+    @abstractmethod
+    def ask(self, n: int) -> list[Candidate]: ...
+
+    @abstractmethod
+    def tell(self, results: Sequence[Evaluation]) -> None: ...
+
+    @abstractmethod
+    def stop(self) -> StopReason | None: ...
+
+    @property
+    @abstractmethod
+    def generation(self) -> int:
+        """The generation the optimizer is in now (the one being asked or awaiting tells)."""
+
+    @property
+    def generation_limit(self) -> int | None:
+        """At most this many generations, where the optimizer has such a limit."""
+        return self.generation_limit_of(self.settings)
+
+    @classmethod
+    def generation_limit_of(cls, settings: Any) -> int | None:
+        return None
+
+    @abstractmethod
+    def state_dict(self) -> dict[str, Any]: ...
+
+    @classmethod
+    @abstractmethod
+    def from_state_dict(cls, state: dict[str, Any], space: GenomeSpace) -> "Optimizer": ...
+
+
+def check_tells(results: Sequence[Evaluation], waiting: set[int]) -> None:
+    """Refuse, before anything changes, a tell of a candidate that is not waiting for one."""
+    numbers = [r.number for r in results]
+    if len(set(numbers)) != len(numbers):
+        raise ValueError("the same candidate is told twice in one tell")
+    unknown = [n for n in numbers if n not in waiting]
+    if unknown:
+        raise ValueError(f"candidate(s) {unknown} are not waiting for a tell (unknown, or told already)")
+    for r in results:
+        if r.fitness is not None and not (isinstance(r.fitness, (int, float)) and r.fitness == r.fitness and abs(r.fitness) != float("inf")):
+            raise ValueError(f"candidate {r.number}: fitness must be a finite number or None (given up)")
