@@ -79,7 +79,8 @@ def cmd_run_show(args: argparse.Namespace) -> int:
 def cmd_run_list(args: argparse.Namespace) -> int:
     for run in _operator_client(args).list_runs():
         best = run["best"]["fitness"] if run["best"] else None
-        print(f"{run['id']:>4}  {run['state']:<10} gen {run['generation'] + 1:>3}/{run['generations']:<3} best {best}  {run['name']}")
+        limit = run["generations"] if run["generations"] is not None else "-"
+        print(f"{run['id']:>4}  {run['state']:<10} {run['optimizer']:<13} gen {run['generation'] + 1:>3}/{limit:<3} best {best}  {run['name']}")
     return 0
 
 

@@ -2,16 +2,22 @@
 
 from __future__ import annotations
 
+import json
+
 from robot_kinds import get_kind
 
 CHART_WIDTH = 40
 
 
-def format_generation_table(generations: list[dict]) -> str:
+def format_generation_table(generations: list[dict], direction: str = "maximize") -> str:
     """Max / mean / min per generation with a bar chart, like the seed's Fig. 3.
 
-    In the bars, '#' runs to the mean and '=' on to the max.
+    In the bars, '#' runs to the mean and '=' on to the max.  A minimised
+    fitness (CMA-ES on a test function falls by orders of magnitude) gets
+    the best value per generation on a log scale instead.
     """
+    if direction == "minimize":
+        return _minimised_table(generations)
     finished = [g for g in generations if g["max"] is not None]
     top = max((g["max"] for g in finished), default=0.0)
     scale = CHART_WIDTH / top if top > 0 else 0.0
@@ -27,13 +33,28 @@ def format_generation_table(generations: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def _minimised_table(generations: list[dict]) -> str:
+    import math
+
+    lines = [f"{'gen':>4} {'best (min)':>12} {'mean':>12} {'trials':>7}  log10(best) from -12 ('#')"]
+    for g in generations:
+        if g["min"] is None:
+            lines.append(f"{g['generation']:>4} {'-':>12} {'-':>12} {g['real_trials']:>7}")
+            continue
+        best = g["min"]
+        bar = "#" * max(0, round((math.log10(best) + 12) * 2)) if best > 0 else ""
+        lines.append(f"{g['generation']:>4} {best:>12.4g} {g['mean']:>12.4g} {g['real_trials']:>7}  {bar}")
+    return "\n".join(lines)
+
+
 def format_best(run: dict) -> str:
     best = run.get("best")
     if not best:
         return "no individual has a measured fitness yet"
     kind = get_kind(run["robot_kind"])
-    header = f"best individual {best['individual_id']} (generation {best['generation']}), fitness {best['fitness']:g}\ngenome {best['genome']}\n"
-    return header + kind.module.format_table(best["genome"])
+    genome = best["genome"] if isinstance(best["genome"], str) else json.dumps(best["genome"])
+    header = f"best individual {best['individual_id']} (generation {best['generation']}), fitness {best['fitness']:g} ({run['direction']}d)\ngenome {genome}\n"
+    return header + kind.format_table(best["genome"], run.get("kind_options", {}))
 
 
 def format_surrogate(status: dict) -> str:
@@ -65,14 +86,20 @@ def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None 
     counts = ", ".join(f"{n} {state}" for state, n in run["trials"].items() if n)
     lines = [
         f"run {run['id']} {run['name']!r}: {run['state']}" + (f" ({run['end_reason']})" if run["end_reason"] else ""),
-        f"kind {run['robot_kind']}, optimizer {run['optimizer']}, seed {run['seed']}, {run['trial_seconds']:g} s trials",
-        f"at generation {run['generation']} of 0..{run['generations'] - 1}; real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
+        f"kind {run['robot_kind']}{_options(run)}, optimizer {run['optimizer']} ({run['direction']}), seed {run['seed']}, {run['trial_seconds']:g} s trials",
+        f"at generation {run['generation']}" + (f" of 0..{run['generations'] - 1}" if run["generations"] else "")
+        + f"; real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
         f"trials: {counts or 'none'}",
         format_surrogate(run["surrogate"]),
         *([format_in_flight(in_flight)] if in_flight is not None else []),
         "",
-        format_generation_table(generations),
+        format_generation_table(generations, run["direction"]),
         "",
         format_best(run),
     ]
     return "\n".join(lines)
+
+
+def _options(run: dict) -> str:
+    options = run.get("kind_options") or {}
+    return f" {json.dumps(options, separators=(',', ':'))}" if options else ""

@@ -5,6 +5,13 @@ each backend lives in its own module under ``robot_clients/backends/`` and is
 chosen by name (see :mod:`robot_clients.backends`).  A backend knows how to
 get a genome onto its robot, run one timed trial and read the fitness back;
 it knows nothing about the server, leases or retries.
+
+Options come from the command line as ``-o KEY=VALUE`` and are converted to
+the types of the backend's ``__init__`` annotations in one place
+(:mod:`robot_clients.backend_options`); a backend declares typed keyword
+arguments and never parses strings.  A backend is a context manager, as
+python-can's ``BusABC`` is: ``with create_backend(...) as backend`` closes
+the link however the block ends.
 """
 
 from __future__ import annotations
@@ -25,10 +32,11 @@ class TrialSpec:
     trial_id: int
     lease_id: int
     robot_kind: str
-    genome: str
+    genome: Any  # the kind's canonical JSON form (bits, a list of floats, ...)
     trial_seconds: float
     trial_seed: int
     decoded: list[dict[str, Any]] = field(default_factory=list)
+    kind_options: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -65,3 +73,9 @@ class RobotBackend(abc.ABC):
 
     def close(self) -> None:
         """Release the link.  Safe to call more than once."""
+
+    def __enter__(self) -> "RobotBackend":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -168,7 +168,7 @@ class RobotDaemon:
             self.backend.close()
             raise FatalDaemonError(f"backend {self.backend.name} could not connect to its robot: {exc}") from exc
         log.info("backend connected: %s", info)
-        try:
+        with self.backend:  # closed however the loop ends
             while not self.stop_requested.is_set():
                 self.flush_outbox()
                 if max_trials is not None and self.stats.trials_run >= max_trials:
@@ -190,8 +190,6 @@ class RobotDaemon:
                     self._sleep(self.idle_poll_seconds)
                     continue
                 self.run_leased_trial(lease)
-        finally:
-            self.backend.close()
         return self.stats
 
     def _wait_after_trouble(self, why: str) -> None:
@@ -210,6 +208,7 @@ class RobotDaemon:
             trial_seconds=lease["trial_seconds"],
             trial_seed=lease["trial_seed"],
             decoded=lease.get("decoded", []),
+            kind_options=lease.get("kind_options", {}),
         )
         if trial.robot_kind not in self.backend.kinds:
             self._report(self.outbox.put(trial.lease_id, "failure", {"reason": f"backend {self.backend.name} cannot run kind {trial.robot_kind}"}))

@@ -93,7 +93,7 @@ def test_sensor_state_priority_bumpers_before_antennas():
 
 def test_kind_registry_decodes_to_table_rows():
     kind = get_kind("rcx-wallfollower")
-    rows = kind.decode(encode_genome(SEED_TABLE_1))
+    rows = kind.decode(encode_genome(SEED_TABLE_1), {})
     assert rows[2] == {
         "state": "S3", "label": "left bumper",
         "left_direction": "fwd", "left_delay_ms": 40, "right_direction": "rev", "right_delay_ms": 70,

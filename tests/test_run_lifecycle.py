@@ -65,7 +65,10 @@ def test_run_ends_early_at_the_target_fitness(api):
 def test_bad_run_configs_get_422_with_a_clear_message(api):
     for config, fragment in [
         ({"robot_kind": "toaster"}, "unknown robot kind"),
-        ({"ga": {"population_size": 1}}, "greater than or equal to 2"),
+        ({"ga": {"population_size": 1}}, "population_size must be in [2, 10000]"),
+        ({"ga": {"elitism": 10}}, "elitism must be in [0, population_size)"),
+        ({"optimizer": "simulated-annealing"}, "optimizer must be one of: bitstring-ga, cmaes"),
+        ({"optimizer": "cmaes"}, "cannot run robot kind rcx-wallfollower"),
         ({"populaton": 10}, "extra inputs"),
         ({"target_fitness": float("inf")}, "finite"),
     ]:

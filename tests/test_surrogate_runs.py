@@ -175,5 +175,5 @@ def test_a_generation_made_only_of_genomes_measured_before_does_not_stall_the_ru
     assert shown["state"] == "completed" and shown["generation"] == 4, shown
     assert shown["real_trials"] == 4 and shown["individuals_bred"] == 20
     assert shown["surrogate"]["reused_individuals"] == 16
-    bred = [e for (e,) in api.sql("select detail from trial_events where run_id = ? and event = 'generation-bred'", run["id"])]
-    assert len(bred) == 4
+    bred = [e for (e,) in api.sql("select detail from trial_events where run_id = ? and event = 'batch-asked'", run["id"])]
+    assert len(bred) == 5  # generation 0 at creation, then one batch per generation

@@ -10,9 +10,12 @@ import importlib
 from typing import Any
 
 from robot_clients.backend import RobotBackend
+from robot_clients.backend_options import BackendOptionError, typed_options
 
+# Adding a backend means its module under robot_clients/backends/ and one line here.
 BACKENDS: dict[str, str] = {
     "sim-maze": "robot_clients.backends.sim_maze:SimMazeBackend",
+    "sim-function": "robot_clients.backends.sim_function:SimFunctionBackend",
     "rcx": "robot_clients.backends.rcx:RcxBackend",
 }
 
@@ -31,4 +34,13 @@ def backend_class(name: str) -> type[RobotBackend]:
 
 
 def create_backend(name: str, options: dict[str, Any] | None = None) -> RobotBackend:
-    return backend_class(name)(**(options or {}))
+    """The backend named, built from ``-o KEY=VALUE`` options (strings are converted by its signature)."""
+    cls = backend_class(name)
+    kwargs = typed_options(cls, options or {})
+    try:
+        return cls(**kwargs)
+    except ValueError as exc:  # a value of the right type the backend refuses (a negative speed)
+        raise BackendOptionError(f"backend {name}: {exc}") from exc
+
+
+__all__ = ["BACKENDS", "BackendOptionError", "UnknownBackendError", "backend_class", "create_backend"]

@@ -81,9 +81,9 @@ class RcxBackend(RobotBackend):
     def __init__(
         self,
         port: str = "/dev/ttyUSB0",
-        min_battery_mv: int | str = 7000,
-        poll_seconds: float | str = 1.0,
-        tries: int | str = 4,
+        min_battery_mv: int = 7000,
+        poll_seconds: float = 1.0,
+        tries: int = 4,
         echo: str | bool = "auto",
     ) -> None:
         echo_modes = {"auto": None, "on": True, "off": False, True: True, False: False}

@@ -25,14 +25,14 @@ class SimMazeBackend(RobotBackend):
     name = "sim-maze"
     kinds = (rcx_wallfollower.KIND_NAME,)
 
-    def __init__(self, realtime_factor: float | str = 0.0, fail_probability: float | str = 0.0, fault_seed: int | str = 0) -> None:
-        self.realtime_factor = float(realtime_factor)
-        self.fail_probability = float(fail_probability)
+    def __init__(self, realtime_factor: float = 0.0, fail_probability: float = 0.0, fault_seed: int = 0) -> None:
+        self.realtime_factor = realtime_factor
+        self.fail_probability = fail_probability
         if self.realtime_factor < 0:
             raise ValueError("realtime_factor must be >= 0")
         if not 0.0 <= self.fail_probability <= 1.0:
             raise ValueError("fail_probability must be in [0, 1]")
-        self._faults = random.Random(int(fault_seed))
+        self._faults = random.Random(fault_seed)
 
     def connect(self) -> dict[str, Any]:
         from sim_fallback.maze import default_maze
