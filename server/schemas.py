@@ -39,7 +39,7 @@ DEFAULT_OPTIMIZER = "bitstring-ga"
 class RunConfigBase(_Strict):
     name: str = Field("", max_length=200)
     robot_kind: KnownKind = Field("rcx-wallfollower", description=f"one of: {', '.join(sorted(KINDS))}")
-    kind_options: dict[str, Any] = Field(default_factory=dict, description="the robot kind's experiment options (e.g. function-nd's function and dimension)")
+    kind_options: dict[str, Any] = Field(default_factory=dict, validate_default=True, description="the robot kind's experiment options (e.g. function-nd's function and dimension)")
     trial_seconds: float | None = Field(None, gt=0, le=24 * 3600, description="default: the kind's trial length")
     seed: int = Field(0, ge=0, le=2**31 - 1)
     target_fitness: float | None = Field(

@@ -44,7 +44,8 @@ class Api:
         return response.json()["token"]
 
     def create_run(self, **config) -> dict:
-        config.setdefault("ga", {"population_size": 4, "generations": 3})
+        if config.get("optimizer", "bitstring-ga") == "bitstring-ga":
+            config.setdefault("ga", {"population_size": 4, "generations": 3})
         response = self.client.post("/api/v1/runs", json=config, headers=self.operator)
         assert response.status_code == 201, response.text
         return response.json()

@@ -119,7 +119,9 @@ class CMAES(Optimizer):
         return [float(low)] * space.dimension, [float(high)] * space.dimension
 
     def _new_strategy(self):
-        import cma  # imported here: pycma is slow to import and only CMA-ES runs need it
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # pycma's "no matplotlib, no cma.plot()": we never plot
+            import cma  # imported here: pycma is slow to import and only CMA-ES runs need it
 
         rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, 0xC3A, 1]))
         options = {
@@ -211,12 +213,14 @@ class CMAES(Optimizer):
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any], space: GenomeSpace) -> "CMAES":
-        settings = dict(state["settings"], x0=state["x0"])
+        settings = dict(state["settings"])
         if settings.get("bounds") is not None:
             settings["bounds"] = tuple(settings["bounds"])
-        es = cls(CMAESConfig(**settings), space, Direction(state["direction"]), state["seed"])
         if space.dimension != state["dimension"]:
             raise ValueError(f"state is for {state['dimension']}-D genomes, the space has {space.dimension}")
+        es = cls(CMAESConfig(**settings), space, Direction(state["direction"]), state["seed"])
+        if es.x0 != state["x0"]:  # drawn from the seed again; a mismatch means numpy's generator changed
+            raise RuntimeError("the initial mean drawn from the run seed differs from the stored one; this run cannot continue bit for bit")
         for values in state["told_batches"]:
             es._ask_batch()
             es._told_batches.append(values)

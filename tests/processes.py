@@ -1,0 +1,80 @@
+"""Real server and robot-daemon processes on 127.0.0.1, shared by the end-to-end tests."""
+
+from __future__ import annotations
+
+import os
+import signal
+import sqlite3
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from evohil.demo import free_port, wait_until_healthy
+
+OPERATOR_TOKEN = "evo_e2e-operator"
+
+
+class ServerProcess:
+    def __init__(self, tmp_path: Path) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.db_path = tmp_path / "e2e.db"
+        self.log = open(tmp_path / "server.log", "a")
+        self.env = {
+            **os.environ,
+            "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN,
+            "EVOHIL_DATABASE_URL": f"sqlite:///{self.db_path}",
+            "EVOHIL_LEASE_SECONDS": "6",
+            "EVOHIL_REAP_INTERVAL_SECONDS": "0.5",
+        }
+        self.process: subprocess.Popen | None = None
+
+    def start(self) -> None:
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
+            env=self.env, stdout=self.log, stderr=subprocess.STDOUT,
+        )
+        wait_until_healthy(self.url, self.process, timeout=60)
+
+    def kill(self) -> None:
+        self.process.send_signal(signal.SIGKILL)
+        self.process.wait(timeout=10)
+
+    def stop(self) -> None:
+        if self.process and self.process.poll() is None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+        self.log.close()
+
+
+def start_daemon(
+    server: ServerProcess, token: str, outbox: Path, log_path: Path, realtime_factor: float = 100, backend: str = "sim-maze", options: tuple[str, ...] = ()
+) -> subprocess.Popen:
+    options_args = [arg for option in options for arg in ("-o", option)]
+    return subprocess.Popen(
+        [sys.executable, "-m", "evohil", "robot", "run", "--server", server.url, "--token", token, "--backend", backend,
+         "-o", f"realtime_factor={realtime_factor}", *options_args, "--outbox", str(outbox), "--poll-seconds", "0.05", "--no-progress"],
+        env=server.env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT,
+    )
+
+
+def done_results(db_path: Path) -> set[tuple[int, float]]:
+    with sqlite3.connect(db_path) as con:
+        return set(con.execute("select id, fitness from trials where state='done'").fetchall())
+
+
+def wait_for(predicate, timeout: float, what: str, processes: tuple = ()) -> None:
+    """Poll until ``predicate()``; fail at once if one of ``processes`` has died."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        for process in processes:
+            if process.poll() is not None:
+                raise AssertionError(f"a process exited with code {process.returncode} while waiting for {what}")
+        time.sleep(0.1)
+    raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")

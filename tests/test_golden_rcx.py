@@ -1,0 +1,35 @@
+"""The RCX path gives exactly the figures recorded before the optimizer seam (tests/golden/).
+
+Recorded with tests/golden_runs.py on the code before the refactor: the
+seed-1 demo's run, and the surrogate bench's three variants for seeds 0 and
+1.  Every generation's max / mean / min, the best individual, the real-trial
+count and a digest of every individual (genome, fitness, source) must match.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from golden_runs import GOLDEN_CONFIGS, GOLDEN_DIR, run_golden
+
+
+@pytest.mark.parametrize("name", sorted(GOLDEN_CONFIGS))
+def test_the_rcx_run_reproduces_its_golden_figures(name):
+    assert run_golden(GOLDEN_CONFIGS[name]) == json.loads((GOLDEN_DIR / f"{name}.json").read_text())
+
+
+@pytest.mark.e2e
+def test_the_demo_reproduces_the_golden_generation_table_and_best(tmp_path):
+    """`evohil demo` itself: a server process and two robot daemons measuring in parallel."""
+    out = tmp_path / "demo.json"
+    done = subprocess.run([sys.executable, "-m", "evohil", "demo", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stdout + done.stderr
+    figures, golden = json.loads(out.read_text()), json.loads((GOLDEN_DIR / "demo-seed1-subprocess.json").read_text())
+    keys = ("generation", "max", "mean", "min", "real_trials")
+    assert [{k: g[k] for k in keys} for g in figures["generations"]] == [{k: g[k] for k in keys} for g in golden["generations"]]
+    assert figures["best"] == golden["best"] and figures["real_trials"] == golden["real_trials"] == 200
+    assert figures["reference"]["hand_designed_mean"] == golden["reference"]["hand_designed_mean"]
