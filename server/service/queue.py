@@ -183,7 +183,8 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
         # shown (and counts for the run's best), but never told a second time.
         run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
         return RecordedResult(lease, trial, late)
-    run_service.settle_twins(session, individual)
+    if run_service.sampling_settings(run).enabled:  # only the sampling plan makes twins
+        run_service.settle_twins(session, individual)
     run_service.advance(session, run)
     return RecordedResult(lease, trial, late)
 

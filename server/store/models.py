@@ -68,7 +68,8 @@ class Run(Base):
     config: Mapped[dict[str, Any]] = mapped_column(JSON)
     # The optimizer's state_dict(), rewritten after every tell in the same
     # transaction as the result that caused it (plain JSON, never pickle).
-    optimizer_state: Mapped[dict[str, Any]] = mapped_column(JSON)
+    # Deferred: it grows with the run (CMA-ES keeps every tell), and only telling needs it.
+    optimizer_state: Mapped[dict[str, Any]] = mapped_column(JSON, deferred=True)
     # Whether larger or smaller fitness is better: "best", curves, sampling order and target follow it.
     direction: Mapped[Direction] = mapped_column(_enum(Direction), default=Direction.MAXIMIZE)
     state: Mapped[RunState] = mapped_column(_enum(RunState), default=RunState.RUNNING)
