@@ -1,4 +1,4 @@
-"""Sample efficiency of the LWR surrogate on the simulated maze (issue: LWR fitness surrogate).
+"""Sample efficiency of the LWR surrogate on the simulated maze.
 
 For each seed, three runs of the seed's GA (10 x 20) go through the real run
 service and trial queue on a SQLite file, with the simulated maze as the robot:

@@ -45,28 +45,34 @@ def run_golden(config: dict) -> dict:
         url = f"sqlite:///{tmp}/golden.db"
         upgrade(url)
         db = Database(url)
-        policy = queue.QueuePolicy(lease_seconds=3600)
         with db.write() as s:
             run_id = run_service.create_run(s, parse_run_config({"robot_kind": "rcx-wallfollower", **config}), default_max_attempts=3).id
             robot_id = register_robot(s, "golden-sim", "rcx-wallfollower")[0].id
-        while True:
-            with db.write() as s:
-                leased = queue.lease_next_trial(s, s.get(Robot, robot_id), policy, utcnow())
-                job = (leased.lease.id, leased.individual.genome, leased.trial.trial_seed) if leased else None
-            if job is None:
-                break
-            lease_id, genome, trial_seed = job
-            count = simulate_trial(genome, seed=trial_seed).rotation_count
-            with db.write() as s:
-                queue.record_result(s, s.get(Robot, robot_id), lease_id, TrialResult(fitness=float(count)), utcnow())
-        with db.read() as s:
-            run = views.run_view(s, run_service.get_run(s, run_id))
-            generations = views.generation_stats(s, run_id)
-            rows = [
-                (i.generation, i.index_in_generation, i.genome, i.fitness, i.fitness_source.value if i.fitness_source else None, i.status.value)
-                for i in s.query(Individual).filter(Individual.run_id == run_id).order_by(Individual.generation, Individual.index_in_generation)
-            ]
+        figures = finish_golden(db, run_id, robot_id)
         db.dispose()
+    return figures
+
+
+def finish_golden(db: Database, run_id: int, robot_id: int) -> dict:
+    """Measure every trial the run queues until it ends; the figures a golden file holds."""
+    policy = queue.QueuePolicy(lease_seconds=3600)
+    while True:
+        with db.write() as s:
+            leased = queue.lease_next_trial(s, s.get(Robot, robot_id), policy, utcnow())
+            job = (leased.lease.id, leased.individual.genome, leased.trial.trial_seed) if leased else None
+        if job is None:
+            break
+        lease_id, genome, trial_seed = job
+        count = simulate_trial(genome, seed=trial_seed).rotation_count
+        with db.write() as s:
+            queue.record_result(s, s.get(Robot, robot_id), lease_id, TrialResult(fitness=float(count)), utcnow())
+    with db.read() as s:
+        run = views.run_view(s, run_service.get_run(s, run_id))
+        generations = views.generation_stats(s, run_id)
+        rows = [
+            (i.generation, i.index_in_generation, i.genome, i.fitness, i.fitness_source.value if i.fitness_source else None, i.status.value)
+            for i in s.query(Individual).filter(Individual.run_id == run_id).order_by(Individual.generation, Individual.index_in_generation)
+        ]
     return {
         "state": run.state,
         "real_trials": run.real_trials,

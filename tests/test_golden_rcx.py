@@ -9,12 +9,17 @@ count and a digest of every individual (genome, fitness, source) must match.
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
 import pytest
+from sqlalchemy import select
 
-from golden_runs import GOLDEN_CONFIGS, GOLDEN_DIR, run_golden
+from golden_runs import GOLDEN_CONFIGS, GOLDEN_DIR, finish_golden, run_golden
+from server.store.db import Database
+from server.store.migrate import upgrade
+from server.store.models import Robot, Run
 
 
 @pytest.mark.parametrize("name", sorted(GOLDEN_CONFIGS))
@@ -33,3 +38,19 @@ def test_the_demo_reproduces_the_golden_generation_table_and_best(tmp_path):
     assert [{k: g[k] for k in keys} for g in figures["generations"]] == [{k: g[k] for k in keys} for g in golden["generations"]]
     assert figures["best"] == golden["best"] and figures["real_trials"] == golden["real_trials"] == 200
     assert figures["reference"]["hand_designed_mean"] == golden["reference"]["hand_designed_mean"]
+
+
+def test_a_run_in_progress_before_the_optimizer_seam_carries_on_after_the_migration(tmp_path):
+    """A lab upgrades mid-run: demo-seed1's run, stopped by the old code half-way through
+    generation 7 (schema 0002), is migrated and finished by this code, and ends exactly as
+    the run that never stopped."""
+    db_file = tmp_path / "lab.db"
+    shutil.copy(GOLDEN_DIR / "legacy-0002-demo-seed1-midrun.sqlite", db_file)
+    url = f"sqlite:///{db_file}"
+    upgrade(url)
+    db = Database(url)
+    with db.read() as s:
+        run_id, robot_id = s.scalar(select(Run.id)), s.scalar(select(Robot.id))
+    figures = finish_golden(db, run_id, robot_id)
+    db.dispose()
+    assert figures == json.loads((GOLDEN_DIR / "demo-seed1.json").read_text())

@@ -1,4 +1,4 @@
-"""Every queue rule of the foundation issue, each pinned by a test (peers.md points 1-6)."""
+"""Every rule of the trial queue, each pinned by a test.
 
 from __future__ import annotations
 

@@ -22,16 +22,16 @@ depends_on = None
 
 
 def upgrade() -> None:
-    with op.batch_alter_table("runs", schema=None) as batch_op:
-        batch_op.add_column(sa.Column("direction", sa.Enum("maximize", "minimize", name="direction", native_enum=False, length=16), nullable=False, server_default="maximize"))
-    with op.batch_alter_table("individuals", schema=None) as batch_op:
-        batch_op.add_column(sa.Column("number", sa.Integer(), nullable=False, server_default="0"))
-        batch_op.add_column(sa.Column("batch", sa.Integer(), nullable=False, server_default="0"))
-        batch_op.add_column(sa.Column("told", sa.Boolean(), nullable=False, server_default=sa.false()))
+    # Plain ADD COLUMNs: a batch rebuild of individuals would trip the foreign keys that point at it.
+    op.add_column("runs", sa.Column("direction", sa.Enum("maximize", "minimize", name="direction", native_enum=False, length=16), nullable=False, server_default="maximize"))
+    op.add_column("individuals", sa.Column("number", sa.Integer(), nullable=False, server_default="0"))
+    op.add_column("individuals", sa.Column("batch", sa.Integer(), nullable=False, server_default="0"))
+    op.add_column("individuals", sa.Column("told", sa.Boolean(), nullable=False, server_default=sa.false()))
     _backfill(op.get_bind())
-    with op.batch_alter_table("individuals", schema=None) as batch_op:
-        batch_op.create_unique_constraint("uq_individuals_run_number", ["run_id", "number"])
-        batch_op.create_index("ix_individuals_run_batch", ["run_id", "batch"], unique=False)
+    # Unique indexes, not constraints: SQLite would have to rebuild the table
+    # for a constraint, and other tables' foreign keys point at it.
+    op.create_index("uq_individuals_run_number", "individuals", ["run_id", "number"], unique=True)
+    op.create_index("ix_individuals_run_batch", "individuals", ["run_id", "batch"], unique=False)
 
 
 def _backfill(bind) -> None:
@@ -83,9 +83,9 @@ def _rewrite_ga_state(bind, run_id, current, state, rows, run_state) -> None:
 
 
 def downgrade() -> None:
+    op.drop_index("ix_individuals_run_batch", table_name="individuals")
+    op.drop_index("uq_individuals_run_number", table_name="individuals")
     with op.batch_alter_table("individuals", schema=None) as batch_op:
-        batch_op.drop_index("ix_individuals_run_batch")
-        batch_op.drop_constraint("uq_individuals_run_number", type_="unique")
         batch_op.drop_column("told")
         batch_op.drop_column("batch")
         batch_op.drop_column("number")

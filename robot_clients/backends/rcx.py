@@ -202,7 +202,7 @@ class RcxBackend(RobotBackend):
                 "battery_mv_before": battery_before,
                 "battery_mv_after": battery_after,
                 "bridge_status": status.name,
-                # The per-trial link cost (issue: keep it small): genome + start, and the final poll.
+                # The per-trial link cost is kept small: genome + start, and the final poll.
                 "overhead": {"download_and_start": download.figures, "result_read": result_read.figures},
                 "link": asdict(self._link.stats),
             },

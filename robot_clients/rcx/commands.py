@@ -1,8 +1,8 @@
 """Typed RCX direct commands on top of the IR link.
 
-Each method is one request/reply exchange (opcodes from
-../shared/reference/rcx-protocol.md); the link does the framing, toggling and
-retries.  Callers above this module deal in variables, values and tasks,
+Each method is one request/reply exchange (opcodes from Proudfoot's "RCX
+Internals" tables, checked against nqc's bytes); the link does the framing,
+toggling and retries.  Callers above this module deal in variables, values and tasks,
 never in bytes.
 """
 

@@ -6,7 +6,8 @@ the verified reply data back or a typed exception.  It knows nothing about
 what the commands mean (:mod:`robot_clients.rcx.commands`) or about the
 bridge's variables (:mod:`robot_clients.rcx.bridge_map`).
 
-Facts from ../shared/reference/rcx-protocol.md:
+The protocol facts it relies on, from NQC's own sources (rcxlib) and Proudfoot's "RCX Internals",
+each checked against the stock nqc 3.1 talking to a fake brick (tests/test_rcx_link.py):
 
 * 2400 baud, 8 data bits, odd parity, 1 stop bit.
 * Packet ``55 FF 00 | op ~op | d ~d ... | S ~S`` with S = (op + sum d) & 0xFF.

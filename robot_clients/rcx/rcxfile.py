@@ -1,6 +1,6 @@
 """Parse ``.rcx`` program images as written by ``nqc -O``.
 
-Layout (little-endian), per ../shared/reference/rcx-protocol.md and checked
+Layout (little-endian), per NQC's rcxifile.h and checked
 against nqc 3.1 output:
 
     "RCXI"  version u16 (0x0102)  fragments u16  symbols u16  target u8  reserved u8

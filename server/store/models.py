@@ -91,7 +91,7 @@ class Individual(Base):
     __tablename__ = "individuals"
     __table_args__ = (
         UniqueConstraint("run_id", "generation", "index_in_generation"),
-        UniqueConstraint("run_id", "number", name="uq_individuals_run_number"),
+        Index("uq_individuals_run_number", "run_id", "number", unique=True),
         Index("ix_individuals_run_batch", "run_id", "batch"),
     )
 
