@@ -36,14 +36,18 @@ def format_generation_table(generations: list[dict], direction: str = "maximize"
 def _minimised_table(generations: list[dict]) -> str:
     import math
 
-    lines = [f"{'gen':>4} {'best (min)':>12} {'mean':>12} {'trials':>7}  log10(best) from -12 ('#')"]
+    best = [g["min"] for g in generations if g["min"] is not None]
+    positive = [v for v in best if v > 0]
+    low, high = (math.log10(min(positive)), math.log10(max(positive))) if positive else (0.0, 0.0)
+    span = max(high - low, 1e-12)
+    lines = [f"{'gen':>4} {'best (min)':>12} {'mean':>12} {'trials':>7}  best on a log scale, 1e{math.floor(low)} .. 1e{math.ceil(high)} ('#')"]
     for g in generations:
         if g["min"] is None:
             lines.append(f"{g['generation']:>4} {'-':>12} {'-':>12} {g['real_trials']:>7}")
             continue
-        best = g["min"]
-        bar = "#" * max(0, round((math.log10(best) + 12) * 2)) if best > 0 else ""
-        lines.append(f"{g['generation']:>4} {best:>12.4g} {g['mean']:>12.4g} {g['real_trials']:>7}  {bar}")
+        value = g["min"]
+        bar = "#" * (1 + round((math.log10(value) - low) / span * (CHART_WIDTH - 1))) if value > 0 else ""
+        lines.append(f"{g['generation']:>4} {value:>12.4g} {g['mean']:>12.4g} {g['real_trials']:>7}  {bar}")
     return "\n".join(lines)
 
 
