@@ -175,11 +175,14 @@ def cmd_export_nqc(args: argparse.Namespace) -> int:
     from robot_clients.rcx.export import export_nqc
 
     client = _operator_client(args)
+    run = client.run(args.run_id)
+    if run["robot_kind"] != "rcx-wallfollower":
+        raise SystemExit(f"error: run {args.run_id} is a {run['robot_kind']} run; NQC export is for rcx-wallfollower behaviours")
     if args.individual is not None:
         individual = client.individual(args.run_id, args.individual)
         genome, label = individual["genome"], f"individual {individual['id']} of run {args.run_id}"
     else:
-        best = client.run(args.run_id)["best"]
+        best = run["best"]
         if best is None:
             raise SystemExit(f"error: run {args.run_id} has no measured individual yet")
         genome, label = best["genome"], f"best individual {best['individual_id']} of run {args.run_id} (fitness {best['fitness']:g})"

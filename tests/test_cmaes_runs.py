@@ -196,3 +196,19 @@ def test_kinds_are_listed_with_genome_space_direction_and_columns(api):
     seven = api.client.get("/api/v1/kinds/function-nd", params={"kind_options": '{"dimension": 7}'}, headers=api.operator).json()
     assert seven["genome"]["dimension"] == 7
     assert np.isfinite(seven["fitness_max"])
+
+
+def test_a_cmaes_run_with_the_lwr_surrogate_predicts_part_of_each_batch_and_completes(api):
+    token = api.register_robot("f1", KIND)
+    run = cmaes_run(
+        api,
+        cmaes={"popsize": 8, "max_generations": 6},
+        surrogate={"enabled": True, "real_per_generation": 3, "full_real_every": 3, "warmup_samples": 8},
+    )
+    trials = drain(api, token)
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and shown["individuals_bred"] == 48
+    # generations 0 and 3 in full (8 each), the other four: 3 real, 5 predicted
+    assert trials == 2 * 8 + 4 * 3 and shown["surrogate"]["predicted_individuals"] == 4 * 5
+    measured = {f for (f,) in api.sql("select fitness from trials where state = 'done'")}
+    assert shown["best"]["fitness"] in measured, "a predicted fitness was reported as the best"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+import math
 import re
 import shutil
 import subprocess
@@ -11,7 +13,10 @@ import pytest
 
 from conftest import OPERATOR_TOKEN
 from evohil.operator_client import OperatorClient
-from test_robot_daemon import make_daemon
+from robot_clients.backends import create_backend
+from robot_clients.daemon import RobotDaemon, TrialProgressDisplay
+from robot_clients.outbox import Outbox
+from robot_clients.server_client import ServerClient
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed (apt-get install chromium; .ci/run does)")
@@ -26,12 +31,32 @@ def chromium(*args: str, profile) -> subprocess.CompletedProcess:
     return subprocess.run([CHROMIUM, *flags, *args], capture_output=True, text=True, timeout=120)
 
 
+def run_robot_until_idle(url: str, token: str, backend: str, outbox_dir) -> None:
+    """A simulated robot (backend sim-maze, sim-function, ...) that takes trials until the server has none."""
+    daemon = RobotDaemon(
+        ServerClient(url, token, timeout=5), create_backend(backend, {}), Outbox(outbox_dir),
+        idle_poll_seconds=0.01, display=TrialProgressDisplay(use_bar=False), sleep=lambda seconds: daemon.stop_requested.is_set(),
+    )
+    daemon.run(exit_when_idle=True)
+
+
+def series_points(dom: str, series: str) -> list[str]:
+    points = re.search(rf'class="series-{series}"[^>]*points="([^"]*)"', dom) or re.search(rf'points="([^"]*)"[^>]*class="series-{series}"', dom)
+    assert points, f"no {series} curve"
+    return points.group(1).split()
+
+
+def four_digits(x: float) -> str:
+    """How the page shows a fitness between 1e-3 and 1e6 that is not an integer."""
+    return f"{float(f'{x:.4g}'):g}"
+
+
 @pytest.fixture
 def finished_run(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
     token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
     run = op.create_run({"name": "page", "ga": {"population_size": 4, "generations": 5}, "seed": 2})
-    make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+    run_robot_until_idle(live_server.url, token, "sim-maze", tmp_path / "outbox")
     return op.run(run["id"]), op.generations(run["id"])
 
 
@@ -42,10 +67,14 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
     assert 'id="run-state">completed<' in dom
     assert f"real trials {run['real_trials']}" in dom
     for series in ("max", "mean", "min"):
-        points = re.search(rf'class="series-{series}"[^>]*points="([^"]+)"', dom) or re.search(rf'points="([^"]+)"[^>]*class="series-{series}"', dom)
-        assert points, f"no {series} curve"
-        assert len(points.group(1).split()) == len(generations)
-    assert dom.count("<tr>") >= 10 and "S9: left &amp; right antenna outward" in dom  # the seed's Table 1 of the best
+        assert len(series_points(dom, series)) == len(generations)
+    assert 'data-scale="linear"' in dom and "max real fitness (best)" in dom and "min real fitness (best)" not in dom
+    assert "rcx-wallfollower, bitstring-ga, maximize, seed 2" in dom and f"generation {run['generation']} of 5 (0–4)" in dom
+    # The seed's Table 1 of the best, in the kind's display columns: S1..S9, one row each.
+    table = re.search(r'<table id="best-table">(.*?)</table>', dom).group(1)
+    assert re.findall(r"<th>(.*?)</th>", table) == ["state", "sensor state", "left", "left ms", "right", "right ms"]
+    assert table.count("<tr>") == 10 and "<tr><td>S9</td><td>left &amp; right antenna outward</td>" in table
+    assert f"<code id=\"best-genome\">{run['best']['genome']}</code>" in dom
     assert f"fitness {run['best']['fitness']:.0f}" in dom
     assert "on robots now: none" in dom
     # A finished run accepts no control: every button is disabled.
@@ -83,3 +112,58 @@ def test_the_page_shows_each_robot_s_trial_in_flight_with_its_progress(live_serv
     assert not re.search(r'<button id="control-pause"[^>]*disabled', dom)
     assert re.search(r'<button id="control-resume"[^>]*disabled', dom)
     op.close()
+
+
+@pytest.fixture
+def finished_cmaes_run(live_server, tmp_path):
+    """CMA-ES minimising the 3-D sphere through the server, measured by a sim-function robot."""
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("fn-1", "function-nd")["token"]
+    run = op.create_run({
+        "name": "sphere", "optimizer": "cmaes", "robot_kind": "function-nd",
+        "kind_options": {"function": "sphere", "dimension": 3}, "cmaes": {"popsize": 5, "max_generations": 12}, "seed": 2,
+    })
+    run_robot_until_idle(live_server.url, token, "sim-function", tmp_path / "outbox")
+    yield op.run(run["id"]), op.generations(run["id"])
+    op.close()
+
+
+def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_columns(live_server, finished_cmaes_run, tmp_path):
+    run, generations = finished_cmaes_run
+    assert run["state"] == "completed" and run["direction"] == "minimize" and len(generations) == 12
+    page = f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}"
+    dom = chromium("--dump-dom", page, profile=tmp_path / "profile").stdout
+    assert 'id="run-state">completed<' in dom and "NaN" not in dom and "undefined" not in dom
+    assert "function-nd (function sphere, dimension 3), cmaes, minimize, seed 2" in dom
+    assert f"generation {run['generation']} of 12 (0–11); {run['end_reason']}" in dom
+    for series in ("max", "mean", "min"):
+        assert len(series_points(dom, series)) == len(generations)
+    assert "min real fitness (best)" in dom and "max real fitness (best)" not in dom
+    # CMA-ES closes in on the optimum: the measured values span more than two decades, so the axis is log10.
+    values = [g[k] for g in generations for k in ("max", "mean", "min")]
+    assert min(values) > 0 and math.log10(max(values) / min(values)) > 2
+    assert 'data-scale="log"' in dom and "fitness, log scale" in dom
+    ticks = re.findall(r'<text[^>]*class="tick"[^>]*>([^<]*)</text>', dom)
+    assert ticks[0] == f"{10.0 ** math.floor(math.log10(min(values))):g}".replace("e-0", "e-") and ticks[-1] == "100", ticks
+    # The best row's point, best by the run's direction, in function-nd's display columns.
+    best = run["best"]
+    assert best["fitness"] == min(g["min"] for g in generations)
+    assert f"fitness {four_digits(best['fitness'])}" in dom
+    table = re.search(r'<table id="best-table">(.*?)</table>', dom).group(1)
+    assert re.findall(r"<th>(.*?)</th>", table) == ["k", "genome g_k", "x_k"]
+    rows = re.findall(r"<tr><td>(\d+)</td><td>([^<]+)</td><td>([^<]+)</td></tr>", table)
+    assert [int(k) for k, _, _ in rows] == [0, 1, 2]
+    for (_, g, _), g_k in zip(rows, best["genome"]):
+        assert float(g) == pytest.approx(g_k, rel=1e-3)
+    # The genome as a compact JSON list, rounded for reading; its full value on hover.
+    code = re.search(r'<code id="best-genome" title="([^"]+)">([^<]+)</code>', dom)
+    assert json.loads(code.group(1)) == best["genome"]
+    shown = json.loads(code.group(2))
+    assert isinstance(shown, list) and shown == pytest.approx(best["genome"], rel=1e-3) and len(code.group(2)) < 40
+    # The runs table: gen as generation/last, best fitness not rounded to an integer.
+    row = re.search(rf'<tr class="run selected" data-run="{run["id"]}">(.*?)</tr>', dom).group(1)
+    assert f"<td>{run['generation']}/11</td>" in row and f"<td>{four_digits(best['fitness'])}</td>" in row
+
+    shot = tmp_path / "page.png"
+    chromium(f"--screenshot={shot}", "--window-size=1400,900", page, profile=tmp_path / "profile")
+    assert shot.stat().st_size > 10_000

@@ -125,8 +125,16 @@ def test_openapi_documents_every_endpoint(api):
         "/api/v1/runs/{run_id}/resume", "/api/v1/runs/{run_id}/cancel", "/api/v1/runs/{run_id}/in-flight",
         "/api/v1/robots", "/api/v1/leases",
         "/api/v1/leases/{lease_id}/heartbeat", "/api/v1/leases/{lease_id}/result", "/api/v1/leases/{lease_id}/failure",
+        "/api/v1/kinds", "/api/v1/kinds/{name}", "/api/v1/kinds/{name}/decode",
     } <= paths
     assert "HTTPBearer" in spec["components"]["securitySchemes"]
+    # The run config is one schema per optimizer, keyed on "optimizer", each with its settings documented.
+    body = spec["paths"]["/api/v1/runs"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+    variants = {ref["$ref"].rsplit("/", 1)[-1] for ref in body.get("oneOf", body.get("anyOf", []))}
+    assert variants == {"BitstringGaRunConfig", "CmaesRunConfig"}, body
+    schemas = spec["components"]["schemas"]
+    assert schemas["GAConfig"]["properties"]["mutation_probability"]["description"] == "chance that a bit flips, per bit"
+    assert "sigma0" in schemas["CMAESConfig"]["properties"] and schemas["CmaesRunConfig"]["properties"]["optimizer"]["const"] == "cmaes"
     assert api.client.get("/docs").status_code == 200
 
 
