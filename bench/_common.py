@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
 import statistics
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
 from pathlib import Path
+
+OPERATOR_TOKEN = "evo_bench-operator"
 
 
 def machine() -> dict:
@@ -43,3 +50,25 @@ def write_json(path: str | None, figures: dict) -> None:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_text(text)
     print(text)
+
+
+@contextlib.contextmanager
+def server_process(lease_seconds: float = 120) -> Iterator[str]:
+    """A real `evohil server` process on 127.0.0.1 with a fresh SQLite file; yields its URL."""
+    from evohil.demo import free_port, wait_until_healthy
+
+    with tempfile.TemporaryDirectory() as tmp:
+        port = free_port()
+        url = f"http://127.0.0.1:{port}"
+        env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN, "EVOHIL_DATABASE_URL": f"sqlite:///{tmp}/bench.db",
+               "EVOHIL_LEASE_SECONDS": str(lease_seconds)}
+        server = subprocess.Popen(
+            [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+        )
+        try:
+            wait_until_healthy(url, server)
+            yield url
+        finally:
+            server.terminate()
+            server.wait(timeout=20)

@@ -11,10 +11,7 @@ process on a SQLite file (WAL, synchronous=FULL, BEGIN IMMEDIATE).
 from __future__ import annotations
 
 import argparse
-import os
-import subprocess
 import sys
-import tempfile
 import threading
 import time
 from pathlib import Path
@@ -22,12 +19,9 @@ from pathlib import Path
 import httpx
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, summary_ms, write_json  # noqa: E402
+from _common import OPERATOR_TOKEN, machine, server_process, summary_ms, write_json  # noqa: E402
 
-from evohil.demo import free_port, wait_until_healthy  # noqa: E402
 from evohil.operator_client import OperatorClient  # noqa: E402
-
-TOKEN = "evo_bench-operator"
 
 
 def robot_loop(url: str, token: str, trips: int, timings: list[float], lock: threading.Lock, start: threading.Barrier) -> None:
@@ -70,25 +64,13 @@ def main() -> None:
     parser.add_argument("--levels", default="1,8,32")
     args = parser.parse_args()
 
-    with tempfile.TemporaryDirectory() as tmp:
-        port = free_port()
-        url = f"http://127.0.0.1:{port}"
-        env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": TOKEN, "EVOHIL_DATABASE_URL": f"sqlite:///{tmp}/bench.db", "EVOHIL_LEASE_SECONDS": "120"}
-        server = subprocess.Popen(
-            [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-        )
-        try:
-            wait_until_healthy(url, server)
-            client = OperatorClient(url, TOKEN)
-            levels = []
-            for level, robots in enumerate(int(x) for x in args.levels.split(",")):
-                result = measure(url, client, robots, max(1, args.trips // robots), level)
-                print(f"{robots:>3} robots: median {result['median_ms']} ms, p99 {result['p99_ms']} ms, {result['round_trips_per_s']} trips/s", file=sys.stderr)
-                levels.append(result)
-        finally:
-            server.terminate()
-            server.wait(timeout=10)
+    with server_process() as url:
+        client = OperatorClient(url, OPERATOR_TOKEN)
+        levels = []
+        for level, robots in enumerate(int(x) for x in args.levels.split(",")):
+            result = measure(url, client, robots, max(1, args.trips // robots), level)
+            print(f"{robots:>3} robots: median {result['median_ms']} ms, p99 {result['p99_ms']} ms, {result['round_trips_per_s']} trips/s", file=sys.stderr)
+            levels.append(result)
     base = levels[0]["median_ms"]
     for level in levels:
         level["median_vs_1_robot"] = round(level["median_ms"] / base, 2)

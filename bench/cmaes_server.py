@@ -28,7 +28,6 @@ import math
 import multiprocessing
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import threading
@@ -40,21 +39,20 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, write_json  # noqa: E402
+from _common import OPERATOR_TOKEN, machine, server_process, write_json  # noqa: E402
 
-from evohil.demo import free_port, wait_until_healthy  # noqa: E402
 from evohil.operator_client import OperatorClient  # noqa: E402
 from robot_kinds.function_nd import to_point  # noqa: E402
 from server.evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
 from server.evolution.direction import Direction  # noqa: E402
 from server.evolution.genomes import RealVectors  # noqa: E402
-from server.schemas import TrialResult, parse_run_config  # noqa: E402
-from server.service import queue, views  # noqa: E402
+from server.schemas import parse_run_config  # noqa: E402
+from server.service import views  # noqa: E402
 from server.service import runs as run_service  # noqa: E402
+from server.service.local_robot import measure_queued_trials  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
 from server.store.migrate import upgrade  # noqa: E402
-from server.store.models import Robot, utcnow  # noqa: E402
 from sim_fallback.functions import evaluate  # noqa: E402
 
 PROBLEMS = {
@@ -63,7 +61,6 @@ PROBLEMS = {
 }
 # The seed's tolerances (5e-3) stop long before 1e-8; here only the target and the generation cap end a run.
 CMAES_SETTINGS = {"sigma0": 0.5, "tolfun": 1e-13, "tolx": 1e-13, "max_generations": 5000}
-TOKEN = "evo_bench-operator"
 FAST_TMP = "/dev/shm" if os.path.isdir("/dev/shm") else None  # fsync on tmpfs: counts evaluations faster
 
 
@@ -91,19 +88,10 @@ def server_evaluations(job: tuple[str, int]) -> dict:
         url = f"sqlite:///{tmp}/bench.db"
         upgrade(url)
         db = Database(url)
-        policy = queue.QueuePolicy(lease_seconds=3600)
         with db.write() as s:
             run_id = run_service.create_run(s, parse_run_config(run_config(problem, seed)), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-f", "function-nd")[0].id
-        while True:
-            with db.write() as s:
-                leased = queue.lease_next_trial(s, s.get(Robot, robot_id), policy, utcnow())
-                job_spec = (leased.lease.id, run_service.run_kind(leased.run).genome_value(leased.individual.genome)) if leased else None
-            if job_spec is None:
-                break
-            lease_id, genome = job_spec
-            with db.write() as s:
-                queue.record_result(s, s.get(Robot, robot_id), lease_id, TrialResult(fitness=fitness(problem, genome)), utcnow())
+        measure_queued_trials(db, robot_id, lambda genome, _seed, _seconds: fitness(problem, genome))
         with db.read() as s:
             shown = views.run_view(s, run_service.get_run(s, run_id))
         db.dispose()
@@ -171,34 +159,22 @@ def robot_loop(url: str, token: str, problem: dict, stop: threading.Event, count
 
 def http_run(name: str, seed: int, robots: int) -> dict:
     problem = PROBLEMS[name]
-    with tempfile.TemporaryDirectory() as tmp:
-        port = free_port()
-        url = f"http://127.0.0.1:{port}"
-        env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": TOKEN, "EVOHIL_DATABASE_URL": f"sqlite:///{tmp}/bench.db", "EVOHIL_LEASE_SECONDS": "120"}
-        server = subprocess.Popen(
-            [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
-        )
-        try:
-            wait_until_healthy(url, server)
-            client = OperatorClient(url, TOKEN)
-            tokens = [client.register_robot(f"bench-f-{i}", "function-nd")["token"] for i in range(robots)]
-            stop, counts = threading.Event(), []
-            t0 = time.perf_counter()
-            run = client.create_run(run_config(problem, seed))
-            threads = [threading.Thread(target=robot_loop, args=(url, t, problem, stop, counts)) for t in tokens]
-            for t in threads:
-                t.start()
-            while (shown := client.run(run["id"]))["state"] == "running":
-                time.sleep(0.05)
-            wall = time.perf_counter() - t0
-            stop.set()
-            for t in threads:
-                t.join()
-            client.close()
-        finally:
-            server.terminate()
-            server.wait(timeout=20)
+    with server_process() as url:
+        client = OperatorClient(url, OPERATOR_TOKEN)
+        tokens = [client.register_robot(f"bench-f-{i}", "function-nd")["token"] for i in range(robots)]
+        stop, counts = threading.Event(), []
+        t0 = time.perf_counter()
+        run = client.create_run(run_config(problem, seed))
+        threads = [threading.Thread(target=robot_loop, args=(url, t, problem, stop, counts)) for t in tokens]
+        for t in threads:
+            t.start()
+        while (shown := client.run(run["id"]))["state"] == "running":
+            time.sleep(0.05)
+        wall = time.perf_counter() - t0
+        stop.set()
+        for t in threads:
+            t.join()
+        client.close()
     return {"problem": name, "seed": seed, "robots": robots, "evaluations": shown["real_trials"], "wall_s": round(wall, 2),
             "wall_ms_per_evaluation": round(1000 * wall / shown["real_trials"], 3), "end_reason": shown["end_reason"]}
 

@@ -30,13 +30,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402
 
-from server.schemas import TrialResult, parse_run_config  # noqa: E402
-from server.service import queue, views  # noqa: E402
+from server.schemas import parse_run_config  # noqa: E402
+from server.service import views  # noqa: E402
 from server.service import runs as run_service  # noqa: E402
+from server.service.local_robot import measure_queued_trials  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
 from server.store.migrate import upgrade  # noqa: E402
-from server.store.models import Robot, utcnow  # noqa: E402
 from sim_fallback.maze import HAND_DESIGNED_GENOME, mean_rotation_count, simulate_trial  # noqa: E402
 
 SCORE_POSES = 20
@@ -64,27 +64,19 @@ def run_once(job: tuple[str, int]) -> dict:
         url = f"sqlite:///{tmp}/bench.db"
         upgrade(url)
         db = Database(url)
-        policy = queue.QueuePolicy(lease_seconds=3600)
         with db.write() as s:
             run_id = run_service.create_run(s, parse_run_config({"seed": seed, "surrogate": VARIANTS[variant]}), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-sim", "rcx-wallfollower")[0].id
         curve: list[tuple[int, float]] = []
-        last_best = None
-        while True:
-            with db.write() as s:
-                leased = queue.lease_next_trial(s, s.get(Robot, robot_id), policy, utcnow())
-                job_spec = (leased.lease.id, leased.individual.genome, leased.trial.trial_seed) if leased else None
-            if job_spec is None:
-                break
-            lease_id, genome, trial_seed = job_spec
-            count = simulate_trial(genome, seed=trial_seed).rotation_count
-            with db.write() as s:
-                queue.record_result(s, s.get(Robot, robot_id), lease_id, TrialResult(fitness=float(count)), utcnow())
+
+        def track_reported_best() -> None:
             with db.read() as s:
                 shown = views.run_view(s, run_service.get_run(s, run_id))
-            if shown.best and shown.best.genome != last_best:
-                last_best = shown.best.genome
-                curve.append((shown.real_trials, score(last_best)))
+            if shown.best and (not curve or shown.best.genome != curve[-1][2]):
+                curve.append((shown.real_trials, score(shown.best.genome), shown.best.genome))
+
+        measure_queued_trials(db, robot_id, lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed).rotation_count, track_reported_best)
+        curve = [(trials, value) for trials, value, _ in curve]
         with db.read() as s:
             shown = views.run_view(s, run_service.get_run(s, run_id))
         db.dispose()

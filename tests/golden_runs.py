@@ -12,13 +12,14 @@ import sys
 import tempfile
 from pathlib import Path
 
-from server.schemas import TrialResult, parse_run_config
-from server.service import queue, views
+from server.schemas import parse_run_config
+from server.service import views
 from server.service import runs as run_service
+from server.service.local_robot import measure_queued_trials
 from server.service.robots import register_robot
 from server.store.db import Database
 from server.store.migrate import upgrade
-from server.store.models import Individual, Robot, utcnow
+from server.store.models import Individual
 from sim_fallback.maze import simulate_trial
 
 GOLDEN_DIR = Path(__file__).parent / "golden"
@@ -55,17 +56,7 @@ def run_golden(config: dict) -> dict:
 
 def finish_golden(db: Database, run_id: int, robot_id: int) -> dict:
     """Measure every trial the run queues until it ends; the figures a golden file holds."""
-    policy = queue.QueuePolicy(lease_seconds=3600)
-    while True:
-        with db.write() as s:
-            leased = queue.lease_next_trial(s, s.get(Robot, robot_id), policy, utcnow())
-            job = (leased.lease.id, leased.individual.genome, leased.trial.trial_seed) if leased else None
-        if job is None:
-            break
-        lease_id, genome, trial_seed = job
-        count = simulate_trial(genome, seed=trial_seed).rotation_count
-        with db.write() as s:
-            queue.record_result(s, s.get(Robot, robot_id), lease_id, TrialResult(fitness=float(count)), utcnow())
+    measure_queued_trials(db, robot_id, lambda genome, trial_seed, _seconds: simulate_trial(genome, seed=trial_seed).rotation_count)
     with db.read() as s:
         run = views.run_view(s, run_service.get_run(s, run_id))
         generations = views.generation_stats(s, run_id)

@@ -133,7 +133,8 @@ def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_colu
     assert run["state"] == "completed" and run["direction"] == "minimize" and len(generations) == 12
     page = f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}"
     dom = chromium("--dump-dom", page, profile=tmp_path / "profile").stdout
-    assert 'id="run-state">completed<' in dom and "NaN" not in dom and "undefined" not in dom
+    shown = dom.split("<script>")[0]  # what is rendered, not the page's code
+    assert 'id="run-state">completed<' in shown and "NaN" not in shown and "undefined" not in shown
     assert "function-nd (function sphere, dimension 3), cmaes, minimize, seed 2" in dom
     assert f"generation {run['generation']} of 12 (0–11); {run['end_reason']}" in dom
     for series in ("max", "mean", "min"):
@@ -144,7 +145,8 @@ def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_colu
     assert min(values) > 0 and math.log10(max(values) / min(values)) > 2
     assert 'data-scale="log"' in dom and "fitness, log scale" in dom
     ticks = re.findall(r'<text[^>]*class="tick"[^>]*>([^<]*)</text>', dom)
-    assert ticks[0] == f"{10.0 ** math.floor(math.log10(min(values))):g}".replace("e-0", "e-") and ticks[-1] == "100", ticks
+    decades = range(math.floor(math.log10(min(values))), math.ceil(math.log10(max(values))) + 1)
+    assert ticks == [f"{10.0 ** e:g}" if -2 <= e <= 3 else f"1e{e}" for e in decades], ticks  # one line a decade: 0.1, 1, 10, 100
     # The best row's point, best by the run's direction, in function-nd's display columns.
     best = run["best"]
     assert best["fitness"] == min(g["min"] for g in generations)
@@ -158,8 +160,8 @@ def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_colu
     # The genome as a compact JSON list, rounded for reading; its full value on hover.
     code = re.search(r'<code id="best-genome" title="([^"]+)">([^<]+)</code>', dom)
     assert json.loads(code.group(1)) == best["genome"]
-    shown = json.loads(code.group(2))
-    assert isinstance(shown, list) and shown == pytest.approx(best["genome"], rel=1e-3) and len(code.group(2)) < 40
+    listed = json.loads(code.group(2))
+    assert isinstance(listed, list) and listed == pytest.approx(best["genome"], rel=1e-3) and len(code.group(2)) < 40
     # The runs table: gen as generation/last, best fitness not rounded to an integer.
     row = re.search(rf'<tr class="run selected" data-run="{run["id"]}">(.*?)</tr>', dom).group(1)
     assert f"<td>{run['generation']}/11</td>" in row and f"<td>{four_digits(best['fitness'])}</td>" in row

@@ -1,4 +1,4 @@
-"""Every rule of the trial queue, each pinned by a test.
+"""Every rule of the trial queue, each pinned by a test."""
 
 from __future__ import annotations
 

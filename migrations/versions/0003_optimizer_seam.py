@@ -64,7 +64,7 @@ def _rewrite_ga_state(bind, run_id, current, state, rows, run_state) -> None:
         for number, (_i, generation, _x, genome, status, fitness) in numbered
         if generation == current - 1 and status == "evaluated" and fitness is not None
     ]
-    waiting = {str(number): {"genome": genome, "index": index} for number, (_i, generation, index, genome, _s, _f) in numbered if generation == current}
+    waiting = [[number, genome] for number, (_i, generation, _x, genome, _s, _f) in numbered if generation == current]
     finished = run_state in ("completed", "cancelled", "failed")
     new = {
         "optimizer": "bitstring-ga",
@@ -74,7 +74,7 @@ def _rewrite_ga_state(bind, run_id, current, state, rows, run_state) -> None:
         "seed": state["seed"],
         "generation": current,
         "next_number": len(rows),
-        "waiting": {} if finished else waiting,
+        "waiting": [] if finished else waiting,
         "told": {},
         "parents": parents,
         "stop": {"message": "run ended before the optimizer seam", "failed": False} if finished else None,

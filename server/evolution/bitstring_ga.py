@@ -19,7 +19,7 @@ import numpy as np
 
 from server.evolution.direction import Direction
 from server.evolution.genomes import BitStrings, GenomeSpace
-from server.evolution.optimizer import Candidate, Evaluation, Optimizer, StopReason, check_tells
+from server.evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
 
 OPERATOR_RANDOM = "random-init"
 OPERATOR_CROSSOVER = "two-point-crossover+mutation"
@@ -201,8 +201,7 @@ class BitStringGA(Optimizer):
             raise ValueError("genome_bits must be at least 2 for two-point crossover")
         self._generation = 0
         self._next_number = 0
-        self._waiting: dict[int, dict[str, Any]] = {}  # number -> {"genome", "index"} of the batch out
-        self._told: dict[int, float | None] = {}
+        self._out = BatchOut()
         self._parents: list[tuple[int, str, float]] = []  # (number, genome, fitness) of the last generation told
         self._stop: StopReason | None = None
 
@@ -219,7 +218,7 @@ class BitStringGA(Optimizer):
         return settings.generations
 
     def ask(self, n: int) -> list[Candidate]:
-        if self._stop is not None or self._waiting:
+        if self._stop is not None or self._out:
             return []
         if self._generation == 0:
             rng = generation_rng(self.seed, 0)
@@ -233,21 +232,17 @@ class BitStringGA(Optimizer):
         for index, child in enumerate(bred):
             parent_numbers = tuple(numbers[p] for p in (child.parent_a, child.parent_b) if p is not None) if self._generation else ()
             candidates.append(Candidate(self._next_number, child.genome, child.operator, self._generation, index, parent_numbers))
-            self._waiting[self._next_number] = {"genome": child.genome, "index": index}
             self._next_number += 1
+        self._out.open(candidates)
         return candidates
 
     def tell(self, results: Sequence[Evaluation]) -> None:
-        check_tells(results, set(self._waiting) - set(self._told))
-        for r in results:
-            self._told[r.number] = r.fitness
-        if len(self._told) < len(self._waiting):
+        generation = self._out.tell(results)
+        if generation is None:
             return
-        # The whole generation is in: it becomes the parents (in index order, as bred).
-        ordered = sorted(self._waiting.items(), key=lambda item: item[1]["index"])
-        self._parents = [(number, entry["genome"], self._told[number]) for number, entry in ordered if self._told[number] is not None]
+        # The whole generation is in: its evaluated members become the parents (in index order, as bred).
+        self._parents = [(number, genome, fitness) for number, genome, fitness in generation if fitness is not None]
         told_generation = self._generation
-        self._waiting, self._told = {}, {}
         self._generation += 1
         if not self._parents:
             self._stop = StopReason(f"generation {told_generation} has no evaluated individual: every trial failed", failed=True)
@@ -266,8 +261,7 @@ class BitStringGA(Optimizer):
             "seed": self.seed,
             "generation": self._generation,
             "next_number": self._next_number,
-            "waiting": {str(k): v for k, v in self._waiting.items()},
-            "told": {str(k): v for k, v in self._told.items()},
+            **self._out.state(),
             "parents": [list(p) for p in self._parents],
             "stop": None if self._stop is None else {"message": self._stop.message, "failed": self._stop.failed},
         }
@@ -279,8 +273,7 @@ class BitStringGA(Optimizer):
             raise ValueError(f"state is for {state['genome_bits']}-bit genomes, the space has {space.length}")
         ga._generation = state["generation"]
         ga._next_number = state["next_number"]
-        ga._waiting = {int(k): v for k, v in state["waiting"].items()}
-        ga._told = {int(k): v for k, v in state["told"].items()}
+        ga._out = BatchOut.from_state(state)
         ga._parents = [(int(n), g, float(f)) for n, g, f in state["parents"]]
         ga._stop = StopReason(**state["stop"]) if state["stop"] else None
         return ga

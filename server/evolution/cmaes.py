@@ -40,7 +40,7 @@ import numpy as np
 
 from server.evolution.direction import Direction
 from server.evolution.genomes import GenomeSpace, RealVectors
-from server.evolution.optimizer import Candidate, Evaluation, Optimizer, StopReason, check_tells
+from server.evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
 
 OPERATOR_SAMPLE = "cmaes-sample"
 
@@ -102,9 +102,8 @@ class CMAES(Optimizer):
             raise ValueError("cmaes.x0 must lie inside cmaes.bounds")
         self._told_batches: list[list[float | None]] = []
         self._next_number = 0
-        self._waiting: dict[int, int] = {}  # number -> index within the batch out
-        self._batch: list[list[float]] = []  # the genomes of the batch out
-        self._told: dict[int, float | None] = {}
+        self._out = BatchOut()
+        self._batch: list[list[float]] = []  # the genomes pycma asked for last
         self._ask_digest: str | None = None
         self._stop: StopReason | None = None
         self._es = self._new_strategy()
@@ -152,14 +151,12 @@ class CMAES(Optimizer):
         return settings.max_generations
 
     def ask(self, n: int) -> list[Candidate]:
-        if self._stop is not None or self._waiting:
+        if self._stop is not None or self._out:
             return []
         self._ask_batch()
-        candidates = []
-        for index, genome in enumerate(self._batch):
-            candidates.append(Candidate(self._next_number, genome, OPERATOR_SAMPLE, self.generation, index))
-            self._waiting[self._next_number] = index
-            self._next_number += 1
+        candidates = [Candidate(self._next_number + index, genome, OPERATOR_SAMPLE, self.generation, index) for index, genome in enumerate(self._batch)]
+        self._next_number += len(candidates)
+        self._out.open(candidates)
         return candidates
 
     def _ask_batch(self) -> None:
@@ -170,15 +167,12 @@ class CMAES(Optimizer):
         self._ask_digest = _digest(self._batch)
 
     def tell(self, results: Sequence[Evaluation]) -> None:
-        check_tells(results, set(self._waiting) - set(self._told))
-        for r in results:
-            self._told[r.number] = None if r.fitness is None else float(r.fitness)
-        if len(self._told) < len(self._waiting):
+        batch = self._out.tell(results)
+        if batch is None:
             return
-        values = [self._told[number] for number, _ in sorted(self._waiting.items(), key=lambda item: item[1])]
+        values = [fitness for _, _, fitness in batch]
         self._told_batches.append(values)
-        self._waiting, self._told = {}, {}
-        self._tell_strategy(self._batch, values)
+        self._tell_strategy([genome for _, genome, _ in batch], values)
 
     def _tell_strategy(self, batch: list[list[float]], values: list[float | None]) -> None:
         measured = [v for v in values if v is not None]
@@ -206,8 +200,7 @@ class CMAES(Optimizer):
             "x0": self.x0,
             "told_batches": self._told_batches,
             "next_number": self._next_number,
-            "waiting": {str(k): v for k, v in self._waiting.items()},
-            "told": {str(k): v for k, v in self._told.items()},
+            **self._out.state(),
             "last_ask_sha256": self._ask_digest,
         }
 
@@ -226,11 +219,10 @@ class CMAES(Optimizer):
             es._told_batches.append(values)
             es._tell_strategy(es._batch, values)
         es._next_number = state["next_number"]
-        es._waiting = {int(k): v for k, v in state["waiting"].items()}
-        es._told = {int(k): v for k, v in state["told"].items()}
-        if es._waiting:
-            es._ask_batch()  # the batch out, asked again: the same genomes
-        if es._ask_digest != state["last_ask_sha256"]:
+        es._out = BatchOut.from_state(state)
+        if es._out:
+            es._ask_batch()  # the batch out, asked again: it must be the very genomes stored
+        if es._ask_digest != state["last_ask_sha256"] or (es._out and es._batch != [genome for _, genome in es._out.waiting]):
             raise RuntimeError(
                 "replaying the stored CMA-ES tells did not reproduce the last batch asked "
                 "(was pycma or numpy upgraded mid-run?); this run cannot continue bit for bit"

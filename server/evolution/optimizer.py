@@ -121,3 +121,43 @@ def check_tells(results: Sequence[Evaluation], waiting: set[int]) -> None:
     for r in results:
         if r.fitness is not None and not (isinstance(r.fitness, (int, float)) and r.fitness == r.fitness and abs(r.fitness) != float("inf")):
             raise ValueError(f"candidate {r.number}: fitness must be a finite number or None (given up)")
+
+
+class BatchOut:
+    """The one batch a batch optimizer has out, and the tells it has had for it so far.
+
+    Shared by the GA and CMA-ES: both ask a whole batch, take its tells in
+    any order and in parts, and act once the batch is complete.
+    """
+
+    def __init__(self) -> None:
+        self.waiting: list[tuple[int, Any]] = []  # (number, genome) in index order
+        self.told: dict[int, float | None] = {}
+
+    def __bool__(self) -> bool:
+        return bool(self.waiting)
+
+    def open(self, candidates: Sequence[Candidate]) -> None:
+        self.waiting = [(c.number, c.genome) for c in candidates]
+        self.told = {}
+
+    def tell(self, results: Sequence[Evaluation]) -> list[tuple[int, Any, float | None]] | None:
+        """Record tells; once every candidate is told, the batch as (number, genome, fitness) in index order."""
+        check_tells(results, {n for n, _ in self.waiting} - set(self.told))
+        for r in results:
+            self.told[r.number] = None if r.fitness is None else float(r.fitness)
+        if len(self.told) < len(self.waiting):
+            return None
+        complete = [(number, genome, self.told[number]) for number, genome in self.waiting]
+        self.waiting, self.told = [], {}
+        return complete
+
+    def state(self) -> dict[str, Any]:
+        return {"waiting": [[n, g] for n, g in self.waiting], "told": {str(k): v for k, v in self.told.items()}}
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> "BatchOut":
+        batch = cls()
+        batch.waiting = [(int(n), g) for n, g in state["waiting"]]
+        batch.told = {int(k): v for k, v in state["told"].items()}
+        return batch
