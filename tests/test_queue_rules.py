@@ -340,3 +340,18 @@ def test_leases_in_flight_get_a_fresh_period_after_a_server_restart(settings, cl
         api = Api(client, tmp_path / "evohil.db", clock)
         assert api.reap() == 0
         assert api.heartbeat(token, lease["lease_id"]).status_code == 200
+
+
+def test_a_late_result_after_the_last_attempt_expired_is_stale_once_its_fresh_copy_is_leased(api):
+    slow = api.register_robot("r1")
+    fast = api.register_robot("r2")
+    api.create_run(ga={"population_size": 2, "generations": 2}, max_trial_attempts=1)
+    late = api.lease_ok(slow)
+    api.clock.advance(31)
+    api.lease_ok(fast)  # leasing reaps (the trial fails, a fresh copy is queued behind the other individual's trial)
+    copy = api.lease_ok(fast)
+    assert api.sql("select replaces_trial_id from trials where id = ?", copy["trial_id"]) == [(late["trial_id"],)]
+    before = api.snapshot()
+    response = api.result(slow, late["lease_id"], 400.0)
+    assert response.status_code == 409 and "fresh copy" in response.json()["detail"]
+    assert api.snapshot() == before
