@@ -26,6 +26,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/api_roundtrip.py --json out/api_roundtrip.json
 	$(PY) bench/surrogate_predict.py --json out/surrogate_predict.json
 	$(PY) bench/surrogate.py --json out/surrogate.json --plot docs/surrogate.png
+	$(PY) bench/cmaes_server.py --json out/cmaes_server.json
 
 clean:
 	rm -rf $(VENV) *.egg-info out
