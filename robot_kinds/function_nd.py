@@ -13,7 +13,7 @@ Kind options (``kind_options`` of the run):
 
 * ``function`` — ``sphere`` (x in [-5.12, 5.12]), ``rosenbrock``
   ([-2.048, 2.048], optimum at x = 1), ``rastrigin`` ([-5.12, 5.12]);
-* ``dimension`` — N, 1 to 1000 (default 10).
+* ``dimension`` — N, 1 to 100 (default 10).
 """
 
 from __future__ import annotations
@@ -42,8 +42,9 @@ DOMAINS: dict[str, Domain] = {
     "rastrigin": Domain(-5.12, 5.12),
 }
 DEFAULT_OPTIONS = {"function": "sphere", "dimension": 10}
-MAX_DIMENSION = 1000
-# No test function here exceeds ~1e9 on its domain at N <= 1000; a report beyond this is corrupt.
+# CMA-ES keeps a full covariance: a tell costs O(N^2) and more, and runs under the server's write lock.
+MAX_DIMENSION = 100
+# No test function here exceeds ~1e8 on its domain at N <= 100; a report beyond this is corrupt.
 FITNESS_LIMIT = 1e12
 
 
@@ -63,7 +64,7 @@ class FunctionND(RobotKind):
         unknown = sorted(set(options) - set(DEFAULT_OPTIONS))
         if unknown:
             raise ValueError(f"unknown kind_options {unknown} for {KIND_NAME}; known: {sorted(DEFAULT_OPTIONS)}")
-        if options["function"] not in DOMAINS:
+        if not isinstance(options["function"], str) or options["function"] not in DOMAINS:
             raise ValueError(f"kind_options.function must be one of {sorted(DOMAINS)}, got {options['function']!r}")
         dimension = options["dimension"]
         if isinstance(dimension, bool) or not isinstance(dimension, int) or not 1 <= dimension <= MAX_DIMENSION:

@@ -212,3 +212,49 @@ def test_a_cmaes_run_with_the_lwr_surrogate_predicts_part_of_each_batch_and_comp
     assert trials == 2 * 8 + 4 * 3 and shown["surrogate"]["predicted_individuals"] == 4 * 5
     measured = {f for (f,) in api.sql("select fitness from trials where state = 'done'")}
     assert shown["best"]["fitness"] in measured, "a predicted fitness was reported as the best"
+
+
+def test_an_optimizer_that_fails_mid_run_ends_the_run_as_failed_and_keeps_the_result(api, monkeypatch):
+    token = api.register_robot("f1", KIND)
+    run = cmaes_run(api)
+    for _ in range(4):
+        lease = api.lease_ok(token)
+        api.result(token, lease["lease_id"], 1.0)
+
+    def diverged(self, results):
+        raise AssertionError("pycma: covariance matrix is not positive definite")
+
+    monkeypatch.setattr(CMAES, "tell", diverged)
+    last = api.lease_ok(token)
+    response = api.result(token, last["lease_id"], 2.0)
+    assert response.status_code == 200, "the robot's measurement was refused because the optimizer failed"
+    shown = api.run(run["id"])
+    assert shown["state"] == "failed" and "AssertionError: pycma: covariance" in shown["end_reason"]
+    assert api.sql("select count(*) from trials where state = 'done'") == [(5,)]
+    assert api.sql("select count(*) from individuals where told = 1") == [(0,)]
+
+
+@pytest.mark.parametrize(
+    "body, fragment",
+    [
+        ({"cmaes": {"sigma0": 1e308}}, "sigma0 must be in"),
+        ({"cmaes": {"sigma0": 1e-320}}, "sigma0 must be in"),
+        ({"kind_options": {"function": ["sphere"], "dimension": 3}}, "kind_options.function"),
+        ({"kind_options": {"dimension": 1}}, "at least 2 coordinates"),
+        ({"kind_options": {"dimension": 1000}}, "kind_options.dimension"),
+    ],
+)
+def test_configs_that_would_break_cmaes_later_are_refused_up_front(api, body, fragment):
+    config = {"optimizer": "cmaes", "robot_kind": KIND, "kind_options": OPTIONS, **body}
+    response = api.client.post("/api/v1/runs", json=config, headers=api.operator)
+    assert response.status_code == 422 and fragment in response.text, response.text
+
+
+def test_odd_kind_queries_and_genomes_get_422_not_500(api):
+    for params in ({"kind_options": "[" * 5000}, {"kind_options": '{"function": ["a"]}'}, {"kind_options": "x" * 20000}):
+        assert api.client.get("/api/v1/kinds/function-nd", params=params, headers=api.operator).status_code == 422
+    response = api.client.post(
+        "/api/v1/kinds/function-nd/decode", content='{"genome": [1' + "0" * 400 + '], "kind_options": {"dimension": 1}}',
+        headers={**api.operator, "Content-Type": "application/json"},
+    )
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "genome", 0]

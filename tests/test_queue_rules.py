@@ -355,3 +355,18 @@ def test_a_late_result_after_the_last_attempt_expired_is_stale_once_its_fresh_co
     response = api.result(slow, late["lease_id"], 400.0)
     assert response.status_code == 409 and "fresh copy" in response.json()["detail"]
     assert api.snapshot() == before
+
+
+def test_a_late_result_on_the_last_fresh_copy_counts_when_nobody_took_it_since(api):
+    token = api.register_robot("r1")
+    api.create_run(ga={"population_size": 2, "generations": 3}, max_trial_attempts=1, max_requeues=1)
+    first = api.lease_ok(token)
+    api.clock.advance(31)
+    api.reap()  # the first trial fails; a fresh copy is queued
+    other, copy = api.lease_ok(token), api.lease_ok(token)
+    assert api.sql("select replaces_trial_id from trials where id = ?", copy["trial_id"]) == [(first["trial_id"],)]
+    api.clock.advance(31)
+    api.reap()  # the copy fails too: no requeue left, the individual is given up
+    response = api.result(token, copy["lease_id"], 5.0)
+    assert response.status_code == 200 and response.json()["late"] is True
+    assert api.sql("select state, fitness from trials where id = ?", copy["trial_id"]) == [("done", 5.0)]

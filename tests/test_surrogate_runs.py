@@ -177,3 +177,27 @@ def test_a_generation_made_only_of_genomes_measured_before_does_not_stall_the_ru
     assert shown["surrogate"]["reused_individuals"] == 16
     bred = [e for (e,) in api.sql("select detail from trial_events where run_id = ? and event = 'batch-asked'", run["id"])]
     assert len(bred) == 5  # generation 0 at creation, then one batch per generation
+
+
+def test_twins_given_up_with_their_original_share_its_late_result(api):
+    token = api.register_robot("r1")
+    api.create_run(
+        ga={"population_size": 6, "generations": 3, "crossover_probability": 0.0, "mutation_probability": 1.0},
+        on_trial_failed="give_up", max_trial_attempts=1, seed=3,
+        surrogate={"enabled": True, "warmup_samples": 1, "full_real_every": 100, "real_per_generation": 6},
+    )
+    for i in range(6):
+        lease = api.lease_ok(token)
+        api.result(token, lease["lease_id"], float(i))
+    late = api.lease_ok(token)
+    (original,) = api.sql("select individual_id from trials where id = ?", late["trial_id"])[0]
+    twins = api.sql(
+        "select id from individuals i where generation = 1 and genome = ? and id != ? and not exists (select 1 from trials t where t.individual_id = i.id)",
+        late["genome"], original,
+    )
+    assert twins, "this seed must breed a twin of the genome measured late"
+    api.clock.advance(31)
+    api.reap()
+    assert api.sql("select status from individuals where id = ?", twins[0][0]) == [("given_up",)]
+    assert api.result(token, late["lease_id"], 42.0).status_code == 200
+    assert api.sql("select status, fitness from individuals where id = ?", twins[0][0]) == [("evaluated", 42.0)]

@@ -29,11 +29,13 @@ def list_kinds() -> list[schemas.KindView]:
 
 
 @router.get("/{name}", response_model=schemas.KindView, summary="One robot kind")
-def show_kind(name: str, kind_options: str = Query("{}", description="the kind's options as JSON, e.g. {\"dimension\": 7}")) -> schemas.KindView:
+def show_kind(name: str, kind_options: str = Query("{}", max_length=10_000, description="the kind's options as JSON, e.g. {\"dimension\": 7}")) -> schemas.KindView:
+    if len(kind_options) > 10_000:
+        raise InvalidInput("kind_options is longer than 10,000 characters")
     try:
         raw = json.loads(kind_options)
-    except json.JSONDecodeError as exc:
-        raise InvalidInput(f"kind_options is not JSON: {exc}") from exc
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise InvalidInput(f"kind_options is not a JSON object: {type(exc).__name__}") from exc
     if not isinstance(raw, dict):
         raise InvalidInput("kind_options must be a JSON object")
     return _view(name, raw)

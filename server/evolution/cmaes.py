@@ -70,8 +70,9 @@ class CMAESConfig:
     """initial mean; default uniformly random in the box, drawn from the run seed"""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.sigma0) and self.sigma0 > 0):
-            raise ValueError("sigma0 must be a positive number")
+        # pycma diverges to NaN for a huge sigma0 and fails an assertion for a tiny one.
+        if not (math.isfinite(self.sigma0) and 1e-12 <= self.sigma0 <= 1e3):
+            raise ValueError("sigma0 must be in [1e-12, 1000] (genome units)")
         if self.popsize is not None and not 3 <= self.popsize <= 10_000:
             raise ValueError("popsize must be in [3, 10000]")
         for name in ("tolfun", "tolx"):
@@ -92,6 +93,8 @@ class CMAES(Optimizer):
 
     def __init__(self, settings: CMAESConfig, space: GenomeSpace, direction: Direction, seed: int) -> None:
         super().__init__(settings, space, direction, seed)
+        if space.dimension < 2:
+            raise ValueError("CMA-ES needs a genome of at least 2 coordinates (pycma)")
         self._low, self._high = self._box()
         x0 = settings.x0
         if x0 is None:

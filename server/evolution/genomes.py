@@ -103,7 +103,10 @@ class RealVectors(GenomeSpace):
             where = f"{field}[{k}]"
             if isinstance(x, bool) or not isinstance(x, (int, float)):
                 raise GenomeError(f"must be a number, got {type(x).__name__}", where)
-            x = float(x)
+            try:
+                x = float(x)
+            except OverflowError:
+                raise GenomeError("is too large for a float", where) from None
             if not math.isfinite(x):
                 raise GenomeError("must be finite, not NaN or infinity", where)
             if not self.low[k] <= x <= self.high[k]:

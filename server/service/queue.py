@@ -155,6 +155,7 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     if lease.state == LeaseState.FAILED:
         raise Conflict(f"lease {lease_id} was reported as failed; a result cannot follow")
     fresh_copies: list[Trial] = []
+    trial_was_failed = trial.state == TrialState.FAILED
     if lease.state == LeaseState.EXPIRED:
         fresh_copies = _late_result_allowed(session, lease, trial)
 
@@ -184,7 +185,7 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
         run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
         return RecordedResult(lease, trial, late)
     if run_service.sampling_settings(run).enabled:  # only the sampling plan makes twins
-        run_service.settle_twins(session, individual)
+        run_service.settle_twins(session, individual, late=bool(fresh_copies) or trial_was_failed)
     run_service.advance(session, run)
     return RecordedResult(lease, trial, late)
 
@@ -200,7 +201,8 @@ def _late_result_allowed(session: Session, lease: Lease, trial: Trial) -> list[T
     if ours and trial.state == TrialState.QUEUED:
         return []
     if ours and trial.state == TrialState.FAILED:
-        copies = session.scalars(select(Trial).where(Trial.individual_id == trial.individual_id, Trial.id != trial.id)).all()
+        # Only copies queued after this one failed; earlier copies failed before it and do not matter.
+        copies = session.scalars(select(Trial).where(Trial.individual_id == trial.individual_id, Trial.id > trial.id)).all()
         if all(c.state in (TrialState.QUEUED, TrialState.CANCELLED, TrialState.FAILED) and c.attempt == 0 for c in copies):
             return [c for c in copies if c.state == TrialState.QUEUED]
     raise Conflict(f"lease {lease.id} expired and trial {trial.id} has since been {_taken_over(trial)}; this result is stale")

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 from dataclasses import dataclass
 from typing import Any
 
@@ -40,6 +41,7 @@ from server.store.models import Individual, Robot, Run, Trial, TrialEvent, utcno
 from server.store.states import FitnessSource, IndividualStatus, RunState, TrialState
 
 OPTIMIZER_CACHE_KEY = "optimizer_cache"
+log = logging.getLogger("evohil.runs")
 
 
 def trial_seed(run_seed: int, generation: int, index: int, copy: int = 0) -> int:
@@ -274,14 +276,20 @@ def _set_fitness(individual: Individual, fitness: float, source: FitnessSource, 
     individual.status = IndividualStatus.EVALUATED
 
 
-def settle_twins(session: Session, individual: Individual) -> None:
-    """Copies of a genome in the same batch wait for its one measurement, then share it."""
+def settle_twins(session: Session, individual: Individual, late: bool = False) -> None:
+    """Copies of a genome in the same batch wait for its one measurement, then share it.
+
+    ``late``: the measurement came after its trial had failed, when the twins
+    were already given up with it; those not yet told share it too.
+    """
+    waiting = [IndividualStatus.PENDING, IndividualStatus.GIVEN_UP] if late else [IndividualStatus.PENDING]
     twins = session.scalars(
         select(Individual).where(
             Individual.run_id == individual.run_id,
             Individual.batch == individual.batch,
             Individual.genome == individual.genome,
-            Individual.status == IndividualStatus.PENDING,
+            Individual.status.in_(waiting),
+            Individual.told.is_(False),
             Individual.id != individual.id,
             ~select(Trial.id).where(Trial.individual_id == Individual.id).exists(),
         )
@@ -401,19 +409,37 @@ def _advance_once(session: Session, run: Run) -> bool:
     if not batches:
         return False
     optimizer = None
-    for batch in batches:
-        individuals = session.scalars(
-            select(Individual).where(Individual.run_id == run.id, Individual.batch == batch).order_by(Individual.number)
-        ).all()
-        if _request_more_real_trials(session, run, individuals):
-            continue
-        optimizer = optimizer or load_optimizer(session, run)
-        optimizer.tell([Evaluation(i.number, told_fitness(i)) for i in individuals])
-        for individual in individuals:
-            individual.told = True
-    if optimizer is None:
+    try:
+        with session.begin_nested():  # an optimizer failure undoes its half-done batch, nothing else
+            for batch in batches:
+                individuals = session.scalars(
+                    select(Individual).where(Individual.run_id == run.id, Individual.batch == batch).order_by(Individual.number)
+                ).all()
+                if _request_more_real_trials(session, run, individuals):
+                    continue
+                optimizer = optimizer or load_optimizer(session, run)
+                optimizer.tell([Evaluation(i.number, told_fitness(i)) for i in individuals])
+                for individual in individuals:
+                    individual.told = True
+            if optimizer is None:
+                return False
+            asked = _decide(session, run, optimizer)
+    except OPTIMIZER_FAILURES as exc:
+        # The optimizer cannot go on (pycma diverged, a replay did not match):
+        # the result that got here is kept, the run ends with the reason.
+        log.exception("run %d: optimizer %s failed", run.id, run.optimizer)
+        _finish(session, run, RunState.FAILED, f"optimizer {run.optimizer} failed: {type(exc).__name__}: {exc}")
         return False
-    save_optimizer(session, run, optimizer)
+    save_optimizer(session, run, optimizer)  # in the transaction of the result that completed the batch
+    return asked
+
+
+# What a misbehaving optimizer can raise; a database error is not among them and rolls the request back.
+OPTIMIZER_FAILURES = (ArithmeticError, AssertionError, LookupError, RuntimeError, TypeError, ValueError)
+
+
+def _decide(session: Session, run: Run, optimizer: Optimizer) -> bool:
+    """After a tell: end the run, or ask for the next batch (True if one was asked)."""
     stop = optimizer.stop()
     best = best_real_fitness(session, run)
     if stop is not None and stop.failed:
@@ -423,9 +449,7 @@ def _advance_once(session: Session, run: Run) -> bool:
     elif stop is not None:
         _finish(session, run, RunState.COMPLETED, stop.message)
     else:
-        asked = _ask_and_enqueue(session, run, optimizer)
-        save_optimizer(session, run, optimizer)
-        return asked
+        return _ask_and_enqueue(session, run, optimizer)
     return False
 
 
