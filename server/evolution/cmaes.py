@@ -201,7 +201,7 @@ class CMAES(Optimizer):
             "direction": self.direction.value,
             "seed": self.seed,
             "x0": self.x0,
-            "told_batches": self._told_batches,
+            "told_batches": [list(values) for values in self._told_batches],  # a copy: the live list keeps growing
             "next_number": self._next_number,
             **self._out.state(),
             "last_ask_sha256": self._ask_digest,
