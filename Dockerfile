@@ -1,14 +1,18 @@
+# Two stages: the wheel is built (with the compiled maze loop) where a compiler is,
+# and installed, not editable, into a slim image that has none.
+FROM python:3.11-slim AS build
+RUN apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev && rm -rf /var/lib/apt/lists/*
+WORKDIR /src
+COPY . .
+RUN pip install --no-cache-dir build && python -m build --wheel --outdir /dist .
+
 FROM python:3.11-slim
 # nqc: the rcx backend compiles the bridge before flashing it
-# gcc, libc6-dev: setup.py compiles the maze simulator's stepping loop (optional, about 15x faster)
-RUN apt-get update && apt-get install -y --no-install-recommends nqc gcc libc6-dev && rm -rf /var/lib/apt/lists/*
-WORKDIR /app
-COPY pyproject.toml setup.py README.md alembic.ini ./
-COPY evohil evohil
-COPY server server
-COPY robot_clients robot_clients
-COPY sim_fallback sim_fallback
-COPY migrations migrations
-COPY firmware firmware
-RUN pip install --no-cache-dir -e .
+RUN apt-get update && apt-get install -y --no-install-recommends nqc && rm -rf /var/lib/apt/lists/*
+COPY --from=build /dist/*.whl /tmp/
+RUN pip install --no-cache-dir /tmp/*.whl && rm /tmp/*.whl
+# Not root; /data (the SQLite volume) and /outbox (a robot's undelivered reports) belong to it.
+RUN useradd --create-home --uid 10001 evohil && mkdir -p /data /outbox && chown evohil:evohil /data /outbox
+USER evohil
+WORKDIR /home/evohil
 ENTRYPOINT ["evohil"]

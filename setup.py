@@ -1,4 +1,12 @@
-"""Only the compiled part of the build; everything else is in pyproject.toml.
+"""The packages and the compiled part of the build; the metadata is in pyproject.toml.
+
+Packages: the repository keeps migrations/ and firmware/ at the top, where
+the design puts them, and the wheel carries them as packages of their own,
+``evohil_migrations`` and ``evohil_firmware`` (package_dir maps the names to
+the folders), so the installed server and daemon find them with
+importlib.resources and never by a path into a source tree.  Their non-Python
+files (Alembic's script template and versions, the NQC bridge) and the web
+page are package data.
 
 sim_fallback.maze._plainstep is the maze simulator's plain stepping loop in C
 (see its source for why).  It is optional: without a C compiler the package
@@ -6,9 +14,22 @@ still installs and the simulator runs its pure-Python loop, which gives the
 same rotation counts, only slower.
 """
 
-from setuptools import Extension, setup
+from setuptools import Extension, find_packages, setup
 
 setup(
+    packages=[
+        *find_packages(include=["evohil", "evohil.*", "robot_kinds", "robot_kinds.*", "server", "server.*", "robot_clients", "robot_clients.*", "sim_fallback", "sim_fallback.*"]),
+        "evohil_migrations",
+        "evohil_firmware",
+        "evohil_firmware.rcx",
+    ],
+    package_dir={"evohil_migrations": "migrations", "evohil_firmware": "firmware"},
+    package_data={
+        "server": ["web/*.html"],
+        "evohil_migrations": ["script.py.mako", "versions/*.py"],
+        "evohil_firmware": ["*.md"],
+        "evohil_firmware.rcx": ["*.nqc", "*.md"],
+    },
     ext_modules=[
         Extension(
             "sim_fallback.maze._plainstep",

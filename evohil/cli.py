@@ -210,6 +210,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="evohil", description="Hardware-in-the-loop evolution server for real robots.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    from evohil import __version__
+
+    parser.add_argument("--version", action="version", version=f"evohil {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def operator_args(p: argparse.ArgumentParser) -> None:

@@ -6,7 +6,7 @@ import contextlib
 import datetime as dt
 import logging
 import threading
-from pathlib import Path
+from importlib.resources import files
 from typing import Callable
 
 from fastapi import FastAPI, Request
@@ -129,7 +129,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
 
     app.add_exception_handler(RequestValidationError, invalid_request)
 
-    dashboard = (Path(__file__).parent / "web" / "index.html").read_text()
+    dashboard = files("server").joinpath("web", "index.html").read_text()  # package data in the wheel
 
     @app.get("/", include_in_schema=False)
     def dashboard_page() -> HTMLResponse:

@@ -12,6 +12,7 @@ import enum
 import functools
 import re
 from dataclasses import dataclass, field
+from importlib.resources import files
 from pathlib import Path
 
 from robot_kinds.rcx_wallfollower import (
@@ -22,7 +23,8 @@ from robot_kinds.rcx_wallfollower import (
     validate_genome,
 )
 
-FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware" / "rcx"
+# firmware/rcx/ in the repository, package evohil_firmware.rcx in the wheel (see setup.py).
+FIRMWARE_DIR = Path(str(files("evohil_firmware.rcx")))
 BRIDGE_SOURCE = FIRMWARE_DIR / "bridge.nqc"
 
 _DEFINE = re.compile(r"^\s*#define\s+(\w+)\s+(.+?)\s*(?://.*)?$")

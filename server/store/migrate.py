@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+from importlib.resources import files
 from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
 
-MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
+# migrations/ in the repository, package evohil_migrations in the wheel (see setup.py).
+MIGRATIONS_DIR = Path(str(files("evohil_migrations")))
 
 
 def alembic_config(database_url: str) -> Config:
