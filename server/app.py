@@ -16,6 +16,7 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from evohil import __version__
 from robot_kinds import UnknownKindError
 from server.api import kinds, leases, robots, runs
+from server.api.limits import BodySizeLimit, SecurityHeaders
 from server.evolution.genomes import GenomeError
 from server.evolution.registry import UnknownOptimizerError
 from server.service import errors
@@ -140,6 +141,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     def healthz() -> dict:
         return {"status": "ok", "version": __version__}
 
+    app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
+    app.add_middleware(SecurityHeaders)
     app.include_router(kinds.router)
     app.include_router(runs.router)
     app.include_router(robots.router)

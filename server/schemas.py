@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 import math
 from typing import Annotated, Any, Literal, Union
 
@@ -265,8 +266,38 @@ class LeaseGranted(BaseModel):
     heartbeat_seconds: float = Field(description="heartbeat at least this often to keep the lease")
 
 
+# What a robot may send as free-form JSON: small and shallow, because the
+# operators' page serves progress back every 2 s and raw is kept forever.
+PROGRESS_MAX_DEPTH, PROGRESS_MAX_BYTES = 4, 4 * 1024
+RAW_MAX_DEPTH, RAW_MAX_BYTES = 8, 64 * 1024
+
+
+def bounded_json(value: Any, what: str, max_depth: int, max_bytes: int) -> Any:
+    """Refuse NaN and infinity, nesting deeper than ``max_depth`` and more than ``max_bytes`` of JSON."""
+    stack = [(value, 1)]  # iterative: a hostile nesting must not exhaust Python's recursion
+    while stack:
+        item, depth = stack.pop()
+        if isinstance(item, float) and not math.isfinite(item):
+            raise ValueError(f"{what} must not contain NaN or infinity")
+        if isinstance(item, (dict, list)):
+            if depth > max_depth:
+                raise ValueError(f"{what} is nested deeper than {max_depth} levels")
+            stack.extend((child, depth + 1) for child in (item.values() if isinstance(item, dict) else item))
+    size = len(json.dumps(value, separators=(",", ":")))
+    if size > max_bytes:
+        raise ValueError(f"{what} is {size} bytes of JSON; at most {max_bytes} are kept")
+    return value
+
+
 class Heartbeat(_Strict):
-    progress: dict[str, Any] | None = Field(None, description="free-form, e.g. elapsed seconds and count so far")
+    progress: dict[str, Any] | None = Field(
+        None, description=f"free-form, e.g. elapsed seconds and count so far; at most {PROGRESS_MAX_DEPTH} levels and {PROGRESS_MAX_BYTES} bytes, no NaN"
+    )
+
+    @field_validator("progress")
+    @classmethod
+    def _bounded_progress(cls, value: dict[str, Any] | None) -> dict[str, Any] | None:
+        return None if value is None else bounded_json(value, "progress", PROGRESS_MAX_DEPTH, PROGRESS_MAX_BYTES)
 
 
 class HeartbeatAck(BaseModel):
@@ -277,24 +308,15 @@ class HeartbeatAck(BaseModel):
 
 class TrialResult(_Strict):
     fitness: float = Field(allow_inf_nan=False)
-    raw: dict[str, Any] = Field(default_factory=dict, description="raw measurements, kept with the trial")
+    raw: dict[str, Any] = Field(
+        default_factory=dict, description=f"raw measurements, kept with the trial; at most {RAW_MAX_DEPTH} levels and {RAW_MAX_BYTES} bytes, no NaN"
+    )
 
     @field_validator("raw")
     @classmethod
-    def _finite_raw(cls, value: dict[str, Any]) -> dict[str, Any]:
+    def _bounded_raw(cls, value: dict[str, Any]) -> dict[str, Any]:
         # NaN is not JSON; refusing it here keeps the stored raw result portable.
-        def walk(v: Any) -> None:
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ValueError("raw measurements must not contain NaN or infinity")
-            if isinstance(v, dict):
-                for item in v.values():
-                    walk(item)
-            elif isinstance(v, list):
-                for item in v:
-                    walk(item)
-
-        walk(value)
-        return value
+        return bounded_json(value, "raw measurements", RAW_MAX_DEPTH, RAW_MAX_BYTES)
 
 
 class ResultAck(BaseModel):

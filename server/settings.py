@@ -20,5 +20,7 @@ class Settings(BaseSettings):
     reap_interval_seconds: float = Field(default=2.0, gt=0)
     # Leases a trial may use up (expired or failed) before it is marked failed.
     max_trial_attempts: int = Field(default=3, ge=1)
+    # A request body larger than this gets 413 before any work is done.
+    max_body_bytes: int = Field(default=256 * 1024, ge=1024)
     host: str = "127.0.0.1"
     port: int = 8000

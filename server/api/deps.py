@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Callable
+from typing import Annotated, Callable
 
-from fastapi import Depends, Request
+from fastapi import Depends, Path, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
 from server.service.errors import Forbidden, Unauthenticated
@@ -14,6 +14,14 @@ from server.service.robots import robot_for_token
 from server.service.tokens import same_token
 from server.settings import Settings
 from server.store.db import Database
+
+# Ids are the store's signed 64-bit integers: anything outside is a 422 here,
+# before a database driver can fail on it with a 500.
+STORE_ID_MAX = 2**63 - 1
+RunId = Annotated[int, Path(ge=1, le=STORE_ID_MAX, description="a run's id")]
+LeaseId = Annotated[int, Path(ge=1, le=STORE_ID_MAX, description="a lease's id")]
+IndividualId = Annotated[int, Path(ge=1, le=STORE_ID_MAX, description="an individual's id")]
+GenerationNumber = Annotated[int, Path(ge=0, le=STORE_ID_MAX, description="a generation, from 0")]
 
 bearer = HTTPBearer(auto_error=False, description="operator token, or a robot's own token")
 

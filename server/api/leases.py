@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Response, status
 
 from server import schemas
-from server.api.deps import get_clock, get_db, get_policy, require_robot
+from server.api.deps import LeaseId, get_clock, get_db, get_policy, require_robot
 from server.service import queue
 from server.service.runs import run_kind
 from server.service.queue import QueuePolicy
@@ -51,7 +51,7 @@ def lease_trial(
 
 @router.post("/{lease_id}/heartbeat", response_model=schemas.HeartbeatAck, summary="Extend my lease")
 def heartbeat(
-    lease_id: int,
+    lease_id: LeaseId,
     body: schemas.Heartbeat,
     robot_id: int = Depends(require_robot),
     db: Database = Depends(get_db),
@@ -65,7 +65,7 @@ def heartbeat(
 
 @router.post("/{lease_id}/result", response_model=schemas.ResultAck, summary="Post the measured fitness")
 def post_result(
-    lease_id: int,
+    lease_id: LeaseId,
     body: schemas.TrialResult,
     robot_id: int = Depends(require_robot),
     db: Database = Depends(get_db),
@@ -85,7 +85,7 @@ def post_result(
 
 @router.post("/{lease_id}/failure", response_model=schemas.FailureAck, summary="Report that the trial could not be run")
 def post_failure(
-    lease_id: int,
+    lease_id: LeaseId,
     body: schemas.TrialFailure,
     robot_id: int = Depends(require_robot),
     db: Database = Depends(get_db),

@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, status
 
 from server import schemas
-from server.api.deps import get_db, get_settings, require_operator
+from server.api.deps import GenerationNumber, IndividualId, RunId, get_db, get_settings, require_operator
 from server.service import runs as run_service
 from server.service import views
 from server.settings import Settings
@@ -30,13 +30,13 @@ def list_runs(db: Database = Depends(get_db)) -> list[schemas.RunView]:
 
 
 @router.get("/{run_id}", response_model=schemas.RunView, summary="Show a run")
-def show_run(run_id: int, db: Database = Depends(get_db)) -> schemas.RunView:
+def show_run(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     with db.read() as session:
         return views.run_view(session, run_service.get_run(session, run_id))
 
 
 @router.get("/{run_id}/generations", response_model=list[schemas.GenerationStats], summary="Per-generation statistics")
-def generations(run_id: int, db: Database = Depends(get_db)) -> list[schemas.GenerationStats]:
+def generations(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.GenerationStats]:
     with db.read() as session:
         return views.generation_stats(session, run_id)
 
@@ -46,13 +46,13 @@ def generations(run_id: int, db: Database = Depends(get_db)) -> list[schemas.Gen
     response_model=list[schemas.IndividualView],
     summary="Individuals of a generation, genomes decoded",
 )
-def individuals(run_id: int, generation: int, db: Database = Depends(get_db)) -> list[schemas.IndividualView]:
+def individuals(run_id: RunId, generation: GenerationNumber, db: Database = Depends(get_db)) -> list[schemas.IndividualView]:
     with db.read() as session:
         return views.generation_individuals(session, run_id, generation)
 
 
 @router.get("/{run_id}/individuals/{individual_id}", response_model=schemas.IndividualView, summary="One individual, genome decoded")
-def individual(run_id: int, individual_id: int, db: Database = Depends(get_db)) -> schemas.IndividualView:
+def individual(run_id: RunId, individual_id: IndividualId, db: Database = Depends(get_db)) -> schemas.IndividualView:
     with db.read() as session:
         return views.one_individual(session, run_id, individual_id)
 
@@ -62,7 +62,7 @@ def individual(run_id: int, individual_id: int, db: Database = Depends(get_db)) 
     response_model=list[schemas.TrialInFlight],
     summary="Trials on robots now, with their last heartbeated progress",
 )
-def in_flight(run_id: int, db: Database = Depends(get_db)) -> list[schemas.TrialInFlight]:
+def in_flight(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.TrialInFlight]:
     with db.read() as session:
         return views.trials_in_flight(session, run_id)
 
@@ -74,15 +74,15 @@ def _transition(run_id: int, db: Database, change) -> schemas.RunView:
 
 
 @router.post("/{run_id}/pause", response_model=schemas.RunView, summary="Pause: no new trials are leased")
-def pause(run_id: int, db: Database = Depends(get_db)) -> schemas.RunView:
+def pause(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     return _transition(run_id, db, run_service.pause_run)
 
 
 @router.post("/{run_id}/resume", response_model=schemas.RunView, summary="Resume a paused run")
-def resume(run_id: int, db: Database = Depends(get_db)) -> schemas.RunView:
+def resume(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     return _transition(run_id, db, run_service.resume_run)
 
 
 @router.post("/{run_id}/cancel", response_model=schemas.RunView, summary="Cancel: queued trials are dropped, running ones told to abort")
-def cancel(run_id: int, db: Database = Depends(get_db)) -> schemas.RunView:
+def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     return _transition(run_id, db, run_service.cancel_run)

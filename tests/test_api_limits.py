@@ -1,0 +1,99 @@
+"""Bad or oversized input gets a clear 4xx and changes nothing (findings of the hardening review, issue 12)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+
+def test_elitism_not_below_population_size_is_422_not_500(api):
+    response = api.client.post("/api/v1/runs", json={"ga": {"elitism": 10}}, headers=api.operator)
+    assert response.status_code == 422 and "elitism must be in [0, population_size)" in response.text
+    assert api.sql("select count(*) from runs") == [(0,)]
+
+
+@pytest.mark.parametrize(
+    "method, path",
+    [
+        ("get", "/api/v1/runs/9223372036854775808"),
+        ("get", "/api/v1/runs/1/generations/9223372036854775808/individuals"),
+        ("get", "/api/v1/runs/1/individuals/99999999999999999999"),
+        ("post", "/api/v1/runs/9223372036854775808/pause"),
+        ("get", "/api/v1/runs/0"),
+    ],
+)
+def test_operator_path_ids_outside_the_store_range_are_422_not_500(api, method, path):
+    response = getattr(api.client, method)(path, headers=api.operator)
+    assert response.status_code == 422, response.text
+
+
+def test_lease_ids_outside_the_store_range_are_422_not_500(api):
+    token = api.register_robot("r1")
+    before = api.snapshot()
+    for path in ("/api/v1/leases/99999999999999999999/result", "/api/v1/leases/9223372036854775808/heartbeat"):
+        response = api.client.post(path, json={"fitness": 1.0, "raw": {}} if path.endswith("result") else {}, headers=api.bearer(token))
+        assert response.status_code == 422, response.text
+    assert api.snapshot() == before
+    assert api.client.get("/api/v1/runs/9223372036854775807", headers=api.operator).status_code == 404
+
+
+def nested(depth: int) -> dict:
+    value: dict = {"x": 1}
+    for _ in range(depth - 1):
+        value = {"x": value}
+    return value
+
+
+def test_a_deeply_nested_progress_is_refused_and_the_in_flight_view_keeps_working(api):
+    token = api.register_robot("r1")
+    run = api.create_run()
+    lease = api.lease_ok(token)
+    response = api.heartbeat(token, lease["lease_id"], nested(300))
+    assert response.status_code == 422 and "nested deeper" in response.text
+    assert api.heartbeat(token, lease["lease_id"], {"elapsed_s": 3.0, "rotation_count": 17}).status_code == 200
+    shown = api.client.get(f"/api/v1/runs/{run['id']}/in-flight", headers=api.operator)
+    assert shown.status_code == 200 and shown.json()[0]["progress"] == {"elapsed_s": 3.0, "rotation_count": 17}
+
+
+def test_progress_and_raw_refuse_nan_and_oversized_json(api):
+    token = api.register_robot("r1")
+    api.create_run()
+    lease = api.lease_ok(token)
+    before = api.snapshot()
+    nan_progress = api.client.post(
+        f"/api/v1/leases/{lease['lease_id']}/heartbeat", content='{"progress": {"elapsed_s": NaN}}',
+        headers={**api.bearer(token), "Content-Type": "application/json"},
+    )
+    assert nan_progress.status_code == 422 and "NaN" in nan_progress.text
+    assert api.heartbeat(token, lease["lease_id"], {"log": "x" * 5000}).status_code == 422
+    assert api.result(token, lease["lease_id"], 1.0, {"trace": "x" * 70_000}).status_code == 422
+    assert api.result(token, lease["lease_id"], 1.0, nested(20)).status_code == 422
+    assert api.snapshot() == before
+
+
+def test_a_body_over_the_limit_gets_413_and_changes_nothing(api):
+    token = api.register_robot("r1")
+    api.create_run()
+    lease = api.lease_ok(token)
+    before = api.snapshot()
+    body = json.dumps({"fitness": 1.0, "raw": {"blob": "x" * (300 * 1024)}})
+    response = api.client.post(f"/api/v1/leases/{lease['lease_id']}/result", content=body, headers={**api.bearer(token), "Content-Type": "application/json"})
+    assert response.status_code == 413 and "larger than 262144 bytes" in response.json()["detail"]
+
+    def chunks():
+        for _ in range(30):
+            yield b" " * 10_240  # no Content-Length: counted as it arrives
+        yield body.encode()
+
+    chunked = api.client.post(f"/api/v1/leases/{lease['lease_id']}/result", content=chunks(), headers={**api.bearer(token), "Content-Type": "application/json"})
+    assert chunked.status_code == 413
+    assert api.snapshot() == before
+
+
+def test_the_page_and_the_api_send_security_headers(api):
+    page = api.client.get("/")
+    assert page.headers["x-frame-options"] == "DENY" and page.headers["x-content-type-options"] == "nosniff"
+    assert page.headers["referrer-policy"] == "no-referrer"
+    assert "frame-ancestors 'none'" in page.headers["content-security-policy"] and "default-src 'self'" in page.headers["content-security-policy"]
+    assert api.client.get("/healthz").headers["x-content-type-options"] == "nosniff"
