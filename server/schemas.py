@@ -307,7 +307,7 @@ class HeartbeatAck(BaseModel):
 
 
 class TrialResult(_Strict):
-    fitness: float = Field(allow_inf_nan=False)
+    fitness: float = Field(allow_inf_nan=False, strict=True, description="a JSON number; a string or a boolean is refused")
     raw: dict[str, Any] = Field(
         default_factory=dict, description=f"raw measurements, kept with the trial; at most {RAW_MAX_DEPTH} levels and {RAW_MAX_BYTES} bytes, no NaN"
     )

@@ -97,3 +97,14 @@ def test_the_page_and_the_api_send_security_headers(api):
     assert page.headers["referrer-policy"] == "no-referrer"
     assert "frame-ancestors 'none'" in page.headers["content-security-policy"] and "default-src 'self'" in page.headers["content-security-policy"]
     assert api.client.get("/healthz").headers["x-content-type-options"] == "nosniff"
+
+
+@pytest.mark.parametrize("fitness", ["12", True, None])
+def test_a_fitness_that_is_not_a_json_number_is_refused_not_coerced(api, fitness):
+    token = api.register_robot("r1")
+    api.create_run()
+    lease = api.lease_ok(token)
+    before = api.snapshot()
+    assert api.result(token, lease["lease_id"], fitness).status_code == 422
+    assert api.snapshot() == before
+    assert api.result(token, lease["lease_id"], 12).status_code == 200  # an integer is a number
