@@ -93,10 +93,6 @@ def parse_run_config(body: dict[str, Any]) -> RunConfigBase:
     return _run_config_adapter.validate_python(body)
 
 
-def optimizer_settings(config: RunConfigBase) -> Any:
-    return getattr(config, OPTIMIZERS[config.optimizer].settings_field)
-
-
 # ---- runs ---------------------------------------------------------------------------
 
 

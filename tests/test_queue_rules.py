@@ -363,7 +363,8 @@ def test_a_late_result_on_the_last_fresh_copy_counts_when_nobody_took_it_since(a
     first = api.lease_ok(token)
     api.clock.advance(31)
     api.reap()  # the first trial fails; a fresh copy is queued
-    other, copy = api.lease_ok(token), api.lease_ok(token)
+    api.lease_ok(token)  # the other individual's trial comes first
+    copy = api.lease_ok(token)
     assert api.sql("select replaces_trial_id from trials where id = ?", copy["trial_id"]) == [(first["trial_id"],)]
     api.clock.advance(31)
     api.reap()  # the copy fails too: no requeue left, the individual is given up

@@ -200,7 +200,6 @@ class BitStringGA(Optimizer):
         if space.length < 2:
             raise ValueError("genome_bits must be at least 2 for two-point crossover")
         self._generation = 0
-        self._next_number = 0
         self._out = BatchOut()
         self._parents: list[tuple[int, str, float]] = []  # (number, genome, fitness) of the last generation told
         self._stop: StopReason | None = None
@@ -254,13 +253,9 @@ class BitStringGA(Optimizer):
 
     def state_dict(self) -> dict[str, Any]:
         return {
-            "optimizer": self.name,
-            "settings": asdict(self.settings),
+            **self._common_state(),
             "genome_bits": self.space.length,
-            "direction": self.direction.value,
-            "seed": self.seed,
             "generation": self._generation,
-            "next_number": self._next_number,
             **self._out.state(),
             "parents": [list(p) for p in self._parents],
             "stop": None if self._stop is None else {"message": self._stop.message, "failed": self._stop.failed},

@@ -33,7 +33,7 @@ from __future__ import annotations
 import hashlib
 import math
 import warnings
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
@@ -104,7 +104,6 @@ class CMAES(Optimizer):
         if any(not lo <= x <= hi for x, lo, hi in zip(self.x0, self._low, self._high)):
             raise ValueError("cmaes.x0 must lie inside cmaes.bounds")
         self._told_batches: list[list[float | None]] = []
-        self._next_number = 0
         self._out = BatchOut()
         self._batch: list[list[float]] = []  # the genomes pycma asked for last
         self._ask_digest: str | None = None
@@ -140,10 +139,6 @@ class CMAES(Optimizer):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # "seed ... will never be used": right, randn is ours
             return cma.CMAEvolutionStrategy(self.x0, self.settings.sigma0, options)
-
-    @property
-    def popsize(self) -> int:
-        return int(self._es.popsize)
 
     @property
     def generation(self) -> int:
@@ -195,14 +190,10 @@ class CMAES(Optimizer):
 
     def state_dict(self) -> dict[str, Any]:
         return {
-            "optimizer": self.name,
-            "settings": asdict(self.settings),
+            **self._common_state(),
             "dimension": self.space.dimension,
-            "direction": self.direction.value,
-            "seed": self.seed,
             "x0": self.x0,
             "told_batches": [list(values) for values in self._told_batches],  # a copy: the live list keeps growing
-            "next_number": self._next_number,
             **self._out.state(),
             "last_ask_sha256": self._ask_digest,
         }

@@ -22,10 +22,6 @@ class Direction(str, enum.Enum):
         """+1 or -1: ``sign * fitness`` is larger for a better individual."""
         return 1.0 if self is Direction.MAXIMIZE else -1.0
 
-    def is_better(self, a: float, b: float) -> bool:
-        """Is ``a`` strictly better than ``b``?"""
-        return a > b if self is Direction.MAXIMIZE else a < b
-
     def reaches(self, fitness: float, target: float) -> bool:
         """Has ``fitness`` reached ``target`` (the target counts as reached)?"""
         return fitness >= target if self is Direction.MAXIMIZE else fitness <= target

@@ -26,7 +26,7 @@ optimizer keeps (tests/test_optimizers.py checks them for each one):
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import Any, ClassVar, Sequence
 
 from server.evolution.direction import Direction
@@ -78,6 +78,7 @@ class Optimizer(ABC):
             accepted = ", ".join(s.representation for s in self.spaces)
             raise ValueError(f"optimizer {self.name} searches {accepted} genomes, not {space.representation}")
         self.settings, self.space, self.direction, self.seed = settings, space, direction, seed
+        self._next_number = 0  # the number the next candidate asked for gets
 
     @abstractmethod
     def ask(self, n: int) -> list[Candidate]: ...
@@ -104,6 +105,16 @@ class Optimizer(ABC):
 
     @abstractmethod
     def state_dict(self) -> dict[str, Any]: ...
+
+    def _common_state(self) -> dict[str, Any]:
+        """The part of every state_dict that is the same for each optimizer; subclasses add their own."""
+        return {
+            "optimizer": self.name,
+            "settings": asdict(self.settings),
+            "direction": self.direction.value,
+            "seed": self.seed,
+            "next_number": self._next_number,
+        }
 
     @classmethod
     @abstractmethod
