@@ -45,6 +45,15 @@ class RobotKind(ABC):
     #: (key, label) of the columns of decode()'s rows, in display order
     display_columns: ClassVar[tuple[tuple[str, str], ...]]
 
+    def default_noise(self, options: Options) -> str:
+        """The noise preset (server/evolution/noise.py) of a run that names none.
+
+        "off" suits a noise-free kind (a test function): shrinking its exact
+        values toward the run's mean would only blur them.  A kind whose
+        trials are noisy chooses by its benchmark.
+        """
+        return "off"
+
     def parse_options(self, raw: Options | None) -> dict[str, Any]:
         if raw:
             raise ValueError(f"robot kind {self.name} takes no kind_options, got {', '.join(sorted(raw))}")

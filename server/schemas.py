@@ -7,9 +7,10 @@ import json
 import math
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationInfo, create_model, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationInfo, create_model, field_validator, model_validator
 
 from robot_kinds import KINDS, get_kind
+from server.evolution.noise import NOISE_PRESETS, NoiseSettings
 from server.evolution.registry import OPTIMIZERS
 from server.evolution.sampling import SamplingSettings
 
@@ -21,6 +22,9 @@ def _known_kind(value: str) -> str:
 
 
 KnownKind = Annotated[str, AfterValidator(_known_kind)]
+
+
+NoisePreset = Literal[tuple(NOISE_PRESETS)]  # type: ignore[valid-type]
 
 
 class _Strict(BaseModel):
@@ -52,12 +56,30 @@ class RunConfigBase(_Strict):
     )
     max_requeues: int = Field(2, ge=0, le=100, description="fresh copies per individual before giving up")
     surrogate: SamplingSettings = Field(default_factory=SamplingSettings)
+    max_real_trials: int | None = Field(
+        None, ge=1, le=10_000_000, description="the real-trial budget: the run ends once this many trials are measured (robot time is the currency)"
+    )
+    noise: NoisePreset | NoiseSettings | None = Field(
+        None,
+        description=f"noise handling: a preset ({', '.join(NOISE_PRESETS)}) or the settings; default: the robot kind's choice",
+    )
 
     @field_validator("kind_options")
     @classmethod
     def _kind_options(cls, value: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
         kind = info.data.get("robot_kind")
         return get_kind(kind).parse_options(value) if kind in KINDS else value
+
+    @field_validator("noise", mode="after")
+    @classmethod
+    def _noise_preset(cls, value: Any) -> NoiseSettings | None:
+        return NOISE_PRESETS[value] if isinstance(value, str) else value
+
+    @model_validator(mode="after")
+    def _race_needs_budget(self) -> "RunConfigBase":
+        if isinstance(self.noise, NoiseSettings) and self.noise.races and self.max_real_trials is None:
+            raise ValueError("noise.race_fraction needs max_real_trials: the finale is a share of the real-trial budget")
+        return self
 
 
 def _run_config_model(optimizer: type) -> type[RunConfigBase]:
@@ -105,10 +127,23 @@ class TrialCounts(BaseModel):
 
 
 class BestIndividual(BaseModel):
-    individual_id: int
+    individual_id: int = Field(description="the first individual that measured this genome")
     generation: int
     genome: Any = Field(description="the kind's canonical JSON form: a bit string, a list of floats, ...")
-    fitness: float
+    fitness: float = Field(description="its best single real trial")
+    trials: int = Field(description="real trials of this genome, pooled over every individual that carried it")
+    mean: float = Field(description="the mean of those trials")
+    stderr: float | None = Field(None, description="standard error of that mean (the run's trial noise / sqrt(trials)); null before the run has a noise figure")
+    estimate: float = Field(description="what the run estimates the genome is worth (see the run's noise.estimate)")
+
+
+class RaceStatus(BaseModel):
+    phase: Literal["racing", "decided"]
+    round: int = Field(description="the successive-halving round now measured (0-based), or the last one when decided")
+    rounds: int
+    survivors: list[Any] = Field(description="genomes still in the race, best estimate first")
+    trials: int = Field(description="real trials the finale has measured")
+    budget: int = Field(description="real trials set aside for the finale")
 
 
 class SurrogateStatus(BaseModel):
@@ -134,7 +169,16 @@ class RunView(BaseModel):
     trial_seconds: float
     target_fitness: float | None
     end_reason: str | None
-    best: BestIndividual | None = Field(None, description="best REAL fitness by the run's direction; predicted fitness never counts")
+    best: BestIndividual | None = Field(
+        None, description="the reported best, chosen as best_basis says; only real trials count, predicted fitness never does"
+    )
+    best_basis: Literal["single-trial", "estimate", "race"] | None = Field(
+        None, description="how best was chosen: the luckiest single trial (noise off), the best estimate, or the racing finale's survivor"
+    )
+    best_single_trial: BestIndividual | None = Field(None, description="the genome with the best single real trial")
+    best_estimate: BestIndividual | None = Field(None, description="the genome with the best estimate")
+    max_real_trials: int | None = Field(None, description="the real-trial budget, if the run has one")
+    race: RaceStatus | None = Field(None, description="the racing finale, once it has begun")
     trials: TrialCounts
     real_trials: int = Field(description="trials that produced a measured result: the robot time used")
     individuals_bred: int

@@ -36,7 +36,7 @@ from server.schemas import TrialResult
 from server.service import runs as run_service
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
 from server.store.models import Individual, Lease, Robot, Run, Trial
-from server.store.states import FitnessSource, IndividualStatus, LeaseState, RunState, TrialState
+from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RunState, TrialState
 
 
 log = logging.getLogger("evohil.queue")
@@ -184,7 +184,7 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
         # shown (and counts for the run's best), but never told a second time.
         run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
         return RecordedResult(lease, trial, late)
-    if run_service.sampling_settings(run).enabled:  # only the sampling plan makes twins
+    if run_service.sampling_settings(run).enabled and individual.purpose == IndividualPurpose.SEARCH:  # only the sampling plan makes twins
         run_service.settle_twins(session, individual, late=bool(fresh_copies) or trial_was_failed)
     run_service.advance(session, run)
     return RecordedResult(lease, trial, late)

@@ -33,12 +33,14 @@ from sqlalchemy.orm import Session
 from robot_kinds import RobotKind, get_kind
 from server.evolution.direction import Direction
 from server.evolution.genomes import GenomeSpace
+from server.evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, halving_schedule, reported_order
 from server.evolution.optimizer import Candidate, Evaluation, Optimizer
 from server.evolution.registry import optimizer_class
 from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
 from server.service.errors import Conflict, InvalidInput, NotFound
+from server.service.estimates import noise_settings, real_measurements, run_estimates
 from server.store.models import Individual, Robot, Run, Trial, TrialEvent, utcnow
-from server.store.states import FitnessSource, IndividualStatus, RunState, TrialState
+from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, RunState, TrialState
 
 OPTIMIZER_CACHE_KEY = "optimizer_cache"
 log = logging.getLogger("evohil.runs")
@@ -121,6 +123,7 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
         update={
             "trial_seconds": config.trial_seconds or kind.trial_seconds_default,
             "max_trial_attempts": config.max_trial_attempts or default_max_attempts,
+            "noise": config.noise if config.noise is not None else default_noise(kind, options, config.max_real_trials),
         }
     )
     run = Run(
@@ -139,9 +142,23 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
     session.add(run)
     session.flush()
     _ask_and_enqueue(session, run, optimizer)
+    budget = search_budget(run)
+    if budget is not None and committed_trials(session, run) > budget:
+        raise InvalidInput(
+            f"max_real_trials {run.config['max_real_trials']} leaves {budget} real trials for the search, "
+            f"but its first batch alone needs {committed_trials(session, run)}"
+        )
     save_optimizer(session, run, optimizer)
     record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": direction.value})
     return run
+
+
+def default_noise(kind: RobotKind, options: dict[str, Any], max_real_trials: int | None) -> NoiseSettings:
+    """The kind's noise preset for a run that names none; a racing preset without a budget reports by estimate instead."""
+    settings = NOISE_PRESETS[kind.default_noise(options)]
+    if settings.races and max_real_trials is None:
+        return NOISE_PRESETS["estimate"]
+    return settings
 
 
 def get_run(session: Session, run_id: int, *, for_update: bool = False) -> Run:
@@ -171,6 +188,7 @@ def _ask_and_enqueue(session: Session, run: Run, optimizer: Optimizer) -> bool:
     individuals = _store_candidates(session, run, candidates)
     run.generation = max(run.generation, max(c.generation for c in candidates))
     _enqueue_batch(session, run, individuals)
+    _add_remeasurements(session, run, batch=individuals[0].batch)
     record_event(session, run, "batch-asked", {"generation": candidates[0].generation, "candidates": len(candidates), "first_number": candidates[0].number})
     return True
 
@@ -228,18 +246,134 @@ def sampling_settings(run: Run) -> SamplingSettings:
     return SamplingSettings(**run.config.get("surrogate", {}))
 
 
-def real_measurements(session: Session, run_id: int) -> dict[str, list[float]]:
-    """Genome key -> every fitness a robot measured for it in this run (the surrogate's only training data)."""
-    rows = session.execute(
-        select(Individual.genome, Trial.fitness)
-        .join(Trial, Trial.individual_id == Individual.id)
-        .where(Trial.run_id == run_id, Trial.state == TrialState.DONE)
-        .order_by(Trial.id)
-    ).all()
-    measured: dict[str, list[float]] = {}
-    for genome, fitness in rows:
-        measured.setdefault(genome, []).append(fitness)
-    return measured
+# ---- noise-aware evolution: the budget, re-measurements and the racing finale ------------------
+
+
+def search_budget(run: Run) -> int | None:
+    """Real trials the search may use: the budget less the share kept for the racing finale."""
+    budget = run.config.get("max_real_trials")
+    if budget is None:
+        return None
+    settings = noise_settings(run)
+    return budget - (round(settings.race_fraction * budget) if settings.races else 0)
+
+
+def committed_trials(session: Session, run: Run) -> int:
+    """Trials measured or on their way to be: what the budget has promised.  A failed trial measured nothing and frees its place."""
+    return session.scalar(
+        select(func.count()).select_from(Trial).where(Trial.run_id == run.id, Trial.state.in_([TrialState.QUEUED, TrialState.LEASED, TrialState.DONE]))
+    )
+
+
+def _add_extra_trials(session: Session, run: Run, keys: list[str], purpose: IndividualPurpose, batch: int | None, operator: str) -> list[Individual]:
+    """Trials of known genomes that the run service adds (not the optimizer's): one individual and one trial each.
+
+    Their numbers are negative, so they never meet the optimizer's; their
+    index places them after the generation's own individuals, which also
+    gives their trials start poses of their own (trial_seed).
+    """
+    lowest = session.scalar(select(func.min(Individual.number)).where(Individual.run_id == run.id)) or 0
+    number = min(lowest, 0) - 1
+    batch = number if batch is None else batch
+    added = []
+    for key in keys:
+        individual = Individual(
+            run_id=run.id,
+            number=number,
+            batch=batch,
+            generation=run.generation,
+            index_in_generation=EXTRA_INDEX_BASE - number,
+            genome=key,
+            operator=operator,
+            status=IndividualStatus.PENDING,
+            purpose=purpose,
+        )
+        session.add(individual)
+        added.append(individual)
+        number -= 1
+    session.flush()
+    for individual in added:
+        enqueue_trial(session, run, individual, copy=0)
+    return added
+
+
+EXTRA_INDEX_BASE = 1_000_000  # index_in_generation of service-added individuals: 1,000,001 and up
+
+
+def _add_remeasurements(session: Session, run: Run, batch: int) -> None:
+    """Re-measure the genomes with the best estimates, in the batch just asked (it is told once they are in too)."""
+    count = noise_settings(run).remeasure_per_generation
+    if not count:
+        return
+    ranked = reported_order(run_estimates(session, run), run.direction)
+    keys = [e.key for e in ranked[:count]]
+    if keys:
+        _add_extra_trials(session, run, keys, IndividualPurpose.REMEASURE, batch, "remeasure")
+        record_event(session, run, "remeasure-asked", {"generation": run.generation, "genomes": len(keys)})
+
+
+def _race(run: Run) -> dict[str, Any] | None:
+    return (run.noise_state or {}).get("race")
+
+
+def _start_race(session: Session, run: Run, why: str) -> None:
+    """The search is over (its budget is spent, or the optimizer stopped): race the best candidates by estimate."""
+    settings = noise_settings(run)
+    ranked = reported_order(run_estimates(session, run), run.direction)
+    available = run.config["max_real_trials"] - committed_trials(session, run)
+    schedule = halving_schedule(min(settings.race_candidates, len(ranked)), available)
+    if len(ranked) < 2 or not schedule or schedule[0].survivors < 2:
+        _finish(session, run, RunState.COMPLETED, f"{why}; no racing finale: {len(ranked)} measured genome(s), {available} trial(s) left")
+        return
+    survivors = [e.key for e in ranked[: schedule[0].survivors]]
+    run.noise_state = {
+        **(run.noise_state or {}),
+        "race": {
+            "phase": "racing",
+            "round": 0,
+            "schedule": [[r.survivors, r.trials_each] for r in schedule],
+            "survivors": survivors,
+            "budget": available,
+            "started_after": why,
+        },
+    }
+    record_event(session, run, "race-started", {"why": why, "budget": available, "rounds": len(schedule), "candidates": len(survivors)})
+    _enqueue_race_round(session, run)
+
+
+def _enqueue_race_round(session: Session, run: Run) -> None:
+    race = _race(run)
+    survivors, each = race["schedule"][race["round"]]
+    keys = [key for key in race["survivors"][:survivors] for _ in range(each)]
+    _add_extra_trials(session, run, keys, IndividualPurpose.RACE, None, f"race-round-{race['round']}")
+
+
+def _race_step(session: Session, run: Run) -> None:
+    """A round of the finale is in: keep the better half by estimate, and measure them, or name the winner."""
+    race = dict(_race(run))
+    estimates = run_estimates(session, run)
+    ranked = _rank_keys(race["survivors"], estimates, run.direction)
+    race["round"] += 1
+    if race["round"] < len(race["schedule"]):
+        race["survivors"] = ranked[: race["schedule"][race["round"]][0]]
+        run.noise_state = {**run.noise_state, "race": race}
+        _enqueue_race_round(session, run)
+        return
+    winner = estimates[ranked[0]]
+    race.update(phase="decided", round=len(race["schedule"]) - 1, survivors=ranked[:1], winner=winner.key)
+    run.noise_state = {**run.noise_state, "race": race}
+    record_event(session, run, "race-decided", {"estimate": winner.estimate, "trials": winner.trials, "mean": winner.mean})
+    _finish(
+        session,
+        run,
+        RunState.COMPLETED,
+        f"{race['started_after']}; racing finale decided: estimate {winner.estimate:.6g} (mean {winner.mean:.6g} over {winner.trials} real trials)",
+    )
+
+
+def _rank_keys(keys: list[str], estimates: dict[str, GenomeEstimate], direction: Direction) -> list[str]:
+    # A survivor whose every race trial failed still has its earlier trials, so it is always in the estimates.
+    return [e.key for e in reported_order({k: estimates[k] for k in keys if k in estimates}, direction)]
 
 
 def _apply_plan(session: Session, run: Run, individuals: list[Individual], plan: GenerationPlan) -> None:
@@ -366,7 +500,8 @@ def handle_failed_trial(session: Session, run: Run, trial: Trial) -> None:
         record_event(session, run, "requeued-fresh-copy", {"new_trial_id": fresh.id, "copy": copies}, trial=trial)
         return
     individual.status = IndividualStatus.GIVEN_UP
-    settle_twins(session, individual)
+    if individual.purpose == IndividualPurpose.SEARCH:  # only the sampling plan's own individuals have twins
+        settle_twins(session, individual)
     record_event(session, run, "individual-given-up", {"individual_id": individual.id, "policy": policy, "copies": copies}, trial=trial)
     advance(session, run)
 
@@ -408,19 +543,26 @@ def _advance_once(session: Session, run: Run) -> bool:
     batches = _settled_batches(session, run)
     if not batches:
         return False
-    optimizer = None
+    optimizer, race_round_in = None, False
     try:
         with session.begin_nested():  # an optimizer failure undoes its half-done batch, nothing else
             for batch in batches:
                 individuals = session.scalars(
                     select(Individual).where(Individual.run_id == run.id, Individual.batch == batch).order_by(Individual.number)
                 ).all()
-                if _request_more_real_trials(session, run, individuals):
+                search = [i for i in individuals if i.purpose == IndividualPurpose.SEARCH]
+                if search and _request_more_real_trials(session, run, search):
+                    continue
+                for individual in individuals:
+                    individual.told = True  # the optimizer hears of its own; the others are the run service's
+                if not search:
+                    race_round_in = race_round_in or any(i.purpose == IndividualPurpose.RACE for i in individuals)
                     continue
                 optimizer = optimizer or load_optimizer(session, run)
-                optimizer.tell([Evaluation(i.number, told_fitness(i)) for i in individuals])
-                for individual in individuals:
-                    individual.told = True
+                estimates = run_estimates(session, run) if noise_settings(run).select_on == "estimate" else None
+                optimizer.tell([Evaluation(i.number, told_fitness(i, estimates)) for i in search])
+            if race_round_in and _race(run) and _race(run)["phase"] == "racing":
+                _race_step(session, run)
             if optimizer is None:
                 return False
             asked = _decide(session, run, optimizer)
@@ -441,21 +583,55 @@ OPTIMIZER_FAILURES = (ArithmeticError, AssertionError, LookupError, RuntimeError
 def _decide(session: Session, run: Run, optimizer: Optimizer) -> bool:
     """After a tell: end the run, or ask for the next batch (True if one was asked)."""
     stop = optimizer.stop()
-    best = best_real_fitness(session, run)
+    best = _target_value(session, run)
     if stop is not None and stop.failed:
         _finish(session, run, RunState.FAILED, stop.message)
     elif run.target_fitness is not None and best is not None and run.direction.reaches(best, run.target_fitness):
         _finish(session, run, RunState.COMPLETED, f"target fitness {run.target_fitness:g} reached ({best:g})")
     elif stop is not None:
-        _finish(session, run, RunState.COMPLETED, stop.message)
+        _end_search(session, run, stop.message)
+    elif _next_batch_over_budget(session, run):
+        budget = run.config["max_real_trials"]
+        _end_search(session, run, f"real-trial budget: {committed_trials(session, run)} of {budget} used, the next batch would need more")
     else:
         return _ask_and_enqueue(session, run, optimizer)
     return False
 
 
-def told_fitness(individual: Individual) -> float | None:
-    """What the optimizer is told: the settled fitness (measured, reused or predicted), or None when given up."""
+def _end_search(session: Session, run: Run, why: str) -> None:
+    if noise_settings(run).races and _race(run) is None:
+        _start_race(session, run, why)
+    else:
+        _finish(session, run, RunState.COMPLETED, why)
+
+
+def _next_batch_over_budget(session: Session, run: Run) -> bool:
+    """Would the next batch overrun the search's budget?  Sized as the last batch, which bounds its real trials."""
+    budget = search_budget(run)
+    if budget is None:
+        return False
+    last_batch = session.scalar(select(func.max(Individual.batch)).where(Individual.run_id == run.id))
+    size = session.scalar(select(func.count()).select_from(Individual).where(Individual.run_id == run.id, Individual.batch == last_batch))
+    return committed_trials(session, run) + size > budget
+
+
+def _target_value(session: Session, run: Run) -> float | None:
+    """What target_fitness is compared with: the best single trial (noise off), else the best estimate."""
+    if noise_settings(run).report == "single-trial":
+        return best_real_fitness(session, run)
+    ranked = reported_order(run_estimates(session, run), run.direction)
+    return ranked[0].estimate if ranked else None
+
+
+def told_fitness(individual: Individual, estimates: dict[str, GenomeEstimate] | None = None) -> float | None:
+    """What the optimizer is told: the settled fitness (measured, reused or predicted), or None when given up.
+
+    With ``estimates`` (noise.select_on = estimate), a really measured genome
+    is told its estimate at this moment instead of its own trial.
+    """
     if individual.status == IndividualStatus.EVALUATED and individual.fitness is not None:
+        if estimates and individual.fitness_source == FitnessSource.REAL and individual.genome in estimates:
+            return estimates[individual.genome].estimate
         return individual.fitness
     return None
 

@@ -9,10 +9,10 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from server import schemas
-from server.evolution.direction import Direction
 from server.evolution.registry import optimizer_class
 from server.evolution.surrogate import kendall_tau
 from server.service.errors import NotFound
+from server.service.estimates import ReportedBest, reported_bests
 from server.service.runs import RunKind, get_run, run_kind
 from server.store.models import Individual, Lease, Robot, Run, Trial
 from server.store.states import FitnessSource, LeaseState, TrialState
@@ -20,14 +20,8 @@ from server.store.states import FitnessSource, LeaseState, TrialState
 
 def run_view(session: Session, run: Run) -> schemas.RunView:
     counts = dict(session.execute(select(Trial.state, func.count()).where(Trial.run_id == run.id).group_by(Trial.state)).all())
-    best_first = Individual.fitness.desc() if run.direction is Direction.MAXIMIZE else Individual.fitness.asc()
-    best = session.scalars(
-        select(Individual)
-        .where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL)
-        .order_by(best_first, Individual.id)
-        .limit(1)
-    ).first()
     rk = run_kind(run)
+    basis, reported, single, estimated = reported_bests(session, run)
     bred = session.scalar(select(func.count()).select_from(Individual).where(Individual.run_id == run.id))
     done_trials = counts.get(TrialState.DONE, 0)
     return schemas.RunView(
@@ -44,9 +38,12 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         trial_seconds=run.trial_seconds,
         target_fitness=run.target_fitness,
         end_reason=run.end_reason,
-        best=schemas.BestIndividual(individual_id=best.id, generation=best.generation, genome=rk.genome_value(best.genome), fitness=best.fitness)
-        if best
-        else None,
+        best=best_view(rk, reported),
+        best_basis=basis,
+        best_single_trial=best_view(rk, single),
+        best_estimate=best_view(rk, estimated),
+        max_real_trials=run.config.get("max_real_trials"),
+        race=race_view(rk, run),
         trials=schemas.TrialCounts(**{state.value: n for state, n in counts.items()}),
         real_trials=done_trials,
         individuals_bred=bred,
@@ -54,6 +51,37 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         created_at=run.created_at,
         finished_at=run.finished_at,
         config=run.config,
+    )
+
+
+def best_view(rk: RunKind, best: ReportedBest | None) -> schemas.BestIndividual | None:
+    if best is None:
+        return None
+    e = best.estimate
+    return schemas.BestIndividual(
+        individual_id=best.individual.id,
+        generation=best.individual.generation,
+        genome=rk.genome_value(e.key),
+        fitness=best.best_trial,
+        trials=e.trials,
+        mean=e.mean,
+        stderr=e.stderr if math.isfinite(e.stderr) else None,
+        estimate=e.estimate,
+    )
+
+
+def race_view(rk: RunKind, run: Run) -> schemas.RaceStatus | None:
+    race = (run.noise_state or {}).get("race")
+    if race is None:
+        return None
+    planned = sum(survivors * each for survivors, each in race["schedule"][: race["round"]])
+    return schemas.RaceStatus(
+        phase=race["phase"],
+        round=race["round"],
+        rounds=len(race["schedule"]),
+        survivors=[rk.genome_value(k) for k in race["survivors"]],
+        trials=planned if race["phase"] == "racing" else sum(s * t for s, t in race["schedule"]),
+        budget=race["budget"],
     )
 
 

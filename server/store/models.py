@@ -9,7 +9,7 @@ from sqlalchemy import JSON, Boolean, DateTime, Enum, Float, ForeignKey, Index, 
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from server.evolution.direction import Direction
-from server.store.states import FitnessSource, IndividualStatus, LeaseState, RunState, TrialState
+from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RunState, TrialState
 
 
 def utcnow() -> dt.datetime:
@@ -81,6 +81,9 @@ class Run(Base):
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow, onupdate=utcnow)
     finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # The noise-aware phases the run service keeps beside the optimizer
+    # (the racing finale's rounds and survivors, its winner); None before any.
+    noise_state: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
 
     individuals: Mapped[list["Individual"]] = relationship(back_populates="run", order_by="Individual.id")
 
@@ -121,6 +124,10 @@ class Individual(Base):
     # Its fitness (or "given up") has been told to the optimizer; a result
     # arriving after that is stored and shown, never told again.
     told: Mapped[bool] = mapped_column(Boolean, default=False)
+    # Only SEARCH individuals are the optimizer's; the others are trials the
+    # run service added (re-measurements, the racing finale, calibration).
+    # Theirs have negative numbers, so the optimizer's numbering stays its own.
+    purpose: Mapped[IndividualPurpose] = mapped_column(_enum(IndividualPurpose), default=IndividualPurpose.SEARCH)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
 
     run: Mapped[Run] = relationship(back_populates="individuals")

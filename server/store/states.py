@@ -88,3 +88,12 @@ _TRANSITIONS: dict[type, dict] = {
         LeaseState.FAILED: set(),
     },
 }
+
+
+class IndividualPurpose(str, enum.Enum):
+    """Why an individual exists: the optimizer asked for it, or the run service added a trial of a known genome."""
+
+    SEARCH = "search"  # asked by the optimizer, and told to it
+    REMEASURE = "remeasure"  # another trial of a genome with a good estimate (noise.remeasure_per_generation)
+    RACE = "race"  # a trial of the successive-halving finale
+    REFERENCE = "reference"  # a drift calibration trial of the run's reference genome

@@ -1,0 +1,220 @@
+"""Noise-aware evolution: what a genome is really worth, which one to report, and how to race finalists.
+
+Pure code (numpy and the core only).  One trial of a robot is noisy: on the
+simulated maze the start pose alone moves a genome's count from 0 to 800.
+``docs/benchmarks.md`` and ``../shared/reference/noise-findings.md`` measured
+what that does to the seed's GA: it finds good genomes and reports the wrong
+one, its luckiest single trial.  This module holds the product's answer:
+
+* :func:`estimate_genomes` pools each genome's real trials (count, mean,
+  standard error) and gives it an *estimate* that borrows strength from the
+  rest of the run: the plain mean, the mean shrunk toward the run's mean of
+  all trials, ``(sum + w * mu) / (n + w)``, or the LWR model on all real
+  trials.  Predictions never enter: only real trials are pooled.
+* :func:`reported_order` ranks genomes by estimate; its first is the run's
+  reported best.
+* :func:`halving_schedule` plans a successive-halving finale over the top
+  candidates within a fixed number of trials.
+
+The standard error of a mean of n trials is sigma / sqrt(n), where sigma is
+the run's trial-to-trial noise: the pooled within-genome standard deviation
+when at least :data:`MIN_NOISE_DOF` repeat measurements exist, else the
+standard deviation of all trials (which overstates it; a single trial of an
+unrepeated genome is then honestly shown as very uncertain).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal, Sequence
+
+import numpy as np
+
+from server.evolution.direction import Direction
+from server.evolution.genomes import GenomeSpace
+from server.evolution.surrogate import Distance, LWRSurrogate
+
+MIN_NOISE_DOF = 3  # repeat measurements before the within-genome spread is believed
+
+Estimator = Literal["mean", "shrunk", "lwr"]
+
+
+@dataclass(frozen=True)
+class NoiseSettings:
+    """How a run copes with noisy trials (run config key ``noise``, or a preset name).
+
+    This dataclass is the only definition: the API validates run configs
+    against it.  Every switch is measured in ``bench/noise.py``.
+    """
+
+    __pydantic_config__ = {"use_attribute_docstrings": True, "extra": "forbid"}
+
+    estimate: Estimator = "shrunk"
+    """a genome's estimate from the real trials: 'mean' of its own, 'shrunk' toward the run's mean, or 'lwr' (the model on all real trials)"""
+    shrink_weight: float = 2.0
+    """w for 'shrunk': the run's mean counts as w trials (0-100)"""
+    report: Literal["single-trial", "estimate"] = "estimate"
+    """the reported best: the luckiest single trial (the seed), or the best estimate"""
+    select_on: Literal["trial", "estimate"] = "trial"
+    """what the optimizer is told: each candidate's own trial, or its genome's estimate at that moment"""
+    remeasure_per_generation: int = 0
+    """re-measurements added to each batch, for the genomes with the best estimates (0-100)"""
+    race_fraction: float = 0.0
+    """share of max_real_trials kept for a successive-halving finale over the best candidates (0 = none, below 1)"""
+    race_candidates: int = 8
+    """genomes entering the finale, best estimates first (2-64)"""
+
+    def __post_init__(self) -> None:
+        if self.estimate not in ("mean", "shrunk", "lwr"):
+            raise ValueError("estimate must be 'mean', 'shrunk' or 'lwr'")
+        if self.report not in ("single-trial", "estimate"):
+            raise ValueError("report must be 'single-trial' or 'estimate'")
+        if self.select_on not in ("trial", "estimate"):
+            raise ValueError("select_on must be 'trial' or 'estimate'")
+        if not (isinstance(self.shrink_weight, (int, float)) and 0.0 <= self.shrink_weight <= 100.0):
+            raise ValueError("shrink_weight must be in [0, 100]")
+        if not 0 <= self.remeasure_per_generation <= 100:
+            raise ValueError("remeasure_per_generation must be in [0, 100]")
+        if not (isinstance(self.race_fraction, (int, float)) and 0.0 <= self.race_fraction < 1.0):
+            raise ValueError("race_fraction must be in [0, 1)")
+        if not 2 <= self.race_candidates <= 64:
+            raise ValueError("race_candidates must be in [2, 64]")
+
+    @property
+    def races(self) -> bool:
+        return self.race_fraction > 0.0
+
+    @property
+    def is_off(self) -> bool:
+        """The seed's behaviour exactly: no extra trial, told raw trials, reports the best single trial."""
+        return self.report == "single-trial" and self.select_on == "trial" and not self.remeasure_per_generation and not self.races
+
+
+#: Named settings an experimenter can pick with ``"noise": "<name>"``.
+NOISE_PRESETS: dict[str, NoiseSettings] = {
+    # the seed's GA, bit for bit: raw trials told, the luckiest single trial reported
+    "off": NoiseSettings(report="single-trial"),
+    # no extra robot time: the same search, but the genome with the best estimate is reported
+    "estimate": NoiseSettings(),
+    # select on the estimate, two re-measurements a generation, and a successive-halving finale
+    "smoothed-race": NoiseSettings(select_on="estimate", remeasure_per_generation=2, race_fraction=0.3),
+    # the plain search for 70 % of the budget, then successive halving of the 8 best by estimate
+    "race": NoiseSettings(race_fraction=0.3),
+}
+
+
+@dataclass(frozen=True)
+class GenomeEstimate:
+    """A genome's real trials pooled, and its estimate."""
+
+    key: str
+    trials: int
+    mean: float  # of its own real trials
+    stderr: float  # of that mean: sigma / sqrt(trials)
+    estimate: float  # what the run believes it is worth
+    first_seen: int  # order of its first real trial in the run (ties go to the earlier)
+
+
+def trial_noise(measurements: dict[str, Sequence[float]]) -> float:
+    """The run's trial-to-trial standard deviation (see the module docstring)."""
+    squares, dof = 0.0, 0
+    for values in measurements.values():
+        if len(values) > 1:
+            v = np.asarray(values, dtype=float)
+            squares += float(((v - v.mean()) ** 2).sum())
+            dof += len(v) - 1
+    if dof >= MIN_NOISE_DOF:
+        return math.sqrt(squares / dof)
+    every = np.asarray([x for values in measurements.values() for x in values], dtype=float)
+    return float(every.std(ddof=1)) if every.size > 1 else math.inf
+
+
+def estimate_genomes(
+    measurements: dict[str, Sequence[float]],
+    settings: NoiseSettings,
+    space: GenomeSpace | None = None,
+    distance: Distance | None = None,
+) -> dict[str, GenomeEstimate]:
+    """Every measured genome's estimate.  ``measurements``: key -> its real fitness values, keys in first-trial order.
+
+    ``space`` and ``distance`` are needed for the 'lwr' estimate only.
+    """
+    measured = {k: [float(x) for x in v] for k, v in measurements.items() if len(v)}
+    if not measured:
+        return {}
+    for key, values in measured.items():
+        if not all(math.isfinite(x) for x in values):
+            raise ValueError(f"genome {key}: a real trial is not a finite number")
+    sigma = trial_noise(measured)
+    every = [x for values in measured.values() for x in values]
+    run_mean = sum(every) / len(every)
+    values_of = {}
+    if settings.estimate == "lwr" and len(every) >= 2:
+        if space is None or distance is None:
+            raise ValueError("the 'lwr' estimate needs the genome space and the kind's distance")
+        model = LWRSurrogate.from_samples(distance, [space.from_key(k) for k, v in measured.items() for _ in v], every)
+        predicted = model.predict([space.from_key(k) for k in measured])
+        values_of = dict(zip(measured, (float(x) for x in predicted.mean)))
+    estimates = {}
+    for order, (key, values) in enumerate(measured.items()):
+        n = len(values)
+        mean = sum(values) / n
+        if settings.estimate == "shrunk":
+            w = settings.shrink_weight
+            value = (sum(values) + w * run_mean) / (n + w)
+        elif settings.estimate == "lwr":
+            value = values_of.get(key, mean)
+        else:
+            value = mean
+        estimates[key] = GenomeEstimate(key, n, mean, sigma / math.sqrt(n), value, order)
+    return estimates
+
+
+def reported_order(estimates: dict[str, GenomeEstimate], direction: Direction) -> list[GenomeEstimate]:
+    """Best first: by estimate; a tie goes to more trials, then to the genome measured first."""
+    return sorted(estimates.values(), key=lambda e: (-direction.sign * e.estimate, -e.trials, e.first_seen))
+
+
+def best_single_trial_order(estimates: dict[str, GenomeEstimate], best_trial: dict[str, float], direction: Direction) -> list[str]:
+    """Keys ordered by their best single trial (the seed's report), first measured first on ties."""
+    return sorted(best_trial, key=lambda k: (-direction.sign * best_trial[k], estimates[k].first_seen if k in estimates else 0))
+
+
+@dataclass(frozen=True)
+class HalvingRound:
+    survivors: int  # genomes measured in this round
+    trials_each: int
+
+
+def halving_schedule(candidates: int, budget: int) -> list[HalvingRound]:
+    """Successive halving of ``candidates`` genomes within ``budget`` trials (Karnin et al. 2013).
+
+    ceil(log2 K) rounds; each round gets an equal share of what is left
+    (the last round all of it), split evenly over its survivors, and half of
+    them (rounded up) go on.  At least one trial each: with fewer trials
+    than candidates the field is cut first.  The rounds never plan more than
+    ``budget`` trials; what does not divide evenly moves on to later rounds.
+    """
+    if candidates < 1 or budget < 1:
+        return []
+    k = min(candidates, budget)
+    if k == 1:
+        return [HalvingRound(1, budget)]
+    sizes = [k]
+    while sizes[-1] > 2:
+        sizes.append(math.ceil(sizes[-1] / 2))
+    schedule, remaining = [], budget
+    for r, size in enumerate(sizes):
+        if schedule and size >= schedule[-1].survivors:
+            size = schedule[-1].survivors - 1  # a cut field still halves towards one
+        if size < 2:
+            break
+        available = remaining if r == len(sizes) - 1 else remaining // (len(sizes) - r)
+        each = max(1, available // size)
+        size = min(size, remaining // each)
+        if size < 2:
+            break
+        schedule.append(HalvingRound(size, each))
+        remaining -= size * each
+    return schedule

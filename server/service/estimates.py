@@ -1,0 +1,115 @@
+"""A run's real trials pooled per genome, its estimates, and its reported best (read side of noise-aware evolution).
+
+The arithmetic is in the pure core (``server/evolution/noise.py``); this
+module only fetches a run's real trials and hands them over.  Both the run
+service (selection on the estimate, re-measurement, the racing finale) and
+the views (the reported best) ask here, so every place agrees on what a
+genome is worth.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from robot_kinds import get_kind
+from server.evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, estimate_genomes, reported_order
+from server.store.models import Individual, Run, Trial
+from server.evolution.direction import Direction
+from server.store.states import FitnessSource, TrialState
+
+# Runs written before noise-aware evolution have no "noise" key: they keep the seed's behaviour.
+LEGACY_NOISE = "off"
+
+
+def noise_settings(run: Run) -> NoiseSettings:
+    stored = run.config.get("noise")
+    return NoiseSettings(**stored) if stored else NOISE_PRESETS[LEGACY_NOISE]
+
+
+def real_measurements(session: Session, run_id: int) -> dict[str, list[float]]:
+    """Genome key -> every fitness a robot measured for it in this run, keys in order of their first trial.
+
+    Pooled over every individual that carried the genome (search,
+    re-measurement, race); the only data estimates and the surrogate learn from.
+    """
+    rows = session.execute(
+        select(Individual.genome, Trial.fitness)
+        .join(Trial, Trial.individual_id == Individual.id)
+        .where(Trial.run_id == run_id, Trial.state == TrialState.DONE)
+        .order_by(Trial.id)
+    ).all()
+    measured: dict[str, list[float]] = {}
+    for genome, fitness in rows:
+        measured.setdefault(genome, []).append(fitness)
+    return measured
+
+
+def run_estimates(session: Session, run: Run, measurements: dict[str, list[float]] | None = None) -> dict[str, GenomeEstimate]:
+    measurements = real_measurements(session, run.id) if measurements is None else measurements
+    settings = noise_settings(run)
+    options = run.config.get("kind_options", {})
+    kind = get_kind(run.robot_kind)
+    if settings.estimate == "lwr":
+        return estimate_genomes(measurements, settings, kind.genome_space(options), kind.surrogate_distance(options))
+    return estimate_genomes(measurements, settings)
+
+
+@dataclass(frozen=True)
+class ReportedBest:
+    estimate: GenomeEstimate
+    best_trial: float  # its best single trial
+    individual: Individual  # the individual of its best trial (single-trial report), else the first that measured it
+
+
+def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest | None, ReportedBest | None, ReportedBest | None]:
+    """(basis, reported, best single trial, best estimate) of a run; ``None`` parts before any real trial."""
+    measurements = real_measurements(session, run.id)
+    if not measurements:
+        return None, None, None, None
+    estimates = run_estimates(session, run, measurements)
+    sign = run.direction.sign
+    # The seed's report: the individual with the luckiest single trial, the earliest on a tie.
+    best_first = Individual.fitness.desc() if run.direction is Direction.MAXIMIZE else Individual.fitness.asc()
+    luckiest = session.scalars(
+        select(Individual)
+        .where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL)
+        .order_by(best_first, Individual.id)
+        .limit(1)
+    ).first()
+    single_key = luckiest.genome
+    estimate_key = reported_order(estimates, run.direction)[0].key
+    settings = noise_settings(run)
+    winner = (run.noise_state or {}).get("race", {}).get("winner")
+    if winner is not None and winner in estimates:
+        basis, reported_key = "race", winner
+    elif settings.report == "estimate":
+        basis, reported_key = "estimate", estimate_key
+    else:
+        basis, reported_key = "single-trial", single_key
+    carriers = _measured_by(session, run.id, {single_key, estimate_key, reported_key})
+
+    def make(key: str) -> ReportedBest:
+        best_trial = max(measurements[key], key=lambda v: sign * v)
+        # The single-trial report names the individual whose trial it was; the others the genome's first.
+        individual = luckiest if key == single_key and basis == "single-trial" else carriers[key][0][0]
+        return ReportedBest(estimates[key], best_trial, individual)
+
+    single = ReportedBest(estimates[single_key], max(measurements[single_key], key=lambda v: sign * v), luckiest)
+    return basis, make(reported_key), single, make(estimate_key)
+
+
+def _measured_by(session: Session, run_id: int, keys: set[str]) -> dict[str, list[tuple[Individual, float]]]:
+    """Genome key -> (individual, fitness) of each of its real trials, in trial order."""
+    rows = session.execute(
+        select(Individual, Trial.fitness)
+        .join(Trial, Trial.individual_id == Individual.id)
+        .where(Individual.run_id == run_id, Individual.genome.in_(keys), Trial.state == TrialState.DONE)
+        .order_by(Trial.id)
+    ).all()
+    carriers: dict[str, list[tuple[Individual, float]]] = {}
+    for individual, fitness in rows:
+        carriers.setdefault(individual.genome, []).append((individual, fitness))
+    return carriers
