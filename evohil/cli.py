@@ -292,6 +292,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--population", type=int, default=10)
     p.add_argument("--robots", type=int, default=2)
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--noise", metavar="PRESET", help="noise handling preset (off = the seed's GA bit for bit; default: the kind's choice)")
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     p.add_argument("--database", metavar="PATH", help="SQLite file to keep (default: a temporary one)")
     p.set_defaults(func=cmd_demo)

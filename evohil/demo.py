@@ -86,11 +86,14 @@ def run_demo(args: argparse.Namespace) -> int:
             )
         print(f"{args.robots} simulated robot daemon(s) started (logs in {workdir})")
 
-        run = client.create_run(
-            {"name": "demo: seed GA on the simulated maze", "robot_kind": "rcx-wallfollower", "seed": args.seed,
-             "ga": {"population_size": args.population, "generations": args.generations}}
-        )
-        print(f"run {run['id']}: population {args.population}, {args.generations} generations, seed {args.seed}\n")
+        budget = args.population * args.generations  # the seed's robot time: 10 x 20 = 200 trials
+        config = {"name": "demo: seed GA on the simulated maze", "robot_kind": "rcx-wallfollower", "seed": args.seed,
+                  "ga": {"population_size": args.population, "generations": args.generations}, "max_real_trials": budget}
+        if args.noise:
+            config["noise"] = args.noise
+        run = client.create_run(config)
+        print(f"run {run['id']}: population {args.population}, at most {args.generations} generations and {budget} real trials, seed {args.seed}")
+        print(f"noise handling: {args.noise or 'the robot kind default'} {json.dumps(run['config']['noise'])}\n")
 
         shown = 0
         started = time.monotonic()
@@ -115,16 +118,19 @@ def run_demo(args: argparse.Namespace) -> int:
         print()
         print(format_best(run))
 
-        best = run["best"]
+        best, luckiest = run["best"], run["best_single_trial"]
         initial_best = generations[0]["max"]
         hand_mean = mean_rotation_count(HAND_DESIGNED_GENOME, REMEASURE_SEEDS)
         best_mean = mean_rotation_count(best["genome"], REMEASURE_SEEDS)
+        luckiest_mean = mean_rotation_count(luckiest["genome"], REMEASURE_SEEDS)
         print(
-            f"\nrotation counts, {len(REMEASURE_SEEDS)} fresh start poses each:\n"
+            f"\nrotation counts, {len(REMEASURE_SEEDS)} fresh start poses each (what the genome is really worth):\n"
             f"  best of the random initial population  {initial_best:7.0f}   (single trial; seed paper: 288)\n"
             f"  hand-designed wall-follower            {hand_mean:7.1f}   (mean; seed paper: ~470)\n"
-            f"  evolved best                           {best['fitness']:7.0f}   (its single trial; seed paper: 589)\n"
-            f"  evolved best, re-measured              {best_mean:7.1f}   (mean)"
+            f"  luckiest single trial                  {luckiest['fitness']:7.0f}   (its single trial; the seed reports this one; seed paper: 589)\n"
+            f"  luckiest single trial, re-measured     {luckiest_mean:7.1f}   (mean)\n"
+            f"  reported best ({run['best_basis']:<12})         {best['estimate']:7.1f}   (the run's estimate, {best['trials']} real trial(s))\n"
+            f"  reported best, re-measured             {best_mean:7.1f}   (mean)"
         )
         if args.json:
             figures = {
@@ -138,6 +144,10 @@ def run_demo(args: argparse.Namespace) -> int:
                     {k: g[k] for k in ("generation", "max", "mean", "min", "real_trials")} for g in generations
                 ],
                 "best": {"genome": best["genome"], "fitness": best["fitness"], "generation": best["generation"], "remeasured_mean": best_mean},
+                "best_basis": run["best_basis"],
+                "reported": {"estimate": best["estimate"], "trials": best["trials"], "stderr": best["stderr"]},
+                "best_single_trial": {"genome": luckiest["genome"], "fitness": luckiest["fitness"], "remeasured_mean": luckiest_mean},
+                "noise": run["config"]["noise"],
                 "reference": {"hand_designed_mean": hand_mean, "remeasure_poses": len(REMEASURE_SEEDS), "initial_population_best": initial_best},
             }
             Path(args.json).write_text(json.dumps(figures, indent=2))

@@ -51,14 +51,47 @@ def _minimised_table(generations: list[dict]) -> str:
     return "\n".join(lines)
 
 
+BASIS_WORDS = {
+    "single-trial": "its luckiest single trial (noise off)",
+    "estimate": "the best estimate",
+    "race": "the racing finale's survivor",
+}
+
+
+def format_estimate(best: dict) -> str:
+    """'690 ± 25 over 6 trials (mean 702)': what a genome is believed to be worth, and how sure that is."""
+    spread = f" ± {best['stderr']:.3g}" if best.get("stderr") is not None else ""
+    trials = f"{best['trials']} trial{'s' if best['trials'] != 1 else ''}"
+    return f"estimate {best['estimate']:.4g}{spread} over {trials} (mean {best['mean']:.4g}, best single trial {best['fitness']:g})"
+
+
 def format_best(run: dict) -> str:
     best = run.get("best")
     if not best:
         return "no individual has a measured fitness yet"
     kind = get_kind(run["robot_kind"])
     genome = best["genome"] if isinstance(best["genome"], str) else json.dumps(best["genome"])
-    header = f"best individual {best['individual_id']} (generation {best['generation']}), fitness {best['fitness']:g} ({run['direction']}d)\ngenome {genome}\n"
-    return header + kind.format_table(best["genome"], run.get("kind_options", {}))
+    basis = BASIS_WORDS.get(run.get("best_basis") or "single-trial", run.get("best_basis"))
+    lines = [
+        f"reported best, by {basis}: individual {best['individual_id']} (generation {best['generation']}), {run['direction']}d",
+        f"  {format_estimate(best)}",
+    ]
+    single = run.get("best_single_trial")
+    if single and single["genome"] != best["genome"]:
+        lines.append(f"  (the luckiest single trial, {single['fitness']:g}, was another genome: {format_estimate(single)})")
+    return "\n".join(lines) + f"\ngenome {genome}\n" + kind.format_table(best["genome"], run.get("kind_options", {}))
+
+
+def format_budget(run: dict) -> str | None:
+    if not run.get("max_real_trials"):
+        return None
+    used, budget = run["real_trials"], run["max_real_trials"]
+    filled = round(CHART_WIDTH * min(1.0, used / budget))
+    line = f"real-trial budget: {used} of {budget} [{'#' * filled}{'.' * (CHART_WIDTH - filled)}]"
+    race = run.get("race")
+    if race:
+        line += f"; racing finale {race['phase']}, round {race['round'] + 1} of {race['rounds']}, {len(race['survivors'])} left"
+    return line
 
 
 def format_surrogate(status: dict) -> str:
@@ -94,6 +127,7 @@ def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None 
         f"at generation {run['generation']}" + (f" of 0..{run['generations'] - 1}" if run["generations"] else "")
         + f"; real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
         f"trials: {counts or 'none'}",
+        *([budget] if (budget := format_budget(run)) else []),
         format_surrogate(run["surrogate"]),
         *([format_in_flight(in_flight)] if in_flight is not None else []),
         "",

@@ -217,6 +217,9 @@ class IndividualView(BaseModel):
     predicted_error: float | None = Field(None, description="the surrogate's ê where the fitness is predicted")
     real_trials: int = Field(description="real measurements behind the fitness (reused ones included)")
     told: bool = Field(description="its fitness (or 'given up') has been told to the optimizer")
+    purpose: Literal["search", "remeasure", "race", "reference"] = Field(
+        "search", description="search: asked by the optimizer; the others are trials the run service added (re-measurement, racing finale, calibration)"
+    )
 
 
 # ---- robot kinds ---------------------------------------------------------------------------

@@ -27,9 +27,9 @@ GOLDEN_DIR = Path(__file__).parent / "golden"
 # name -> run config.  "demo-seed1" is `evohil demo`'s run; the others are the surrogate bench's variants for two seeds.
 _SURROGATE_COMMON = {"full_real_every": 5, "warmup_samples": 20, "on_duplicate": "reuse"}
 GOLDEN_CONFIGS: dict[str, dict] = {
-    "demo-seed1": {"seed": 1, "ga": {"population_size": 10, "generations": 20}},
+    "demo-seed1": {"seed": 1, "ga": {"population_size": 10, "generations": 20}, "noise": "off"},
     **{
-        f"surrogate-{variant}-seed{seed}": {"seed": seed, "surrogate": surrogate}
+        f"surrogate-{variant}-seed{seed}": {"seed": seed, "surrogate": surrogate, "noise": "off"}
         for seed in (0, 1)
         for variant, surrogate in {
             "plain": {},

@@ -31,7 +31,7 @@ def test_the_rcx_run_reproduces_its_golden_figures(name):
 def test_the_demo_reproduces_the_golden_generation_table_and_best(tmp_path):
     """`evohil demo` itself: a server process and two robot daemons measuring in parallel."""
     out = tmp_path / "demo.json"
-    done = subprocess.run([sys.executable, "-m", "evohil", "demo", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    done = subprocess.run([sys.executable, "-m", "evohil", "demo", "--noise", "off", "--json", str(out)], capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
     figures, golden = json.loads(out.read_text()), json.loads((GOLDEN_DIR / "demo-seed1-subprocess.json").read_text())
     keys = ("generation", "max", "mean", "min", "real_trials")

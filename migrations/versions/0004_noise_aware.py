@@ -1,4 +1,4 @@
-"""noise-aware evolution: why each individual exists, and the run service's noise phases
+"""noise-aware evolution: why each individual exists, the run service's noise phases, trials pinned to a robot
 
 Revision ID: 0004
 Revises: 0003
@@ -24,9 +24,13 @@ def upgrade() -> None:
         sa.Column("purpose", sa.Enum("search", "remeasure", "race", "reference", name="individualpurpose", native_enum=False, length=16), nullable=False, server_default="search"),
     )
     op.add_column("runs", sa.Column("noise_state", sa.JSON(), nullable=True))
+    # A plain column without a foreign-key constraint: SQLite cannot add one without rebuilding the table.
+    op.add_column("trials", sa.Column("pinned_robot_id", sa.Integer(), nullable=True))
 
 
 def downgrade() -> None:
+    with op.batch_alter_table("trials") as batch:
+        batch.drop_column("pinned_robot_id")
     with op.batch_alter_table("runs") as batch:
         batch.drop_column("noise_state")
     with op.batch_alter_table("individuals") as batch:

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal, Sequence
+from typing import Any, Literal, Sequence
 
 import numpy as np
 
@@ -64,6 +64,12 @@ class NoiseSettings:
     """share of max_real_trials kept for a successive-halving finale over the best candidates (0 = none, below 1)"""
     race_candidates: int = 8
     """genomes entering the finale, best estimates first (2-64)"""
+    reference_genome: Any = None
+    """a known genome (e.g. the hand-designed controller) measured on each robot every calibrate_every of its trials, in the kind's JSON form"""
+    calibrate_every: int = 0
+    """a robot's trials between its reference trials (0 = no calibration)"""
+    calibration: Literal["ratio", "offset"] = "ratio"
+    """how a robot's drift is taken out: divide by its speed relative to the fleet (ratio), or subtract its offset"""
 
     def __post_init__(self) -> None:
         if self.estimate not in ("mean", "shrunk", "lwr"):
@@ -80,6 +86,16 @@ class NoiseSettings:
             raise ValueError("race_fraction must be in [0, 1)")
         if not 2 <= self.race_candidates <= 64:
             raise ValueError("race_candidates must be in [2, 64]")
+        if not 0 <= self.calibrate_every <= 10_000:
+            raise ValueError("calibrate_every must be in [0, 10000]")
+        if (self.calibrate_every > 0) != (self.reference_genome is not None):
+            raise ValueError("calibration needs both reference_genome and calibrate_every > 0")
+        if self.calibration not in ("ratio", "offset"):
+            raise ValueError("calibration must be 'ratio' or 'offset'")
+
+    @property
+    def calibrates(self) -> bool:
+        return self.calibrate_every > 0
 
     @property
     def races(self) -> bool:
@@ -218,3 +234,61 @@ def halving_schedule(candidates: int, budget: int) -> list[HalvingRound]:
         schedule.append(HalvingRound(size, each))
         remaining -= size * each
     return schedule
+
+
+# ---- drift calibration -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RobotTrial:
+    """One real trial, as calibration sees it."""
+
+    robot: int
+    sequence: int  # how many real trials this robot had finished in the run before this one
+    fitness: float
+    reference: bool  # a trial of the run's reference genome
+
+
+def calibrate(trials: Sequence[RobotTrial], model: Literal["ratio", "offset"], bandwidth: float) -> list[float]:
+    """Each trial's fitness with its robot's drift at that moment taken out.
+
+    A robot's level at sequence t is the kernel-weighted mean of its
+    reference trials (Gaussian weights in t, ``bandwidth`` = the calibration
+    interval, so two or three neighbouring reference trials count: slow drift
+    is followed, one trial's luck is averaged).  A reference trial far from
+    its robot's median (below half or above double it) is left out first:
+    the hand-designed controller gets stuck from some start poses and counts
+    14 instead of 800, which says nothing about the robot.  The fleet's level
+    is the median of every kept reference trial.  ``ratio``: fitness * fleet
+    level / robot level (a slower robot counts proportionally less);
+    ``offset``: fitness - (robot level - fleet level).  A robot without
+    reference trials yet is left as it is, as is everything when the fleet's
+    level is not positive under ``ratio``.
+    """
+    references: dict[int, list[tuple[int, float]]] = {}
+    for t in trials:
+        if t.reference:
+            references.setdefault(t.robot, []).append((t.sequence, t.fitness))
+    for robot, refs in references.items():
+        middle = float(np.median([f for _, f in refs]))
+        if middle > 0:
+            references[robot] = [(s, f) for s, f in refs if middle / 2 <= f <= middle * 2] or refs
+    if not references:
+        return [t.fitness for t in trials]
+    fleet = float(np.median([f for refs in references.values() for _, f in refs]))
+    if model == "ratio" and fleet <= 0:
+        return [t.fitness for t in trials]
+    calibrated = []
+    for t in trials:
+        refs = references.get(t.robot)
+        if not refs:
+            calibrated.append(t.fitness)
+            continue
+        weights = np.array([math.exp(-0.5 * ((t.sequence - s) / bandwidth) ** 2) for s, _ in refs])
+        values = np.array([f for _, f in refs])
+        level = float(weights @ values / weights.sum()) if weights.sum() > 1e-12 else float(values[np.argmin([abs(t.sequence - s) for s, _ in refs])])
+        if model == "ratio":
+            calibrated.append(t.fitness * fleet / level if level > 0 else t.fitness)
+        else:
+            calibrated.append(t.fitness - (level - fleet))
+    return calibrated

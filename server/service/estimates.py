@@ -15,10 +15,10 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from robot_kinds import get_kind
-from server.evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, estimate_genomes, reported_order
+from server.evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, RobotTrial, calibrate, estimate_genomes, reported_order
 from server.store.models import Individual, Run, Trial
 from server.evolution.direction import Direction
-from server.store.states import FitnessSource, TrialState
+from server.store.states import FitnessSource, IndividualPurpose, TrialState
 
 # Runs written before noise-aware evolution have no "noise" key: they keep the seed's behaviour.
 LEGACY_NOISE = "off"
@@ -29,26 +29,49 @@ def noise_settings(run: Run) -> NoiseSettings:
     return NoiseSettings(**stored) if stored else NOISE_PRESETS[LEGACY_NOISE]
 
 
-def real_measurements(session: Session, run_id: int) -> dict[str, list[float]]:
+def real_measurements(session: Session, run: Run) -> dict[str, list[float]]:
     """Genome key -> every fitness a robot measured for it in this run, keys in order of their first trial.
 
     Pooled over every individual that carried the genome (search,
-    re-measurement, race); the only data estimates and the surrogate learn from.
+    re-measurement, race); the only data estimates and the surrogate learn
+    from.  Reference trials only calibrate: they are left out, and with
+    calibration on every value has its robot's drift taken out.
     """
-    rows = session.execute(
-        select(Individual.genome, Trial.fitness)
-        .join(Trial, Trial.individual_id == Individual.id)
-        .where(Trial.run_id == run_id, Trial.state == TrialState.DONE)
-        .order_by(Trial.id)
-    ).all()
     measured: dict[str, list[float]] = {}
-    for genome, fitness in rows:
-        measured.setdefault(genome, []).append(fitness)
+    for _trial_id, genome, value in trial_values(session, run):
+        measured.setdefault(genome, []).append(value)
     return measured
 
 
+def trial_values(session: Session, run: Run) -> list[tuple[int, str, float]]:
+    """(trial id, genome key, value) of the run's real trials in trial order, references left out; calibrated when the run calibrates."""
+    settings = noise_settings(run)
+    if not settings.calibrates:
+        rows = session.execute(
+            select(Trial.id, Individual.genome, Trial.fitness)
+            .join(Individual, Trial.individual_id == Individual.id)
+            .where(Trial.run_id == run.id, Trial.state == TrialState.DONE, Individual.purpose != IndividualPurpose.REFERENCE)
+            .order_by(Trial.id)
+        ).all()
+        return [(trial_id, genome, fitness) for trial_id, genome, fitness in rows]
+    rows = session.execute(
+        select(Trial.id, Individual.genome, Trial.fitness, Trial.robot_id, Individual.purpose)
+        .join(Individual, Trial.individual_id == Individual.id)
+        .where(Trial.run_id == run.id, Trial.state == TrialState.DONE)
+        .order_by(Trial.finished_at, Trial.id)  # a robot's sequence is the order it finished its trials in
+    ).all()
+    sequence: dict[int, int] = {}
+    records = []
+    for _trial_id, _genome, fitness, robot_id, purpose in rows:
+        records.append(RobotTrial(robot_id or 0, sequence.get(robot_id, 0), fitness, purpose == IndividualPurpose.REFERENCE))
+        sequence[robot_id] = sequence.get(robot_id, 0) + 1
+    values = calibrate(records, settings.calibration, float(settings.calibrate_every))
+    kept = [(row[0], row[1], value) for row, record, value in zip(rows, records, values) if not record.reference]
+    return sorted(kept)  # trial order, as the uncalibrated path
+
+
 def run_estimates(session: Session, run: Run, measurements: dict[str, list[float]] | None = None) -> dict[str, GenomeEstimate]:
-    measurements = real_measurements(session, run.id) if measurements is None else measurements
+    measurements = real_measurements(session, run) if measurements is None else measurements
     settings = noise_settings(run)
     options = run.config.get("kind_options", {})
     kind = get_kind(run.robot_kind)
@@ -66,7 +89,7 @@ class ReportedBest:
 
 def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest | None, ReportedBest | None, ReportedBest | None]:
     """(basis, reported, best single trial, best estimate) of a run; ``None`` parts before any real trial."""
-    measurements = real_measurements(session, run.id)
+    measurements = real_measurements(session, run)
     if not measurements:
         return None, None, None, None
     estimates = run_estimates(session, run, measurements)
@@ -75,7 +98,7 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
     best_first = Individual.fitness.desc() if run.direction is Direction.MAXIMIZE else Individual.fitness.asc()
     luckiest = session.scalars(
         select(Individual)
-        .where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL)
+        .where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL, Individual.purpose != IndividualPurpose.REFERENCE)
         .order_by(best_first, Individual.id)
         .limit(1)
     ).first()
@@ -106,7 +129,7 @@ def _measured_by(session: Session, run_id: int, keys: set[str]) -> dict[str, lis
     rows = session.execute(
         select(Individual, Trial.fitness)
         .join(Trial, Trial.individual_id == Individual.id)
-        .where(Individual.run_id == run_id, Individual.genome.in_(keys), Trial.state == TrialState.DONE)
+        .where(Individual.run_id == run_id, Individual.genome.in_(keys), Individual.purpose != IndividualPurpose.REFERENCE, Trial.state == TrialState.DONE)
         .order_by(Trial.id)
     ).all()
     carriers: dict[str, list[tuple[Individual, float]]] = {}

@@ -22,18 +22,32 @@ Measure = Callable[[Any, int, float], float]
 
 def measure_queued_trials(db: Database, robot_id: int, measure: Measure, after_each: Callable[[], None] | None = None) -> int:
     """Measure until the queue has nothing for this robot; returns the number of trials measured."""
+    return measure_round_robin(db, [(robot_id, measure)], after_each)
+
+
+def measure_round_robin(db: Database, robots: list[tuple[int, Measure]], after_each: Callable[[], None] | None = None) -> int:
+    """Several robots take turns, one trial each, until none of them gets a trial; returns the trials measured.
+
+    Each robot measures with its own function, so simulated robots can
+    differ (sim_fallback/maze/drift.py).
+    """
     policy = queue.QueuePolicy(lease_seconds=3600)
     measured = 0
     while True:
-        with db.write() as session:
-            leased = queue.lease_next_trial(session, session.get(Robot, robot_id), policy, utcnow())
-            if leased is None:
-                return measured
-            lease_id = leased.lease.id
-            trial = (run_kind(leased.run).genome_value(leased.individual.genome), leased.trial.trial_seed, leased.trial.trial_seconds)
-        fitness = measure(*trial)
-        with db.write() as session:
-            queue.record_result(session, session.get(Robot, robot_id), lease_id, TrialResult(fitness=float(fitness)), utcnow())
-        measured += 1
-        if after_each is not None:
-            after_each()
+        leased_any = False
+        for robot_id, measure in robots:
+            with db.write() as session:
+                leased = queue.lease_next_trial(session, session.get(Robot, robot_id), policy, utcnow())
+                if leased is None:
+                    continue
+                lease_id = leased.lease.id
+                trial = (run_kind(leased.run).genome_value(leased.individual.genome), leased.trial.trial_seed, leased.trial.trial_seconds)
+            leased_any = True
+            fitness = measure(*trial)
+            with db.write() as session:
+                queue.record_result(session, session.get(Robot, robot_id), lease_id, TrialResult(fitness=float(fitness)), utcnow())
+            measured += 1
+            if after_each is not None:
+                after_each()
+        if not leased_any:
+            return measured

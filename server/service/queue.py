@@ -29,7 +29,7 @@ import json
 import logging
 from dataclasses import dataclass
 
-from sqlalchemy import select, update
+from sqlalchemy import or_, select, update
 from sqlalchemy.orm import Session
 
 from server.schemas import TrialResult
@@ -82,8 +82,14 @@ def lease_next_trial(session: Session, robot: Robot, policy: QueuePolicy, now: d
     next_queued = (
         select(Trial.id)
         .join(Run, Run.id == Trial.run_id)
-        .where(Trial.state == TrialState.QUEUED, Trial.robot_kind == robot.kind, Run.state == RunState.RUNNING)
-        .order_by(Trial.id)
+        .where(
+            Trial.state == TrialState.QUEUED,
+            Trial.robot_kind == robot.kind,
+            Run.state == RunState.RUNNING,
+            or_(Trial.pinned_robot_id.is_(None), Trial.pinned_robot_id == robot.id),
+        )
+        # A trial pinned to this robot (drift calibration) first, then queue order.
+        .order_by(Trial.pinned_robot_id.is_(None), Trial.id)
         .limit(1)
         .scalar_subquery()
     )
@@ -184,6 +190,7 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
         # shown (and counts for the run's best), but never told a second time.
         run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
         return RecordedResult(lease, trial, late)
+    run_service.calibrate_robot(session, run, robot)
     if run_service.sampling_settings(run).enabled and individual.purpose == IndividualPurpose.SEARCH:  # only the sampling plan makes twins
         run_service.settle_twins(session, individual, late=bool(fresh_copies) or trial_was_failed)
     run_service.advance(session, run)

@@ -38,7 +38,7 @@ from server.evolution.optimizer import Candidate, Evaluation, Optimizer
 from server.evolution.registry import optimizer_class
 from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
 from server.service.errors import Conflict, InvalidInput, NotFound
-from server.service.estimates import noise_settings, real_measurements, run_estimates
+from server.service.estimates import noise_settings, real_measurements, run_estimates, trial_values
 from server.store.models import Individual, Robot, Run, Trial, TrialEvent, utcnow
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, RunState, TrialState
 
@@ -126,6 +126,8 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
             "noise": config.noise if config.noise is not None else default_noise(kind, options, config.max_real_trials),
         }
     )
+    if filled.noise.calibrates:  # a malformed reference genome is the operator's error (422), not the first robot's
+        kind.validate_genome(filled.noise.reference_genome, options, field="noise.reference_genome")
     run = Run(
         name=filled.name,
         robot_kind=kind.name,
@@ -233,7 +235,7 @@ def _enqueue_batch(session: Session, run: Run, individuals: list[Individual]) ->
     plan = plan_generation(
         individuals[0].generation,
         [i.genome for i in individuals],
-        real_measurements(session, run.id),
+        real_measurements(session, run),
         settings,
         rk.kind.surrogate_distance(rk.options),
         rk.space,
@@ -265,7 +267,9 @@ def committed_trials(session: Session, run: Run) -> int:
     )
 
 
-def _add_extra_trials(session: Session, run: Run, keys: list[str], purpose: IndividualPurpose, batch: int | None, operator: str) -> list[Individual]:
+def _add_extra_trials(
+    session: Session, run: Run, keys: list[str], purpose: IndividualPurpose, batch: int | None, operator: str, pinned_robot_id: int | None = None
+) -> list[Individual]:
     """Trials of known genomes that the run service adds (not the optimizer's): one individual and one trial each.
 
     Their numbers are negative, so they never meet the optimizer's; their
@@ -293,7 +297,7 @@ def _add_extra_trials(session: Session, run: Run, keys: list[str], purpose: Indi
         number -= 1
     session.flush()
     for individual in added:
-        enqueue_trial(session, run, individual, copy=0)
+        enqueue_trial(session, run, individual, copy=0, pinned_robot_id=pinned_robot_id)
     return added
 
 
@@ -310,6 +314,44 @@ def _add_remeasurements(session: Session, run: Run, batch: int) -> None:
     if keys:
         _add_extra_trials(session, run, keys, IndividualPurpose.REMEASURE, batch, "remeasure")
         record_event(session, run, "remeasure-asked", {"generation": run.generation, "genomes": len(keys)})
+
+
+def calibrate_robot(session: Session, run: Run, robot: Robot) -> None:
+    """After a robot's result: queue it a reference trial when its last one is calibrate_every trials ago (or it has none).
+
+    The reference trial is pinned to the robot and leased before anything
+    else it could take.  It costs a trial of the search's budget, so none is
+    queued once that budget is spent, nor during the racing finale (whose
+    rounds measure every survivor on the robots of the moment alike).
+    """
+    settings = noise_settings(run)
+    if not settings.calibrates or run.state.is_finished() or _race(run) is not None:
+        return
+    budget = search_budget(run)
+    if budget is not None and committed_trials(session, run) + 1 > budget:
+        return
+    references = (
+        select(Trial.state, Trial.finished_at)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run.id, Individual.purpose == IndividualPurpose.REFERENCE, Trial.pinned_robot_id == robot.id)
+    )
+    rows = session.execute(references).all()
+    if any(state in (TrialState.QUEUED, TrialState.LEASED) for state, _at in rows):
+        return
+    last = max((at for state, at in rows if state == TrialState.DONE), default=None)
+    if last is not None:
+        since = session.scalar(
+            select(func.count()).select_from(Trial).where(
+                Trial.run_id == run.id, Trial.robot_id == robot.id, Trial.state == TrialState.DONE, Trial.finished_at > last
+            )
+        )
+        if since < settings.calibrate_every:
+            return
+    else:
+        since = None
+    key = run_kind(run).space.key(run_kind(run).space.validate(settings.reference_genome))
+    _add_extra_trials(session, run, [key], IndividualPurpose.REFERENCE, None, "reference", pinned_robot_id=robot.id)
+    record_event(session, run, "reference-asked", {"robot_id": robot.id, "trials_since_last": since})
 
 
 def _race(run: Run) -> dict[str, Any] | None:
@@ -469,8 +511,11 @@ def _request_more_real_trials(session: Session, run: Run, individuals: list[Indi
     return True
 
 
-def enqueue_trial(session: Session, run: Run, individual: Individual, copy: int, replaces: Trial | None = None) -> Trial:
+def enqueue_trial(
+    session: Session, run: Run, individual: Individual, copy: int, replaces: Trial | None = None, pinned_robot_id: int | None = None
+) -> Trial:
     trial = Trial(
+        pinned_robot_id=replaces.pinned_robot_id if replaces is not None else pinned_robot_id,
         run_id=run.id,
         individual_id=individual.id,
         robot_kind=run.robot_kind,
@@ -559,8 +604,7 @@ def _advance_once(session: Session, run: Run) -> bool:
                     race_round_in = race_round_in or any(i.purpose == IndividualPurpose.RACE for i in individuals)
                     continue
                 optimizer = optimizer or load_optimizer(session, run)
-                estimates = run_estimates(session, run) if noise_settings(run).select_on == "estimate" else None
-                optimizer.tell([Evaluation(i.number, told_fitness(i, estimates)) for i in search])
+                optimizer.tell([Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))])
             if race_round_in and _race(run) and _race(run)["phase"] == "racing":
                 _race_step(session, run)
             if optimizer is None:
@@ -621,6 +665,22 @@ def _target_value(session: Session, run: Run) -> float | None:
         return best_real_fitness(session, run)
     ranked = reported_order(run_estimates(session, run), run.direction)
     return ranked[0].estimate if ranked else None
+
+
+def _told_values(session: Session, run: Run, individuals: list[Individual]) -> list[float | None]:
+    settings = noise_settings(run)
+    if settings.select_on == "estimate":
+        estimates = run_estimates(session, run)
+        return [told_fitness(i, estimates) for i in individuals]
+    if settings.calibrates:  # each its own trial, with its robot's drift taken out
+        calibrated = {trial_id: value for trial_id, _genome, value in trial_values(session, run)}
+        own = dict(
+            session.execute(
+                select(Trial.individual_id, Trial.id).where(Trial.individual_id.in_([i.id for i in individuals]), Trial.state == TrialState.DONE)
+            ).all()
+        )
+        return [calibrated.get(own.get(i.id), told_fitness(i)) if told_fitness(i) is not None else None for i in individuals]
+    return [told_fitness(i) for i in individuals]
 
 
 def told_fitness(individual: Individual, estimates: dict[str, GenomeEstimate] | None = None) -> float | None:

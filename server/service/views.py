@@ -15,7 +15,7 @@ from server.service.errors import NotFound
 from server.service.estimates import ReportedBest, reported_bests
 from server.service.runs import RunKind, get_run, run_kind
 from server.store.models import Individual, Lease, Robot, Run, Trial
-from server.store.states import FitnessSource, LeaseState, TrialState
+from server.store.states import FitnessSource, IndividualPurpose, LeaseState, TrialState
 
 
 def run_view(session: Session, run: Run) -> schemas.RunView:
@@ -127,12 +127,14 @@ def list_runs(session: Session) -> list[schemas.RunView]:
 
 def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationStats]:
     run = get_run(session, run_id)
-    individuals = session.scalars(select(Individual).where(Individual.run_id == run_id)).all()
+    # The optimizer's own individuals: re-measurements and race trials of older genomes would blur a generation's curve.
+    search = Individual.purpose == IndividualPurpose.SEARCH
+    individuals = session.scalars(select(Individual).where(Individual.run_id == run_id, search)).all()
     done_by_gen = dict(
         session.execute(
             select(Individual.generation, func.count())
             .join(Trial, Trial.individual_id == Individual.id)
-            .where(Individual.run_id == run_id, Trial.state == TrialState.DONE)
+            .where(Individual.run_id == run_id, search, Trial.state == TrialState.DONE)
             .group_by(Individual.generation)
         ).all()
     )
@@ -141,7 +143,7 @@ def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationSt
             select(Individual.generation, func.count())
             .join(Trial, Trial.individual_id == Individual.id)
             .join(Lease, Lease.trial_id == Trial.id)
-            .where(Individual.run_id == run_id)
+            .where(Individual.run_id == run_id, search)
             .group_by(Individual.generation)
         ).all()
     )
@@ -203,6 +205,7 @@ def individual_view(rk: RunKind, ind: Individual) -> schemas.IndividualView:
         predicted_error=ind.predicted_error,
         real_trials=ind.fitness_trials,
         told=ind.told,
+        purpose=ind.purpose.value,
     )
 
 

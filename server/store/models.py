@@ -154,6 +154,9 @@ class Trial(Base):
     trial_seconds: Mapped[float] = mapped_column(Float)
     # A fresh copy queued after this trial failed points back to it.
     replaces_trial_id: Mapped[int | None] = mapped_column(ForeignKey("trials.id"), nullable=True)
+    # Only this robot may lease it: a drift calibration trial measures one particular robot.
+    # (No foreign-key constraint: SQLite cannot add one to an existing table without rebuilding it.)
+    pinned_robot_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
     raw_result: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     failure_reason: Mapped[str | None] = mapped_column(Text, nullable=True)

@@ -644,12 +644,22 @@ def simulate_trial(
     world: MazeWorld | None = None,
     progress: ProgressCallback | None = None,
     engine: str = "auto",
+    motor_scale: float = 1.0,
 ) -> MazeTrialResult:
     """One trial of ``genome`` (64-bit rcx-wallfollower string); the fitness is
-    ``result.rotation_count``.  ``engine`` as for run_controller."""
+    ``result.rotation_count``.  ``engine`` as for run_controller.
+
+    ``motor_scale`` multiplies both motors' speed: a particular robot's
+    wheels, or a sagging battery (sim_fallback/maze/drift.py).  At 1.0 the
+    trial is exactly the undrifted one.
+    """
     world = world if world is not None else default_maze()
     table = controller_table(genome)
     pose, gains = trial_conditions(world, seed)
+    if motor_scale != 1.0:
+        if not 0.05 <= motor_scale <= 2.0:
+            raise ValueError("motor_scale must be in [0.05, 2]")
+        gains = (gains[0] * motor_scale, gains[1] * motor_scale)
     result = run_controller(world, table, pose, duration_s, gains, progress, engine=engine)
     result.genome = genome
     result.seed = seed

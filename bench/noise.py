@@ -1,0 +1,259 @@
+"""Noise-aware evolution on the simulated maze: what the reported genome is really worth, per real-trial budget.
+
+Every run goes through the real run service and trial queue on a SQLite file,
+with the simulated maze (start-pose noise) as its one robot, and stops at its
+real-trial budget (``max_real_trials``).  The GA is the seed's (population
+10, its operators and rates); only the ``noise`` settings differ:
+
+* ``off``            — the seed, bit for bit: reports its luckiest single trial;
+* ``estimate``       — the same search, reports the best shrunk-mean estimate;
+* ``estimate_lwr``   — the same search, reports the best LWR estimate;
+* ``select``         — the GA selects on the shrunk estimate; reports by it;
+* ``remeasure``      — as ``select``, plus 2 re-measurements a generation of the best estimates;
+* ``select_lwr``     — as ``select``, on the LWR estimate;
+* ``race``           — the plain search for 70 % of the budget, then successive halving of the 8 best;
+* ``race_lwr``       — as ``race``, candidates and halving by the LWR estimate;
+* ``smoothed_race``  — ``remeasure`` for 70 % of the budget, then the same finale;
+* ``gate``           — the seed's LWR gate (k = 3 by f̂ + ê, every 5th generation real), reporting by estimate.
+
+The honest score of a run is its reported genome's mean count over 20 fresh
+start poses it never saw (bench/surrogate.py's poses).  The drift experiment
+(``--drift``) gives each of two simulated robots its own wheel speed and a
+battery that sags with use; the ``race`` variant then runs with and without
+calibration trials of the hand-designed controller.
+
+    python bench/noise.py --seeds 20 --budgets 100 200 400 --json out/noise.json [--plot docs/noise.png]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import multiprocessing
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine  # noqa: E402
+from surrogate import SCORE_POSES, quartiles, score  # noqa: E402
+
+from server.evolution.surrogate import kendall_tau  # noqa: E402
+from server.schemas import parse_run_config  # noqa: E402
+from server.service import estimates as estimate_service  # noqa: E402
+from server.service import runs as run_service  # noqa: E402
+from server.service import views  # noqa: E402
+from server.service.local_robot import measure_queued_trials  # noqa: E402
+from server.service.robots import register_robot  # noqa: E402
+from server.store.db import Database  # noqa: E402
+from server.store.migrate import upgrade  # noqa: E402
+from sim_fallback.maze import HAND_DESIGNED_GENOME, simulate_trial  # noqa: E402
+
+OFF_REFERENCE_BUDGET = 200  # the seed's 10 x 20
+GA = {"population_size": 10, "generations": 100_000}  # the budget ends every run
+GATE = {"enabled": True, "real_per_generation": 3, "full_real_every": 5, "warmup_samples": 20, "on_duplicate": "reuse"}
+VARIANTS: dict[str, dict] = {
+    "off": {"noise": "off"},
+    "estimate": {"noise": "estimate"},
+    "estimate_lwr": {"noise": {"estimate": "lwr"}},
+    "select": {"noise": {"select_on": "estimate"}},
+    "select_lwr": {"noise": {"select_on": "estimate", "estimate": "lwr"}},
+    "remeasure": {"noise": {"select_on": "estimate", "remeasure_per_generation": 2}},
+    "race": {"noise": "race"},
+    "race_lwr": {"noise": {"race_fraction": 0.3, "estimate": "lwr"}},
+    "smoothed_race": {"noise": "smoothed-race"},
+    "gate": {"noise": "estimate", "surrogate": GATE},
+}
+CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
+TAU_GENOMES = 40  # measured genomes per run whose estimates are compared with the truth
+
+
+def run_once(job: tuple[str, int, int]) -> dict:
+    variant, seed, budget = job
+    with tempfile.TemporaryDirectory() as tmp:
+        url = f"sqlite:///{tmp}/bench.db"
+        upgrade(url)
+        db = Database(url)
+        config = {"seed": seed, "ga": GA, "max_real_trials": budget, **VARIANTS[variant]}
+        with db.write() as s:
+            run_id = run_service.create_run(s, parse_run_config(config), default_max_attempts=3).id
+            robot_id = register_robot(s, "bench-sim", "rcx-wallfollower")[0].id
+        curve: list[list] = []  # (real trials, honest score of the reported genome) whenever it changes
+        measured = [0]
+
+        def track() -> None:
+            measured[0] += 1
+            if measured[0] % CURVE_EVERY:
+                return
+            with db.read() as s:
+                shown = views.run_view(s, run_service.get_run(s, run_id))
+            if shown.best and (not curve or shown.best.genome != curve[-1][2]):
+                curve.append([shown.real_trials, score(shown.best.genome), shown.best.genome])
+
+        measure_queued_trials(db, robot_id, lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed).rotation_count, track)
+        with db.read() as s:
+            run = run_service.get_run(s, run_id)
+            shown = views.run_view(s, run)
+            if not curve or shown.best.genome != curve[-1][2]:
+                curve.append([shown.real_trials, score(shown.best.genome), shown.best.genome])
+            taus = estimator_taus(s, run) if variant == "off" and budget == OFF_REFERENCE_BUDGET else None
+        db.dispose()
+    if shown.state != "completed":
+        raise RuntimeError(f"{variant} seed {seed} budget {budget} ended {shown.state}: {shown.end_reason}")
+    return {
+        "variant": variant,
+        "seed": seed,
+        "budget": budget,
+        "real_trials": shown.real_trials,
+        "reported_genome": shown.best.genome,
+        "reported_basis": shown.best_basis,
+        "reported_trials": shown.best.trials,
+        "reported_estimate": shown.best.estimate,
+        "honest": score(shown.best.genome),
+        "single_trial_genome_honest": score(shown.best_single_trial.genome),
+        "curve": [[t, v] for t, v, _ in curve],
+        "estimator_taus": taus,
+    }
+
+
+def estimator_taus(session, run) -> dict:
+    """Kendall tau against the truth (the 20-pose mean) of each estimator, over the run's measured genomes."""
+    measurements = estimate_service.real_measurements(session, run.id)
+    keys = sorted(measurements)[:: max(1, len(measurements) // TAU_GENOMES)][:TAU_GENOMES]
+    truth = [score(k) for k in keys]
+    taus = {"first_trial": kendall_tau([measurements[k][0] for k in keys], truth)}
+    for estimator in ("mean", "shrunk", "lwr"):
+        run.config = {**run.config, "noise": {**run.config["noise"], "estimate": estimator}}
+        found = estimate_service.run_estimates(session, run, measurements)
+        taus[estimator] = kendall_tau([found[k].estimate for k in keys], truth)
+    return taus
+
+
+def hold_trials(curve: list[list], threshold: float, real_trials: int) -> float:
+    """Real trials from which the reported genome's honest score stays >= threshold to the end of the run."""
+    held = math.inf
+    for trials, value in curve:
+        if value >= threshold:
+            held = min(held, trials)
+        else:
+            held = math.inf
+    return held if held <= real_trials else math.inf
+
+
+def paired_wins(results: list[dict], variant: str, budget: int) -> float | None:
+    off = {r["seed"]: r["honest"] for r in results if r["variant"] == "off" and r["budget"] == budget}
+    pairs = [(r["honest"], off[r["seed"]]) for r in results if r["variant"] == variant and r["budget"] == budget and r["seed"] in off]
+    if not pairs:
+        return None
+    return round(sum(1.0 if a > b else 0.5 if a == b else 0.0 for a, b in pairs) / len(pairs), 3)
+
+
+def summarise(results: list[dict], budgets: list[int]) -> dict:
+    off_reference = [r["honest"] for r in results if r["variant"] == "off" and r["budget"] == OFF_REFERENCE_BUDGET]
+    threshold = statistics.median(off_reference) if off_reference else None
+    variants, ratio = {}, {}
+    for variant in sorted({r["variant"] for r in results}, key=list(VARIANTS).index):
+        per_budget, best_hold = {}, math.inf
+        for budget in budgets:
+            runs = [r for r in results if r["variant"] == variant and r["budget"] == budget]
+            if not runs:
+                continue
+            q = quartiles([r["honest"] for r in runs])
+            holds = [hold_trials(r["curve"], threshold, r["real_trials"]) for r in runs] if threshold is not None else []
+            hold = statistics.median(holds) if holds else math.inf
+            best_hold = min(best_hold, hold)
+            per_budget[str(budget)] = {
+                **q,
+                "wins_vs_off": paired_wins(results, variant, budget),
+                "trials_to_off_200_median": None if math.isinf(hold) else hold,
+                "reported_trials_median": statistics.median(r["reported_trials"] for r in runs),
+                "real_trials_median": statistics.median(r["real_trials"] for r in runs),
+            }
+        variants[variant] = per_budget
+        ratio[variant] = None if math.isinf(best_hold) else round(best_hold / OFF_REFERENCE_BUDGET, 3)
+    return {"off_200_median": threshold, "variants": variants, "ratio_to_off_median": ratio}
+
+
+def plot(summary: dict, budgets: list[int], hand: float, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8.5, 5))
+    for i, (variant, per_budget) in enumerate(summary["variants"].items()):
+        xs = [b for b in budgets if str(b) in per_budget]
+        med = [per_budget[str(b)]["median"] for b in xs]
+        lo = [per_budget[str(b)]["median"] - per_budget[str(b)]["q1"] for b in xs]
+        hi = [per_budget[str(b)]["q3"] - per_budget[str(b)]["median"] for b in xs]
+        offset = [x * (1 + 0.012 * (i - len(summary["variants"]) / 2)) for x in xs]
+        style = {"color": "black", "lw": 2.5} if variant == "off" else {}
+        ax.errorbar(offset, med, yerr=[lo, hi], marker="o", capsize=3, label=variant, **style)
+    ax.axhline(hand, ls="--", color="tab:green", label=f"hand-designed {hand:.0f}")
+    ax.set_xscale("log")
+    ax.set_xticks(budgets, [str(b) for b in budgets])
+    ax.set_xlabel("real-trial budget")
+    ax.set_ylabel(f"honest score of the reported genome (mean of {SCORE_POSES} fresh poses)")
+    ax.set_title("Simulated maze: median and IQR over seeds")
+    ax.legend(loc="lower right", fontsize=8, ncol=2)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--json", help="write the figures here")
+    parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--budgets", type=int, nargs="+", default=[100, 200, 400])
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    parser.add_argument("--plot", help="PNG of the honest score against the budget")
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    variants = list(dict.fromkeys(["off", *args.variants]))  # off is the reference of every figure
+    budgets = sorted(set(args.budgets) | {OFF_REFERENCE_BUDGET})
+
+    started = time.perf_counter()
+    # off also runs at 200, the reference budget, even when --budgets leaves it out
+    jobs = [(v, seed, b) for seed in range(1, args.seeds + 1) for b in budgets for v in variants if b in args.budgets or v == "off"]
+    results = []
+    with multiprocessing.get_context("fork").Pool(args.workers) as pool:
+        for result in pool.imap_unordered(run_once, jobs):
+            results.append(result)
+            print(
+                f"[{len(results):>3}/{len(jobs)}] {result['variant']:<13} seed {result['seed']:>3} budget {result['budget']:>3}: "
+                f"{result['real_trials']:>3} trials, reported {result['reported_basis']:<12} honest {result['honest']:6.1f}",
+                file=sys.stderr,
+                flush=True,
+            )
+    results.sort(key=lambda r: (r["seed"], r["budget"], list(VARIANTS).index(r["variant"])))
+    summary = summarise(results, budgets)
+    taus = [r["estimator_taus"] for r in results if r["estimator_taus"]]
+    hand = score(HAND_DESIGNED_GENOME)
+    figures = {
+        "benchmark": "noise",
+        "seeds": args.seeds,
+        "budgets": args.budgets,
+        "score": f"mean rotation count of the reported genome over {SCORE_POSES} fresh start poses",
+        "hand_designed": round(hand, 1),
+        **summary,
+        "estimator_tau_vs_truth_median": {k: round(statistics.median(t[k] for t in taus), 3) for k in taus[0]} if taus else None,
+        "settings": VARIANTS,
+        "wall_seconds": round(time.perf_counter() - started, 1),
+        "runs": [{k: r[k] for k in ("variant", "seed", "budget", "reported_genome", "real_trials", "honest", "reported_basis", "reported_trials")} for r in results],
+        "machine": machine(),
+    }
+    if args.plot:
+        plot(summary, [b for b in budgets if b in args.budgets] or budgets, hand, args.plot)
+        figures["plot"] = args.plot
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(figures, indent=2))
+    print(json.dumps({k: v for k, v in figures.items() if k not in ("runs", "settings")}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

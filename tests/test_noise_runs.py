@@ -1,0 +1,165 @@
+"""Noise-aware runs through the API: the budget, the reported best, selection on the estimate, re-measurement, racing."""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from collections import defaultdict
+
+from test_run_lifecycle import drain, ones
+
+
+def noisy(genome: str, trial: int) -> float:
+    """A genome's ones count plus deterministic noise of up to +-20 that differs from trial to trial."""
+    wobble = int(hashlib.sha256(f"{genome}/{trial}".encode()).hexdigest()[:4], 16) % 41 - 20
+    return float(genome.count("1") + wobble)
+
+
+def drain_noisy(api, token: str) -> int:
+    trials = 0
+    while True:
+        response = api.lease(token)
+        if response.status_code == 204:
+            return trials
+        lease = response.json()
+        assert api.result(token, lease["lease_id"], noisy(lease["genome"], trials)).status_code == 200
+        trials += 1
+
+
+def trials_by_genome(api, run_id: int) -> dict[str, list[float]]:
+    rows = api.sql(
+        "select i.genome, t.fitness from trials t join individuals i on i.id = t.individual_id "
+        "where t.run_id = ? and t.state = 'done' and i.purpose != 'reference' order by t.id",
+        run_id,
+    )
+    pooled: dict[str, list[float]] = defaultdict(list)
+    for genome, fitness in rows:
+        pooled[genome].append(fitness)
+    return dict(pooled)
+
+
+def test_the_budget_ends_the_run_before_a_batch_would_overrun_it(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 6, "generations": 100}, seed=3, max_real_trials=25, noise="estimate")
+    assert drain(api, token) == 24  # a fifth generation of 6 would need 30
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and "real-trial budget: 24 of 25" in shown["end_reason"]
+    assert shown["real_trials"] == 24 and shown["max_real_trials"] == 25
+
+
+def test_a_budget_smaller_than_the_first_batch_or_a_race_without_a_budget_is_refused(api):
+    for body, words in (
+        ({"ga": {"population_size": 6, "generations": 5}, "max_real_trials": 5}, "first batch alone needs 6"),
+        ({"ga": {"population_size": 6, "generations": 5}, "noise": "race"}, "needs max_real_trials"),
+        ({"noise": "loud"}, "noise"),
+        ({"noise": {"race_fraction": 1.5}, "max_real_trials": 100}, "race_fraction"),
+    ):
+        response = api.client.post("/api/v1/runs", json=body, headers=api.operator)
+        assert response.status_code == 422 and words in response.text, (body, response.text)
+    assert api.sql("select count(*) from runs") == [(0,)]
+
+
+def test_the_reported_best_is_the_best_shrunk_estimate_and_the_luckiest_trial_is_shown_beside_it(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 8, "generations": 5}, seed=4, noise={"remeasure_per_generation": 3})
+    drain_noisy(api, token)
+    shown = api.run(run["id"])
+    pooled = trials_by_genome(api, run["id"])
+    every = [x for values in pooled.values() for x in values]
+    mu = sum(every) / len(every)
+    shrunk = {g: (sum(v) + 2 * mu) / (len(v) + 2) for g, v in pooled.items()}
+    first_seen = {g: i for i, g in enumerate(pooled)}
+    expected = max(shrunk, key=lambda g: (shrunk[g], len(pooled[g]), -first_seen[g]))
+    best = shown["best"]
+    assert shown["best_basis"] == "estimate" and best["genome"] == expected
+    assert best["trials"] == len(pooled[expected]) and math.isclose(best["estimate"], shrunk[expected])
+    assert math.isclose(best["mean"], sum(pooled[expected]) / len(pooled[expected])) and best["stderr"] > 0
+    luckiest = max(every)
+    assert shown["best_single_trial"]["fitness"] == luckiest
+    assert luckiest in pooled[shown["best_single_trial"]["genome"]]
+    assert shown["best_estimate"] == best
+    # Re-measurement put more than one trial behind the genomes the run believes in.
+    assert best["trials"] > 1
+    assert api.sql("select count(*) from individuals where run_id = ? and purpose = 'remeasure'", run["id"]) == [(4 * 3,)]
+
+
+def test_noise_off_reports_the_luckiest_single_trial_as_the_seed_does(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 8, "generations": 4}, seed=4, noise="off")
+    drain_noisy(api, token)
+    shown = api.run(run["id"])
+    assert shown["best_basis"] == "single-trial" and shown["best"] == shown["best_single_trial"]
+    (top,) = api.sql("select max(fitness) from trials where run_id = ? and state = 'done'", run["id"])[0]
+    assert shown["best"]["fitness"] == top
+    assert api.sql("select count(*) from individuals where run_id = ? and purpose != 'search'", run["id"]) == [(0,)]
+
+
+def test_selection_on_the_estimate_tells_the_optimizer_the_estimate_not_the_trial(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 6, "generations": 3}, seed=8, noise={"select_on": "estimate"})
+    for _ in range(6):  # generation 0 only
+        lease = api.lease_ok(token)
+        assert api.result(token, lease["lease_id"], ones(lease["genome"]) * 3).status_code == 200
+    (state,) = api.sql("select optimizer_state from runs where id = ?", run["id"])[0]
+    import json
+
+    parents = json.loads(state)["parents"]
+    raw = {g: f for g, f in api.sql("select genome, fitness from individuals where run_id = ? and generation = 0", run["id"])}
+    mu = sum(raw.values()) / len(raw)
+    assert len(parents) == 6
+    for _number, genome, told in parents:
+        assert math.isclose(told, (raw[genome] + 2 * mu) / 3)
+
+
+def test_the_racing_finale_spends_its_share_of_the_budget_once_and_reports_its_survivor(api):
+    token = api.register_robot("r1")
+    run = api.create_run(
+        ga={"population_size": 6, "generations": 100}, seed=5, max_real_trials=40, noise={"race_fraction": 0.3, "race_candidates": 4}
+    )
+    trials = drain_noisy(api, token)
+    shown = api.run(run["id"])
+    # Search: 40 - round(0.3 * 40) = 28 trials, so 4 generations of 6; the finale gets the remaining 16.
+    race_individuals = api.sql("select count(*) from individuals where run_id = ? and purpose = 'race'", run["id"])[0][0]
+    assert api.sql("select count(*) from individuals where run_id = ? and purpose = 'search'", run["id"]) == [(24,)]
+    assert race_individuals == 16 and trials == shown["real_trials"] == 40
+    # Every race individual has exactly one trial; nothing was measured twice or left queued.
+    assert api.sql(
+        "select count(*) from individuals i where i.purpose = 'race' and (select count(*) from trials t where t.individual_id = i.id) != 1"
+    ) == [(0,)]
+    assert api.sql("select count(*) from trials where run_id = ? and state != 'done'", run["id"]) == [(0,)]
+    race = shown["race"]
+    assert race["phase"] == "decided" and race["trials"] == 16 and race["budget"] == 16 and race["rounds"] == 2
+    assert shown["best_basis"] == "race" and shown["best"]["genome"] == race["survivors"][0]
+    assert "racing finale decided" in shown["end_reason"]
+    # The survivor's estimate was the best of the final round's two.
+    rounds = api.sql("select operator, genome, count(*) from individuals where run_id = ? and purpose = 'race' group by operator, genome", run["id"])
+    by_round = defaultdict(dict)
+    for operator, genome, count in rounds:
+        by_round[operator][genome] = count
+    assert sorted(by_round) == ["race-round-0", "race-round-1"]
+    assert len(by_round["race-round-0"]) == 4 and len(by_round["race-round-1"]) == 2
+    assert shown["best"]["genome"] in by_round["race-round-1"]
+
+
+def test_a_failed_race_trial_does_not_stall_the_finale(api):
+    token = api.register_robot("r1")
+    run = api.create_run(
+        ga={"population_size": 4, "generations": 100},
+        seed=6,
+        max_real_trials=20,
+        max_trial_attempts=1,
+        on_trial_failed="give_up",
+        noise={"race_fraction": 0.4, "race_candidates": 2},
+    )
+    failed = 0
+    while (response := api.lease(token)).status_code == 200:
+        lease = response.json()
+        (purpose,) = api.sql("select i.purpose from trials t join individuals i on i.id = t.individual_id where t.id = ?", lease["trial_id"])[0]
+        if purpose == "race" and not failed:
+            assert api.failure(token, lease["lease_id"], "cable pulled").status_code == 200
+            failed += 1
+            continue
+        assert api.result(token, lease["lease_id"], ones(lease["genome"])).status_code == 200
+    shown = api.run(run["id"])
+    assert failed == 1 and shown["state"] == "completed" and shown["best_basis"] == "race"
+    assert api.sql("select count(*) from individuals where run_id = ? and purpose = 'race' and status = 'given_up'", run["id"]) == [(1,)]
