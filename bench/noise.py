@@ -46,11 +46,13 @@ from server.schemas import parse_run_config  # noqa: E402
 from server.service import estimates as estimate_service  # noqa: E402
 from server.service import runs as run_service  # noqa: E402
 from server.service import views  # noqa: E402
-from server.service.local_robot import measure_queued_trials  # noqa: E402
+from server.evolution.noise import NOISE_PRESETS  # noqa: E402
+from server.service.local_robot import measure_queued_trials, measure_round_robin  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
 from server.store.migrate import upgrade  # noqa: E402
 from sim_fallback.maze import HAND_DESIGNED_GENOME, simulate_trial  # noqa: E402
+from sim_fallback.maze.drift import DriftingRobot  # noqa: E402
 
 OFF_REFERENCE_BUDGET = 200  # the seed's 10 x 20
 GA = {"population_size": 10, "generations": 100_000}  # the budget ends every run
@@ -116,6 +118,50 @@ def run_once(job: tuple[str, int, int]) -> dict:
         "single_trial_genome_honest": score(shown.best_single_trial.genome),
         "curve": [[t, v] for t, v, _ in curve],
         "estimator_taus": taus,
+    }
+
+
+DRIFT_ROBOTS = ({"wheel_speed": 1.1, "battery_sag": 0.3, "battery_trials": 60}, {"wheel_speed": 0.8, "battery_sag": 0.3, "battery_trials": 60})
+DRIFT_CALIBRATION = {"reference_genome": HAND_DESIGNED_GENOME, "calibrate_every": 10}
+
+
+def drift_once(job: tuple[str, int, int, bool]) -> dict:
+    """A run on two drifting robots taking turns; calibration trials of the hand-designed controller on or off."""
+    variant, seed, budget, calibrated = job
+    noise = VARIANTS[variant]["noise"]
+    noise = dict(NOISE_PRESETS[noise].__dict__) if isinstance(noise, str) else dict(noise)
+    if calibrated:
+        noise.update(DRIFT_CALIBRATION)
+    with tempfile.TemporaryDirectory() as tmp:
+        url = f"sqlite:///{tmp}/bench.db"
+        upgrade(url)
+        db = Database(url)
+        config = {"seed": seed, "ga": GA, "max_real_trials": budget, **{k: v for k, v in VARIANTS[variant].items() if k != "noise"}, "noise": noise}
+        with db.write() as s:
+            run_id = run_service.create_run(s, parse_run_config(config), default_max_attempts=3).id
+            robots = [(register_robot(s, f"drift-{i}", "rcx-wallfollower")[0].id, DriftingRobot(**params)) for i, params in enumerate(DRIFT_ROBOTS)]
+        measure_round_robin(db, [(rid, lambda g, trial_seed, secs, r=robot: r.measure(g, trial_seed, secs)) for rid, robot in robots])
+        with db.read() as s:
+            shown = views.run_view(s, run_service.get_run(s, run_id))
+        db.dispose()
+    if shown.state != "completed":
+        raise RuntimeError(f"drift {variant} seed {seed} ended {shown.state}: {shown.end_reason}")
+    return {"variant": variant, "seed": seed, "budget": budget, "calibrated": calibrated, "honest": score(shown.best.genome), "real_trials": shown.real_trials, "reported_genome": shown.best.genome}
+
+
+def summarise_drift(results: list[dict]) -> dict:
+    on = {r["seed"]: r["honest"] for r in results if r["calibrated"]}
+    off = {r["seed"]: r["honest"] for r in results if not r["calibrated"]}
+    paired = [(on[s], off[s]) for s in on if s in off]
+    return {
+        "robots": DRIFT_ROBOTS,
+        "calibration": {k: v for k, v in DRIFT_CALIBRATION.items() if k != "reference_genome"} | {"reference": "hand-designed"},
+        "variant": results[0]["variant"] if results else None,
+        "budget": results[0]["budget"] if results else None,
+        "calibration_off": quartiles(list(off.values())),
+        "calibration_on": quartiles(list(on.values())),
+        "wins_on_vs_off": round(sum(1.0 if a > b else 0.5 if a == b else 0.0 for a, b in paired) / len(paired), 3) if paired else None,
+        "runs": results,
     }
 
 
@@ -212,6 +258,10 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--plot", help="PNG of the honest score against the budget")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--drift-seeds", type=int, default=0, help="also run the drift experiment on this many seeds")
+    parser.add_argument("--drift-variant", default="race", choices=list(VARIANTS))
+    parser.add_argument("--drift-budget", type=int, default=200)
+    parser.add_argument("--drift-only", action="store_true", help="only the drift experiment")
     args = parser.parse_args()
     variants = list(dict.fromkeys(["off", *args.variants]))  # off is the reference of every figure
     budgets = sorted(set(args.budgets) | {OFF_REFERENCE_BUDGET})
@@ -219,8 +269,14 @@ def main() -> None:
     started = time.perf_counter()
     # off also runs at 200, the reference budget, even when --budgets leaves it out
     jobs = [(v, seed, b) for seed in range(1, args.seeds + 1) for b in budgets for v in variants if b in args.budgets or v == "off"]
-    results = []
+    if args.drift_only:
+        jobs = []
+    drift_jobs = [(args.drift_variant, seed, args.drift_budget, calibrated) for seed in range(1, args.drift_seeds + 1) for calibrated in (False, True)]
+    results, drift_results = [], []
     with multiprocessing.get_context("fork").Pool(args.workers) as pool:
+        for result in pool.imap_unordered(drift_once, drift_jobs):
+            drift_results.append(result)
+            print(f"[drift {len(drift_results):>3}/{len(drift_jobs)}] seed {result['seed']:>3} calibrated {result['calibrated']!s:<5}: honest {result['honest']:6.1f}", file=sys.stderr, flush=True)
         for result in pool.imap_unordered(run_once, jobs):
             results.append(result)
             print(
@@ -230,7 +286,8 @@ def main() -> None:
                 flush=True,
             )
     results.sort(key=lambda r: (r["seed"], r["budget"], list(VARIANTS).index(r["variant"])))
-    summary = summarise(results, budgets)
+    drift_results.sort(key=lambda r: (r["seed"], r["calibrated"]))
+    summary = summarise(results, budgets) if results else {}
     taus = [r["estimator_taus"] for r in results if r["estimator_taus"]]
     hand = score(HAND_DESIGNED_GENOME)
     figures = {
@@ -244,15 +301,18 @@ def main() -> None:
         "settings": VARIANTS,
         "wall_seconds": round(time.perf_counter() - started, 1),
         "runs": [{k: r[k] for k in ("variant", "seed", "budget", "reported_genome", "real_trials", "honest", "reported_basis", "reported_trials")} for r in results],
+        "drift": summarise_drift(drift_results) if drift_results else None,
         "machine": machine(),
     }
-    if args.plot:
+    if args.plot and results:
         plot(summary, [b for b in budgets if b in args.budgets] or budgets, hand, args.plot)
         figures["plot"] = args.plot
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(figures, indent=2))
-    print(json.dumps({k: v for k, v in figures.items() if k not in ("runs", "settings")}, indent=2))
+    print(json.dumps({k: v for k, v in figures.items() if k not in ("runs", "settings", "drift")}, indent=2))
+    if drift_results:
+        print(json.dumps({k: v for k, v in figures["drift"].items() if k != "runs"}, indent=2))
 
 
 if __name__ == "__main__":

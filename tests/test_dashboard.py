@@ -75,7 +75,7 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
     assert re.findall(r"<th>(.*?)</th>", table) == ["state", "sensor state", "left", "left ms", "right", "right ms"]
     assert table.count("<tr>") == 10 and "<tr><td>S9</td><td>left &amp; right antenna outward</td>" in table
     assert f"<code id=\"best-genome\">{run['best']['genome']}</code>" in dom
-    assert f"fitness {run['best']['fitness']:.0f}" in dom
+    assert f"best single trial {run['best']['fitness']:.0f}" in dom and "by its luckiest single trial (noise off)" in dom
     assert "on robots now: none" in dom
     # A finished run accepts no control: every button is disabled.
     for action in ("pause", "resume", "cancel"):
@@ -84,6 +84,23 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
     shot = tmp_path / "page.png"
     chromium(f"--screenshot={shot}", "--window-size=1400,900", page, profile=tmp_path / "profile")
     assert shot.stat().st_size > 10_000
+
+
+def test_the_page_shows_the_budget_the_racing_finale_and_the_estimate_beside_the_luckiest_trial(live_server, tmp_path):
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    config = {"name": "noisy", "ga": {"population_size": 4, "generations": 100}, "seed": 3, "max_real_trials": 24, "noise": {"race_fraction": 0.34, "race_candidates": 4}}
+    run = op.create_run(config)
+    run_robot_until_idle(live_server.url, token, "sim-maze", tmp_path / "outbox")
+    run = op.run(run["id"])
+    assert run["best_basis"] == "race" and run["state"] == "completed"
+    dom = chromium("--dump-dom", f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}", profile=tmp_path / "profile").stdout
+    best = run["best"]
+    assert "by the racing finale's survivor" in dom
+    assert f"over {best['trials']} real trials" in dom and f"best single trial {best['fitness']:.0f}" in dom
+    assert re.search(r'<p id="budget">real-trial budget: 24 of 24; racing finale decided, round 2 of 2, 1 genome\(s\) left <progress max="24" value="24"', dom), dom[:3000]
+    if run["best_single_trial"]["genome"] != best["genome"]:
+        assert f"The luckiest single trial, {run['best_single_trial']['fitness']:.0f}, was another genome" in dom
 
 
 def test_the_page_without_a_token_shows_no_data_and_the_api_refuses_it(live_server, finished_run, tmp_path):
@@ -150,7 +167,7 @@ def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_colu
     # The best row's point, best by the run's direction, in function-nd's display columns.
     best = run["best"]
     assert best["fitness"] == min(g["min"] for g in generations)
-    assert f"fitness {four_digits(best['fitness'])}" in dom
+    assert f"best single trial {four_digits(best['fitness'])}" in dom
     table = re.search(r'<table id="best-table">(.*?)</table>', dom).group(1)
     assert re.findall(r"<th>(.*?)</th>", table) == ["k", "genome g_k", "x_k"]
     rows = re.findall(r"<tr><td>(\d+)</td><td>([^<]+)</td><td>([^<]+)</td></tr>", table)

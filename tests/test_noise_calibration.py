@@ -100,3 +100,25 @@ def test_a_malformed_reference_genome_is_refused_at_creation(api):
         assert response.status_code == 422, response.text
         assert "reference_genome" in response.text
     assert api.sql("select count(*) from runs") == [(0,)]
+
+
+def test_the_sim_maze_backend_drifts_as_told_and_says_so_in_its_raw_result():
+    import threading
+
+    from robot_clients.backend import TrialSpec
+    from robot_clients.backends import create_backend
+
+    nominal = create_backend("sim-maze", {})
+    slow = create_backend("sim-maze", {"wheel_speed": "0.8", "battery_sag": "0.5", "battery_trials": "2"})
+    spec = TrialSpec(trial_id=1, lease_id=1, robot_kind="rcx-wallfollower", genome=HAND_DESIGNED_GENOME, trial_seconds=50.0, trial_seed=7_000_003)
+    counts = [slow.run_trial(spec, lambda *_: None, threading.Event()) for _ in range(3)]
+    reference = nominal.run_trial(spec, lambda *_: None, threading.Event())
+    assert [c.raw["motor_scale"] for c in counts] == [0.8, 0.8 * 0.75, 0.8]  # the battery is swapped after 2 trials
+    assert reference.raw["motor_scale"] == 1.0
+    assert counts[1].fitness < counts[0].fitness < reference.fitness and counts[2].fitness == counts[0].fitness
+    try:
+        create_backend("sim-maze", {"wheel_speed": "5"})
+    except Exception as exc:  # the backend's own option error, naming the option
+        assert "wheel_speed" in str(exc)
+    else:
+        raise AssertionError("a wheel speed of 5 was accepted")

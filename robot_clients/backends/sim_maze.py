@@ -8,6 +8,11 @@ Options (``-o key=value`` on the command line):
 * ``fail_probability`` — fault injection: this fraction of trials fails
   half-way, as a robot that tips over or loses its cable would (default 0).
 * ``fault_seed`` — seed of the fault draws, so a faulty run is repeatable.
+* ``wheel_speed``, ``battery_sag``, ``battery_trials`` — a robot that drifts
+  (sim_fallback/maze/drift.py): this robot's motor speed (1 = nominal), the
+  share of it a battery loses by its end, and the trials a battery lasts.
+  For trying drift calibration (``noise.reference_genome``) with a fleet of
+  unlike robots.
 """
 
 from __future__ import annotations
@@ -25,7 +30,18 @@ class SimMazeBackend(RobotBackend):
     name = "sim-maze"
     kinds = (rcx_wallfollower.KIND_NAME,)
 
-    def __init__(self, realtime_factor: float = 0.0, fail_probability: float = 0.0, fault_seed: int = 0) -> None:
+    def __init__(
+        self,
+        realtime_factor: float = 0.0,
+        fail_probability: float = 0.0,
+        fault_seed: int = 0,
+        wheel_speed: float = 1.0,
+        battery_sag: float = 0.0,
+        battery_trials: int = 100,
+    ) -> None:
+        from sim_fallback.maze.drift import DriftingRobot
+
+        self.drift = DriftingRobot(wheel_speed, battery_sag, battery_trials)  # checks its own ranges
         self.realtime_factor = realtime_factor
         self.fail_probability = fail_probability
         if self.realtime_factor < 0:
@@ -39,7 +55,13 @@ class SimMazeBackend(RobotBackend):
 
         default_maze()  # build the maze now (about 0.5 s), not inside the first trial
 
-        return {"backend": self.name, "realtime_factor": self.realtime_factor, "fail_probability": self.fail_probability}
+        return {
+            "backend": self.name,
+            "realtime_factor": self.realtime_factor,
+            "fail_probability": self.fail_probability,
+            "wheel_speed": self.drift.wheel_speed,
+            "battery_sag": self.drift.battery_sag,
+        }
 
     def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
         from sim_fallback.maze import simulate_trial
@@ -59,7 +81,10 @@ class SimMazeBackend(RobotBackend):
                     raise TrialAborted("trial aborted on request")
             progress(sim_seconds, {"rotation_count": rotation_count})
 
-        result = simulate_trial(trial.genome, seed=trial.trial_seed, duration_s=trial.trial_seconds, progress=on_progress)
+        motor_scale = self.drift.speed
+        self.drift.trials_run += 1
+        result = simulate_trial(trial.genome, seed=trial.trial_seed, duration_s=trial.trial_seconds, progress=on_progress, motor_scale=motor_scale)
         raw = result.as_dict()
+        raw["motor_scale"] = motor_scale
         raw["backend"] = self.name
         return TrialOutcome(fitness=float(result.rotation_count), raw=raw)

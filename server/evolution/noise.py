@@ -110,7 +110,8 @@ class NoiseSettings:
 #: Named settings an experimenter can pick with ``"noise": "<name>"``.
 NOISE_PRESETS: dict[str, NoiseSettings] = {
     # the seed's GA, bit for bit: raw trials told, the luckiest single trial reported
-    "off": NoiseSettings(report="single-trial"),
+    # (its estimate is the plain mean of a genome's own trials, which is also right for a noise-free kind)
+    "off": NoiseSettings(estimate="mean", report="single-trial"),
     # no extra robot time: the same search, but the genome with the best estimate is reported
     "estimate": NoiseSettings(),
     # select on the estimate, two re-measurements a generation, and a successive-halving finale
