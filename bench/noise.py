@@ -10,10 +10,11 @@ real-trial budget (``max_real_trials``).  The GA is the seed's (population
 * ``estimate_lwr``   — the same search, reports the best LWR estimate;
 * ``select``         — the GA selects on the shrunk estimate; reports by it;
 * ``remeasure``      — as ``select``, plus 2 re-measurements a generation of the best estimates;
-* ``select_lwr``     — as ``select``, on the LWR estimate;
 * ``race``           — the plain search for 70 % of the budget, then successive halving of the 8 best;
 * ``race_lwr``       — as ``race``, candidates and halving by the LWR estimate;
-* ``smoothed_race``  — ``remeasure`` for 70 % of the budget, then the same finale;
+* ``pooled_lwr``     — the GA selects on the pooled (shrunk) trials, the run reports by the LWR estimate;
+* ``pooled_race_lwr`` — as ``pooled_lwr`` for 70 % of the budget, then successive halving by LWR;
+* ``smoothed_race_lwr`` — as ``pooled_race_lwr``, plus 2 re-measurements a generation;
 * ``gate``           — the seed's LWR gate (k = 3 by f̂ + ê, every 5th generation real), reporting by estimate.
 
 The honest score of a run is its reported genome's mean count over 20 fresh
@@ -62,11 +63,12 @@ VARIANTS: dict[str, dict] = {
     "estimate": {"noise": "estimate"},
     "estimate_lwr": {"noise": {"estimate": "lwr"}},
     "select": {"noise": {"select_on": "estimate"}},
-    "select_lwr": {"noise": {"select_on": "estimate", "estimate": "lwr"}},
-    "remeasure": {"noise": {"select_on": "estimate", "remeasure_per_generation": 2}},
+    "remeasure": {"noise": "smoothed"},
     "race": {"noise": "race"},
     "race_lwr": {"noise": {"race_fraction": 0.3, "estimate": "lwr"}},
-    "smoothed_race": {"noise": "smoothed-race"},
+    "pooled_lwr": {"noise": {"select_on": "pooled", "estimate": "lwr"}},
+    "pooled_race_lwr": {"noise": {"select_on": "pooled", "estimate": "lwr", "race_fraction": 0.3}},
+    "smoothed_race_lwr": {"noise": {"select_on": "pooled", "estimate": "lwr", "remeasure_per_generation": 2, "race_fraction": 0.3}},
     "gate": {"noise": "estimate", "surrogate": GATE},
 }
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
@@ -167,7 +169,7 @@ def summarise_drift(results: list[dict]) -> dict:
 
 def estimator_taus(session, run) -> dict:
     """Kendall tau against the truth (the 20-pose mean) of each estimator, over the run's measured genomes."""
-    measurements = estimate_service.real_measurements(session, run.id)
+    measurements = estimate_service.real_measurements(session, run)
     keys = sorted(measurements)[:: max(1, len(measurements) // TAU_GENOMES)][:TAU_GENOMES]
     truth = [score(k) for k in keys]
     taus = {"first_trial": kendall_tau([measurements[k][0] for k in keys], truth)}
@@ -305,11 +307,12 @@ def main() -> None:
         "machine": machine(),
     }
     if args.plot and results:
-        plot(summary, [b for b in budgets if b in args.budgets] or budgets, hand, args.plot)
         figures["plot"] = args.plot
-    if args.json:
+    if args.json:  # before the plot: a missing matplotlib must not cost the figures
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(figures, indent=2))
+    if args.plot and results:
+        plot(summary, [b for b in budgets if b in args.budgets] or budgets, hand, args.plot)
     print(json.dumps({k: v for k, v in figures.items() if k not in ("runs", "settings", "drift")}, indent=2))
     if drift_results:
         print(json.dumps({k: v for k, v in figures["drift"].items() if k != "runs"}, indent=2))

@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import hashlib
+import json
 import math
 from collections import defaultdict
+
+import pytest
 
 from test_run_lifecycle import drain, ones
 
@@ -94,15 +97,15 @@ def test_noise_off_reports_the_luckiest_single_trial_as_the_seed_does(api):
     assert api.sql("select count(*) from individuals where run_id = ? and purpose != 'search'", run["id"]) == [(0,)]
 
 
-def test_selection_on_the_estimate_tells_the_optimizer_the_estimate_not_the_trial(api):
+@pytest.mark.parametrize("noise", [{"select_on": "estimate"}, {"select_on": "pooled", "estimate": "lwr"}])
+def test_selection_on_the_estimate_tells_the_optimizer_the_estimate_not_the_trial(api, noise):
+    """'pooled' tells the shrunk pooled trials whatever the run reports by (here LWR)."""
     token = api.register_robot("r1")
-    run = api.create_run(ga={"population_size": 6, "generations": 3}, seed=8, noise={"select_on": "estimate"})
+    run = api.create_run(ga={"population_size": 6, "generations": 3}, seed=8, noise=noise)
     for _ in range(6):  # generation 0 only
         lease = api.lease_ok(token)
         assert api.result(token, lease["lease_id"], ones(lease["genome"]) * 3).status_code == 200
     (state,) = api.sql("select optimizer_state from runs where id = ?", run["id"])[0]
-    import json
-
     parents = json.loads(state)["parents"]
     raw = {g: f for g, f in api.sql("select genome, fitness from individuals where run_id = ? and generation = 0", run["id"])}
     mu = sum(raw.values()) / len(raw)

@@ -26,7 +26,7 @@ unrepeated genome is then honestly shown as very uncertain).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Literal, Sequence
 
 import numpy as np
@@ -56,8 +56,8 @@ class NoiseSettings:
     """w for 'shrunk': the run's mean counts as w trials (0-100)"""
     report: Literal["single-trial", "estimate"] = "estimate"
     """the reported best: the luckiest single trial (the seed), or the best estimate"""
-    select_on: Literal["trial", "estimate"] = "trial"
-    """what the optimizer is told: each candidate's own trial, or its genome's estimate at that moment"""
+    select_on: Literal["trial", "pooled", "estimate"] = "trial"
+    """what the optimizer is told: each candidate's own trial, its genome's pooled trials shrunk toward the run's mean (as 'shrunk'), or the run's estimate, at that moment"""
     remeasure_per_generation: int = 0
     """re-measurements added to each batch, for the genomes with the best estimates (0-100)"""
     race_fraction: float = 0.0
@@ -76,8 +76,8 @@ class NoiseSettings:
             raise ValueError("estimate must be 'mean', 'shrunk' or 'lwr'")
         if self.report not in ("single-trial", "estimate"):
             raise ValueError("report must be 'single-trial' or 'estimate'")
-        if self.select_on not in ("trial", "estimate"):
-            raise ValueError("select_on must be 'trial' or 'estimate'")
+        if self.select_on not in ("trial", "pooled", "estimate"):
+            raise ValueError("select_on must be 'trial', 'pooled' or 'estimate'")
         if not (isinstance(self.shrink_weight, (int, float)) and 0.0 <= self.shrink_weight <= 100.0):
             raise ValueError("shrink_weight must be in [0, 100]")
         if not 0 <= self.remeasure_per_generation <= 100:
@@ -97,6 +97,10 @@ class NoiseSettings:
     def calibrates(self) -> bool:
         return self.calibrate_every > 0
 
+    def selection_settings(self) -> "NoiseSettings":
+        """The settings whose estimate the optimizer is told (select_on 'pooled' or 'estimate')."""
+        return replace(self, estimate="shrunk") if self.select_on == "pooled" else self
+
     @property
     def races(self) -> bool:
         return self.race_fraction > 0.0
@@ -114,7 +118,9 @@ NOISE_PRESETS: dict[str, NoiseSettings] = {
     "off": NoiseSettings(estimate="mean", report="single-trial"),
     # no extra robot time: the same search, but the genome with the best estimate is reported
     "estimate": NoiseSettings(),
-    # select on the estimate, two re-measurements a generation, and a successive-halving finale
+    # select on the estimate, and two re-measurements a generation of the genomes with the best estimates
+    "smoothed": NoiseSettings(select_on="estimate", remeasure_per_generation=2),
+    # the same, then a successive-halving finale over the last 30 % of the budget
     "smoothed-race": NoiseSettings(select_on="estimate", remeasure_per_generation=2, race_fraction=0.3),
     # the plain search for 70 % of the budget, then successive halving of the 8 best by estimate
     "race": NoiseSettings(race_fraction=0.3),

@@ -70,9 +70,12 @@ def trial_values(session: Session, run: Run) -> list[tuple[int, str, float]]:
     return sorted(kept)  # trial order, as the uncalibrated path
 
 
-def run_estimates(session: Session, run: Run, measurements: dict[str, list[float]] | None = None) -> dict[str, GenomeEstimate]:
+def run_estimates(
+    session: Session, run: Run, measurements: dict[str, list[float]] | None = None, settings: NoiseSettings | None = None
+) -> dict[str, GenomeEstimate]:
+    """Every measured genome's estimate, by the run's noise settings (or ``settings``)."""
     measurements = real_measurements(session, run) if measurements is None else measurements
-    settings = noise_settings(run)
+    settings = noise_settings(run) if settings is None else settings
     options = run.config.get("kind_options", {})
     kind = get_kind(run.robot_kind)
     if settings.estimate == "lwr":

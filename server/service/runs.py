@@ -669,8 +669,8 @@ def _target_value(session: Session, run: Run) -> float | None:
 
 def _told_values(session: Session, run: Run, individuals: list[Individual]) -> list[float | None]:
     settings = noise_settings(run)
-    if settings.select_on == "estimate":
-        estimates = run_estimates(session, run)
+    if settings.select_on != "trial":
+        estimates = run_estimates(session, run, settings=settings.selection_settings())
         return [told_fitness(i, estimates) for i in individuals]
     if settings.calibrates:  # each its own trial, with its robot's drift taken out
         calibrated = {trial_id: value for trial_id, _genome, value in trial_values(session, run)}
