@@ -68,7 +68,7 @@ VARIANTS: dict[str, dict] = {
     "race_lwr": {"noise": {"race_fraction": 0.3, "estimate": "lwr"}},
     "pooled_lwr": {"noise": {"select_on": "pooled", "estimate": "lwr"}},
     "pooled_race_lwr": {"noise": {"select_on": "pooled", "estimate": "lwr", "race_fraction": 0.3}},
-    "smoothed_race_lwr": {"noise": {"select_on": "pooled", "estimate": "lwr", "remeasure_per_generation": 2, "race_fraction": 0.3}},
+    "smoothed_race_lwr": {"noise": "smoothed-race"},
     "gate": {"noise": "estimate", "surrogate": GATE},
 }
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
@@ -252,6 +252,36 @@ def plot(summary: dict, budgets: list[int], hand: float, path: str) -> None:
     fig.savefig(path, dpi=110)
 
 
+def markdown(figures: dict) -> str:
+    """The docs/benchmarks.md tables from a JSON this benchmark wrote."""
+    budgets = [str(b) for b in figures["budgets"]]
+    off = figures["variants"]["off"]
+    lines = [
+        "| variant | " + " | ".join(f"{b} trials: median [IQR], wins vs off" for b in budgets) + " | × off at 200 | trials to off's 200-trial median (held) |",
+        "|---|" + "---|" * len(budgets) + "---|---|",
+    ]
+    for variant, per_budget in figures["variants"].items():
+        cells = []
+        for b in budgets:
+            x = per_budget.get(b)
+            cells.append("–" if x is None else f"{x['median']:.0f} [{x['q1']:.0f}–{x['q3']:.0f}], {x['wins_vs_off'] * 100:.0f} %")
+        at200 = per_budget.get("200")
+        times = f"{at200['median'] / off['200']['median']:.2f}" if at200 and off.get("200") else "–"
+        ratio = figures["ratio_to_off_median"].get(variant)
+        lines.append(f"| `{variant}` | " + " | ".join(cells) + f" | {times} | {'never' if ratio is None else f'{ratio * 200:.0f} ({ratio:.2f} × 200)'} |")
+    drift = figures.get("drift")
+    if drift:
+        lines += [
+            "",
+            "| drift experiment | honest score, median [IQR] |",
+            "|---|---|",
+            f"| calibration off | {drift['calibration_off']['median']:.0f} [{drift['calibration_off']['q1']:.0f}–{drift['calibration_off']['q3']:.0f}] |",
+            f"| calibration on | {drift['calibration_on']['median']:.0f} [{drift['calibration_on']['q1']:.0f}–{drift['calibration_on']['q3']:.0f}] |",
+            f"| paired wins, on vs off | {drift['wins_on_vs_off'] * 100:.0f} % |",
+        ]
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", help="write the figures here")
@@ -264,7 +294,12 @@ def main() -> None:
     parser.add_argument("--drift-variant", default="race", choices=list(VARIANTS))
     parser.add_argument("--drift-budget", type=int, default=200)
     parser.add_argument("--drift-only", action="store_true", help="only the drift experiment")
+    parser.add_argument("--drift-every", type=int, default=DRIFT_CALIBRATION["calibrate_every"], help="a robot's trials between reference trials")
+    parser.add_argument("--markdown", metavar="JSON", help="print the docs tables of a JSON written before, and stop")
     args = parser.parse_args()
+    if args.markdown:
+        print(markdown(json.loads(Path(args.markdown).read_text())))
+        return
     variants = list(dict.fromkeys(["off", *args.variants]))  # off is the reference of every figure
     budgets = sorted(set(args.budgets) | {OFF_REFERENCE_BUDGET})
 
@@ -273,6 +308,7 @@ def main() -> None:
     jobs = [(v, seed, b) for seed in range(1, args.seeds + 1) for b in budgets for v in variants if b in args.budgets or v == "off"]
     if args.drift_only:
         jobs = []
+    DRIFT_CALIBRATION["calibrate_every"] = args.drift_every  # read by drift_once in the forked workers
     drift_jobs = [(args.drift_variant, seed, args.drift_budget, calibrated) for seed in range(1, args.drift_seeds + 1) for calibrated in (False, True)]
     results, drift_results = [], []
     with multiprocessing.get_context("fork").Pool(args.workers) as pool:

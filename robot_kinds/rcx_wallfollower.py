@@ -295,6 +295,11 @@ class RcxWallFollower(RobotKind):
     def direction(self, options: Options) -> Direction:
         return DIRECTION
 
+    def default_noise(self, options: Options) -> str:
+        # One 50 s trial is dominated by the start pose; bench/noise.py (docs/benchmarks.md)
+        # measured this preset best at 200 real trials: 1.69 x the seed's honest score, 75 % paired wins.
+        return "smoothed-race"
+
     def fitness_range(self, options: Options) -> tuple[float, float]:
         return FITNESS_MIN, FITNESS_MAX
 

@@ -46,6 +46,9 @@ class Api:
     def create_run(self, **config) -> dict:
         if config.get("optimizer", "bitstring-ga") == "bitstring-ga":
             config.setdefault("ga", {"population_size": 4, "generations": 3})
+            # These tests pin the seed's GA and its trial accounting; the noise-aware
+            # default (extra trials, estimates) is tested with its own configs (test_noise_runs.py).
+            config.setdefault("noise", "off")
         response = self.client.post("/api/v1/runs", json=config, headers=self.operator)
         assert response.status_code == 201, response.text
         return response.json()

@@ -52,7 +52,7 @@ def test_run_create_and_show_through_the_cli(live_server, tmp_path):
 def test_a_surrogate_run_completes_end_to_end_through_the_daemon(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
     token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
-    run = op.create_run({"ga": {"population_size": 6, "generations": 4}, "seed": 3,
+    run = op.create_run({"ga": {"population_size": 6, "generations": 4}, "seed": 3, "noise": "off",
                          "surrogate": {"enabled": True, "real_per_generation": 2, "full_real_every": 3, "warmup_samples": 6}})
     stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
     shown = op.run(run["id"])

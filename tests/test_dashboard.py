@@ -55,7 +55,7 @@ def four_digits(x: float) -> str:
 def finished_run(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
     token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
-    run = op.create_run({"name": "page", "ga": {"population_size": 4, "generations": 5}, "seed": 2})
+    run = op.create_run({"name": "page", "ga": {"population_size": 4, "generations": 5}, "seed": 2, "noise": "off"})
     run_robot_until_idle(live_server.url, token, "sim-maze", tmp_path / "outbox")
     return op.run(run["id"]), op.generations(run["id"])
 

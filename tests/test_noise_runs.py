@@ -166,3 +166,18 @@ def test_a_failed_race_trial_does_not_stall_the_finale(api):
     shown = api.run(run["id"])
     assert failed == 1 and shown["state"] == "completed" and shown["best_basis"] == "race"
     assert api.sql("select count(*) from individuals where run_id = ? and purpose = 'race' and status = 'given_up'", run["id"]) == [(1,)]
+
+
+def test_a_run_that_names_no_noise_gets_its_kinds_choice(api):
+    """rcx-wallfollower: the preset bench/noise.py measured best; without a budget, the same without a finale; function-nd: off."""
+    from server.evolution.noise import NOISE_PRESETS
+
+    chosen = {k: v for k, v in NOISE_PRESETS["smoothed-race"].__dict__.items()}
+    for body, expected in (
+        ({"ga": {"population_size": 4, "generations": 5}, "max_real_trials": 40}, chosen),
+        ({"ga": {"population_size": 4, "generations": 5}}, {**chosen, "race_fraction": 0.0}),
+        ({"robot_kind": "function-nd", "optimizer": "cmaes"}, NOISE_PRESETS["off"].__dict__),
+    ):
+        response = api.client.post("/api/v1/runs", json=body, headers=api.operator)
+        assert response.status_code == 201, response.text
+        assert response.json()["config"]["noise"] == expected

@@ -171,7 +171,7 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
     try:
         client = OperatorClient(server.url, OPERATOR_TOKEN)
         token = client.register_robot("rcx-1", "rcx-wallfollower")["token"]
-        run = client.create_run({"name": "rcx e2e", "seed": 2, "trial_seconds": 10, "ga": {"population_size": 4, "generations": 2}})
+        run = client.create_run({"name": "rcx e2e", "seed": 2, "trial_seconds": 10, "ga": {"population_size": 4, "generations": 2}, "noise": "off"})
         daemon = subprocess.Popen(
             [sys.executable, "-m", "evohil", "robot", "run", "--server", server.url, "--token", token, "--backend", "rcx",
              "--port", emulator.pty, "-o", "poll_seconds=0.05", "-o", "tries=8", "--outbox", str(tmp_path / "outbox"), "--poll-seconds", "0.05", "--no-progress"],

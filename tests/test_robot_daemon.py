@@ -50,7 +50,7 @@ def operator(url: str) -> OperatorClient:
 def test_daemon_runs_a_whole_run_and_posts_true_fitness(live_server, tmp_path):
     op = operator(live_server.url)
     token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
-    run = op.create_run({"ga": {"population_size": 4, "generations": 2}, "seed": 2})
+    run = op.create_run({"ga": {"population_size": 4, "generations": 2}, "seed": 2, "noise": "off"})
     stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
     assert stats.trials_run == stats.results_delivered == 8
     shown = op.run(run["id"])

@@ -120,8 +120,9 @@ NOISE_PRESETS: dict[str, NoiseSettings] = {
     "estimate": NoiseSettings(),
     # select on the estimate, and two re-measurements a generation of the genomes with the best estimates
     "smoothed": NoiseSettings(select_on="estimate", remeasure_per_generation=2),
-    # the same, then a successive-halving finale over the last 30 % of the budget
-    "smoothed-race": NoiseSettings(select_on="estimate", remeasure_per_generation=2, race_fraction=0.3),
+    # the GA selects on the shrunk pooled trials, 2 re-measurements a generation, and a successive-halving
+    # finale over the last 30 % of the budget, all ranked by the LWR estimate (the best of bench/noise.py at 200 trials)
+    "smoothed-race": NoiseSettings(estimate="lwr", select_on="pooled", remeasure_per_generation=2, race_fraction=0.3),
     # the plain search for 70 % of the budget, then successive halving of the 8 best by estimate
     "race": NoiseSettings(race_fraction=0.3),
 }

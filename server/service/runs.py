@@ -20,6 +20,7 @@ The flow for one batch:
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -156,10 +157,10 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
 
 
 def default_noise(kind: RobotKind, options: dict[str, Any], max_real_trials: int | None) -> NoiseSettings:
-    """The kind's noise preset for a run that names none; a racing preset without a budget reports by estimate instead."""
+    """The kind's noise preset for a run that names none; without a budget there is no finale to race in, so the same without one."""
     settings = NOISE_PRESETS[kind.default_noise(options)]
     if settings.races and max_real_trials is None:
-        return NOISE_PRESETS["estimate"]
+        return dataclasses.replace(settings, race_fraction=0.0)
     return settings
 
 
