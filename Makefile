@@ -27,6 +27,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/surrogate_predict.py --json out/surrogate_predict.json
 	$(PY) bench/surrogate.py --json out/surrogate.json --plot docs/surrogate.png
 	$(PY) bench/cmaes_server.py --json out/cmaes_server.json
+	$(PY) bench/noise.py --seeds 20 --budgets 100 200 400 --drift-seeds 20 --drift-variant smoothed_race_lwr --json out/noise.json --plot docs/noise.png
 
 clean:
 	rm -rf $(VENV) *.egg-info out

@@ -151,6 +151,40 @@ def drift_once(job: tuple[str, int, int, bool]) -> dict:
     return {"variant": variant, "seed": seed, "budget": budget, "calibrated": calibrated, "honest": score(shown.best.genome), "real_trials": shown.real_trials, "reported_genome": shown.best.genome}
 
 
+def calibration_spread(every: int, trials_per_robot: int = 100, repeats: int = 3) -> dict:
+    """What calibration removes: the spread drift puts on one fixed value, before and after calibrate().
+
+    The drifting robots above measure the hand-designed controller every
+    ``every`` of their trials (real simulated reference trials); every other
+    trial is a stand-in worth exactly 500 at nominal speed, scaled by the
+    robot's speed at that moment.  The coefficient of variation of those
+    stand-ins is the drift's share of the noise, raw and calibrated.
+    """
+    import random
+
+    from server.evolution.noise import RobotTrial, calibrate
+
+    rng = random.Random(1)
+    raw_cv, calibrated_cv = [], []
+    for _ in range(repeats):
+        robots = [DriftingRobot(**params) for params in DRIFT_ROBOTS]
+        trials, stand_in = [], []
+        for t in range(trials_per_robot):
+            for i, robot in enumerate(robots):
+                if t % every == 0:
+                    trials.append(RobotTrial(i, t, robot.measure(HAND_DESIGNED_GENOME, rng.randrange(10**7)), True))
+                    stand_in.append(False)
+                else:
+                    trials.append(RobotTrial(i, t, 500.0 * robot.speed, False))
+                    robot.trials_run += 1
+                    stand_in.append(True)
+        calibrated = calibrate(trials, "ratio", float(every))
+        for out, values in ((raw_cv, [t.fitness for t in trials]), (calibrated_cv, calibrated)):
+            kept = [v for v, keep in zip(values, stand_in) if keep]
+            out.append(statistics.pstdev(kept) / statistics.fmean(kept))
+    return {"every": every, "raw_cv": round(statistics.fmean(raw_cv), 3), "calibrated_cv": round(statistics.fmean(calibrated_cv), 3)}
+
+
 def summarise_drift(results: list[dict]) -> dict:
     on = {r["seed"]: r["honest"] for r in results if r["calibrated"]}
     off = {r["seed"]: r["honest"] for r in results if not r["calibrated"]}
@@ -163,6 +197,7 @@ def summarise_drift(results: list[dict]) -> dict:
         "calibration_off": quartiles(list(off.values())),
         "calibration_on": quartiles(list(on.values())),
         "wins_on_vs_off": round(sum(1.0 if a > b else 0.5 if a == b else 0.0 for a, b in paired) / len(paired), 3) if paired else None,
+        "drift_spread": calibration_spread(DRIFT_CALIBRATION["calibrate_every"]),
         "runs": results,
     }
 
@@ -243,6 +278,7 @@ def plot(summary: dict, budgets: list[int], hand: float, path: str) -> None:
     ax.axhline(hand, ls="--", color="tab:green", label=f"hand-designed {hand:.0f}")
     ax.set_xscale("log")
     ax.set_xticks(budgets, [str(b) for b in budgets])
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.set_xlabel("real-trial budget")
     ax.set_ylabel(f"honest score of the reported genome (mean of {SCORE_POSES} fresh poses)")
     ax.set_title("Simulated maze: median and IQR over seeds")

@@ -129,7 +129,7 @@ def run_demo(args: argparse.Namespace) -> int:
             f"  hand-designed wall-follower            {hand_mean:7.1f}   (mean; seed paper: ~470)\n"
             f"  luckiest single trial                  {luckiest['fitness']:7.0f}   (its single trial; the seed reports this one; seed paper: 589)\n"
             f"  luckiest single trial, re-measured     {luckiest_mean:7.1f}   (mean)\n"
-            f"  reported best ({run['best_basis']:<12})         {best['estimate']:7.1f}   (the run's estimate, {best['trials']} real trial(s))\n"
+            f"  {'reported best (' + run['best_basis'] + ')':<38} {best['estimate']:7.1f}   (the run's estimate, {best['trials']} real trial(s))\n"
             f"  reported best, re-measured             {best_mean:7.1f}   (mean)"
         )
         if args.json:
