@@ -185,7 +185,9 @@ def cmd_export_nqc(args: argparse.Namespace) -> int:
         best = run["best"]
         if best is None:
             raise SystemExit(f"error: run {args.run_id} has no measured individual yet")
-        genome, label = best["genome"], f"best individual {best['individual_id']} of run {args.run_id} (fitness {best['fitness']:g})"
+        basis = run.get("best_basis") or "single-trial"
+        worth = f"best single trial {best['fitness']:g}" if basis == "single-trial" else f"estimate {best['estimate']:.4g} over {best['trials']} trials"
+        genome, label = best["genome"], f"reported best individual {best['individual_id']} of run {args.run_id} ({worth})"
     source = export_nqc(genome, duration_s=args.duration, title=f"evohil: {label}")
     if args.output:
         Path(args.output).write_text(source)
