@@ -181,3 +181,55 @@ def test_a_run_that_names_no_noise_gets_its_kinds_choice(api):
         response = api.client.post("/api/v1/runs", json=body, headers=api.operator)
         assert response.status_code == 201, response.text
         assert response.json()["config"]["noise"] == expected
+
+
+def done_trials(api, run_id: int) -> int:
+    return api.sql("select count(*) from trials where run_id = ? and state = 'done'", run_id)[0][0]
+
+
+def test_re_measurements_are_counted_before_a_batch_is_asked_so_the_budget_holds(api):
+    """Review finding: the first batch has no re-measurements, the second has; sizing by the first overran 13 by 1."""
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 6, "generations": 100}, seed=3, max_real_trials=13, noise="smoothed")
+    drain(api, token)
+    assert done_trials(api, run["id"]) <= 13 and "of 13 used" in api.run(run["id"])["end_reason"]
+
+
+def test_a_late_result_for_a_given_up_trial_cannot_overrun_a_spent_budget(api):
+    token = api.register_robot("r1")
+    run = api.create_run(
+        ga={"population_size": 4, "generations": 100}, seed=3, max_real_trials=7, noise="estimate", on_trial_failed="give_up", max_trial_attempts=1
+    )
+    lease = api.lease_ok(token)
+    api.clock.advance(31)
+    api.reap()  # its only attempt expired: given up, and its place in the budget went to another trial
+    drain(api, token)
+    before = api.snapshot()
+    response = api.result(token, lease["lease_id"], 5.0)
+    assert response.status_code == 409 and "budget of 7 is spent" in response.text
+    assert api.snapshot() == before and done_trials(api, run["id"]) == 7
+
+
+def test_a_search_that_stops_early_does_not_hand_all_the_rest_of_the_budget_to_the_finale(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 2}, seed=3, max_real_trials=1000, noise="race")
+    trials = drain(api, token)
+    race = api.run(run["id"])["race"]
+    # The finale's share is 300; with what no batch could use (one batch of 4) at most 304.
+    assert race["budget"] == 304 and trials == 8 + race["trials"] <= 8 + 304
+
+
+def test_a_reference_trial_never_reaches_the_target(api):
+    from sim_fallback.maze import HAND_DESIGNED_GENOME
+
+    token = api.register_robot("r1")
+    run = api.create_run(
+        ga={"population_size": 4, "generations": 5},
+        seed=3,
+        target_fitness=900,
+        noise={"estimate": "mean", "report": "single-trial", "reference_genome": HAND_DESIGNED_GENOME, "calibrate_every": 3},
+    )
+    drain(api, token, fitness=lambda g: 1000.0 if g == HAND_DESIGNED_GENOME else float(g.count("1")))
+    shown = api.run(run["id"])
+    assert api.sql("select count(*) from individuals where run_id = ? and purpose = 'reference'", run["id"])[0][0] > 0
+    assert shown["state"] == "completed" and "target" not in shown["end_reason"] and shown["best"]["fitness"] < 900

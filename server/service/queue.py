@@ -164,6 +164,8 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     trial_was_failed = trial.state == TrialState.FAILED
     if lease.state == LeaseState.EXPIRED:
         fresh_copies = _late_result_allowed(session, lease, trial)
+        if trial_was_failed and not fresh_copies:
+            _budget_has_room(session, run, lease)
 
     lease.state = lease.state.check_transition(LeaseState.COMPLETED)
     lease.result_digest = digest
@@ -213,6 +215,18 @@ def _late_result_allowed(session: Session, lease: Lease, trial: Trial) -> list[T
         if all(c.state in (TrialState.QUEUED, TrialState.CANCELLED, TrialState.FAILED) and c.attempt == 0 for c in copies):
             return [c for c in copies if c.state == TrialState.QUEUED]
     raise Conflict(f"lease {lease.id} expired and trial {trial.id} has since been {_taken_over(trial)}; this result is stale")
+
+
+def _budget_has_room(session: Session, run: Run, lease: Lease) -> None:
+    """A failed trial gave its place in the budget to another one; its late result only counts if a place is still free.
+
+    (When a queued fresh copy is cancelled for it, the result takes that copy's place.)
+    """
+    budget = run.config.get("max_real_trials")
+    if budget is not None and run_service.committed_trials(session, run) >= budget:
+        raise Conflict(
+            f"lease {lease.id} expired and its trial was failed; the run's real-trial budget of {budget} is spent since, so this late result cannot count"
+        )
 
 
 def _was_late(lease: Lease) -> bool:

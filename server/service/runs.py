@@ -363,7 +363,11 @@ def _start_race(session: Session, run: Run, why: str) -> None:
     """The search is over (its budget is spent, or the optimizer stopped): race the best candidates by estimate."""
     settings = noise_settings(run)
     ranked = reported_order(run_estimates(session, run), run.direction)
-    available = run.config["max_real_trials"] - committed_trials(session, run)
+    # Its share of the budget, and what the search left that no batch could use; a search
+    # that stopped early (its generation limit) does not hand all the rest to the finale.
+    budget = run.config["max_real_trials"]
+    share = budget - search_budget(run)
+    available = min(budget - committed_trials(session, run), share + next_batch_bound(session, run))
     schedule = halving_schedule(min(settings.race_candidates, len(ranked)), available)
     if len(ranked) < 2 or not schedule or schedule[0].survivors < 2:
         _finish(session, run, RunState.COMPLETED, f"{why}; no racing finale: {len(ranked)} measured genome(s), {available} trial(s) left")
@@ -651,13 +655,27 @@ def _end_search(session: Session, run: Run, why: str) -> None:
 
 
 def _next_batch_over_budget(session: Session, run: Run) -> bool:
-    """Would the next batch overrun the search's budget?  Sized as the last batch, which bounds its real trials."""
+    """Would the next batch overrun the search's budget?
+
+    Sized as the optimizer's part of the last batch plus the re-measurements a
+    batch may add (the first batch has none: nothing was measured yet), which
+    bounds its real trials.
+    """
     budget = search_budget(run)
     if budget is None:
         return False
+    return committed_trials(session, run) + next_batch_bound(session, run) > budget
+
+
+def next_batch_bound(session: Session, run: Run) -> int:
+    """At most this many real trials in the next batch: the optimizer's last batch, and the re-measurements."""
     last_batch = session.scalar(select(func.max(Individual.batch)).where(Individual.run_id == run.id))
-    size = session.scalar(select(func.count()).select_from(Individual).where(Individual.run_id == run.id, Individual.batch == last_batch))
-    return committed_trials(session, run) + size > budget
+    asked = session.scalar(
+        select(func.count())
+        .select_from(Individual)
+        .where(Individual.run_id == run.id, Individual.batch == last_batch, Individual.purpose == IndividualPurpose.SEARCH)
+    )
+    return asked + noise_settings(run).remeasure_per_generation
 
 
 def _target_value(session: Session, run: Run) -> float | None:
@@ -698,9 +716,12 @@ def told_fitness(individual: Individual, estimates: dict[str, GenomeEstimate] | 
 
 
 def best_real_fitness(session: Session, run: Run) -> float | None:
+    """The best single real trial; reference trials only calibrate and never count."""
     best = func.max if run.direction is Direction.MAXIMIZE else func.min
     return session.scalar(
-        select(best(Individual.fitness)).where(Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL)
+        select(best(Individual.fitness)).where(
+            Individual.run_id == run.id, Individual.fitness_source == FitnessSource.REAL, Individual.purpose != IndividualPurpose.REFERENCE
+        )
     )
 
 
