@@ -40,7 +40,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402
-from surrogate import SCORE_POSES, quartiles, score  # noqa: E402
+from surrogate import SCORE_POSES, SCORE_SEED_BASE, quartiles, score  # noqa: E402
 
 from server.evolution.surrogate import kendall_tau  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
@@ -185,6 +185,22 @@ def calibration_spread(every: int, trials_per_robot: int = 100, repeats: int = 3
     return {"every": every, "raw_cv": round(statistics.fmean(raw_cv), 3), "calibrated_cv": round(statistics.fmean(calibrated_cv), 3)}
 
 
+def speed_rank_check(genomes: list[str], scales=(0.9, 0.75, 0.6, 0.45), poses: int = 10) -> dict:
+    """Does a slower robot rank genomes as a nominal one does?  Kendall tau of 10-pose means, and the count ratio."""
+    seeds = range(SCORE_SEED_BASE, SCORE_SEED_BASE + poses)
+
+    def mean(genome: str, scale: float) -> float:
+        return statistics.fmean(simulate_trial(genome, seed=s, motor_scale=scale).rotation_count for s in seeds)
+
+    nominal = [mean(g, 1.0) for g in genomes]
+    found = {}
+    for scale in scales:
+        slow = [mean(g, scale) for g in genomes]
+        ratios = [b / a for a, b in zip(nominal, slow) if a > 100]
+        found[str(scale)] = {"tau_vs_nominal": round(kendall_tau(nominal, slow), 3), "count_ratio": round(statistics.fmean(ratios), 3)}
+    return {"genomes": len(genomes), "poses": poses, "by_speed": found}
+
+
 def summarise_drift(results: list[dict]) -> dict:
     on = {r["seed"]: r["honest"] for r in results if r["calibrated"]}
     off = {r["seed"]: r["honest"] for r in results if not r["calibrated"]}
@@ -198,6 +214,7 @@ def summarise_drift(results: list[dict]) -> dict:
         "calibration_on": quartiles(list(on.values())),
         "wins_on_vs_off": round(sum(1.0 if a > b else 0.5 if a == b else 0.0 for a, b in paired) / len(paired), 3) if paired else None,
         "drift_spread": calibration_spread(DRIFT_CALIBRATION["calibrate_every"]),
+        "speed_ranks": speed_rank_check(sorted({r["reported_genome"] for r in results})[:60]),
         "runs": results,
     }
 
