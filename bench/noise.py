@@ -348,6 +348,7 @@ def main() -> None:
     parser.add_argument("--drift-budget", type=int, default=200)
     parser.add_argument("--drift-only", action="store_true", help="only the drift experiment")
     parser.add_argument("--drift-every", type=int, default=DRIFT_CALIBRATION["calibrate_every"], help="a robot's trials between reference trials")
+    parser.add_argument("--drift-calibration-extra", type=int, default=0, help="real trials added to the calibrated runs' budget (to pay for the reference trials)")
     parser.add_argument("--drift-robots", type=json.loads, help='the robots as JSON, e.g. [{"wheel_speed": 1.1, "battery_sag": 0.4, "battery_trials": 100}, ...]')
     parser.add_argument("--markdown", metavar="JSON", help="print the docs tables of a JSON written before, and stop")
     args = parser.parse_args()
@@ -366,7 +367,11 @@ def main() -> None:
     if args.drift_robots:
         global DRIFT_ROBOTS
         DRIFT_ROBOTS = tuple(args.drift_robots)
-    drift_jobs = [(args.drift_variant, seed, args.drift_budget, calibrated) for seed in range(1, args.drift_seeds + 1) for calibrated in (False, True)]
+    drift_jobs = [
+        (args.drift_variant, seed, args.drift_budget + (args.drift_calibration_extra if calibrated else 0), calibrated)
+        for seed in range(1, args.drift_seeds + 1)
+        for calibrated in (False, True)
+    ]
     results, drift_results = [], []
     with multiprocessing.get_context("fork").Pool(args.workers) as pool:
         for result in pool.imap_unordered(drift_once, drift_jobs):
