@@ -319,3 +319,7 @@ def main(argv: list[str] | None = None) -> int:
     except OperatorError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except BrokenPipeError:
+        # `evohil run show 1 | head`: the reader has what it wanted; say nothing more (Python's own advice).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0

@@ -150,6 +150,7 @@ def run_demo(args: argparse.Namespace) -> int:
                 "noise": run["config"]["noise"],
                 "reference": {"hand_designed_mean": hand_mean, "remeasure_poses": len(REMEASURE_SEEDS), "initial_population_best": initial_best},
             }
+            Path(args.json).parent.mkdir(parents=True, exist_ok=True)  # `--json out/demo.json` in a fresh clone
             Path(args.json).write_text(json.dumps(figures, indent=2))
             print(f"\nfigures written to {args.json}")
         succeeded = run["state"] == "completed"

@@ -11,21 +11,47 @@ class OperatorError(RuntimeError):
     pass
 
 
+def check_server_url(url: str) -> str:
+    """The URL as given, or an OperatorError that says what is wrong with it and what was probably meant."""
+    try:
+        parsed = httpx.URL(url)
+    except httpx.InvalidURL as exc:
+        raise OperatorError(f"the server URL {url!r} is not a URL ({exc}); expected e.g. http://127.0.0.1:8000") from exc
+    if parsed.scheme not in ("http", "https") or not parsed.host:
+        raise OperatorError(f"the server URL {url!r} needs http:// or https:// and a host; did you mean http://{url.split('://')[-1]}?")
+    return url.rstrip("/")
+
+
+def unreachable_message(url: str, exc: httpx.TransportError) -> str:
+    """One line a person can act on, for a server that could not be reached."""
+    reason = str(exc) or type(exc).__name__
+    hint = "is `evohil server` running there? (choose it with --server)"
+    if isinstance(exc, httpx.ConnectError) and ("SSL" in reason or "ssl" in reason) and url.startswith("https://"):
+        hint = f"the server may speak plain HTTP: try http://{url[len('https://'):]}"
+    elif isinstance(exc, httpx.TimeoutException):
+        hint = "it did not answer in time; is the host right, and is the server busy?"
+    return f"cannot reach the server at {url}: {reason}; {hint}"
+
+
 class OperatorClient:
     def __init__(self, base_url: str, token: str, timeout: float = 30.0) -> None:
-        self._http = httpx.Client(base_url=base_url.rstrip("/"), headers={"Authorization": f"Bearer {token}"}, timeout=timeout)
+        self.base_url = check_server_url(base_url)
+        self._http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout)
 
     def close(self) -> None:
         self._http.close()
 
     def _call(self, method: str, path: str, body: Any = None) -> Any:
-        response = self._http.request(method, path, json=body)
+        try:
+            response = self._http.request(method, path, json=body)
+        except httpx.TransportError as exc:
+            raise OperatorError(unreachable_message(self.base_url, exc)) from exc
         if response.status_code >= 400:
             try:
                 detail = response.json().get("detail")
-            except ValueError:
+            except (ValueError, AttributeError):
                 detail = response.text
-            raise OperatorError(f"{method} {path}: HTTP {response.status_code}: {detail}")
+            raise OperatorError(f"{method} {path}: HTTP {response.status_code}: {format_detail(detail)}")
         return response.json()
 
     def health(self) -> dict:
@@ -59,3 +85,17 @@ class OperatorClient:
         if action not in ("pause", "resume", "cancel"):
             raise ValueError(action)
         return self._call("POST", f"/api/v1/runs/{run_id}/{action}")
+
+
+def format_detail(detail: Any) -> str:
+    """A 422's validation errors as 'field: message' lines (FastAPI's list), anything else as it is."""
+    if isinstance(detail, list) and all(isinstance(e, dict) and "msg" in e for e in detail):
+        from server.evolution.registry import OPTIMIZERS
+
+        lines = []
+        for error in detail:
+            # The location without the request part and the run config union's tag ("body", "bitstring-ga").
+            loc = [str(part) for part in error.get("loc", []) if part not in ("body", "query", "path") and part not in OPTIMIZERS]
+            lines.append(f"{'.'.join(loc) or '(body)'}: {error['msg']}")
+        return "\n  " + "\n  ".join(lines)
+    return str(detail)

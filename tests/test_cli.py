@@ -69,5 +69,34 @@ def test_cli_errors_are_clear(live_server, tmp_path):
     bad.write_text('{"ga": {"population_size": 1}}')
     refused = evohil("run", "create", str(bad), "--server", live_server.url)
     assert refused.returncode == 1 and "HTTP 422" in refused.stderr
+    # The validation errors as 'field: message' lines, not a Python repr of FastAPI's list.
+    assert "\n  ga: Value error, population_size must be in [2, 10000]" in refused.stderr
+    assert "{'type'" not in refused.stderr and "Traceback" not in refused.stderr
     wrong = evohil("run", "list", "--server", live_server.url, "--token", "evo_wrong")
     assert wrong.returncode == 1 and "HTTP 401" in wrong.stderr
+
+
+def test_a_server_that_cannot_be_reached_is_one_line_naming_the_url_and_the_fix(tmp_path):
+    from evohil.demo import free_port
+
+    url = f"http://127.0.0.1:{free_port()}"  # nothing listens there
+    refused = evohil("run", "list", "--server", url)
+    assert refused.returncode == 1 and refused.stdout == ""
+    assert refused.stderr.strip().splitlines() == [refused.stderr.strip()]  # one line
+    assert f"cannot reach the server at {url}" in refused.stderr and "is `evohil server` running there?" in refused.stderr
+    no_scheme = evohil("robot", "register", "r1", "--server", "127.0.0.1:8000")
+    assert no_scheme.returncode == 1 and "did you mean http://127.0.0.1:8000?" in no_scheme.stderr
+    for result in (refused, no_scheme):
+        assert "Traceback" not in result.stderr
+
+
+def test_a_closed_pipe_ends_the_cli_quietly(live_server):
+    """`evohil run show 1 | head`: the reader left before the output was written."""
+    OperatorClient(live_server.url, OPERATOR_TOKEN).create_run({"ga": {"population_size": 4, "generations": 2}, "noise": "off"})
+    env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN}
+    process = subprocess.Popen(
+        [sys.executable, "-m", "evohil", "run", "show", "1", "--server", live_server.url], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
+    )
+    process.stdout.close()  # before the child has started: its first write meets a closed pipe
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 0 and b"Traceback" not in stderr and b"BrokenPipeError" not in stderr, stderr
