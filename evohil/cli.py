@@ -127,7 +127,11 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
     except (UnknownBackendError, TypeError, ValueError) as exc:
         raise SystemExit(f"error: {exc}") from exc
     outbox = Outbox(Path(args.outbox) if args.outbox else default_outbox_dir(token))
-    client = ServerClient(args.server, token)
+    try:
+        client = ServerClient(args.server, token)
+    except ValueError as exc:  # a URL without a scheme: retrying would never help
+        backend.close()
+        raise SystemExit(f"error: {exc}") from exc
     daemon = RobotDaemon(client, backend, outbox, idle_poll_seconds=args.poll_seconds, display=TrialProgressDisplay(use_bar=False if args.no_progress else None))
 
     def stop(signum, _frame):
@@ -149,7 +153,10 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
 
     finally:
         client.close()
-    logging.getLogger("evohil.robot").info("stopped: %s", stats)
+    logging.getLogger("evohil.robot").info(
+        "stopped: %d trial(s) run, %d result(s) and %d failure(s) delivered, %d report(s) refused by the server",
+        stats.trials_run, stats.results_delivered, stats.failures_delivered, stats.reports_rejected,
+    )
     return 0
 
 

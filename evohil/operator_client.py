@@ -6,36 +6,19 @@ from typing import Any
 
 import httpx
 
+from robot_clients.server_client import check_server_url, unreachable_message
+
 
 class OperatorError(RuntimeError):
     pass
 
 
-def check_server_url(url: str) -> str:
-    """The URL as given, or an OperatorError that says what is wrong with it and what was probably meant."""
-    try:
-        parsed = httpx.URL(url)
-    except httpx.InvalidURL as exc:
-        raise OperatorError(f"the server URL {url!r} is not a URL ({exc}); expected e.g. http://127.0.0.1:8000") from exc
-    if parsed.scheme not in ("http", "https") or not parsed.host:
-        raise OperatorError(f"the server URL {url!r} needs http:// or https:// and a host; did you mean http://{url.split('://')[-1]}?")
-    return url.rstrip("/")
-
-
-def unreachable_message(url: str, exc: httpx.TransportError) -> str:
-    """One line a person can act on, for a server that could not be reached."""
-    reason = str(exc) or type(exc).__name__
-    hint = "is `evohil server` running there? (choose it with --server)"
-    if isinstance(exc, httpx.ConnectError) and ("SSL" in reason or "ssl" in reason) and url.startswith("https://"):
-        hint = f"the server may speak plain HTTP: try http://{url[len('https://'):]}"
-    elif isinstance(exc, httpx.TimeoutException):
-        hint = "it did not answer in time; is the host right, and is the server busy?"
-    return f"cannot reach the server at {url}: {reason}; {hint}"
-
-
 class OperatorClient:
     def __init__(self, base_url: str, token: str, timeout: float = 30.0) -> None:
-        self.base_url = check_server_url(base_url)
+        try:
+            self.base_url = check_server_url(base_url)
+        except ValueError as exc:
+            raise OperatorError(str(exc)) from exc
         self._http = httpx.Client(base_url=self.base_url, headers={"Authorization": f"Bearer {token}"}, timeout=timeout)
 
     def close(self) -> None:

@@ -20,9 +20,34 @@ class ServerRejected(Exception):
         self.detail = detail
 
 
+def check_server_url(url: str) -> str:
+    """The server URL without a trailing slash, or ValueError saying what is wrong with it and what was probably meant.
+
+    A permanent mistake: a daemon must stop on it, not retry forever.
+    """
+    try:
+        parsed = httpx.URL(url)
+    except httpx.InvalidURL as exc:
+        raise ValueError(f"the server URL {url!r} is not a URL ({exc}); expected e.g. http://127.0.0.1:8000") from exc
+    if parsed.scheme not in ("http", "https") or not parsed.host:
+        raise ValueError(f"the server URL {url!r} needs http:// or https:// and a host; did you mean http://{url.split('://')[-1]}?")
+    return url.rstrip("/")
+
+
+def unreachable_message(url: str, exc: httpx.TransportError) -> str:
+    """One line a person can act on, for a server that could not be reached."""
+    reason = str(exc) or type(exc).__name__
+    hint = "is `evohil server` running there? (choose it with --server)"
+    if isinstance(exc, httpx.ConnectError) and "ssl" in reason.lower() and url.startswith("https://"):
+        hint = f"the server may speak plain HTTP: try http://{url[len('https://'):]}"
+    elif isinstance(exc, httpx.TimeoutException):
+        hint = "it did not answer in time; is the host right, and is the server busy?"
+    return f"cannot reach the server at {url}: {reason}; {hint}"
+
+
 class ServerClient:
     def __init__(self, base_url: str, token: str, timeout: float = 10.0, transport: httpx.BaseTransport | None = None) -> None:
-        self.base_url = base_url.rstrip("/")
+        self.base_url = check_server_url(base_url)
         self._http = httpx.Client(
             base_url=self.base_url,
             headers={"Authorization": f"Bearer {token}", "User-Agent": "evohil-robot"},
@@ -37,9 +62,9 @@ class ServerClient:
         try:
             response = self._http.post(path, json=body if body is not None else {})
         except httpx.TransportError as exc:  # connect errors, resets, timeouts
-            raise ServerUnavailable(f"{type(exc).__name__}: {exc}") from exc
+            raise ServerUnavailable(unreachable_message(self.base_url, exc)) from exc
         if response.status_code >= 500 or response.status_code == 429:
-            raise ServerUnavailable(f"HTTP {response.status_code}")
+            raise ServerUnavailable(f"HTTP {response.status_code} from {self.base_url}")
         if response.status_code >= 400:
             try:
                 detail = response.json().get("detail", response.text)

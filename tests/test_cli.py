@@ -100,3 +100,29 @@ def test_a_closed_pipe_ends_the_cli_quietly(live_server):
     process.stdout.close()  # before the child has started: its first write meets a closed pipe
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 0 and b"Traceback" not in stderr and b"BrokenPipeError" not in stderr, stderr
+
+
+def test_the_daemon_stops_at_once_on_a_url_without_a_scheme_and_names_the_url_when_the_server_is_down(tmp_path):
+    from evohil.demo import free_port
+
+    bad = evohil("robot", "run", "--server", "localhost:8000", "--token", "evr_x", "--backend", "sim-maze", "--outbox", str(tmp_path / "o1"))
+    assert bad.returncode != 0 and "did you mean http://localhost:8000?" in bad.stderr and "Traceback" not in bad.stderr
+    url = f"http://127.0.0.1:{free_port()}"
+    down = evohil(
+        "robot", "run", "--server", url, "--token", "evr_x", "--backend", "sim-maze", "--outbox", str(tmp_path / "o2"), "--max-trials", "0",
+    )
+    # --max-trials 0 ends the loop before the first lease: what is printed is the outbox flush and the stop line.
+    assert down.returncode == 0 and "stopped: 0 trial(s) run" in down.stderr and "DaemonStats(" not in down.stderr
+
+
+def test_a_daemon_that_cannot_reach_its_server_says_which_url_it_tried():
+    import pytest
+
+    from evohil.demo import free_port
+    from robot_clients.server_client import ServerClient, ServerUnavailable
+
+    url = f"http://127.0.0.1:{free_port()}"
+    client = ServerClient(url, "evr_x", timeout=2)
+    with pytest.raises(ServerUnavailable, match=f"cannot reach the server at {url}: .*is `evohil server` running there"):
+        client.lease()
+    client.close()
