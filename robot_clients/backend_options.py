@@ -9,6 +9,8 @@ unknown option, or a value that does not convert, raises
 
 from __future__ import annotations
 
+import difflib
+
 import inspect
 import typing
 from typing import Any
@@ -58,5 +60,7 @@ def typed_options(backend_class: type, options: dict[str, Any]) -> dict[str, Any
     unknown = sorted(set(options) - set(parameters))
     if unknown:
         known = ", ".join(f"{n}={p.default!r}" for n, p in parameters.items()) or "none"
-        raise BackendOptionError(f"backend {backend_class.name} has no option {', '.join(unknown)}; its options (with defaults): {known}")
+        guesses = [close[0] for name in unknown if (close := difflib.get_close_matches(name, list(parameters), n=1, cutoff=0.5))]
+        meant = f" (did you mean {', '.join(guesses)}?)" if guesses else ""
+        raise BackendOptionError(f"backend {backend_class.name} has no option {', '.join(unknown)}{meant}; its options (with defaults): {known}")
     return {name: _convert(name, value, hints.get(name, str)) for name, value in options.items()}

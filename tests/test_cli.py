@@ -126,3 +126,13 @@ def test_a_daemon_that_cannot_reach_its_server_says_which_url_it_tried():
     with pytest.raises(ServerUnavailable, match=f"cannot reach the server at {url}: .*is `evohil server` running there"):
         client.lease()
     client.close()
+
+
+def test_backend_option_mistakes_name_the_option_and_what_was_meant(tmp_path):
+    for option, words in (
+        ("realtime=50", "has no option realtime (did you mean realtime_factor?); its options (with defaults): realtime_factor=0.0"),
+        ("realtime_factor=fast", "option realtime_factor must be float, not 'fast'"),
+        ("realtime_factor=-1", "backend sim-maze: realtime_factor must be >= 0"),
+    ):
+        done = evohil("robot", "run", "--token", "evr_x", "--backend", "sim-maze", "-o", option, "--outbox", str(tmp_path / "o"))
+        assert done.returncode != 0 and words in done.stderr and "Traceback" not in done.stderr, (option, done.stderr)
