@@ -11,7 +11,9 @@ from typing import Callable
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.staticfiles import StaticFiles
 
 from evohil import __version__
 from robot_kinds import UnknownKindError
@@ -70,6 +72,9 @@ class LeaseReaper:
                 log.exception("lease reaper pass failed")
 
 
+DOCS_ASSETS = "/static/docs"
+
+
 def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime] = utcnow) -> FastAPI:
     settings = settings or Settings()
     if not settings.operator_token:
@@ -97,6 +102,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         version=__version__,
         description="Hardware-in-the-loop evolution server: operators run evolutions, robots lease timed trials and post fitness.",
         lifespan=lifespan,
+        docs_url=None,  # served below from the package, not from a CDN
+        redoc_url=None,
     )
     app.state.settings = settings
     app.state.clock = clock
@@ -136,6 +143,26 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     def dashboard_page() -> HTMLResponse:
         # Static page; every figure on it is fetched from the API with the operator's token.
         return HTMLResponse(dashboard)
+
+    # The API docs from files in the installed package (fastapi-offline's
+    # builds of Swagger UI and ReDoc), so they work with no internet access.
+    app.mount(DOCS_ASSETS, StaticFiles(directory=str(files("fastapi_offline").joinpath("static"))), name="docs-assets")
+
+    @app.get("/docs", include_in_schema=False)
+    def api_docs() -> HTMLResponse:
+        return get_swagger_ui_html(
+            openapi_url=app.openapi_url,
+            title="evohil API",
+            swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
+            swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
+            swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png",
+        )
+
+    @app.get("/redoc", include_in_schema=False)
+    def api_redoc() -> HTMLResponse:
+        return get_redoc_html(
+            openapi_url=app.openapi_url, title="evohil API", redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js", redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False
+        )
 
     @app.get("/healthz", tags=["meta"], summary="Liveness")
     def healthz() -> dict:

@@ -186,3 +186,17 @@ def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_colu
     shot = tmp_path / "page.png"
     chromium(f"--screenshot={shot}", "--window-size=1400,900", page, profile=tmp_path / "profile")
     assert shot.stat().st_size > 10_000
+
+
+def test_the_api_docs_render_without_internet_access(live_server, tmp_path):
+    """Swagger UI and ReDoc come from the package: with every host but 127.0.0.1 unresolvable, both still render the API."""
+    for path, script in (("/docs", "swagger-ui-bundle.js"), ("/redoc", "redoc.standalone.js")):
+        html = httpx.get(f"{live_server.url}{path}").text
+        assert "cdn." not in html and "fonts.googleapis" not in html and f"/static/docs/{script}" in html
+        assert httpx.get(f"{live_server.url}/static/docs/{script}").status_code == 200
+    offline = ("--host-resolver-rules=MAP * ~NOTFOUND, EXCLUDE 127.0.0.1", "--dump-dom")
+    swagger = chromium(*offline, f"{live_server.url}/docs", profile=tmp_path / "profile").stdout
+    # Rendered from /openapi.json (OpenAPI 3.1): the operations, not "Unable to render this definition".
+    assert "Unable to render" not in swagger and "/api/v1/runs" in swagger and "/api/v1/leases/{lease_id}/result" in swagger
+    redoc = chromium(*offline, f"{live_server.url}/redoc", profile=tmp_path / "profile2").stdout
+    assert "evohil" in redoc and "/api/v1/runs" in redoc
