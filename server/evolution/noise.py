@@ -200,11 +200,6 @@ def reported_order(estimates: dict[str, GenomeEstimate], direction: Direction) -
     return sorted(estimates.values(), key=lambda e: (-direction.sign * e.estimate, -e.trials, e.first_seen))
 
 
-def best_single_trial_order(estimates: dict[str, GenomeEstimate], best_trial: dict[str, float], direction: Direction) -> list[str]:
-    """Keys ordered by their best single trial (the seed's report), first measured first on ties."""
-    return sorted(best_trial, key=lambda k: (-direction.sign * best_trial[k], estimates[k].first_seen if k in estimates else 0))
-
-
 @dataclass(frozen=True)
 class HalvingRound:
     survivors: int  # genomes measured in this round

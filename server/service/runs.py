@@ -146,10 +146,10 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
     session.flush()
     _ask_and_enqueue(session, run, optimizer)
     budget = search_budget(run)
-    if budget is not None and committed_trials(session, run) > budget:
+    if budget is not None and (first_batch := committed_trials(session, run)) > budget:
         raise InvalidInput(
             f"max_real_trials {run.config['max_real_trials']} leaves {budget} real trials for the search, "
-            f"but its first batch alone needs {committed_trials(session, run)}"
+            f"but its first batch alone needs {first_batch}"
         )
     save_optimizer(session, run, optimizer)
     record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": direction.value})
@@ -632,10 +632,11 @@ OPTIMIZER_FAILURES = (ArithmeticError, AssertionError, LookupError, RuntimeError
 def _decide(session: Session, run: Run, optimizer: Optimizer) -> bool:
     """After a tell: end the run, or ask for the next batch (True if one was asked)."""
     stop = optimizer.stop()
-    best = _target_value(session, run)
+    # Only a run with a target needs its best now (with LWR, the estimates cost O(n^2) per tell).
+    best = _target_value(session, run) if run.target_fitness is not None else None
     if stop is not None and stop.failed:
         _finish(session, run, RunState.FAILED, stop.message)
-    elif run.target_fitness is not None and best is not None and run.direction.reaches(best, run.target_fitness):
+    elif best is not None and run.direction.reaches(best, run.target_fitness):
         _finish(session, run, RunState.COMPLETED, f"target fitness {run.target_fitness:g} reached ({best:g})")
     elif stop is not None:
         _end_search(session, run, stop.message)
@@ -698,7 +699,8 @@ def _told_values(session: Session, run: Run, individuals: list[Individual]) -> l
                 select(Trial.individual_id, Trial.id).where(Trial.individual_id.in_([i.id for i in individuals]), Trial.state == TrialState.DONE)
             ).all()
         )
-        return [calibrated.get(own.get(i.id), told_fitness(i)) if told_fitness(i) is not None else None for i in individuals]
+        raw = [told_fitness(i) for i in individuals]
+        return [None if value is None else calibrated.get(own.get(i.id), value) for i, value in zip(individuals, raw)]
     return [told_fitness(i) for i in individuals]
 
 
