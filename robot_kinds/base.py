@@ -97,7 +97,12 @@ class RobotKind(ABC):
             "fitness_max": high,
             "trial_seconds_default": self.trial_seconds_default,
             "display_columns": [{"key": k, "label": label} for k, label in self.display_columns],
+            "details": self.details(options),
         }
+
+    def details(self, options: Options) -> dict[str, Any]:
+        """Facts the kind derives from its options, for operators (JSON values)."""
+        return {}
 
 
 def _cell(value: Any) -> str:

@@ -235,6 +235,7 @@ class KindView(BaseModel):
     fitness_max: float
     trial_seconds_default: float
     display_columns: list[dict[str, str]] = Field(description="key and label of the decoded rows' columns")
+    details: dict[str, Any] = Field(default_factory=dict, description="what the kind derives from these options (e.g. omega_max of an AsGuard gait)")
 
 
 class GenomeCheck(_Strict):
