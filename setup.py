@@ -22,6 +22,7 @@ setup(
         "evohil_migrations",
         "evohil_firmware",
         "evohil_firmware.rcx",
+        "evohil_firmware.asguard",
     ],
     package_dir={"evohil_migrations": "migrations", "evohil_firmware": "firmware"},
     package_data={
@@ -29,6 +30,7 @@ setup(
         "evohil_migrations": ["script.py.mako", "versions/*.py"],
         "evohil_firmware": ["*.md"],
         "evohil_firmware.rcx": ["*.nqc", "*.md"],
+        "evohil_firmware.asguard": ["*.dbc", "*.c", "*.h", "*.md"],
     },
     ext_modules=[
         Extension(
