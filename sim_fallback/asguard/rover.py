@@ -1,0 +1,290 @@
+"""A simulated trial of the AsGuard-like rover: the gait controller, the IMU and the ground truth.
+
+    sim = RoverSimulation(gait, RoverSettings(), seed=3)   # the board emulator's view: in steps
+    while not sim.finished:
+        for sample_index, vertical_acceleration, roll_angle in sim.advance(0.02):
+            ...                                            # stream IMU_TELEMETRY
+    trial = sim.result()
+
+    trial = simulate_trial(gait, seconds=10.0)             # the same in one call
+
+Timeline: wheels are placed at their initial reference angles
+(``gait.initial_angles()``) with the robot just clear of the ground, and
+the servos hold those angles for ``DROP_SETTLE_SECONDS`` while it lands.
+(The seed drove the wheels there slowly, eq. 2.3, because it could not place
+them; we can, before the drop.)  Then the timed trial starts at t = 0.
+
+Each 2 ms step: ``ReferenceAngles`` gives every wheel its commanded speed
+and reference angle (seed 2.1.6), the wheel servos track them (model.py),
+MuJoCo steps, and the IMU is sampled.  After ``mj_step`` the derived
+quantities (sensors, positions, COM) describe the state at the step's start,
+so sample n is the robot at t = n * timestep.
+
+What is measured:
+* ground truth: the whole-robot COM height and the IMU point's height every
+  10 ms (the seed's iteration), eq. 2.5 over t >= ``SETTLE_SECONDS``;
+* what a board would report: the IMU point's vertical acceleration, gravity
+  removed, averaged over each IMU period (its world-z velocity change divided
+  by the period: an IMU's averaging decimation, rotated to the world frame
+  with a perfect attitude), plus white noise and bias from
+  ``numpy.random.default_rng(seed)``, through ``VerticalDeviationFilter``
+  (robot_kinds/asguard_imu.py).  Point samples of MuJoCo's acceleration
+  alias the legs' impact chatter (10-250 Hz, 4-5 m/s^2 rms even in a slow
+  trot): sampled every other 1 ms step they read a trot 46 % high.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from robot_kinds.asguard_gait import TRIAL_SECONDS_DEFAULT, WHEELS, Gait, ReferenceAngles
+from robot_kinds.asguard_imu import RECORD_PERIOD_S, SETTLE_SECONDS, VerticalDeviationFilter, mean_absolute_deviation_mm
+
+from . import model as rover
+
+DROP_SETTLE_SECONDS = 0.5  # landing and holding the initial angles; not part of the timed trial
+DROP_CLEARANCE_M = 0.003  # the lowest foot starts this far above the ground
+
+
+@dataclass(frozen=True)
+class RoverSettings:
+    timestep: float = rover.TIMESTEP_S
+    imu_rate_hz: float = 500.0  # the board's IMU sampling
+    imu_noise_sd: float = 0.02  # m/s^2, white, on vertical acceleration
+    imu_bias: float = 0.0  # m/s^2
+    telemetry_rate_hz: float = 250.0  # IMU_TELEMETRY frames
+    fall_roll_rad: float = 1.2  # the main body tilted beyond this: FALLEN
+
+
+@dataclass
+class RoverTrial:
+    distance_m: float  # forward displacement of the main body along +x over the timed trial
+    com_deviation_mm: float  # ground truth, eq. 2.5 on the whole-robot COM height (10 ms samples, t >= SETTLE_SECONDS)
+    imu_point_deviation_mm: float  # ground truth at the IMU's mounting point (main body)
+    imu_deviation_mm: float  # what the board reports: the simulated IMU through VerticalDeviationFilter
+    fallen: bool
+    seconds: float  # timed seconds simulated (less than asked if the robot fell)
+    com_heights: list[tuple[float, float]] | None  # (t, z) every 10 ms if record=True
+    # (sample_index, vertical_acceleration, roll_angle) if record=True: the IMU sample's index from the
+    # trial's start (t = index / imu_rate_hz), the board's noisy reading (m/s^2, g removed), the roll joint (rad)
+    telemetry: list[tuple[int, float, float]] | None
+
+
+@dataclass(frozen=True)
+class StepSchedule:
+    """The settings as whole numbers of simulation steps (pure: no MuJoCo)."""
+
+    steps_per_imu_sample: int
+    imu_samples_per_telemetry: int
+    steps_per_record: int  # the seed's 10 ms
+    settle_steps: int  # DROP_SETTLE_SECONDS
+
+    @classmethod
+    def from_settings(cls, settings: RoverSettings) -> "StepSchedule":
+        dt = settings.timestep
+        if not (0 < dt <= RECORD_PERIOD_S):
+            raise ValueError(f"timestep must be in (0, {RECORD_PERIOD_S}] s, got {dt}")
+        return cls(
+            steps_per_imu_sample=_whole(1.0 / (settings.imu_rate_hz * dt), "IMU period / timestep"),
+            imu_samples_per_telemetry=_whole(settings.imu_rate_hz / settings.telemetry_rate_hz, "IMU rate / telemetry rate"),
+            steps_per_record=_whole(RECORD_PERIOD_S / dt, "10 ms / timestep"),
+            settle_steps=round(DROP_SETTLE_SECONDS / dt),
+        )
+
+
+def _whole(ratio: float, what: str) -> int:
+    count = round(ratio)
+    if count < 1 or abs(ratio - count) > 1e-6 * max(1.0, ratio):
+        raise ValueError(f"{what} must be a whole number >= 1, got {ratio:g}")
+    return count
+
+
+@dataclass(frozen=True)
+class _Indices:
+    """Where the rover's quantities sit in MjData's arrays (looked up once per model)."""
+
+    wheel_qpos: tuple[int, ...]
+    wheel_actuators: tuple[int, ...]
+    main_body: int
+    imu_site: int
+    imu_vertical_velocity: int  # sensordata index of the IMU point's world-z velocity
+    roll_angle: int  # sensordata index
+
+    @classmethod
+    def of(cls, model: mujoco.MjModel) -> "_Indices":
+        def sensor(name: str) -> int:
+            return int(model.sensor_adr[model.sensor(name).id])
+
+        return cls(
+            wheel_qpos=tuple(int(model.jnt_qposadr[model.joint(rover.wheel_joint(w)).id]) for w in WHEELS),
+            wheel_actuators=tuple(model.actuator(rover.wheel_actuator(w)).id for w in WHEELS),
+            main_body=model.body(rover.ROBOT_BODY).id,
+            imu_site=model.site(rover.IMU_SITE).id,
+            imu_vertical_velocity=sensor(rover.IMU_VELOCITY_SENSOR) + 2,
+            roll_angle=sensor(rover.ROLL_ANGLE_SENSOR),
+        )
+
+
+class RoverSimulation:
+    """A trial in steps, for the board emulator: it can stream telemetry and stop on an abort.
+
+    ``advance`` runs whole steps up to the requested time (fractions carry
+    over), stops early when the duration is reached or the robot falls, and
+    returns the telemetry produced meanwhile.  ``result()`` may be called at
+    any time (an aborted trial reports what it has); it does not change the
+    simulation.
+    """
+
+    def __init__(
+        self,
+        gait: Gait,
+        settings: RoverSettings = RoverSettings(),
+        seed: int = 0,
+        seconds: float = TRIAL_SECONDS_DEFAULT,
+        record: bool = False,
+    ) -> None:
+        self.gait = gait
+        self.settings = settings
+        self.schedule = StepSchedule.from_settings(settings)
+        self.record = record
+        self._model = rover.rover_model(settings.timestep)
+        self._data = mujoco.MjData(self._model)
+        self._at = _Indices.of(self._model)
+        self._dt = settings.timestep
+        self._total_steps = round(seconds / self._dt)
+        self._steps = 0
+        self._requested_seconds = 0.0
+        self._reference = ReferenceAngles(gait)
+        self._filter = VerticalDeviationFilter.for_gait(gait, settings.imu_rate_hz)
+        imu_samples = self._total_steps // self.schedule.steps_per_imu_sample + 1
+        rng = np.random.default_rng(seed)
+        # Drawn up front (one array, the seed alone decides it); bias added once here.
+        self._imu_error = (rng.normal(0.0, settings.imu_noise_sd, imu_samples) + settings.imu_bias).tolist()
+        self._imu_samples = 0
+        self._telemetry_sum = 0.0  # IMU samples of the telemetry frame being filled
+        self._cos_fall = math.cos(settings.fall_roll_rad)
+        self.fallen = False
+        self._com_heights: list[tuple[float, float]] = []
+        self._imu_heights: list[float] = []
+        self._telemetry: list[tuple[int, float, float]] = []
+        self._land()
+        self._start_x = float(self._data.qpos[0])
+        self._imu_previous_velocity = float(self._data.sensordata[self._at.imu_vertical_velocity])
+
+    @property
+    def elapsed(self) -> float:
+        """Timed seconds simulated so far."""
+        return self._steps * self._dt
+
+    @property
+    def finished(self) -> bool:
+        """The trial is over: its duration is reached or the robot fell."""
+        return self.fallen or self._steps >= self._total_steps
+
+    def _land(self) -> None:
+        """Place the wheels at their initial angles just above the ground and hold them while the robot lands."""
+        data, angles = self._data, self.gait.initial_angles()
+        for wheel, qpos, actuator in zip(WHEELS, self._at.wheel_qpos, self._at.wheel_actuators):
+            data.qpos[qpos] = angles[wheel]
+            data.ctrl[actuator] = angles[wheel]  # zero commanded speed: hold
+        data.qpos[2] = max(rover.lowest_foot_depth(a) for a in angles.values()) + DROP_CLEARANCE_M
+        mujoco.mj_forward(self._model, data)
+        for _ in range(self.schedule.settle_steps):
+            mujoco.mj_step(self._model, data)
+
+    def advance(self, seconds: float) -> list[tuple[int, float, float]]:
+        """Simulate up to ``seconds`` more; returns the telemetry samples produced meanwhile."""
+        self._requested_seconds += seconds
+        target = min(self._total_steps, round(self._requested_seconds / self._dt))
+        produced: list[tuple[int, float, float]] = []
+        if target > self._steps and not self.finished:
+            self._run_steps(target, produced)
+        if self.record:
+            self._telemetry.extend(produced)
+        return produced
+
+    def _run_steps(self, target: int, produced: list[tuple[int, float, float]]) -> None:
+        # The hot loop: locals only, no per-step allocation beyond what ReferenceAngles does.
+        model, data, at, schedule = self._model, self._data, self._at, self.schedule
+        ctrl, sensordata, subtree_com, site_xpos, xmat = data.ctrl, data.sensordata, data.subtree_com, data.site_xpos, data.xmat
+        angles, step_reference, dt = self._reference.angles, self._reference.step, self._dt
+        feedforward = rover.feedforward_ratio()
+        actuator_fl, actuator_fr, actuator_hl, actuator_hr = at.wheel_actuators
+        imu_every, telemetry_every, record_every = schedule.steps_per_imu_sample, schedule.imu_samples_per_telemetry, schedule.steps_per_record
+        add_sample, imu_error, imu_velocity, roll_index = self._filter.add, self._imu_error, at.imu_vertical_velocity, at.roll_angle
+        imu_rate, previous_velocity = self.settings.imu_rate_hz, self._imu_previous_velocity
+        telemetry_sum = self._telemetry_sum
+        main, imu_site, cos_fall = at.main_body, at.imu_site, self._cos_fall
+        step = self._steps
+        while step < target:
+            fl, fr, hl, hr = angles["fl"], angles["fr"], angles["hl"], angles["hr"]
+            speeds = step_reference(dt)
+            # The servo targets the reference at the step's start plus the speed feed-forward.
+            ctrl[actuator_fl] = fl + feedforward * speeds["fl"]
+            ctrl[actuator_fr] = fr + feedforward * speeds["fr"]
+            ctrl[actuator_hl] = hl + feedforward * speeds["hl"]
+            ctrl[actuator_hr] = hr + feedforward * speeds["hr"]
+            mujoco.mj_step(model, data)
+            if step % imu_every == 0:
+                index = self._imu_samples
+                velocity = float(sensordata[imu_velocity])
+                vertical = (velocity - previous_velocity) * imu_rate + imu_error[index]
+                previous_velocity = velocity
+                add_sample(vertical)
+                # A telemetry frame carries the mean of its period's IMU samples (a box
+                # decimation): point samples at 250 Hz alias the feet's impacts and
+                # make the recomputed deviation several times too large for a trot.
+                telemetry_sum += vertical
+                if index % telemetry_every == telemetry_every - 1:
+                    produced.append((index - telemetry_every + 1, telemetry_sum / telemetry_every, float(sensordata[roll_index])))
+                    telemetry_sum = 0.0
+                self._imu_samples = index + 1
+            if step % record_every == 0:
+                self._com_heights.append((step * dt, float(subtree_com[main, 2])))
+                self._imu_heights.append(float(site_xpos[imu_site, 2]))
+                if xmat[main, 8] < cos_fall:  # the body's up axis tilted beyond fall_roll_rad
+                    self.fallen = True
+                    step += 1
+                    break
+            step += 1
+        self._steps = step
+        self._imu_previous_velocity = previous_velocity
+        self._telemetry_sum = telemetry_sum
+
+    def result(self) -> RoverTrial:
+        kept = _settled_count(self._com_heights)
+        return RoverTrial(
+            distance_m=float(self._data.qpos[0]) - self._start_x,
+            com_deviation_mm=mean_absolute_deviation_mm([z for _, z in self._com_heights[-kept:]] if kept else []),
+            imu_point_deviation_mm=mean_absolute_deviation_mm(self._imu_heights[-kept:] if kept else []),
+            imu_deviation_mm=self._filter.deviation_mm(),
+            fallen=self.fallen,
+            seconds=self.elapsed,
+            com_heights=list(self._com_heights) if self.record else None,
+            telemetry=list(self._telemetry) if self.record else None,
+        )
+
+
+def _settled_count(samples: list[tuple[float, float]]) -> int:
+    """How many trailing samples lie at t >= SETTLE_SECONDS (eq. 2.5 ignores the start from rest)."""
+    return sum(1 for t, _ in samples if t >= SETTLE_SECONDS - 1e-9)
+
+
+def simulate_trial(
+    gait: Gait,
+    seconds: float = TRIAL_SECONDS_DEFAULT,
+    settings: RoverSettings = RoverSettings(),
+    seed: int = 0,
+    record: bool = False,
+) -> RoverTrial:
+    """One whole trial (seed 2.2.2: 10 s), landing excluded."""
+    simulation = RoverSimulation(gait, settings, seed, seconds=seconds, record=record)
+    simulation.advance(seconds)
+    return simulation.result()
+
+
+__all__ = ["RoverSettings", "RoverSimulation", "RoverTrial", "StepSchedule", "simulate_trial"]
