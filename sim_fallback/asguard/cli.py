@@ -1,0 +1,80 @@
+"""``evohil sim asguard`` / ``python -m sim_fallback.asguard``: an emulated AsGuard board behind an SLCAN adapter.
+
+It serves on a new pseudo-terminal (the default) or on TCP at 127.0.0.1; the
+first line printed is the channel for python-can's slcan interface, and it
+serves until SIGTERM or SIGINT (exit code 0).
+
+    python -m sim_fallback.asguard --tcp 0      # prints socket://127.0.0.1:PORT
+    can.Bus(interface="slcan", channel="socket://127.0.0.1:PORT", bitrate=500000, sleep_after_open=0)
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+
+from robot_clients.asguard.contract import BITRATE, Fault
+
+from .board import BoardEmulator, BoardSettings, MotorFaultPlan
+from .slcan_device import SlcanAdapter, SlcanDevice
+
+MOTORS = {"fl": Fault.MOTOR_FL, "fr": Fault.MOTOR_FR, "hl": Fault.MOTOR_HL, "hr": Fault.MOTOR_HR}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="evohil sim asguard", description=__doc__.splitlines()[0])
+    where = parser.add_mutually_exclusive_group()
+    where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal (the default)")
+    where.add_argument("--tcp", type=int, metavar="PORT", help="serve on 127.0.0.1:PORT (0: a free port; the real one is printed)")
+    parser.add_argument("--realtime-factor", type=float, default=0.0,
+                        help="simulated seconds per wall second while a trial runs (default 0: as fast as the CPU allows)")
+    parser.add_argument("--no-telemetry", action="store_true", help="send no IMU_TELEMETRY frames")
+    parser.add_argument("--drop-result-of", type=int, nargs="+", default=[], metavar="N",
+                        help="lose the TRIAL_RESULT of the board's N-th trial (1-based, trials it ran)")
+    parser.add_argument("--motor-fault-after", type=float, metavar="SECONDS",
+                        help="a motor fails this many simulated seconds into the trial of --motor-fault-trial")
+    parser.add_argument("--motor-fault-trial", type=int, default=1, metavar="N", help="which trial the motor fault hits (default 1)")
+    parser.add_argument("--motor-fault-wheel", choices=sorted(MOTORS), default="fl")
+    parser.add_argument("--seed", type=int, default=0, help="base seed; each trial's is derived from it and the trial id")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    return parser
+
+
+def board_settings(args: argparse.Namespace) -> BoardSettings:
+    fault = None
+    if args.motor_fault_after is not None:
+        fault = MotorFaultPlan(args.motor_fault_after, args.motor_fault_trial, MOTORS[args.motor_fault_wheel])
+    return BoardSettings(
+        realtime_factor=args.realtime_factor,
+        telemetry=not args.no_telemetry,
+        seed=args.seed,
+        drop_result_of=frozenset(args.drop_result_of),
+        motor_fault=fault,
+    )
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+    try:
+        settings = board_settings(args)
+    except ValueError as error:
+        parser.error(str(error))
+    adapter = SlcanAdapter(bus_bitrate=BITRATE)
+    device = SlcanDevice.open_tcp(args.tcp, adapter=adapter) if args.tcp is not None else SlcanDevice.open_pty(adapter=adapter)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        with BoardEmulator(device, settings):
+            print(device.channel, flush=True)
+            while not stop.wait(0.5):
+                pass
+    finally:
+        device.close()
+    return 0
