@@ -122,6 +122,10 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
     options = _parse_options(args.option)
     if args.port:
         options["port"] = args.port  # the common case of -o port=...
+    # python-can's own words for a bus (interface, channel, bitrate), as its config file uses them.
+    for flag in ("can_interface", "can_channel", "can_bitrate"):
+        if getattr(args, flag) is not None:
+            options[flag] = getattr(args, flag)
     try:
         backend = create_backend(args.backend, options)
     except (UnknownBackendError, TypeError, ValueError) as exc:
@@ -271,6 +275,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backend", default="sim-maze", help="robot backend by name, e.g. sim-maze")
     p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable")
     p.add_argument("--port", help="robot link for hardware backends: /dev/ttyUSB0, usb (rcx), an emulator pty; same as -o port=...")
+    p.add_argument("--can-interface", help="python-can interface for CAN backends (asguard-can): socketcan, slcan, virtual, ...")
+    p.add_argument("--can-channel", help="python-can channel: can0, /dev/ttyACM0, socket://127.0.0.1:PORT (evohil sim asguard)")
+    p.add_argument("--can-bitrate", help="CAN bitrate in bit/s (the AsGuard contract's is 500000)")
     p.add_argument("--outbox", help="directory for results not yet posted (default under $XDG_STATE_HOME/evohil)")
     p.add_argument("--poll-seconds", type=float, default=1.0, help="wait between lease requests when the queue is empty")
     p.add_argument("--max-trials", type=int, help="stop after this many trials")
@@ -293,8 +300,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_export_nqc)
 
     sim = sub.add_parser("sim", help="simulated robots").add_subparsers(dest="sim_command", required=True)
-    # Listed for --help only: main() hands `sim rcx ...` to the emulator's own parser.
+    # Listed for --help only: main() hands `sim rcx ...` and `sim asguard ...` to the emulators' own parsers.
     sim.add_parser("rcx", help="RCX emulator on a new pseudo-terminal (its path is the first line printed); see evohil sim rcx --help")
+    sim.add_parser("asguard", help="AsGuard CAN board emulator on MuJoCo, an SLCAN device on a pty or socket:// (first line printed); see evohil sim asguard --help")
 
     p = sub.add_parser("demo", help="server + simulated robots on SQLite, running the seed's GA (10 x 20)")
     p.add_argument("--generations", type=int, default=20)
@@ -315,6 +323,10 @@ def main(argv: list[str] | None = None) -> int:
         from sim_fallback.rcx.cli import main as rcx_emulator_main
 
         return rcx_emulator_main(argv[2:])
+    if argv[:2] == ["sim", "asguard"]:
+        from sim_fallback.asguard.cli import main as asguard_emulator_main
+
+        return asguard_emulator_main(argv[2:])
     args = build_parser().parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not args.verbose:

@@ -53,6 +53,15 @@ class TrialFailed(Exception):
     """
 
 
+class RobotLost(TrialFailed):
+    """The robot itself is gone (silent board, dead link), not just this trial.
+
+    The daemon reports the trial as failed, then reconnects the backend before
+    it leases again: leasing on would only burn every queued trial's attempts
+    on a robot that cannot answer.
+    """
+
+
 class TrialAborted(TrialFailed):
     """The daemon asked the backend to stop (run cancelled, daemon shutting down)."""
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from robot_clients.backend import RobotBackend, TrialAborted, TrialFailed, TrialSpec
+from robot_clients.backend import RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialSpec
 from robot_clients.outbox import Outbox, PendingReport
 from robot_clients.server_client import ServerClient, ServerRejected, ServerUnavailable
 
@@ -37,7 +37,7 @@ class Backoff:
         self._failures = 0
 
     def next_delay(self) -> float:
-        self._failures += 1
+        self._failures = min(self._failures + 1, 32)  # the cap is reached long before; 2**huge overflows a float
         return self._rng.uniform(0, min(self.cap, self.initial * 2 ** (self._failures - 1)))
 
     def reset(self) -> None:
@@ -157,6 +157,7 @@ class RobotDaemon:
         # Set by abort_current_trial(); a trial leased after it (the request was
         # already on its way) starts aborted instead of running to its end.
         self._abort_requested = False
+        self._robot_lost = False  # set by a RobotLost trial: reconnect before the next lease
         self.stats = DaemonStats()
 
     # ---- main loop -------------------------------------------------------------------
@@ -173,6 +174,8 @@ class RobotDaemon:
                 self.flush_outbox()
                 if max_trials is not None and self.stats.trials_run >= max_trials:
                     break
+                if self._robot_lost and not self._reconnect():
+                    continue
                 try:
                     lease = self.client.lease()
                 except ServerUnavailable as exc:
@@ -191,6 +194,19 @@ class RobotDaemon:
                     continue
                 self.run_leased_trial(lease)
         return self.stats
+
+    def _reconnect(self) -> bool:
+        """One try at getting the robot back; False (after a backoff wait) if it is still gone."""
+        self.backend.close()
+        try:
+            info = self.backend.connect()
+        except Exception as exc:  # the robot is still off, or its cable still out
+            self._wait_after_trouble(f"robot still unreachable ({exc}); no trials are leased until it answers")
+            return False
+        self.backoff.reset()
+        self._robot_lost = False
+        log.info("backend reconnected: %s", info)
+        return True
 
     def _wait_after_trouble(self, why: str) -> None:
         delay = self.backoff.next_delay()
@@ -230,6 +246,7 @@ class RobotDaemon:
                 report = self.outbox.put(trial.lease_id, "failure", {"reason": f"aborted: {exc}"})
             except TrialFailed as exc:
                 report = self.outbox.put(trial.lease_id, "failure", {"reason": str(exc)})
+                self._robot_lost = isinstance(exc, RobotLost)
             else:
                 # On disk before the first post: from here on the result cannot be lost.
                 report = self.outbox.put(trial.lease_id, "result", {"fitness": outcome.fitness, "raw": outcome.raw})

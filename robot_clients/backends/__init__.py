@@ -17,6 +17,7 @@ BACKENDS: dict[str, str] = {
     "sim-maze": "robot_clients.backends.sim_maze:SimMazeBackend",
     "sim-function": "robot_clients.backends.sim_function:SimFunctionBackend",
     "rcx": "robot_clients.backends.rcx:RcxBackend",
+    "asguard-can": "robot_clients.backends.asguard_can:AsguardCanBackend",
 }
 
 

@@ -1,0 +1,175 @@
+"""The PC's side of one AsGuard trial over CAN: frames in order, deadlines, and what the board said.
+
+The middle layer of the CAN side (STYLE.md: DBC codec -> board client ->
+backend).  It knows the contract's messages (robot_clients/asguard/contract.py)
+and the trial sequence of firmware/asguard/README.md; it knows nothing about
+genomes, leases or the server.  It talks to any python-can bus; which one
+(socketcan, slcan, virtual) is the caller's configuration.
+
+Sequence: GAIT_PARAMS, TRIAL_START; then BOARD_STATUS heartbeats (10 Hz),
+optional IMU_TELEMETRY (250 Hz) and one TRIAL_RESULT with the trial id.
+Everything that is not that result before the deadline is a failure with a
+reason: a board that falls silent (no heartbeat), a fault bit, an error frame
+on the bus, a send that fails, a result that never comes.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import can
+
+from robot_clients.asguard import contract
+from robot_clients.asguard.contract import BoardState, BoardStatus, ContractError, Fault, ImuTelemetry, TrialResult, TrialStatus
+
+RECEIVE_SLICE_S = 0.05  # how long one recv() may block: abort and deadlines are checked this often
+ABORT_ACK_TIMEOUT_S = 2.0  # a board stops within one control chunk; this is generous
+
+
+class BoardTrialError(Exception):
+    """The trial did not end in a result the PC can trust; the message says why, for the operator."""
+
+
+class BoardTrialAborted(BoardTrialError):
+    pass
+
+
+class BoardLost(BoardTrialError):
+    """Not this trial's fault: the board or the link is gone (silence, failed sends)."""
+
+
+@dataclass
+class TrialFrames:
+    """What one trial brought back, beyond the result itself."""
+
+    result: TrialResult
+    telemetry: list[ImuTelemetry] = field(default_factory=list)
+    last_status: BoardStatus | None = None
+    statuses: int = 0
+    undecodable_frames: int = 0
+    seconds: float = 0.0  # wall time from TRIAL_START to TRIAL_RESULT
+
+
+class BoardClient:
+    """One board on one bus.  Not thread-safe: one trial at a time, as a robot runs one."""
+
+    def __init__(self, bus: can.BusABC, heartbeat_timeout_s: float = 1.0, clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus = bus
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self._clock = clock
+
+    def wait_for_status(self, timeout_s: float) -> BoardStatus:
+        """The board's next heartbeat; BoardTrialError if it says nothing for timeout_s."""
+        deadline = self._clock() + timeout_s
+        while (left := deadline - self._clock()) > 0:
+            message = self._decoded(self._receive(min(left, RECEIVE_SLICE_S)))
+            if isinstance(message, BoardStatus):
+                return message
+        raise BoardTrialError(f"no BOARD_STATUS heartbeat from the board within {timeout_s:g} s (is it powered, on this bus, at {contract.BITRATE} bit/s?)")
+
+    def run_trial(
+        self,
+        trial_id: int,
+        gait_params: tuple[float, ...],
+        duration_s: float,
+        fitness_mode: int,
+        omega_max: float,
+        result_margin_s: float,
+        abort: threading.Event,
+        on_status: Callable[[BoardStatus], None] | None = None,
+    ) -> TrialFrames:
+        """Download, start, wait.  Returns the frames of an OK trial; raises BoardTrialError otherwise."""
+        self._drain()
+        self._send(contract.encode_gait(gait_params))
+        self._send(contract.encode_trial_start(trial_id, duration_s, fitness_mode, omega_max))
+        started = self._clock()
+        deadline = started + duration_s + result_margin_s
+        low = contract.trial_id_low(trial_id)
+        telemetry: list[ImuTelemetry] = []
+        last_status: BoardStatus | None = None
+        statuses = undecodable = 0
+        last_heard = started
+        while True:
+            now = self._clock()
+            if abort.is_set():
+                self._abort(trial_id)
+                raise BoardTrialAborted("trial aborted on request; TRIAL_ABORT sent to the board")
+            if now > deadline:
+                raise BoardTrialError(f"no TRIAL_RESULT for trial {trial_id} within {duration_s + result_margin_s:g} s of TRIAL_START")
+            if now - last_heard > self.heartbeat_timeout_s:
+                raise BoardLost(f"the board fell silent: no frame for {now - last_heard:.1f} s during trial {trial_id}")
+            frame = self._receive(RECEIVE_SLICE_S)
+            if frame is None:
+                continue
+            last_heard = self._clock()
+            if frame.is_error_frame:
+                raise BoardTrialError(f"CAN error frame on the bus during trial {trial_id} (wiring, termination or bitrate)")
+            try:
+                message = contract.decode(frame)
+            except ContractError:
+                undecodable += 1  # another node's traffic, or noise: not ours to act on
+                continue
+            if isinstance(message, BoardStatus):
+                statuses += 1
+                last_status = message
+                if message.trial_id_low == low:  # a heartbeat queued before this trial still shows the last one's fault
+                    _check_faults(message, trial_id)
+                if on_status is not None:
+                    on_status(message)
+            elif isinstance(message, ImuTelemetry) and message.trial_id_low == low:
+                telemetry.append(message)
+            elif isinstance(message, TrialResult) and message.trial_id == trial_id:
+                if message.status != TrialStatus.OK:
+                    raise BoardTrialError(f"the board ended trial {trial_id} with status {message.status.name}")
+                return TrialFrames(message, telemetry, last_status, statuses, undecodable, self._clock() - started)
+
+    def _abort(self, trial_id: int) -> None:
+        """TRIAL_ABORT, then wait a moment for the board's ABORTED result: the next TRIAL_START must find it idle."""
+        try:
+            self._send(contract.encode_abort(trial_id))
+            deadline = self._clock() + ABORT_ACK_TIMEOUT_S
+            while (left := deadline - self._clock()) > 0:
+                message = self._decoded(self._receive(min(left, RECEIVE_SLICE_S)))
+                if isinstance(message, TrialResult) and message.trial_id == trial_id:
+                    return
+        except BoardTrialError:
+            pass  # aborting anyway; the board stops at its own deadline
+
+    def _send(self, message: can.Message) -> None:
+        try:
+            self.bus.send(message, timeout=0.5)
+        except can.CanError as error:
+            raise BoardLost(f"CAN send of 0x{message.arbitration_id:03X} failed: {error}") from error
+
+    def _receive(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout)
+        except (can.CanError, OSError) as error:  # an adapter unplugged, a TCP bridge closed
+            raise BoardLost(f"CAN receive failed: {error}") from error
+
+    def _drain(self) -> None:
+        """Drop frames queued before this trial (a late result of an aborted one must not count)."""
+        while self._receive(0) is not None:
+            pass
+
+    def _decoded(self, frame: can.Message | None):
+        if frame is None or frame.is_error_frame:
+            return None
+        try:
+            return contract.decode(frame)
+        except ContractError:
+            return None
+
+
+def _check_faults(status: BoardStatus, trial_id: int) -> None:
+    # Low battery is a warning the result carries (raw.battery_v), not a reason to throw the trial away.
+    serious = status.faults & ~Fault.LOW_BATTERY
+    if status.state == BoardState.FAULT or serious:
+        raise BoardTrialError(f"the board reports a fault during trial {trial_id}: state {status.state.name}, faults {_fault_names(status.faults)}")
+
+
+def _fault_names(faults: Fault) -> str:
+    return ", ".join(f.name for f in Fault if f in faults and f.name) or "none"

@@ -1,0 +1,171 @@
+"""Backend ``asguard-can``: an AsGuard-like leg-wheel rover whose main board is on a CAN bus.
+
+The bus is configured as python-can configures one (its ``interface`` and
+``channel``), so the same daemon runs on a lab PC with SocketCAN, a USB
+SLCAN adapter, or the board emulator (``evohil sim asguard``):
+
+    evohil robot run --backend asguard-can --can-interface socketcan --can-channel can0 ...
+    evohil robot run --backend asguard-can --can-interface slcan --can-channel /dev/ttyACM0 ...
+    evohil robot run --backend asguard-can --can-interface slcan --can-channel socket://127.0.0.1:PORT ...
+
+Options (``-o key=value``; ``--can-interface/--can-channel/--can-bitrate`` set the first three):
+
+* ``can_interface``, ``can_channel`` — python-can's; left out, python-can's
+  own configuration applies (``CAN_INTERFACE``/``CAN_CHANNEL`` or ~/.canrc);
+* ``can_bitrate`` — default the contract's 500 kbit/s (the DBC's);
+* ``heartbeat_timeout_s`` — the board counts as dead after this long with no
+  frame (default 1 s: ten missed 10 Hz heartbeats);
+* ``result_margin_s`` — how long after the trial's length to wait for its
+  TRIAL_RESULT (default 5 s);
+* ``telemetry_gap_tolerance`` — the share of IMU_TELEMETRY samples that may be
+  missing before the recomputed deviation is not trusted (default 0.05).
+
+Per trial: GAIT_PARAMS (the kind's full seven-parameter gait), TRIAL_START
+(trial id, length, fitness mode, omega_max), then heartbeats, telemetry and
+the result (robot_clients/asguard/board_client.py).  The fitness is the
+board's own figure for the run's experiment (distance or vertical
+deviation); when telemetry was streamed, the deviation recomputed from it
+through the same filter chain (robot_kinds/asguard_imu.py) is reported
+beside it in ``raw``.  A board fault, a silent board, a lost result or a bus
+error fails the trial with the reason, and the server re-queues it.
+"""
+
+from __future__ import annotations
+
+import threading
+from typing import Any
+
+import can
+
+from robot_clients.asguard import contract
+from robot_clients.asguard.board_client import BoardClient, BoardLost, BoardTrialAborted, BoardTrialError, TrialFrames
+from robot_clients.backend import ProgressCallback, RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
+from robot_kinds import asguard_gait
+from robot_kinds.asguard_imu import VerticalDeviationFilter, contact_frequency_hz
+
+CONNECT_TIMEOUT_S = 3.0
+# A trial id on the wire is 32 bits; the server's ids are far below that for any real lab.
+TRIAL_ID_LIMIT = 2**32
+
+
+class AsguardCanBackend(RobotBackend):
+    name = "asguard-can"
+    kinds = (asguard_gait.KIND_NAME,)
+
+    def __init__(
+        self,
+        can_interface: str | None = None,
+        can_channel: str | None = None,
+        can_bitrate: int = contract.BITRATE,
+        heartbeat_timeout_s: float = 1.0,
+        result_margin_s: float = 5.0,
+        telemetry_gap_tolerance: float = 0.05,
+    ) -> None:
+        if heartbeat_timeout_s <= 0 or result_margin_s < 0:
+            raise ValueError("heartbeat_timeout_s must be > 0 and result_margin_s >= 0")
+        if not 0.0 <= telemetry_gap_tolerance <= 1.0:
+            raise ValueError("telemetry_gap_tolerance must be in [0, 1]")
+        if can_bitrate != contract.BITRATE:
+            # The DBC fixes the bus speed; a node at another bitrate only makes error frames.
+            raise ValueError(f"can_bitrate must be the contract's {contract.BITRATE} bit/s, not {can_bitrate}")
+        self.can_interface, self.can_channel, self.can_bitrate = can_interface, can_channel, can_bitrate
+        self.heartbeat_timeout_s, self.result_margin_s = heartbeat_timeout_s, result_margin_s
+        self.telemetry_gap_tolerance = telemetry_gap_tolerance
+        self._bus: can.BusABC | None = None
+        self._board: BoardClient | None = None
+
+    def connect(self) -> dict[str, Any]:
+        self._bus = open_bus(self.can_interface, self.can_channel, self.can_bitrate)
+        self._board = BoardClient(self._bus, self.heartbeat_timeout_s)
+        try:
+            status = self._board.wait_for_status(CONNECT_TIMEOUT_S)
+        except BoardTrialError:
+            self.close()
+            raise
+        return {"backend": self.name, "can_interface": self._bus.channel_info, "board_state": status.state.name,
+                "battery_v": round(status.battery_v, 3), "faults": status.faults.value}
+
+    def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
+        if self._board is None:
+            raise TrialFailed("the CAN bus is not open (connect() was not called or failed)")
+        kind = asguard_gait.KIND
+        options = kind.parse_options(trial.kind_options)
+        gait = kind.gait(trial.genome, options)
+        if not 0 <= trial.trial_id < TRIAL_ID_LIMIT:
+            raise TrialFailed(f"trial id {trial.trial_id} does not fit the contract's 32 bits")
+        mode = contract.FitnessMode.DISTANCE if options["experiment"] == asguard_gait.Experiment.DISTANCE else contract.FitnessMode.VERTICAL
+
+        def on_status(status: contract.BoardStatus) -> None:
+            progress(status.elapsed_s, {"battery_v": round(status.battery_v, 3), "board_state": status.state.name})
+
+        try:
+            frames = self._board.run_trial(trial.trial_id, gait.params, trial.trial_seconds, mode, gait.omega_max,
+                                           self.result_margin_s, abort, on_status)
+        except BoardTrialAborted as error:
+            raise TrialAborted(str(error)) from error
+        except BoardLost as error:
+            raise RobotLost(str(error)) from error
+        except BoardTrialError as error:
+            raise TrialFailed(str(error)) from error
+        except contract.ContractError as error:  # a gait or length the contract cannot carry
+            raise TrialFailed(f"cannot send this trial over CAN: {error}") from error
+        raw = self._raw_report(frames, gait, trial.trial_seconds)
+        return TrialOutcome(fitness=raw[kind.fitness_name(options)], raw=raw)
+
+    def _raw_report(self, frames: TrialFrames, gait: asguard_gait.Gait, trial_seconds: float) -> dict[str, Any]:
+        raw: dict[str, Any] = {
+            "backend": self.name,
+            "distance_m": frames.result.distance_m,
+            "vertical_deviation_mm": frames.result.vertical_deviation_mm,
+            "omega_max": round(gait.omega_max, 4),
+            "trial_wall_s": round(frames.seconds, 3),
+            "heartbeats": frames.statuses,
+        }
+        if frames.last_status is not None:
+            raw["battery_v"] = round(frames.last_status.battery_v, 3)
+        if frames.undecodable_frames:
+            raw["undecodable_frames"] = frames.undecodable_frames
+        if frames.telemetry:
+            raw.update(recompute_deviation(frames.telemetry, gait, trial_seconds, self.telemetry_gap_tolerance))
+        return raw
+
+    def close(self) -> None:
+        if self._bus is not None:
+            self._bus.shutdown()
+        self._bus = self._board = None
+
+
+def open_bus(interface: str | None, channel: str | None, bitrate: int) -> can.BusABC:
+    """A python-can bus from our options, python-can's own configuration filling what is left out."""
+    kwargs: dict[str, Any] = {"bitrate": bitrate}
+    if interface is not None:
+        kwargs["interface"] = interface
+    if channel is not None:
+        kwargs["channel"] = channel
+    if interface == "slcan" and channel is not None and (channel.startswith("socket://") or channel.startswith("/dev/pts/")):
+        # python-can waits 2 s after opening for a USB adapter to boot; an emulator or TCP bridge is ready at once.
+        kwargs["sleep_after_open"] = 0
+    try:
+        return can.Bus(**kwargs)
+    except (can.CanError, OSError, ValueError) as error:
+        where = f"interface {interface or '(python-can config)'}, channel {channel or '(python-can config)'}"
+        raise ConnectionError(f"cannot open the CAN bus ({where}): {error}") from error
+
+
+def recompute_deviation(telemetry: list[contract.ImuTelemetry], gait: asguard_gait.Gait, trial_seconds: float, gap_tolerance: float) -> dict[str, Any]:
+    """The vertical deviation again, from the streamed accelerations, through the board's own filter chain."""
+    by_index = {sample.sample_index: sample.vertical_acceleration for sample in telemetry}
+    expected = int(round(trial_seconds * contract.TELEMETRY_RATE_HZ))
+    missing = sum(1 for i in range(expected) if i not in by_index)
+    report: dict[str, Any] = {"telemetry_samples": len(by_index), "telemetry_missing": missing}
+    if expected == 0 or missing > gap_tolerance * expected:
+        report["telemetry_vertical_deviation_mm"] = None
+        report["telemetry_note"] = f"{missing} of {expected} telemetry samples missing: too many to recompute"
+        return report
+    chain = VerticalDeviationFilter(contract.TELEMETRY_RATE_HZ, contact_frequency_hz(gait))
+    last = 0.0
+    for i in range(expected):
+        last = by_index.get(i, last)  # a lost frame repeats the sample before it
+        chain.add(last)
+    report["telemetry_vertical_deviation_mm"] = round(chain.deviation_mm(), 4)
+    return report

@@ -1,0 +1,144 @@
+"""The asguard-can backend against the board emulator on a real python-can virtual bus.
+
+Each test gets its own virtual channel.  Trials are short (1 s of simulated
+time) and run as fast as the CPU allows unless a test needs them in flight.
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+
+import can
+import pytest
+
+from robot_clients.asguard import contract
+from robot_clients.asguard.contract import Fault
+from robot_clients.backend import TrialAborted, TrialFailed, TrialSpec
+from robot_clients.backends import BackendOptionError, create_backend
+from robot_kinds.asguard_gait import KIND, KIND_NAME, TROT
+from sim_fallback.asguard.board import BoardEmulator, BoardSettings, MotorFaultPlan, trial_seed
+from sim_fallback.asguard.rover import simulate_trial
+
+_channels = itertools.count()
+GAIT = [1.0, 1.0, 0.0, 0.5, 0.25, 0.5, 0.75]
+SECONDS = 1.0
+
+
+@pytest.fixture
+def channel() -> str:
+    return f"evohil-test-{next(_channels)}"
+
+
+def board(channel: str, **settings) -> BoardEmulator:
+    return BoardEmulator(can.Bus(interface="virtual", channel=channel), BoardSettings(**settings)).start()
+
+
+def backend(channel: str, **options):
+    return create_backend("asguard-can", {"can_interface": "virtual", "can_channel": channel, **options})
+
+
+def spec(trial_id: int = 7, genome=GAIT, kind_options=None, seconds: float = SECONDS) -> TrialSpec:
+    return TrialSpec(trial_id=trial_id, lease_id=1, robot_kind=KIND_NAME, genome=genome, trial_seconds=seconds, trial_seed=0,
+                     kind_options=kind_options or {})
+
+
+def no_progress(elapsed, measured):
+    pass
+
+
+def test_a_distance_trial_reports_the_boards_distance_and_a_telemetry_cross_check(channel):
+    with board(channel), backend(channel) as robot:
+        info = robot.connect()
+        assert info["board_state"] == "IDLE" and info["battery_v"] > 20
+        outcome = robot.run_trial(spec(), no_progress, threading.Event())
+    # The board runs the gait as CAN carried it: 9-bit parameters, omega_max in 2 mrad/s steps.
+    sent = KIND.gait(GAIT, KIND.parse_options({}))
+    start = contract.decode(contract.encode_trial_start(7, SECONDS, contract.FitnessMode.DISTANCE, sent.omega_max))
+    received = contract.decode(contract.encode_gait(sent.params)).gait(start.omega_max)
+    expected = simulate_trial(received, SECONDS, seed=trial_seed(0, 7))
+    # The fitness went over CAN: 2 mm steps for distance, 0.01 mm for the deviation.
+    assert outcome.fitness == pytest.approx(expected.distance_m, abs=0.0011)
+    assert outcome.raw["vertical_deviation_mm"] == pytest.approx(expected.imu_deviation_mm, abs=0.006)
+    assert outcome.raw["telemetry_samples"] > 0.95 * SECONDS * 250
+    assert outcome.raw["telemetry_vertical_deviation_mm"] is not None
+
+
+def test_a_vertical_trial_reports_the_deviation_as_its_fitness(channel):
+    options = {"experiment": "vertical", "mode": "c", "froude": 0.24}
+    with board(channel), backend(channel) as robot:
+        robot.connect()
+        outcome = robot.run_trial(spec(genome=list(TROT), kind_options=options, seconds=2.0), no_progress, threading.Event())
+    assert outcome.fitness == outcome.raw["vertical_deviation_mm"] > 0
+
+
+def test_progress_comes_from_the_boards_heartbeats(channel):
+    seen = []
+    with board(channel, realtime_factor=4.0), backend(channel) as robot:
+        robot.connect()
+        robot.run_trial(spec(), lambda elapsed, measured: seen.append((elapsed, measured)), threading.Event())
+    assert len(seen) >= 2 and all("battery_v" in m for _, m in seen)
+    assert max(e for e, _ in seen) > 0
+
+
+def test_a_dropped_result_frame_fails_the_trial_after_the_margin(channel):
+    with board(channel, drop_result_of={1}), backend(channel, result_margin_s=0.5) as robot:
+        robot.connect()
+        with pytest.raises(TrialFailed, match="no TRIAL_RESULT for trial 7"):
+            robot.run_trial(spec(), no_progress, threading.Event())
+        # The board is fine: the next trial works.
+        assert robot.run_trial(spec(trial_id=8), no_progress, threading.Event()).fitness != 0
+
+
+def test_a_motor_fault_fails_the_trial_naming_the_motor(channel):
+    with board(channel, realtime_factor=4.0, motor_fault=MotorFaultPlan(after_s=0.3, motor=Fault.MOTOR_HR)), backend(channel) as robot:
+        robot.connect()
+        with pytest.raises(TrialFailed, match="MOTOR_HR|MOTOR_FAULT"):
+            robot.run_trial(spec(), no_progress, threading.Event())
+
+
+def test_a_board_that_dies_mid_trial_fails_the_trial_as_silent(channel):
+    emulator = board(channel, realtime_factor=2.0)
+    with backend(channel, heartbeat_timeout_s=0.5) as robot:
+        robot.connect()
+        threading.Timer(0.2, emulator.close).start()
+        with pytest.raises(TrialFailed, match="fell silent"):
+            robot.run_trial(spec(), no_progress, threading.Event())
+
+
+def test_an_error_frame_on_the_bus_fails_the_trial(channel):
+    with board(channel, realtime_factor=2.0), backend(channel) as robot, can.Bus(interface="virtual", channel=channel) as noise:
+        robot.connect()
+        threading.Timer(0.2, lambda: noise.send(can.Message(is_error_frame=True, arbitration_id=0x20000080))).start()
+        with pytest.raises(TrialFailed, match="error frame"):
+            robot.run_trial(spec(), no_progress, threading.Event())
+
+
+def test_an_abort_stops_the_board_and_raises_trial_aborted(channel):
+    abort = threading.Event()
+    with board(channel, realtime_factor=1.0), backend(channel) as robot:
+        robot.connect()
+        threading.Timer(0.2, abort.set).start()
+        with pytest.raises(TrialAborted):
+            robot.run_trial(spec(), no_progress, abort)
+        assert robot.run_trial(spec(trial_id=9), no_progress, threading.Event()).fitness != 0  # the late ABORTED result is drained
+
+
+def test_no_board_on_the_bus_is_a_clear_connect_error(channel):
+    with backend(channel) as robot:
+        with pytest.raises(Exception, match="no BOARD_STATUS heartbeat"):
+            robot.connect()
+
+
+@pytest.mark.parametrize("options, message", [({"can_bitrate": "250000"}, "500000"), ({"can_chanel": "x"}, "did you mean can_channel"),
+                                              ({"heartbeat_timeout_s": "0"}, "heartbeat_timeout_s")])
+def test_bad_backend_options_are_refused_with_the_reason(options, message):
+    with pytest.raises(BackendOptionError, match=message):
+        create_backend("asguard-can", options)
+
+
+def test_a_genome_the_kind_refuses_is_not_sent(channel):
+    with board(channel), backend(channel) as robot:
+        robot.connect()
+        with pytest.raises(Exception, match=r"genome\[1\]"):
+            robot.run_trial(spec(genome=[0.5, float("nan"), 0, 0, 0, 0, 0]), no_progress, threading.Event())

@@ -1,0 +1,104 @@
+"""The robot daemon with the asguard-can backend, the real server under uvicorn, and the board emulator on a virtual CAN bus."""
+
+from __future__ import annotations
+
+import itertools
+import sqlite3
+import threading
+import time
+
+import can
+
+from conftest import OPERATOR_TOKEN
+from evohil.operator_client import OperatorClient
+from robot_clients.backends import create_backend
+from robot_clients.daemon import RobotDaemon, TrialProgressDisplay
+from robot_clients.outbox import Outbox
+from robot_clients.server_client import ServerClient
+from robot_kinds.asguard_gait import KIND_NAME
+from sim_fallback.asguard.board import BoardEmulator, BoardSettings
+
+_channels = itertools.count()
+RUN = {
+    "name": "can daemon",
+    "optimizer": "cmaes",
+    "robot_kind": KIND_NAME,
+    "kind_options": {"experiment": "distance"},
+    "cmaes": {"popsize": 4, "max_generations": 2},
+    "trial_seconds": 1.0,
+    "seed": 5,
+}
+
+
+def daemon_for(url: str, token: str, channel: str, outbox_dir) -> RobotDaemon:
+    daemon = None
+
+    def short_wait(seconds: float) -> bool:  # backoff waits, shortened: the test is about what happens, not when
+        return daemon.stop_requested.wait(min(seconds, 0.05))
+
+    daemon = RobotDaemon(
+        ServerClient(url, token, timeout=5),
+        create_backend("asguard-can", {"can_interface": "virtual", "can_channel": channel, "heartbeat_timeout_s": 0.5}),
+        Outbox(outbox_dir),
+        idle_poll_seconds=0.01,
+        display=TrialProgressDisplay(use_bar=False),
+        sleep=short_wait,
+    )
+    return daemon
+
+
+def board(channel: str, **settings) -> BoardEmulator:
+    return BoardEmulator(can.Bus(interface="virtual", channel=channel), BoardSettings(**settings)).start()
+
+
+def trials_of(db_path, run_id: int) -> list[tuple]:
+    with sqlite3.connect(db_path) as con:
+        return con.execute(
+            "select t.id, t.state, t.attempt, t.fitness, t.failure_reason from trials t join individuals i on i.id = t.individual_id "
+            "where i.run_id = ? order by t.id", (run_id,)).fetchall()
+
+
+def test_a_cmaes_run_completes_through_the_daemon_over_can(live_server, tmp_path):
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("rover-1", KIND_NAME)["token"]
+    run = op.create_run(RUN)
+    channel = f"daemon-{next(_channels)}"
+    with board(channel):
+        stats = daemon_for(live_server.url, token, channel, tmp_path / "outbox").run(exit_when_idle=True)
+    shown = op.run(run["id"])
+    assert shown["state"] == "completed" and shown["real_trials"] == 8 == stats.results_delivered
+    assert shown["direction"] == "maximize" and shown["best"]["fitness"] > 0.5  # a second of driving forwards
+    individual = op.individuals(run["id"], 0)[0]
+    assert individual["fitness_source"] == "real"
+
+
+def test_a_board_killed_mid_trial_fails_that_trial_cleanly_and_the_daemon_waits_for_the_board(live_server, tmp_path):
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("rover-1", KIND_NAME)["token"]
+    run = op.create_run(RUN)
+    channel = f"daemon-{next(_channels)}"
+    first = board(channel, realtime_factor=2.0)  # 1 s trials take 0.5 s: the kill lands inside the first
+    daemon = daemon_for(live_server.url, token, channel, tmp_path / "outbox")
+    worker = threading.Thread(target=daemon.run, kwargs={"exit_when_idle": True})
+    worker.start()
+    try:
+        time.sleep(0.25)
+        first.close()
+        deadline = time.monotonic() + 20
+        while not any(reason for *_, reason in trials_of(tmp_path / "evohil.db", run["id"])):
+            assert time.monotonic() < deadline, "the killed board's trial was never reported"
+            time.sleep(0.05)
+        time.sleep(1.0)  # the daemon keeps trying to reconnect: no other trial may be burnt meanwhile
+        burnt = [t for t in trials_of(tmp_path / "evohil.db", run["id"]) if t[4]]
+        with board(channel):
+            worker.join(timeout=60)
+        assert not worker.is_alive()
+    finally:
+        daemon.stop_requested.set()
+        daemon.abort_current_trial()
+        worker.join(timeout=20)
+    assert len(burnt) == 1 and "fell silent" in burnt[0][4]
+    shown = op.run(run["id"])
+    assert shown["state"] == "completed" and shown["real_trials"] == 8
+    retried = [t for t in trials_of(tmp_path / "evohil.db", run["id"]) if t[2] == 2]
+    assert retried and all(t[1] == "done" for t in retried)

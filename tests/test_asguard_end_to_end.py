@@ -1,0 +1,91 @@
+"""AsGuard end to end: server process -> queue -> daemon process -> python-can slcan on a pty -> emulator process -> MuJoCo.
+
+The daemon uses python-can's own ``slcan`` interface, as a lab with a USB-CAN
+adapter does; the board emulator (``evohil sim asguard``) is the device on
+the other end of a pseudo-terminal.  The server is SIGKILLed while a CMA-ES
+batch is half measured and started again on the same SQLite file; the run
+must still complete, every trial measured once on the rover.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import subprocess
+import sys
+
+import pytest
+
+from evohil.operator_client import OperatorClient
+from processes import OPERATOR_TOKEN, ServerProcess, done_results, start_daemon, wait_for
+from robot_clients.asguard import contract
+from robot_kinds.asguard_gait import KIND, KIND_NAME
+from sim_fallback.asguard.board import trial_seed
+from sim_fallback.asguard.rover import simulate_trial
+
+pytestmark = pytest.mark.e2e
+
+TRIAL_SECONDS = 1.0
+RUN = {
+    "name": "e2e asguard",
+    "optimizer": "cmaes",
+    "robot_kind": KIND_NAME,
+    "kind_options": {"experiment": "distance"},
+    "cmaes": {"popsize": 4, "max_generations": 3},
+    "trial_seconds": TRIAL_SECONDS,
+    "seed": 21,
+}
+
+
+def start_emulator(log_path) -> tuple[subprocess.Popen, str]:
+    """`evohil sim asguard --pty`, paced at 2x real time so the kill lands inside a batch; its first line is the pty."""
+    process = subprocess.Popen([sys.executable, "-m", "evohil", "sim", "asguard", "--pty", "--realtime-factor", "2"],
+                               stdout=subprocess.PIPE, stderr=open(log_path, "w"), text=True)
+    channel = process.stdout.readline().strip()
+    assert channel.startswith("/dev/"), f"the emulator printed {channel!r} first"
+    return process, channel
+
+
+def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_sigkill(tmp_path):
+    server = ServerProcess(tmp_path)
+    server.start()
+    emulator, channel = start_emulator(tmp_path / "emulator.log")
+    daemon = None
+    try:
+        client = OperatorClient(server.url, OPERATOR_TOKEN)
+        token = client.register_robot("rover-1", KIND_NAME)["token"]
+        run = client.create_run(RUN)
+        client.close()
+        daemon = start_daemon(server, token, tmp_path / "outbox", tmp_path / "robot.log", realtime_factor=None, backend="asguard-can",
+                              options=("can_interface=slcan", f"can_channel={channel}"))
+        wait_for(lambda: len(done_results(server.db_path)) >= 5, 120, "half of the second batch", processes=(daemon, emulator))
+        server.kill()
+        at_kill = len(done_results(server.db_path))
+        server.start()
+        client = OperatorClient(server.url, OPERATOR_TOKEN)
+        wait_for(lambda: client.run(run["id"])["state"] != "running", 180, "the run to end", processes=(daemon, emulator))
+        shown = client.run(run["id"])
+        client.close()
+    finally:
+        if daemon is not None:
+            daemon.terminate()
+            daemon.wait(timeout=20)
+        emulator.terminate()
+        assert emulator.wait(timeout=20) == 0, "the emulator did not stop cleanly on SIGTERM"
+        server.stop()
+
+    assert 4 <= at_kill < 12, "the kill did not land mid-run"
+    assert shown["state"] == "completed" and shown["real_trials"] == 12 and shown["direction"] == "maximize"
+    with sqlite3.connect(server.db_path) as con:
+        stored = con.execute("select t.id, i.genome, t.fitness, t.raw_result from trials t join individuals i on i.id = t.individual_id "
+                             "where t.state = 'done'").fetchall()
+    assert len(stored) == 12
+    options = KIND.parse_options(RUN["kind_options"])
+    for trial_id, genome, fitness, raw in stored[:3]:  # each one is a MuJoCo trial: three suffice to pin the path
+        sent = KIND.gait(json.loads(genome), options)
+        start = contract.decode(contract.encode_trial_start(trial_id, TRIAL_SECONDS, contract.FitnessMode.DISTANCE, sent.omega_max))
+        received = contract.decode(contract.encode_gait(sent.params)).gait(start.omega_max)
+        expected = simulate_trial(received, TRIAL_SECONDS, seed=trial_seed(0, trial_id))
+        assert fitness == pytest.approx(expected.distance_m, abs=0.0011)  # one 2 mm step of TRIAL_RESULT
+        report = json.loads(raw)
+        assert report["backend"] == "asguard-can" and report["telemetry_vertical_deviation_mm"] is not None
