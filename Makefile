@@ -27,6 +27,10 @@ bench: $(VENV)/.installed
 	$(PY) bench/surrogate_predict.py --json out/surrogate_predict.json
 	$(PY) bench/surrogate.py --json out/surrogate.json --plot docs/surrogate.png
 	$(PY) bench/cmaes_server.py --json out/cmaes_server.json
+	$(PY) bench/asguard_trial.py --json out/asguard_trial.json
+	$(PY) bench/asguard_can_link.py --json out/asguard_can_link.json
+	$(PY) bench/asguard_surrogate.py --seeds 10 --budget 200 --json out/asguard_surrogate.json --plot docs/asguard_surrogate.png
+	$(PY) bench/asguard_gaits.py --json out/asguard_gaits.json --plot docs/asguard_gaits.png
 	$(PY) bench/noise.py --seeds 20 --budgets 100 200 400 --drift-seeds 20 --drift-variant smoothed_race_lwr --json out/noise.json --plot docs/noise.png
 
 clean:

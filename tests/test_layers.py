@@ -21,7 +21,10 @@ def modules_loaded_by(module: str) -> set[str]:
     "module, forbidden",
     [
         ("server.evolution.registry", HIGHER + ("robot_kinds",)),
-        ("robot_kinds", HIGHER),
+        # A kind is imported by everything, the server included: no CAN stack, no physics engine.
+        ("robot_kinds", HIGHER + ("can", "cantools", "mujoco")),
+        # A lab PC's daemon talks CAN; it needs no simulator and no server.
+        ("robot_clients.backends.asguard_can", ("server.api", "server.service", "server.store", "fastapi", "sqlalchemy", "mujoco", "sim_fallback")),
         ("robot_clients.daemon", ("server.api", "server.service", "server.store", "fastapi", "sqlalchemy", "evohil.cli")),
         ("robot_clients.backends.sim_function", ("server.api", "server.service", "server.store", "fastapi", "sqlalchemy")),
     ],
