@@ -197,8 +197,8 @@ class RobotDaemon:
 
     def _reconnect(self) -> bool:
         """One try at getting the robot back; False (after a backoff wait) if it is still gone."""
-        self.backend.close()
         try:
+            self.backend.close()
             info = self.backend.connect()
         except Exception as exc:  # the robot is still off, or its cable still out
             self._wait_after_trouble(f"robot still unreachable ({exc}); no trials are leased until it answers")

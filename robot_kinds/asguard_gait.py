@@ -91,6 +91,11 @@ MAX_FROUDE = 4.0  # beyond this the 10 s trial is a sprint the seed never ran
 PRONK = (0.0, 0.0, 0.0)  # every wheel aligned
 TROT = (0.5, 0.5, 0.0)  # diagonal pairs half a step apart: FL+HR, FR+HL
 
+# TRIAL_START carries the length in 16-bit milliseconds; the IMU chain drops its first
+# second (asguard_imu.SETTLE_SECONDS), so a vertical trial needs a couple more to measure.
+MAX_TRIAL_SECONDS = 65.535
+MIN_VERTICAL_TRIAL_SECONDS = 3.0
+MIN_DISTANCE_TRIAL_SECONDS = 0.5
 DISTANCE_RANGE_M = 100.0  # 10 s at any omega_max this kind allows covers far less
 VERTICAL_RANGE_MM = 1000.0  # a mean deviation of a metre means the report is corrupt
 
@@ -214,7 +219,7 @@ class AsguardGait(RobotKind):
                 raise ValueError(f"kind_options.omega_max must be in [0.1, 30] rad/s, got {omega_max}")
             return {"experiment": experiment, "omega_max": omega_max}
         mode = raw.get("mode", "c")
-        if mode not in MODES:
+        if not isinstance(mode, str) or mode not in MODES:
             raise ValueError(f"kind_options.mode must be 'c' (continuous) or 'n' (non-continuous), got {mode!r}")
         froude = _number(raw.get("froude", SEED_FROUDE_NUMBERS[0]), "froude")
         if not 0.01 <= froude <= MAX_FROUDE:
@@ -234,6 +239,10 @@ class AsguardGait(RobotKind):
         if options["experiment"] == Experiment.DISTANCE:
             return -DISTANCE_RANGE_M, DISTANCE_RANGE_M  # backwards is possible, if poor
         return 0.0, VERTICAL_RANGE_MM
+
+    def trial_seconds_range(self, options: Options) -> tuple[float, float]:
+        low = MIN_DISTANCE_TRIAL_SECONDS if options["experiment"] == Experiment.DISTANCE else MIN_VERTICAL_TRIAL_SECONDS
+        return low, MAX_TRIAL_SECONDS
 
     def fitness_name(self, options: Options) -> str:
         """The key of a trial's raw report that is its fitness."""

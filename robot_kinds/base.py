@@ -100,6 +100,10 @@ class RobotKind(ABC):
             "details": self.details(options),
         }
 
+    def trial_seconds_range(self, options: Options) -> tuple[float, float]:
+        """The trial lengths a robot of this kind can run (a run asking for another is refused)."""
+        return 0.0, 24 * 3600.0
+
     def details(self, options: Options) -> dict[str, Any]:
         """Facts the kind derives from its options, for operators (JSON values)."""
         return {}

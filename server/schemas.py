@@ -76,6 +76,14 @@ class RunConfigBase(_Strict):
         return NOISE_PRESETS[value] if isinstance(value, str) else value
 
     @model_validator(mode="after")
+    def _trial_length_fits_the_kind(self) -> "RunConfigBase":
+        if self.trial_seconds is not None and self.robot_kind in KINDS:
+            low, high = get_kind(self.robot_kind).trial_seconds_range(self.kind_options)
+            if not low <= self.trial_seconds <= high:
+                raise ValueError(f"trial_seconds must be in [{low:g}, {high:g}] for robot kind {self.robot_kind} with these kind_options, got {self.trial_seconds:g}")
+        return self
+
+    @model_validator(mode="after")
     def _race_needs_budget(self) -> "RunConfigBase":
         if isinstance(self.noise, NoiseSettings) and self.noise.races and self.max_real_trials is None:
             raise ValueError("noise.race_fraction needs max_real_trials: the finale is a share of the real-trial budget")

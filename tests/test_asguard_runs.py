@@ -38,11 +38,15 @@ def test_a_vertical_cmaes_run_leases_three_phases_and_minimises_the_reported_dev
 
 @pytest.mark.parametrize(
     "kind_options",
-    [{"experiment": "vertical", "mode": "z"}, {"experiment": "vertical", "froude": -1}, {"experiment": "walk"}, {"omega_max": 1000}],
+    [{"experiment": "vertical", "mode": "z"}, {"experiment": "vertical", "mode": ["c"]}, {"experiment": "vertical", "froude": -1},
+     {"experiment": "walk"}, {"omega_max": 1000}, ({"experiment": "vertical"}, 1.0), ({"experiment": "distance"}, 120.0)],
 )
-def test_bad_asguard_kind_options_are_refused_with_422_and_create_nothing(api, kind_options):
-    response = api.client.post("/api/v1/runs", json={"name": "bad", "optimizer": "cmaes", "robot_kind": KIND_NAME, "kind_options": kind_options},
-                               headers=api.operator)
+def test_bad_asguard_kind_options_or_trial_lengths_are_refused_with_422_and_create_nothing(api, kind_options):
+    kind_options, trial_seconds = kind_options if isinstance(kind_options, tuple) else (kind_options, None)
+    config = {"name": "bad", "optimizer": "cmaes", "robot_kind": KIND_NAME, "kind_options": kind_options}
+    if trial_seconds is not None:
+        config["trial_seconds"] = trial_seconds  # too short for the IMU chain's settle second, or longer than 16-bit ms
+    response = api.client.post("/api/v1/runs", json=config, headers=api.operator)
     assert response.status_code == 422, response.text
     assert api.sql("select count(*) from runs") == [(0,)]
 
