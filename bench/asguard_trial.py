@@ -113,13 +113,23 @@ def amplitude_table() -> dict:
     return {name: trial_row(simulate_trial(gait, TRIAL_SECONDS, record=True)) for name, gait in timed_gaits().items()}
 
 
+IMU_SCENARIOS = (("c", LOW_FROUDE), ("n", LOW_FROUDE), ("c", 0.56), ("n", 0.56), ("c", 1.2), ("c", 2.0))
+HIGH_FROUDE = 1.0  # above this the gaits hop below the contact frequency, where the chain's high-passes cut
+
+
 def imu_error_table() -> dict:
-    """The board's estimate against the ground truth over the seed's low-speed gaits, both modes, two speeds."""
+    """The board's estimate against the ground truth over the seed's gaits, both modes, low and high speeds."""
     rows = {}
-    for mode, froude in (("c", LOW_FROUDE), ("n", LOW_FROUDE), ("c", 0.56)):
+    for mode, froude in IMU_SCENARIOS:
         for name, phases in PHASES.items():
-            trial = simulate_trial(low_speed_gait(phases, mode, froude), TRIAL_SECONDS, record=True)
-            rows[f"{name}_{mode}_fr{froude}"] = trial_row(trial)
+            gait = low_speed_gait(phases, mode, froude)
+            trial = simulate_trial(gait, TRIAL_SECONDS, record=True)
+            # The same gait with the IMU mid main body instead of at the robot's COM (model.IMU_MOUNTS).
+            elsewhere = simulate_trial(gait, TRIAL_SECONDS, settings=RoverSettings(imu_mount="main_centre"))
+            rows[f"{name}_{mode}_fr{froude}"] = {
+                "froude": froude, **trial_row(trial),
+                "main_centre_imu_error_vs_com_pct": round(100.0 * (elsewhere.imu_deviation_mm / elsewhere.com_deviation_mm - 1.0), 1),
+            }
     return rows
 
 
@@ -132,6 +142,8 @@ def run(rounds: int) -> dict:
     timing = time_trials(rounds)
     table = amplitude_table()
     imu = imu_error_table()
+    low_speed = {k: row for k, row in imu.items() if row["froude"] <= HIGH_FROUDE}
+    high_speed = {k: row for k, row in imu.items() if row["froude"] > HIGH_FROUDE}
     return {
         "goal_seconds": GOAL_SECONDS,
         "trial_seconds": TRIAL_SECONDS,
@@ -139,8 +151,11 @@ def run(rounds: int) -> dict:
         **timing,
         "amplitude_table": table,
         "imu_error_table": imu,
-        "imu_error_vs_point_pct_range": error_range(imu, "imu_error_vs_point_pct"),
-        "imu_error_vs_com_pct_range": error_range(imu, "imu_error_vs_com_pct"),
+        "imu_error_vs_point_pct_range": error_range(low_speed, "imu_error_vs_point_pct"),
+        "imu_error_vs_point_pct_range_high_froude": error_range(high_speed, "imu_error_vs_point_pct"),
+        "imu_error_vs_com_pct_range": error_range(low_speed, "imu_error_vs_com_pct"),
+        "imu_error_vs_com_pct_range_high_froude": error_range(high_speed, "imu_error_vs_com_pct"),
+        "main_centre_imu_error_vs_com_pct_range": error_range(imu, "main_centre_imu_error_vs_com_pct"),
         "machine": machine(),
     }
 
@@ -165,9 +180,13 @@ def main(argv: list[str] | None = None) -> int:
             f"eq. 2.5 {row['com_deviation_mm']:6.2f} mm, distance {row['distance_m']:6.2f} m"
         )
     low, high = report["imu_error_vs_point_pct_range"]
-    print(f"IMU estimate vs IMU-point truth over {len(report['imu_error_table'])} gaits: {low:+.1f} % to {high:+.1f} %")
+    print(f"IMU estimate vs IMU-point truth, Fr <= {HIGH_FROUDE}: {low:+.1f} % to {high:+.1f} %")
+    low, high = report["imu_error_vs_point_pct_range_high_froude"]
+    print(f"IMU estimate vs IMU-point truth, Fr > {HIGH_FROUDE}: {low:+.1f} % to {high:+.1f} %")
     low, high = report["imu_error_vs_com_pct_range"]
-    print(f"IMU estimate vs whole-robot COM truth: {low:+.1f} % to {high:+.1f} %")
+    print(f"IMU estimate vs whole-robot COM truth, Fr <= {HIGH_FROUDE}: {low:+.1f} % to {high:+.1f} %")
+    low, high = report["main_centre_imu_error_vs_com_pct_range"]
+    print(f"... with the IMU mid main body instead: {low:+.1f} % to {high:+.1f} %")
     return 0
 
 

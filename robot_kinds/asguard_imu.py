@@ -13,12 +13,25 @@ integrate -> high-pass, each high-pass first order at CUTOFF_FRACTION of the
 leg-contact frequency, which keeps the step-by-step bounce and removes bias
 and drift.  The stages pass the contact frequency itself at 0.91 of its
 amplitude (0.80 at the reference's 0.4), so the result is divided by the
-chain's gain there.  0.25 rather than 0.4, measured on the MuJoCo rover over
-24 gaits (docs/benchmarks.md, "AsGuard"): a trot bounces at twice the
-contact frequency, where the correction is too large; at 0.4 the estimate
-was -13 % to +20 % of the IMU point's true deviation, at 0.25 -11 % to +9 %
-(-11 % to +14 % with a 0.05 m/s^2 accelerometer bias).  Lower still, a bias
-leaks through as a slow drift (+68 % at 0.15).
+chain's gain there.  0.25 rather than 0.4, measured on the MuJoCo rover
+(bench/asguard_trial.py, 24 gaits): a trot bounces at twice the contact
+frequency, where the correction is too large; at 0.4 the estimate was -13 %
+to +20 % of the true deviation, at 0.25 -11 % to +9 % (up to +14 % with a
+0.05 m/s^2 accelerometer bias).  Lower still, a bias leaks through as a
+slow drift (+68 % at 0.15).
+
+**Where it holds.**  Up to Froude numbers of about 1.  Above that the
+rover hops at a fraction of the contact frequency, which the high-passes
+cut: the estimate reads 15 % to 48 % low at Fr 1.2 and 2.0.  A run there
+ranks gaits by a figure biased towards slow hops; the true COM deviation
+(seed eq. 2.5) needs an external tracker at those speeds.
+
+**Where the IMU sits.**  The filter measures the IMU's own point.  It is
+the seed's COM deviation only if the IMU is mounted at the robot's centre
+of mass (on the roll axis, near the joint between the bodies): there it is
+fixed in the main body's frame, since the wheels are balanced and the rear
+body only rolls.  Mid main body, pitching dominates and the figure misses
+the COM's by -60 % to +353 % (bench/asguard_trial.py).
 
 The input is the world-frame vertical specific force minus g (m/s^2): a
 board rotates its accelerometer reading by its attitude estimate first.

@@ -145,8 +145,8 @@ def _actuator_xml(wheel: str) -> str:
     )
 
 
-def rover_mjcf(timestep: float = TIMESTEP_S) -> str:
-    """The rover and a flat ground as MJCF text."""
+def rover_mjcf(timestep: float = TIMESTEP_S, imu_position: tuple[float, float, float] = (MAIN_BOX_CENTRE_X, 0.0, 0.0)) -> str:
+    """The rover and a flat ground as MJCF text; the IMU at ``imu_position`` in the main body's frame."""
     front = "\n".join(_wheel_xml(w, 0.0) for w in WHEELS if w[0] == "f")
     rear = "\n".join(_wheel_xml(w, ROLL_JOINT_X) for w in WHEELS if w[0] == "h")
     actuators = "\n".join(_actuator_xml(w) for w in WHEELS)
@@ -163,7 +163,7 @@ def rover_mjcf(timestep: float = TIMESTEP_S) -> str:
     <body name="{ROBOT_BODY}">
       <freejoint name="{FREE_JOINT}"/>
       <geom name="main_box" type="box" pos="{_fmt(MAIN_BOX_CENTRE_X, 0, 0)}" size="{_fmt(*MAIN_BOX_HALF)}" mass="{MAIN_BOX_MASS_KG}" class="ground_contact"/>
-      <site name="{IMU_SITE}" pos="{_fmt(MAIN_BOX_CENTRE_X, 0, 0)}"/>
+      <site name="{IMU_SITE}" pos="{_fmt(*imu_position)}"/>
 {front}
       <body name="{REAR_BODY}" pos="{_fmt(ROLL_JOINT_X, 0, 0)}">
         <joint name="{ROLL_JOINT}" type="hinge" axis="1 0 0" damping="{ROLL_DAMPING}"/>
@@ -184,10 +184,35 @@ def rover_mjcf(timestep: float = TIMESTEP_S) -> str:
 """
 
 
-@functools.lru_cache(maxsize=4)
-def rover_model(timestep: float = TIMESTEP_S) -> mujoco.MjModel:
-    """The compiled model, built once per process and timestep; treat it as read-only."""
-    return mujoco.MjModel.from_xml_string(rover_mjcf(timestep))
+# Where the board's IMU sits.  "com": on the main body at the whole robot's
+# centre of mass.  The wheels are balanced about their hubs and the rear body
+# can only roll about an axis through its own centre of mass, so that point
+# is fixed in the main body's frame: an IMU there sees the COM's vertical
+# motion, which is the seed's eq. 2.5.  "main_centre": the middle of the
+# main box, where electronics usually go; pitching moves it, and its
+# deviation misses the COM's by -59 % to +353 % (docs/benchmarks.md).
+IMU_MOUNTS = ("com", "main_centre")
+
+
+@functools.lru_cache(maxsize=8)
+def rover_model(timestep: float = TIMESTEP_S, imu_mount: str = "com") -> mujoco.MjModel:
+    """The compiled model, built once per process, timestep and IMU mount; treat it as read-only."""
+    if imu_mount not in IMU_MOUNTS:
+        raise ValueError(f"imu_mount must be one of {IMU_MOUNTS}, got {imu_mount!r}")
+    position = (MAIN_BOX_CENTRE_X, 0.0, 0.0) if imu_mount == "main_centre" else robot_com_in_main_frame()
+    return mujoco.MjModel.from_xml_string(rover_mjcf(timestep, position))
+
+
+@functools.lru_cache(maxsize=1)
+def robot_com_in_main_frame() -> tuple[float, float, float]:
+    """The whole robot's centre of mass in the main body's frame, from the compiled model at rest."""
+    model = mujoco.MjModel.from_xml_string(rover_mjcf())
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    main = model.body(ROBOT_BODY).id
+    offset = data.subtree_com[main] - data.xpos[main]
+    local = data.xmat[main].reshape(3, 3).T @ offset
+    return tuple(float(v) for v in local)
 
 
 def feedforward_ratio() -> float:

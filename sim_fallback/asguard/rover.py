@@ -56,6 +56,7 @@ class RoverSettings:
     imu_rate_hz: float = 500.0  # the board's IMU sampling
     imu_noise_sd: float = 0.02  # m/s^2, white, on vertical acceleration
     imu_bias: float = 0.0  # m/s^2
+    imu_mount: str = "com"  # where the IMU sits (model.IMU_MOUNTS): at the robot's COM, or mid main body
     telemetry_rate_hz: float = 250.0  # IMU_TELEMETRY frames
     fall_roll_rad: float = 1.2  # the main body tilted beyond this: FALLEN
 
@@ -151,7 +152,7 @@ class RoverSimulation:
         self.settings = settings
         self.schedule = StepSchedule.from_settings(settings)
         self.record = record
-        self._model = rover.rover_model(settings.timestep)
+        self._model = rover.rover_model(settings.timestep, settings.imu_mount)
         self._data = mujoco.MjData(self._model)
         self._at = _Indices.of(self._model)
         self._dt = settings.timestep
