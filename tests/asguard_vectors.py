@@ -262,6 +262,10 @@ def _pack_cases(rng: random.Random) -> list[PackCase]:
         cases.append(PackCase("pack_status", (state, faults, battery, low, elapsed_ms),
                               lambda: contract.encode_status(state, faults, battery, low, elapsed_ms)))
 
+    def sim_truth(trial_id: int, com_deviation: float, imu_point_deviation: float) -> None:
+        cases.append(PackCase("pack_sim_truth", (trial_id, com_deviation, imu_point_deviation),
+                              lambda: contract.encode_sim_truth(trial_id, com_deviation, imu_point_deviation)))
+
     for omega in (0.0, DISTANCE_OMEGA_MAX, omega_max_for_froude(0.08), 32.766, 0.001, 0.003, 0.005, 32.767, -0.001, NAN, INF):
         trial_start(7, 10000, 1, omega)
     for trial_id, duration, mode in ((0, 1, 0), (2**32 - 1, 65535, 1), (12345, 0, 0), (1, 10000, 2), (1, 10000, 3)):
@@ -305,6 +309,15 @@ def _pack_cases(rng: random.Random) -> list[PackCase]:
         status(2, 0, 24.0, 3, elapsed)
     for _ in range(20):
         status(rng.randrange(5), rng.randrange(256), rng.uniform(0, 66), rng.randrange(65536), rng.randrange(80000))
+
+    # Both ground truths saturate at 0 and 655.35 mm; ties at 0.005 mm round to even.
+    for deviation in (0.0, 0.005, 0.015, 12.34, 81.92, 655.35, 655.355, 700.0, -1.0, INF, NAN):
+        sim_truth(42, deviation, 3.21)
+        sim_truth(42, 3.21, deviation)
+    for trial_id in (0, 2**32 - 1):
+        sim_truth(trial_id, 1.0, 1.0)
+    for _ in range(20):
+        sim_truth(rng.randrange(2**32), rng.uniform(-5, 700), rng.uniform(-5, 700))
     return cases
 
 
@@ -339,6 +352,8 @@ def _unpacked_words(message: contract.Record) -> list[float | int]:
         return [message.trial_id, message.distance_m, message.vertical_deviation_mm, int(message.status)]
     if isinstance(message, contract.ImuTelemetry):
         return [message.trial_id_low, message.sample_index, message.vertical_acceleration, message.roll_angle]
+    if isinstance(message, contract.SimTruth):
+        return [message.trial_id, message.com_deviation_mm, message.imu_point_deviation_mm]
     return [int(message.state), int(message.faults), message.battery_v, message.trial_id_low, message.elapsed_ms]
 
 

@@ -14,7 +14,7 @@ import pytest
 
 from robot_clients.asguard import contract
 from robot_clients.asguard.contract import Fault
-from robot_clients.backend import TrialAborted, TrialFailed, TrialSpec
+from robot_clients.backend import RobotLost, TrialAborted, TrialFailed, TrialSpec
 from robot_clients.backends import BackendOptionError, create_backend
 from robot_kinds.asguard_gait import KIND, KIND_NAME, TROT
 from sim_fallback.asguard.board import BoardEmulator, BoardSettings, MotorFaultPlan, trial_seed
@@ -39,7 +39,8 @@ def backend(channel: str, **options):
 
 
 def spec(trial_id: int = 7, genome=GAIT, kind_options=None, seconds: float = SECONDS) -> TrialSpec:
-    return TrialSpec(trial_id=trial_id, lease_id=1, robot_kind=KIND_NAME, genome=genome, trial_seconds=seconds, trial_seed=0,
+    # The lease id is what goes on the wire; here it equals the trial id.
+    return TrialSpec(trial_id=trial_id, lease_id=trial_id, robot_kind=KIND_NAME, genome=genome, trial_seconds=seconds, trial_seed=0,
                      kind_options=kind_options or {})
 
 
@@ -61,7 +62,19 @@ def test_a_distance_trial_reports_the_boards_distance_and_a_telemetry_cross_chec
     assert outcome.fitness == pytest.approx(expected.distance_m, abs=0.0011)
     assert outcome.raw["vertical_deviation_mm"] == pytest.approx(expected.imu_deviation_mm, abs=0.006)
     assert outcome.raw["telemetry_samples"] > 0.95 * SECONDS * 250
-    assert outcome.raw["telemetry_vertical_deviation_mm"] is not None
+    # Recomputed on the PC from the 250 Hz box-decimated telemetry, the same chain as the board's at 500 Hz.
+    assert outcome.raw["telemetry_vertical_deviation_mm"] == pytest.approx(outcome.raw["vertical_deviation_mm"], rel=0.1)
+    # The emulator's SIM_TRUTH, beside the IMU's estimate: the ground truth in 0.01 mm steps.
+    assert outcome.raw["sim_com_deviation_mm"] == pytest.approx(expected.com_deviation_mm, abs=0.006)
+    assert outcome.raw["sim_imu_point_deviation_mm"] == pytest.approx(expected.imu_point_deviation_mm, abs=0.006)
+
+
+def test_a_board_that_sends_no_sim_truth_reports_no_ground_truth(channel):
+    with board(channel, sim_truth=False), backend(channel) as robot:
+        robot.connect()
+        outcome = robot.run_trial(spec(), no_progress, threading.Event())
+    assert outcome.fitness > 0.3
+    assert "sim_com_deviation_mm" not in outcome.raw and "sim_imu_point_deviation_mm" not in outcome.raw
 
 
 def test_a_vertical_trial_reports_the_deviation_as_its_fitness(channel):
@@ -84,7 +97,7 @@ def test_progress_comes_from_the_boards_heartbeats(channel):
 def test_a_dropped_result_frame_fails_the_trial_after_the_margin(channel):
     with board(channel, drop_result_of={1}), backend(channel, result_margin_s=0.5) as robot:
         robot.connect()
-        with pytest.raises(TrialFailed, match="no TRIAL_RESULT for trial 7"):
+        with pytest.raises(TrialFailed, match="no TRIAL_RESULT for CAN trial id 7"):
             robot.run_trial(spec(), no_progress, threading.Event())
         # The board is fine: the next trial works.
         assert robot.run_trial(spec(trial_id=8), no_progress, threading.Event()).fitness != 0
@@ -137,8 +150,73 @@ def test_bad_backend_options_are_refused_with_the_reason(options, message):
         create_backend("asguard-can", options)
 
 
-def test_a_genome_the_kind_refuses_is_not_sent(channel):
+def test_a_genome_the_kind_refuses_fails_the_trial_and_sends_nothing(channel):
+    with board(channel), backend(channel) as robot, can.Bus(interface="virtual", channel=channel) as listener:
+        robot.connect()
+        with pytest.raises(TrialFailed, match=r"genome\[1\]"):
+            robot.run_trial(spec(genome=[0.5, float("nan"), 0, 0, 0, 0, 0]), no_progress, threading.Event())
+        heard = [listener.recv(0.2) for _ in range(5)]
+    sent_by_pc = [m for m in heard if m is not None and m.arbitration_id < 0x200]
+    assert sent_by_pc == []
+
+
+def test_after_a_failed_trial_the_board_is_stopped_and_the_next_trial_runs(channel):
+    """An error frame fails trial 7; the board must not be left running it, or trial 8 would be refused as BAD_REQUEST."""
+    with board(channel, realtime_factor=2.0), backend(channel) as robot, can.Bus(interface="virtual", channel=channel) as noise:
+        robot.connect()
+        threading.Timer(0.2, lambda: noise.send(can.Message(is_error_frame=True, arbitration_id=0x20000080))).start()
+        with pytest.raises(TrialFailed, match="error frame"):
+            robot.run_trial(spec(7), no_progress, threading.Event())
+        assert robot.run_trial(spec(8), no_progress, threading.Event()).fitness > 0.3
+
+
+def test_a_board_busy_with_someone_elses_trial_is_waited_for(channel):
+    with board(channel, realtime_factor=2.0), backend(channel) as robot, can.Bus(interface="virtual", channel=channel) as other_host:
+        robot.connect()
+        other_host.send(contract.encode_gait(GAIT))
+        other_host.send(contract.encode_trial_start(999, SECONDS, contract.FitnessMode.DISTANCE, 12.0))
+        outcome = robot.run_trial(spec(7), no_progress, threading.Event())
+    assert outcome.raw["can_trial_id"] == 7 and outcome.fitness > 0.3
+
+
+def test_a_dead_board_is_lost_even_while_other_nodes_talk(channel):
+    emulator = board(channel, realtime_factor=2.0)
+    stop = threading.Event()
+
+    def motor_controller_chatter():
+        with can.Bus(interface="virtual", channel=channel) as node:
+            while not stop.wait(0.02):
+                node.send(can.Message(arbitration_id=0x700, data=b"\x05", is_extended_id=False))
+
+    chatter = threading.Thread(target=motor_controller_chatter)
+    chatter.start()
+    try:
+        with backend(channel, heartbeat_timeout_s=0.5) as robot:
+            robot.connect()
+            threading.Timer(0.2, emulator.close).start()
+            with pytest.raises(RobotLost, match="fell silent"):
+                robot.run_trial(spec(), no_progress, threading.Event())
+    finally:
+        stop.set()
+        chatter.join()
+
+
+def test_a_distance_the_frame_clipped_is_not_taken_as_the_fitness(channel):
+    """A minute of pronking at 4 pi rad/s covers more than the 65.5 m TRIAL_RESULT can carry."""
     with board(channel), backend(channel) as robot:
         robot.connect()
-        with pytest.raises(Exception, match=r"genome\[1\]"):
-            robot.run_trial(spec(genome=[0.5, float("nan"), 0, 0, 0, 0, 0]), no_progress, threading.Event())
+        with pytest.raises(TrialFailed, match="at the CAN signal's limit"):
+            robot.run_trial(spec(genome=[1.0, 1.0, 0.0, 0.5, 0.0, 0.0, 0.0], seconds=60.0), no_progress, threading.Event())
+
+
+def test_closing_a_dead_slcan_link_does_not_raise(tmp_path):
+    from sim_fallback.asguard.slcan_device import SlcanDevice
+
+    device = SlcanDevice.open_pty()
+    emulator = BoardEmulator(device, BoardSettings()).start()
+    robot = create_backend("asguard-can", {"can_interface": "slcan", "can_channel": device.channel})
+    robot.connect()
+    emulator.close()
+    device.close()  # the adapter is gone: python-can's shutdown cannot write its close command
+    robot.close()
+    robot.close()  # and again, as the daemon's with-block does

@@ -21,6 +21,7 @@ from robot_clients.asguard.contract import (
     FitnessMode,
     GaitParams,
     ImuTelemetry,
+    SimTruth,
     TrialAbort,
     TrialResult,
     TrialStart,
@@ -30,7 +31,7 @@ from robot_clients.asguard.contract import (
 from robot_kinds.asguard_gait import DISTANCE_OMEGA_MAX, GAIT_PARAMETERS, MODES, TROT, Experiment
 
 PC_MESSAGES = {"TRIAL_START", "GAIT_PARAMS", "TRIAL_ABORT"}
-BOARD_MESSAGES = {"TRIAL_RESULT", "IMU_TELEMETRY", "BOARD_STATUS"}
+BOARD_MESSAGES = {"TRIAL_RESULT", "IMU_TELEMETRY", "BOARD_STATUS", "SIM_TRUTH"}
 GAIT_STEP = 1 / 511
 
 
@@ -42,7 +43,7 @@ def db():
 # -- the DBC ---------------------------------------------------------------------
 
 
-def test_the_dbc_loads_in_strict_mode_as_six_standard_8_byte_frames_between_two_nodes(db):
+def test_the_dbc_loads_in_strict_mode_as_seven_standard_8_byte_frames_between_two_nodes(db):
     strict = cantools.database.load_file(contract.DBC_PATH, strict=True)  # raises on overlaps or signals outside a frame
     assert {m.name for m in strict.messages} == PC_MESSAGES | BOARD_MESSAGES
     assert {node.name for node in db.nodes} == {"EVOHIL", "ASGUARD"}
@@ -72,6 +73,14 @@ def test_the_dbc_comments_say_who_sends_each_frame_and_every_signal_has_a_commen
             assert signal.comment, (message.name, signal.name)
             if not contract.is_integer_signal(signal) and message.name != "GAIT_PARAMS":  # the gait is in fractions
                 assert signal.unit, (message.name, signal.name)
+
+
+def test_sim_truth_is_the_simulators_frame_a_real_board_never_sends_and_its_truths_saturate(db):
+    message = db.get_message_by_name("SIM_TRUTH")
+    assert message.frame_id == 0x2F0
+    assert "simulators only" in message.comment and "real board never sends it" in message.comment
+    assert [(s.name, contract.is_saturating(s), s.unit) for s in sorted(message.signals, key=lambda s: s.start)] == [
+        ("trial_id", False, None), ("com_deviation", True, "mm"), ("imu_point_deviation", True, "mm")]
 
 
 def test_the_bus_is_500_kbits_with_telemetry_at_250_hz_and_a_10_hz_heartbeat():
@@ -135,11 +144,16 @@ def _records(rng: random.Random):
     for _ in range(200):
         yield TrialStart(rng.randrange(2**32), rng.randrange(1, 65536), FitnessMode(rng.randrange(2)), rng.uniform(0, 32.766))
         yield ImuTelemetry(rng.randrange(65536), rng.randrange(65536), rng.uniform(-131.072, 131.068), rng.uniform(-3.2768, 3.2767))
+    for com in (0.0, 0.005, 12.34, 655.35):
+        for imu_point in (0.0, 0.015, 655.35):
+            yield SimTruth(rng.randrange(2**32), com, imu_point)
+    for _ in range(50):
+        yield SimTruth(rng.randrange(2**32), rng.uniform(0, 655.35), rng.uniform(0, 655.35))
 
 
 def test_every_message_round_trips_to_within_half_a_step():
     records = list(_records(random.Random(11)))
-    assert {type(r) for r in records} == {TrialStart, TrialAbort, TrialResult, ImuTelemetry, BoardStatus}
+    assert {type(r) for r in records} == {TrialStart, TrialAbort, TrialResult, ImuTelemetry, BoardStatus, SimTruth}
     for record in records:
         _assert_round_trip(record)
 
@@ -174,6 +188,7 @@ def test_the_typed_helpers_take_seconds_enums_and_full_trial_ids():
     assert status.elapsed_s == 1.234
     result = decode(contract.encode_result(70_000, 3.21, 14.93, TrialStatus.FALLEN))
     assert result == TrialResult(70_000, 3.21, 14.93, TrialStatus.FALLEN)
+    assert decode(contract.encode_sim_truth(70_000, 15.27, 14.88)) == SimTruth(70_000, 15.27, 14.88)
 
 
 def test_the_boards_measurements_saturate_but_nan_and_infinity_never_pass():
@@ -183,11 +198,15 @@ def test_the_boards_measurements_saturate_but_nan_and_infinity_never_pass():
     assert (telemetry.vertical_acceleration, telemetry.roll_angle) == (-131.072, 3.2767)
     status = decode(contract.encode_status(BoardState.RUNNING, 0, 99.0, 1, 70_000))
     assert (status.battery_v, status.elapsed_ms) == (65.535, 65_535)
+    truth = decode(contract.encode_sim_truth(1, 700.0, -3.0))
+    assert (truth.com_deviation_mm, truth.imu_point_deviation_mm) == (655.35, 0.0)
     for bad in (math.nan, math.inf, -math.inf):
         with pytest.raises(ContractError, match="finite"):
             contract.encode_telemetry(1, 0, bad, 0.0)
         with pytest.raises(ContractError, match="finite"):
             contract.encode_result(1, 0.0, bad, TrialStatus.OK)
+        with pytest.raises(ContractError, match="finite"):
+            contract.encode_sim_truth(1, bad, 0.0)
 
 
 # -- what the contract refuses -----------------------------------------------------
@@ -220,6 +239,7 @@ def test_a_gait_out_of_its_unit_cube_is_refused_with_a_clear_error(params, match
     (lambda: contract.encode_status(5, 0, 24.0, 1, 0), "state"),
     (lambda: contract.encode_status(0, 256, 24.0, 1, 0), "faults"),
     (lambda: contract.encode_telemetry(1, 65536, 0.0, 0.0), "sample_index"),
+    (lambda: contract.encode_sim_truth(2**32, 1.0, 1.0), "SIM_TRUTH.trial_id"),
 ])
 def test_a_command_or_report_the_dbc_does_not_allow_is_refused(call, match):
     with pytest.raises(ContractError, match=match):
@@ -258,6 +278,7 @@ def test_frames_sent_on_a_virtual_bus_arrive_and_decode_at_the_other_end():
         contract.encode_trial_start(4242, 10.0, FitnessMode.DISTANCE, DISTANCE_OMEGA_MAX),
         contract.encode_status(BoardState.RUNNING, Fault.NONE, 24.5, 4242, 100),
         contract.encode_telemetry(4242, 0, 0.125, -0.0101),
+        contract.encode_sim_truth(4242, 12.5, 12.25),
         contract.encode_result(4242, 2.468, 12.34, TrialStatus.OK),
         contract.encode_abort(4242),
     ]
@@ -268,7 +289,7 @@ def test_frames_sent_on_a_virtual_bus_arrive_and_decode_at_the_other_end():
         assert pc.recv(timeout=0.0) is None  # a node does not hear itself
     assert all(r is not None for r in received)
     assert [decode(r) for r in received] == [decode(s) for s in sent]
-    assert [type(decode(r)) for r in received] == [GaitParams, TrialStart, BoardStatus, ImuTelemetry, TrialResult, TrialAbort]
+    assert [type(decode(r)) for r in received] == [GaitParams, TrialStart, BoardStatus, ImuTelemetry, SimTruth, TrialResult, TrialAbort]
 
 
 # -- the wire ------------------------------------------------------------------------

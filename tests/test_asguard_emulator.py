@@ -21,10 +21,11 @@ import can
 import pytest
 
 from robot_clients.asguard import contract
-from robot_clients.asguard.contract import BoardState, BoardStatus, Fault, FitnessMode, ImuTelemetry, TrialResult, TrialStatus
+from robot_clients.asguard.contract import BoardState, BoardStatus, Fault, FitnessMode, ImuTelemetry, SimTruth, TrialResult, TrialStatus
 from robot_kinds.asguard_gait import DISTANCE_OMEGA_MAX, MODES, TROT, Gait
 from sim_fallback.asguard import simulate_trial
 from sim_fallback.asguard.board import BoardEmulator, BoardSettings, MotorFaultPlan, trial_seed
+from sim_fallback.asguard.cli import board_settings, build_parser
 from sim_fallback.asguard.slcan_device import ChannelMode, SlcanAdapter, SlcanDevice, SlcanError, StatusFlag, format_frame, parse_frame
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -41,6 +42,8 @@ class Heard:
     result: TrialResult | None = None
     telemetry: list[ImuTelemetry] = field(default_factory=list)
     statuses: list[BoardStatus] = field(default_factory=list)
+    sim_truths: list[SimTruth] = field(default_factory=list)
+    arrived: list[contract.Record] = field(default_factory=list)  # every decoded frame in order, the result last
     wall_s: float = 0.0
 
 
@@ -60,10 +63,13 @@ def listen(bus: can.BusABC, trial_id: int | None, timeout: float, on_frame=None)
         message = contract.decode(frame)
         if on_frame is not None:
             on_frame(message)
+        heard.arrived.append(message)
         if isinstance(message, BoardStatus):
             heard.statuses.append(message)
         elif isinstance(message, ImuTelemetry):
             heard.telemetry.append(message)
+        elif isinstance(message, SimTruth):
+            heard.sim_truths.append(message)
         elif isinstance(message, TrialResult) and message.trial_id == trial_id:
             heard.result = message
             break
@@ -146,6 +152,37 @@ def test_a_trial_streams_heartbeats_and_telemetry_and_reports_what_simulate_tria
     assert after.battery_v < idle.battery_v  # a trial's worth of sag
 
 
+def test_the_simulators_ground_truth_arrives_just_before_the_result_as_simulate_trial_has_it(virtual_board, expected_trial):
+    pc, _ = virtual_board()
+    start_trial(pc, 11)
+    heard = listen(pc, 11, timeout=5.0)
+
+    assert heard.result is not None and heard.result.status == TrialStatus.OK
+    (truth,) = heard.sim_truths
+    assert truth.trial_id == 11
+    between = heard.arrived[heard.arrived.index(truth) + 1 : -1]
+    assert heard.arrived[-1] is heard.result and all(isinstance(m, BoardStatus) for m in between)  # only heartbeats in between
+    # The same seed, the same simulation: equal to within half a 0.01 mm step.
+    assert truth.com_deviation_mm == pytest.approx(expected_trial.com_deviation_mm, abs=0.005 + 1e-9)
+    assert truth.imu_point_deviation_mm == pytest.approx(expected_trial.imu_point_deviation_mm, abs=0.005 + 1e-9)
+    assert expected_trial.com_deviation_mm > 0 and expected_trial.imu_point_deviation_mm > 0
+    assert listen(pc, None, 0.15).sim_truths == []  # one per trial
+
+
+def test_with_sim_truth_off_the_board_sends_none_as_a_real_board_would(virtual_board):
+    pc, _ = virtual_board(sim_truth=False)
+    start_trial(pc, 52)
+    heard = listen(pc, 52, 5.0)
+    assert heard.result.status == TrialStatus.OK and heard.sim_truths == []
+    assert listen(pc, None, 0.15).sim_truths == []
+
+
+def test_the_cli_sends_sim_truth_unless_told_no_sim_truth():
+    parser = build_parser()
+    assert board_settings(parser.parse_args([])).sim_truth is True
+    assert board_settings(parser.parse_args(["--no-sim-truth"])).sim_truth is False
+
+
 def test_heartbeats_come_at_ten_hertz_while_idle(virtual_board):
     pc, _ = virtual_board()
     statuses = listen(pc, None, 1.0).statuses
@@ -156,9 +193,11 @@ def test_heartbeats_come_at_ten_hertz_while_idle(virtual_board):
 def test_trial_start_without_a_gait_since_the_last_result_answers_no_gait(virtual_board):
     pc, _ = virtual_board()
     start_trial(pc, 1, params=None)
-    assert listen(pc, 1, 2.0).result.status == TrialStatus.NO_GAIT
+    refused = listen(pc, 1, 2.0)
+    assert refused.result.status == TrialStatus.NO_GAIT and refused.sim_truths == []  # nothing ran: no truth to tell
     start_trial(pc, 2)
-    assert listen(pc, 2, 5.0).result.status == TrialStatus.OK
+    ran = listen(pc, 2, 5.0)
+    assert ran.result.status == TrialStatus.OK and [t.trial_id for t in ran.sim_truths] == [2]
     start_trial(pc, 3, params=None)  # the gait of trial 2 was used up by its result
     assert listen(pc, 3, 2.0).result.status == TrialStatus.NO_GAIT
 
@@ -170,13 +209,14 @@ def test_abort_stops_the_running_trial_and_a_second_start_meanwhile_is_a_bad_req
     assert telemetry, "no telemetry while running"
     start_trial(pc, 22)
     refused = listen(pc, 22, 1.0)
-    assert refused.result.status == TrialStatus.BAD_REQUEST
+    assert refused.result.status == TrialStatus.BAD_REQUEST and refused.sim_truths == []
 
     pc.send(contract.encode_abort(999))  # not the running trial: ignored
     pc.send(contract.encode_abort(21))
     heard = listen(pc, 21, 1.0)
     assert heard.result is not None and heard.result.status == TrialStatus.ABORTED
     assert heard.wall_s < 0.5
+    assert [t.trial_id for t in heard.sim_truths] == [21]  # the truth of what ran until the abort
     last_sample = (telemetry + refused.telemetry + heard.telemetry)[-1].sample_index
     assert last_sample < 0.2 * 10.0 * contract.TELEMETRY_RATE_HZ  # stopped after ~0.3 s of 10, not run out
     quiet = listen(pc, None, 0.25)
@@ -190,6 +230,7 @@ def test_an_abort_is_answered_at_once_even_while_positioning_and_the_next_trial_
     pc.send(contract.encode_abort(61))
     heard = listen(pc, 61, 1.0)
     assert heard.result.status == TrialStatus.ABORTED and heard.result.distance_m == 0.0
+    assert heard.sim_truths == [SimTruth(61, 0.0, 0.0)]  # nothing timed yet
     assert heard.wall_s < 0.1
     start_trial(pc, 62, duration_s=0.2)  # no waiting for the aborted simulation to unwind
     assert listen(pc, 62, 3.0).result.status == TrialStatus.OK
@@ -199,7 +240,7 @@ def test_the_result_of_a_dropped_trial_never_comes_and_the_next_trial_is_answere
     pc, _ = virtual_board(drop_result_of={1})
     start_trial(pc, 31)
     heard = listen(pc, 31, 0.8)
-    assert heard.result is None
+    assert heard.result is None and heard.sim_truths == []  # the truth is dropped with the result
     assert heard.statuses[-1].state == BoardState.DONE and heard.statuses[-1].trial_id_low == 31
     start_trial(pc, 32)
     assert listen(pc, 32, 5.0).result.status == TrialStatus.OK
@@ -209,7 +250,7 @@ def test_a_motor_fault_ends_the_trial_and_shows_in_the_heartbeat_until_the_next_
     pc, _ = virtual_board(motor_fault=MotorFaultPlan(after_s=0.4, trial_number=1, motor=Fault.MOTOR_HR))
     start_trial(pc, 41)
     heard = listen(pc, 41, 5.0)
-    assert heard.result.status == TrialStatus.MOTOR_FAULT
+    assert heard.result.status == TrialStatus.MOTOR_FAULT and [t.trial_id for t in heard.sim_truths] == [41]
     assert len(heard.telemetry) == pytest.approx(0.4 * contract.TELEMETRY_RATE_HZ, abs=1)
     status = listen(pc, None, 0.15).statuses[-1]
     assert status.state == BoardState.FAULT and status.faults == Fault.MOTOR_HR

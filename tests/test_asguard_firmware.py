@@ -139,6 +139,19 @@ def test_the_c_codec_unpacks_and_refuses_frames_as_the_python_codec(vectors, c_l
     assert kinds == {"unknown_id", "wrong_dlc", "corrupt"}
 
 
+def test_sim_truth_round_trips_through_the_c_codec_and_both_ground_truths_saturate_as_in_python(harness):
+    cases = [(7, 12.34, 0.02), (2**32 - 1, 700.0, -1.0), (0, 655.355, 0.005)]
+    packed = run_harness(harness, [f"pack_sim_truth {i} {av.number(com)} {av.number(imu)}" for i, com, imu in cases])
+    assert packed == [f"pack {bytes(contract.encode_sim_truth(*case).data).hex()}" for case in cases]
+    frame_id = contract.dbc_message("SIM_TRUTH").frame_id
+    unpacked = run_harness(harness, [f"unpack {frame_id} 8 {line.split()[1]}" for line in packed])
+    python = [contract.decode(contract.encode_sim_truth(*case)) for case in cases]
+    assert all(line.startswith("unpack SIM_TRUTH ") for line in unpacked), unpacked
+    assert [[float(word) for word in line.split()[2:]] for line in unpacked] == [[d.trial_id, d.com_deviation_mm, d.imu_point_deviation_mm] for d in python]
+    assert [(d.com_deviation_mm, d.imu_point_deviation_mm) for d in python[1:]] == [(655.35, 0.0), (655.35, 0.0)]  # clipped, not refused
+    assert run_harness(harness, ["pack_sim_truth 1 nan 0.0", "pack_sim_truth 1 0.0 inf"]) == ["pack error not_finite"] * 2
+
+
 # -- the float build ---------------------------------------------------------------
 
 FLOAT_REL_TOL = {"contact": 1e-5, "angles": 1e-3, "filter": 1e-4, "gain": 1e-5}

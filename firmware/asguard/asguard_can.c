@@ -40,6 +40,9 @@ static const asguard_can_signal IMU_TELEMETRY__TRIAL_ID_LOW =       {0, 16, fals
 static const asguard_can_signal IMU_TELEMETRY__SAMPLE_INDEX =      {16, 16, false, 1.0,                   0.0,      65535.0,      REJECT};
 static const asguard_can_signal IMU_TELEMETRY__VERTICAL_ACCELERATION = {32, 16, true, 0.004,              -131.072, 131.068,      SATURATE};
 static const asguard_can_signal IMU_TELEMETRY__ROLL_ANGLE =        {48, 16, true,  0.0001,                -3.2768,  3.2767,       SATURATE};
+static const asguard_can_signal SIM_TRUTH__TRIAL_ID =               {0, 32, false, 1.0,                   0.0,      4294967295.0, REJECT};
+static const asguard_can_signal SIM_TRUTH__COM_DEVIATION =         {32, 16, false, 0.01,                  0.0,      655.35,       SATURATE};
+static const asguard_can_signal SIM_TRUTH__IMU_POINT_DEVIATION =   {48, 16, false, 0.01,                  0.0,      655.35,       SATURATE};
 static const asguard_can_signal BOARD_STATUS__STATE =               {0, 3,  false, 1.0,                   0.0,      4.0,          REJECT};
 static const asguard_can_signal BOARD_STATUS__FAULT_BITS =          {8, 8,  false, 1.0,                   0.0,      255.0,        REJECT};
 static const asguard_can_signal BOARD_STATUS__BATTERY =            {16, 16, false, 0.001,                 0.0,      65.535,       SATURATE};
@@ -191,6 +194,16 @@ asguard_can_error asguard_pack_board_status(const asguard_board_status *message,
     return ASGUARD_CAN_OK;
 }
 
+asguard_can_error asguard_pack_sim_truth(const asguard_sim_truth *message, uint8_t data[8])
+{
+    uint64_t frame = 0;
+    PUT(SIM_TRUTH__TRIAL_ID, message->trial_id);
+    PUT(SIM_TRUTH__COM_DEVIATION, message->com_deviation_mm);
+    PUT(SIM_TRUTH__IMU_POINT_DEVIATION, message->imu_point_deviation_mm);
+    store(frame, data);
+    return ASGUARD_CAN_OK;
+}
+
 /* Unpack helpers: a raw value outside its range makes the whole frame corrupt. */
 #define GET_REAL(signal, target)                   \
     do {                                           \
@@ -259,6 +272,14 @@ static asguard_can_error unpack_board_status(uint64_t frame, asguard_board_statu
     return ASGUARD_CAN_OK;
 }
 
+static asguard_can_error unpack_sim_truth(uint64_t frame, asguard_sim_truth *message)
+{
+    GET_INTEGER(SIM_TRUTH__TRIAL_ID, message->trial_id, uint32_t);
+    GET_REAL(SIM_TRUTH__COM_DEVIATION, message->com_deviation_mm);
+    GET_REAL(SIM_TRUTH__IMU_POINT_DEVIATION, message->imu_point_deviation_mm);
+    return ASGUARD_CAN_OK;
+}
+
 asguard_can_error asguard_can_unpack(uint32_t id, const uint8_t *data, uint8_t dlc, asguard_can_message *message)
 {
     uint64_t frame;
@@ -269,6 +290,7 @@ asguard_can_error asguard_can_unpack(uint32_t id, const uint8_t *data, uint8_t d
     case ASGUARD_CAN_ID_TRIAL_RESULT:
     case ASGUARD_CAN_ID_IMU_TELEMETRY:
     case ASGUARD_CAN_ID_BOARD_STATUS:
+    case ASGUARD_CAN_ID_SIM_TRUTH:
         break;
     default:
         return ASGUARD_CAN_UNKNOWN_ID;
@@ -289,6 +311,8 @@ asguard_can_error asguard_can_unpack(uint32_t id, const uint8_t *data, uint8_t d
         return unpack_trial_result(frame, &message->as.trial_result);
     case ASGUARD_CAN_ID_IMU_TELEMETRY:
         return unpack_imu_telemetry(frame, &message->as.imu_telemetry);
+    case ASGUARD_CAN_ID_SIM_TRUTH:
+        return unpack_sim_truth(frame, &message->as.sim_truth);
     default:
         return unpack_board_status(frame, &message->as.board_status);
     }

@@ -26,6 +26,7 @@
 #define ASGUARD_CAN_ID_TRIAL_ABORT 0x102u   /* EVOHIL -> ASGUARD */
 #define ASGUARD_CAN_ID_TRIAL_RESULT 0x200u  /* ASGUARD -> EVOHIL, one per TRIAL_START */
 #define ASGUARD_CAN_ID_IMU_TELEMETRY 0x201u /* ASGUARD -> EVOHIL, 250 Hz while running, optional */
+#define ASGUARD_CAN_ID_SIM_TRUTH 0x2F0u     /* ASGUARD -> EVOHIL, simulators only: never sent by a real board */
 #define ASGUARD_CAN_ID_BOARD_STATUS 0x300u  /* ASGUARD -> EVOHIL, 10 Hz heartbeat */
 
 #define ASGUARD_TELEMETRY_PERIOD_MS 4u
@@ -106,6 +107,13 @@ typedef struct {
     uint32_t elapsed_ms;  /* saturates at 65535 */
 } asguard_board_status;
 
+/* Only a simulated board knows the truth; the codec has it so a simulator in C speaks the whole DBC. */
+typedef struct {
+    uint32_t trial_id;
+    double com_deviation_mm;       /* ground truth, whole-robot COM; saturates at 0..655.35 */
+    double imu_point_deviation_mm; /* ground truth at the IMU's mounting point; saturates at 0..655.35 */
+} asguard_sim_truth;
+
 /* A decoded frame: id says which member is valid. */
 typedef struct {
     uint32_t id;
@@ -116,6 +124,7 @@ typedef struct {
         asguard_trial_result trial_result;
         asguard_imu_telemetry imu_telemetry;
         asguard_board_status board_status;
+        asguard_sim_truth sim_truth;
     } as;
 } asguard_can_message;
 
@@ -126,6 +135,7 @@ asguard_can_error asguard_pack_trial_abort(const asguard_trial_abort *message, u
 asguard_can_error asguard_pack_trial_result(const asguard_trial_result *message, uint8_t data[8]);
 asguard_can_error asguard_pack_imu_telemetry(const asguard_imu_telemetry *message, uint8_t data[8]);
 asguard_can_error asguard_pack_board_status(const asguard_board_status *message, uint8_t data[8]);
+asguard_can_error asguard_pack_sim_truth(const asguard_sim_truth *message, uint8_t data[8]);
 
 /* Unpack a received frame of any id of the contract.  id is the 11-bit id of a standard
  * data frame: let the CAN driver drop extended, remote and error frames first. */

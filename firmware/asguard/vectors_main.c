@@ -18,6 +18,7 @@
  *   pack_result ID DISTANCE DEVIATION STATUS
  *   pack_telemetry ID_LOW INDEX ACCELERATION ROLL
  *   pack_status STATE FAULTS BATTERY ID_LOW ELAPSED_MS
+ *   pack_sim_truth ID COM_DEVIATION IMU_POINT_DEVIATION
  *                                        -> pack HEX16 | pack error NAME
  *   unpack ID DLC HEX|-                  -> unpack NAME FIELD... (struct order) | unpack error NAME
  */
@@ -65,6 +66,7 @@ static void run_constants(void)
     CONSTANT(ASGUARD_CAN_ID_TRIAL_RESULT);
     CONSTANT(ASGUARD_CAN_ID_IMU_TELEMETRY);
     CONSTANT(ASGUARD_CAN_ID_BOARD_STATUS);
+    CONSTANT(ASGUARD_CAN_ID_SIM_TRUTH);
     CONSTANT(ASGUARD_TELEMETRY_PERIOD_MS);
     CONSTANT(ASGUARD_STATUS_PERIOD_MS);
     CONSTANT(ASGUARD_FITNESS_MODE_DISTANCE);
@@ -259,6 +261,12 @@ static void run_pack(const char *command)
         message.vertical_acceleration = read_double();
         message.roll_angle = read_double();
         error = asguard_pack_imu_telemetry(&message, data);
+    } else if (strcmp(command, "pack_sim_truth") == 0) {
+        asguard_sim_truth message;
+        message.trial_id = (uint32_t)read_unsigned();
+        message.com_deviation_mm = read_double();
+        message.imu_point_deviation_mm = read_double();
+        error = asguard_pack_sim_truth(&message, data);
     } else {
         asguard_board_status message;
         message.state = (uint8_t)read_unsigned();
@@ -299,6 +307,10 @@ static void print_unpacked(const asguard_can_message *message)
         printf("unpack IMU_TELEMETRY %lu %lu %.17g %.17g\n", (unsigned long)message->as.imu_telemetry.trial_id_low,
                (unsigned long)message->as.imu_telemetry.sample_index, message->as.imu_telemetry.vertical_acceleration,
                message->as.imu_telemetry.roll_angle);
+        break;
+    case ASGUARD_CAN_ID_SIM_TRUTH:
+        printf("unpack SIM_TRUTH %lu %.17g %.17g\n", (unsigned long)message->as.sim_truth.trial_id,
+               message->as.sim_truth.com_deviation_mm, message->as.sim_truth.imu_point_deviation_mm);
         break;
     default:
         printf("unpack BOARD_STATUS %lu %lu %.17g %lu %lu\n", (unsigned long)message->as.board_status.state,

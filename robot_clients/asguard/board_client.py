@@ -7,7 +7,8 @@ genomes, leases or the server.  It talks to any python-can bus; which one
 (socketcan, slcan, virtual) is the caller's configuration.
 
 Sequence: GAIT_PARAMS, TRIAL_START; then BOARD_STATUS heartbeats (10 Hz),
-optional IMU_TELEMETRY (250 Hz) and one TRIAL_RESULT with the trial id.
+optional IMU_TELEMETRY (250 Hz) and one TRIAL_RESULT with the trial id;
+an emulated board sends SIM_TRUTH (its ground truth) just before that result.
 Everything that is not that result before the deadline is a failure with a
 reason: a board that falls silent (no heartbeat), a fault bit, an error frame
 on the bus, a send that fails, a result that never comes.
@@ -23,7 +24,7 @@ from dataclasses import dataclass, field
 import can
 
 from robot_clients.asguard import contract
-from robot_clients.asguard.contract import BoardState, BoardStatus, ContractError, Fault, ImuTelemetry, TrialResult, TrialStatus
+from robot_clients.asguard.contract import BoardState, BoardStatus, ContractError, Fault, ImuTelemetry, SimTruth, TrialResult, TrialStatus
 
 RECEIVE_SLICE_S = 0.05  # how long one recv() may block: abort and deadlines are checked this often
 ABORT_ACK_TIMEOUT_S = 2.0  # a board stops within one control chunk; this is generous
@@ -51,6 +52,7 @@ class TrialFrames:
     statuses: int = 0
     undecodable_frames: int = 0
     seconds: float = 0.0  # wall time from TRIAL_START to TRIAL_RESULT
+    sim_truth: SimTruth | None = None  # an emulated board's ground truth; a real board sends none
 
 
 class BoardClient:
@@ -61,14 +63,15 @@ class BoardClient:
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self._clock = clock
 
-    def wait_for_status(self, timeout_s: float) -> BoardStatus:
-        """The board's next heartbeat; BoardTrialError if it says nothing for timeout_s."""
+    def wait_for_status(self, timeout_s: float, lost: bool = False) -> BoardStatus:
+        """The board's next heartbeat; BoardTrialError (BoardLost if ``lost``) if it says nothing for timeout_s."""
         deadline = self._clock() + timeout_s
         while (left := deadline - self._clock()) > 0:
             message = self._decoded(self._receive(min(left, RECEIVE_SLICE_S)))
             if isinstance(message, BoardStatus):
                 return message
-        raise BoardTrialError(f"no BOARD_STATUS heartbeat from the board within {timeout_s:g} s (is it powered, on this bus, at {contract.BITRATE} bit/s?)")
+        error = BoardLost if lost else BoardTrialError
+        raise error(f"no BOARD_STATUS heartbeat from the board within {timeout_s:g} s (is it powered, on this bus, at {contract.BITRATE} bit/s?)")
 
     def run_trial(
         self,
@@ -81,38 +84,66 @@ class BoardClient:
         abort: threading.Event,
         on_status: Callable[[BoardStatus], None] | None = None,
     ) -> TrialFrames:
-        """Download, start, wait.  Returns the frames of an OK trial; raises BoardTrialError otherwise."""
-        self._drain()
+        """Download, start, wait.  Returns the frames of a trusted trial; raises BoardTrialError otherwise.
+
+        ``trial_id`` is the id on the wire; the backend passes the lease id,
+        which differs for every attempt, so a late frame of an earlier
+        attempt can never count for this one.  Whatever goes wrong after
+        TRIAL_START, the board is told to stop (TRIAL_ABORT) before this
+        returns: a board left running would refuse the next trial.
+        """
+        self._wait_until_idle(duration_s + result_margin_s)
         self._send(contract.encode_gait(gait_params))
         self._send(contract.encode_trial_start(trial_id, duration_s, fitness_mode, omega_max))
+        try:
+            return self._await_result(trial_id, duration_s, result_margin_s, abort, on_status)
+        except BoardLost:
+            raise  # nobody is listening: an abort would only fail again
+        except BoardTrialError:
+            self._abort(trial_id)
+            raise
+
+    def _wait_until_idle(self, timeout_s: float) -> None:
+        """Before a trial: a board still running one (an earlier daemon's, or one that outran its deadline) is let finish."""
+        self._drain()
+        deadline = self._clock() + timeout_s
+        while True:
+            status = self.wait_for_status(self.heartbeat_timeout_s, lost=True)
+            if status.state not in (BoardState.POSITIONING, BoardState.RUNNING):
+                return
+            if self._clock() > deadline:
+                raise BoardLost(f"the board has been busy with another trial (CAN id low bits {status.trial_id_low}) for {timeout_s:g} s; it does not stop")
+
+    def _await_result(self, trial_id, duration_s, result_margin_s, abort, on_status) -> TrialFrames:
         started = self._clock()
         deadline = started + duration_s + result_margin_s
         low = contract.trial_id_low(trial_id)
         telemetry: list[ImuTelemetry] = []
+        sim_truth: SimTruth | None = None
         last_status: BoardStatus | None = None
         statuses = undecodable = 0
-        last_heard = started
+        last_heartbeat = started  # only the board's own heartbeat counts: other nodes may go on talking when it dies
         while True:
             now = self._clock()
             if abort.is_set():
                 self._abort(trial_id)
                 raise BoardTrialAborted("trial aborted on request; TRIAL_ABORT sent to the board")
             if now > deadline:
-                raise BoardTrialError(f"no TRIAL_RESULT for trial {trial_id} within {duration_s + result_margin_s:g} s of TRIAL_START")
-            if now - last_heard > self.heartbeat_timeout_s:
-                raise BoardLost(f"the board fell silent: no frame for {now - last_heard:.1f} s during trial {trial_id}")
+                raise BoardTrialError(f"no TRIAL_RESULT for CAN trial id {trial_id} within {duration_s + result_margin_s:g} s of TRIAL_START")
+            if now - last_heartbeat > self.heartbeat_timeout_s:
+                raise BoardLost(f"the board fell silent: no heartbeat for {now - last_heartbeat:.1f} s during CAN trial id {trial_id}")
             frame = self._receive(RECEIVE_SLICE_S)
             if frame is None:
                 continue
-            last_heard = self._clock()
             if frame.is_error_frame:
-                raise BoardTrialError(f"CAN error frame on the bus during trial {trial_id} (wiring, termination or bitrate)")
+                raise BoardTrialError(f"CAN error frame on the bus during CAN trial id {trial_id} (wiring, termination or bitrate)")
             try:
                 message = contract.decode(frame)
             except ContractError:
                 undecodable += 1  # another node's traffic, or noise: not ours to act on
                 continue
             if isinstance(message, BoardStatus):
+                last_heartbeat = self._clock()
                 statuses += 1
                 last_status = message
                 if message.trial_id_low == low:  # a heartbeat queued before this trial still shows the last one's fault
@@ -121,10 +152,13 @@ class BoardClient:
                     on_status(message)
             elif isinstance(message, ImuTelemetry) and message.trial_id_low == low:
                 telemetry.append(message)
+            elif isinstance(message, SimTruth) and message.trial_id == trial_id:
+                sim_truth = message  # it comes before the result
             elif isinstance(message, TrialResult) and message.trial_id == trial_id:
-                if message.status != TrialStatus.OK:
-                    raise BoardTrialError(f"the board ended trial {trial_id} with status {message.status.name}")
-                return TrialFrames(message, telemetry, last_status, statuses, undecodable, self._clock() - started)
+                # FALLEN is a measurement of the gait (the same gait falls again), not a fault to retry.
+                if message.status not in (TrialStatus.OK, TrialStatus.FALLEN):
+                    raise BoardTrialError(f"the board ended CAN trial id {trial_id} with status {message.status.name}")
+                return TrialFrames(message, telemetry, last_status, statuses, undecodable, self._clock() - started, sim_truth)
 
     def _abort(self, trial_id: int) -> None:
         """TRIAL_ABORT, then wait a moment for the board's ABORTED result: the next TRIAL_START must find it idle."""

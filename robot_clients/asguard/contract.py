@@ -11,9 +11,10 @@ Range handling, the same in Python and C:
 * A value outside the signal's ``[minimum, maximum]`` is refused -- except
   on signals with the DBC attribute ``EvohilSaturating`` = 1, the board's
   measurements (distance, deviation, acceleration, roll, battery, elapsed
-  time), which are clipped to their range as an ADC clips: a board must
-  report something, and the clipped deviation is the worst one the frame
-  can carry.  The PC's commands are never clipped.
+  time, and an emulated board's ground truths in SIM_TRUTH), which are
+  clipped to their range as an ADC clips: a board must report something,
+  and the clipped deviation is the worst one the frame can carry.  The PC's
+  commands are never clipped.
 * raw = round(value / factor), ties to even (Python's ``round``, C's ``rint``).
 * Decoding refuses an unknown id, a DLC other than 8, and a raw value outside
   the signal's range (a status of 7, a duration of 0 ms: a corrupted frame).
@@ -266,8 +267,25 @@ class BoardStatus(_Record):
         return self.elapsed_ms / 1000.0
 
 
-Record = Union[TrialStart, GaitParams, TrialAbort, TrialResult, ImuTelemetry, BoardStatus]
-RECORD_TYPES: dict[str, type[_Record]] = {cls.MESSAGE: cls for cls in (TrialStart, GaitParams, TrialAbort, TrialResult, ImuTelemetry, BoardStatus)}
+@dataclass(frozen=True)
+class SimTruth(_Record):
+    """ASGUARD -> EVOHIL, simulators only: the ground truth of a trial, just before its TRIAL_RESULT.
+
+    A real board never sends it; an emulator does, so the IMU's estimate
+    (TrialResult.vertical_deviation_mm) can be compared with the truth.
+    """
+
+    MESSAGE: ClassVar[str] = "SIM_TRUTH"
+    RENAMED: ClassVar[dict[str, str]] = {"com_deviation_mm": "com_deviation", "imu_point_deviation_mm": "imu_point_deviation"}
+    trial_id: int
+    com_deviation_mm: float  # seed eq. 2.5 on the whole robot's centre of mass
+    imu_point_deviation_mm: float  # the same at the IMU's mounting point: what the board's estimate estimates
+
+
+Record = Union[TrialStart, GaitParams, TrialAbort, TrialResult, ImuTelemetry, BoardStatus, SimTruth]
+RECORD_TYPES: dict[str, type[_Record]] = {
+    cls.MESSAGE: cls for cls in (TrialStart, GaitParams, TrialAbort, TrialResult, ImuTelemetry, BoardStatus, SimTruth)
+}
 
 
 def record_mismatches(db: Database) -> list[str]:
@@ -386,6 +404,16 @@ def _milliseconds(seconds: Any) -> int:
     return round(seconds * 1000)
 
 
+def is_at_limit(result: TrialResult, field: str) -> bool:
+    """A TRIAL_RESULT measurement at its signal's range limit: the board may have clipped it (saturating signals).
+
+    A limit of 0 does not count: a deviation of 0 is carried exactly.
+    """
+    signal = dbc_message("TRIAL_RESULT").get_signal_by_name(TrialResult.signal_of(field))
+    value, half_step = getattr(result, field), 0.5 * signal.scale
+    return value >= signal.maximum - half_step or (signal.minimum != 0 and value <= signal.minimum + half_step)
+
+
 def trial_id_low(trial_id: int) -> int:
     """The low bits of a trial id that IMU_TELEMETRY and BOARD_STATUS carry."""
     if isinstance(trial_id, bool) or not isinstance(trial_id, numbers.Integral) or not 0 <= trial_id <= 0xFFFFFFFF:
@@ -429,6 +457,11 @@ def encode_status(state: BoardState | int, faults: Fault | int, battery_v: float
     return encode(BoardStatus(_as_enum(BoardState, state, "state"), Fault(faults), battery_v, trial_id_low(trial_id), elapsed_ms))
 
 
+def encode_sim_truth(trial_id: int, com_deviation_mm: float, imu_point_deviation_mm: float) -> can.Message:
+    """SIM_TRUTH (emulated boards only); both deviations in mm, clipped to their ranges."""
+    return encode(SimTruth(trial_id, com_deviation_mm, imu_point_deviation_mm))
+
+
 # -- link overhead --------------------------------------------------------------
 
 
@@ -467,6 +500,7 @@ __all__ = [
     "GaitParams",
     "ImuTelemetry",
     "Record",
+    "SimTruth",
     "TrialAbort",
     "TrialResult",
     "TrialStart",
@@ -477,6 +511,7 @@ __all__ = [
     "encode_abort",
     "encode_gait",
     "encode_result",
+    "encode_sim_truth",
     "encode_status",
     "encode_telemetry",
     "encode_trial_start",

@@ -26,8 +26,10 @@ the result (robot_clients/asguard/board_client.py).  The fitness is the
 board's own figure for the run's experiment (distance or vertical
 deviation); when telemetry was streamed, the deviation recomputed from it
 through the same filter chain (robot_kinds/asguard_imu.py) is reported
-beside it in ``raw``.  A board fault, a silent board, a lost result or a bus
-error fails the trial with the reason, and the server re-queues it.
+beside it in ``raw``; so is an emulated board's ground truth (SIM_TRUTH), as
+``sim_com_deviation_mm`` and ``sim_imu_point_deviation_mm``.  A board fault,
+a silent board, a lost result or a bus error fails the trial with the
+reason, and the server re-queues it.
 """
 
 from __future__ import annotations
@@ -89,17 +91,23 @@ class AsguardCanBackend(RobotBackend):
         if self._board is None:
             raise TrialFailed("the CAN bus is not open (connect() was not called or failed)")
         kind = asguard_gait.KIND
-        options = kind.parse_options(trial.kind_options)
-        gait = kind.gait(trial.genome, options)
-        if not 0 <= trial.trial_id < TRIAL_ID_LIMIT:
-            raise TrialFailed(f"trial id {trial.trial_id} does not fit the contract's 32 bits")
+        try:
+            options = kind.parse_options(trial.kind_options)
+            gait = kind.gait(trial.genome, options)
+        except ValueError as error:  # GenomeError too: the server validates genomes, so this is a server bug or a tampered lease
+            raise TrialFailed(f"the lease is not a valid {kind.name} trial: {error}") from error
+        # The lease id goes on the wire, not the trial id: each attempt has its own, so a late
+        # frame of an earlier attempt of the same trial can never be taken for this one.
+        wire_id = trial.lease_id
+        if not 0 <= wire_id < TRIAL_ID_LIMIT:
+            raise TrialFailed(f"lease id {wire_id} does not fit the contract's 32-bit trial id")
         mode = contract.FitnessMode.DISTANCE if options["experiment"] == asguard_gait.Experiment.DISTANCE else contract.FitnessMode.VERTICAL
 
         def on_status(status: contract.BoardStatus) -> None:
             progress(status.elapsed_s, {"battery_v": round(status.battery_v, 3), "board_state": status.state.name})
 
         try:
-            frames = self._board.run_trial(trial.trial_id, gait.params, trial.trial_seconds, mode, gait.omega_max,
+            frames = self._board.run_trial(wire_id, gait.params, trial.trial_seconds, mode, gait.omega_max,
                                            self.result_margin_s, abort, on_status)
         except BoardTrialAborted as error:
             raise TrialAborted(str(error)) from error
@@ -110,7 +118,11 @@ class AsguardCanBackend(RobotBackend):
         except contract.ContractError as error:  # a gait or length the contract cannot carry
             raise TrialFailed(f"cannot send this trial over CAN: {error}") from error
         raw = self._raw_report(frames, gait, trial.trial_seconds)
-        return TrialOutcome(fitness=raw[kind.fitness_name(options)], raw=raw)
+        fitness_key = kind.fitness_name(options)
+        if contract.is_at_limit(frames.result, fitness_key):
+            # The frame clipped the measurement: the gait did at least this well, or this badly, but not this.
+            raise TrialFailed(f"the board's {fitness_key} {raw[fitness_key]} is at the CAN signal's limit: the true value is not known")
+        return TrialOutcome(fitness=raw[fitness_key], raw=raw)
 
     def _raw_report(self, frames: TrialFrames, gait: asguard_gait.Gait, trial_seconds: float) -> dict[str, Any]:
         raw: dict[str, Any] = {
@@ -120,19 +132,28 @@ class AsguardCanBackend(RobotBackend):
             "omega_max": round(gait.omega_max, 4),
             "trial_wall_s": round(frames.seconds, 3),
             "heartbeats": frames.statuses,
+            "can_trial_id": frames.result.trial_id,
         }
+        if frames.result.status == contract.TrialStatus.FALLEN:
+            raw["fallen"] = True
         if frames.last_status is not None:
             raw["battery_v"] = round(frames.last_status.battery_v, 3)
         if frames.undecodable_frames:
             raw["undecodable_frames"] = frames.undecodable_frames
+        if frames.sim_truth is not None:  # only an emulated board knows it
+            raw["sim_com_deviation_mm"] = frames.sim_truth.com_deviation_mm
+            raw["sim_imu_point_deviation_mm"] = frames.sim_truth.imu_point_deviation_mm
         if frames.telemetry:
             raw.update(recompute_deviation(frames.telemetry, gait, trial_seconds, self.telemetry_gap_tolerance))
         return raw
 
     def close(self) -> None:
-        if self._bus is not None:
-            self._bus.shutdown()
-        self._bus = self._board = None
+        bus, self._bus, self._board = self._bus, None, None
+        if bus is not None:
+            try:
+                bus.shutdown()
+            except (can.CanError, OSError):
+                pass  # a dead link (pty gone, adapter unplugged) cannot be closed politely; it is closed anyway
 
 
 def open_bus(interface: str | None, channel: str | None, bitrate: int) -> can.BusABC:

@@ -22,6 +22,10 @@ contract (asguard.dbc) says:
   counts 250 Hz frames), paced at ``realtime_factor`` simulated seconds per wall
   second (0: as fast as the CPU goes), and ends in TRIAL_RESULT OK or FALLEN
   with the distance and the IMU's estimate of the vertical deviation;
+* just before the TRIAL_RESULT of every trial that ran (OK, FALLEN,
+  MOTOR_FAULT, ABORTED; not a refusal), SIM_TRUTH: the ground-truth
+  deviation of the whole robot's COM and of the IMU's mounting point, which
+  only a simulator knows (``sim_truth=False``: none, as a real board);
 * TRIAL_ABORT with the running trial's id stops it: TRIAL_RESULT ABORTED
   at once (even while positioning), with what was measured up to the last
   chunk; the next TRIAL_START may follow straight away;
@@ -34,9 +38,10 @@ trial repeated under the same id repeats bit for bit and
 
 Fault injection (tests, ``evohil sim asguard``): ``drop_result_of`` trial
 numbers (1-based, counting the trials the board runs) lose their
-TRIAL_RESULT; ``motor_fault`` stops one trial after some simulated seconds
-with MOTOR_FAULT, the motor's fault bit and state FAULT until the next
-TRIAL_START re-initialises the drivers; ``telemetry=False`` streams none.
+TRIAL_RESULT and SIM_TRUTH; ``motor_fault`` stops one trial after some
+simulated seconds with MOTOR_FAULT, the motor's fault bit and state FAULT
+until the next TRIAL_START re-initialises the drivers; ``telemetry=False``
+streams none.
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ from robot_clients.asguard import contract
 from robot_clients.asguard.contract import BoardState, ContractError, Fault, GaitParams, TrialAbort, TrialStart, TrialStatus
 from robot_kinds.asguard_gait import Gait
 
-from .rover import DROP_SETTLE_SECONDS, RoverSettings, RoverSimulation
+from .rover import DROP_SETTLE_SECONDS, RoverSettings, RoverSimulation, RoverTrial
 
 log = logging.getLogger(__name__)
 
@@ -96,6 +101,7 @@ class Battery:
 class BoardSettings:
     realtime_factor: float = 0.0  # simulated seconds per wall second; 0 = as fast as possible
     telemetry: bool = True
+    sim_truth: bool = True  # SIM_TRUTH before each result: the simulator's ground truth, which no real board sends
     seed: int = 0
     drop_result_of: frozenset[int] = frozenset()
     motor_fault: MotorFaultPlan | None = None
@@ -127,13 +133,19 @@ class _Snapshot:
     trials_run: int = 0
 
 
+def _nothing_measured() -> RoverTrial:
+    """A trial's figures before its first chunk has run (an abort while positioning)."""
+    return RoverTrial(distance_m=0.0, com_deviation_mm=0.0, imu_point_deviation_mm=0.0, imu_deviation_mm=0.0, fallen=False,
+                      seconds=0.0, com_heights=None, telemetry=None)
+
+
 @dataclass
 class _Trial:
     start: TrialStart
     gait: Gait
     number: int  # 1-based count of trials this board ran
     abort: threading.Event = field(default_factory=threading.Event)
-    measured: tuple[float, float] = (0.0, 0.0)  # distance m, deviation mm after the last chunk (for an abort)
+    measured: RoverTrial = field(default_factory=_nothing_measured)  # after the last chunk (for an abort)
     ended: bool = False  # its result is decided (sent or dropped); guarded by the board's lock
 
 
@@ -260,7 +272,7 @@ class BoardEmulator:
             log.info("board: TRIAL_ABORT for %d, which is not running", message.trial_id)
             return
         trial.abort.set()
-        self._end_trial(trial, TrialStatus.ABORTED, *trial.measured, BoardState.DONE, Fault(0))
+        self._end_trial(trial, TrialStatus.ABORTED, trial.measured, BoardState.DONE, Fault(0))
 
     _HANDLERS: dict[type, Callable[["BoardEmulator", object], None]] = {
         GaitParams: _on_gait,
@@ -297,7 +309,7 @@ class BoardEmulator:
                 self._run(trial)
             except Exception:  # a crashed trial must not kill the board: report and go on
                 log.exception("board: trial %d failed", trial.start.trial_id)
-                self._end_trial(trial, TrialStatus.MOTOR_FAULT, *trial.measured, BoardState.FAULT, Fault(0))
+                self._end_trial(trial, TrialStatus.MOTOR_FAULT, trial.measured, BoardState.FAULT, Fault(0))
 
     def _run(self, trial: _Trial) -> None:
         pacer = _Pacer(self.settings.realtime_factor, self._clock, trial.abort)
@@ -314,7 +326,7 @@ class BoardEmulator:
             status = TrialStatus.FALLEN if outcome.fallen else TrialStatus.OK
         faulted = status == TrialStatus.MOTOR_FAULT
         motor = self.settings.motor_fault.motor if faulted and self.settings.motor_fault else Fault(0)
-        self._end_trial(trial, status, outcome.distance_m, outcome.imu_deviation_mm, BoardState.FAULT if faulted else BoardState.DONE, motor)
+        self._end_trial(trial, status, outcome, BoardState.FAULT if faulted else BoardState.DONE, motor)
 
     def _drive(self, trial: _Trial, simulation: RoverSimulation, pacer: "_Pacer") -> TrialStatus | None:
         """Run the simulation chunk by chunk; the status that cut it short, or None if it ran out."""
@@ -326,8 +338,7 @@ class BoardEmulator:
                 return TrialStatus.MOTOR_FAULT
             step = self.settings.chunk_s if fault_at is None else min(self.settings.chunk_s, fault_at - simulation.elapsed)
             self._stream(trial, simulation.advance(step), pacer)
-            so_far = simulation.result()
-            trial.measured = (so_far.distance_m, so_far.imu_deviation_mm)
+            trial.measured = simulation.result()
             self._update(trial, elapsed_s=simulation.elapsed)
             pacer.wait_until(simulation.elapsed)
         return None
@@ -348,8 +359,11 @@ class BoardEmulator:
         return plan.after_s if plan is not None and plan.trial_number == trial.number else None
 
     # -- the end of a trial (trial thread, or the receive thread for an abort) -------------------
-    def _end_trial(self, trial: _Trial, status: TrialStatus, distance_m: float, deviation_mm: float, state: BoardState, faults: Fault) -> None:
-        """Decide the trial's result once: the first caller wins (an abort races the trial's own end)."""
+    def _end_trial(self, trial: _Trial, status: TrialStatus, measured: RoverTrial, state: BoardState, faults: Fault) -> None:
+        """Decide the trial's result once: the first caller wins (an abort races the trial's own end).
+
+        SIM_TRUTH goes first, so a PC has the truth in hand when the result ends its wait.
+        """
         with self._lock:
             if trial.ended:
                 return
@@ -358,11 +372,15 @@ class BoardEmulator:
                 self._running = None
                 self._snapshot = replace(self._snapshot, state=state, faults=faults)
             self._gait = None  # "no GAIT_PARAMS since the last result" starts now
+        trial_id = trial.start.trial_id
         if trial.number in self.settings.drop_result_of:
-            log.info("board: dropping the result of trial %d (#%d) as asked", trial.start.trial_id, trial.number)
+            log.info("board: dropping the result and the SIM_TRUTH of trial %d (#%d) as asked", trial_id, trial.number)
             return
-        log.info("board: trial %d %s, %.3f m, %.2f mm", trial.start.trial_id, status.name, distance_m, deviation_mm)
-        self._send_result(trial.start.trial_id, status, distance_m, deviation_mm)
+        if self.settings.sim_truth:
+            self._send(contract.encode_sim_truth(trial_id, measured.com_deviation_mm, measured.imu_point_deviation_mm))
+        log.info("board: trial %d %s, %.3f m, %.2f mm (truth: COM %.2f mm, IMU point %.2f mm)", trial_id, status.name,
+                 measured.distance_m, measured.imu_deviation_mm, measured.com_deviation_mm, measured.imu_point_deviation_mm)
+        self._send_result(trial_id, status, measured.distance_m, measured.imu_deviation_mm)
 
     def _update(self, trial: _Trial, **changes: object) -> None:
         """Change the heartbeat's view, if ``trial`` is still the board's current one."""

@@ -32,6 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--realtime-factor", type=float, default=0.0,
                         help="simulated seconds per wall second while a trial runs (default 0: as fast as the CPU allows)")
     parser.add_argument("--no-telemetry", action="store_true", help="send no IMU_TELEMETRY frames")
+    parser.add_argument("--no-sim-truth", action="store_true",
+                        help="send no SIM_TRUTH frames (the simulator's ground truth before each result), as a real board sends none")
     parser.add_argument("--drop-result-of", type=int, nargs="+", default=[], metavar="N",
                         help="lose the TRIAL_RESULT of the board's N-th trial (1-based, trials it ran)")
     parser.add_argument("--motor-fault-after", type=float, metavar="SECONDS",
@@ -50,6 +52,7 @@ def board_settings(args: argparse.Namespace) -> BoardSettings:
     return BoardSettings(
         realtime_factor=args.realtime_factor,
         telemetry=not args.no_telemetry,
+        sim_truth=not args.no_sim_truth,
         seed=args.seed,
         drop_result_of=frozenset(args.drop_result_of),
         motor_fault=fault,
