@@ -2,6 +2,8 @@
 #   EVOHIL_OPERATOR_TOKEN=evo_... docker compose up
 # Register the robots once (evohil robot register sim-1 ...) and put their
 # tokens in SIM1_TOKEN / SIM2_TOKEN.  PostgreSQL arrives with the multi-server issue.
+# An AsGuard-like rover too (board emulator on MuJoCo + its daemon over slcan):
+#   register a robot of kind asguard-gait, then ROVER_TOKEN=evr_... docker compose --profile asguard up
 services:
   server:
     build: .
@@ -40,7 +42,28 @@ services:
       server:
         condition: service_healthy
 
+  sim-rover:
+    build: .
+    profiles: ["asguard"]
+    # The board emulator and the daemon share the container: the emulator's
+    # SLCAN socket is on 127.0.0.1, as a USB adapter is local to its lab PC.
+    entrypoint: ["sh", "-c"]
+    command:
+      - >-
+        evohil sim asguard --tcp 0 > /tmp/board &
+        until [ -s /tmp/board ]; do sleep 0.2; done;
+        exec evohil robot run --server http://server:8000 --backend asguard-can
+        --can-interface slcan --can-channel "$$(head -n 1 /tmp/board)" --no-progress --outbox /outbox
+    environment:
+      EVOHIL_ROBOT_TOKEN: ${ROVER_TOKEN:?register an asguard-gait robot and set ROVER_TOKEN}
+    volumes:
+      - rover-outbox:/outbox
+    depends_on:
+      server:
+        condition: service_healthy
+
 volumes:
   evohil-data:
+  rover-outbox:
   sim1-outbox:
   sim2-outbox:
