@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from evohil.demo import free_port, wait_until_healthy
+from evohil.operator_client import OperatorClient
 
 OPERATOR_TOKEN = "evo_e2e-operator"
 
@@ -81,3 +82,16 @@ def wait_for(predicate, timeout: float, what: str, processes: tuple = ()) -> Non
                 raise AssertionError(f"a process exited with code {process.returncode} while waiting for {what}")
         time.sleep(0.1)
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
+
+
+def restart_server_mid_run(server: ServerProcess, run_id: int, processes: tuple = (), timeout: float = 180) -> tuple[int, dict]:
+    """SIGKILL the server, start it again on the same database, wait for the run to end: (results done at the kill, the run)."""
+    server.kill()
+    at_kill = len(done_results(server.db_path))
+    server.start()
+    client = OperatorClient(server.url, OPERATOR_TOKEN)
+    try:
+        wait_for(lambda: client.run(run_id)["state"] != "running", timeout, "the run to end", processes=processes)
+        return at_kill, client.run(run_id)
+    finally:
+        client.close()

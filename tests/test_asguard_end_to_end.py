@@ -17,7 +17,7 @@ import sys
 import pytest
 
 from evohil.operator_client import OperatorClient
-from processes import OPERATOR_TOKEN, ServerProcess, done_results, start_daemon, wait_for
+from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, start_daemon, wait_for
 from robot_clients.asguard import contract
 from robot_kinds.asguard_gait import KIND, KIND_NAME
 from sim_fallback.asguard.board import trial_seed
@@ -59,13 +59,7 @@ def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_
         daemon = start_daemon(server, token, tmp_path / "outbox", tmp_path / "robot.log", realtime_factor=None, backend="asguard-can",
                               options=("can_interface=slcan", f"can_channel={channel}"))
         wait_for(lambda: len(done_results(server.db_path)) >= 5, 120, "half of the second batch", processes=(daemon, emulator))
-        server.kill()
-        at_kill = len(done_results(server.db_path))
-        server.start()
-        client = OperatorClient(server.url, OPERATOR_TOKEN)
-        wait_for(lambda: client.run(run["id"])["state"] != "running", 180, "the run to end", processes=(daemon, emulator))
-        shown = client.run(run["id"])
-        client.close()
+        at_kill, shown = restart_server_mid_run(server, run["id"], processes=(daemon, emulator))
     finally:
         if daemon is not None:
             daemon.terminate()

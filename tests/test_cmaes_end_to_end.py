@@ -17,7 +17,7 @@ from fastapi.testclient import TestClient
 
 from conftest import Api
 from evohil.operator_client import OperatorClient
-from processes import OPERATOR_TOKEN, ServerProcess, done_results, start_daemon, wait_for
+from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, start_daemon, wait_for
 from robot_kinds.function_nd import to_point
 from server.app import create_app
 from sim_fallback.functions import evaluate
@@ -64,13 +64,7 @@ def test_cmaes_runs_through_the_daemon_and_resumes_after_a_server_sigkill_with_t
         # realtime_factor 4: a 1 s trial takes 0.25 s, so the kill lands inside a batch.
         daemon = start_daemon(server, token, tmp_path / "outbox", tmp_path / "robot.log", realtime_factor=4, backend="sim-function")
         wait_for(lambda: len(done_results(server.db_path)) >= 9, 120, "half of the second batch", processes=(daemon,))
-        server.kill()
-        at_kill = len(done_results(server.db_path))
-        server.start()
-        client = OperatorClient(server.url, OPERATOR_TOKEN)
-        wait_for(lambda: client.run(run["id"])["state"] != "running", 180, "the run to end", processes=(daemon,))
-        shown = client.run(run["id"])
-        client.close()
+        at_kill, shown = restart_server_mid_run(server, run["id"], processes=(daemon,))
     finally:
         if daemon is not None:
             daemon.terminate()
