@@ -7,11 +7,12 @@ CMA-ES wrapper draws it), sigma0 0.5 and the seed's tolerances:
 
 * ``plain`` — a CMA-ES run through the run service and trial queue on a
   SQLite file, one simulated robot (what an operator gets with no surrogate);
-* ``lwr`` and ``lwr_adaptive`` — the same run with the LWR sampling strategy
-  of seed 003 (server/evolution/sampling.py): after a warm-up, only the
-  candidates with the best f̂ + ê get real trials, the rest are told their
-  prediction; ``lwr_adaptive`` grows that number until Kendall's tau between
-  model and truth reaches the target;
+* ``lwr`` (and the variants ``lwr_k2``, ``lwr_k3``, ``lwr_adaptive``) — the
+  same run with the LWR sampling strategy of seed 003
+  (server/evolution/sampling.py): after a warm-up, only the candidates with
+  the best f̂ + ê get real trials (1, 2 or 3 a generation), the rest are told
+  their prediction; ``lwr_adaptive`` grows that number until Kendall's tau
+  between model and truth reaches the target;
 * ``lq_cma`` — ``cma.fmin_lq_surr2``, pycma's lq-CMA-ES (a global
   linear/quadratic model), with bounds [0, 1] and the same budget.
 
@@ -23,7 +24,7 @@ fraction of plain's own.  The simulator is deterministic per gait, so a
 real trial's distance is the genome's true distance: the best measured
 distance is also what re-measuring the reported genome gives.
 
-    python bench/asguard_surrogate.py --json out/asguard_surrogate.json [--seeds 10] [--budget 200]
+    python bench/asguard_surrogate.py --json out/asguard_surrogate.json [--seeds 10] [--first-seed 21] [--budget 200]
 """
 
 from __future__ import annotations
@@ -58,10 +59,12 @@ OPTIONS = KIND.parse_options({"experiment": "distance"})
 CMAES_SETTINGS = {"sigma0": 0.5, "tolfun": 5e-3, "tolx": 5e-3, "max_generations": 500}  # seed 2.2.3
 SURROGATES = {
     "plain": None,
-    # lambda is 9 at N = 7: three real trials a generation after two fully measured ones.
-    "lwr": {"enabled": True, "real_per_generation": 3, "full_real_every": 10, "warmup_samples": 18},
-    # Fewer real trials a generation, full generations more rarely: more of the search on the model.
+    # The recommended setting: after two fully measured generations (lambda is 9 at
+    # N = 7), one real trial a generation, the candidate with the best f^ + e^; every
+    # 20th generation in full.  Chosen on seeds 1-20, checked on 21-30 (docs/benchmarks.md).
+    "lwr": {"enabled": True, "real_per_generation": 1, "full_real_every": 20, "warmup_samples": 18},
     "lwr_k2": {"enabled": True, "real_per_generation": 2, "full_real_every": 20, "warmup_samples": 18},
+    "lwr_k3": {"enabled": True, "real_per_generation": 3, "full_real_every": 10, "warmup_samples": 18},
     "lwr_adaptive": {"enabled": True, "adaptive": True, "adaptive_initial": 2, "adaptive_batch": 1, "tau_target": 0.6,
                      "full_real_every": 10, "warmup_samples": 18},
 }
@@ -208,7 +211,7 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=10)
     parser.add_argument("--first-seed", type=int, default=1, help="seeds are FIRST .. FIRST+SEEDS-1 (a held-out set: 11)")
     parser.add_argument("--budget", type=int, default=200, help="real trials per run")
-    parser.add_argument("--methods", nargs="+", default=[*SURROGATES, "lq_cma"])
+    parser.add_argument("--methods", nargs="+", default=["plain", "lwr", "lwr_k3", "lq_cma"], help=f"of {[*SURROGATES, 'lq_cma']}")
     args = parser.parse_args()
     if "plain" not in args.methods:
         parser.error("plain is the reference: keep it in --methods")
