@@ -199,6 +199,9 @@ class RobotDaemon:
         """One try at getting the robot back; False (after a backoff wait) if it is still gone."""
         try:
             self.backend.close()
+        except Exception as exc:  # a dead link may not close politely; connecting again is what matters
+            log.warning("closing the lost robot's link failed (%s); connecting again anyway", exc)
+        try:
             info = self.backend.connect()
         except Exception as exc:  # the robot is still off, or its cable still out
             self._wait_after_trouble(f"robot still unreachable ({exc}); no trials are leased until it answers")

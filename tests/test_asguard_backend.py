@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import itertools
 import threading
+import time
 
 import can
 import pytest
@@ -220,3 +221,39 @@ def test_closing_a_dead_slcan_link_does_not_raise(tmp_path):
     device.close()  # the adapter is gone: python-can's shutdown cannot write its close command
     robot.close()
     robot.close()  # and again, as the daemon's with-block does
+
+
+def test_a_board_that_dies_just_before_the_deadline_is_lost_not_late(channel):
+    emulator = board(channel, realtime_factor=1.0)
+    with backend(channel, result_margin_s=0.0, heartbeat_timeout_s=0.3) as robot:
+        robot.connect()
+        threading.Timer(0.8, emulator.close).start()  # 1 s trial, no margin: the deadline comes before the silence is long
+        with pytest.raises(RobotLost, match="fell silent"):
+            robot.run_trial(spec(), no_progress, threading.Event())
+
+
+def test_an_abort_sends_one_trial_abort_and_the_board_answers_it(channel):
+    abort = threading.Event()
+    with board(channel, realtime_factor=1.0), backend(channel) as robot, can.Bus(interface="virtual", channel=channel) as listener:
+        robot.connect()
+        threading.Timer(0.2, abort.set).start()
+        with pytest.raises(TrialAborted):
+            robot.run_trial(spec(), no_progress, abort)
+        heard, until = [], time.monotonic() + 0.5  # heartbeats never stop: listen for a while, not until quiet
+        while time.monotonic() < until:
+            if (frame := listener.recv(0.05)) is not None:
+                heard.append(frame)
+    aborts = [f for f in heard if f.arbitration_id == contract.encode_abort(7).arbitration_id]
+    results = [contract.decode(f) for f in heard if f.arbitration_id == contract.encode_result(7, 0, 0, 0).arbitration_id]
+    assert len(aborts) == 1 and [r.status for r in results] == [contract.TrialStatus.ABORTED]
+
+
+def test_an_abort_while_waiting_for_a_busy_board_is_honoured(channel):
+    abort = threading.Event()
+    with board(channel, realtime_factor=1.0), backend(channel) as robot, can.Bus(interface="virtual", channel=channel) as other_host:
+        robot.connect()
+        other_host.send(contract.encode_gait(GAIT))
+        other_host.send(contract.encode_trial_start(999, 30.0, contract.FitnessMode.DISTANCE, 12.0))  # someone else's long trial
+        threading.Timer(0.5, abort.set).start()
+        with pytest.raises(TrialAborted, match="while the board finished another trial"):
+            robot.run_trial(spec(7), no_progress, abort)

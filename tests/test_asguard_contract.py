@@ -332,3 +332,9 @@ def test_frame_bits_is_the_worst_case_of_the_bit_stuffed_frames_the_contract_sen
     assert max(lengths) <= contract.frame_bits(8) and min(lengths) >= 8 * 8 + 47
     with pytest.raises(ContractError):
         contract.frame_bits(9)
+
+
+def test_the_kinds_longest_trial_is_the_longest_trial_start_can_carry():
+    from robot_kinds.asguard_gait import MAX_TRIAL_SECONDS
+
+    assert contract.MAX_TRIAL_SECONDS == MAX_TRIAL_SECONDS == 65.535

@@ -38,6 +38,10 @@ class BoardTrialAborted(BoardTrialError):
     pass
 
 
+class BoardEndedTrial(BoardTrialError):
+    """The board itself ended the trial with a failure status: it is idle again, nothing to abort."""
+
+
 class BoardLost(BoardTrialError):
     """Not this trial's fault: the board or the link is gone (silence, failed sends)."""
 
@@ -92,22 +96,26 @@ class BoardClient:
         TRIAL_START, the board is told to stop (TRIAL_ABORT) before this
         returns: a board left running would refuse the next trial.
         """
-        self._wait_until_idle(duration_s + result_margin_s)
+        self._wait_until_idle(abort, result_margin_s)
         self._send(contract.encode_gait(gait_params))
         self._send(contract.encode_trial_start(trial_id, duration_s, fitness_mode, omega_max))
         try:
             return self._await_result(trial_id, duration_s, result_margin_s, abort, on_status)
-        except BoardLost:
-            raise  # nobody is listening: an abort would only fail again
+        except (BoardLost, BoardTrialAborted, BoardEndedTrial):
+            raise  # nobody listening, aborted already, or the board ended it itself: nothing to stop
         except BoardTrialError:
             self._abort(trial_id)
             raise
 
-    def _wait_until_idle(self, timeout_s: float) -> None:
-        """Before a trial: a board still running one (an earlier daemon's, or one that outran its deadline) is let finish."""
+    def _wait_until_idle(self, abort: threading.Event, result_margin_s: float) -> None:
+        """Before a trial: a board still running one (an earlier daemon's, of any length) is let finish."""
         self._drain()
+        # The longest trial the contract can start, plus the margin: a board busy for longer does not stop by itself.
+        timeout_s = contract.MAX_TRIAL_SECONDS + result_margin_s
         deadline = self._clock() + timeout_s
         while True:
+            if abort.is_set():
+                raise BoardTrialAborted("trial aborted on request while the board finished another trial")
             status = self.wait_for_status(self.heartbeat_timeout_s, lost=True)
             if status.state not in (BoardState.POSITIONING, BoardState.RUNNING):
                 return
@@ -128,10 +136,12 @@ class BoardClient:
             if abort.is_set():
                 self._abort(trial_id)
                 raise BoardTrialAborted("trial aborted on request; TRIAL_ABORT sent to the board")
-            if now > deadline:
-                raise BoardTrialError(f"no TRIAL_RESULT for CAN trial id {trial_id} within {duration_s + result_margin_s:g} s of TRIAL_START")
+            # Silence first: a board that died near the deadline is lost, not just late.
             if now - last_heartbeat > self.heartbeat_timeout_s:
                 raise BoardLost(f"the board fell silent: no heartbeat for {now - last_heartbeat:.1f} s during CAN trial id {trial_id}")
+            # Past the deadline, an alive board is one heard since: wait that long to tell late from lost.
+            if now > deadline and last_heartbeat >= deadline:
+                raise BoardTrialError(f"no TRIAL_RESULT for CAN trial id {trial_id} within {duration_s + result_margin_s:g} s of TRIAL_START")
             frame = self._receive(RECEIVE_SLICE_S)
             if frame is None:
                 continue
@@ -157,7 +167,7 @@ class BoardClient:
             elif isinstance(message, TrialResult) and message.trial_id == trial_id:
                 # FALLEN is a measurement of the gait (the same gait falls again), not a fault to retry.
                 if message.status not in (TrialStatus.OK, TrialStatus.FALLEN):
-                    raise BoardTrialError(f"the board ended CAN trial id {trial_id} with status {message.status.name}")
+                    raise BoardEndedTrial(f"the board ended CAN trial id {trial_id} with status {message.status.name}")
                 return TrialFrames(message, telemetry, last_status, statuses, undecodable, self._clock() - started, sim_truth)
 
     def _abort(self, trial_id: int) -> None:
@@ -183,6 +193,10 @@ class BoardClient:
             return self.bus.recv(timeout)
         except (can.CanError, OSError) as error:  # an adapter unplugged, a TCP bridge closed
             raise BoardLost(f"CAN receive failed: {error}") from error
+        except (ValueError, IndexError):
+            # python-can's slcan reader parses a garbled line outside its own error handling;
+            # that is line noise, and a link that is really dead shows as a silent board.
+            return None
 
     def _drain(self) -> None:
         """Drop frames queued before this trial (a late result of an aborted one must not count)."""

@@ -72,6 +72,8 @@ def _cycle_hz(message_name: str) -> float:
 BITRATE: int = int(database().dbc.attributes["Baudrate"].value)
 TELEMETRY_RATE_HZ = _cycle_hz("IMU_TELEMETRY")  # sample_index / this = seconds since the start
 STATUS_RATE_HZ = _cycle_hz("BOARD_STATUS")  # the heartbeat
+# The longest trial TRIAL_START can carry (its duration_ms signal's maximum).
+MAX_TRIAL_SECONDS = dbc_message("TRIAL_START").get_signal_by_name("duration_ms").maximum / 1000.0
 
 
 # -- enums: the DBC's value tables, checked at import ----------------------------
