@@ -143,6 +143,7 @@ class GaitProfile:
         return max(value, OMEGA_FLOOR_FRACTION)
 
 
+@functools.lru_cache(maxsize=64)  # omega_max_for_froude asks for mode_n's on every lease it decodes
 def mean_speed_fraction(params: tuple[float, float, float, float]) -> float:
     """The segment-averaged speed fraction of a profile (for mode_n: 0.75)."""
     profile = GaitProfile(*params)

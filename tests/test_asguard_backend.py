@@ -257,3 +257,12 @@ def test_an_abort_while_waiting_for_a_busy_board_is_honoured(channel):
         threading.Timer(0.5, abort.set).start()
         with pytest.raises(TrialAborted, match="while the board finished another trial"):
             robot.run_trial(spec(7), no_progress, abort)
+
+
+def test_a_lease_id_beyond_the_contracts_32_bits_fails_the_trial_and_sends_nothing(channel):
+    with board(channel), backend(channel) as robot, can.Bus(interface="virtual", channel=channel) as listener:
+        robot.connect()
+        with pytest.raises(TrialFailed, match="cannot send this trial over CAN"):
+            robot.run_trial(spec(trial_id=2**32), no_progress, threading.Event())
+        heard = [listener.recv(0.2) for _ in range(5)]
+    assert [m for m in heard if m is not None and m.arbitration_id < 0x200] == []

@@ -96,9 +96,11 @@ class BoardClient:
         TRIAL_START, the board is told to stop (TRIAL_ABORT) before this
         returns: a board left running would refuse the next trial.
         """
+        # Encoded before anything is sent: a trial the contract cannot carry (ContractError) never reaches the bus.
+        frames = (contract.encode_gait(gait_params), contract.encode_trial_start(trial_id, duration_s, fitness_mode, omega_max))
         self._wait_until_idle(abort, result_margin_s)
-        self._send(contract.encode_gait(gait_params))
-        self._send(contract.encode_trial_start(trial_id, duration_s, fitness_mode, omega_max))
+        for frame in frames:
+            self._send(frame)
         try:
             return self._await_result(trial_id, duration_s, result_margin_s, abort, on_status)
         except (BoardLost, BoardTrialAborted, BoardEndedTrial):
@@ -199,7 +201,7 @@ class BoardClient:
             return None
 
     def _drain(self) -> None:
-        """Drop frames queued before this trial (a late result of an aborted one must not count)."""
+        """Drop frames queued before this trial: old heartbeats would say busy or faulty for the last one."""
         while self._receive(0) is not None:
             pass
 

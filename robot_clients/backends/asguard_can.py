@@ -46,8 +46,6 @@ from robot_kinds import asguard_gait
 from robot_kinds.asguard_imu import VerticalDeviationFilter, contact_frequency_hz
 
 CONNECT_TIMEOUT_S = 3.0
-# A trial id on the wire is 32 bits; the server's ids are far below that for any real lab.
-TRIAL_ID_LIMIT = 2**32
 
 
 class AsguardCanBackend(RobotBackend):
@@ -99,9 +97,7 @@ class AsguardCanBackend(RobotBackend):
         # The lease id goes on the wire, not the trial id: each attempt has its own, so a late
         # frame of an earlier attempt of the same trial can never be taken for this one.
         wire_id = trial.lease_id
-        if not 0 <= wire_id < TRIAL_ID_LIMIT:
-            raise TrialFailed(f"lease id {wire_id} does not fit the contract's 32-bit trial id")
-        mode = contract.FitnessMode.DISTANCE if options["experiment"] == asguard_gait.Experiment.DISTANCE else contract.FitnessMode.VERTICAL
+        mode = contract.FitnessMode.of_experiment(options["experiment"])
 
         def on_status(status: contract.BoardStatus) -> None:
             progress(status.elapsed_s, {"battery_v": round(status.battery_v, 3), "board_state": status.state.name})
@@ -115,7 +111,7 @@ class AsguardCanBackend(RobotBackend):
             raise RobotLost(str(error)) from error
         except BoardTrialError as error:
             raise TrialFailed(str(error)) from error
-        except contract.ContractError as error:  # a gait or length the contract cannot carry
+        except contract.ContractError as error:  # a gait, length or id the contract cannot carry; nothing was sent
             raise TrialFailed(f"cannot send this trial over CAN: {error}") from error
         raw = self._raw_report(frames, gait, trial.trial_seconds)
         fitness_key = kind.fitness_name(options)
