@@ -1,0 +1,209 @@
+"""The FSM genome of the biped seed (section 3): its JSON form, its interpreter and its operators."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from fsm_cases import toy_fsm_space
+from server.evolution.fsm import (
+    STRUCTURAL_MUTATIONS,
+    Fsm,
+    FsmDistance,
+    FsmInterpreter,
+    State,
+    Transition,
+    add_prioritized_state,
+    add_transition,
+    crossover,
+    delete_state,
+    delete_transition,
+    insert_state,
+    linear_fsm,
+    mutate_parameters,
+    mutate_structure,
+    random_fsm,
+)
+from server.evolution.genomes import GenomeError
+
+SPACE = toy_fsm_space()
+
+
+def chain(n: int) -> Fsm:
+    """A linear FSM of n states: state i has variables (i/10, i^2/4) and one transition y < 0.5 -> i+1 (the last -> 1)."""
+    return Fsm(tuple(State((i / 10, i * i / 4), (Transition(1, "<", 0.5, (i + 1) % n),)) for i in range(n)))
+
+
+def assert_valid(fsm: Fsm) -> None:
+    genome = SPACE.to_json(fsm)
+    assert SPACE.validate(json.loads(json.dumps(genome))) == genome
+    for state in fsm.states:
+        assert all(0 <= t.target < len(fsm.states) for t in state.transitions)
+
+
+def test_json_round_trip_numbers_states_from_one():
+    genome = SPACE.to_json(chain(3))
+    assert [s["transitions"][0]["target"] for s in genome["states"]] == [2, 3, 1]
+    assert genome["states"][0]["transitions"][0] == {"variable": "y", "op": "<", "constant": 0.5, "target": 2}
+    assert SPACE.parse(genome) == chain(3)
+    assert SPACE.from_key(SPACE.key(genome)) == genome
+
+
+@pytest.mark.parametrize(
+    "mutate, field",
+    [
+        (lambda g: g["states"][0]["transitions"][0].update(target=4), "genome.states[0].transitions[0].target"),
+        (lambda g: g["states"][1]["transitions"][0].update(target=0), "genome.states[1].transitions[0].target"),
+        (lambda g: g.update(states=[]), "genome.states"),
+        (lambda g: g["states"][2]["variables"].__setitem__(1, math.nan), "genome.states[2].variables[1]"),
+        (lambda g: g["states"][2]["variables"].__setitem__(0, 1.5), "genome.states[2].variables[0]"),
+        (lambda g: g["states"][0]["variables"].pop(), "genome.states[0].variables"),
+        (lambda g: g["states"][0]["transitions"][0].update(op="<="), "genome.states[0].transitions[0].op"),
+        (lambda g: g["states"][0]["transitions"][0].update(variable="z9"), "genome.states[0].transitions[0].variable"),
+        (lambda g: g["states"][0]["transitions"][0].update(constant=math.inf), "genome.states[0].transitions[0].constant"),
+        (lambda g: g["states"][0]["transitions"][0].update(target=True), "genome.states[0].transitions[0].target"),
+        (lambda g: g["states"][0].update(colour="red"), "genome.states[0]"),
+        (lambda g: g.update(states=[g["states"][0]] * 9), "genome.states"),
+    ],
+)
+def test_a_malformed_fsm_is_refused_naming_the_field(mutate, field):
+    genome = SPACE.to_json(chain(3))
+    mutate(genome)
+    with pytest.raises(GenomeError) as error:
+        SPACE.validate(genome)
+    assert error.value.field == field
+
+
+def test_the_interpreter_follows_the_first_condition_that_holds_and_stays_when_none_does():
+    fsm = Fsm(
+        (
+            State((0.0, 0.0), (Transition(0, ">", 0.5, 1), Transition(0, ">", 0.0, 2))),
+            State((0.0, 0.0), ()),
+            State((0.0, 0.0), ()),
+        )
+    )
+    for x, expected in ((-0.1, 0), (0.2, 2), (0.9, 1)):  # both hold at 0.9: the higher priority wins
+        interpreter = FsmInterpreter(fsm)
+        assert interpreter.step([x, 0.0]) == expected
+    interpreter = FsmInterpreter(fsm)
+    interpreter.step([0.9, 0.0])
+    assert interpreter.step([0.9, 0.0]) == 1 and interpreter.transitions_taken == 1  # state 2 has no conditions: it stays
+
+
+def test_crossover_of_unequal_fsms_swaps_one_state_and_repairs_targets_to_state_one():
+    small, large = chain(2), chain(6)
+    seen_repair = False
+    for seed in range(40):
+        a, b = crossover(small, large, np.random.default_rng(seed))
+        assert len(a.states) == 2 and len(b.states) == 6
+        assert sum(s not in small.states for s in a.states) <= 1 and sum(s not in large.states for s in b.states) <= 1
+        for state in a.states:
+            original = next(s for s in (*small.states, *large.states) if s.variables == state.variables)
+            for t, t0 in zip(state.transitions, original.transitions):
+                assert t.target == (t0.target if t0.target < 2 else 0)
+                seen_repair |= t0.target >= 2
+        assert_valid(a)
+        assert_valid(b)
+    assert seen_repair
+
+
+def test_insert_state_averages_its_neighbours_and_sits_between_them():
+    fsm = insert_state(chain(3), SPACE, np.random.default_rng(0))
+    assert_valid(fsm)
+    assert len(fsm.states) == 4
+    new = next(i for i, s in enumerate(fsm.states) if s.variables not in [o.variables for o in chain(3).states])
+    before, after = fsm.states[new - 1], fsm.states[(new + 1) % 4]
+    assert fsm.states[new].variables == tuple((x + y) / 2 for x, y in zip(before.variables, after.variables))
+    assert before.transitions[0].target == new and fsm.states[new].transitions[0].target == (new + 1) % 4
+    # the cycle is intact: following the transitions visits every state once
+    state, seen = 0, []
+    for _ in range(4):
+        seen.append(state)
+        state = fsm.states[state].transitions[0].target
+    assert sorted(seen) == [0, 1, 2, 3] and state == 0
+
+
+def test_delete_state_leads_transitions_on_to_the_following_state():
+    for seed in range(10):
+        fsm = delete_state(chain(4), SPACE, np.random.default_rng(seed))
+        assert_valid(fsm)
+        assert len(fsm.states) == 3
+        state, seen = 0, set()
+        for _ in range(3):
+            seen.add(state)
+            state = fsm.states[state].transitions[0].target
+        assert seen == {0, 1, 2}  # still one cycle through every state
+    assert delete_state(chain(1), SPACE, np.random.default_rng(0)) == chain(1)
+
+
+def test_add_prioritized_state_puts_a_top_priority_jump_to_a_mutated_copy():
+    base = chain(3)
+    fsm = add_prioritized_state(base, SPACE, np.random.default_rng(1), creep=0.05)
+    assert_valid(fsm)
+    assert len(fsm.states) == 4
+    source = next(i for i in range(3) if fsm.states[i] != base.states[i])
+    assert fsm.states[source].transitions[0].target == 3 and fsm.states[source].transitions[1:] == base.states[source].transitions
+    assert fsm.states[3].transitions == base.states[source].transitions
+    assert fsm.states[3].variables != base.states[source].variables
+    assert all(abs(x - y) < 1.0 for x, y in zip(fsm.states[3].variables, base.states[source].variables))
+
+
+def test_add_and_delete_transition_work_at_the_lowest_priority():
+    base = chain(3)
+    added = add_transition(base, SPACE, np.random.default_rng(2))
+    assert_valid(added)
+    k = next(i for i in range(3) if added.states[i] != base.states[i])
+    assert added.states[k].transitions[0] == base.states[k].transitions[0] and len(added.states[k].transitions) == 2
+    removed = delete_transition(added, SPACE, np.random.default_rng(2))  # same draw: the same state
+    assert removed == base
+
+
+def test_structural_mutations_respect_the_space_limits():
+    space = toy_fsm_space(max_states=3, max_transitions=1)
+    full = chain(3)
+    rng = np.random.default_rng(0)
+    assert insert_state(full, space, rng) == full
+    assert add_prioritized_state(full, space, rng, 0.1) == full
+    assert add_transition(full, space, rng) == full
+
+
+def test_every_mutation_keeps_random_fsms_valid():
+    rng = np.random.default_rng(7)
+    applied = set()
+    population = [random_fsm(SPACE, rng) for _ in range(10)] + [linear_fsm(SPACE, SPACE.reference_states, rng)]
+    for _ in range(300):
+        i, j = rng.integers(len(population), size=2)
+        a, b = crossover(population[i], population[j], rng)
+        a, names = mutate_structure(a, SPACE, 0.3, 0.1, rng)
+        applied |= set(names)
+        a = mutate_parameters(a, SPACE, 0.2, 0.1, rng)
+        assert_valid(a)
+        assert_valid(b)
+        population[int(rng.integers(len(population)))] = a
+    assert applied == set(STRUCTURAL_MUTATIONS)
+
+
+def test_parametric_mutation_moves_values_within_their_ranges_only_at_its_rate():
+    base = chain(4)
+    assert mutate_parameters(base, SPACE, 0.0, 0.1, np.random.default_rng(0)) == base
+    moved = mutate_parameters(base, SPACE, 1.0, 0.5, np.random.default_rng(0))
+    assert_valid(moved)
+    assert all(m.variables != s.variables for m, s in zip(moved.states, base.states))
+
+
+def test_linear_fsms_follow_the_reference_states():
+    fsm = linear_fsm(SPACE, SPACE.reference_states, np.random.default_rng(3))
+    assert [s.transitions[0].target for s in fsm.states] == [1, 0]
+    assert all(t.variable == 1 and t.op == "<" for s in fsm.states for t in s.transitions)
+    for state, reference in zip(fsm.states, SPACE.reference_states):
+        assert abs(state.variables[0] - reference[0]) <= 0.2 and abs(state.variables[1] - reference[1]) <= 1.0
+
+
+def test_distance_is_zero_for_equal_fsms_and_counts_missing_states():
+    distance = FsmDistance(SPACE)
+    rows = distance.encode([SPACE.to_json(chain(2)), SPACE.to_json(chain(3)), SPACE.key(SPACE.to_json(chain(2)))])
+    d = distance.pairwise(rows, rows)
+    assert d[0, 0] == 0 and d[0, 2] == 0 and d[0, 1] == pytest.approx(1.0) and np.allclose(d, d.T)
