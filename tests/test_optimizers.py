@@ -14,7 +14,9 @@ from server.evolution.direction import Direction
 from server.evolution.genomes import BitStrings, GenomeError, RealVectors
 from server.evolution.optimizer import Evaluation
 from server.evolution.registry import OPTIMIZERS, UnknownOptimizerError, optimizer_class
+from server.evolution.steady_state import SteadyStateConfig, SteadyStateFsm
 from sim_fallback.functions import sphere
+from fsm_cases import fsm_score, toy_fsm_space
 
 
 def ones(genome) -> float:
@@ -29,7 +31,9 @@ def shifted_sphere(genome) -> float:
 CASES = {
     "bitstring-ga": (lambda seed: BitStringGA(GAConfig(population_size=6, generations=5), BitStrings(16), Direction.MAXIMIZE, seed), ones),
     "cmaes": (lambda seed: CMAES(CMAESConfig(popsize=6), RealVectors(4), Direction.MINIMIZE, seed), shifted_sphere),
+    "steady-state": (lambda seed: SteadyStateFsm(SteadyStateConfig(population_size=6, max_evaluations=60), toy_fsm_space(), Direction.MAXIMIZE, seed), fsm_score),
 }
+BATCH_OPTIMIZERS = ("bitstring-ga", "cmaes")  # a whole generation per ask; the steady-state one breeds per result
 
 
 def test_every_registered_optimizer_is_checked_here():
@@ -68,7 +72,7 @@ def test_a_state_dict_mid_batch_restores_an_optimizer_with_the_same_future(name)
     assert restored.ask(6) == live.ask(6)
 
 
-@pytest.mark.parametrize("name", CASES)
+@pytest.mark.parametrize("name", BATCH_OPTIMIZERS)
 def test_a_batch_is_asked_only_when_the_last_one_is_told(name):
     make, fitness = CASES[name]
     optimizer = make(1)

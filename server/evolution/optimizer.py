@@ -5,9 +5,12 @@ optimizer asks for, runs trials, and tells it the outcome.  The rules every
 optimizer keeps (tests/test_optimizers.py checks them for each one):
 
 * ``ask(n)`` proposes new candidates.  ``n`` is how many the service could
-  put on robots now; an optimizer with a natural batch (a GA's generation,
-  CMA-ES's lambda) returns its whole batch, or nothing while the last batch
-  has not been told.  A steady-state optimizer may return one or two.
+  put on robots now: 0 while every robot is busy, never 0 when nothing is
+  out.  An optimizer with a natural batch (a GA's generation, CMA-ES's
+  lambda) returns its whole batch whatever ``n`` is, or nothing while the
+  last batch has not been told.  A steady-state optimizer returns at most
+  ``n``, each candidate its own batch (``Candidate.batch``), so each is told
+  as soon as it is settled.
 * Every candidate is told exactly once, with its fitness or as given up
   (``Evaluation(number, None)``: every trial of it failed).  Tells may come
   in any order and in parts.  Telling an unknown or already told candidate
@@ -43,6 +46,11 @@ class Candidate:
     generation: int  # the optimizer's generation, for curves; a steady-state optimizer counts its own
     index: int  # position within that generation
     parents: tuple[int, ...] = ()  # numbers of earlier candidates
+    # The batch it is told in: candidates of one batch are told together, once
+    # all are settled.  None: the ask's batch (the number of its first
+    # candidate).  A steady-state optimizer gives each candidate its own
+    # number here, so each is told the moment its result is in.
+    batch: int | None = None
 
 
 @dataclass(frozen=True)

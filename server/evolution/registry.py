@@ -5,8 +5,9 @@ from __future__ import annotations
 from server.evolution.bitstring_ga import BitStringGA
 from server.evolution.cmaes import CMAES
 from server.evolution.optimizer import Optimizer
+from server.evolution.steady_state import SteadyStateFsm
 
-OPTIMIZERS: dict[str, type[Optimizer]] = {cls.name: cls for cls in (BitStringGA, CMAES)}
+OPTIMIZERS: dict[str, type[Optimizer]] = {cls.name: cls for cls in (BitStringGA, CMAES, SteadyStateFsm)}
 
 
 class UnknownOptimizerError(LookupError):

@@ -175,12 +175,17 @@ def get_run(session: Session, run_id: int, *, for_update: bool = False) -> Run:
 
 
 def _robot_capacity(session: Session, run: Run) -> int:
-    """How many trials the run could have on robots at once: its kind's robots, less what is already out."""
+    """How many more trials the robots could take now: its kind's robots, less what is already out.
+
+    0 while every robot has work (a steady-state optimizer then breeds
+    nothing: it waits for the next result, and breeds from it); at least 1
+    when nothing is out, so a run with no robot registered yet still starts.
+    """
     robots = session.scalar(select(func.count()).select_from(Robot).where(Robot.kind == run.robot_kind)) or 0
     out = session.scalar(
         select(func.count()).select_from(Trial).where(Trial.run_id == run.id, Trial.state.in_([TrialState.QUEUED, TrialState.LEASED]))
     )
-    return max(1, robots - out)
+    return max(robots - out, 0 if out else 1)
 
 
 def _ask_and_enqueue(session: Session, run: Run, optimizer: Optimizer) -> bool:
@@ -202,7 +207,7 @@ def _store_candidates(session: Session, run: Run, candidates: list[Candidate]) -
     parent_ids = dict(
         session.execute(select(Individual.number, Individual.id).where(Individual.run_id == run.id, Individual.number.in_(wanted))).all()
     ) if wanted else {}
-    batch = candidates[0].number
+    ask_batch = candidates[0].number
     individuals = []
     for c in candidates:
         parents = [parent_ids[p] for p in c.parents]
@@ -210,7 +215,7 @@ def _store_candidates(session: Session, run: Run, candidates: list[Candidate]) -
             Individual(
                 run_id=run.id,
                 number=c.number,
-                batch=batch,
+                batch=ask_batch if c.batch is None else c.batch,
                 generation=c.generation,
                 index_in_generation=c.index,
                 genome=space.key(space.validate(c.genome)),
