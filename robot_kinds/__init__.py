@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from robot_kinds import asguard_gait, function_nd, rcx_wallfollower
+from robot_kinds import asguard_gait, biped, function_nd, rcx_wallfollower
 from robot_kinds.base import RobotKind
 
-KINDS: dict[str, RobotKind] = {kind.name: kind for kind in (rcx_wallfollower.KIND, asguard_gait.KIND, function_nd.KIND)}
+KINDS: dict[str, RobotKind] = {kind.name: kind for kind in (rcx_wallfollower.KIND, asguard_gait.KIND, biped.WALK, biped.BALANCE, function_nd.KIND)}
 
 
 class UnknownKindError(KeyError):
