@@ -4,6 +4,8 @@
 # tokens in SIM1_TOKEN / SIM2_TOKEN.  PostgreSQL arrives with the multi-server issue.
 # An AsGuard-like rover too (board emulator on MuJoCo + its daemon over slcan):
 #   register a robot of kind asguard-gait, then ROVER_TOKEN=evr_... docker compose --profile asguard up
+# A simulated five-link biped (MuJoCo) for FSM evolution (optimizer steady-state):
+#   register a robot of kind biped-walk (or biped-balance), then BIPED_TOKEN=evr_... docker compose --profile biped up
 services:
   server:
     build: .
@@ -62,8 +64,22 @@ services:
       server:
         condition: service_healthy
 
+  sim-biped:
+    build: .
+    profiles: ["biped"]
+    # Each robot of a fleet is its own service: copy this one with its own token to add more.
+    command: ["robot", "run", "--server", "http://server:8000", "--backend", "sim-biped", "--no-progress", "--outbox", "/outbox"]
+    environment:
+      EVOHIL_ROBOT_TOKEN: ${BIPED_TOKEN:?register a biped-walk robot and set BIPED_TOKEN}
+    volumes:
+      - biped-outbox:/outbox
+    depends_on:
+      server:
+        condition: service_healthy
+
 volumes:
   evohil-data:
+  biped-outbox:
   rover-outbox:
   sim1-outbox:
   sim2-outbox:

@@ -79,7 +79,24 @@ def format_best(run: dict) -> str:
     single = run.get("best_single_trial")
     if single and single["genome"] != best["genome"]:
         lines.append(f"  (the luckiest single trial, {single['fitness']:g}, was another genome: {format_estimate(single)})")
+    if _is_fsm(best["genome"]):  # 20 numbers a state: the structure says more than the JSON
+        return "\n".join(lines) + "\n" + format_fsm_structure(best["genome"]) + "\n" + kind.format_table(best["genome"], run.get("kind_options", {}))
     return "\n".join(lines) + f"\ngenome {genome}\n" + kind.format_table(best["genome"], run.get("kind_options", {}))
+
+
+def _is_fsm(genome) -> bool:
+    return isinstance(genome, dict) and isinstance(genome.get("states"), list)
+
+
+def format_fsm_structure(genome: dict) -> str:
+    """'best FSM: 8 states, 9 transitions' and the transition list, state by state in priority order."""
+    states = genome["states"]
+    transitions = [(number, t) for number, s in enumerate(states, start=1) for t in s["transitions"]]
+    lines = [f"best FSM: {len(states)} state{'s' if len(states) != 1 else ''}, {len(transitions)} transition{'s' if len(transitions) != 1 else ''} (starts in state 1)"]
+    for number, s in enumerate(states, start=1):
+        rules = [f"if {t['variable']} {t['op']} {t['constant']:.4g} -> {t['target']}" for t in s["transitions"]]
+        lines.append(f"  state {number}: " + ("; else ".join(rules) if rules else "no transitions (stays)"))
+    return "\n".join(lines)
 
 
 def format_budget(run: dict) -> str | None:

@@ -209,12 +209,34 @@ class GenerationStats(BaseModel):
     attempts: int = Field(description="leases granted, including expired and failed ones")
 
 
+class FsmTransitionView(BaseModel):
+    priority: int = Field(description="1 is checked first (the seed's leftmost condition)")
+    variable: str = Field(description="the condition variable compared, e.g. z6 (the biped's total posture deviation)")
+    op: Literal["<", ">"]
+    constant: float
+    target: int = Field(description="the state it leads to, numbered from 1")
+
+
+class FsmStateView(BaseModel):
+    number: int = Field(description="states are numbered from 1; the FSM starts in state 1")
+    variables: dict[str, float] = Field(description="the state's variables by name, in the kind's order")
+    transitions: list[FsmTransitionView] = Field(description="in priority order; if none holds, the FSM stays in this state")
+
+
+class FsmView(BaseModel):
+    """An FSM genome laid out for drawing: states as nodes, prioritised transitions as labelled edges."""
+
+    states: list[FsmStateView]
+    transitions: int = Field(description="transition conditions in all")
+
+
 class IndividualView(BaseModel):
     id: int
     generation: int
     index: int
     number: int = Field(description="the optimizer's candidate number")
-    genome: Any = Field(description="the kind's canonical JSON form")
+    genome: Any = Field(description='the kind\'s canonical JSON form: a bit string, a list of floats, or an FSM {"states": [...]}')
+    fsm: FsmView | None = Field(None, description="for FSM genomes: the same FSM with its variables and conditions named")
     decoded: list[dict[str, Any]]
     operator: str
     parent_ids: list[int]
@@ -228,6 +250,23 @@ class IndividualView(BaseModel):
     purpose: Literal["search", "remeasure", "race", "reference"] = Field(
         "search", description="search: asked by the optimizer; the others are trials the run service added (re-measurement, racing finale, calibration)"
     )
+
+
+class FsmStructurePoint(BaseModel):
+    number: int = Field(description="the optimizer's candidate number: evaluations in the order they were asked")
+    individual_id: int
+    states: int
+    transitions: int
+    fitness: float | None = Field(description="null: given up, or not measured yet")
+    best_states: int | None = Field(description="states of the best FSM measured up to this candidate")
+    best_fitness: float | None
+
+
+class TrialReplay(BaseModel):
+    trial_id: int
+    individual_id: int
+    fitness: float
+    replay: dict[str, Any] = Field(description="what the robot recorded, e.g. the biped's link angles over time")
 
 
 # ---- robot kinds ---------------------------------------------------------------------------

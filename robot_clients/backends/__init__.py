@@ -18,6 +18,7 @@ BACKENDS: dict[str, str] = {
     "sim-function": "robot_clients.backends.sim_function:SimFunctionBackend",
     "rcx": "robot_clients.backends.rcx:RcxBackend",
     "asguard-can": "robot_clients.backends.asguard_can:AsguardCanBackend",
+    "sim-biped": "robot_clients.backends.sim_biped:SimBipedBackend",
 }
 
 

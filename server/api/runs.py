@@ -58,6 +58,28 @@ def individual(run_id: RunId, individual_id: IndividualId, db: Database = Depend
 
 
 @router.get(
+    "/{run_id}/fsm-structure",
+    response_model=list[schemas.FsmStructurePoint],
+    summary="FSM runs: state and transition counts of every candidate, in the order asked",
+    responses={409: {"description": "the run's genomes are not FSMs"}},
+)
+def fsm_structure(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.FsmStructurePoint]:
+    with db.read() as session:
+        return views.fsm_structure(session, run_id)
+
+
+@router.get(
+    "/{run_id}/replay",
+    response_model=schemas.TrialReplay,
+    summary="The recorded replay of the run's best trial (robots that record one, e.g. the simulated biped)",
+    responses={404: {"description": "no trial of the run kept a replay"}},
+)
+def replay(run_id: RunId, db: Database = Depends(get_db)) -> schemas.TrialReplay:
+    with db.read() as session:
+        return views.best_replay(session, run_id)
+
+
+@router.get(
     "/{run_id}/in-flight",
     response_model=list[schemas.TrialInFlight],
     summary="Trials on robots now, with their last heartbeated progress",

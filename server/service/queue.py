@@ -144,6 +144,22 @@ def heartbeat(session: Session, robot: Robot, lease_id: int, progress: dict | No
 # ---- results ---------------------------------------------------------------------------
 
 
+# A robot may send a recording of its trial under raw["replay"] (the simulated
+# biped's link angles over time).  Only a new best (or a tie) keeps it: the
+# page shows the best trial's, and thousands of trials' recordings would
+# swell the database for nothing.
+REPLAY_KEY = "replay"
+
+
+def _raw_to_keep(session: Session, run: Run, result: TrialResult) -> dict:
+    if REPLAY_KEY not in result.raw:
+        return result.raw
+    best = run_service.best_real_fitness(session, run)
+    if best is None or run.direction.reaches(result.fitness, best):
+        return result.raw
+    return {**{k: v for k, v in result.raw.items() if k != REPLAY_KEY}, "replay_dropped": "not a new best"}
+
+
 def record_result(session: Session, robot: Robot, lease_id: int, result: TrialResult, now: dt.datetime) -> RecordedResult:
     lease = _own_lease(session, robot, lease_id, now)
     trial = session.get(Trial, lease.trial_id)
@@ -172,7 +188,7 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     lease.ended_at = now
     trial.state = trial.state.check_transition(TrialState.DONE)
     trial.fitness = result.fitness
-    trial.raw_result = result.raw
+    trial.raw_result = _raw_to_keep(session, run, result)
     trial.robot_id = robot.id
     trial.lease_deadline = None
     trial.finished_at = now

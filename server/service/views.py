@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections import defaultdict
 
@@ -9,9 +10,12 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from server import schemas
+from server.evolution.direction import Direction
+from server.evolution.fsm import FsmSpace
 from server.evolution.registry import optimizer_class
 from server.evolution.surrogate import kendall_tau
-from server.service.errors import NotFound
+from server.service.errors import Conflict, NotFound
+from server.service.queue import REPLAY_KEY
 from server.service.estimates import ReportedBest, reported_bests
 from server.service.runs import RunKind, get_run, run_kind
 from server.store.models import Individual, Lease, Robot, Run, Trial
@@ -189,12 +193,14 @@ def one_individual(session: Session, run_id: int, individual_id: int) -> schemas
 
 
 def individual_view(rk: RunKind, ind: Individual) -> schemas.IndividualView:
+    genome = rk.genome_value(ind.genome)
     return schemas.IndividualView(
         id=ind.id,
         generation=ind.generation,
         index=ind.index_in_generation,
         number=ind.number,
-        genome=rk.genome_value(ind.genome),
+        genome=genome,
+        fsm=fsm_view(rk.space, genome) if isinstance(rk.space, FsmSpace) else None,
         decoded=rk.decode(ind.genome),
         operator=ind.operator,
         parent_ids=[p for p in (ind.parent_a_id, ind.parent_b_id) if p is not None],
@@ -207,6 +213,64 @@ def individual_view(rk: RunKind, ind: Individual) -> schemas.IndividualView:
         told=ind.told,
         purpose=ind.purpose.value,
     )
+
+
+def fsm_view(space: FsmSpace, genome: dict) -> schemas.FsmView:
+    fsm = space.parse(genome)
+    return schemas.FsmView(
+        states=[
+            schemas.FsmStateView(
+                number=number,
+                variables={v.name: x for v, x in zip(space.variables, state.variables)},
+                transitions=[
+                    schemas.FsmTransitionView(priority=p, variable=space.conditions[t.variable].name, op=t.op, constant=t.constant, target=t.target + 1)
+                    for p, t in enumerate(state.transitions, start=1)
+                ],
+            )
+            for number, state in enumerate(fsm.states, start=1)
+        ],
+        transitions=fsm.transition_count,
+    )
+
+
+def fsm_structure(session: Session, run_id: int) -> list[schemas.FsmStructurePoint]:
+    """State and transition counts of every candidate the optimizer asked, in order, with the best so far."""
+    run = get_run(session, run_id)
+    if not isinstance(run_kind(run).space, FsmSpace):
+        raise Conflict(f"run {run_id} evolves {run.robot_kind} genomes, not FSMs")
+    rows = session.execute(
+        select(Individual.id, Individual.number, Individual.genome, Individual.fitness)
+        .where(Individual.run_id == run_id, Individual.purpose == IndividualPurpose.SEARCH)
+        .order_by(Individual.number)
+    ).all()
+    points, best = [], None
+    for individual_id, number, key, fitness in rows:
+        states = json.loads(key)["states"]
+        size = (len(states), sum(len(s["transitions"]) for s in states))
+        if fitness is not None and (best is None or run.direction.sign * fitness > run.direction.sign * best[0]):
+            best = (fitness, size[0])
+        points.append(
+            schemas.FsmStructurePoint(
+                number=number, individual_id=individual_id, states=size[0], transitions=size[1], fitness=fitness,
+                best_states=best[1] if best else None, best_fitness=best[0] if best else None,
+            )
+        )
+    return points
+
+
+def best_replay(session: Session, run_id: int) -> schemas.TrialReplay:
+    """The replay of the run's best real trial that kept one (the server keeps a replay only for a new best, see queue.py)."""
+    run = get_run(session, run_id)
+    order = Trial.fitness.desc() if run.direction is Direction.MAXIMIZE else Trial.fitness.asc()
+    for trial in session.scalars(
+        select(Trial).where(Trial.run_id == run_id, Trial.state == TrialState.DONE).order_by(order, Trial.id).limit(REPLAY_SEARCH_LIMIT)
+    ):
+        if isinstance(trial.raw_result, dict) and isinstance(trial.raw_result.get(REPLAY_KEY), dict):
+            return schemas.TrialReplay(trial_id=trial.id, individual_id=trial.individual_id, fitness=trial.fitness, replay=trial.raw_result[REPLAY_KEY])
+    raise NotFound(f"run {run_id} has no trial with a replay")
+
+
+REPLAY_SEARCH_LIMIT = 100  # replays are kept for new bests only, so the best trial has one unless it tied
 
 
 def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFlight]:

@@ -1,0 +1,145 @@
+"""Steady-state FSM runs through the real API: no generation barrier, FSM genomes shown and checked, replays kept for new bests.
+
+The fitness here is a plain function of the genome (the biped simulator is
+tested in test_biped_sim.py and end to end in test_biped_end_to_end.py), so
+these tests pin what the server does, trial by trial.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+
+import pytest
+
+KIND = "biped-walk"
+
+
+def score(genome: dict) -> float:
+    """More states, and a first state leaning the torso back, score more (inside biped-walk's fitness range)."""
+    return len(genome["states"]) + genome["states"][0]["variables"][17]
+
+
+def fsm_run(api, **settings) -> dict:
+    body = {"optimizer": "steady-state", "robot_kind": KIND, "seed": 4, "steady_state": {"population_size": 6, "max_evaluations": 30, **settings}}
+    return api.create_run(**body)
+
+
+def test_three_robots_stay_busy_with_no_generation_barrier_and_no_result_is_lost(api):
+    tokens = [api.register_robot(f"biped-{i}", KIND) for i in range(3)]
+    run = fsm_run(api)
+    assert run["optimizer"] == "steady-state" and run["direction"] == "maximize" and run["trials"]["queued"] == 6
+    leases = {t: api.lease_ok(t) for t in tokens}
+    posted = 0
+    # Robots finish in a rotating, uneven order; every robot must find work every time until the budget is used.
+    order = [0, 0, 1, 2, 0, 1, 1, 2, 0]
+    step = 0
+    while leases:
+        token = tokens[order[step % len(order)]]
+        step += 1
+        if token not in leases:
+            continue
+        lease = leases.pop(token)
+        assert api.result(token, lease["lease_id"], score(lease["genome"])).status_code == 200
+        posted += 1
+        response = api.lease(token)
+        if response.status_code == 200:
+            leases[token] = response.json()
+        else:
+            assert posted > 30 - 3, f"a robot found no work after {posted} results"
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and shown["end_reason"] == "30 evaluations, the limit"
+    assert posted == 30 == shown["real_trials"] and shown["trials"]["queued"] == 0
+    told = api.sql("select count(*) from individuals where told = 1 and purpose = 'search'")[0][0]
+    assert told == 30
+    # each offspring is its own batch: it was told the moment its result came in
+    assert api.sql("select count(distinct batch) from individuals")[0][0] == 30
+
+
+def test_a_new_result_breeds_only_for_a_free_robot(api):
+    tokens = [api.register_robot(f"biped-{i}", KIND) for i in range(2)]
+    run = fsm_run(api)
+    bred = []
+    for _ in range(6):  # one robot works through the initial population; the other is registered but idle
+        lease = api.lease_ok(tokens[0])
+        api.result(tokens[0], lease["lease_id"], score(lease["genome"]))
+        shown = api.run(run["id"])
+        bred.append((shown["individuals_bred"], shown["trials"]["queued"]))
+    # While the queue holds a trial for every robot nothing is bred; then one offspring per result, for each free robot.
+    assert bred == [(6, 5), (6, 4), (6, 3), (6, 2), (7, 2), (8, 2)]
+
+
+def test_an_fsm_individual_is_shown_with_its_states_variables_and_ordered_transitions(api):
+    token = api.register_robot("biped-0", KIND)
+    run = fsm_run(api)
+    lease = api.lease_ok(token)
+    assert isinstance(lease["genome"], dict) and len(lease["genome"]["states"]) == 8  # the kind's 8 rough reference states
+    api.result(token, lease["lease_id"], score(lease["genome"]))
+    individual_id = api.sql("select individual_id from trials where id = ?", lease["trial_id"])[0][0]
+    shown = api.client.get(f"/api/v1/runs/{run['id']}/individuals/{individual_id}", headers=api.operator).json()
+    assert shown["genome"] == lease["genome"]
+    states = shown["genome"]["states"]
+    assert [s["transitions"][0]["target"] for s in states] == [2, 3, 4, 5, 6, 7, 8, 1]  # linear: i -> i+1, the last -> 1
+    assert all(len(s["variables"]) == 20 for s in states)
+    fsm = shown["fsm"]
+    assert fsm["transitions"] == 8 and fsm["states"][0]["number"] == 1
+    assert list(fsm["states"][0]["variables"])[:4] == ["Kp_shank_1", "phi_ref_shank_1", "Kd_shank_1", "tau0_shank_1"]
+    assert fsm["states"][7]["transitions"] == [{"priority": 1, "variable": "z6", "op": "<", "constant": states[7]["transitions"][0]["constant"], "target": 1}]
+    assert shown["decoded"][0]["transitions"].startswith("z6 < ")
+
+
+def test_the_structure_curve_counts_states_per_candidate(api):
+    token = api.register_robot("biped-0", KIND)
+    run = fsm_run(api, structural_mutation_probability=0.5)
+    while (response := api.lease(token)).status_code == 200:
+        lease = response.json()
+        api.result(token, lease["lease_id"], score(lease["genome"]))
+    points = api.client.get(f"/api/v1/runs/{run['id']}/fsm-structure", headers=api.operator).json()
+    assert [p["number"] for p in points] == list(range(30))
+    assert points[0]["states"] == 8 and len({p["states"] for p in points}) > 1  # structural mutations changed the size
+    best = max(points, key=lambda p: p["fitness"])
+    assert points[-1]["best_fitness"] == best["fitness"] and points[-1]["best_states"] == best["states"]
+    other = api.create_run(ga={"population_size": 4, "generations": 1})
+    response = api.client.get(f"/api/v1/runs/{other['id']}/fsm-structure", headers=api.operator)
+    assert response.status_code == 409 and "not FSMs" in response.json()["detail"]
+
+
+def test_a_replay_is_kept_only_for_a_new_best(api):
+    token = api.register_robot("biped-0", KIND)
+    run = fsm_run(api)
+    replay = {"t": [0.0, 0.02], "angles": {"torso": [0.0, 0.01]}}
+    kept = []
+    for fitness in (1.0, 0.5, 2.0, 2.0, 1.5):
+        lease = api.lease_ok(token)
+        assert api.result(token, lease["lease_id"], fitness, raw={"replay": replay}).status_code == 200
+        raw = json.loads(api.sql("select raw_result from trials where id = ?", lease["trial_id"])[0][0])
+        kept.append("replay" in raw)
+    assert kept == [True, False, True, True, False]
+    shown = api.client.get(f"/api/v1/runs/{run['id']}/replay", headers=api.operator).json()
+    assert shown["fitness"] == 2.0 and shown["replay"] == replay
+
+
+@pytest.mark.parametrize(
+    "breakage, loc",
+    [
+        (lambda g: g["states"][0]["transitions"][0].update(target=9), ["states", 0, "transitions", 0, "target"]),  # a missing state
+        (lambda g: g.update(states=[]), ["states"]),  # no states
+        (lambda g: g["states"][1]["variables"].__setitem__(3, "NaN"), ["states", 1, "variables", 3]),
+    ],
+)
+def test_a_malformed_fsm_from_an_operator_gets_422_naming_the_field(api, breakage, loc):
+    token = api.register_robot("biped-0", KIND)
+    fsm_run(api)
+    genome = copy.deepcopy(api.lease_ok(token)["genome"])
+    assert api.client.post(f"/api/v1/kinds/{KIND}/decode", json={"genome": genome}, headers=api.operator).status_code == 200
+    breakage(genome)
+    before = api.snapshot()
+    response = api.client.post(f"/api/v1/kinds/{KIND}/decode", json={"genome": genome}, headers=api.operator)
+    assert response.status_code == 422
+    assert response.json()["detail"][0]["loc"] == ["body", "genome", *loc]
+    assert api.snapshot() == before
+
+
+def test_steady_state_refuses_a_kind_whose_genomes_are_not_fsms(api):
+    response = api.client.post("/api/v1/runs", json={"optimizer": "steady-state", "robot_kind": "function-nd"}, headers=api.operator)
+    assert response.status_code == 422 and "searches fsm genomes" in response.text
