@@ -254,3 +254,18 @@ def test_same_inputs_give_bit_identical_results():
     second = simulate_trial(kinds.WALK_KIND, genome, 2.0, seed=3, record=True)
     assert first == second
     assert repr(first.raw) == repr(second.raw)
+
+
+def test_a_start_jitter_moves_the_start_pose_by_seed_and_none_leaves_it_alone():
+    genome = holding_genome(WALK_START_ANGLES)
+    nominal = simulate_trial(kinds.WALK_KIND, genome, 1.0, seed=3, record=True)
+    assert simulate_trial(kinds.WALK_KIND, genome, 1.0, seed=4, record=True).replay == nominal.replay  # no jitter: the seed changes nothing
+    first = simulate_trial(kinds.WALK_KIND, genome, 1.0, seed=3, record=True, start_jitter_rad=0.03)
+    again = simulate_trial(kinds.WALK_KIND, genome, 1.0, seed=3, record=True, start_jitter_rad=0.03)
+    other = simulate_trial(kinds.WALK_KIND, genome, 1.0, seed=4, record=True, start_jitter_rad=0.03)
+    assert first.replay == again.replay and first.replay != other.replay
+    start = [first.replay["angles"][link][0] for link in kinds.LINKS]
+    assert start != [nominal.replay["angles"][link][0] for link in kinds.LINKS]
+    assert all(abs(a - b) <= 0.03 + 1e-6 for a, b in zip(start, WALK_START_ANGLES))
+    with pytest.raises(ValueError, match="start_jitter_rad"):
+        simulate_trial(kinds.WALK_KIND, genome, 1.0, start_jitter_rad=0.5)

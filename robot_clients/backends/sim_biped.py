@@ -12,6 +12,9 @@ Options (``-o key=value``):
 * ``realtime_factor`` — 0 (default) answers at once; 1 takes the full trial length;
 * ``record`` — send the trial's replay (link angles over time) with every
   result (default true); the server keeps it only for a new best;
+* ``start_jitter_rad`` — start each trial from a pose moved by up to this
+  much per link, drawn from the trial's seed (default 0: the one nominal
+  pose); evolves gaits that must cope with a robot never placed twice alike;
 * ``fail_probability`` / ``fault_seed`` — this fraction of trials fails (fault injection).
 """
 
@@ -25,23 +28,28 @@ from typing import Any
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 from robot_kinds import biped
 from server.evolution.genomes import GenomeError
-from sim_fallback.biped.trial import TrialInterrupted, simulate_trial
+from sim_fallback.biped.trial import MAX_START_JITTER_RAD, TrialInterrupted, simulate_trial
 
 
 class SimBipedBackend(RobotBackend):
     name = "sim-biped"
     kinds = (biped.WALK_KIND, biped.BALANCE_KIND)
 
-    def __init__(self, realtime_factor: float = 0.0, record: bool = True, fail_probability: float = 0.0, fault_seed: int = 0) -> None:
+    def __init__(
+        self, realtime_factor: float = 0.0, record: bool = True, start_jitter_rad: float = 0.0, fail_probability: float = 0.0, fault_seed: int = 0
+    ) -> None:
         if realtime_factor < 0:
             raise ValueError("realtime_factor must be >= 0")
+        if not 0.0 <= start_jitter_rad <= MAX_START_JITTER_RAD:
+            raise ValueError(f"start_jitter_rad must be in [0, {MAX_START_JITTER_RAD}]")
+        self.start_jitter_rad = start_jitter_rad
         if not 0.0 <= fail_probability <= 1.0:
             raise ValueError("fail_probability must be in [0, 1]")
         self.realtime_factor, self.record, self.fail_probability = realtime_factor, record, fail_probability
         self._faults = random.Random(fault_seed)
 
     def connect(self) -> dict[str, Any]:
-        return {"backend": self.name, "realtime_factor": self.realtime_factor, "kinds": list(self.kinds)}
+        return {"backend": self.name, "realtime_factor": self.realtime_factor, "start_jitter_rad": self.start_jitter_rad, "kinds": list(self.kinds)}
 
     def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
         if trial.robot_kind not in self.kinds:
@@ -56,7 +64,10 @@ class SimBipedBackend(RobotBackend):
             progress(sim_seconds, {})
 
         try:
-            result = simulate_trial(trial.robot_kind, trial.genome, trial.trial_seconds, seed=trial.trial_seed, record=self.record, progress=paced_progress, abort=abort)
+            result = simulate_trial(
+                trial.robot_kind, trial.genome, trial.trial_seconds, seed=trial.trial_seed, record=self.record,
+                progress=paced_progress, abort=abort, start_jitter_rad=self.start_jitter_rad,
+            )
         except TrialInterrupted:
             raise TrialAborted("trial aborted on request") from None
         except GenomeError as exc:  # the server checked it; a bad one here is a corrupted lease

@@ -240,15 +240,18 @@ class _Recorder:
         }
 
 
+MAX_START_JITTER_RAD = 0.2  # beyond ~11 degrees a start pose is a different experiment
+
+
 class _Trial:
     """One trial in control steps: the loop of the module doc, and what it measured."""
 
-    def __init__(self, kind: str, fsm: Fsm, trial_seconds: float, record: bool) -> None:
+    def __init__(self, kind: str, fsm: Fsm, trial_seconds: float, record: bool, start_angles: Sequence[float] | None = None) -> None:
         self.kind, self.fsm = kind, fsm
         self.balance = kind == BALANCE_KIND
         self.controller = BipedController(fsm)
         self.body = BipedBody()
-        self.body.place(BALANCE_START_ANGLES if self.balance else WALK_START_ANGLES)
+        self.body.place(start_angles if start_angles is not None else (BALANCE_START_ANGLES if self.balance else WALK_START_ANGLES))
         self.total_steps = round(trial_seconds / TIME_STEP_S)
         self.scoring_from = round(BALANCE_SCORING_FROM_S / TIME_STEP_S)
         self.push_steps = {round(t / TIME_STEP_S): k for k, t in enumerate(BALANCE_PERTURBATION_TIMES_S)} if self.balance else {}
@@ -342,6 +345,7 @@ def simulate_trial(
     record: bool = False,
     progress: Callable[[float], None] | None = None,
     abort: threading.Event | None = None,
+    start_jitter_rad: float = 0.0,
 ) -> BipedTrialResult:
     """One trial of an FSM genome (canonical JSON) on the biped; raises GenomeError for a bad genome, TrialInterrupted on ``abort``.
 
@@ -352,14 +356,25 @@ def simulate_trial(
     included), pushes (those applied: t_s, link, point_xz_m, impulse_ns) and
     energy_exhausted_s (None if the budget lasted).  ``progress(seconds)``
     is called every PROGRESS_EVERY_S simulated seconds and at the end.
-    ``seed`` changes nothing: the trial is deterministic.
+    The trial is deterministic.  With ``start_jitter_rad`` > 0 each start
+    link angle is moved by a uniform draw from [-jitter, jitter], drawn from
+    ``seed``: a fresh start pose per seed, to see whether a gait is robust
+    or only fits the one start it was evolved from.  ``seed`` changes nothing
+    without it.
     """
     if kind not in (WALK_KIND, BALANCE_KIND):
         raise ValueError(f"not a biped kind: {kind!r}")
     if not (math.isfinite(trial_seconds) and trial_seconds > 0):
         raise ValueError(f"trial_seconds must be positive, got {trial_seconds!r}")
+    if not (math.isfinite(start_jitter_rad) and 0.0 <= start_jitter_rad <= MAX_START_JITTER_RAD):
+        raise ValueError(f"start_jitter_rad must be in [0, {MAX_START_JITTER_RAD}], got {start_jitter_rad!r}")
     robot_kind = kinds.BALANCE if kind == BALANCE_KIND else kinds.WALK
-    trial = _Trial(kind, robot_kind.genome_space({}).parse(genome), trial_seconds, record)
+    start = None
+    if start_jitter_rad > 0:
+        nominal = BALANCE_START_ANGLES if kind == BALANCE_KIND else WALK_START_ANGLES
+        jitter = np.random.default_rng(np.random.SeedSequence([seed & 0xFFFFFFFF, 0xB1]))
+        start = tuple(a + float(jitter.uniform(-start_jitter_rad, start_jitter_rad)) for a in nominal)
+    trial = _Trial(kind, robot_kind.genome_space({}).parse(genome), trial_seconds, record, start)
     trial.run(progress, abort)
     return trial.result()
 
