@@ -19,7 +19,9 @@ Rules for a kind:
 * ``direction(options)`` says whether the fitness is maximised or
   minimised, and ``fitness_range(options)`` the finite range a real
   measurement can have; a report outside it is corrupt and refused.
-* ``surrogate_distance(options)`` is the LWR model's distance over genomes.
+* ``surrogate_distance(options)`` is the LWR model's distance over genomes,
+  or None when the kind has none (its runs cannot use the surrogate or the
+  'lwr' estimate, and are refused up front).
 * ``decode(genome, options)`` gives rows for display (a list of dicts whose
   keys are ``display_columns``); ``format_table`` the same as plain text.
 * Methods are pure: no I/O, no global state.
@@ -69,7 +71,7 @@ class RobotKind(ABC):
     def fitness_range(self, options: Options) -> tuple[float, float]: ...
 
     @abstractmethod
-    def surrogate_distance(self, options: Options) -> Distance: ...
+    def surrogate_distance(self, options: Options) -> Distance | None: ...
 
     @abstractmethod
     def decode(self, genome: Any, options: Options) -> list[dict[str, Any]]: ...

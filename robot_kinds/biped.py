@@ -38,7 +38,7 @@ from typing import Any, Sequence
 
 from robot_kinds.base import Options, RobotKind
 from server.evolution.direction import Direction
-from server.evolution.fsm import ConditionVariable, Fsm, FsmDistance, FsmInterpreter, FsmSpace, Variable
+from server.evolution.fsm import ConditionVariable, Fsm, FsmInterpreter, FsmSpace, Variable
 from server.evolution.surrogate import Distance
 
 WALK_KIND = "biped-walk"
@@ -194,8 +194,10 @@ class BipedKind(RobotKind):
     def direction(self, options: Options) -> Direction:
         return Direction.MAXIMIZE
 
-    def surrogate_distance(self, options: Options) -> Distance:
-        return FsmDistance(self.genome_space(options))
+    def surrogate_distance(self, options: Options) -> Distance | None:
+        # None: no distance between FSMs of different structure has been shown to
+        # predict a gait's fitness, so biped runs use no LWR model (refused up front).
+        return None
 
     def fsm(self, genome: Any, options: Options) -> Fsm:
         return self.genome_space(options).parse(genome)

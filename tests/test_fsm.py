@@ -12,7 +12,6 @@ from fsm_cases import toy_fsm_space
 from server.evolution.fsm import (
     STRUCTURAL_MUTATIONS,
     Fsm,
-    FsmDistance,
     FsmInterpreter,
     State,
     Transition,
@@ -200,10 +199,3 @@ def test_linear_fsms_follow_the_reference_states():
     assert all(t.variable == 1 and t.op == "<" for s in fsm.states for t in s.transitions)
     for state, reference in zip(fsm.states, SPACE.reference_states):
         assert abs(state.variables[0] - reference[0]) <= 0.2 and abs(state.variables[1] - reference[1]) <= 1.0
-
-
-def test_distance_is_zero_for_equal_fsms_and_counts_missing_states():
-    distance = FsmDistance(SPACE)
-    rows = distance.encode([SPACE.to_json(chain(2)), SPACE.to_json(chain(3)), SPACE.key(SPACE.to_json(chain(2)))])
-    d = distance.pairwise(rows, rows)
-    assert d[0, 0] == 0 and d[0, 2] == 0 and d[0, 1] == pytest.approx(1.0) and np.allclose(d, d.T)

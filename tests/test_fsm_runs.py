@@ -10,7 +10,11 @@ from __future__ import annotations
 import copy
 import json
 
+import numpy as np
 import pytest
+
+from robot_kinds import get_kind
+from server.evolution.fsm import linear_fsm
 
 KIND = "biped-walk"
 
@@ -143,3 +147,96 @@ def test_a_malformed_fsm_from_an_operator_gets_422_naming_the_field(api, breakag
 def test_steady_state_refuses_a_kind_whose_genomes_are_not_fsms(api):
     response = api.client.post("/api/v1/runs", json={"optimizer": "steady-state", "robot_kind": "function-nd"}, headers=api.operator)
     assert response.status_code == 422 and "searches fsm genomes" in response.text
+
+
+# ---- the run service with a steady-state optimizer: what a review found (each once a stall, a 500 or an overrun) ----
+
+
+def reference_fsm() -> dict:
+    space = get_kind(KIND).genome_space({})
+    return space.to_json(linear_fsm(space, space.reference_states, np.random.default_rng(0)))
+
+
+def serve_robots(api, tokens, fitness=lambda k: 1.0 + 0.37 * ((k * 7) % 11), limit=400) -> int:
+    """Each robot in turn leases and reports (the clock moving 1 s a result) until none finds work; the results posted."""
+    posted = 0
+    for _ in range(limit):
+        progressed = False
+        for token in tokens:
+            response = api.lease(token)
+            if response.status_code != 200:
+                continue
+            api.clock.advance(1.0)
+            assert api.result(token, response.json()["lease_id"], fitness(posted)).status_code == 200
+            posted += 1
+            progressed = True
+        if not progressed:
+            break
+    return posted
+
+
+def test_many_free_robots_get_offspring_with_unique_trial_seeds(api):
+    tokens = [api.register_robot(f"biped-{i}", KIND) for i in range(9)]
+    run = fsm_run(api)
+    assert serve_robots(api, tokens) == 30
+    assert api.run(run["id"])["state"] == "completed"
+    seeds = [s for (s,) in api.sql("select trial_seed from trials")]
+    assert len(seeds) == len(set(seeds)) == 30
+
+
+def test_a_calibration_trial_does_not_stall_a_steady_state_run(api):
+    token = api.register_robot("biped-0", KIND)
+    noise = {"reference_genome": reference_fsm(), "calibrate_every": 3, "report": "single-trial", "estimate": "mean"}
+    run = api.create_run(optimizer="steady-state", robot_kind=KIND, seed=1, steady_state={"population_size": 2, "max_evaluations": 20}, noise=noise)
+    serve_robots(api, [token])
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and shown["end_reason"] == "20 evaluations, the limit"
+    references = api.sql("select count(*) from individuals where run_id = ? and purpose = 'reference'", run["id"])[0][0]
+    assert references >= 5
+
+
+def test_free_robots_never_take_a_steady_state_run_past_its_budget(api):
+    tokens = [api.register_robot(f"biped-{i}", KIND) for i in range(4)]
+    run = api.create_run(optimizer="steady-state", robot_kind=KIND, seed=1, steady_state={"population_size": 4, "max_evaluations": 100}, max_real_trials=7, noise="off")
+    serve_robots(api, tokens)
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and shown["real_trials"] == 7 and "7 of 7" in shown["end_reason"]
+
+
+def test_the_racing_finale_of_a_steady_state_run_is_decided_not_cut_short(api):
+    tokens = [api.register_robot(f"biped-{i}", KIND) for i in range(3)]
+    run = api.create_run(optimizer="steady-state", robot_kind=KIND, seed=1, steady_state={"population_size": 4, "max_evaluations": 1000}, noise="race", max_real_trials=30)
+    serve_robots(api, tokens)
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and shown["race"]["phase"] == "decided" and shown["best_basis"] == "race"
+    assert shown["real_trials"] <= 30
+
+
+@pytest.mark.parametrize(
+    "config, message",
+    [
+        ({"surrogate": {"enabled": True}}, "surrogate.enabled must be false"),
+        ({"noise": {"estimate": "lwr"}}, "'lwr' is not available"),
+        ({"noise": {"remeasure_per_generation": 1}}, "remeasure_per_generation must be 0"),
+    ],
+)
+def test_what_a_steady_state_fsm_run_cannot_use_is_refused_up_front(api, config, message):
+    before = api.snapshot()
+    body = {"optimizer": "steady-state", "robot_kind": KIND, "steady_state": {"population_size": 6, "max_evaluations": 30}, **config}
+    response = api.client.post("/api/v1/runs", json=body, headers=api.operator)
+    assert response.status_code == 422 and message in response.text
+    assert api.snapshot() == before
+
+
+def test_a_reference_trial_never_becomes_the_replay_shown(api):
+    token = api.register_robot("biped-0", KIND)
+    noise = {"reference_genome": reference_fsm(), "calibrate_every": 100, "report": "single-trial", "estimate": "mean"}
+    run = api.create_run(optimizer="steady-state", robot_kind=KIND, seed=1, steady_state={"population_size": 2, "max_evaluations": 6}, noise=noise)
+    replay = {"t": [0.0], "angles": {"torso": [0.0]}}
+    for _ in range(3):  # the reference trial is leased first, then the search's
+        lease = api.lease_ok(token)
+        purpose = api.sql("select i.purpose from trials t join individuals i on i.id = t.individual_id where t.id = ?", lease["trial_id"])[0][0]
+        fitness = 9.0 if purpose == "reference" else 1.0
+        api.result(token, lease["lease_id"], fitness, raw={"replay": replay})
+    shown = api.client.get(f"/api/v1/runs/{run['id']}/replay", headers=api.operator).json()
+    assert shown["fitness"] == 1.0

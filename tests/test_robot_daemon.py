@@ -133,7 +133,7 @@ def test_the_daemon_imports_no_backend_until_one_is_chosen():
 
 
 def test_unknown_backend_is_a_clear_error():
-    with pytest.raises(UnknownBackendError, match="available: asguard-can, rcx, sim-function, sim-maze"):
+    with pytest.raises(UnknownBackendError, match="available: asguard-can, rcx, sim-biped, sim-function, sim-maze"):
         create_backend("lego-nxt")
 
 

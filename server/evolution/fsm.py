@@ -36,8 +36,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from server.evolution.genomes import GenomeError, GenomeSpace
-from server.evolution.surrogate import Distance
+from server.evolution.genomes import GenomeError, GenomeSpace, finite_number
 
 OPERATORS = ("<", ">")
 
@@ -273,14 +272,7 @@ class FsmSpace(GenomeSpace):
 
 
 def _number(x: Any, low: float, high: float, field: str, name: str) -> float:
-    if isinstance(x, bool) or not isinstance(x, (int, float)):
-        raise GenomeError(f"must be a number, got {type(x).__name__}", field)
-    try:
-        x = float(x)
-    except OverflowError:
-        raise GenomeError("is too large for a float", field) from None
-    if not math.isfinite(x):
-        raise GenomeError("must be finite, not NaN or infinity", field)
+    x = finite_number(x, field)
     if not low <= x <= high:
         raise GenomeError(f"{x!r} is outside {name}'s range [{low:g}, {high:g}]", field)
     return x
@@ -476,44 +468,3 @@ def mutate_structure(fsm: Fsm, space: FsmSpace, rate: float, creep: float, rng: 
             applied.append(name)
         fsm = changed
     return fsm, applied
-
-
-# ---- distance, for the LWR surrogate -------------------------------------------------------------
-
-
-class FsmDistance(Distance):
-    """A distance between FSMs for the LWR surrogate: states aligned by number.
-
-    Over the states both FSMs have, the Euclidean distance of their variables
-    scaled by each variable's range; each state only one of them has adds 1.
-    Transitions are not compared.  It is a plain, cheap choice so that a run
-    may use the surrogate at all; no benchmark has shown it helps FSM runs.
-    """
-
-    def __init__(self, space: FsmSpace) -> None:
-        self.space = space
-        self._scales = np.array([v.span for v in space.variables])
-
-    def encode(self, genomes: Sequence) -> np.ndarray:
-        width = len(self.space.variables)
-        rows = np.full((len(genomes), self.space.max_states, width), np.nan)
-        for r, genome in enumerate(genomes):
-            fsm = self.space.parse(genome if isinstance(genome, dict) else json.loads(genome))
-            for s, state in enumerate(fsm.states):
-                rows[r, s] = np.asarray(state.variables) / self._scales
-        return rows.reshape(len(genomes), -1)
-
-    def pairwise(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        width = len(self.space.variables)
-        a3 = a.reshape(len(a), -1, width)
-        b3 = b.reshape(len(b), -1, width)
-        present_a = ~np.isnan(a3[:, :, 0])
-        present_b = ~np.isnan(b3[:, :, 0])
-        out = np.empty((len(a), len(b)))
-        for i in range(len(a)):
-            diff = np.nan_to_num(b3 - a3[i][None], nan=0.0)
-            both = present_b & present_a[i][None]
-            squared = np.where(both[:, :, None], diff * diff, 0.0).sum(axis=(1, 2))
-            unmatched = (present_b ^ present_a[i][None]).sum(axis=1)
-            out[i] = np.sqrt(squared) + unmatched
-        return out

@@ -101,14 +101,7 @@ class RealVectors(GenomeSpace):
         out = []
         for k, x in enumerate(value):
             where = f"{field}[{k}]"
-            if isinstance(x, bool) or not isinstance(x, (int, float)):
-                raise GenomeError(f"must be a number, got {type(x).__name__}", where)
-            try:
-                x = float(x)
-            except OverflowError:
-                raise GenomeError("is too large for a float", where) from None
-            if not math.isfinite(x):
-                raise GenomeError("must be finite, not NaN or infinity", where)
+            x = finite_number(x, where)
             if not self.low[k] <= x <= self.high[k]:
                 raise GenomeError(f"{x!r} is outside [{self.low[k]:g}, {self.high[k]:g}]", where)
             out.append(x)
@@ -122,6 +115,19 @@ class RealVectors(GenomeSpace):
 
     def describe(self) -> dict[str, Any]:
         return {"representation": self.representation, "dimension": self.dimension, "low": self.low, "high": self.high}
+
+
+def finite_number(x: Any, field: str) -> float:
+    """``x`` as a finite float, or :class:`GenomeError` at ``field`` (a bool, a string, NaN, infinity, an int too large for a float)."""
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise GenomeError(f"must be a number, got {type(x).__name__}", field)
+    try:
+        x = float(x)
+    except OverflowError:
+        raise GenomeError("is too large for a float", field) from None
+    if not math.isfinite(x):
+        raise GenomeError("must be finite, not NaN or infinity", field)
+    return x
 
 
 def _per_coordinate(value: float | Sequence[float], dimension: int, name: str) -> list[float]:

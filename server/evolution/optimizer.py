@@ -80,6 +80,9 @@ class Optimizer(ABC):
     settings_type: ClassVar[type]
     #: the genome spaces it can search
     spaces: ClassVar[tuple[type[GenomeSpace], ...]]
+    #: asks at most n at a time, each candidate its own batch (no generation barrier); the run
+    #: service then refuses what works per generation (the surrogate's sampling plan, re-measurements)
+    steady_state: ClassVar[bool] = False
 
     def __init__(self, settings: Any, space: GenomeSpace, direction: Direction, seed: int) -> None:
         if not isinstance(space, self.spaces):

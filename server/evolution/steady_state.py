@@ -113,6 +113,7 @@ class SteadyStateFsm(Optimizer):
     settings_field = "steady_state"
     settings_type = SteadyStateConfig
     spaces = (FsmSpace,)
+    steady_state = True
 
     def __init__(self, settings: SteadyStateConfig, space: GenomeSpace, direction: Direction, seed: int) -> None:
         super().__init__(settings, space, direction, seed)
@@ -204,11 +205,10 @@ class SteadyStateFsm(Optimizer):
             operator = "+".join((["crossover"] if crossed else []) + structural + ["parametric"])
             number = self._next_number
             self._next_number += 1
-            index = self._offspring_asked + len(self._spare) + len(candidates)
-            generation = 1 + index // self.settings.population_size
-            candidates.append(
-                Candidate(number, self.space.to_json(child), operator, generation, index % self.settings.population_size, (parents[0].number, parents[1].number), batch=number)
-            )
+            # Offspring k (from 0) is "generation" 1 + k // P at index k % P: unique, as the trial seeds need.
+            k = number - self.settings.population_size
+            generation, index = 1 + k // self.settings.population_size, k % self.settings.population_size
+            candidates.append(Candidate(number, self.space.to_json(child), operator, generation, index, (parents[0].number, parents[1].number), batch=number))
         return candidates
 
     def _mutate(self, fsm: Fsm, rng: np.random.Generator) -> tuple[Fsm, list[str]]:

@@ -151,11 +151,12 @@ def heartbeat(session: Session, robot: Robot, lease_id: int, progress: dict | No
 REPLAY_KEY = "replay"
 
 
-def _raw_to_keep(session: Session, run: Run, result: TrialResult) -> dict:
+def _raw_to_keep(session: Session, run: Run, trial: Trial, result: TrialResult) -> dict:
     if REPLAY_KEY not in result.raw:
         return result.raw
-    best = run_service.best_real_fitness(session, run)
-    if best is None or run.direction.reaches(result.fitness, best):
+    best = run_service.best_real_fitness(session, run)  # reference trials only calibrate: never the best
+    reference = session.get(Individual, trial.individual_id).purpose == IndividualPurpose.REFERENCE
+    if not reference and (best is None or run.direction.reaches(result.fitness, best)):
         return result.raw
     return {**{k: v for k, v in result.raw.items() if k != REPLAY_KEY}, "replay_dropped": "not a new best"}
 
@@ -188,7 +189,7 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     lease.ended_at = now
     trial.state = trial.state.check_transition(TrialState.DONE)
     trial.fitness = result.fitness
-    trial.raw_result = _raw_to_keep(session, run, result)
+    trial.raw_result = _raw_to_keep(session, run, trial, result)
     trial.robot_id = robot.id
     trial.lease_deadline = None
     trial.finished_at = now

@@ -129,6 +129,7 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
     )
     if filled.noise.calibrates:  # a malformed reference genome is the operator's error (422), not the first robot's
         kind.validate_genome(filled.noise.reference_genome, options, field="noise.reference_genome")
+    _check_pairing(kind, options, optimizer_type, filled)
     run = Run(
         name=filled.name,
         robot_kind=kind.name,
@@ -154,6 +155,21 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
     save_optimizer(session, run, optimizer)
     record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": direction.value})
     return run
+
+
+def _check_pairing(kind: RobotKind, options: dict[str, Any], optimizer_type: type[Optimizer], config: Any) -> None:
+    """Refuse, up front, what a kind or an optimizer cannot do (422), rather than a run that fails or stalls later."""
+    if kind.surrogate_distance(options) is None:
+        if config.surrogate.enabled:
+            raise InvalidInput(f"robot kind {kind.name} has no distance for the LWR surrogate: surrogate.enabled must be false")
+        if config.noise.estimate == "lwr":
+            raise InvalidInput(f"robot kind {kind.name} has no distance for the LWR model: noise.estimate 'lwr' is not available, use 'mean' or 'shrunk'")
+    if optimizer_type.steady_state:
+        # Both work on a generation asked at once; a steady-state optimizer asks one or two at a time.
+        if config.surrogate.enabled:
+            raise InvalidInput(f"optimizer {optimizer_type.name} breeds one or two at a time: the surrogate's per-generation sampling plan does not apply; surrogate.enabled must be false")
+        if config.noise.remeasure_per_generation:
+            raise InvalidInput(f"optimizer {optimizer_type.name} has no generations to re-measure after: noise.remeasure_per_generation must be 0")
 
 
 def default_noise(kind: RobotKind, options: dict[str, Any], max_real_trials: int | None) -> NoiseSettings:
@@ -190,7 +206,11 @@ def _robot_capacity(session: Session, run: Run) -> int:
 
 def _ask_and_enqueue(session: Session, run: Run, optimizer: Optimizer) -> bool:
     """Ask for as much work as the robots can take; False if the optimizer had nothing to give."""
-    candidates = optimizer.ask(_robot_capacity(session, run))
+    wanted = _robot_capacity(session, run)
+    budget = search_budget(run)
+    if budget is not None:  # an optimizer that asks as many as robots are free must not overrun the budget either
+        wanted = min(wanted, max(0, budget - committed_trials(session, run) - noise_settings(run).remeasure_per_generation))
+    candidates = optimizer.ask(wanted)
     if not candidates:
         return False
     individuals = _store_candidates(session, run, candidates)
@@ -378,6 +398,7 @@ def _start_race(session: Session, run: Run, why: str) -> None:
         _finish(session, run, RunState.COMPLETED, f"{why}; no racing finale: {len(ranked)} measured genome(s), {available} trial(s) left")
         return
     survivors = [e.key for e in ranked[: schedule[0].survivors]]
+    _cancel_queued_trials(session, run, purpose=IndividualPurpose.SEARCH)  # a steady-state search may have offspring queued
     run.noise_state = {
         **(run.noise_state or {}),
         "race": {
@@ -617,9 +638,16 @@ def _advance_once(session: Session, run: Run) -> bool:
                 optimizer.tell([Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))])
             if race_round_in and _race(run) and _race(run)["phase"] == "racing":
                 _race_step(session, run)
+            if optimizer is None and _steady_state_waits_for_nothing(session, run):
+                # Only a service-added trial (a calibration reference) settled, while a
+                # steady-state search has nothing out: it asked 0 while that trial held
+                # the robot, so nothing else would ever ask it again.
+                optimizer = load_optimizer(session, run)
             if optimizer is None:
                 return False
-            asked = _decide(session, run, optimizer)
+            # A search result that comes in during the racing finale is told (the
+            # optimizer's record stays whole) but asks for nothing: the search is over.
+            asked = _decide(session, run, optimizer) if _race(run) is None else False
     except OPTIMIZER_FAILURES as exc:
         # The optimizer cannot go on (pycma diverged, a replay did not match):
         # the result that got here is kept, the run ends with the reason.
@@ -628,6 +656,20 @@ def _advance_once(session: Session, run: Run) -> bool:
         return False
     save_optimizer(session, run, optimizer)  # in the transaction of the result that completed the batch
     return asked
+
+
+def _steady_state_waits_for_nothing(session: Session, run: Run) -> bool:
+    return optimizer_class(run.optimizer).steady_state and _race(run) is None and not _search_trials_out(session, run)
+
+
+def _search_trials_out(session: Session, run: Run) -> int:
+    """The optimizer's own trials queued or on a robot (service-added ones not counted)."""
+    return session.scalar(
+        select(func.count())
+        .select_from(Trial)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run.id, Trial.state.in_([TrialState.QUEUED, TrialState.LEASED]), Individual.purpose == IndividualPurpose.SEARCH)
+    )
 
 
 # What a misbehaving optimizer can raise; a database error is not among them and rolls the request back.
@@ -646,6 +688,8 @@ def _decide(session: Session, run: Run, optimizer: Optimizer) -> bool:
     elif stop is not None:
         _end_search(session, run, stop.message)
     elif _next_batch_over_budget(session, run):
+        if optimizer.steady_state and _search_trials_out(session, run):
+            return False  # the budget has promised them: end once they are in, not by cancelling them
         budget = run.config["max_real_trials"]
         _end_search(session, run, f"real-trial budget: {committed_trials(session, run)} of {budget} used, the next batch would need more")
     else:
@@ -740,12 +784,11 @@ def _finish(session: Session, run: Run, state: RunState, reason: str) -> None:
     record_event(session, run, f"run-{state.value}", {"reason": reason})
 
 
-def _cancel_queued_trials(session: Session, run: Run) -> None:
-    session.execute(
-        update(Trial)
-        .where(Trial.run_id == run.id, Trial.state == TrialState.QUEUED)
-        .values(state=TrialState.CANCELLED, finished_at=utcnow())
-    )
+def _cancel_queued_trials(session: Session, run: Run, purpose: IndividualPurpose | None = None) -> None:
+    where = [Trial.run_id == run.id, Trial.state == TrialState.QUEUED]
+    if purpose is not None:
+        where.append(Trial.individual_id.in_(select(Individual.id).where(Individual.run_id == run.id, Individual.purpose == purpose)))
+    session.execute(update(Trial).where(*where).values(state=TrialState.CANCELLED, finished_at=utcnow()))
 
 
 def pause_run(session: Session, run_id: int) -> Run:

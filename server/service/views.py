@@ -263,7 +263,11 @@ def best_replay(session: Session, run_id: int) -> schemas.TrialReplay:
     run = get_run(session, run_id)
     order = Trial.fitness.desc() if run.direction is Direction.MAXIMIZE else Trial.fitness.asc()
     for trial in session.scalars(
-        select(Trial).where(Trial.run_id == run_id, Trial.state == TrialState.DONE).order_by(order, Trial.id).limit(REPLAY_SEARCH_LIMIT)
+        select(Trial)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run_id, Trial.state == TrialState.DONE, Individual.purpose != IndividualPurpose.REFERENCE)
+        .order_by(order, Trial.id)
+        .limit(REPLAY_SEARCH_LIMIT)
     ):
         if isinstance(trial.raw_result, dict) and isinstance(trial.raw_result.get(REPLAY_KEY), dict):
             return schemas.TrialReplay(trial_id=trial.id, individual_id=trial.individual_id, fitness=trial.fitness, replay=trial.raw_result[REPLAY_KEY])
