@@ -21,9 +21,8 @@ The flow for one batch:
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import logging
+import uuid
 from dataclasses import dataclass
 from typing import Any
 
@@ -84,27 +83,26 @@ def load_optimizer(session: Session, run: Run) -> Optimizer:
 
     Rebuilding CMA-ES replays every tell (see server/evolution/cmaes.py), so
     live optimizers are kept in the database handle's cache, keyed by the
-    digest of the exact state they are in: a state from a rolled-back
-    transaction or another server process can never be mistaken for this one.
+    random id written with each saved state (``runs.optimizer_state_id``): a
+    state from a rolled-back transaction or another server process has
+    another id, so it can never be mistaken for this one, and a hit reads
+    neither the state nor a digest of it (a steady-state run of 400 FSMs
+    keeps 1.4 MB there).
     """
     cache = session.info.get(OPTIMIZER_CACHE_KEY)
-    digest = _state_digest(run.optimizer_state)
-    optimizer = cache.take((run.id, digest)) if cache is not None else None
+    key = (run.id, run.optimizer_state_id)
+    optimizer = cache.take(key) if cache is not None and run.optimizer_state_id is not None else None
     if optimizer is None:
         optimizer = optimizer_class(run.optimizer).from_state_dict(run.optimizer_state, run_kind(run).space)
     return optimizer
 
 
 def save_optimizer(session: Session, run: Run, optimizer: Optimizer) -> None:
-    state = optimizer.state_dict()
-    run.optimizer_state = state
+    run.optimizer_state = optimizer.state_dict()
+    run.optimizer_state_id = uuid.uuid4().hex
     cache = session.info.get(OPTIMIZER_CACHE_KEY)
     if cache is not None:
-        cache.put((run.id, _state_digest(state)), optimizer)
-
-
-def _state_digest(state: dict) -> str:
-    return hashlib.sha256(json.dumps(state, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+        cache.put((run.id, run.optimizer_state_id), optimizer)
 
 
 # ---- creating a run ------------------------------------------------------------------------

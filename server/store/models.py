@@ -70,6 +70,9 @@ class Run(Base):
     # transaction as the result that caused it (plain JSON, never pickle).
     # Deferred: it grows with the run (CMA-ES keeps every tell), and only telling needs it.
     optimizer_state: Mapped[dict[str, Any]] = mapped_column(JSON, deferred=True)
+    # A fresh random id with every save of optimizer_state: the key of the live
+    # optimizer kept in memory (server/service/runs.py), read without the state.
+    optimizer_state_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     # Whether larger or smaller fitness is better: "best", curves, sampling order and target follow it.
     direction: Mapped[Direction] = mapped_column(_enum(Direction), default=Direction.MAXIMIZE)
     state: Mapped[RunState] = mapped_column(_enum(RunState), default=RunState.RUNNING)
