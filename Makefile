@@ -31,6 +31,8 @@ bench: $(VENV)/.installed
 	$(PY) bench/asguard_can_link.py --json out/asguard_can_link.json
 	$(PY) bench/asguard_surrogate.py --seeds 10 --first-seed 21 --budget 200 --json out/asguard_surrogate.json --plot docs/asguard_surrogate.png
 	$(PY) bench/asguard_gaits.py --json out/asguard_gaits.json --plot docs/asguard_gaits.png
+	$(PY) bench/biped.py --json out/biped.json --plot docs/biped.png
+	$(PY) bench/steady_state_server.py --json out/steady_state_server.json
 	$(PY) bench/noise.py --seeds 20 --budgets 100 200 400 --drift-seeds 20 --drift-variant smoothed_race_lwr --json out/noise.json --plot docs/noise.png
 
 clean:

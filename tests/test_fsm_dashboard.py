@@ -337,7 +337,7 @@ def test_a_run_of_another_kind_shows_no_fsm_section(live_server, operator, tmp_p
 
 
 def screenshot(path: Path, window: str = "1280,1600") -> None:
-    """The README's picture: the same biped run as the first test, in a 1280 x 1600 window."""
+    """The README's picture: a real steady-state run on the simulated biped (sim-biped, MuJoCo), in a 1280 x 1600 window."""
     import tempfile
 
     from conftest import LiveServer
@@ -347,7 +347,11 @@ def screenshot(path: Path, window: str = "1280,1600") -> None:
         settings = Settings(database_url=f"sqlite:///{tmp}/evohil.db", operator_token=OPERATOR_TOKEN, reap_interval_seconds=3600.0)
         with LiveServer(settings) as server:
             op = OperatorClient(server.url, OPERATOR_TOKEN)
-            run = drive_fsm_run(server.url, op)
+            token = op.register_robot("biped-1", "biped-walk")["token"]
+            op.create_run({"name": "biped walk", "optimizer": "steady-state", "robot_kind": "biped-walk", "seed": 1,
+                           "steady_state": {"population_size": 40, "max_evaluations": 1500}})
+            run_robot_until_idle(server.url, token, "sim-biped", Path(tmp) / "outbox")
+            run = op.list_runs()[-1]
             op.close()
             page = f"{server.url}/#token={OPERATOR_TOKEN}&run={run['id']}"
             result = chromium(f"--screenshot={path.resolve()}", f"--window-size={window}", page, profile=Path(tmp) / "profile")
