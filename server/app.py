@@ -164,9 +164,12 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
             openapi_url=app.openapi_url, title="evohil API", redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js", redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False
         )
 
-    @app.get("/healthz", tags=["meta"], summary="Liveness")
-    def healthz() -> dict:
-        return {"status": "ok", "version": __version__}
+    @app.get("/healthz", tags=["meta"], summary="Liveness and the store: a load balancer's check (503 when the store cannot be reached)")
+    def healthz(request: Request) -> JSONResponse:
+        db: Database = request.app.state.db
+        reachable = db.reachable()
+        body = {"status": "ok" if reachable else "store unreachable", "version": __version__, "store": db.store, "store_reachable": reachable}
+        return JSONResponse(status_code=200 if reachable else 503, content=body)
 
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeaders)

@@ -1,9 +1,20 @@
-"""Shared fixtures: a real SQLite file, the real app, and a clock the tests move."""
+"""Shared fixtures: a real SQLite file (or a real PostgreSQL database), the real app, and a clock the tests move.
+
+A test module runs on both stores with
+``pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)``.
+PostgreSQL is the local server (127.0.0.1:5432, trust auth, user postgres):
+one fresh database per test session, created here and dropped at the end,
+its tables emptied before each test.  Without a reachable server the
+PostgreSQL tests are skipped, unless EVOHIL_REQUIRE_POSTGRES=1 (CI on a
+machine that has one), when they fail.
+"""
 
 from __future__ import annotations
 
 import datetime as dt
+import os
 import sqlite3
+import uuid
 from pathlib import Path
 
 import pytest
@@ -14,6 +25,8 @@ from server.settings import Settings
 
 OPERATOR_TOKEN = "evo_test-operator-token"
 KIND = "rcx-wallfollower"
+STORES = ["sqlite", "postgresql"]
+POSTGRES_SERVER = os.environ.get("EVOHIL_TEST_POSTGRES", "postgresql+psycopg://postgres@127.0.0.1:5432")
 
 
 class FakeClock:
@@ -30,9 +43,11 @@ class FakeClock:
 class Api:
     """A thin test driver over the real HTTP API."""
 
-    def __init__(self, client: TestClient, db_path: Path, clock: FakeClock) -> None:
+    def __init__(self, client: TestClient, db_path: Path | str, clock: FakeClock) -> None:
+        # db_path: the SQLite file, or a PostgreSQL URL
         self.client, self.db_path, self.clock = client, db_path, clock
         self.operator = {"Authorization": f"Bearer {OPERATOR_TOKEN}"}
+        self.store = "postgresql" if str(db_path).startswith("postgresql") else "sqlite"
 
     @staticmethod
     def bearer(token: str) -> dict[str, str]:
@@ -82,11 +97,32 @@ class Api:
 
     def snapshot(self) -> dict[str, list[tuple]]:
         """Every row of every table: 'changes nothing' means this is equal before and after."""
+        if self.store == "postgresql":
+            from sqlalchemy import create_engine, inspect
+
+            engine = create_engine(str(self.db_path))
+            try:
+                with engine.connect() as con:
+                    tables = sorted(inspect(con).get_table_names())
+                    return {t: [tuple(r) for r in con.exec_driver_sql(f"select * from {t} order by 1")] for t in tables}
+            finally:
+                engine.dispose()
         with sqlite3.connect(self.db_path) as con:
             tables = [r[0] for r in con.execute("select name from sqlite_master where type='table' order by name")]
             return {t: con.execute(f"select * from {t} order by rowid").fetchall() for t in tables}
 
     def sql(self, query: str, *params) -> list[tuple]:
+        """A query with ? placeholders, on either store."""
+        if self.store == "postgresql":
+            from sqlalchemy import create_engine
+
+            engine = create_engine(str(self.db_path))
+            try:
+                with engine.begin() as con:  # committed: a test may change rows too
+                    result = con.exec_driver_sql(query.replace("?", "%s"), tuple(params))
+                    return [tuple(r) for r in result] if result.returns_rows else []
+            finally:
+                engine.dispose()
         with sqlite3.connect(self.db_path) as con:
             return con.execute(query, params).fetchall()
 
@@ -111,10 +147,61 @@ def clock() -> FakeClock:
     return FakeClock()
 
 
+@pytest.fixture(scope="session")
+def postgres_database():
+    """A fresh PostgreSQL database for this test session: its URL (dropped at the end)."""
+    from sqlalchemy import create_engine
+
+    admin = create_engine(f"{POSTGRES_SERVER}/postgres", isolation_level="AUTOCOMMIT")
+    name = f"evohil_test_{os.getpid()}_{uuid.uuid4().hex[:8]}"
+    try:
+        with admin.connect() as con:
+            con.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    except Exception as exc:
+        admin.dispose()
+        if os.environ.get("EVOHIL_REQUIRE_POSTGRES") == "1":
+            pytest.fail(f"EVOHIL_REQUIRE_POSTGRES=1 but no PostgreSQL at {POSTGRES_SERVER}: {exc}")
+        pytest.skip(f"no PostgreSQL reachable at {POSTGRES_SERVER} ({type(exc).__name__}); set EVOHIL_TEST_POSTGRES to point at one")
+    try:
+        yield f"{POSTGRES_SERVER}/{name}"
+    finally:
+        with admin.connect() as con:
+            con.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.dispose()
+
+
+def _empty_postgres(url: str) -> None:
+    from sqlalchemy import create_engine, inspect
+
+    engine = create_engine(url)
+    try:
+        with engine.begin() as con:
+            tables = [t for t in inspect(con).get_table_names() if t != "alembic_version"]
+            if tables:
+                con.exec_driver_sql(f"TRUNCATE {', '.join(tables)} RESTART IDENTITY CASCADE")
+    finally:
+        engine.dispose()
+
+
 @pytest.fixture
-def settings(tmp_path: Path) -> Settings:
+def store(request) -> str:
+    """The store a test runs on: "sqlite" unless its module parametrises it (see the module doc)."""
+    return getattr(request, "param", "sqlite")
+
+
+@pytest.fixture
+def database_url(store: str, tmp_path: Path, request) -> str:
+    if store == "sqlite":
+        return f"sqlite:///{tmp_path / 'evohil.db'}"
+    url = request.getfixturevalue("postgres_database")
+    _empty_postgres(url)
+    return url
+
+
+@pytest.fixture
+def settings(database_url: str) -> Settings:
     return Settings(
-        database_url=f"sqlite:///{tmp_path / 'evohil.db'}",
+        database_url=database_url,
         operator_token=OPERATOR_TOKEN,
         lease_seconds=30.0,
         reap_interval_seconds=3600.0,  # the tests reap by moving the clock, not by waiting
@@ -123,9 +210,9 @@ def settings(tmp_path: Path) -> Settings:
 
 
 @pytest.fixture
-def api(settings: Settings, clock: FakeClock, tmp_path: Path):
+def api(settings: Settings, clock: FakeClock, tmp_path: Path, store: str):
     with TestClient(create_app(settings, clock=clock)) as client:
-        yield Api(client, tmp_path / "evohil.db", clock)
+        yield Api(client, tmp_path / "evohil.db" if store == "sqlite" else settings.database_url, clock)
 
 
 class LiveServer:

@@ -1,7 +1,8 @@
-"""Every rule of the trial queue, each pinned by a test."""
+"""Every rule of the trial queue, each pinned by a test, on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
+import json
 import threading
 
 import pytest
@@ -12,6 +13,9 @@ from server.store.models import Robot
 from server.service.robots import register_robot
 from server.schemas import parse_run_config
 from server.service.runs import create_run
+from conftest import STORES
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
 GENOME_FREE = "0" * 64
 
@@ -39,14 +43,15 @@ def test_empty_queue_answers_204(api):
     assert api.lease(token).status_code == 204
 
 
-def test_two_robots_never_hold_the_same_trial(tmp_path):
-    """Eight threads race for 40 trials on one SQLite file: every trial is leased exactly once.
+def test_two_robots_never_hold_the_same_trial(database_url):
+    """Eight threads race for 40 trials: every trial is leased exactly once.
 
     Half the threads use a second Database handle, as a second server process
     would: its writers do not share the first handle's in-process lock, so
-    only SQLite's BEGIN IMMEDIATE keeps the claims apart.
+    only SQLite's BEGIN IMMEDIATE keeps the claims apart, and on PostgreSQL
+    (no in-process lock at all) the claim's FOR UPDATE SKIP LOCKED.
     """
-    url = f"sqlite:///{tmp_path / 'race.db'}"
+    url = database_url
     from server.store.migrate import upgrade
 
     upgrade(url)
@@ -96,7 +101,8 @@ def test_heartbeat_extends_the_lease(api):
     api.clock.advance(20)  # 40 s after the lease, 20 s after the heartbeat: still alive
     assert api.heartbeat(token, lease["lease_id"]).status_code == 200
     assert ack["abort"] is False
-    assert api.sql("select progress from leases where id=?", lease["lease_id"])[0][0] == '{"elapsed_s": 20}'
+    stored = api.sql("select progress from leases where id=?", lease["lease_id"])[0][0]
+    assert (json.loads(stored) if isinstance(stored, str) else stored) == {"elapsed_s": 20}  # JSON text on SQLite, decoded on PostgreSQL
 
 
 def test_expired_lease_requeues_the_trial_with_the_next_attempt(api):

@@ -29,7 +29,7 @@ import json
 import logging
 from dataclasses import dataclass
 
-from sqlalchemy import or_, select, update
+from sqlalchemy import or_, select, text, update
 from sqlalchemy.orm import Session
 
 from server.schemas import TrialResult
@@ -91,6 +91,10 @@ def lease_next_trial(session: Session, robot: Robot, policy: QueuePolicy, now: d
         # A trial pinned to this robot (drift calibration) first, then queue order.
         .order_by(Trial.pinned_robot_id.is_(None), Trial.id)
         .limit(1)
+        # PostgreSQL: a trial another robot is claiming right now is skipped, not
+        # waited for (and never lost to a 0-row update); SQLite renders nothing here
+        # and relies on BEGIN IMMEDIATE.
+        .with_for_update(skip_locked=True, of=Trial)
         .scalar_subquery()
     )
     claimed = session.execute(
@@ -285,8 +289,21 @@ def record_failure(session: Session, robot: Robot, lease_id: int, reason: str, n
 # ---- expiry ----------------------------------------------------------------------------
 
 
+# Several server processes on one PostgreSQL database: one reaps at a time.
+REAPER_ADVISORY_LOCK = 0x65766F_0001  # "evo" 1
+
+
 def reap_expired_leases(session: Session, now: dt.datetime) -> int:
-    """Expire every lease past its deadline; one lease that cannot be expired does not block the others."""
+    """Expire every lease past its deadline; one lease that cannot be expired does not block the others.
+
+    On PostgreSQL only the transaction holding an advisory lock reaps; the
+    others skip the pass (the next one comes within a reap interval), so two
+    processes never expire the same lease or race to breed on its run.
+    """
+    if session.get_bind().dialect.name == "postgresql" and not session.execute(
+        text("SELECT pg_try_advisory_xact_lock(:key)"), {"key": REAPER_ADVISORY_LOCK}
+    ).scalar():
+        return 0
     expired = session.scalars(select(Lease).where(Lease.state == LeaseState.ACTIVE, Lease.deadline < now).order_by(Lease.id)).all()
     reaped = 0
     for lease in expired:
@@ -319,7 +336,7 @@ def _expire(session: Session, lease: Lease, now: dt.datetime) -> None:
     lease.state = lease.state.check_transition(LeaseState.EXPIRED)
     lease.ended_at = now
     trial = session.get(Trial, lease.trial_id)
-    run = session.get(Run, trial.run_id)
+    run = run_service.get_run(session, trial.run_id, for_update=True)  # an expiry can breed or end the run
     run_service.record_event(session, run, "lease-expired", {"attempt": lease.attempt, "robot_id": lease.robot_id}, trial=trial, lease_id=lease.id)
     _release(session, run, trial, now)
 

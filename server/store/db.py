@@ -92,17 +92,33 @@ class Database:
 
     def __init__(self, url: str) -> None:
         self.url = url
-        self._write_lock = threading.Lock()
         self.write_engine = make_engine(url, immediate=True)
         self.read_engine = make_engine(url, immediate=False)
         # Write sessions carry the process's live optimizers (see LiveObjectCache).
         self.optimizer_cache = LiveObjectCache()
         self._write_sessions = sessionmaker(self.write_engine, expire_on_commit=False, info={"optimizer_cache": self.optimizer_cache})
         self._read_sessions = sessionmaker(self.read_engine, expire_on_commit=False)
+        # SQLite only: PostgreSQL's writers lock the rows they touch (FOR UPDATE,
+        # SKIP LOCKED on a claim) and run side by side, in this process and others.
+        self._write_lock = threading.Lock() if self.is_sqlite else contextlib.nullcontext()
 
     @property
     def is_sqlite(self) -> bool:
         return self.write_engine.dialect.name == "sqlite"
+
+    @property
+    def store(self) -> str:
+        """The store's name: "sqlite" or "postgresql"."""
+        return self.write_engine.dialect.name
+
+    def reachable(self) -> bool:
+        """Can a read transaction reach the store now?  For /healthz, so a load balancer can tell."""
+        try:
+            with self.read_engine.connect() as connection:
+                connection.exec_driver_sql("SELECT 1")
+            return True
+        except Exception:  # any driver error means "not reachable", which is the answer
+            return False
 
     @contextlib.contextmanager
     def write(self) -> Iterator[Session]:

@@ -7,6 +7,8 @@ from pathlib import Path
 
 from alembic import command
 from alembic.config import Config
+from sqlalchemy import create_engine
+from sqlalchemy.engine import make_url
 
 # migrations/ in the repository, package evohil_migrations in the wheel (see setup.py).
 MIGRATIONS_DIR = Path(str(files("evohil_migrations")))
@@ -19,5 +21,22 @@ def alembic_config(database_url: str) -> Config:
     return cfg
 
 
+# Several server processes starting on one PostgreSQL database migrate one at a time.
+MIGRATION_ADVISORY_LOCK = 0x65766F_0002  # "evo" 2
+
+
 def upgrade(database_url: str, revision: str = "head") -> None:
-    command.upgrade(alembic_config(database_url), revision)
+    """Bring the database to ``revision``.  On PostgreSQL under an advisory lock: the second process waits, then finds nothing to do."""
+    if make_url(database_url).get_backend_name() != "postgresql":
+        command.upgrade(alembic_config(database_url), revision)
+        return
+    engine = create_engine(database_url)
+    try:
+        with engine.connect() as connection:
+            connection.exec_driver_sql(f"SELECT pg_advisory_lock({MIGRATION_ADVISORY_LOCK})")
+            try:
+                command.upgrade(alembic_config(database_url), revision)
+            finally:
+                connection.exec_driver_sql(f"SELECT pg_advisory_unlock({MIGRATION_ADVISORY_LOCK})")
+    finally:
+        engine.dispose()

@@ -1,0 +1,98 @@
+"""PostgreSQL as a store: migrations, several server processes starting on one database, /healthz.
+
+The queue's rules run on both stores in test_queue_rules.py (claims under
+FOR UPDATE SKIP LOCKED there); this module covers what only PostgreSQL has.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import time
+import uuid
+
+import httpx
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine
+
+from conftest import OPERATOR_TOKEN, POSTGRES_SERVER
+from evohil.demo import free_port
+from server.app import create_app
+from server.settings import Settings
+
+
+def test_the_migrations_build_exactly_the_models_schema_on_postgresql(postgres_database):
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from server.store.migrate import upgrade
+    from server.store.models import Base
+
+    upgrade(postgres_database)
+    upgrade(postgres_database)  # a second time finds nothing to do
+    engine = create_engine(postgres_database)
+    try:
+        with engine.connect() as connection:
+            assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
+            assert connection.exec_driver_sql("select version_num from alembic_version").scalar() == "0005"
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.parametrize("store", ["sqlite", "postgresql"], indirect=True)
+def test_healthz_names_the_store_and_that_it_is_reachable(api, store):
+    body = api.client.get("/healthz").json()
+    assert body["status"] == "ok" and body["store"] == store and body["store_reachable"] is True
+
+
+def test_healthz_says_503_when_the_store_cannot_be_reached(tmp_path):
+    settings = Settings(database_url=f"sqlite:///{tmp_path / 'gone.db'}", operator_token=OPERATOR_TOKEN, reap_interval_seconds=3600.0)
+    with TestClient(create_app(settings)) as client:
+        client.app.state.db.read_engine = create_engine("sqlite:////nonexistent/dir/x.db")  # a store that has gone away
+        response = client.get("/healthz")
+        assert response.status_code == 503 and response.json()["store_reachable"] is False
+
+
+@pytest.mark.e2e
+def test_two_server_processes_start_together_on_a_fresh_postgresql_database(postgres_database, tmp_path):
+    """Both migrate at once (one waits on the advisory lock), both serve, and a run made on one is leased on the other."""
+    name = f"evohil_twins_{uuid.uuid4().hex[:8]}"
+    admin = create_engine(f"{POSTGRES_SERVER}/postgres", isolation_level="AUTOCOMMIT")
+    with admin.connect() as con:
+        con.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    url = f"{POSTGRES_SERVER}/{name}"
+    env = {"EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN, "EVOHIL_DATABASE_URL": url, "PATH": "/usr/bin:/bin"}
+    ports = [free_port(), free_port()]
+    servers = [
+        subprocess.Popen([sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+                         env=env, stdout=open(tmp_path / f"server-{port}.log", "w"), stderr=subprocess.STDOUT)
+        for port in ports
+    ]
+    try:
+        deadline = time.monotonic() + 60
+        bodies = {}
+        while len(bodies) < 2 and time.monotonic() < deadline:
+            for port in ports:
+                try:
+                    bodies[port] = httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=2).json()
+                except httpx.HTTPError:
+                    pass
+            assert all(s.poll() is None for s in servers), [open(tmp_path / f"server-{p}.log").read() for p in ports]
+            time.sleep(0.2)
+        assert len(bodies) == 2 and all(b["store"] == "postgresql" and b["store_reachable"] for b in bodies.values())
+        operator = {"Authorization": f"Bearer {OPERATOR_TOKEN}"}
+        first, second = (f"http://127.0.0.1:{port}" for port in ports)
+        token = httpx.post(f"{first}/api/v1/robots", json={"name": "r1", "kind": "rcx-wallfollower"}, headers=operator).json()["token"]
+        created = httpx.post(f"{first}/api/v1/runs", json={"ga": {"population_size": 4, "generations": 1}, "noise": "off"}, headers=operator)
+        assert created.status_code == 201, created.text
+        lease = httpx.post(f"{second}/api/v1/leases", headers={"Authorization": f"Bearer {token}"})
+        assert lease.status_code == 200 and isinstance(lease.json()["genome"], str)
+    finally:
+        for server in servers:
+            server.terminate()
+        for server in servers:
+            server.wait(timeout=30)
+        with admin.connect() as con:
+            con.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.dispose()
