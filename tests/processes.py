@@ -17,15 +17,17 @@ OPERATOR_TOKEN = "evo_e2e-operator"
 
 
 class ServerProcess:
-    def __init__(self, tmp_path: Path) -> None:
+    """``evohil server`` on a free port: on its own SQLite file, or on ``database_url`` (several may share a PostgreSQL one)."""
+
+    def __init__(self, tmp_path: Path, database_url: str | None = None, name: str = "server") -> None:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.db_path = tmp_path / "e2e.db"
-        self.log = open(tmp_path / "server.log", "a")
+        self.log = open(tmp_path / f"{name}.log", "a")
         self.env = {
             **os.environ,
             "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN,
-            "EVOHIL_DATABASE_URL": f"sqlite:///{self.db_path}",
+            "EVOHIL_DATABASE_URL": database_url or f"sqlite:///{self.db_path}",
             "EVOHIL_LEASE_SECONDS": "6",
             "EVOHIL_REAP_INTERVAL_SECONDS": "0.5",
         }
