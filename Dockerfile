@@ -11,8 +11,9 @@ FROM python:3.11-slim
 RUN apt-get update && apt-get install -y --no-install-recommends nqc && rm -rf /var/lib/apt/lists/*
 COPY --from=build /dist/*.whl /tmp/
 RUN pip install --no-cache-dir /tmp/*.whl && rm /tmp/*.whl
-# Not root; /data (the SQLite volume) and /outbox (a robot's undelivered reports) belong to it.
-RUN useradd --create-home --uid 10001 evohil && mkdir -p /data /outbox && chown evohil:evohil /data /outbox
+# Not root; /data (the SQLite volume), /outbox (a robot's undelivered reports) and /tokens
+# (the robot tokens docker compose's bootstrap step writes) belong to it.
+RUN useradd --create-home --uid 10001 evohil && mkdir -p /data /outbox /tokens && chown evohil:evohil /data /outbox /tokens
 USER evohil
 WORKDIR /home/evohil
 ENTRYPOINT ["evohil"]

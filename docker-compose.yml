@@ -1,48 +1,124 @@
-# Server on a SQLite volume plus two simulated robots.
+# evohil in containers.
+#
 #   EVOHIL_OPERATOR_TOKEN=evo_... docker compose up
-# Register the robots once (evohil robot register sim-1 ...) and put their
-# tokens in SIM1_TOKEN / SIM2_TOKEN.  PostgreSQL arrives with the multi-server issue.
-# An AsGuard-like rover too (board emulator on MuJoCo + its daemon over slcan):
-#   register a robot of kind asguard-gait, then ROVER_TOKEN=evr_... docker compose --profile asguard up
-# A simulated five-link biped (MuJoCo) for FSM evolution (optimizer steady-state):
-#   register a robot of kind biped-walk (or biped-balance), then BIPED_TOKEN=evr_... docker compose --profile biped up
+#
+# The default: PostgreSQL, two server processes on it (ports 8000 and 8001 on
+# 127.0.0.1; put any load balancer in front), a bootstrap step that registers
+# the simulated robots with the operator token and keeps their tokens on a
+# volume, and two simulated maze robots, one on each server.  Nothing to paste
+# by hand.
+#
+# Profiles:
+#   --profile sqlite   one server on a SQLite volume instead (the embedded
+#                      default; run it alone: docker compose --profile sqlite up server-sqlite)
+#   --profile asguard  a simulated AsGuard rover (board emulator on MuJoCo + its daemon over slcan)
+#   --profile biped    a simulated five-link biped for FSM runs (optimizer steady-state)
+#
+# CI cannot run Docker here; it validates this file with `docker-compose config`.
+
+x-evohil: &evohil
+  build: .
+  environment: &server-env
+    EVOHIL_OPERATOR_TOKEN: ${EVOHIL_OPERATOR_TOKEN:?set EVOHIL_OPERATOR_TOKEN}
+    EVOHIL_DATABASE_URL: postgresql+psycopg://evohil:evohil@postgres:5432/evohil
+
+x-healthcheck: &server-health
+  test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8000/healthz').raise_for_status()"]
+  interval: 5s
+  retries: 20
+
 services:
-  server:
+  postgres:
+    image: postgres:15
+    environment:
+      POSTGRES_USER: evohil
+      POSTGRES_PASSWORD: evohil
+      POSTGRES_DB: evohil
+    volumes:
+      - postgres-data:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "evohil", "-d", "evohil"]
+      interval: 2s
+      retries: 30
+
+  # Migrates once (the servers also migrate at start, under an advisory lock; this keeps their start quick).
+  migrate:
+    <<: *evohil
+    command: ["db", "upgrade"]
+    depends_on:
+      postgres:
+        condition: service_healthy
+
+  server-1:
+    <<: *evohil
+    command: ["server", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "127.0.0.1:8000:8000"
+    healthcheck: *server-health
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+
+  server-2:
+    <<: *evohil
+    command: ["server", "--host", "0.0.0.0", "--port", "8000"]
+    ports:
+      - "127.0.0.1:8001:8000"
+    healthcheck: *server-health
+    depends_on:
+      migrate:
+        condition: service_completed_successfully
+
+  # Registers each simulated robot once; its token goes to the tokens volume (idempotent: a token there is kept).
+  bootstrap:
+    <<: *evohil
+    entrypoint: ["sh", "-c"]
+    command:
+      - >-
+        evohil robot register sim-1 --kind rcx-wallfollower --server http://server-1:8000 --token-file /tokens/sim-1 &&
+        evohil robot register sim-2 --kind rcx-wallfollower --server http://server-1:8000 --token-file /tokens/sim-2 &&
+        evohil robot register biped-1 --kind biped-walk --server http://server-1:8000 --token-file /tokens/biped-1 &&
+        evohil robot register rover-1 --kind asguard-gait --server http://server-1:8000 --token-file /tokens/rover-1
+    volumes:
+      - robot-tokens:/tokens
+    depends_on:
+      server-1:
+        condition: service_healthy
+
+  sim-robot-1:
     build: .
+    command: ["robot", "run", "--server", "http://server-1:8000", "--token-file", "/tokens/sim-1", "--backend", "sim-maze", "--no-progress", "--outbox", "/outbox"]
+    volumes:
+      - robot-tokens:/tokens:ro
+      - sim1-outbox:/outbox
+    depends_on:
+      bootstrap:
+        condition: service_completed_successfully
+
+  sim-robot-2:
+    build: .
+    command: ["robot", "run", "--server", "http://server-2:8000", "--token-file", "/tokens/sim-2", "--backend", "sim-maze", "--no-progress", "--outbox", "/outbox"]
+    volumes:
+      - robot-tokens:/tokens:ro
+      - sim2-outbox:/outbox
+    depends_on:
+      bootstrap:
+        condition: service_completed_successfully
+      server-2:
+        condition: service_healthy
+
+  server-sqlite:
+    build: .
+    profiles: ["sqlite"]
     command: ["server", "--host", "0.0.0.0", "--port", "8000"]
     environment:
       EVOHIL_OPERATOR_TOKEN: ${EVOHIL_OPERATOR_TOKEN:?set EVOHIL_OPERATOR_TOKEN}
       EVOHIL_DATABASE_URL: sqlite:////data/evohil.db
     volumes:
-      - evohil-data:/data
+      - sqlite-data:/data
     ports:
       - "127.0.0.1:8000:8000"
-    healthcheck:
-      test: ["CMD", "python", "-c", "import httpx; httpx.get('http://127.0.0.1:8000/healthz').raise_for_status()"]
-      interval: 5s
-      retries: 10
-
-  sim-robot-1:
-    build: .
-    command: ["robot", "run", "--server", "http://server:8000", "--backend", "sim-maze", "--no-progress", "--outbox", "/outbox"]
-    environment:
-      EVOHIL_ROBOT_TOKEN: ${SIM1_TOKEN:?register sim-1 and set SIM1_TOKEN}
-    volumes:
-      - sim1-outbox:/outbox
-    depends_on:
-      server:
-        condition: service_healthy
-
-  sim-robot-2:
-    build: .
-    command: ["robot", "run", "--server", "http://server:8000", "--backend", "sim-maze", "--no-progress", "--outbox", "/outbox"]
-    environment:
-      EVOHIL_ROBOT_TOKEN: ${SIM2_TOKEN:?register sim-2 and set SIM2_TOKEN}
-    volumes:
-      - sim2-outbox:/outbox
-    depends_on:
-      server:
-        condition: service_healthy
+    healthcheck: *server-health
 
   sim-rover:
     build: .
@@ -54,31 +130,33 @@ services:
       - >-
         evohil sim asguard --tcp 0 > /tmp/board &
         until [ -s /tmp/board ]; do sleep 0.2; done;
-        exec evohil robot run --server http://server:8000 --backend asguard-can
+        exec evohil robot run --server http://server-1:8000 --token-file /tokens/rover-1 --backend asguard-can
         --can-interface slcan --can-channel "$$(head -n 1 /tmp/board)" --no-progress --outbox /outbox
-    environment:
-      EVOHIL_ROBOT_TOKEN: ${ROVER_TOKEN:?register an asguard-gait robot and set ROVER_TOKEN}
     volumes:
+      - robot-tokens:/tokens:ro
       - rover-outbox:/outbox
     depends_on:
-      server:
-        condition: service_healthy
+      bootstrap:
+        condition: service_completed_successfully
 
   sim-biped:
     build: .
     profiles: ["biped"]
-    # Each robot of a fleet is its own service: copy this one with its own token to add more.
-    command: ["robot", "run", "--server", "http://server:8000", "--backend", "sim-biped", "--no-progress", "--outbox", "/outbox"]
-    environment:
-      EVOHIL_ROBOT_TOKEN: ${BIPED_TOKEN:?register a biped-walk robot and set BIPED_TOKEN}
+    # Each robot of a fleet is its own service: copy this one (and its bootstrap line) to add more.
+    command: ["robot", "run", "--server", "http://server-2:8000", "--token-file", "/tokens/biped-1", "--backend", "sim-biped", "--no-progress", "--outbox", "/outbox"]
     volumes:
+      - robot-tokens:/tokens:ro
       - biped-outbox:/outbox
     depends_on:
-      server:
+      bootstrap:
+        condition: service_completed_successfully
+      server-2:
         condition: service_healthy
 
 volumes:
-  evohil-data:
+  postgres-data:
+  sqlite-data:
+  robot-tokens:
   biped-outbox:
   rover-outbox:
   sim1-outbox:

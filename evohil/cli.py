@@ -94,9 +94,20 @@ def cmd_run_state(args: argparse.Namespace) -> int:
 
 
 def cmd_robot_register(args: argparse.Namespace) -> int:
+    token_file = Path(args.token_file) if args.token_file else None
+    if token_file is not None and token_file.exists() and token_file.read_text().strip():
+        # Idempotent for bootstrap scripts (docker compose): registered before, its token kept there.
+        print(f"robot {args.name}: token already in {token_file}, not registered again")
+        return 0
     robot = _operator_client(args).register_robot(args.name, args.kind)
     print(f"robot {robot['id']} {robot['name']} ({robot['kind']}) registered.")
-    print(f"token (shown once, store it now): {robot['token']}")
+    if token_file is not None:
+        token_file.parent.mkdir(parents=True, exist_ok=True)
+        token_file.touch(mode=0o600)
+        token_file.write_text(robot["token"] + "\n")
+        print(f"token written to {token_file} (mode 600)")
+    else:
+        print(f"token (shown once, store it now): {robot['token']}")
     return 0
 
 
@@ -117,8 +128,13 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
     from robot_clients.server_client import ServerClient
 
     token = args.token or os.environ.get("EVOHIL_ROBOT_TOKEN")
+    if not token and args.token_file:
+        try:
+            token = Path(args.token_file).read_text().strip()
+        except OSError as exc:
+            raise SystemExit(f"error: cannot read the robot token from {args.token_file}: {exc}") from exc
     if not token:
-        raise SystemExit("error: no robot token: pass --token or set EVOHIL_ROBOT_TOKEN")
+        raise SystemExit("error: no robot token: pass --token or --token-file, or set EVOHIL_ROBOT_TOKEN")
     options = _parse_options(args.option)
     if args.port:
         options["port"] = args.port  # the common case of -o port=...
@@ -267,11 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = robot.add_parser("register", help="register a robot; prints its token once")
     p.add_argument("name")
     p.add_argument("--kind", default="rcx-wallfollower")
+    p.add_argument("--token-file", help="write the new robot's token to this file (mode 600) instead of printing it; if it already holds one, do nothing")
     operator_args(p)
     p.set_defaults(func=cmd_robot_register)
     p = robot.add_parser("run", help="the robot daemon: lease, run, post, repeat")
     p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER))
     p.add_argument("--token", help="this robot's token (env EVOHIL_ROBOT_TOKEN)")
+    p.add_argument("--token-file", help="read this robot's token from a file (as `robot register --token-file` wrote it)")
     p.add_argument("--backend", default="sim-maze", help="robot backend by name, e.g. sim-maze")
     p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable")
     p.add_argument("--port", help="robot link for hardware backends: /dev/ttyUSB0, usb (rcx), an emulator pty; same as -o port=...")

@@ -136,3 +136,20 @@ def test_backend_option_mistakes_name_the_option_and_what_was_meant(tmp_path):
     ):
         done = evohil("robot", "run", "--token", "evr_x", "--backend", "sim-maze", "-o", option, "--outbox", str(tmp_path / "o"))
         assert done.returncode != 0 and words in done.stderr and "Traceback" not in done.stderr, (option, done.stderr)
+
+
+def test_a_robot_registered_with_a_token_file_runs_from_it_and_registering_again_does_nothing(live_server, tmp_path):
+    token_file = tmp_path / "tokens" / "sim-9"
+    first = evohil("robot", "register", "sim-9", "--token-file", str(token_file), "--server", live_server.url)
+    assert first.returncode == 0, first.stderr
+    token = token_file.read_text().strip()
+    assert token.startswith("evr_") and token not in first.stdout and oct(token_file.stat().st_mode & 0o777) == "0o600"
+    again = evohil("robot", "register", "sim-9", "--token-file", str(token_file), "--server", live_server.url)
+    assert again.returncode == 0 and "not registered again" in again.stdout and token_file.read_text().strip() == token
+    OperatorClient(live_server.url, OPERATOR_TOKEN).create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    ran = evohil("robot", "run", "--server", live_server.url, "--token-file", str(token_file), "--exit-when-idle", "--no-progress",
+                 "--outbox", str(tmp_path / "outbox"), "-o", "realtime_factor=1000", "--poll-seconds", "0.05")
+    assert ran.returncode == 0, ran.stderr
+    robots = httpx.get(f"{live_server.url}/api/v1/robots", headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}).json()
+    assert [r["name"] for r in robots] == ["sim-9"]
+    assert OperatorClient(live_server.url, OPERATOR_TOKEN).list_runs()[-1]["real_trials"] == 2
