@@ -86,7 +86,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         db = Database(settings.database_url)
         app.state.db = db
         with db.write() as session:
-            extended = grant_restart_grace(session, clock(), settings.lease_seconds)
+            extended = grant_restart_grace(session, clock(), settings.lease_seconds, server_name=db.server_name)
         if extended:
             log.info("gave %d lease(s) in flight a fresh %g s after the restart", extended, settings.lease_seconds)
         reaper = LeaseReaper(db, settings.reap_interval_seconds, clock)

@@ -96,3 +96,43 @@ def test_two_server_processes_start_together_on_a_fresh_postgresql_database(post
         with admin.connect() as con:
             con.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
         admin.dispose()
+
+
+def test_a_server_starting_beside_another_gives_no_restart_grace_but_alone_it_does(postgres_database):
+    """With another server connected the robots could heartbeat all along: a silent lease is really silent."""
+    import datetime as dt
+
+    from conftest import _empty_postgres
+    from server.schemas import parse_run_config
+    from server.service import queue
+    from server.service.robots import register_robot
+    from server.service.runs import create_run
+    from server.store.db import Database
+    from server.store.migrate import upgrade
+    from server.store.models import Lease
+
+    _empty_postgres(postgres_database)
+    upgrade(postgres_database)
+    running, restarting = Database(postgres_database, server_name="evohil-server-test-a"), Database(postgres_database, server_name="evohil-server-test-b")
+    t0 = dt.datetime(2026, 1, 1, 12, 0, tzinfo=dt.timezone.utc)
+    try:
+        with running.write() as s:
+            create_run(s, parse_run_config({"ga": {"population_size": 2, "generations": 1}}), default_max_attempts=3)
+            robot, _token = register_robot(s, "r1", "rcx-wallfollower")
+            leased = queue.lease_next_trial(s, robot, queue.QueuePolicy(lease_seconds=30), t0)
+            lease_id, deadline = leased.lease.id, leased.lease.deadline
+        later = t0 + dt.timedelta(seconds=100)  # the lease is silent past its deadline
+        with restarting.write() as s:
+            assert queue.other_servers_connected(s, restarting.server_name) >= 1
+            assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 0
+        with restarting.read() as s:
+            assert s.get(Lease, lease_id).deadline == deadline
+        running.dispose()  # the other server is gone: now this start could have interrupted the lease
+        with restarting.write() as s:
+            assert queue.other_servers_connected(s, restarting.server_name) == 0
+            assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 1
+        with restarting.read() as s:
+            assert s.get(Lease, lease_id).deadline == later + dt.timedelta(seconds=30)
+    finally:
+        running.dispose()
+        restarting.dispose()

@@ -33,6 +33,7 @@ from sqlalchemy import or_, select, text, update
 from sqlalchemy.orm import Session
 
 from server.schemas import TrialResult
+from server.store.db import SERVER_NAME_PREFIX
 from server.service import runs as run_service
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
 from server.store.models import Individual, Lease, Robot, Run, Trial
@@ -316,20 +317,41 @@ def reap_expired_leases(session: Session, now: dt.datetime) -> int:
     return reaped
 
 
-def grant_restart_grace(session: Session, now: dt.datetime, seconds: float) -> int:
+def grant_restart_grace(session: Session, now: dt.datetime, seconds: float, server_name: str | None = None) -> int:
     """After a server restart, robots get a full lease period to heartbeat again.
 
     While the server was down nobody could heartbeat, so every active lease
     looks silent; expiring them at once would cost each trial in flight an
     attempt and risk a second robot taking it while the first is still
     measuring.
+
+    Only when this restart could have interrupted them: on PostgreSQL, if
+    another evohil server is connected to the database, the robots could
+    heartbeat through it all along, so a lease silent now is really silent
+    and gets no grace (with several servers, one restarting must not extend
+    every robot's lease).  On SQLite there is one server.
     """
+    if server_name is not None and other_servers_connected(session, server_name):
+        return 0
     grace = now + dt.timedelta(seconds=seconds)
     leases = session.scalars(select(Lease).where(Lease.state == LeaseState.ACTIVE, Lease.deadline < grace)).all()
     for lease in leases:
         lease.deadline = grace
         session.get(Trial, lease.trial_id).lease_deadline = grace
     return len(leases)
+
+
+def other_servers_connected(session: Session, server_name: str) -> int:
+    """How many connections of other evohil servers the PostgreSQL database has now (0 on SQLite)."""
+    if session.get_bind().dialect.name != "postgresql":
+        return 0
+    return session.execute(
+        text(
+            "SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() "
+            "AND application_name LIKE :prefix AND application_name <> :mine"
+        ),
+        {"prefix": SERVER_NAME_PREFIX + "%", "mine": server_name},
+    ).scalar()
 
 
 def _expire(session: Session, lease: Lease, now: dt.datetime) -> None:

@@ -12,6 +12,8 @@ lets those readers run beside a writer.
 from __future__ import annotations
 
 import contextlib
+import os
+import socket
 import threading
 from collections import OrderedDict
 from collections.abc import Hashable, Iterator
@@ -43,7 +45,15 @@ def _configure_sqlite(engine: Engine, immediate: bool) -> None:
         connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
-def make_engine(url: str, *, immediate: bool = True) -> Engine:
+SERVER_NAME_PREFIX = "evohil-server-"
+
+
+def default_server_name() -> str:
+    """This process's name on a PostgreSQL server (``application_name``, at most 63 bytes): host and pid."""
+    return f"{SERVER_NAME_PREFIX}{socket.gethostname()[:32]}-{os.getpid()}"
+
+
+def make_engine(url: str, *, immediate: bool = True, server_name: str | None = None) -> Engine:
     parsed = make_url(url)
     if parsed.get_backend_name() == "sqlite":
         if parsed.database and parsed.database != ":memory:":
@@ -51,7 +61,9 @@ def make_engine(url: str, *, immediate: bool = True) -> Engine:
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": BUSY_TIMEOUT_MS / 1000})
         _configure_sqlite(engine, immediate)
         return engine
-    return create_engine(url, pool_pre_ping=True)
+    # The name lets a server starting up see which other servers are connected (queue.grant_restart_grace).
+    connect_args = {"application_name": server_name} if server_name and parsed.get_backend_name() == "postgresql" else {}
+    return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
 
 
 class LiveObjectCache:
@@ -90,10 +102,11 @@ class Database:
     next writer at once.  BEGIN IMMEDIATE still guards against other processes.
     """
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, server_name: str | None = None) -> None:
         self.url = url
-        self.write_engine = make_engine(url, immediate=True)
-        self.read_engine = make_engine(url, immediate=False)
+        self.server_name = server_name or default_server_name()
+        self.write_engine = make_engine(url, immediate=True, server_name=self.server_name)
+        self.read_engine = make_engine(url, immediate=False, server_name=self.server_name)
         # Write sessions carry the process's live optimizers (see LiveObjectCache).
         self.optimizer_cache = LiveObjectCache()
         self._write_sessions = sessionmaker(self.write_engine, expire_on_commit=False, info={"optimizer_cache": self.optimizer_cache})
