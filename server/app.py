@@ -12,7 +12,8 @@ from typing import Callable
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from fastapi.staticfiles import StaticFiles
 
 from evohil import __version__
@@ -21,6 +22,7 @@ from server.api import kinds, leases, robots, runs
 from server.api.limits import BodySizeLimit, SecurityHeaders
 from server.evolution.genomes import GenomeError
 from server.evolution.registry import UnknownOptimizerError
+from server.metrics import Metrics, RequestTimer
 from server.service import errors
 from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases
 from server.service.tokens import hash_token
@@ -85,6 +87,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         migrate.upgrade(settings.database_url)
         db = Database(settings.database_url)
         app.state.db = db
+        app.state.metrics = Metrics(db)
         with db.write() as session:
             extended = grant_restart_grace(session, clock(), settings.lease_seconds, server_name=db.server_name)
         if extended:
@@ -171,8 +174,15 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         body = {"status": "ok" if reachable else "store unreachable", "version": __version__, "store": db.store, "store_reachable": reachable}
         return JSONResponse(status_code=200 if reachable else 503, content=body)
 
+    @app.get("/metrics", tags=["meta"], summary="Prometheus metrics: queue depth, leases in flight and ended, trial durations, request latency",
+             response_class=PlainTextResponse)
+    def metrics(request: Request) -> PlainTextResponse:
+        # Counts only, nothing of a run's content: open, as Prometheus scrapes expect.
+        return PlainTextResponse(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeaders)
+    app.add_middleware(RequestTimer)
     app.include_router(kinds.router)
     app.include_router(runs.router)
     app.include_router(robots.router)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Response, status
+from fastapi import APIRouter, Depends, Request, Response, status
 
 from server import schemas
 from server.api.deps import LeaseId, get_clock, get_db, get_policy, require_robot
@@ -65,14 +65,18 @@ def heartbeat(
 
 @router.post("/{lease_id}/result", response_model=schemas.ResultAck, summary="Post the measured fitness")
 def post_result(
+    request: Request,
     lease_id: LeaseId,
     body: schemas.TrialResult,
     robot_id: int = Depends(require_robot),
     db: Database = Depends(get_db),
     clock=Depends(get_clock),
 ) -> schemas.ResultAck:
+    now = clock()
     with db.write() as session:
-        recorded = queue.record_result(session, session.get(Robot, robot_id), lease_id, body, clock())
+        recorded = queue.record_result(session, session.get(Robot, robot_id), lease_id, body, now)
+        if not recorded.repeated:  # a re-post of the same result is not a second trial
+            request.app.state.metrics.trial_seconds.observe(max(0.0, (now - recorded.lease.granted_at).total_seconds()))
         return schemas.ResultAck(
             lease_id=recorded.lease.id,
             trial_id=recorded.trial.id,

@@ -66,6 +66,7 @@ class RecordedResult:
     lease: Lease
     trial: Trial
     late: bool
+    repeated: bool = False  # the same result posted again: stored once, answered the same
 
 
 def result_digest(result: TrialResult) -> str:
@@ -178,7 +179,7 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
 
     if lease.state == LeaseState.COMPLETED:
         if lease.result_digest == digest:
-            return RecordedResult(lease, trial, late=_was_late(lease))  # the same answer, stored once
+            return RecordedResult(lease, trial, late=_was_late(lease), repeated=True)  # the same answer, stored once
         raise Conflict(f"lease {lease_id} already has a different result; the first one stands")
     if lease.state == LeaseState.FAILED:
         raise Conflict(f"lease {lease_id} was reported as failed; a result cannot follow")
