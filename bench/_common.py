@@ -53,6 +53,31 @@ def write_json(path: str | None, figures: dict) -> None:
 
 
 @contextlib.contextmanager
+def server_processes(database_url: str, count: int = 1, lease_seconds: float = 120) -> Iterator[list[str]]:
+    """``count`` real `evohil server` processes on 127.0.0.1 sharing ``database_url``; yields their URLs."""
+    from evohil.demo import free_port, wait_until_healthy
+
+    env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN, "EVOHIL_DATABASE_URL": database_url, "EVOHIL_LEASE_SECONDS": str(lease_seconds)}
+    servers, urls = [], []
+    try:
+        for _ in range(count):
+            port = free_port()
+            servers.append(subprocess.Popen(
+                [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT,
+            ))
+            urls.append(f"http://127.0.0.1:{port}")
+        for url, server in zip(urls, servers):
+            wait_until_healthy(url, server)
+        yield urls
+    finally:
+        for server in servers:
+            server.terminate()
+        for server in servers:
+            server.wait(timeout=20)
+
+
+@contextlib.contextmanager
 def server_process(lease_seconds: float = 120) -> Iterator[str]:
     """A real `evohil server` process on 127.0.0.1 with a fresh SQLite file; yields its URL."""
     from evohil.demo import free_port, wait_until_healthy

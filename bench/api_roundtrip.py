@@ -1,31 +1,50 @@
-"""Trial round-trip overhead through the HTTP API on loopback.
+"""Trial round-trip overhead through the HTTP API on loopback, on SQLite and on PostgreSQL, with one and two servers.
 
 One round trip = lease + heartbeat + result, as a robot daemon does it, with
 no trial work in between: what the server adds to every trial.  Measured
-with 1, 8 and 32 concurrent simulated robots against a real uvicorn server
-process on a SQLite file (WAL, synchronous=FULL, BEGIN IMMEDIATE).
+with 1, 8, 32 and 128 concurrent simulated robots (threads of this process,
+spread round-robin over the servers) against real uvicorn server processes:
 
-    python bench/api_roundtrip.py --json out/api_roundtrip.json
+* ``sqlite``, one server (a fresh file; WAL, synchronous=FULL, BEGIN IMMEDIATE);
+* ``postgresql``, one server, and two servers on one database (a fresh
+  database on the local PostgreSQL, created and dropped here).
+
+After each level the database is checked for double leases (a trial with
+two completed leases, or two leases holding it at once).  ``raw_commit_rate``
+is one insert and one durable commit per transaction on the same disk as
+the SQLite file, measured in the same run; each round trip is three write
+transactions (``commits_per_round_trip``).
+
+    python bench/api_roundtrip.py --json out/api_roundtrip.json [--levels 1,8,32,128] [--trips 320]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import sqlite3
 import sys
+import tempfile
 import threading
 import time
+import uuid
+from collections import defaultdict
 from pathlib import Path
 
 import httpx
+from sqlalchemy import create_engine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import OPERATOR_TOKEN, machine, server_process, summary_ms, write_json  # noqa: E402
+from _common import OPERATOR_TOKEN, machine, server_processes, summary_ms, write_json  # noqa: E402
 
 from evohil.operator_client import OperatorClient  # noqa: E402
 
+POSTGRES_SERVER = "postgresql+psycopg://postgres@127.0.0.1:5432"
+COMMITS_PER_ROUND_TRIP = 3  # lease, heartbeat, result: one write transaction each (server/api/leases.py)
+
 
 def robot_loop(url: str, token: str, trips: int, timings: list[float], lock: threading.Lock, start: threading.Barrier) -> None:
-    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=60) as http:
+    with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=120) as http:
         start.wait()
         for _ in range(trips):
             t0 = time.perf_counter()
@@ -40,41 +59,137 @@ def robot_loop(url: str, token: str, trips: int, timings: list[float], lock: thr
                 timings.append(elapsed)
 
 
-def measure(url: str, client: OperatorClient, robots: int, trips_per_robot: int, level: int) -> dict:
+def measure(urls: list[str], client: OperatorClient, robots: int, trips_per_robot: int, level: str) -> dict:
     tokens = [client.register_robot(f"bench-{level}-{i}", "rcx-wallfollower")["token"] for i in range(robots)]
     # One generation big enough for every robot's trips, so breeding never interferes.
-    client.create_run({"name": f"bench-{robots}", "ga": {"population_size": robots * trips_per_robot, "generations": 1}})
+    client.create_run({"name": f"bench-{level}", "ga": {"population_size": max(2, robots * trips_per_robot), "generations": 1}, "noise": "off"})
     timings: list[float] = []
     lock = threading.Lock()
     start = threading.Barrier(robots)
-    threads = [threading.Thread(target=robot_loop, args=(url, t, trips_per_robot, timings, lock, start)) for t in tokens]
+    threads = [threading.Thread(target=robot_loop, args=(urls[i % len(urls)], t, trips_per_robot, timings, lock, start)) for i, t in enumerate(tokens)]
     t0 = time.perf_counter()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
-    return {"robots": robots, "round_trips": len(timings), **summary_ms(timings), "round_trips_per_s": round(len(timings) / wall, 1)}
+    return {"robots": robots, "round_trips": len(timings), **summary_ms(timings), "p50_ms": summary_ms(timings)["median_ms"],
+            "round_trips_per_s": round(len(timings) / wall, 1)}
+
+
+def double_leases(database_url: str) -> int:
+    """Trials with two completed leases, or held by two leases at once (a lease holds from its grant to its end)."""
+    engine = create_engine(database_url)
+    try:
+        with engine.connect() as con:
+            rows = con.exec_driver_sql("select trial_id, state, granted_at, ended_at, deadline from leases order by granted_at").all()
+    finally:
+        engine.dispose()
+    spans, completed = defaultdict(list), defaultdict(int)
+    for trial_id, state, granted, ended, deadline in rows:
+        spans[trial_id].append((granted, ended or deadline))
+        completed[trial_id] += state == "completed"
+    overlapping = {t for t, s in spans.items() if any(b[0] < a[1] for a, b in zip(s, s[1:]))}
+    return len(overlapping | {t for t, n in completed.items() if n > 1})
+
+
+def raw_commit_rate(directory: str, seconds: float = 2.0) -> float:
+    """Durable commits a second on this disk: one insert, one commit per transaction (WAL, synchronous=FULL, as the server's SQLite)."""
+    con = sqlite3.connect(Path(directory) / "commits.db", isolation_level=None)
+    con.execute("PRAGMA journal_mode=WAL")
+    con.execute("PRAGMA synchronous=FULL")
+    con.execute("create table t (id integer primary key, v text)")
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        con.execute("BEGIN IMMEDIATE")
+        con.execute("insert into t (v) values ('x')")
+        con.execute("COMMIT")
+        n += 1
+    con.close()
+    return round(n / (time.perf_counter() - t0), 1)
+
+
+def raw_commit_rate_postgresql(url: str, seconds: float = 2.0) -> float:
+    engine = create_engine(url)
+    try:
+        with engine.connect() as con:
+            con.exec_driver_sql("create table commit_probe (id serial primary key, v text)")
+            con.commit()
+            n, t0 = 0, time.perf_counter()
+            while time.perf_counter() - t0 < seconds:
+                con.exec_driver_sql("insert into commit_probe (v) values ('x')")
+                con.commit()
+                n += 1
+            con.exec_driver_sql("drop table commit_probe")
+            con.commit()
+    finally:
+        engine.dispose()
+    return round(n / (time.perf_counter() - t0), 1)
+
+
+@contextlib.contextmanager
+def fresh_postgres() -> str:
+    admin = create_engine(f"{POSTGRES_SERVER}/postgres", isolation_level="AUTOCOMMIT")
+    name = f"evohil_bench_{uuid.uuid4().hex[:8]}"
+    with admin.connect() as con:
+        con.exec_driver_sql(f'CREATE DATABASE "{name}"')
+    try:
+        yield f"{POSTGRES_SERVER}/{name}"
+    finally:
+        with admin.connect() as con:
+            con.exec_driver_sql(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)')
+        admin.dispose()
+
+
+def run_setup(store: str, servers: int, database_url: str, robot_levels: list[int], trips: int) -> list[dict]:
+    out = []
+    with server_processes(database_url, servers) as urls:
+        client = OperatorClient(urls[0], OPERATOR_TOKEN)
+        for robots in robot_levels:
+            result = measure(urls, client, robots, max(1, trips // robots), f"{store}-{servers}-{robots}")
+            result = {"store": store, "servers": servers, **result, "double_leases": double_leases(database_url)}
+            print(f"{store} x{servers}, {robots:>3} robots: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
+                  f"{result['round_trips_per_s']} trips/s, double leases {result['double_leases']}", file=sys.stderr)
+            out.append(result)
+        client.close()
+    return out
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", help="write the figures here")
-    parser.add_argument("--trips", type=int, default=320, help="round trips per concurrency level")
-    parser.add_argument("--levels", default="1,8,32")
+    parser.add_argument("--trips", type=int, default=320, help="round trips per level")
+    parser.add_argument("--levels", default="1,8,32,128")
     args = parser.parse_args()
+    robot_levels = [int(x) for x in args.levels.split(",")]
+    levels = []
+    with tempfile.TemporaryDirectory() as tmp:
+        commit_rate = raw_commit_rate(tmp)
+        levels += run_setup("sqlite", 1, f"sqlite:///{tmp}/bench.db", robot_levels, args.trips)
+    with fresh_postgres() as url:
+        commit_rate_pg = raw_commit_rate_postgresql(url)
+        levels += run_setup("postgresql", 1, url, robot_levels, args.trips)
+    with fresh_postgres() as url:
+        levels += run_setup("postgresql", 2, url, robot_levels, args.trips)
 
-    with server_process() as url:
-        client = OperatorClient(url, OPERATOR_TOKEN)
-        levels = []
-        for level, robots in enumerate(int(x) for x in args.levels.split(",")):
-            result = measure(url, client, robots, max(1, args.trips // robots), level)
-            print(f"{robots:>3} robots: median {result['median_ms']} ms, p99 {result['p99_ms']} ms, {result['round_trips_per_s']} trips/s", file=sys.stderr)
-            levels.append(result)
-    base = levels[0]["median_ms"]
-    for level in levels:
-        level["median_vs_1_robot"] = round(level["median_ms"] / base, 2)
-    write_json(args.json, {"benchmark": "api_roundtrip", "round_trip": "lease + heartbeat + result", "database": "sqlite (WAL, synchronous=FULL)", "levels": levels, "machine": machine()})
+    def rate(store: str, servers: int, robots: int) -> float | None:
+        return next((lv["round_trips_per_s"] for lv in levels if (lv["store"], lv["servers"], lv["robots"]) == (store, servers, robots)), None)
+
+    sqlite_32, pg2_32 = rate("sqlite", 1, 32), rate("postgresql", 2, 32)
+    ceiling = commit_rate / COMMITS_PER_ROUND_TRIP
+    write_json(args.json, {
+        "benchmark": "api_roundtrip",
+        "command": " ".join(["python", "bench/api_roundtrip.py", *sys.argv[1:]]),
+        "round_trip": "lease + heartbeat + result",
+        "levels": levels,
+        "raw_commit_rate": commit_rate,
+        "raw_commit_rate_postgresql": commit_rate_pg,
+        "commits_per_round_trip": COMMITS_PER_ROUND_TRIP,
+        "sqlite_ceiling_round_trips_per_s": round(ceiling, 1),
+        "sqlite_best_share_of_ceiling": round(max(lv["round_trips_per_s"] for lv in levels if lv["store"] == "sqlite") / ceiling, 3),
+        "postgresql_2_servers_vs_sqlite_at_32_robots": round(pg2_32 / sqlite_32, 2) if sqlite_32 and pg2_32 else None,
+        "machine": machine(),
+    })
 
 
 if __name__ == "__main__":
