@@ -73,8 +73,8 @@ def measure(urls: list[str], client: OperatorClient, robots: int, trips_per_robo
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
-    return {"robots": robots, "round_trips": len(timings), **summary_ms(timings), "p50_ms": summary_ms(timings)["median_ms"],
-            "round_trips_per_s": round(len(timings) / wall, 1)}
+    summary = summary_ms(timings)
+    return {"robots": robots, "round_trips": len(timings), **summary, "p50_ms": summary["median_ms"], "round_trips_per_s": round(len(timings) / wall, 1)}
 
 
 def double_leases(database_url: str) -> int:

@@ -132,7 +132,6 @@ class SteadyStateFsm(Optimizer):
         self._spare: list[Candidate] = []  # bred, not yet asked
         self._initial_asked = False
         self._pairs_bred = 0
-        self._offspring_asked = 0
         self._evaluated = 0
         self._given_up = 0
 
@@ -167,7 +166,6 @@ class SteadyStateFsm(Optimizer):
             candidate = self._spare.pop(0)
             self._out[candidate.number] = (self._sibling_of(candidate), candidate.genome)
             out.append(candidate)
-        self._offspring_asked += len(out)
         return out
 
     def _sibling_of(self, candidate: Candidate) -> int:
@@ -268,7 +266,6 @@ class SteadyStateFsm(Optimizer):
             "spare": [_candidate_state(c) for c in self._spare],
             "initial_asked": self._initial_asked,
             "pairs_bred": self._pairs_bred,
-            "offspring_asked": self._offspring_asked,
             "evaluated": self._evaluated,
             "given_up": self._given_up,
         }
@@ -282,7 +279,7 @@ class SteadyStateFsm(Optimizer):
         optimizer._population = [_Member(n, g, f) for n, g, f in state["population"]]
         optimizer._out = {int(n): (s, g) for n, s, g in state["out"]}
         optimizer._spare = [_candidate_from_state(c) for c in state["spare"]]
-        for key in ("initial_asked", "pairs_bred", "offspring_asked", "evaluated", "given_up"):
+        for key in ("initial_asked", "pairs_bred", "evaluated", "given_up"):
             setattr(optimizer, f"_{key}", state[key])
         return optimizer
 
