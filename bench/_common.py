@@ -11,6 +11,7 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 OPERATOR_TOKEN = "evo_bench-operator"
@@ -52,9 +53,41 @@ def write_json(path: str | None, figures: dict) -> None:
     print(text)
 
 
+def cpu_seconds(pids: list[int]) -> float:
+    """User + system CPU these processes have used so far (Linux /proc; a process gone is skipped)."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        try:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+    return total / ticks
+
+
+def pids_named(command: str) -> list[int]:
+    """Every process whose command name is ``command`` (e.g. the local PostgreSQL's backends)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if (entry / "comm").read_text().strip() == command:
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+@dataclass(frozen=True)
+class ServedProcess:
+    url: str
+    pid: int
+
+
 @contextlib.contextmanager
-def server_processes(database_url: str, count: int = 1, lease_seconds: float = 120) -> Iterator[list[str]]:
-    """``count`` real `evohil server` processes on 127.0.0.1 sharing ``database_url``; yields their URLs."""
+def server_processes(database_url: str, count: int = 1, lease_seconds: float = 120) -> Iterator[list[ServedProcess]]:
+    """``count`` real `evohil server` processes on 127.0.0.1 sharing ``database_url``."""
     from evohil.demo import free_port, wait_until_healthy
 
     env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN, "EVOHIL_DATABASE_URL": database_url, "EVOHIL_LEASE_SECONDS": str(lease_seconds)}
@@ -69,7 +102,7 @@ def server_processes(database_url: str, count: int = 1, lease_seconds: float = 1
             urls.append(f"http://127.0.0.1:{port}")
         for url, server in zip(urls, servers):
             wait_until_healthy(url, server)
-        yield urls
+        yield [ServedProcess(url, server.pid) for url, server in zip(urls, servers)]
     finally:
         for server in servers:
             server.terminate()

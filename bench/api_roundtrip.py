@@ -13,7 +13,14 @@ After each level the database is checked for double leases (a trial with
 two completed leases, or two leases holding it at once).  ``raw_commit_rate``
 is one insert and one durable commit per transaction on the same disk as
 the SQLite file, measured in the same run; each round trip is three write
-transactions (``commits_per_round_trip``).
+transactions, two of them durable (``commits_per_round_trip``).
+
+Each level also reports the CPU a round trip cost in the server processes,
+in the robots' HTTP clients (this process's threads, on the same cores) and
+in PostgreSQL's backends for the database, and what the machine's cores
+could do at that cost (``cpu_bound_round_trips_per_s``): on a 2-core box
+the robots' clients and the database share the cores with the servers,
+where in a lab the robots are other machines.
 
     python bench/api_roundtrip.py --json out/api_roundtrip.json [--levels 1,8,32,128] [--trips 320]
 """
@@ -22,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import sqlite3
 import sys
 import tempfile
@@ -35,12 +43,16 @@ import httpx
 from sqlalchemy import create_engine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import OPERATOR_TOKEN, machine, server_processes, summary_ms, write_json  # noqa: E402
+from _common import OPERATOR_TOKEN, ServedProcess, cpu_seconds, machine, server_processes, summary_ms, write_json  # noqa: E402
 
 from evohil.operator_client import OperatorClient  # noqa: E402
 
 POSTGRES_SERVER = "postgresql+psycopg://postgres@127.0.0.1:5432"
-COMMITS_PER_ROUND_TRIP = 3  # lease, heartbeat, result: one write transaction each (server/api/leases.py)
+# Lease, heartbeat, result: one write transaction each (server/api/leases.py);
+# the heartbeat's is committed without fsync (Database.write(durable=False)),
+# so a round trip waits for the disk twice.
+WRITE_TRANSACTIONS_PER_ROUND_TRIP = 3
+COMMITS_PER_ROUND_TRIP = 2  # durable ones
 
 
 def robot_loop(url: str, token: str, trips: int, timings: list[float], lock: threading.Lock, start: threading.Barrier) -> None:
@@ -59,7 +71,29 @@ def robot_loop(url: str, token: str, trips: int, timings: list[float], lock: thr
                 timings.append(elapsed)
 
 
-def measure(urls: list[str], client: OperatorClient, robots: int, trips_per_robot: int, level: str) -> dict:
+def _own_cpu() -> float:
+    times = os.times()
+    return times.user + times.system
+
+
+def _postgres_backends(database_url: str | None) -> list[int]:
+    """The PostgreSQL server processes serving this database now (the servers' pooled connections)."""
+    if database_url is None:
+        return []
+    engine = create_engine(database_url)
+    try:
+        with engine.connect() as con:
+            return [pid for (pid,) in con.exec_driver_sql("select pid from pg_stat_activity where datname = current_database() and pid <> pg_backend_pid()")]
+    finally:
+        engine.dispose()
+
+
+def _per_pid_cpu(pids: list[int]) -> dict[int, float]:
+    return {pid: cpu_seconds([pid]) for pid in pids}
+
+
+def measure(servers: list[ServedProcess], client: OperatorClient, robots: int, trips_per_robot: int, level: str, postgres_url: str | None) -> dict:
+    urls = [s.url for s in servers]
     tokens = [client.register_robot(f"bench-{level}-{i}", "rcx-wallfollower")["token"] for i in range(robots)]
     # One generation big enough for every robot's trips, so breeding never interferes.
     client.create_run({"name": f"bench-{level}", "ga": {"population_size": max(2, robots * trips_per_robot), "generations": 1}, "noise": "off"})
@@ -67,14 +101,35 @@ def measure(urls: list[str], client: OperatorClient, robots: int, trips_per_robo
     lock = threading.Lock()
     start = threading.Barrier(robots)
     threads = [threading.Thread(target=robot_loop, args=(urls[i % len(urls)], t, trips_per_robot, timings, lock, start)) for i, t in enumerate(tokens)]
+    server_pids = [s.pid for s in servers]
+    pg_before = _per_pid_cpu(_postgres_backends(postgres_url))
+    server_cpu, own_cpu = cpu_seconds(server_pids), _own_cpu()
     t0 = time.perf_counter()
     for t in threads:
         t.start()
     for t in threads:
         t.join()
     wall = time.perf_counter() - t0
+    server_cpu, own_cpu = cpu_seconds(server_pids) - server_cpu, _own_cpu() - own_cpu
+    # Backends that ended during the level (a pool's overflow) are missed: a lower bound.
+    pg_cpu = sum(cpu - pg_before.get(pid, 0.0) for pid, cpu in _per_pid_cpu(_postgres_backends(postgres_url)).items())
     summary = summary_ms(timings)
-    return {"robots": robots, "round_trips": len(timings), **summary, "p50_ms": summary["median_ms"], "round_trips_per_s": round(len(timings) / wall, 1)}
+    trips = len(timings)
+    cpu_ms = {
+        "servers": round(1000 * server_cpu / trips, 2),
+        "robots": round(1000 * own_cpu / trips, 2),  # the benchmark's own threads: the robots' HTTP clients
+        "postgresql": round(1000 * pg_cpu / trips, 2),
+    }
+    return {
+        "robots": robots,
+        "round_trips": trips,
+        **summary,
+        "p50_ms": summary["median_ms"],
+        "round_trips_per_s": round(trips / wall, 1),
+        "cpu_ms_per_round_trip": cpu_ms,
+        # What this machine's cores could do if they did nothing but this work.
+        "cpu_bound_round_trips_per_s": round((os.cpu_count() or 1) * 1000 / sum(cpu_ms.values()), 1),
+    }
 
 
 def double_leases(database_url: str) -> int:
@@ -143,13 +198,15 @@ def fresh_postgres() -> str:
 
 def run_setup(store: str, servers: int, database_url: str, robot_levels: list[int], trips: int) -> list[dict]:
     out = []
-    with server_processes(database_url, servers) as urls:
-        client = OperatorClient(urls[0], OPERATOR_TOKEN)
+    with server_processes(database_url, servers) as processes:
+        client = OperatorClient(processes[0].url, OPERATOR_TOKEN)
+        postgres_url = database_url if store == "postgresql" else None
         for robots in robot_levels:
-            result = measure(urls, client, robots, max(1, trips // robots), f"{store}-{servers}-{robots}")
+            result = measure(processes, client, robots, max(1, trips // robots), f"{store}-{servers}-{robots}", postgres_url)
             result = {"store": store, "servers": servers, **result, "double_leases": double_leases(database_url)}
             print(f"{store} x{servers}, {robots:>3} robots: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
-                  f"{result['round_trips_per_s']} trips/s, double leases {result['double_leases']}", file=sys.stderr)
+                  f"{result['round_trips_per_s']} trips/s, double leases {result['double_leases']}, "
+                  f"CPU ms/trip {result['cpu_ms_per_round_trip']}", file=sys.stderr)
             out.append(result)
         client.close()
     return out
@@ -185,6 +242,7 @@ def main() -> None:
         "raw_commit_rate": commit_rate,
         "raw_commit_rate_postgresql": commit_rate_pg,
         "commits_per_round_trip": COMMITS_PER_ROUND_TRIP,
+        "write_transactions_per_round_trip": WRITE_TRANSACTIONS_PER_ROUND_TRIP,
         "sqlite_ceiling_round_trips_per_s": round(ceiling, 1),
         "sqlite_best_share_of_ceiling": round(max(lv["round_trips_per_s"] for lv in levels if lv["store"] == "sqlite") / ceiling, 3),
         "postgresql_2_servers_vs_sqlite_at_32_robots": round(pg2_32 / sqlite_32, 2) if sqlite_32 and pg2_32 else None,

@@ -120,7 +120,7 @@ def test_a_server_starting_beside_another_gives_no_restart_grace_but_alone_it_do
             create_run(s, parse_run_config({"ga": {"population_size": 2, "generations": 1}}), default_max_attempts=3)
             robot, _token = register_robot(s, "r1", "rcx-wallfollower")
             leased = queue.lease_next_trial(s, robot, queue.QueuePolicy(lease_seconds=30), t0)
-            lease_id, deadline = leased.lease.id, leased.lease.deadline
+            lease_id, deadline = leased.lease_id, leased.deadline
         later = t0 + dt.timedelta(seconds=100)  # the lease is silent past its deadline
         with restarting.write() as s:
             assert queue.other_servers_connected(s, restarting.server_name) >= 1
@@ -136,3 +136,46 @@ def test_a_server_starting_beside_another_gives_no_restart_grace_but_alone_it_do
     finally:
         running.dispose()
         restarting.dispose()
+
+
+def test_an_expiry_that_lost_the_race_to_a_result_through_another_server_changes_nothing(postgres_database):
+    """The reaper found a lease silent; before it locked the run, a result came in through another server.
+
+    The reaper reads the lease again under the run's lock and leaves it be:
+    the result stands, the trial is not requeued, no expiry is recorded.
+    """
+    import datetime as dt
+
+    from conftest import _empty_postgres
+    from server.schemas import TrialResult, parse_run_config
+    from server.service import queue
+    from server.service.robots import mark_robot_seen, register_robot
+    from server.service.runs import create_run
+    from server.store.db import Database
+    from server.store.migrate import upgrade
+    from server.store.models import Lease, Trial, TrialEvent
+    from sqlalchemy import select
+
+    _empty_postgres(postgres_database)
+    upgrade(postgres_database)
+    reaper_server, result_server = Database(postgres_database), Database(postgres_database)
+    t0 = dt.datetime(2026, 1, 1, 12, 0, tzinfo=dt.timezone.utc)
+    past_deadline = t0 + dt.timedelta(seconds=31)
+    try:
+        with result_server.write() as s:
+            create_run(s, parse_run_config({"ga": {"population_size": 2, "generations": 1}, "noise": "off"}), default_max_attempts=3)
+            robot_id = register_robot(s, "r1", "rcx-wallfollower")[0].id
+            leased = queue.lease_next_trial(s, mark_robot_seen(s, robot_id, t0), queue.QueuePolicy(lease_seconds=30), t0)
+        with reaper_server.write() as reaping:
+            (silent,) = reaping.scalars(select(Lease).where(Lease.state == "active", Lease.deadline < past_deadline)).all()
+            with result_server.write() as s:  # committed while the reaper holds its stale row
+                queue.record_result(s, mark_robot_seen(s, robot_id, past_deadline), leased.lease_id, TrialResult(fitness=5.0), past_deadline)
+            assert queue._expire(reaping, silent, past_deadline) is False
+        with reaper_server.read() as s:
+            lease, trial = s.get(Lease, leased.lease_id), s.get(Trial, leased.trial_id)
+            events = s.scalars(select(TrialEvent.event).where(TrialEvent.trial_id == leased.trial_id).order_by(TrialEvent.id)).all()
+        assert (lease.state.value, trial.state.value, trial.fitness) == ("completed", "done", 5.0)
+        assert events == ["leased", "result"]
+    finally:
+        reaper_server.dispose()
+        result_server.dispose()

@@ -9,8 +9,7 @@ import pytest
 
 from server.service import queue
 from server.store.db import Database
-from server.store.models import Robot
-from server.service.robots import register_robot
+from server.service.robots import mark_robot_seen, register_robot
 from server.schemas import parse_run_config
 from server.service.runs import create_run
 from conftest import STORES
@@ -73,8 +72,9 @@ def test_two_robots_never_hold_the_same_trial(database_url):
         start.wait()
         while True:
             with handles[robot_id].write() as s:
-                leased = queue.lease_next_trial(s, s.get(Robot, robot_id), policy, utcnow())
-                trial_id = leased.trial.id if leased else None
+                now = utcnow()
+                leased = queue.lease_next_trial(s, mark_robot_seen(s, robot_id, now), policy, now)
+                trial_id = leased.trial_id if leased else None
             if trial_id is None:
                 return
             with lock:

@@ -6,11 +6,13 @@ import datetime as dt
 from typing import Annotated, Callable
 
 from fastapi import Depends, Path, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from sqlalchemy.orm import Session
 
 from server.service.errors import Forbidden, Unauthenticated
 from server.service.queue import QueuePolicy
-from server.service.robots import robot_for_token
+from server.service.robots import RobotIdentity, authenticate_robot, robot_for_token
 from server.service.tokens import same_token
 from server.settings import Settings
 from server.store.db import Database
@@ -26,20 +28,25 @@ GenerationNumber = Annotated[int, Path(ge=0, le=STORE_ID_MAX, description="a gen
 bearer = HTTPBearer(auto_error=False, description="operator token, or a robot's own token")
 
 
-def get_db(request: Request) -> Database:
+# The dependencies below only read the app's state or the request's header, so
+# they are ``async``: FastAPI runs a plain ``def`` dependency in the thread
+# pool, one thread hop each, and a robot request had five of them.
+
+
+async def get_db(request: Request) -> Database:
     return request.app.state.db
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_clock(request: Request) -> Callable[[], dt.datetime]:
+async def get_clock(request: Request) -> Callable[[], dt.datetime]:
     """The server's clock; tests replace it to move time without sleeping."""
     return request.app.state.clock
 
 
-def get_policy(request: Request) -> QueuePolicy:
+async def get_policy(request: Request) -> QueuePolicy:
     return request.app.state.queue_policy
 
 
@@ -53,23 +60,35 @@ def _is_operator(request: Request, token: str) -> bool:
     return same_token(token, request.app.state.operator_token_digest)
 
 
-def require_operator(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
-    token = _token(credentials)
-    if _is_operator(request, token):
-        return
-    with get_db(request).read() as session:
+def _refuse_non_operator(request: Request, token: str) -> None:
+    with request.app.state.db.read() as session:
         if robot_for_token(session, token) is not None:
             raise Forbidden("robot tokens cannot use operator endpoints")
     raise Unauthenticated("invalid token")
 
 
-def require_robot(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> int:
-    """Returns the id of the robot the token belongs to."""
+async def require_operator(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+    token = _token(credentials)
+    if _is_operator(request, token):
+        return
+    # Only a refusal reads the store (to tell a robot's token from nobody's), in the thread pool.
+    await run_in_threadpool(_refuse_non_operator, request, token)
+
+
+async def robot_token(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> str:
+    """A bearer token that may be a robot's; the endpoint looks it up inside its own transaction.
+
+    (server/service/robots.authenticate_robot: once per request, in the same
+    write transaction as the lease, heartbeat or result it authorises.)
+    """
     token = _token(credentials)
     if _is_operator(request, token):
         raise Forbidden("the operator token cannot act as a robot; register a robot and use its token")
-    with get_db(request).read() as session:
-        robot = robot_for_token(session, token)
-        if robot is None:
-            raise Unauthenticated("invalid token")
-        return robot.id
+    return token
+
+
+def authenticated_robot(session: Session, token: str, now: dt.datetime) -> RobotIdentity:
+    robot = authenticate_robot(session, token, now)
+    if robot is None:
+        raise Unauthenticated("invalid token")
+    return robot

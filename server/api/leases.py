@@ -5,12 +5,10 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends, Request, Response, status
 
 from server import schemas
-from server.api.deps import LeaseId, get_clock, get_db, get_policy, require_robot
+from server.api.deps import LeaseId, authenticated_robot, get_clock, get_db, get_policy, robot_token
 from server.service import queue
-from server.service.runs import run_kind
 from server.service.queue import QueuePolicy
 from server.store.db import Database
-from server.store.models import Robot
 
 router = APIRouter(prefix="/api/v1/leases", tags=["robots"])
 
@@ -22,45 +20,47 @@ router = APIRouter(prefix="/api/v1/leases", tags=["robots"])
     summary="Lease the next trial for my kind",
 )
 def lease_trial(
-    robot_id: int = Depends(require_robot),
+    token: str = Depends(robot_token),
     db: Database = Depends(get_db),
     policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.LeaseGranted | Response:
+    now = clock()
     with db.write() as session:
-        leased = queue.lease_next_trial(session, session.get(Robot, robot_id), policy, clock())
-        if leased is None:
-            return Response(status_code=status.HTTP_204_NO_CONTENT)
-        rk = run_kind(leased.run)
-        return schemas.LeaseGranted(
-            lease_id=leased.lease.id,
-            trial_id=leased.trial.id,
-            run_id=leased.run.id,
-            attempt=leased.lease.attempt,
-            robot_kind=rk.kind.name,
-            kind_options=rk.options,
-            genome=rk.genome_value(leased.individual.genome),
-            decoded=rk.decode(leased.individual.genome),
-            trial_seconds=leased.trial.trial_seconds,
-            trial_seed=leased.trial.trial_seed,
-            lease_deadline=leased.lease.deadline,
-            lease_seconds=policy.lease_seconds,
-            heartbeat_seconds=policy.heartbeat_seconds,
-        )
+        leased = queue.lease_next_trial(session, authenticated_robot(session, token, now), policy, now)
+    if leased is None:
+        return Response(status_code=status.HTTP_204_NO_CONTENT)
+    rk = leased.run_kind  # decoding needs no transaction: the write lock is already free
+    return schemas.LeaseGranted(
+        lease_id=leased.lease_id,
+        trial_id=leased.trial_id,
+        run_id=leased.run_id,
+        attempt=leased.attempt,
+        robot_kind=rk.kind.name,
+        kind_options=rk.options,
+        genome=rk.genome_value(leased.genome),
+        decoded=rk.decode(leased.genome),
+        trial_seconds=leased.trial_seconds,
+        trial_seed=leased.trial_seed,
+        lease_deadline=leased.deadline,
+        lease_seconds=policy.lease_seconds,
+        heartbeat_seconds=policy.heartbeat_seconds,
+    )
 
 
 @router.post("/{lease_id}/heartbeat", response_model=schemas.HeartbeatAck, summary="Extend my lease")
 def heartbeat(
     lease_id: LeaseId,
     body: schemas.Heartbeat,
-    robot_id: int = Depends(require_robot),
+    token: str = Depends(robot_token),
     db: Database = Depends(get_db),
     policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.HeartbeatAck:
-    with db.write() as session:
-        lease, abort = queue.heartbeat(session, session.get(Robot, robot_id), lease_id, body.progress, policy, clock())
-        return schemas.HeartbeatAck(lease_id=lease.id, lease_deadline=lease.deadline, abort=abort)
+    now = clock()
+    with db.write(durable=False) as session:  # a lost heartbeat only shortens the lease
+        extended = queue.heartbeat(session, authenticated_robot(session, token, now), lease_id, body.progress, policy, now)
+    return schemas.HeartbeatAck(lease_id=lease_id, lease_deadline=extended.deadline, abort=extended.abort)
 
 
 @router.post("/{lease_id}/result", response_model=schemas.ResultAck, summary="Post the measured fitness")
@@ -68,13 +68,13 @@ def post_result(
     request: Request,
     lease_id: LeaseId,
     body: schemas.TrialResult,
-    robot_id: int = Depends(require_robot),
+    token: str = Depends(robot_token),
     db: Database = Depends(get_db),
     clock=Depends(get_clock),
 ) -> schemas.ResultAck:
     now = clock()
     with db.write() as session:
-        recorded = queue.record_result(session, session.get(Robot, robot_id), lease_id, body, now)
+        recorded = queue.record_result(session, authenticated_robot(session, token, now), lease_id, body, now)
         if not recorded.repeated:  # a re-post of the same result is not a second trial
             request.app.state.metrics.trial_seconds.observe(max(0.0, (now - recorded.lease.granted_at).total_seconds()))
         return schemas.ResultAck(
@@ -91,10 +91,11 @@ def post_result(
 def post_failure(
     lease_id: LeaseId,
     body: schemas.TrialFailure,
-    robot_id: int = Depends(require_robot),
+    token: str = Depends(robot_token),
     db: Database = Depends(get_db),
     clock=Depends(get_clock),
 ) -> schemas.FailureAck:
+    now = clock()
     with db.write() as session:
-        lease, trial = queue.record_failure(session, session.get(Robot, robot_id), lease_id, body.reason, clock())
+        lease, trial = queue.record_failure(session, authenticated_robot(session, token, now), lease_id, body.reason, now)
         return schemas.FailureAck(lease_id=lease.id, trial_id=trial.id, trial_state=trial.state.value, recorded_at=lease.ended_at)

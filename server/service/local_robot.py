@@ -12,9 +12,9 @@ from typing import Any, Callable
 
 from server.schemas import TrialResult
 from server.service import queue
-from server.service.runs import run_kind
+from server.service.robots import mark_robot_seen
 from server.store.db import Database
-from server.store.models import Robot, utcnow
+from server.store.models import utcnow
 
 # (genome in the kind's JSON form, the trial's seed, its length in seconds) -> fitness
 Measure = Callable[[Any, int, float], float]
@@ -37,15 +37,17 @@ def measure_round_robin(db: Database, robots: list[tuple[int, Measure]], after_e
         leased_any = False
         for robot_id, measure in robots:
             with db.write() as session:
-                leased = queue.lease_next_trial(session, session.get(Robot, robot_id), policy, utcnow())
+                now = utcnow()
+                leased = queue.lease_next_trial(session, mark_robot_seen(session, robot_id, now), policy, now)
                 if leased is None:
                     continue
-                lease_id = leased.lease.id
-                trial = (run_kind(leased.run).genome_value(leased.individual.genome), leased.trial.trial_seed, leased.trial.trial_seconds)
+                lease_id = leased.lease_id
+                trial = (leased.run_kind.genome_value(leased.genome), leased.trial_seed, leased.trial_seconds)
             leased_any = True
             fitness = measure(*trial)
             with db.write() as session:
-                queue.record_result(session, session.get(Robot, robot_id), lease_id, TrialResult(fitness=float(fitness)), utcnow())
+                now = utcnow()
+                queue.record_result(session, mark_robot_seen(session, robot_id, now), lease_id, TrialResult(fitness=float(fitness)), now)
             measured += 1
             if after_each is not None:
                 after_each()

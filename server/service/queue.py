@@ -3,8 +3,9 @@
 The rules (each pinned by a test in tests/test_queue_rules.py):
 
 * Leasing is one atomic ``UPDATE ... WHERE state='queued' ... RETURNING``
-  inside a ``BEGIN IMMEDIATE`` transaction, so two robots never hold the same
-  trial (optuna #820/#4002 ran one trial twice).
+  inside a ``BEGIN IMMEDIATE`` transaction on SQLite, and with ``FOR UPDATE
+  SKIP LOCKED`` on PostgreSQL, so two robots never hold the same trial
+  (optuna #820/#4002 ran one trial twice).
 * A lease not heartbeated before its deadline expires; its trial goes back
   to the queue and the next lease is attempt + 1.  After ``max_attempts``
   leases that expired or failed the trial is failed and the run's policy
@@ -29,14 +30,15 @@ import json
 import logging
 from dataclasses import dataclass
 
-from sqlalchemy import or_, select, text, update
+from sqlalchemy import BindParameter, bindparam, insert, or_, select, text, update
 from sqlalchemy.orm import Session
 
 from server.schemas import TrialResult
 from server.store.db import SERVER_NAME_PREFIX
 from server.service import runs as run_service
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
-from server.store.models import Individual, Lease, Robot, Run, Trial
+from server.service.robots import RobotIdentity
+from server.store.models import Individual, Lease, Run, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RunState, TrialState
 
 
@@ -53,12 +55,25 @@ class QueuePolicy:
         return self.lease_seconds / 3.0
 
 
-@dataclass
+@dataclass(frozen=True)
 class LeasedTrial:
-    lease: Lease
-    trial: Trial
-    individual: Individual
-    run: Run
+    """What a robot needs to run a leased trial, read in the lease's own transaction."""
+
+    lease_id: int
+    trial_id: int
+    run_id: int
+    attempt: int
+    deadline: dt.datetime
+    trial_seconds: float
+    trial_seed: int
+    genome: str  # the stored genome text (run_kind.genome_value gives its JSON form)
+    run_kind: run_service.RunKind
+
+
+@dataclass(frozen=True)
+class Heartbeat:
+    deadline: dt.datetime
+    abort: bool  # the run was cancelled: stop the trial
 
 
 @dataclass
@@ -77,74 +92,161 @@ def result_digest(result: TrialResult) -> str:
 # ---- leasing ---------------------------------------------------------------------------
 
 
-def lease_next_trial(session: Session, robot: Robot, policy: QueuePolicy, now: dt.datetime) -> LeasedTrial | None:
-    reap_expired_leases(session, now)
-    robot.last_seen_at = now
-    deadline = now + dt.timedelta(seconds=policy.lease_seconds)
-    next_queued = (
-        select(Trial.id)
-        .join(Run, Run.id == Trial.run_id)
-        .where(
-            Trial.state == TrialState.QUEUED,
-            Trial.robot_kind == robot.kind,
-            Run.state == RunState.RUNNING,
-            or_(Trial.pinned_robot_id.is_(None), Trial.pinned_robot_id == robot.id),
-        )
-        # A trial pinned to this robot (drift calibration) first, then queue order.
-        .order_by(Trial.pinned_robot_id.is_(None), Trial.id)
-        .limit(1)
-        # PostgreSQL: a trial another robot is claiming right now is skipped, not
-        # waited for (and never lost to a 0-row update); SQLite renders nothing here
-        # and relies on BEGIN IMMEDIATE.
-        .with_for_update(skip_locked=True, of=Trial)
-        .scalar_subquery()
+# The three robot endpoints are the server's hot path (one lease, a few
+# heartbeats and one result per trial, from every robot).  Leasing and
+# heartbeats are Core statements on the tables, not ORM loads and flushes,
+# and each is built once, here, with bound parameters: building a statement
+# and its cache key cost more than running it (0.26 against 0.12 ms, measured;
+# docs/benchmarks.md).  A result keeps the ORM: it is where the run's rules
+# live (late results, twins, calibration, breeding).
+_LEASES, _TRIALS, _RUNS, _INDIVIDUALS, _EVENTS = (m.__table__ for m in (Lease, Trial, Run, Individual, TrialEvent))
+
+
+def _param(name: str, column) -> BindParameter:
+    return bindparam(name, type_=column.type)  # typed as the column, so timestamps are stored as everywhere else
+
+
+_NOW = _param("p_now", _LEASES.c.deadline)
+_DEADLINE = _param("p_deadline", _LEASES.c.deadline)
+_ROBOT_ID = _param("p_robot_id", _TRIALS.c.robot_id)
+
+_ANY_LEASE_EXPIRED = select(_LEASES.c.id).where(_LEASES.c.state == LeaseState.ACTIVE, _LEASES.c.deadline < _NOW).limit(1)
+
+_NEXT_QUEUED = (
+    select(_TRIALS.c.id)
+    .join(_RUNS, _RUNS.c.id == _TRIALS.c.run_id)
+    .where(
+        _TRIALS.c.state == TrialState.QUEUED,
+        _TRIALS.c.robot_kind == _param("p_robot_kind", _TRIALS.c.robot_kind),
+        _RUNS.c.state == RunState.RUNNING,
+        or_(_TRIALS.c.pinned_robot_id.is_(None), _TRIALS.c.pinned_robot_id == _ROBOT_ID),
     )
-    claimed = session.execute(
-        update(Trial)
-        # The state test is repeated outside the subquery so that on a server
-        # without BEGIN IMMEDIATE (PostgreSQL) a concurrent claim updates 0 rows.
-        .where(Trial.id == next_queued, Trial.state == TrialState.QUEUED)
-        .values(state=TrialState.LEASED, robot_id=robot.id, attempt=Trial.attempt + 1, lease_deadline=deadline, leased_at=now)
-        .returning(Trial.id)
-        .execution_options(synchronize_session=False)
-    ).scalar_one_or_none()
+    # A trial pinned to this robot (drift calibration) first, then queue order.
+    .order_by(_TRIALS.c.pinned_robot_id.is_(None), _TRIALS.c.id)
+    .limit(1)
+    # PostgreSQL: a trial another robot is claiming right now is skipped, not
+    # waited for (and never lost to a 0-row update); SQLite renders nothing here
+    # and relies on BEGIN IMMEDIATE.
+    .with_for_update(skip_locked=True, of=_TRIALS)
+    .scalar_subquery()
+)
+_CLAIM = (
+    update(_TRIALS)
+    # The state test is repeated outside the subquery so that on a server
+    # without BEGIN IMMEDIATE (PostgreSQL) a concurrent claim updates 0 rows.
+    .where(_TRIALS.c.id == _NEXT_QUEUED, _TRIALS.c.state == TrialState.QUEUED)
+    .values(state=TrialState.LEASED, robot_id=_ROBOT_ID, attempt=_TRIALS.c.attempt + 1, lease_deadline=_DEADLINE, leased_at=_NOW)
+    .returning(_TRIALS.c.id, _TRIALS.c.run_id, _TRIALS.c.individual_id, _TRIALS.c.attempt, _TRIALS.c.trial_seconds, _TRIALS.c.trial_seed)
+)
+_NEW_LEASE = insert(_LEASES).returning(_LEASES.c.id)
+_NEW_EVENT = insert(_EVENTS)
+_WHAT_TO_RUN = (
+    select(_RUNS.c.robot_kind, _RUNS.c.config, _INDIVIDUALS.c.genome)
+    .join(_INDIVIDUALS, _INDIVIDUALS.c.run_id == _RUNS.c.id)
+    .where(_INDIVIDUALS.c.id == _param("p_individual_id", _INDIVIDUALS.c.id))
+)
+
+_EXTENDABLE = (
+    _LEASES.c.id == _param("p_lease_id", _LEASES.c.id),
+    _LEASES.c.robot_id == _ROBOT_ID,
+    _LEASES.c.state == LeaseState.ACTIVE,
+    _LEASES.c.deadline >= _NOW,
+)
+_EXTEND = update(_LEASES).where(*_EXTENDABLE).values(deadline=_DEADLINE, last_heartbeat_at=_NOW).returning(_LEASES.c.trial_id)
+_EXTEND_WITH_PROGRESS = _EXTEND.values(progress=_param("p_progress", _LEASES.c.progress))
+_TRIAL_DEADLINE = update(_TRIALS).where(_TRIALS.c.id == _param("p_trial_id", _TRIALS.c.id)).values(lease_deadline=_DEADLINE).returning(_TRIALS.c.run_id)
+_RUN_STATE = select(_RUNS.c.state).where(_RUNS.c.id == _param("p_run_id", _RUNS.c.id))
+_LEASE_OWNER = (
+    select(_LEASES.c.robot_id, _TRIALS.c.run_id).join(_TRIALS, _TRIALS.c.id == _LEASES.c.trial_id).where(_LEASES.c.id == _param("p_lease_id", _LEASES.c.id))
+)
+_LEASE_TRIAL_INDIVIDUAL = (
+    select(Lease, Trial, Individual)
+    .join(Trial, Trial.id == Lease.trial_id)
+    .join(Individual, Individual.id == Trial.individual_id)
+    .where(Lease.id == bindparam("p_lease_id"))
+    .execution_options(populate_existing=True)
+)
+
+
+def lease_next_trial(session: Session, robot: RobotIdentity, policy: QueuePolicy, now: dt.datetime) -> LeasedTrial | None:
+    # Leasing also reaps, so a queue keeps moving between reaper passes; the
+    # indexed probe keeps that to one cheap query when nothing has expired.
+    if session.execute(_ANY_LEASE_EXPIRED, {"p_now": now}).first():
+        reap_expired_leases(session, now)
+    deadline = now + dt.timedelta(seconds=policy.lease_seconds)
+    claimed = session.execute(_CLAIM, {"p_robot_id": robot.id, "p_robot_kind": robot.kind, "p_deadline": deadline, "p_now": now}).one_or_none()
     if claimed is None:
         return None
-    trial = session.get(Trial, claimed, populate_existing=True)
-    lease = Lease(trial_id=trial.id, robot_id=robot.id, attempt=trial.attempt, state=LeaseState.ACTIVE, granted_at=now, deadline=deadline)
-    session.add(lease)
-    session.flush()
-    run = session.get(Run, trial.run_id)
-    run_service.record_event(session, run, "leased", {"robot_id": robot.id, "attempt": trial.attempt}, trial=trial, lease_id=lease.id)
-    return LeasedTrial(lease, trial, session.get(Individual, trial.individual_id), run)
+    lease_id = session.execute(
+        _NEW_LEASE,
+        {"trial_id": claimed.id, "robot_id": robot.id, "attempt": claimed.attempt, "state": LeaseState.ACTIVE, "granted_at": now, "deadline": deadline},
+    ).scalar_one()
+    session.execute(
+        _NEW_EVENT,
+        {"run_id": claimed.run_id, "trial_id": claimed.id, "lease_id": lease_id, "event": "leased", "detail": {"robot_id": robot.id, "attempt": claimed.attempt}},
+    )
+    robot_kind, config, genome = session.execute(_WHAT_TO_RUN, {"p_individual_id": claimed.individual_id}).one()
+    return LeasedTrial(
+        lease_id=lease_id,
+        trial_id=claimed.id,
+        run_id=claimed.run_id,
+        attempt=claimed.attempt,
+        deadline=deadline,
+        trial_seconds=claimed.trial_seconds,
+        trial_seed=claimed.trial_seed,
+        genome=genome,
+        run_kind=run_service.run_kind_of(robot_kind, config),
+    )
 
 
-def _own_lease(session: Session, robot: Robot, lease_id: int, now: dt.datetime) -> Lease:
+def _own_lease(session: Session, robot: RobotIdentity, lease_id: int) -> Lease:
     lease = session.get(Lease, lease_id)
     if lease is None:
         raise NotFound(f"lease {lease_id} does not exist")
     if lease.robot_id != robot.id:
         raise Forbidden(f"lease {lease_id} belongs to another robot")
-    robot.last_seen_at = now
     return lease
 
 
-def heartbeat(session: Session, robot: Robot, lease_id: int, progress: dict | None, policy: QueuePolicy, now: dt.datetime) -> tuple[Lease, bool]:
-    """Extend an active lease.  Returns (lease, abort) where abort means the run was cancelled."""
-    lease = _own_lease(session, robot, lease_id, now)
+def _lock_own_lease(session: Session, robot: RobotIdentity, lease_id: int) -> tuple[Run, Lease, Trial, Individual]:
+    """The run of one of this robot's leases, locked, and then the lease, its trial and individual, read fresh.
+
+    The run first: an expiry (``_expire``) locks it too, so on PostgreSQL,
+    where another server may be expiring this very lease, what is read here
+    is what that expiry left, never a state from before it.
+    """
+    owner = session.execute(_LEASE_OWNER, {"p_lease_id": lease_id}).one_or_none()
+    if owner is None:
+        raise NotFound(f"lease {lease_id} does not exist")
+    if owner.robot_id != robot.id:
+        raise Forbidden(f"lease {lease_id} belongs to another robot")
+    run = run_service.get_run(session, owner.run_id, for_update=True)
+    lease, trial, individual = session.execute(_LEASE_TRIAL_INDIVIDUAL, {"p_lease_id": lease_id}).one()
+    return run, lease, trial, individual
+
+
+def heartbeat(session: Session, robot: RobotIdentity, lease_id: int, progress: dict | None, policy: QueuePolicy, now: dt.datetime) -> Heartbeat:
+    """Extend an active lease; abort says the run was cancelled."""
+    deadline = now + dt.timedelta(seconds=policy.lease_seconds)
+    params = {"p_lease_id": lease_id, "p_robot_id": robot.id, "p_now": now, "p_deadline": deadline}
+    if progress is None:  # no progress sent: the last one stays
+        trial_id = session.execute(_EXTEND, params).scalar_one_or_none()
+    else:
+        trial_id = session.execute(_EXTEND_WITH_PROGRESS, {**params, "p_progress": progress}).scalar_one_or_none()
+    if trial_id is None:
+        _refuse_heartbeat(session, robot, lease_id, now)
+    run_id = session.execute(_TRIAL_DEADLINE, {"p_trial_id": trial_id, "p_deadline": deadline}).scalar_one()
+    run_state = session.execute(_RUN_STATE, {"p_run_id": run_id}).scalar_one()
+    return Heartbeat(deadline, abort=run_state == RunState.CANCELLED)
+
+
+def _refuse_heartbeat(session: Session, robot: RobotIdentity, lease_id: int, now: dt.datetime) -> None:
+    """Why a heartbeat extended nothing, as the error the robot gets."""
+    lease = _own_lease(session, robot, lease_id)
     if lease.state == LeaseState.ACTIVE and lease.deadline < now:
         # Too late, as the reaper will say; it records the expiry (this transaction rolls back).
         raise Conflict(f"lease {lease_id} expired at {lease.deadline.isoformat()}; it can no longer be extended")
-    if lease.state != LeaseState.ACTIVE:
-        raise Conflict(f"lease {lease_id} is {lease.state.value}; it can no longer be extended")
-    trial = session.get(Trial, lease.trial_id)
-    run = session.get(Run, trial.run_id)
-    lease.deadline = now + dt.timedelta(seconds=policy.lease_seconds)
-    lease.last_heartbeat_at = now
-    if progress is not None:
-        lease.progress = progress
-    trial.lease_deadline = lease.deadline
-    return lease, run.state == RunState.CANCELLED
+    raise Conflict(f"lease {lease_id} is {lease.state.value}; it can no longer be extended")
 
 
 # ---- results ---------------------------------------------------------------------------
@@ -167,10 +269,8 @@ def _raw_to_keep(session: Session, run: Run, trial: Trial, result: TrialResult) 
     return {**{k: v for k, v in result.raw.items() if k != REPLAY_KEY}, "replay_dropped": "not a new best"}
 
 
-def record_result(session: Session, robot: Robot, lease_id: int, result: TrialResult, now: dt.datetime) -> RecordedResult:
-    lease = _own_lease(session, robot, lease_id, now)
-    trial = session.get(Trial, lease.trial_id)
-    run = run_service.get_run(session, trial.run_id, for_update=True)
+def record_result(session: Session, robot: RobotIdentity, lease_id: int, result: TrialResult, now: dt.datetime) -> RecordedResult:
+    run, lease, trial, individual = _lock_own_lease(session, robot, lease_id)
     rk = run_service.run_kind(run)
     low, high = rk.kind.fitness_range(rk.options)
     if not low <= result.fitness <= high:
@@ -202,7 +302,6 @@ def record_result(session: Session, robot: Robot, lease_id: int, result: TrialRe
     for copy in fresh_copies:  # queued after the expiry failed this trial; the late result makes them moot
         copy.state = copy.state.check_transition(TrialState.CANCELLED)
         copy.finished_at = now
-    individual = session.get(Individual, trial.individual_id)
     individual.fitness = result.fitness
     individual.fitness_source = FitnessSource.REAL
     individual.fitness_trials = 1
@@ -269,10 +368,8 @@ def _taken_over(trial: Trial) -> str:
     )
 
 
-def record_failure(session: Session, robot: Robot, lease_id: int, reason: str, now: dt.datetime) -> tuple[Lease, Trial]:
-    lease = _own_lease(session, robot, lease_id, now)
-    trial = session.get(Trial, lease.trial_id)
-    run = run_service.get_run(session, trial.run_id, for_update=True)
+def record_failure(session: Session, robot: RobotIdentity, lease_id: int, reason: str, now: dt.datetime) -> tuple[Lease, Trial]:
+    run, lease, trial, _individual = _lock_own_lease(session, robot, lease_id)
     if lease.state == LeaseState.FAILED:
         if lease.failure_reason == reason:
             return lease, trial
@@ -311,8 +408,7 @@ def reap_expired_leases(session: Session, now: dt.datetime) -> int:
     for lease in expired:
         try:
             with session.begin_nested():
-                _expire(session, lease, now)
-            reaped += 1
+                reaped += _expire(session, lease, now)
         except Exception:  # logged and retried next pass; every other run's queue keeps moving
             log.exception("could not expire lease %d", lease.id)
     return reaped
@@ -355,13 +451,22 @@ def other_servers_connected(session: Session, server_name: str) -> int:
     ).scalar()
 
 
-def _expire(session: Session, lease: Lease, now: dt.datetime) -> None:
-    lease.state = lease.state.check_transition(LeaseState.EXPIRED)
-    lease.ended_at = now
+def _expire(session: Session, lease: Lease, now: dt.datetime) -> bool:
+    """Expire one lease the reaper found silent; False if it is no longer silent once its run is locked."""
     trial = session.get(Trial, lease.trial_id)
     run = run_service.get_run(session, trial.run_id, for_update=True)  # an expiry can breed or end the run
+    # Read again under the locks: on PostgreSQL a result (which locks the run
+    # too) or a heartbeat (which updates the lease row) through another server
+    # may have come in since the reaper's query.
+    session.refresh(lease, with_for_update=True)
+    if lease.state != LeaseState.ACTIVE or lease.deadline >= now:
+        return False
+    session.refresh(trial)
+    lease.state = lease.state.check_transition(LeaseState.EXPIRED)
+    lease.ended_at = now
     run_service.record_event(session, run, "lease-expired", {"attempt": lease.attempt, "robot_id": lease.robot_id}, trial=trial, lease_id=lease.id)
     _release(session, run, trial, now)
+    return True
 
 
 def _release(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None:

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from sqlalchemy import select
+import datetime as dt
+from dataclasses import dataclass
+
+from sqlalchemy import bindparam, select, update
 from sqlalchemy.orm import Session
 
 from server.service.errors import Conflict
@@ -19,6 +22,49 @@ def register_robot(session: Session, name: str, kind: str) -> tuple[Robot, str]:
     session.add(robot)
     session.flush()
     return robot, token
+
+
+@dataclass(frozen=True)
+class RobotIdentity:
+    """Who is asking, as the queue needs it: a robot's id and kind (no ORM object to load or flush)."""
+
+    id: int
+    kind: str
+
+
+_ROBOTS = Robot.__table__
+# Built once (see the hot-path note in server/service/queue.py).
+_SEEN = bindparam("p_now", type_=_ROBOTS.c.last_seen_at.type)
+_SEEN_BY_TOKEN = (
+    update(_ROBOTS)
+    .where(_ROBOTS.c.token_hash == bindparam("p_token_hash", type_=_ROBOTS.c.token_hash.type))
+    .values(last_seen_at=_SEEN)
+    .returning(_ROBOTS.c.id, _ROBOTS.c.kind)
+)
+_SEEN_BY_ID = update(_ROBOTS).where(_ROBOTS.c.id == bindparam("p_robot_id", type_=_ROBOTS.c.id.type)).values(last_seen_at=_SEEN).returning(_ROBOTS.c.id, _ROBOTS.c.kind)
+
+
+def _mark_seen(session: Session, statement, params: dict) -> RobotIdentity | None:
+    row = session.execute(statement, params).one_or_none()
+    return None if row is None else RobotIdentity(row.id, row.kind)
+
+
+def authenticate_robot(session: Session, token: str, now: dt.datetime) -> RobotIdentity | None:
+    """The robot a token belongs to, marked as seen now; None for a token nobody holds.
+
+    One indexed UPDATE ... RETURNING inside the request's own write
+    transaction: the token is looked up once per request, and when the
+    request fails, the rollback takes "seen" back with everything else.
+    """
+    return _mark_seen(session, _SEEN_BY_TOKEN, {"p_token_hash": hash_token(token), "p_now": now})
+
+
+def mark_robot_seen(session: Session, robot_id: int, now: dt.datetime) -> RobotIdentity:
+    """The same for a robot the server drives itself (server/service/local_robot.py), which has no token to show."""
+    identity = _mark_seen(session, _SEEN_BY_ID, {"p_robot_id": robot_id, "p_now": now})
+    if identity is None:
+        raise LookupError(f"robot {robot_id} does not exist")
+    return identity
 
 
 def robot_for_token(session: Session, token: str) -> Robot | None:

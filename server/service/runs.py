@@ -72,7 +72,12 @@ class RunKind:
 
 
 def run_kind(run: Run) -> RunKind:
-    return RunKind(get_kind(run.robot_kind), run.config.get("kind_options", {}))
+    return run_kind_of(run.robot_kind, run.config)
+
+
+def run_kind_of(robot_kind: str, config: dict[str, Any]) -> RunKind:
+    """The same from a run's stored columns (the lease path reads them with Core, without loading the run)."""
+    return RunKind(get_kind(robot_kind), config.get("kind_options", {}))
 
 
 # ---- the optimizer's state ---------------------------------------------------------------

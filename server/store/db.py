@@ -20,11 +20,13 @@ from collections.abc import Hashable, Iterator
 from pathlib import Path
 from typing import Any
 
-from sqlalchemy import Engine, create_engine, event
+from sqlalchemy import Engine, create_engine, event, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 BUSY_TIMEOUT_MS = 30_000
+# Execution option of a write transaction whose commit need not reach the disk (Database.write).
+NON_DURABLE = "evohil_non_durable"
 
 
 def _configure_sqlite(engine: Engine, immediate: bool) -> None:
@@ -42,6 +44,15 @@ def _configure_sqlite(engine: Engine, immediate: bool) -> None:
 
     @event.listens_for(engine, "begin")
     def _on_begin(connection) -> None:
+        # The safety level can only change outside a transaction, so a
+        # non-durable write sets it just before its BEGIN, and the next
+        # durable write on the same connection sets it back.
+        relaxed = connection.connection.info
+        if connection.get_execution_options().get(NON_DURABLE):
+            connection.exec_driver_sql("PRAGMA synchronous=NORMAL")
+            relaxed[NON_DURABLE] = True
+        elif relaxed.pop(NON_DURABLE, False):
+            connection.exec_driver_sql("PRAGMA synchronous=FULL")
         connection.exec_driver_sql("BEGIN IMMEDIATE" if immediate else "BEGIN")
 
 
@@ -134,9 +145,23 @@ class Database:
             return False
 
     @contextlib.contextmanager
-    def write(self) -> Iterator[Session]:
-        """One transaction: committed on success, rolled back on any error."""
+    def write(self, *, durable: bool = True) -> Iterator[Session]:
+        """One transaction: committed on success, rolled back on any error.
+
+        ``durable=False`` commits without waiting for the disk: the change
+        survives a crash of this process, and may be lost, whole, with a
+        power cut or an operating-system crash (SQLite WAL with
+        ``synchronous=NORMAL``; PostgreSQL's ``synchronous_commit = off``).
+        Only for writes whose loss costs nothing: a heartbeat (a lost one
+        only shortens a lease, and a restart gives leases their grace
+        anyway).  It saves one of a round trip's three fsyncs.
+        """
         with self._write_lock, self._write_sessions() as session, session.begin():
+            if not durable:
+                if self.is_sqlite:
+                    session.connection(execution_options={NON_DURABLE: True})  # BEGIN comes after the pragma
+                else:
+                    session.execute(text("SET LOCAL synchronous_commit TO OFF"))
             yield session
 
     @contextlib.contextmanager
