@@ -12,6 +12,7 @@ machine that has one), when they fail.
 from __future__ import annotations
 
 import datetime as dt
+import json
 import os
 import sqlite3
 import uuid
@@ -125,6 +126,25 @@ class Api:
                 engine.dispose()
         with sqlite3.connect(self.db_path) as con:
             return con.execute(query, params).fetchall()
+
+
+def from_json(value):
+    """A JSON column as a query reads it: text on SQLite, already decoded by psycopg on PostgreSQL.
+
+    (Every JSON column here holds an object or null, never a bare JSON string.)
+    """
+    return json.loads(value) if isinstance(value, (str, bytes)) else value
+
+
+def as_datetime(value: dt.datetime | str) -> dt.datetime:
+    """A timestamp column as a query reads it: ISO text on SQLite, a datetime on PostgreSQL."""
+    return dt.datetime.fromisoformat(value) if isinstance(value, str) else value
+
+
+def store_location(database_url: str) -> Path | str:
+    """What ``Api`` takes for a database URL: the SQLite file, or the PostgreSQL URL itself."""
+    prefix = "sqlite:///"
+    return Path(database_url[len(prefix):]) if database_url.startswith(prefix) else database_url
 
 
 @pytest.fixture(scope="session")

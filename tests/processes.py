@@ -23,11 +23,12 @@ class ServerProcess:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.db_path = tmp_path / "e2e.db"
+        self.database_url = database_url or f"sqlite:///{self.db_path}"
         self.log = open(tmp_path / f"{name}.log", "a")
         self.env = {
             **os.environ,
             "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN,
-            "EVOHIL_DATABASE_URL": database_url or f"sqlite:///{self.db_path}",
+            "EVOHIL_DATABASE_URL": self.database_url,
             "EVOHIL_LEASE_SECONDS": "6",
             "EVOHIL_REAP_INTERVAL_SECONDS": "0.5",
         }
@@ -68,9 +69,27 @@ def start_daemon(
     )
 
 
-def done_results(db_path: Path) -> set[tuple[int, float]]:
-    with sqlite3.connect(db_path) as con:
-        return set(con.execute("select id, fitness from trials where state='done'").fetchall())
+def sql(database: Path | str, query: str, *params) -> list[tuple]:
+    """A query with ? placeholders on a server's store: a SQLite file, or a database URL (SQLite or PostgreSQL)."""
+    database = str(database)
+    if database.startswith("sqlite:///"):
+        database = database[len("sqlite:///"):]
+    if not database.startswith("postgresql"):
+        with sqlite3.connect(database) as con:
+            return con.execute(query, params).fetchall()
+    from sqlalchemy import create_engine
+
+    engine = create_engine(database)
+    try:
+        with engine.connect() as con:
+            return [tuple(r) for r in con.exec_driver_sql(query.replace("?", "%s"), tuple(params))]
+    finally:
+        engine.dispose()
+
+
+def done_results(database: Path | str) -> set[tuple[int, float]]:
+    """The done trials' ids and fitnesses; ``database`` as for ``sql``."""
+    return set(sql(database, "select id, fitness from trials where state='done'"))
 
 
 def wait_for(predicate, timeout: float, what: str, processes: tuple = ()) -> None:
@@ -89,7 +108,7 @@ def wait_for(predicate, timeout: float, what: str, processes: tuple = ()) -> Non
 def restart_server_mid_run(server: ServerProcess, run_id: int, processes: tuple = (), timeout: float = 180) -> tuple[int, dict]:
     """SIGKILL the server, start it again on the same database, wait for the run to end: (results done at the kill, the run)."""
     server.kill()
-    at_kill = len(done_results(server.db_path))
+    at_kill = len(done_results(server.database_url))
     server.start()
     client = OperatorClient(server.url, OPERATOR_TOKEN)
     try:

@@ -3,27 +3,27 @@
 The daemon uses python-can's own ``slcan`` interface, as a lab with a USB-CAN
 adapter does; the board emulator (``evohil sim asguard``) is the device on
 the other end of a pseudo-terminal.  The server is SIGKILLed while a CMA-ES
-batch is half measured and started again on the same SQLite file; the run
+batch is half measured and started again on the same database (SQLite or PostgreSQL); the run
 must still complete, every trial measured once on the rover.
 """
 
 from __future__ import annotations
 
 import json
-import sqlite3
 import subprocess
 import sys
 
 import pytest
 
+from conftest import STORES, from_json
 from evohil.operator_client import OperatorClient
-from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, start_daemon, wait_for
+from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, sql, start_daemon, wait_for
 from robot_clients.asguard import contract
 from robot_kinds.asguard_gait import KIND, KIND_NAME
 from sim_fallback.asguard.board import trial_seed
 from sim_fallback.asguard.rover import simulate_trial
 
-pytestmark = pytest.mark.e2e
+pytestmark = [pytest.mark.e2e, pytest.mark.parametrize("store", STORES, indirect=True)]
 
 TRIAL_SECONDS = 1.0
 RUN = {
@@ -46,8 +46,8 @@ def start_emulator(log_path) -> tuple[subprocess.Popen, str]:
     return process, channel
 
 
-def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_sigkill(tmp_path):
-    server = ServerProcess(tmp_path)
+def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_sigkill(tmp_path, database_url):
+    server = ServerProcess(tmp_path, database_url)
     server.start()
     emulator, channel = start_emulator(tmp_path / "emulator.log")
     daemon = None
@@ -58,7 +58,7 @@ def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_
         client.close()
         daemon = start_daemon(server, token, tmp_path / "outbox", tmp_path / "robot.log", realtime_factor=None, backend="asguard-can",
                               options=("can_interface=slcan", f"can_channel={channel}"))
-        wait_for(lambda: len(done_results(server.db_path)) >= 5, 120, "half of the second batch", processes=(daemon, emulator))
+        wait_for(lambda: len(done_results(server.database_url)) >= 5, 120, "half of the second batch", processes=(daemon, emulator))
         at_kill, shown = restart_server_mid_run(server, run["id"], processes=(daemon, emulator))
     finally:
         if daemon is not None:
@@ -70,9 +70,8 @@ def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_
 
     assert 4 <= at_kill < 12, "the kill did not land mid-run"
     assert shown["state"] == "completed" and shown["real_trials"] == 12 and shown["direction"] == "maximize"
-    with sqlite3.connect(server.db_path) as con:
-        stored = con.execute("select t.id, i.genome, t.fitness, t.raw_result from trials t join individuals i on i.id = t.individual_id "
-                             "where t.state = 'done'").fetchall()
+    stored = sql(server.database_url, "select t.id, i.genome, t.fitness, t.raw_result from trials t join individuals i on i.id = t.individual_id "
+                 "where t.state = 'done' order by t.id")
     assert len(stored) == 12
     options = KIND.parse_options(RUN["kind_options"])
     for trial_id, genome, fitness, raw in stored[:3]:  # each one is a MuJoCo trial: three suffice to pin the path
@@ -81,5 +80,5 @@ def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_
         received = contract.decode(contract.encode_gait(sent.params)).gait(start.omega_max)
         expected = simulate_trial(received, TRIAL_SECONDS, seed=trial_seed(0, trial_id))
         assert fitness == pytest.approx(expected.distance_m, abs=0.0011)  # one 2 mm step of TRIAL_RESULT
-        report = json.loads(raw)
+        report = from_json(raw)
         assert report["backend"] == "asguard-can" and report["telemetry_vertical_deviation_mm"] is not None

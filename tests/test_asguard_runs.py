@@ -1,10 +1,13 @@
-"""asguard-gait runs through the API: the kind's experiments, their direction, and bad options refused."""
+"""asguard-gait runs through the API: the kind's experiments, their direction, and bad options refused; on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
 import pytest
 
+from conftest import STORES
 from robot_kinds.asguard_gait import KIND, KIND_NAME
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
 VERTICAL = {"experiment": "vertical", "mode": "c", "froude": 0.4}
 

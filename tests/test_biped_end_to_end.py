@@ -4,25 +4,24 @@ The three simulated robots run at different paces (a 6 s trial takes 0.2,
 0.5 and 1.5 s of wall time), as a fleet of real robots finishing at
 different times would.  With no generation barrier, a robot that finishes
 gets the next offspring at once: none waits for the slow one.  The server
-is SIGKILLed mid-run and started again on the same SQLite file; the run must
+is SIGKILLed mid-run and started again on the same database (SQLite or PostgreSQL); the run must
 still end with every evaluation measured once and told once.
 """
 
 from __future__ import annotations
 
-import datetime as dt
-import sqlite3
 import subprocess
 import sys
 from collections import defaultdict
 
 import pytest
 
+from conftest import STORES, as_datetime
 from evohil.operator_client import OperatorClient
-from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, start_daemon, wait_for
+from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, sql, start_daemon, wait_for
 from robot_kinds.biped import WALK_KIND
 
-pytestmark = pytest.mark.e2e
+pytestmark = [pytest.mark.e2e, pytest.mark.parametrize("store", STORES, indirect=True)]
 
 EVALUATIONS = 36
 RUN = {
@@ -35,21 +34,20 @@ RUN = {
 PACES = {"fast": 30.0, "medium": 12.0, "slow": 4.0}  # realtime factors: 6 s trials in 0.2, 0.5 and 1.5 s
 
 
-def idle_gaps(db_path) -> dict[str, list[float]]:
+def idle_gaps(database) -> dict[str, list[float]]:
     """Per robot, the seconds between the end of one of its leases and the grant of its next."""
-    with sqlite3.connect(db_path) as con:
-        rows = con.execute("select r.name, l.granted_at, l.ended_at from leases l join robots r on r.id = l.robot_id order by l.id").fetchall()
+    rows = sql(database, "select r.name, l.granted_at, l.ended_at from leases l join robots r on r.id = l.robot_id order by l.id")
     by_robot = defaultdict(list)
     for name, granted, ended in rows:
-        by_robot[name].append((dt.datetime.fromisoformat(granted), dt.datetime.fromisoformat(ended) if ended else None))
+        by_robot[name].append((as_datetime(granted), as_datetime(ended) if ended else None))
     return {
         name: [(nxt[0] - prev[1]).total_seconds() for prev, nxt in zip(leases, leases[1:]) if prev[1] is not None]
         for name, leases in by_robot.items()
     }
 
 
-def test_three_robots_at_different_paces_stay_busy_and_a_server_sigkill_loses_nothing(tmp_path):
-    server = ServerProcess(tmp_path)
+def test_three_robots_at_different_paces_stay_busy_and_a_server_sigkill_loses_nothing(tmp_path, database_url):
+    server = ServerProcess(tmp_path, database_url)
     server.start()
     daemons = []
     try:
@@ -59,25 +57,28 @@ def test_three_robots_at_different_paces_stay_busy_and_a_server_sigkill_loses_no
         client.close()
         for name, pace in PACES.items():
             daemons.append(start_daemon(server, tokens[name], tmp_path / f"outbox-{name}", tmp_path / f"{name}.log", realtime_factor=pace, backend="sim-biped"))
-        wait_for(lambda: len(done_results(server.db_path)) >= EVALUATIONS // 3, 120, "a third of the evaluations", processes=tuple(daemons))
+        wait_for(lambda: len(done_results(server.database_url)) >= EVALUATIONS // 3, 120, "a third of the evaluations", processes=tuple(daemons))
         at_kill, shown = restart_server_mid_run(server, run["id"], processes=tuple(daemons))
         assert at_kill < EVALUATIONS
         assert shown["state"] == "completed", shown["end_reason"]
         assert shown["end_reason"] == f"{EVALUATIONS} evaluations, the limit"
 
-        with sqlite3.connect(server.db_path) as con:
-            per_individual = con.execute(
-                "select i.number, count(t.id) from individuals i join trials t on t.individual_id = i.id and t.state = 'done' "
-                "where i.purpose = 'search' group by i.id"
-            ).fetchall()
-            told = con.execute("select count(*) from individuals where purpose = 'search' and told = 1").fetchone()[0]
-            per_robot = dict(con.execute("select r.name, count(*) from trials t join robots r on r.id = t.robot_id where t.state = 'done' group by r.name"))
+        db = server.database_url
+        per_individual = sql(
+            db,
+            "select i.number, count(t.id) from individuals i join trials t on t.individual_id = i.id and t.state = 'done' "
+            "where i.purpose = 'search' group by i.id",
+        )
+        told = sql(db, "select count(*) from individuals where purpose = 'search' and told = ?", True)[0][0]
+        per_robot = dict(sql(db, "select r.name, count(*) from trials t join robots r on r.id = t.robot_id where t.state = 'done' group by r.name"))
         # Every evaluation measured exactly once and told once: nothing lost at the kill, nothing measured twice.
         assert sorted(n for n, _ in per_individual) == list(range(EVALUATIONS)) and all(c == 1 for _, c in per_individual)
         assert told == EVALUATIONS
-        # The fast robot did the most: nobody waited for the slow one.  (Medium and slow may tie: a fall ends a trial early.)
-        assert per_robot["fast"] > max(per_robot["medium"], per_robot["slow"]) and min(per_robot.values()) >= 1, per_robot
-        gaps = idle_gaps(server.db_path)
+        # The fast robot did more than the slow one (7.5 times its pace): nobody waited for the slow one.
+        # Not "more than medium" (2.5 times): after the kill each daemon waits a random back-off before it
+        # retries, and a fall ends a trial early, so medium can come out ahead (seen in about 1 run in 6).
+        assert per_robot["fast"] > per_robot["slow"] and min(per_robot.values()) >= 1, per_robot
+        gaps = idle_gaps(db)
         # Outside the restart, a robot waits for its next trial far less than the slow robot's trial (1.5 s), which a barrier would cost it.
         assert sorted(gaps["fast"])[len(gaps["fast"]) * 3 // 4] < 0.5, gaps["fast"]
 

@@ -1,7 +1,7 @@
 """CMA-ES end to end: server process -> queue -> robot daemon process -> sim-function, through a server SIGKILL.
 
 The server is killed while a batch is half measured and started again on the
-same SQLite file.  The restarted server must continue the very same search:
+same database (SQLite or PostgreSQL).  The restarted server must continue the very same search:
 every candidate CMA-ES asks for, before and after the kill, equals the one an
 uninterrupted run with the same seed asks for (the sim-function trials are
 noise-free, so the same genomes give the same fitness).
@@ -10,19 +10,18 @@ noise-free, so the same genomes give the same fitness).
 from __future__ import annotations
 
 import json
-import sqlite3
 
 import pytest
 from fastapi.testclient import TestClient
 
-from conftest import Api
+from conftest import STORES, Api
 from evohil.operator_client import OperatorClient
-from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, start_daemon, wait_for
+from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, sql, start_daemon, wait_for
 from robot_kinds.function_nd import to_point
 from server.app import create_app
 from sim_fallback.functions import evaluate
 
-pytestmark = pytest.mark.e2e
+pytestmark = [pytest.mark.e2e, pytest.mark.parametrize("store", STORES, indirect=True)]
 
 RUN = {
     "name": "e2e cmaes",
@@ -34,12 +33,12 @@ RUN = {
 }
 
 
-def asked(db_path) -> list[tuple[int, int, list[float]]]:
-    with sqlite3.connect(db_path) as con:
-        return [(n, g, json.loads(genome)) for n, g, genome in con.execute("select number, generation, genome from individuals order by number")]
+def asked(database) -> list[tuple[int, int, list[float]]]:
+    return [(n, g, json.loads(genome)) for n, g, genome in sql(database, "select number, generation, genome from individuals order by number")]
 
 
 def uninterrupted(settings, clock, tmp_path) -> list[tuple[int, int, list[float]]]:
+    # On SQLite whichever store the interrupted run used: a seed asks the same candidates on both.
     other = settings.model_copy(update={"database_url": f"sqlite:///{tmp_path / 'uninterrupted.db'}"})
     with TestClient(create_app(other, clock=clock)) as client:
         api = Api(client, tmp_path / "uninterrupted.db", clock)
@@ -52,8 +51,8 @@ def uninterrupted(settings, clock, tmp_path) -> list[tuple[int, int, list[float]
     return asked(tmp_path / "uninterrupted.db")
 
 
-def test_cmaes_runs_through_the_daemon_and_resumes_after_a_server_sigkill_with_the_same_asks(tmp_path, settings, clock):
-    server = ServerProcess(tmp_path)
+def test_cmaes_runs_through_the_daemon_and_resumes_after_a_server_sigkill_with_the_same_asks(tmp_path, database_url, settings, clock):
+    server = ServerProcess(tmp_path, database_url)
     server.start()
     daemon = None
     try:
@@ -63,7 +62,7 @@ def test_cmaes_runs_through_the_daemon_and_resumes_after_a_server_sigkill_with_t
         client.close()
         # realtime_factor 4: a 1 s trial takes 0.25 s, so the kill lands inside a batch.
         daemon = start_daemon(server, token, tmp_path / "outbox", tmp_path / "robot.log", realtime_factor=4, backend="sim-function")
-        wait_for(lambda: len(done_results(server.db_path)) >= 9, 120, "half of the second batch", processes=(daemon,))
+        wait_for(lambda: len(done_results(server.database_url)) >= 9, 120, "half of the second batch", processes=(daemon,))
         at_kill, shown = restart_server_mid_run(server, run["id"], processes=(daemon,))
     finally:
         if daemon is not None:
@@ -74,8 +73,7 @@ def test_cmaes_runs_through_the_daemon_and_resumes_after_a_server_sigkill_with_t
     assert 6 < at_kill < 36, "the kill did not land mid-run"
     assert shown["state"] == "completed" and shown["end_reason"] == "pycma stopped: maxiter 6"
     assert shown["real_trials"] == 36 and shown["direction"] == "minimize"
-    assert asked(server.db_path) == uninterrupted(settings, clock, tmp_path)
-    with sqlite3.connect(server.db_path) as con:
-        stored = con.execute("select i.genome, t.fitness from trials t join individuals i on i.id = t.individual_id where t.state = 'done'").fetchall()
+    assert asked(server.database_url) == uninterrupted(settings, clock, tmp_path)
+    stored = sql(server.database_url, "select i.genome, t.fitness from trials t join individuals i on i.id = t.individual_id where t.state = 'done'")
     for genome, fitness in stored:
         assert fitness == evaluate("rosenbrock", to_point(json.loads(genome), "rosenbrock"))

@@ -1,4 +1,4 @@
-"""CMA-ES runs on the function-nd kind through the real API: direction, given-up candidates, late results, genomes as JSON."""
+"""CMA-ES runs on the function-nd kind through the real API: direction, given-up candidates, late results, genomes as JSON; on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
@@ -7,10 +7,13 @@ import json
 import numpy as np
 import pytest
 
+from conftest import STORES, from_json
 from robot_kinds.function_nd import to_point
 from server.evolution.cmaes import CMAES
 from server.evolution.genomes import RealVectors
 from sim_fallback.functions import evaluate
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
 KIND = "function-nd"
 OPTIONS = {"function": "sphere", "dimension": 3}
@@ -80,7 +83,7 @@ def test_target_fitness_of_a_minimised_run_is_reached_from_above(api):
 
 
 def _optimizer_state(api, run_id: int) -> dict:
-    return json.loads(api.sql("select optimizer_state from runs where id = ?", run_id)[0][0])
+    return from_json(api.sql("select optimizer_state from runs where id = ?", run_id)[0][0])
 
 
 def test_a_given_up_candidate_reaches_tell_as_given_up(api):
@@ -231,7 +234,7 @@ def test_an_optimizer_that_fails_mid_run_ends_the_run_as_failed_and_keeps_the_re
     shown = api.run(run["id"])
     assert shown["state"] == "failed" and "AssertionError: pycma: covariance" in shown["end_reason"]
     assert api.sql("select count(*) from trials where state = 'done'") == [(5,)]
-    assert api.sql("select count(*) from individuals where told = 1") == [(0,)]
+    assert api.sql("select count(*) from individuals where told = ?", True) == [(0,)]
 
 
 @pytest.mark.parametrize(

@@ -2,19 +2,21 @@
 
 The fitness here is a plain function of the genome (the biped simulator is
 tested in test_biped_sim.py and end to end in test_biped_end_to_end.py), so
-these tests pin what the server does, trial by trial.
+these tests pin what the server does, trial by trial, on SQLite and on PostgreSQL.
 """
 
 from __future__ import annotations
 
 import copy
-import json
 
 import numpy as np
 import pytest
 
+from conftest import STORES, from_json
 from robot_kinds import get_kind
 from server.evolution.fsm import linear_fsm
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
 KIND = "biped-walk"
 
@@ -54,7 +56,7 @@ def test_three_robots_stay_busy_with_no_generation_barrier_and_no_result_is_lost
     shown = api.run(run["id"])
     assert shown["state"] == "completed" and shown["end_reason"] == "30 evaluations, the limit"
     assert posted == 30 == shown["real_trials"] and shown["trials"]["queued"] == 0
-    told = api.sql("select count(*) from individuals where told = 1 and purpose = 'search'")[0][0]
+    told = api.sql("select count(*) from individuals where told = ? and purpose = 'search'", True)[0][0]
     assert told == 30
     # each offspring is its own batch: it was told the moment its result came in
     assert api.sql("select count(distinct batch) from individuals")[0][0] == 30
@@ -116,7 +118,7 @@ def test_a_replay_is_kept_only_for_a_new_best(api):
     for fitness in (1.0, 0.5, 2.0, 2.0, 1.5):
         lease = api.lease_ok(token)
         assert api.result(token, lease["lease_id"], fitness, raw={"replay": replay}).status_code == 200
-        raw = json.loads(api.sql("select raw_result from trials where id = ?", lease["trial_id"])[0][0])
+        raw = from_json(api.sql("select raw_result from trials where id = ?", lease["trial_id"])[0][0])
         kept.append("replay" in raw)
     assert kept == [True, False, True, True, False]
     shown = api.client.get(f"/api/v1/runs/{run['id']}/replay", headers=api.operator).json()

@@ -1,15 +1,17 @@
-"""Noise-aware runs through the API: the budget, the reported best, selection on the estimate, re-measurement, racing."""
+"""Noise-aware runs through the API: the budget, the reported best, selection on the estimate, re-measurement, racing; on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
 import hashlib
-import json
 import math
 from collections import defaultdict
 
 import pytest
 
+from conftest import STORES, from_json
 from test_run_lifecycle import drain, ones
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
 
 def noisy(genome: str, trial: int) -> float:
@@ -106,7 +108,7 @@ def test_selection_on_the_estimate_tells_the_optimizer_the_estimate_not_the_tria
         lease = api.lease_ok(token)
         assert api.result(token, lease["lease_id"], ones(lease["genome"]) * 3).status_code == 200
     (state,) = api.sql("select optimizer_state from runs where id = ?", run["id"])[0]
-    parents = json.loads(state)["parents"]
+    parents = from_json(state)["parents"]
     raw = {g: f for g, f in api.sql("select genome, fitness from individuals where run_id = ? and generation = 0", run["id"])}
     mu = sum(raw.values()) / len(raw)
     assert len(parents) == 6

@@ -1,12 +1,14 @@
-"""Runs end to end through the API with a stand-in fitness: breeding, ending, restarting."""
+"""Runs end to end through the API with a stand-in fitness: breeding, ending, restarting; on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
-import sqlite3
-
+import pytest
 from fastapi.testclient import TestClient
 
+from conftest import STORES
 from server.app import create_app
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
 
 def ones(genome: str) -> float:
@@ -85,35 +87,34 @@ def test_unknown_run_is_404(api):
 
 
 def test_a_restarted_server_continues_the_same_search(settings, clock, tmp_path):
-    """Kill the app mid-run, start a new one on the same file: same genomes as an uninterrupted run."""
-    from conftest import Api
+    """Kill the app mid-run, start a new one on the same database: same genomes as an uninterrupted run."""
+    from conftest import Api, store_location
 
-    def genomes(db_path):
-        with sqlite3.connect(db_path) as con:
-            return con.execute("select generation, index_in_generation, genome from individuals order by id").fetchall()
+    def genomes(api):
+        return api.sql("select generation, index_in_generation, genome from individuals order by id")
 
     # interrupted: two generations, then a new app instance finishes
     with TestClient(create_app(settings, clock=clock)) as client:
-        api = Api(client, tmp_path / "evohil.db", clock)
+        api = Api(client, store_location(settings.database_url), clock)
         token = api.register_robot("r1")
         run = api.create_run(ga={"population_size": 5, "generations": 4}, seed=9)
         for _ in range(10):
             lease = api.lease_ok(token)
             api.result(token, lease["lease_id"], ones(lease["genome"]))
     with TestClient(create_app(settings, clock=clock)) as client:
-        api = Api(client, tmp_path / "evohil.db", clock)
+        api = Api(client, store_location(settings.database_url), clock)
         assert drain(api, token) == 10
         assert api.run(run["id"])["state"] == "completed"
-    interrupted = genomes(tmp_path / "evohil.db")
+        interrupted = genomes(api)
 
-    # uninterrupted, in another file
+    # uninterrupted, in a SQLite file whichever store the interrupted run used: a seed breeds the same genomes on both
     other = settings.model_copy(update={"database_url": f"sqlite:///{tmp_path / 'other.db'}"})
     with TestClient(create_app(other, clock=clock)) as client:
         api = Api(client, tmp_path / "other.db", clock)
         token = api.register_robot("r1")
         api.create_run(ga={"population_size": 5, "generations": 4}, seed=9)
         drain(api, token)
-    assert genomes(tmp_path / "other.db") == interrupted
+        assert genomes(api) == interrupted
 
 
 def test_openapi_documents_every_endpoint(api):
@@ -141,7 +142,7 @@ def test_openapi_documents_every_endpoint(api):
     assert api.client.get("/docs").status_code == 200
 
 
-def test_the_migration_builds_exactly_the_models_schema(tmp_path):
+def test_the_migration_builds_exactly_the_models_schema(database_url, store):
     from alembic.autogenerate import compare_metadata
     from alembic.migration import MigrationContext
     from sqlalchemy import create_engine
@@ -149,13 +150,15 @@ def test_the_migration_builds_exactly_the_models_schema(tmp_path):
     from server.store.migrate import upgrade
     from server.store.models import Base
 
-    url = f"sqlite:///{tmp_path / 'm.db'}"
-    upgrade(url)
-    engine = create_engine(url)
-    with engine.connect() as connection:
-        assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
-        assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
-    engine.dispose()
+    upgrade(database_url)
+    engine = create_engine(database_url)
+    try:
+        with engine.connect() as connection:
+            assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
+            if store == "sqlite":  # WAL is what lets dashboards read beside a writer; PostgreSQL has no such mode
+                assert connection.exec_driver_sql("PRAGMA journal_mode").scalar() == "wal"
+    finally:
+        engine.dispose()
 
 
 def test_in_flight_shows_what_each_robot_holds_and_its_last_progress(api):

@@ -1,8 +1,13 @@
-"""The LWR sampling strategy inside real runs, through the API (seed section 3)."""
+"""The LWR sampling strategy inside real runs, through the API (seed section 3); on SQLite and on PostgreSQL."""
 
 from __future__ import annotations
 
+import pytest
+
+from conftest import STORES
 from test_run_lifecycle import drain
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
 SURROGATE = {"enabled": True, "real_per_generation": 2, "full_real_every": 3, "warmup_samples": 6}
 

@@ -113,7 +113,9 @@ class Individual(Base):
     genome: Mapped[str] = mapped_column(Text)
     parent_a_id: Mapped[int | None] = mapped_column(ForeignKey("individuals.id"), nullable=True)
     parent_b_id: Mapped[int | None] = mapped_column(ForeignKey("individuals.id"), nullable=True)
-    operator: Mapped[str] = mapped_column(String(64))
+    # Unbounded on PostgreSQL: a steady-state offspring names every mutation it had (up to 101
+    # characters).  SQLite ignores a VARCHAR's length, so its column keeps its declared 64 (migration 0006).
+    operator: Mapped[str] = mapped_column(String(64).with_variant(Text(), "postgresql"))
     status: Mapped[IndividualStatus] = mapped_column(_enum(IndividualStatus), default=IndividualStatus.PENDING)
     fitness: Mapped[float | None] = mapped_column(Float, nullable=True)
     fitness_source: Mapped[FitnessSource | None] = mapped_column(_enum(FitnessSource), nullable=True)
