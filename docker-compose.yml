@@ -52,6 +52,10 @@ services:
   server-1:
     <<: *evohil
     command: ["server", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      <<: *server-env
+      # Stable across restarts and container re-creation: a restart extends only this server's leases.
+      EVOHIL_SERVER_NAME: server-1
     ports:
       - "127.0.0.1:8000:8000"
     healthcheck: *server-health
@@ -62,6 +66,10 @@ services:
   server-2:
     <<: *evohil
     command: ["server", "--host", "0.0.0.0", "--port", "8000"]
+    environment:
+      <<: *server-env
+      # Stable across restarts and container re-creation: a restart extends only this server's leases.
+      EVOHIL_SERVER_NAME: server-2
     ports:
       - "127.0.0.1:8001:8000"
     healthcheck: *server-health

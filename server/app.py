@@ -85,7 +85,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
         migrate.upgrade(settings.database_url)
-        db = Database(settings.database_url)
+        db = Database(settings.database_url, server_name=settings.effective_server_name())
         app.state.db = db
         app.state.metrics = Metrics(db)
         with db.write() as session:

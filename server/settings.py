@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import socket
+
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -24,3 +26,11 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(default=256 * 1024, ge=1024)
     host: str = "127.0.0.1"
     port: int = 8000
+    # This server's name among several on one database, the same across its
+    # restarts (leases remember which server last heard from their robot, so
+    # a restart extends only those: queue.grant_restart_grace).  Empty: the
+    # host's name and the port.  At most 49 characters.
+    server_name: str = Field(default="", max_length=49)
+
+    def effective_server_name(self) -> str:
+        return self.server_name or f"{socket.gethostname()[:40]}-{self.port}"

@@ -35,7 +35,7 @@ def test_the_migrations_build_exactly_the_models_schema_on_postgresql(postgres_d
     try:
         with engine.connect() as connection:
             assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
-            assert connection.exec_driver_sql("select version_num from alembic_version").scalar() == "0006"
+            assert connection.exec_driver_sql("select version_num from alembic_version").scalar() == "0007"
     finally:
         engine.dispose()
 
@@ -98,14 +98,14 @@ def test_two_server_processes_start_together_on_a_fresh_postgresql_database(post
         admin.dispose()
 
 
-def test_a_server_starting_beside_another_gives_no_restart_grace_but_alone_it_does(postgres_database):
-    """With another server connected the robots could heartbeat all along: a silent lease is really silent."""
+def test_a_server_restarting_beside_another_extends_only_its_own_leases_and_alone_it_extends_all(postgres_database):
+    """With another server connected, only the robots this server was serving could not heartbeat while it was down."""
     import datetime as dt
 
     from conftest import _empty_postgres
     from server.schemas import parse_run_config
     from server.service import queue
-    from server.service.robots import register_robot
+    from server.service.robots import mark_robot_seen, register_robot
     from server.service.runs import create_run
     from server.store.db import Database
     from server.store.migrate import upgrade
@@ -113,26 +113,37 @@ def test_a_server_starting_beside_another_gives_no_restart_grace_but_alone_it_do
 
     _empty_postgres(postgres_database)
     upgrade(postgres_database)
-    running, restarting = Database(postgres_database, server_name="evohil-server-test-a"), Database(postgres_database, server_name="evohil-server-test-b")
+    running, restarting = Database(postgres_database, server_name="test-a"), Database(postgres_database, server_name="test-b")
     t0 = dt.datetime(2026, 1, 1, 12, 0, tzinfo=dt.timezone.utc)
+    policy = queue.QueuePolicy(lease_seconds=30)
     try:
         with running.write() as s:
-            create_run(s, parse_run_config({"ga": {"population_size": 2, "generations": 1}}), default_max_attempts=3)
-            robot, _token = register_robot(s, "r1", "rcx-wallfollower")
-            leased = queue.lease_next_trial(s, robot, queue.QueuePolicy(lease_seconds=30), t0)
-            lease_id, deadline = leased.lease_id, leased.deadline
-        later = t0 + dt.timedelta(seconds=100)  # the lease is silent past its deadline
+            create_run(s, parse_run_config({"ga": {"population_size": 3, "generations": 1}, "noise": "off"}), default_max_attempts=3)
+            robots = [register_robot(s, f"r{i}", "rcx-wallfollower")[0].id for i in range(3)]
+        # r0 leased through the server that will restart, r1 through the one that stays up;
+        # r2 leased through the restarting one, then moved over and heartbeated through the other.
+        with restarting.write() as s:
+            own = queue.lease_next_trial(s, mark_robot_seen(s, robots[0], t0), policy, t0, served_by=restarting.server_name)
+        with running.write() as s:
+            other = queue.lease_next_trial(s, mark_robot_seen(s, robots[1], t0), policy, t0, served_by=running.server_name)
+        with restarting.write() as s:
+            moved = queue.lease_next_trial(s, mark_robot_seen(s, robots[2], t0), policy, t0, served_by=restarting.server_name)
+        with running.write() as s:
+            queue.heartbeat(s, mark_robot_seen(s, robots[2], t0), moved.lease_id, None, policy, t0, served_by=running.server_name)
+        restarting.dispose()  # killed; its connections are gone
+        later = t0 + dt.timedelta(seconds=100)  # every lease is silent past its deadline now
         with restarting.write() as s:
             assert queue.other_servers_connected(s, restarting.server_name) >= 1
-            assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 0
-        with restarting.read() as s:
-            assert s.get(Lease, lease_id).deadline == deadline
-        running.dispose()  # the other server is gone: now this start could have interrupted the lease
-        with restarting.write() as s:
-            assert queue.other_servers_connected(s, restarting.server_name) == 0
             assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 1
         with restarting.read() as s:
-            assert s.get(Lease, lease_id).deadline == later + dt.timedelta(seconds=30)
+            deadlines = {name: s.get(Lease, leased.lease_id).deadline for name, leased in (("own", own), ("other", other), ("moved", moved))}
+        assert deadlines == {"own": later + dt.timedelta(seconds=30), "other": other.deadline, "moved": t0 + dt.timedelta(seconds=30)}
+        running.dispose()  # the other server is gone too: now this start could have interrupted every lease
+        with restarting.write() as s:
+            assert queue.other_servers_connected(s, restarting.server_name) == 0
+            assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 2
+        with restarting.read() as s:
+            assert {s.get(Lease, leased.lease_id).deadline for leased in (own, other, moved)} == {later + dt.timedelta(seconds=30)}
     finally:
         running.dispose()
         restarting.dispose()

@@ -27,7 +27,7 @@ def lease_trial(
 ) -> schemas.LeaseGranted | Response:
     now = clock()
     with db.write() as session:
-        leased = queue.lease_next_trial(session, authenticated_robot(session, token, now), policy, now)
+        leased = queue.lease_next_trial(session, authenticated_robot(session, token, now), policy, now, served_by=db.server_name)
     if leased is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     rk = leased.run_kind  # decoding needs no transaction: the write lock is already free
@@ -59,7 +59,7 @@ def heartbeat(
 ) -> schemas.HeartbeatAck:
     now = clock()
     with db.write(durable=False) as session:  # a lost heartbeat only shortens the lease
-        extended = queue.heartbeat(session, authenticated_robot(session, token, now), lease_id, body.progress, policy, now)
+        extended = queue.heartbeat(session, authenticated_robot(session, token, now), lease_id, body.progress, policy, now, served_by=db.server_name)
     return schemas.HeartbeatAck(lease_id=lease_id, lease_deadline=extended.deadline, abort=extended.abort)
 
 

@@ -152,7 +152,8 @@ _EXTENDABLE = (
     _LEASES.c.state == LeaseState.ACTIVE,
     _LEASES.c.deadline >= _NOW,
 )
-_EXTEND = update(_LEASES).where(*_EXTENDABLE).values(deadline=_DEADLINE, last_heartbeat_at=_NOW).returning(_LEASES.c.trial_id)
+_SERVED_BY = _param("p_served_by", _LEASES.c.served_by)
+_EXTEND = update(_LEASES).where(*_EXTENDABLE).values(deadline=_DEADLINE, last_heartbeat_at=_NOW, served_by=_SERVED_BY).returning(_LEASES.c.trial_id)
 _EXTEND_WITH_PROGRESS = _EXTEND.values(progress=_param("p_progress", _LEASES.c.progress))
 _TRIAL_DEADLINE = update(_TRIALS).where(_TRIALS.c.id == _param("p_trial_id", _TRIALS.c.id)).values(lease_deadline=_DEADLINE).returning(_TRIALS.c.run_id)
 _RUN_STATE = select(_RUNS.c.state).where(_RUNS.c.id == _param("p_run_id", _RUNS.c.id))
@@ -168,7 +169,8 @@ _LEASE_TRIAL_INDIVIDUAL = (
 )
 
 
-def lease_next_trial(session: Session, robot: RobotIdentity, policy: QueuePolicy, now: dt.datetime) -> LeasedTrial | None:
+def lease_next_trial(session: Session, robot: RobotIdentity, policy: QueuePolicy, now: dt.datetime, served_by: str | None = None) -> LeasedTrial | None:
+    """The next trial for this robot, leased to it; ``served_by`` is this server's name (``Settings.server_name``)."""
     # Leasing also reaps, so a queue keeps moving between reaper passes; the
     # indexed probe keeps that to one cheap query when nothing has expired.
     if session.execute(_ANY_LEASE_EXPIRED, {"p_now": now}).first():
@@ -179,7 +181,15 @@ def lease_next_trial(session: Session, robot: RobotIdentity, policy: QueuePolicy
         return None
     lease_id = session.execute(
         _NEW_LEASE,
-        {"trial_id": claimed.id, "robot_id": robot.id, "attempt": claimed.attempt, "state": LeaseState.ACTIVE, "granted_at": now, "deadline": deadline},
+        {
+            "trial_id": claimed.id,
+            "robot_id": robot.id,
+            "attempt": claimed.attempt,
+            "state": LeaseState.ACTIVE,
+            "granted_at": now,
+            "deadline": deadline,
+            "served_by": served_by,
+        },
     ).scalar_one()
     session.execute(
         _NEW_EVENT,
@@ -225,10 +235,12 @@ def _lock_own_lease(session: Session, robot: RobotIdentity, lease_id: int) -> tu
     return run, lease, trial, individual
 
 
-def heartbeat(session: Session, robot: RobotIdentity, lease_id: int, progress: dict | None, policy: QueuePolicy, now: dt.datetime) -> Heartbeat:
+def heartbeat(
+    session: Session, robot: RobotIdentity, lease_id: int, progress: dict | None, policy: QueuePolicy, now: dt.datetime, served_by: str | None = None
+) -> Heartbeat:
     """Extend an active lease; abort says the run was cancelled."""
     deadline = now + dt.timedelta(seconds=policy.lease_seconds)
-    params = {"p_lease_id": lease_id, "p_robot_id": robot.id, "p_now": now, "p_deadline": deadline}
+    params = {"p_lease_id": lease_id, "p_robot_id": robot.id, "p_now": now, "p_deadline": deadline, "p_served_by": served_by}
     if progress is None:  # no progress sent: the last one stays
         trial_id = session.execute(_EXTEND, params).scalar_one_or_none()
     else:
@@ -417,21 +429,23 @@ def reap_expired_leases(session: Session, now: dt.datetime) -> int:
 def grant_restart_grace(session: Session, now: dt.datetime, seconds: float, server_name: str | None = None) -> int:
     """After a server restart, robots get a full lease period to heartbeat again.
 
-    While the server was down nobody could heartbeat, so every active lease
-    looks silent; expiring them at once would cost each trial in flight an
-    attempt and risk a second robot taking it while the first is still
-    measuring.
+    While the server was down its robots could not heartbeat, so their
+    leases look silent; expiring them at once would cost each trial in
+    flight an attempt and risk a second robot taking it while the first is
+    still measuring.
 
-    Only when this restart could have interrupted them: on PostgreSQL, if
-    another evohil server is connected to the database, the robots could
-    heartbeat through it all along, so a lease silent now is really silent
-    and gets no grace (with several servers, one restarting must not extend
-    every robot's lease).  On SQLite there is one server.
+    Only the leases this restart could have interrupted: when another evohil
+    server is connected to the database (PostgreSQL), the leases it was
+    serving, or whose robots moved over to it, heard from their robots all
+    along; only those this server granted or last extended (``served_by``)
+    get the grace.  Alone (and always on SQLite), every lease in flight
+    does: nobody could heartbeat anywhere.
     """
-    if server_name is not None and other_servers_connected(session, server_name):
-        return 0
     grace = now + dt.timedelta(seconds=seconds)
-    leases = session.scalars(select(Lease).where(Lease.state == LeaseState.ACTIVE, Lease.deadline < grace)).all()
+    silent = [Lease.state == LeaseState.ACTIVE, Lease.deadline < grace]
+    if server_name is not None and other_servers_connected(session, server_name):
+        silent.append(Lease.served_by == server_name)
+    leases = session.scalars(select(Lease).where(*silent)).all()
     for lease in leases:
         lease.deadline = grace
         session.get(Trial, lease.trial_id).lease_deadline = grace
@@ -447,7 +461,7 @@ def other_servers_connected(session: Session, server_name: str) -> int:
             "SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() "
             "AND application_name LIKE :prefix AND application_name <> :mine"
         ),
-        {"prefix": SERVER_NAME_PREFIX + "%", "mine": server_name},
+        {"prefix": SERVER_NAME_PREFIX + "%", "mine": SERVER_NAME_PREFIX + server_name},
     ).scalar()
 
 

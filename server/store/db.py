@@ -60,8 +60,8 @@ SERVER_NAME_PREFIX = "evohil-server-"
 
 
 def default_server_name() -> str:
-    """This process's name on a PostgreSQL server (``application_name``, at most 63 bytes): host and pid."""
-    return f"{SERVER_NAME_PREFIX}{socket.gethostname()[:32]}-{os.getpid()}"
+    """A name for a database handle that is not a server (tools, benchmarks): host and pid."""
+    return f"{socket.gethostname()[:32]}-{os.getpid()}"
 
 
 def make_engine(url: str, *, immediate: bool = True, server_name: str | None = None) -> Engine:
@@ -73,7 +73,7 @@ def make_engine(url: str, *, immediate: bool = True, server_name: str | None = N
         _configure_sqlite(engine, immediate)
         return engine
     # The name lets a server starting up see which other servers are connected (queue.grant_restart_grace).
-    connect_args = {"application_name": server_name} if server_name and parsed.get_backend_name() == "postgresql" else {}
+    connect_args = {"application_name": SERVER_NAME_PREFIX + server_name} if server_name and parsed.get_backend_name() == "postgresql" else {}
     return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
 
 

@@ -188,6 +188,9 @@ class Lease(Base):
     # sha256 of the canonical result body, so a repeated post is recognised.
     result_digest: Mapped[str | None] = mapped_column(String(64), nullable=True)
     failure_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    # The server that granted the lease or took its last heartbeat (Settings.server_name):
+    # a server's restart could only have interrupted the robots it was serving.
+    served_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
 
 
 class TrialEvent(Base):
