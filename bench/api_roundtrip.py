@@ -22,7 +22,14 @@ could do at that cost (``cpu_bound_round_trips_per_s``): on a 2-core box
 the robots' clients and the database share the cores with the servers,
 where in a lab the robots are other machines.
 
-    python bench/api_roundtrip.py --json out/api_roundtrip.json [--levels 1,8,32,128] [--trips 320]
+A back-to-back robot is a closed loop: once the server is saturated, a
+round trip's latency is queueing (Little's law: 32 robots at 60 round trips
+a second wait about 530 ms each, however fast a request is).  So each setup
+also has a paced level: ``--paced-robots`` robots offering ``--paced-rate``
+round trips a second in all, as robots with trials to run do; its
+latencies are what a robot sees under that load.
+
+    python bench/api_roundtrip.py --json out/api_roundtrip.json [--levels 1,8,32,128] [--trips 320] [--paced-robots 32 --paced-rate 20]
 """
 
 from __future__ import annotations
@@ -55,10 +62,16 @@ WRITE_TRANSACTIONS_PER_ROUND_TRIP = 3
 COMMITS_PER_ROUND_TRIP = 2  # durable ones
 
 
-def robot_loop(url: str, token: str, trips: int, timings: list[float], lock: threading.Lock, start: threading.Barrier) -> None:
+def robot_loop(
+    url: str, token: str, trips: int, timings: list[float], lock: threading.Lock, start: threading.Barrier, interval: float | None = None, phase: float = 0.0
+) -> None:
+    """Round trips back to back, or (``interval``) one every ``interval`` seconds from ``phase`` on, as robots with trials to run."""
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=120) as http:
         start.wait()
-        for _ in range(trips):
+        begin = time.perf_counter()
+        for k in range(trips):
+            if interval is not None:
+                time.sleep(max(0.0, begin + phase + k * interval - time.perf_counter()))
             t0 = time.perf_counter()
             lease = http.post("/api/v1/leases")
             if lease.status_code == 204:
@@ -92,7 +105,10 @@ def _per_pid_cpu(pids: list[int]) -> dict[int, float]:
     return {pid: cpu_seconds([pid]) for pid in pids}
 
 
-def measure(servers: list[ServedProcess], client: OperatorClient, robots: int, trips_per_robot: int, level: str, postgres_url: str | None) -> dict:
+def measure(
+    servers: list[ServedProcess], client: OperatorClient, robots: int, trips_per_robot: int, level: str, postgres_url: str | None, offered_rate: float | None = None
+) -> dict:
+    """One level: ``robots`` robots back to back (a closed loop: latency is queueing once the server is saturated), or paced at ``offered_rate`` round trips a second in all."""
     urls = [s.url for s in servers]
     tokens = [client.register_robot(f"bench-{level}-{i}", "rcx-wallfollower")["token"] for i in range(robots)]
     # One generation big enough for every robot's trips, so breeding never interferes.
@@ -100,7 +116,14 @@ def measure(servers: list[ServedProcess], client: OperatorClient, robots: int, t
     timings: list[float] = []
     lock = threading.Lock()
     start = threading.Barrier(robots)
-    threads = [threading.Thread(target=robot_loop, args=(urls[i % len(urls)], t, trips_per_robot, timings, lock, start)) for i, t in enumerate(tokens)]
+    interval = robots / offered_rate if offered_rate else None
+    threads = [
+        threading.Thread(
+            target=robot_loop,
+            args=(urls[i % len(urls)], t, trips_per_robot, timings, lock, start, interval, (interval or 0) * i / robots),
+        )
+        for i, t in enumerate(tokens)
+    ]
     server_pids = [s.pid for s in servers]
     pg_before = _per_pid_cpu(_postgres_backends(postgres_url))
     server_cpu, own_cpu = cpu_seconds(server_pids), _own_cpu()
@@ -196,7 +219,7 @@ def fresh_postgres() -> str:
         admin.dispose()
 
 
-def run_setup(store: str, servers: int, database_url: str, robot_levels: list[int], trips: int) -> list[dict]:
+def run_setup(store: str, servers: int, database_url: str, robot_levels: list[int], trips: int, paced: tuple[int, float] | None = None) -> list[dict]:
     out = []
     with server_processes(database_url, servers) as processes:
         client = OperatorClient(processes[0].url, OPERATOR_TOKEN)
@@ -208,6 +231,13 @@ def run_setup(store: str, servers: int, database_url: str, robot_levels: list[in
                   f"{result['round_trips_per_s']} trips/s, double leases {result['double_leases']}, "
                   f"CPU ms/trip {result['cpu_ms_per_round_trip']}", file=sys.stderr)
             out.append(result)
+        if paced:
+            robots, rate = paced
+            result = measure(processes, client, robots, max(1, trips // robots), f"{store}-{servers}-{robots}-paced", postgres_url, offered_rate=rate)
+            result = {"store": store, "servers": servers, "offered_round_trips_per_s": rate, **result, "double_leases": double_leases(database_url)}
+            print(f"{store} x{servers}, {robots:>3} robots paced at {rate}/s: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
+                  f"{result['round_trips_per_s']} trips/s", file=sys.stderr)
+            out.append(result)
         client.close()
     return out
 
@@ -217,20 +247,29 @@ def main() -> None:
     parser.add_argument("--json", help="write the figures here")
     parser.add_argument("--trips", type=int, default=320, help="round trips per level")
     parser.add_argument("--levels", default="1,8,32,128")
+    parser.add_argument("--paced-robots", type=int, default=32, help="robots of the paced level (0: none)")
+    parser.add_argument(
+        "--paced-rate", type=float, default=20.0,
+        help="round trips a second the paced robots offer in all (32 rovers with 10 s trials offer 3.2)",
+    )
     args = parser.parse_args()
     robot_levels = [int(x) for x in args.levels.split(",")]
+    paced = (args.paced_robots, args.paced_rate) if args.paced_robots else None
     levels = []
     with tempfile.TemporaryDirectory() as tmp:
         commit_rate = raw_commit_rate(tmp)
-        levels += run_setup("sqlite", 1, f"sqlite:///{tmp}/bench.db", robot_levels, args.trips)
+        levels += run_setup("sqlite", 1, f"sqlite:///{tmp}/bench.db", robot_levels, args.trips, paced)
     with fresh_postgres() as url:
         commit_rate_pg = raw_commit_rate_postgresql(url)
-        levels += run_setup("postgresql", 1, url, robot_levels, args.trips)
+        levels += run_setup("postgresql", 1, url, robot_levels, args.trips, paced)
     with fresh_postgres() as url:
-        levels += run_setup("postgresql", 2, url, robot_levels, args.trips)
+        levels += run_setup("postgresql", 2, url, robot_levels, args.trips, paced)
 
     def rate(store: str, servers: int, robots: int) -> float | None:
-        return next((lv["round_trips_per_s"] for lv in levels if (lv["store"], lv["servers"], lv["robots"]) == (store, servers, robots)), None)
+        return next(
+            (lv["round_trips_per_s"] for lv in levels if (lv["store"], lv["servers"], lv["robots"]) == (store, servers, robots) and "offered_round_trips_per_s" not in lv),
+            None,
+        )
 
     sqlite_32, pg2_32 = rate("sqlite", 1, 32), rate("postgresql", 2, 32)
     ceiling = commit_rate / COMMITS_PER_ROUND_TRIP
@@ -238,13 +277,17 @@ def main() -> None:
         "benchmark": "api_roundtrip",
         "command": " ".join(["python", "bench/api_roundtrip.py", *sys.argv[1:]]),
         "round_trip": "lease + heartbeat + result",
-        "levels": levels,
+        # Back-to-back robots; the paced level (offered_round_trips_per_s) is in paced_levels.
+        "levels": [lv for lv in levels if "offered_round_trips_per_s" not in lv],
+        "paced_levels": [lv for lv in levels if "offered_round_trips_per_s" in lv],
         "raw_commit_rate": commit_rate,
         "raw_commit_rate_postgresql": commit_rate_pg,
         "commits_per_round_trip": COMMITS_PER_ROUND_TRIP,
         "write_transactions_per_round_trip": WRITE_TRANSACTIONS_PER_ROUND_TRIP,
         "sqlite_ceiling_round_trips_per_s": round(ceiling, 1),
-        "sqlite_best_share_of_ceiling": round(max(lv["round_trips_per_s"] for lv in levels if lv["store"] == "sqlite") / ceiling, 3),
+        "sqlite_best_share_of_ceiling": round(
+            max(lv["round_trips_per_s"] for lv in levels if lv["store"] == "sqlite" and "offered_round_trips_per_s" not in lv) / ceiling, 3
+        ),
         "postgresql_2_servers_vs_sqlite_at_32_robots": round(pg2_32 / sqlite_32, 2) if sqlite_32 and pg2_32 else None,
         "machine": machine(),
     })
