@@ -53,21 +53,22 @@ def write_json(path: str | None, figures: dict) -> None:
     print(text)
 
 
+def _stat(pid: int) -> list[str] | None:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None  # gone
+
+
 def cpu_seconds(pids: list[int]) -> float:
     """User + system CPU these processes have used so far (Linux /proc; a process gone is skipped)."""
     ticks = os.sysconf("SC_CLK_TCK")
-    total = 0
-    for pid in pids:
-        try:
-            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
-    return total / ticks
+    fields = [f for f in map(_stat, pids) if f is not None]
+    return sum(int(f[11]) + int(f[12]) for f in fields) / ticks  # utime, stime (fields 14 and 15 of stat)
 
 
 def pids_named(command: str) -> list[int]:
-    """Every process whose command name is ``command`` (e.g. the local PostgreSQL's backends)."""
+    """Every process whose command name is ``command`` (e.g. the local PostgreSQL's)."""
     found = []
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -77,6 +78,39 @@ def pids_named(command: str) -> list[int]:
             except OSError:
                 continue
     return found
+
+
+class ServiceCpu:
+    """CPU of a service's processes over an interval, the ones that ended in it included.
+
+    Its processes' own CPU, plus what the children that ended in the interval
+    had used (their parent's cutime and cstime), less what those had used
+    before it: the local PostgreSQL's backends come and go with the servers'
+    connection pools.
+    """
+
+    def __init__(self, command: str) -> None:
+        self.command = command
+        self._start = self._snapshot()
+
+    def _snapshot(self) -> tuple[dict[int, float], float]:
+        ticks = os.sysconf("SC_CLK_TCK")
+        own, ended = {}, 0.0
+        pids = pids_named(self.command)
+        for pid in pids:
+            fields = _stat(pid)
+            if fields is None:
+                continue
+            own[pid] = (int(fields[11]) + int(fields[12])) / ticks
+            if int(fields[1]) not in pids:  # the service's root process: its ended children's CPU
+                ended += (int(fields[13]) + int(fields[14])) / ticks
+        return own, ended
+
+    def seconds(self) -> float:
+        (before, ended_before), (after, ended_after) = self._start, self._snapshot()
+        live = sum(cpu - before.get(pid, 0.0) for pid, cpu in after.items())
+        gone = sum(cpu for pid, cpu in before.items() if pid not in after)
+        return live + (ended_after - ended_before) - gone
 
 
 @dataclass(frozen=True)

@@ -17,7 +17,7 @@ transactions, two of them durable (``commits_per_round_trip``).
 
 Each level also reports the CPU a round trip cost in the server processes,
 in the robots' HTTP clients (this process's threads, on the same cores) and
-in PostgreSQL's backends for the database, and what the machine's cores
+in PostgreSQL (all its processes, so nothing else should use it meanwhile), and what the machine's cores
 could do at that cost (``cpu_bound_round_trips_per_s``): on a 2-core box
 the robots' clients and the database share the cores with the servers,
 where in a lab the robots are other machines.
@@ -50,7 +50,7 @@ import httpx
 from sqlalchemy import create_engine
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import OPERATOR_TOKEN, ServedProcess, cpu_seconds, machine, server_processes, summary_ms, write_json  # noqa: E402
+from _common import OPERATOR_TOKEN, ServedProcess, ServiceCpu, cpu_seconds, machine, server_processes, summary_ms, write_json  # noqa: E402
 
 from evohil.operator_client import OperatorClient  # noqa: E402
 
@@ -89,22 +89,6 @@ def _own_cpu() -> float:
     return times.user + times.system
 
 
-def _postgres_backends(database_url: str | None) -> list[int]:
-    """The PostgreSQL server processes serving this database now (the servers' pooled connections)."""
-    if database_url is None:
-        return []
-    engine = create_engine(database_url)
-    try:
-        with engine.connect() as con:
-            return [pid for (pid,) in con.exec_driver_sql("select pid from pg_stat_activity where datname = current_database() and pid <> pg_backend_pid()")]
-    finally:
-        engine.dispose()
-
-
-def _per_pid_cpu(pids: list[int]) -> dict[int, float]:
-    return {pid: cpu_seconds([pid]) for pid in pids}
-
-
 def measure(
     servers: list[ServedProcess], client: OperatorClient, robots: int, trips_per_robot: int, level: str, postgres_url: str | None, offered_rate: float | None = None
 ) -> dict:
@@ -125,7 +109,7 @@ def measure(
         for i, t in enumerate(tokens)
     ]
     server_pids = [s.pid for s in servers]
-    pg_before = _per_pid_cpu(_postgres_backends(postgres_url))
+    postgresql = ServiceCpu("postgres") if postgres_url else None
     server_cpu, own_cpu = cpu_seconds(server_pids), _own_cpu()
     t0 = time.perf_counter()
     for t in threads:
@@ -134,10 +118,12 @@ def measure(
         t.join()
     wall = time.perf_counter() - t0
     server_cpu, own_cpu = cpu_seconds(server_pids) - server_cpu, _own_cpu() - own_cpu
-    # Backends that ended during the level (a pool's overflow) are missed: a lower bound.
-    pg_cpu = sum(cpu - pg_before.get(pid, 0.0) for pid, cpu in _per_pid_cpu(_postgres_backends(postgres_url)).items())
-    summary = summary_ms(timings)
+    # Every PostgreSQL process (backends, WAL writer, checkpointer), ended backends included; nothing else uses it meanwhile.
+    pg_cpu = postgresql.seconds() if postgresql else 0.0
     trips = len(timings)
+    if not trips:
+        raise RuntimeError(f"level {level}: no round trip at all (every lease answered 204)")
+    summary = summary_ms(timings)
     cpu_ms = {
         "servers": round(1000 * server_cpu / trips, 2),
         "robots": round(1000 * own_cpu / trips, 2),  # the benchmark's own threads: the robots' HTTP clients

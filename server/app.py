@@ -19,12 +19,13 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from evohil import __version__
 from robot_kinds import UnknownKindError
 from server.api import kinds, leases, robots, runs
+from server.api.deps import robot_request_refusal
 from server.api.limits import BodySizeLimit, SecurityHeaders
 from server.evolution.genomes import GenomeError
 from server.evolution.registry import UnknownOptimizerError
 from server.metrics import Metrics, RequestTimer
 from server.service import errors
-from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases
+from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases, same_name_connected
 from server.service.tokens import hash_token
 from server.settings import Settings
 from server.store import migrate
@@ -89,6 +90,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         app.state.db = db
         app.state.metrics = Metrics(db)
         with db.write() as session:
+            if same_name_connected(session, db.server_name):
+                log.warning("another evohil server on this database is also named %r: give each its own EVOHIL_SERVER_NAME", db.server_name)
             extended = grant_restart_grace(session, clock(), settings.lease_seconds, server_name=db.server_name)
         if extended:
             log.info("gave %d lease(s) in flight a fresh %g s after the restart", extended, settings.lease_seconds)
@@ -132,6 +135,12 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     app.add_exception_handler(GenomeError, invalid_genome)
 
     def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        # A robot endpoint checks its token after validation (in its own
+        # transaction): a bad token answers first, as on every other endpoint.
+        if request.url.path.startswith(leases.router.prefix):
+            refusal = robot_request_refusal(request)
+            if refusal is not None:
+                return handle(request, refusal)
         # FastAPI's default echoes the input back, and a NaN in it cannot be
         # encoded as JSON (the client would get a 500).  Location and message
         # say everything the client needs.

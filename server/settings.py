@@ -29,8 +29,9 @@ class Settings(BaseSettings):
     # This server's name among several on one database, the same across its
     # restarts (leases remember which server last heard from their robot, so
     # a restart extends only those: queue.grant_restart_grace).  Empty: the
-    # host's name and the port.  At most 49 characters.
-    server_name: str = Field(default="", max_length=49)
+    # host's name and the port.  ASCII letters, digits, ".", "_", "-", at most
+    # 49: PostgreSQL keeps it in application_name (63 bytes, ASCII only).
+    server_name: str = Field(default="", pattern=r"^[A-Za-z0-9._-]{0,49}$")
 
     def effective_server_name(self) -> str:
         return self.server_name or f"{socket.gethostname()[:40]}-{self.port}"

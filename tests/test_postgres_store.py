@@ -190,3 +190,151 @@ def test_an_expiry_that_lost_the_race_to_a_result_through_another_server_changes
     finally:
         reaper_server.dispose()
         result_server.dispose()
+
+
+def _two_servers(postgres_database):
+    from conftest import _empty_postgres
+    from server.store.db import Database
+    from server.store.migrate import upgrade
+
+    _empty_postgres(postgres_database)
+    upgrade(postgres_database)
+    return Database(postgres_database, server_name="test-a"), Database(postgres_database, server_name="test-b")
+
+
+def _wait_until_a_lock_is_awaited(database, timeout: float = 10.0) -> None:
+    """Until some other transaction on the database waits for a row lock (pg_stat_activity)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with database.read() as s:
+            if s.connection().exec_driver_sql(
+                "select count(*) from pg_stat_activity where datname = current_database() and wait_event_type = 'Lock'"
+            ).scalar():
+                return
+        time.sleep(0.02)
+    raise AssertionError("nobody started waiting for a lock")
+
+
+def test_a_late_result_waiting_for_an_expiry_on_another_server_sees_what_the_expiry_did(postgres_database):
+    """The expiry used up the trial's last attempt and queued a fresh copy; a result came in for the expired lease meanwhile.
+
+    The result waits for the run's lock, then reads the lease and trial as the
+    expiry left them: the late result counts and the fresh copy is cancelled
+    (read before the lock, the lease would look active and the copy be
+    measured too).
+    """
+    import datetime as dt
+    import threading
+
+    from server.schemas import TrialResult, parse_run_config
+    from server.service import queue
+    from server.service.robots import mark_robot_seen, register_robot
+    from server.service.runs import create_run
+    from server.store.models import Lease, Trial
+    from sqlalchemy import select
+
+    reaper_server, result_server = _two_servers(postgres_database)
+    t0 = dt.datetime(2026, 1, 1, 12, 0, tzinfo=dt.timezone.utc)
+    try:
+        with reaper_server.write() as s:
+            create_run(s, parse_run_config({"ga": {"population_size": 2, "generations": 1}, "noise": "off"}), default_max_attempts=1)
+            robot_id = register_robot(s, "r1", "rcx-wallfollower")[0].id
+            leased = queue.lease_next_trial(s, mark_robot_seen(s, robot_id, t0), queue.QueuePolicy(lease_seconds=30), t0)
+        late = t0 + dt.timedelta(seconds=40)
+        outcome = {}
+
+        def post_result() -> None:
+            with result_server.write() as s:
+                outcome["late"] = queue.record_result(s, mark_robot_seen(s, robot_id, late), leased.lease_id, TrialResult(fitness=5.0), late).late
+
+        with reaper_server.write() as reaping:
+            assert queue.reap_expired_leases(reaping, late) == 1  # last attempt: the trial fails, a fresh copy is queued
+            posting = threading.Thread(target=post_result)
+            posting.start()
+            _wait_until_a_lock_is_awaited(reaper_server)
+        posting.join(timeout=30)
+        assert outcome == {"late": True}
+        with reaper_server.read() as s:
+            trials = [(t.id, t.state.value) for t in s.scalars(select(Trial).where(Trial.individual_id == s.get(Trial, leased.trial_id).individual_id).order_by(Trial.id))]
+            lease = s.get(Lease, leased.lease_id)
+        assert trials[0] == (leased.trial_id, "done") and [state for _, state in trials[1:]] == ["cancelled"]
+        assert lease.state.value == "completed"
+    finally:
+        reaper_server.dispose()
+        result_server.dispose()
+
+
+def test_a_claim_does_not_wait_for_a_run_another_server_has_locked(postgres_database):
+    """A claim only references its run (its event's foreign key); the run's lock must not make it wait.
+
+    It used to: the claim held a queued trial and waited for the run, while
+    the lock's holder, ending the run, waited for that trial: a deadlock
+    that cost one of them a 500.
+    """
+    import datetime as dt
+    import threading
+
+    from server.schemas import parse_run_config
+    from server.service import queue, runs as run_service
+    from server.service.robots import mark_robot_seen, register_robot
+    from server.service.runs import create_run
+    from server.store.models import Trial
+    from server.store.states import RunState
+    from sqlalchemy import select
+
+    holder_server, claim_server = _two_servers(postgres_database)
+    t0 = dt.datetime(2026, 1, 1, 12, 0, tzinfo=dt.timezone.utc)
+    try:
+        with holder_server.write() as s:
+            run_id = create_run(s, parse_run_config({"ga": {"population_size": 4, "generations": 1}, "noise": "off"}), default_max_attempts=3).id
+            robot_id = register_robot(s, "r1", "rcx-wallfollower")[0].id
+        claimed = {}
+
+        def claim() -> None:
+            with claim_server.write() as s:
+                claimed["trial_id"] = queue.lease_next_trial(s, mark_robot_seen(s, robot_id, t0), queue.QueuePolicy(lease_seconds=30), t0).trial_id
+
+        with holder_server.write() as s:
+            run = run_service.get_run(s, run_id, for_update=True)  # as a result, an expiry or a cancel does first
+            claiming = threading.Thread(target=claim)
+            claiming.start()
+            claiming.join(timeout=10)
+            assert not claiming.is_alive(), "the claim waited for the run's lock"
+            run_service._finish(s, run, RunState.CANCELLED, "cancelled by the operator")
+        with holder_server.read() as s:
+            states = dict(s.execute(select(Trial.id, Trial.state).where(Trial.run_id == run_id)).all())
+        assert states.pop(claimed["trial_id"]).value == "leased"  # leased before the cancel: its robot is told to abort at its next heartbeat
+        assert {state.value for state in states.values()} == {"cancelled"}
+    finally:
+        holder_server.dispose()
+        claim_server.dispose()
+
+
+def test_restart_grace_leaves_alone_a_lease_another_servers_reaper_is_expiring(postgres_database):
+    import datetime as dt
+
+    from server.schemas import parse_run_config
+    from server.service import queue
+    from server.service.robots import mark_robot_seen, register_robot
+    from server.service.runs import create_run
+    from server.store.models import Lease, Trial
+
+    restarting, reaper_server = _two_servers(postgres_database)
+    t0 = dt.datetime(2026, 1, 1, 12, 0, tzinfo=dt.timezone.utc)
+    try:
+        with restarting.write() as s:
+            create_run(s, parse_run_config({"ga": {"population_size": 2, "generations": 1}, "noise": "off"}), default_max_attempts=3)
+            robot_id = register_robot(s, "r1", "rcx-wallfollower")[0].id
+            leased = queue.lease_next_trial(s, mark_robot_seen(s, robot_id, t0), queue.QueuePolicy(lease_seconds=30), t0, served_by=restarting.server_name)
+        later = t0 + dt.timedelta(seconds=100)
+        with reaper_server.write() as reaping:
+            assert queue.reap_expired_leases(reaping, later) == 1  # not committed yet: the lease's row is locked
+            with restarting.write() as s:  # does not wait for the reaper, and extends nothing under it
+                assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 0
+        with restarting.read() as s:
+            lease, trial = s.get(Lease, leased.lease_id), s.get(Trial, leased.trial_id)
+        assert (lease.state.value, lease.deadline, lease.ended_at) == ("expired", leased.deadline, later)
+        assert (trial.state.value, trial.lease_deadline) == ("queued", None)
+    finally:
+        restarting.dispose()
+        reaper_server.dispose()

@@ -103,7 +103,14 @@ def test_a_heartbeat_commits_without_waiting_for_the_disk_and_the_next_write_wai
 
 @pytest.mark.e2e
 def test_a_heartbeat_survives_the_server_being_killed_right_after_it(tmp_path, database_url):
-    """Not fsynced is not lost: a SIGKILLed server process takes no acknowledged heartbeat with it."""
+    """Not fsynced is not lost: a SIGKILLed server process takes no acknowledged heartbeat with it.
+
+    What ``Database.write(durable=False)`` promises: on SQLite (WAL with
+    ``synchronous=NORMAL``) a crash of the process loses no commit, only a
+    power cut or an OS crash can.  On PostgreSQL the kill leaves the database
+    server running, so there this only checks that the acknowledged deadline
+    is the stored one.
+    """
     server = ServerProcess(tmp_path, database_url)
     server.start()
     try:
@@ -131,3 +138,79 @@ def test_a_heartbeat_survives_the_server_being_killed_right_after_it(tmp_path, d
     assert stored == acknowledged
     assert acknowledged > dt.datetime.fromisoformat(lease["lease_deadline"])
     assert "elapsed_s" in str(progress)
+
+
+def test_a_bad_token_is_refused_before_a_bad_body_is_and_changes_nothing(api):
+    token = api.register_robot("r1")
+    api.create_run()
+    lease = api.lease_ok(token)
+    before = api.snapshot()
+    bad_heartbeat = {"progress": "not an object"}
+    url = f"/api/v1/leases/{lease['lease_id']}/heartbeat"
+    refusals = {
+        "nobody's token": (api.bearer("evr_" + "y" * 43), 401, "invalid token"),
+        "no token": ({}, 401, "missing bearer token (Authorization: Bearer <token>)"),
+        "the operator's token": (api.operator, 403, "the operator token cannot act as a robot; register a robot and use its token"),
+    }
+    for why, (headers, status, detail) in refusals.items():
+        for response in (
+            api.client.post(url, json=bad_heartbeat, headers=headers),
+            api.client.post(f"/api/v1/leases/{lease['lease_id']}/result", json={"fitness": "fast"}, headers=headers),
+            api.client.post("/api/v1/leases/0/failure", json={"reason": "x"}, headers=headers),  # a path id out of range
+        ):
+            assert (response.status_code, response.json()["detail"]) == (status, detail), why
+    # The robot's own token with the same bad body: the body's 422, with where it is wrong.
+    response = api.client.post(url, json=bad_heartbeat, headers=api.bearer(token))
+    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "progress"]
+    assert api.snapshot() == before
+
+
+def test_a_lease_remembers_the_server_that_granted_it_and_then_the_one_that_took_its_heartbeat(settings, clock, store, tmp_path):
+    from fastapi.testclient import TestClient
+
+    from conftest import Api
+    from server.app import create_app
+
+    location = tmp_path / "evohil.db" if store == "sqlite" else settings.database_url
+    named = {name: settings.model_copy(update={"server_name": name}) for name in ("lab-a", "lab-b")}
+    with TestClient(create_app(named["lab-a"], clock=clock)) as a, TestClient(create_app(named["lab-b"], clock=clock)) as b:
+        via_a, via_b = Api(a, location, clock), Api(b, location, clock)
+        token = via_a.register_robot("r1")
+        via_a.create_run()
+        lease = via_a.lease_ok(token)
+        assert via_a.sql("select served_by from leases where id = ?", lease["lease_id"]) == [("lab-a",)]
+        assert via_b.heartbeat(token, lease["lease_id"]).status_code == 200
+        assert via_a.sql("select served_by from leases where id = ?", lease["lease_id"]) == [("lab-b",)]
+    # Unnamed, a server is its host and port: the same across its restarts.
+    import socket
+
+    assert settings.effective_server_name() == f"{socket.gethostname()[:40]}-{settings.port}"
+
+
+def test_only_the_heartbeat_commits_without_waiting_for_the_disk(api):
+    from sqlalchemy import event
+
+    relaxing = "PRAGMA synchronous=NORMAL" if api.store == "sqlite" else "SET LOCAL synchronous_commit TO OFF"
+    statements: list[str] = []
+    engine = api.client.app.state.db.write_engine
+    listener = lambda _conn, _cursor, statement, *_rest: statements.append(statement)  # noqa: E731
+    token = api.register_robot("r1")
+    api.create_run()
+    event.listen(engine, "before_cursor_execute", listener)
+    try:
+        relaxed = {}
+        for step, call in (
+            ("lease", lambda: api.lease_ok(token)),
+            ("heartbeat", lambda: api.heartbeat(token, lease["lease_id"])),
+            ("result", lambda: api.result(token, lease["lease_id"], 2.0)),
+        ):
+            statements.clear()
+            outcome = call()
+            if step == "lease":
+                lease = outcome
+            else:
+                assert outcome.status_code == 200, outcome.text
+            relaxed[step] = relaxing in statements
+    finally:
+        event.remove(engine, "before_cursor_execute", listener)
+    assert relaxed == {"lease": False, "heartbeat": True, "result": False}

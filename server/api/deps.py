@@ -87,6 +87,24 @@ async def robot_token(request: Request, credentials: HTTPAuthorizationCredential
     return token
 
 
+def robot_request_refusal(request: Request) -> Exception | None:
+    """Why a request to a robot endpoint would be refused for its token, or None if the token is a robot's.
+
+    A robot endpoint looks its token up inside its transaction, after FastAPI
+    has validated the body; so when validation fails, this is asked first,
+    and a bad token still gets its 401 (or 403) before a bad body's 422.
+    """
+    authorization = request.headers.get("authorization", "")
+    scheme, _, token = authorization.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        return Unauthenticated("missing bearer token (Authorization: Bearer <token>)")
+    token = token.strip()
+    if _is_operator(request, token):
+        return Forbidden("the operator token cannot act as a robot; register a robot and use its token")
+    with request.app.state.db.read() as session:
+        return None if robot_for_token(session, token) is not None else Unauthenticated("invalid token")
+
+
 def authenticated_robot(session: Session, token: str, now: dt.datetime) -> RobotIdentity:
     robot = authenticate_robot(session, token, now)
     if robot is None:

@@ -25,8 +25,8 @@ def lease_trial(
     policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.LeaseGranted | Response:
-    now = clock()
     with db.write() as session:
+        now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
         leased = queue.lease_next_trial(session, authenticated_robot(session, token, now), policy, now, served_by=db.server_name)
     if leased is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -57,8 +57,8 @@ def heartbeat(
     policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.HeartbeatAck:
-    now = clock()
     with db.write(durable=False) as session:  # a lost heartbeat only shortens the lease
+        now = clock()
         extended = queue.heartbeat(session, authenticated_robot(session, token, now), lease_id, body.progress, policy, now, served_by=db.server_name)
     return schemas.HeartbeatAck(lease_id=lease_id, lease_deadline=extended.deadline, abort=extended.abort)
 
@@ -72,8 +72,8 @@ def post_result(
     db: Database = Depends(get_db),
     clock=Depends(get_clock),
 ) -> schemas.ResultAck:
-    now = clock()
     with db.write() as session:
+        now = clock()
         recorded = queue.record_result(session, authenticated_robot(session, token, now), lease_id, body, now)
         if not recorded.repeated:  # a re-post of the same result is not a second trial
             request.app.state.metrics.trial_seconds.observe(max(0.0, (now - recorded.lease.granted_at).total_seconds()))
@@ -95,7 +95,7 @@ def post_failure(
     db: Database = Depends(get_db),
     clock=Depends(get_clock),
 ) -> schemas.FailureAck:
-    now = clock()
     with db.write() as session:
+        now = clock()
         lease, trial = queue.record_failure(session, authenticated_robot(session, token, now), lease_id, body.reason, now)
         return schemas.FailureAck(lease_id=lease.id, trial_id=trial.id, trial_state=trial.state.value, recorded_at=lease.ended_at)

@@ -165,6 +165,9 @@ _LEASE_TRIAL_INDIVIDUAL = (
     .join(Trial, Trial.id == Lease.trial_id)
     .join(Individual, Individual.id == Trial.individual_id)
     .where(Lease.id == bindparam("p_lease_id"))
+    # The trial's row too: a claim on another server skips it (SKIP LOCKED)
+    # instead of leasing it again under a late result that is counting.
+    .with_for_update(of=(_LEASES, _TRIALS))
     .execution_options(populate_existing=True)
 )
 
@@ -345,7 +348,13 @@ def _late_result_allowed(session: Session, lease: Lease, trial: Trial) -> list[T
         return []
     if ours and trial.state == TrialState.FAILED:
         # Only copies queued after this one failed; earlier copies failed before it and do not matter.
-        copies = session.scalars(select(Trial).where(Trial.individual_id == trial.individual_id, Trial.id > trial.id)).all()
+        # Locked, so that a copy a claim is leasing right now is seen leased, never cancelled under it.
+        copies = session.scalars(
+            select(Trial).where(Trial.individual_id == trial.individual_id, Trial.id > trial.id)
+            .order_by(Trial.id)
+            .with_for_update()
+            .execution_options(populate_existing=True)
+        ).all()
         if all(c.state in (TrialState.QUEUED, TrialState.CANCELLED, TrialState.FAILED) and c.attempt == 0 for c in copies):
             return [c for c in copies if c.state == TrialState.QUEUED]
     raise Conflict(f"lease {lease.id} expired and trial {trial.id} has since been {_taken_over(trial)}; this result is stale")
@@ -442,14 +451,19 @@ def grant_restart_grace(session: Session, now: dt.datetime, seconds: float, serv
     does: nobody could heartbeat anywhere.
     """
     grace = now + dt.timedelta(seconds=seconds)
-    silent = [Lease.state == LeaseState.ACTIVE, Lease.deadline < grace]
+    silent = [_LEASES.c.state == LeaseState.ACTIVE, _LEASES.c.deadline < grace]
     if server_name is not None and other_servers_connected(session, server_name):
-        silent.append(Lease.served_by == server_name)
-    leases = session.scalars(select(Lease).where(*silent)).all()
-    for lease in leases:
-        lease.deadline = grace
-        session.get(Trial, lease.trial_id).lease_deadline = grace
-    return len(leases)
+        silent.append(_LEASES.c.served_by == server_name)
+    # Locked in id order, skipping a lease another server's reaper is expiring
+    # right now (it needs no grace then, and waiting could deadlock with it).
+    locked = session.execute(select(_LEASES.c.id, _LEASES.c.trial_id).where(*silent).order_by(_LEASES.c.id).with_for_update(skip_locked=True)).all()
+    if not locked:
+        return 0
+    session.execute(update(_LEASES).where(_LEASES.c.id.in_([row.id for row in locked])).values(deadline=grace))
+    session.execute(
+        update(_TRIALS).where(_TRIALS.c.id.in_([row.trial_id for row in locked]), _TRIALS.c.state == TrialState.LEASED).values(lease_deadline=grace)
+    )
+    return len(locked)
 
 
 def other_servers_connected(session: Session, server_name: str) -> int:
@@ -465,6 +479,21 @@ def other_servers_connected(session: Session, server_name: str) -> int:
     ).scalar()
 
 
+def same_name_connected(session: Session, server_name: str) -> int:
+    """Connections under this server's own name that are not this one's (PostgreSQL; 0 on SQLite).
+
+    Asked once at start-up, before this server has opened any other: a
+    positive answer means two servers share a name, and each would take the
+    other's leases for its own at a restart.
+    """
+    if session.get_bind().dialect.name != "postgresql":
+        return 0
+    return session.execute(
+        text("SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() AND application_name = :mine AND pid <> pg_backend_pid()"),
+        {"mine": SERVER_NAME_PREFIX + server_name},
+    ).scalar()
+
+
 def _expire(session: Session, lease: Lease, now: dt.datetime) -> bool:
     """Expire one lease the reaper found silent; False if it is no longer silent once its run is locked."""
     trial = session.get(Trial, lease.trial_id)
@@ -475,7 +504,7 @@ def _expire(session: Session, lease: Lease, now: dt.datetime) -> bool:
     session.refresh(lease, with_for_update=True)
     if lease.state != LeaseState.ACTIVE or lease.deadline >= now:
         return False
-    session.refresh(trial)
+    session.refresh(trial, with_for_update=True)
     lease.state = lease.state.check_transition(LeaseState.EXPIRED)
     lease.ended_at = now
     run_service.record_event(session, run, "lease-expired", {"attempt": lease.attempt, "robot_id": lease.robot_id}, trial=trial, lease_id=lease.id)

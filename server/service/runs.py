@@ -184,7 +184,15 @@ def default_noise(kind: RobotKind, options: dict[str, Any], max_real_trials: int
 
 
 def get_run(session: Session, run_id: int, *, for_update: bool = False) -> Run:
-    run = session.get(Run, run_id, with_for_update=for_update)
+    """The run; ``for_update`` locks its row first, as every path that can breed or end it does.
+
+    On PostgreSQL the lock is ``FOR NO KEY UPDATE``: it excludes every other
+    such lock, and lets a claim that only references the run (its event's
+    foreign key takes ``KEY SHARE``) go on; a plain ``FOR UPDATE`` made that
+    claim wait for the run while it held a queued trial that the lock's
+    holder might cancel: a deadlock.  SQLite renders nothing (BEGIN IMMEDIATE).
+    """
+    run = session.get(Run, run_id, with_for_update={"key_share": True} if for_update else None)
     if run is None:
         raise NotFound(f"run {run_id} does not exist")
     return run

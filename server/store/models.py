@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any
 
-from sqlalchemy import JSON, Boolean, DateTime, Enum, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, UniqueConstraint
+from sqlalchemy import JSON, Boolean, DateTime, Enum, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, UniqueConstraint, text
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from server.evolution.direction import Direction
@@ -174,6 +174,11 @@ class Lease(Base):
     """One robot's claim on one trial attempt."""
 
     __tablename__ = "leases"
+    # The leases in flight by deadline, for the reaper and the probe every lease request makes
+    # (queue.lease_next_trial): the finished ones, all but a few of the table, are not in it.
+    __table_args__ = (
+        Index("ix_leases_active_deadline", "deadline", sqlite_where=text("state = 'active'"), postgresql_where=text("state = 'active'")),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id"), index=True)
