@@ -25,6 +25,8 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 BUSY_TIMEOUT_MS = 30_000
+# PostgreSQL connections a server keeps open (the thread pool runs at most 40 requests at once).
+POOL_SIZE = 20
 # Execution option of a write transaction whose commit need not reach the disk (Database.write).
 NON_DURABLE = "evohil_non_durable"
 
@@ -74,7 +76,11 @@ def make_engine(url: str, *, immediate: bool = True, server_name: str | None = N
         return engine
     # The name lets a server starting up see which other servers are connected (queue.grant_restart_grace).
     connect_args = {"application_name": SERVER_NAME_PREFIX + server_name} if server_name and parsed.get_backend_name() == "postgresql" else {}
-    return create_engine(url, pool_pre_ping=True, connect_args=connect_args)
+    # Kept open: POOL_SIZE connections, and as many more in a burst.  A request
+    # beyond what the pool keeps opens a connection and closes it after, and a
+    # new PostgreSQL backend costs more CPU than the request (seen as 6 ms of
+    # PostgreSQL CPU a round trip at 32 robots with SQLAlchemy's default 5).
+    return create_engine(url, pool_pre_ping=True, pool_size=POOL_SIZE, max_overflow=POOL_SIZE, connect_args=connect_args)
 
 
 class LiveObjectCache:
@@ -117,7 +123,9 @@ class Database:
         self.url = url
         self.server_name = server_name or default_server_name()
         self.write_engine = make_engine(url, immediate=True, server_name=self.server_name)
-        self.read_engine = make_engine(url, immediate=False, server_name=self.server_name)
+        # SQLite reads need their own engine (plain BEGIN, not IMMEDIATE); a
+        # PostgreSQL server's reads share the writers' pool of connections.
+        self.read_engine = make_engine(url, immediate=False, server_name=self.server_name) if self.is_sqlite else self.write_engine
         # Write sessions carry the process's live optimizers (see LiveObjectCache).
         self.optimizer_cache = LiveObjectCache()
         self._write_sessions = sessionmaker(self.write_engine, expire_on_commit=False, info={"optimizer_cache": self.optimizer_cache})
