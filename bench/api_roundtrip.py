@@ -9,6 +9,12 @@ spread round-robin over the servers) against real uvicorn server processes:
 * ``postgresql``, one server, and two servers on one database (a fresh
   database on the local PostgreSQL, created and dropped here).
 
+The setups run side by side: every level runs on each in turn, twice over
+(``--rounds``), and each level reports the median rate of its rounds and
+the latencies of all their round trips.  This VM's speed drifts within
+minutes (the CPU a round trip costs moved by half between two runs), and
+one setup after another would hand that drift to whichever ran last.
+
 After each level the database is checked for double leases (a trial with
 two completed leases, or two leases holding it at once).  ``raw_commit_rate``
 is one insert and one durable commit per transaction on the same disk as
@@ -29,7 +35,7 @@ also has a paced level: ``--paced-robots`` robots offering ``--paced-rate``
 round trips a second in all, as robots with trials to run do; its
 latencies are what a robot sees under that load.
 
-    python bench/api_roundtrip.py --json out/api_roundtrip.json [--levels 1,8,32,128] [--trips 320] [--paced-robots 32 --paced-rate 20]
+    python bench/api_roundtrip.py --json out/api_roundtrip.json [--levels 1,8,32,128] [--trips 320] [--paced-robots 32 --paced-rate 20] [--rounds 2]
 """
 
 from __future__ import annotations
@@ -38,12 +44,14 @@ import argparse
 import contextlib
 import os
 import sqlite3
+import statistics
 import sys
 import tempfile
 import threading
 import time
 import uuid
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import httpx
@@ -132,6 +140,7 @@ def measure(
     return {
         "robots": robots,
         "round_trips": trips,
+        "_timings": timings,  # merged over rounds, then dropped (see merge_rounds)
         **summary,
         "p50_ms": summary["median_ms"],
         "round_trips_per_s": round(trips / wall, 1),
@@ -205,26 +214,57 @@ def fresh_postgres() -> str:
         admin.dispose()
 
 
-def run_setup(store: str, servers: int, database_url: str, robot_levels: list[int], trips: int, paced: tuple[int, float] | None = None) -> list[dict]:
+@dataclass
+class Setup:
+    store: str
+    servers: int
+    database_url: str
+    processes: list[ServedProcess]
+    client: OperatorClient
+
+    @property
+    def postgres_url(self) -> str | None:
+        return self.database_url if self.store == "postgresql" else None
+
+
+def merge_rounds(setup: Setup, rounds: list[dict], **extra) -> dict:
+    """One level's rounds as one entry: the median rate, latencies over every round trip of every round."""
+    timings = [t for r in rounds for t in r["_timings"]]
+    summary = summary_ms(timings)
+    cpu = {k: round(statistics.median(r["cpu_ms_per_round_trip"][k] for r in rounds), 2) for k in rounds[0]["cpu_ms_per_round_trip"]}
+    return {
+        "store": setup.store,
+        "servers": setup.servers,
+        **extra,
+        "robots": rounds[0]["robots"],
+        "round_trips": len(timings),
+        **summary,
+        "p50_ms": summary["median_ms"],
+        "round_trips_per_s": round(statistics.median(r["round_trips_per_s"] for r in rounds), 1),
+        "round_trips_per_s_by_round": [r["round_trips_per_s"] for r in rounds],
+        "cpu_ms_per_round_trip": cpu,
+        "cpu_bound_round_trips_per_s": round((os.cpu_count() or 1) * 1000 / sum(cpu.values()), 1),
+        "double_leases": double_leases(setup.database_url),
+    }
+
+
+def run_interleaved(setups: list[Setup], robot_levels: list[int], trips: int, rounds: int, paced: tuple[int, float] | None) -> list[dict]:
+    """Every level on every setup in turn, ``rounds`` times over: a 2-core VM's speed drifts within minutes, and
+    interleaving spreads that drift over the setups instead of handing it to whichever ran last."""
     out = []
-    with server_processes(database_url, servers) as processes:
-        client = OperatorClient(processes[0].url, OPERATOR_TOKEN)
-        postgres_url = database_url if store == "postgresql" else None
-        for robots in robot_levels:
-            result = measure(processes, client, robots, max(1, trips // robots), f"{store}-{servers}-{robots}", postgres_url)
-            result = {"store": store, "servers": servers, **result, "double_leases": double_leases(database_url)}
-            print(f"{store} x{servers}, {robots:>3} robots: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
-                  f"{result['round_trips_per_s']} trips/s, double leases {result['double_leases']}, "
-                  f"CPU ms/trip {result['cpu_ms_per_round_trip']}", file=sys.stderr)
+    kinds = [(robots, None) for robots in robot_levels] + ([paced] if paced else [])
+    for robots, rate in kinds:
+        by_setup: dict[int, list[dict]] = defaultdict(list)
+        for k in range(rounds):
+            for n, setup in enumerate(setups):
+                label = f"{setup.store}-{setup.servers}-{robots}-{'paced-' if rate else ''}{k}"
+                by_setup[n].append(measure(setup.processes, setup.client, robots, max(1, trips // robots), label, setup.postgres_url, offered_rate=rate))
+        for n, setup in enumerate(setups):
+            result = merge_rounds(setup, by_setup[n], **({"offered_round_trips_per_s": rate} if rate else {}))
+            print(f"{setup.store} x{setup.servers}, {robots:>3} robots{f' paced at {rate}/s' if rate else ''}: p50 {result['p50_ms']} ms, "
+                  f"p99 {result['p99_ms']} ms, {result['round_trips_per_s']} trips/s {result['round_trips_per_s_by_round']}, "
+                  f"double leases {result['double_leases']}, CPU ms/trip {result['cpu_ms_per_round_trip']}", file=sys.stderr)
             out.append(result)
-        if paced:
-            robots, rate = paced
-            result = measure(processes, client, robots, max(1, trips // robots), f"{store}-{servers}-{robots}-paced", postgres_url, offered_rate=rate)
-            result = {"store": store, "servers": servers, "offered_round_trips_per_s": rate, **result, "double_leases": double_leases(database_url)}
-            print(f"{store} x{servers}, {robots:>3} robots paced at {rate}/s: p50 {result['p50_ms']} ms, p99 {result['p99_ms']} ms, "
-                  f"{result['round_trips_per_s']} trips/s", file=sys.stderr)
-            out.append(result)
-        client.close()
     return out
 
 
@@ -233,6 +273,7 @@ def main() -> None:
     parser.add_argument("--json", help="write the figures here")
     parser.add_argument("--trips", type=int, default=320, help="round trips per level")
     parser.add_argument("--levels", default="1,8,32,128")
+    parser.add_argument("--rounds", type=int, default=2, help="times each level runs on each setup, interleaved")
     parser.add_argument("--paced-robots", type=int, default=32, help="robots of the paced level (0: none)")
     parser.add_argument(
         "--paced-rate", type=float, default=20.0,
@@ -241,15 +282,18 @@ def main() -> None:
     args = parser.parse_args()
     robot_levels = [int(x) for x in args.levels.split(",")]
     paced = (args.paced_robots, args.paced_rate) if args.paced_robots else None
-    levels = []
-    with tempfile.TemporaryDirectory() as tmp:
+    with contextlib.ExitStack() as stack:
+        tmp = stack.enter_context(tempfile.TemporaryDirectory())
         commit_rate = raw_commit_rate(tmp)
-        levels += run_setup("sqlite", 1, f"sqlite:///{tmp}/bench.db", robot_levels, args.trips, paced)
-    with fresh_postgres() as url:
-        commit_rate_pg = raw_commit_rate_postgresql(url)
-        levels += run_setup("postgresql", 1, url, robot_levels, args.trips, paced)
-    with fresh_postgres() as url:
-        levels += run_setup("postgresql", 2, url, robot_levels, args.trips, paced)
+        databases = [("sqlite", 1, f"sqlite:///{tmp}/bench.db"), ("postgresql", 1, stack.enter_context(fresh_postgres())), ("postgresql", 2, stack.enter_context(fresh_postgres()))]
+        commit_rate_pg = raw_commit_rate_postgresql(databases[1][2])
+        setups = []
+        for store, servers, url in databases:
+            processes = stack.enter_context(server_processes(url, servers))
+            client = OperatorClient(processes[0].url, OPERATOR_TOKEN)
+            stack.callback(client.close)
+            setups.append(Setup(store, servers, url, processes, client))
+        levels = run_interleaved(setups, robot_levels, args.trips, args.rounds, paced)
 
     def rate(store: str, servers: int, robots: int) -> float | None:
         return next(
