@@ -194,3 +194,31 @@ def test_in_flight_shows_what_each_robot_holds_and_its_last_progress(api):
     assert api.client.get("/api/v1/runs/999/in-flight", headers=api.operator).status_code == 404
     assert api.client.get(url).status_code == 401
     assert api.client.get(url, headers=api.bearer(alpha)).status_code == 403
+
+
+def test_creating_a_big_run_stores_its_generation_in_a_bounded_number_of_statements(api):
+    """Issue 12, finding 4: a 10,000-individual run held the write lock 4.3 s with one insert an individual and one a trial.
+
+    Its generation is now stored with bulk inserts: the statements do not grow
+    with the population (timings are in bench/big_run_lease_latency.py).
+    """
+    from sqlalchemy import event
+
+    engine = api.client.app.state.db.write_engine
+    statements: list[str] = []
+    listener = lambda _conn, _cursor, statement, *_rest: statements.append(statement)  # noqa: E731
+    counts = {}
+    for population in (20, 2000):
+        statements.clear()
+        event.listen(engine, "before_cursor_execute", listener)
+        try:
+            run = api.create_run(ga={"population_size": population, "generations": 2})
+        finally:
+            event.remove(engine, "before_cursor_execute", listener)
+        counts[population] = len(statements)
+        queued = api.sql("select count(*) from trials where run_id = ? and state = 'queued'", run["id"])[0][0]
+        assert queued == population
+        stored = api.sql("select count(*), min(number), max(number) from individuals where run_id = ?", run["id"])[0]
+        assert tuple(stored) == (population, 0, population - 1)
+    # A hundred times the population: a few more insert pages at most, not 2 x 1980 more statements.
+    assert counts[2000] <= counts[20] + 10, counts

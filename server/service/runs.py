@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import case, func, select, update
+from sqlalchemy import case, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
@@ -239,11 +239,11 @@ def _store_candidates(session: Session, run: Run, candidates: list[Candidate]) -
         session.execute(select(Individual.number, Individual.id).where(Individual.run_id == run.id, Individual.number.in_(wanted))).all()
     ) if wanted else {}
     ask_batch = candidates[0].number
-    individuals = []
+    rows = []
     for c in candidates:
         parents = [parent_ids[p] for p in c.parents]
-        individuals.append(
-            Individual(
+        rows.append(
+            dict(
                 run_id=run.id,
                 number=c.number,
                 batch=ask_batch if c.batch is None else c.batch,
@@ -256,17 +256,23 @@ def _store_candidates(session: Session, run: Run, candidates: list[Candidate]) -
                 status=IndividualStatus.PENDING,
             )
         )
-    session.add_all(individuals)
-    session.flush()
-    return individuals
+    # One bulk insert, then one query for them back: the unit of work took 2 s
+    # of the write lock for a 10,000-individual generation (and an ordered
+    # INSERT ... RETURNING runs row by row on SQLite).
+    session.connection().execute(insert(Individual.__table__), rows)  # Core: the ORM's bulk path costs twice as much a row
+    numbers = [c.number for c in candidates]
+    stored = session.scalars(
+        select(Individual).where(Individual.run_id == run.id, Individual.number.between(min(numbers), max(numbers)))
+    ).all()
+    by_number = {i.number: i for i in stored}
+    return [by_number[n] for n in numbers]
 
 
 def _enqueue_batch(session: Session, run: Run, individuals: list[Individual]) -> None:
     settings = sampling_settings(run)
     if not settings.enabled:
         # The seed's plain GA: every individual gets its own real trial.
-        for individual in individuals:
-            enqueue_trial(session, run, individual, copy=0)
+        _enqueue_first_trials(session, run, individuals)
         return
     rk = run_kind(run)
     plan = plan_generation(
@@ -463,8 +469,7 @@ def _rank_keys(keys: list[str], estimates: dict[str, GenomeEstimate], direction:
 def _apply_plan(session: Session, run: Run, individuals: list[Individual], plan: GenerationPlan) -> None:
     for index, (mean, _error) in plan.predicted.items():
         individuals[index].predicted_fitness = mean
-    for index in plan.real:
-        enqueue_trial(session, run, individuals[index], copy=0)
+    _enqueue_first_trials(session, run, [individuals[index] for index in plan.real])
     for index, (mean, count) in plan.reused.items():
         _set_fitness(individuals[index], mean, FitnessSource.REAL, count)
     for index in plan.predicted_only:
@@ -571,6 +576,29 @@ def enqueue_trial(
     session.add(trial)
     session.flush()
     return trial
+
+
+def _enqueue_first_trials(session: Session, run: Run, individuals: list[Individual]) -> None:
+    """Each individual's first trial, in order, as one bulk insert: one flush a trial held the write lock 6 s for 10,000."""
+    if not individuals:
+        return
+    max_attempts = run.config["max_trial_attempts"]
+    session.connection().execute(
+        insert(Trial.__table__),
+        [
+            dict(
+                run_id=run.id,
+                individual_id=individual.id,
+                robot_kind=run.robot_kind,
+                state=TrialState.QUEUED,
+                attempt=0,
+                max_attempts=max_attempts,
+                trial_seed=trial_seed(run.seed, individual.generation, individual.index_in_generation, 0),
+                trial_seconds=run.trial_seconds,
+            )
+            for individual in individuals
+        ],
+    )
 
 
 def record_event(session: Session, run: Run, event: str, detail: dict | None = None, trial: Trial | None = None, lease_id: int | None = None) -> None:
