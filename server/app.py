@@ -20,7 +20,7 @@ from evohil import __version__
 from robot_kinds import UnknownKindError
 from server.api import kinds, leases, robots, runs
 from server.api.deps import robot_request_refusal
-from server.api.limits import BodySizeLimit, SecurityHeaders
+from server.api.limits import AllowedMethods, BodySizeLimit, SecurityHeaders
 from server.evolution.genomes import GenomeError
 from server.evolution.registry import UnknownOptimizerError
 from server.metrics import Metrics, RequestTimer
@@ -189,6 +189,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         # Counts only, nothing of a run's content: open, as Prometheus scrapes expect.
         return PlainTextResponse(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 
+    app.add_middleware(AllowedMethods)
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeaders)
     app.add_middleware(RequestTimer)

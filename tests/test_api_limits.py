@@ -108,3 +108,20 @@ def test_a_fitness_that_is_not_a_json_number_is_refused_not_coerced(api, fitness
     assert api.result(token, lease["lease_id"], fitness).status_code == 422
     assert api.snapshot() == before
     assert api.result(token, lease["lease_id"], 12).status_code == 200  # an integer is a number
+
+
+def test_options_and_a_405_name_every_method_a_path_takes(api):
+    """Issue 12, finding 6: OPTIONS /api/v1/robots said "Allow: POST" (the first route's) although GET exists too."""
+    before = api.snapshot()
+    for path, allowed in (
+        ("/api/v1/robots", "GET, OPTIONS, POST"),
+        ("/api/v1/runs/1", "GET, OPTIONS"),
+        ("/api/v1/leases/3/heartbeat", "OPTIONS, POST"),
+    ):
+        response = api.client.options(path)
+        assert (response.status_code, response.headers["allow"]) == (204, allowed), path
+        assert response.headers["x-content-type-options"] == "nosniff"
+    wrong = api.client.delete("/api/v1/robots", headers=api.operator)
+    assert (wrong.status_code, wrong.headers["allow"]) == (405, "GET, OPTIONS, POST")
+    assert api.client.options("/api/v1/nothing-here").status_code == 404
+    assert api.snapshot() == before

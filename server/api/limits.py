@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from typing import Any, Callable
 
 # The operators' page: its script and style are inline, everything it fetches is this server's own API.
@@ -83,3 +84,43 @@ class SecurityHeaders:
             await send(message)
 
         await self.app(scope, receive, with_headers)
+
+
+class AllowedMethods:
+    """ASGI middleware: ``OPTIONS`` answers with every method a path takes, and a 405's ``Allow`` names them all.
+
+    Starlette answers both from the first route whose path matches, so
+    ``/api/v1/robots`` (GET and POST, two routes) claimed ``Allow: POST``.
+    The methods come from the app's OpenAPI document, the public list of
+    its operations; a path that is not in it keeps Starlette's answer.
+    """
+
+    def __init__(self, app: Callable) -> None:
+        self.app = app
+        self._paths: list[tuple[re.Pattern, list[str]]] | None = None
+
+    def _allowed(self, scope: dict) -> list[str]:
+        if self._paths is None:
+            self._paths = []
+            for template, operations in scope["app"].openapi()["paths"].items():
+                pattern = re.compile("^" + re.sub(r"\\{[^}]+\\}", "[^/]+", re.escape(template)) + "$")
+                self._paths.append((pattern, sorted({m.upper() for m in operations} | {"OPTIONS"})))
+        return next((methods for pattern, methods in self._paths if pattern.match(scope["path"])), [])
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http" or "app" not in scope:
+            await self.app(scope, receive, send)
+            return
+        if scope["method"] == "OPTIONS" and (allowed := self._allowed(scope)):
+            await send({"type": "http.response.start", "status": 204, "headers": [(b"allow", ", ".join(allowed).encode())]})
+            await send({"type": "http.response.body", "body": b""})
+            return
+
+        async def fix_allow(message: dict) -> None:
+            # Only a 405 looks the path up: the robots' hot path pays nothing for this.
+            if message["type"] == "http.response.start" and message["status"] == 405 and (allowed := self._allowed(scope)):
+                headers = [(k, v) for k, v in message.get("headers", []) if k.lower() != b"allow"]
+                message = {**message, "headers": [*headers, (b"allow", ", ".join(allowed).encode())]}
+            await send(message)
+
+        await self.app(scope, receive, fix_allow)
