@@ -338,3 +338,27 @@ def test_restart_grace_leaves_alone_a_lease_another_servers_reaper_is_expiring(p
     finally:
         restarting.dispose()
         reaper_server.dispose()
+
+
+def test_a_read_sees_one_snapshot_while_results_commit_beside_it(postgres_database):
+    """A view built from several queries must not see a result in one and not in the next (it answered a 500 on PostgreSQL)."""
+    from sqlalchemy import text
+
+    reader, writer = _two_servers(postgres_database)
+    try:
+        with writer.write() as s:
+            s.execute(text("insert into robots (name, kind, token_hash, created_at) values ('r1', 'rcx-wallfollower', 'h1', now())"))
+        with reader.read() as s:
+            first = s.execute(text("select count(*) from robots")).scalar()
+            with writer.write() as w:  # committed between the read's two queries
+                w.execute(text("insert into robots (name, kind, token_hash, created_at) values ('r2', 'rcx-wallfollower', 'h2', now())"))
+            second = s.execute(text("select count(*) from robots")).scalar()
+        with reader.read() as s:
+            after = s.execute(text("select count(*) from robots")).scalar()
+        assert (first, second, after) == (1, 1, 2)
+        # The same pool's connections go back to the default for writes (READ COMMITTED, with the row locks doing the rest).
+        with reader.write() as s:
+            assert s.execute(text("show transaction_isolation")).scalar() == "read committed"
+    finally:
+        reader.dispose()
+        writer.dispose()

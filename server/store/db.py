@@ -174,7 +174,18 @@ class Database:
 
     @contextlib.contextmanager
     def read(self) -> Iterator[Session]:
+        """One read transaction that sees one snapshot of the store throughout.
+
+        SQLite's does by itself (WAL).  PostgreSQL's default, READ COMMITTED,
+        gives each statement its own: a view built from several queries (a
+        run's best individual, looked up in its measurements) could see a
+        result in one and not in the other, and answered a 500 (seen in the
+        rover's end-to-end test).  So its reads are REPEATABLE READ, which a
+        read-only transaction gets without any risk of a serialisation failure.
+        """
         with self._read_sessions() as session, session.begin():
+            if not self.is_sqlite:
+                session.connection(execution_options={"isolation_level": "REPEATABLE READ"})
             yield session
 
     def dispose(self) -> None:
