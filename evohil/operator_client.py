@@ -25,6 +25,9 @@ class OperatorClient:
         self._http.close()
 
     def _call(self, method: str, path: str, body: Any = None) -> Any:
+        return self._call_with_response(method, path, body)[0]
+
+    def _call_with_response(self, method: str, path: str, body: Any = None) -> tuple[Any, httpx.Response]:
         try:
             response = self._http.request(method, path, json=body)
         except httpx.TransportError as exc:
@@ -35,7 +38,7 @@ class OperatorClient:
             except (ValueError, AttributeError):
                 detail = response.text
             raise OperatorError(f"{method} {path}: HTTP {response.status_code}: {format_detail(detail)}")
-        return response.json()
+        return response.json(), response
 
     def health(self) -> dict:
         return self._call("GET", "/healthz")
@@ -59,7 +62,14 @@ class OperatorClient:
         return self._call("GET", f"/api/v1/runs/{run_id}/in-flight")
 
     def individuals(self, run_id: int, generation: int) -> list[dict]:
-        return self._call("GET", f"/api/v1/runs/{run_id}/generations/{generation}/individuals")
+        """Every individual of a generation, following the server's pages (Link: rel="next")."""
+        found: list[dict] = []
+        url: str | None = f"/api/v1/runs/{run_id}/generations/{generation}/individuals"
+        while url is not None:
+            page, response = self._call_with_response("GET", url)
+            found.extend(page)
+            url = response.links.get("next", {}).get("url")
+        return found
 
     def individual(self, run_id: int, individual_id: int) -> dict:
         return self._call("GET", f"/api/v1/runs/{run_id}/individuals/{individual_id}")

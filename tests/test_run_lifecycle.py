@@ -222,3 +222,34 @@ def test_creating_a_big_run_stores_its_generation_in_a_bounded_number_of_stateme
         assert tuple(stored) == (population, 0, population - 1)
     # A hundred times the population: a few more insert pages at most, not 2 x 1980 more statements.
     assert counts[2000] <= counts[20] + 10, counts
+
+
+def test_a_generations_individuals_come_a_page_at_a_time_with_a_link_to_the_next(api):
+    """Issue 12, finding 4: a 10,000-individual generation was one 14.5 MB response; now pages of at most 1,000."""
+    run = api.create_run(ga={"population_size": 7, "generations": 2})
+    url, seen, pages = f"/api/v1/runs/{run['id']}/generations/0/individuals?limit=3", [], 0
+    while url:
+        response = api.client.get(url, headers=api.operator)
+        assert response.status_code == 200, response.text
+        seen += [individual["index"] for individual in response.json()]
+        pages += 1
+        url = response.links.get("next", {}).get("url")
+    assert (seen, pages) == (list(range(7)), 3)
+    everything = api.client.get(f"/api/v1/runs/{run['id']}/generations/0/individuals", headers=api.operator)
+    assert [i["index"] for i in everything.json()] == seen and "link" not in everything.headers  # 7 fit the default page of 500
+    for bad in ("limit=0", "limit=1001", "cursor=-1", "cursor=9223372036854775808"):
+        assert api.client.get(f"/api/v1/runs/{run['id']}/generations/0/individuals?{bad}", headers=api.operator).status_code == 422, bad
+
+
+def test_the_operator_client_follows_the_pages_of_a_big_generation(live_server):
+    from evohil.operator_client import OperatorClient
+
+    from conftest import OPERATOR_TOKEN
+
+    client = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    try:
+        run = client.create_run({"ga": {"population_size": 1203, "generations": 2}, "noise": "off"})
+        individuals = client.individuals(run["id"], 0)  # three pages of the default 500
+    finally:
+        client.close()
+    assert [i["index"] for i in individuals] == list(range(1203))

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, status
+from fastapi import APIRouter, Depends, Query, Request, Response, status
 
 from server import schemas
-from server.api.deps import GenerationNumber, IndividualId, RunId, get_db, get_settings, require_operator
+from server.api.deps import STORE_ID_MAX, GenerationNumber, IndividualId, RunId, get_db, get_settings, require_operator
 from server.service import runs as run_service
 from server.service import views
 from server.settings import Settings
@@ -41,14 +41,42 @@ def generations(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.G
         return views.generation_stats(session, run_id)
 
 
+# A page of a generation's individuals, GitHub's way: the body stays a list,
+# and a Link header names the next page while there is one.  A 10,000
+# individual generation was one 14.5 MB response.
+PAGE_DEFAULT, PAGE_MAX = 500, 1000
+
+
 @router.get(
     "/{run_id}/generations/{generation}/individuals",
     response_model=list[schemas.IndividualView],
-    summary="Individuals of a generation, genomes decoded",
+    summary="Individuals of a generation, genomes decoded, a page at a time",
+    responses={
+        200: {
+            "headers": {
+                "Link": {
+                    "description": 'the next page, `<URL>; rel="next"`, while there is one',
+                    "schema": {"type": "string"},
+                }
+            }
+        }
+    },
 )
-def individuals(run_id: RunId, generation: GenerationNumber, db: Database = Depends(get_db)) -> list[schemas.IndividualView]:
+def individuals(
+    request: Request,
+    response: Response,
+    run_id: RunId,
+    generation: GenerationNumber,
+    limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"individuals a page, at most {PAGE_MAX}"),
+    cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the index in the generation a page starts after (from the Link header)"),
+    db: Database = Depends(get_db),
+) -> list[schemas.IndividualView]:
     with db.read() as session:
-        return views.generation_individuals(session, run_id, generation)
+        page, more = views.generation_individuals(session, run_id, generation, limit=limit, after_index=cursor)
+    if more:
+        following = request.url.include_query_params(limit=limit, cursor=page[-1].index)
+        response.headers["Link"] = f'<{following}>; rel="next"'
+    return page
 
 
 @router.get("/{run_id}/individuals/{individual_id}", response_model=schemas.IndividualView, summary="One individual, genome decoded")

@@ -175,13 +175,19 @@ def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationSt
     return stats
 
 
-def generation_individuals(session: Session, run_id: int, generation: int) -> list[schemas.IndividualView]:
+def generation_individuals(
+    session: Session, run_id: int, generation: int, limit: int | None = None, after_index: int | None = None
+) -> tuple[list[schemas.IndividualView], bool]:
+    """A page of a generation's individuals in index order, from after ``after_index``; and whether more follow."""
     run = get_run(session, run_id)
-    individuals = session.scalars(
-        select(Individual).where(Individual.run_id == run_id, Individual.generation == generation).order_by(Individual.index_in_generation)
-    ).all()
+    query = select(Individual).where(Individual.run_id == run_id, Individual.generation == generation)
+    if after_index is not None:
+        query = query.where(Individual.index_in_generation > after_index)
+    query = query.order_by(Individual.index_in_generation)
+    individuals = session.scalars(query.limit(limit + 1) if limit is not None else query).all()
+    more = limit is not None and len(individuals) > limit
     rk = run_kind(run)
-    return [individual_view(rk, ind) for ind in individuals]
+    return [individual_view(rk, ind) for ind in individuals[:limit]], more
 
 
 def one_individual(session: Session, run_id: int, individual_id: int) -> schemas.IndividualView:
