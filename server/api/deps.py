@@ -8,6 +8,7 @@ from typing import Annotated, Callable
 from fastapi import Depends, Path, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from fastapi.security.utils import get_authorization_scheme_param
 from sqlalchemy.orm import Session
 
 from server.service.errors import Forbidden, Unauthenticated
@@ -50,9 +51,13 @@ async def get_policy(request: Request) -> QueuePolicy:
     return request.app.state.queue_policy
 
 
+MISSING_TOKEN = "missing bearer token (Authorization: Bearer <token>)"
+OPERATOR_AS_ROBOT = "the operator token cannot act as a robot; register a robot and use its token"
+
+
 def _token(credentials: HTTPAuthorizationCredentials | None) -> str:
     if credentials is None or not credentials.credentials:
-        raise Unauthenticated("missing bearer token (Authorization: Bearer <token>)")
+        raise Unauthenticated(MISSING_TOKEN)
     return credentials.credentials
 
 
@@ -83,7 +88,7 @@ async def robot_token(request: Request, credentials: HTTPAuthorizationCredential
     """
     token = _token(credentials)
     if _is_operator(request, token):
-        raise Forbidden("the operator token cannot act as a robot; register a robot and use its token")
+        raise Forbidden(OPERATOR_AS_ROBOT)
     return token
 
 
@@ -94,13 +99,11 @@ def robot_request_refusal(request: Request) -> Exception | None:
     has validated the body; so when validation fails, this is asked first,
     and a bad token still gets its 401 (or 403) before a bad body's 422.
     """
-    authorization = request.headers.get("authorization", "")
-    scheme, _, token = authorization.partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
-        return Unauthenticated("missing bearer token (Authorization: Bearer <token>)")
-    token = token.strip()
+    scheme, token = get_authorization_scheme_param(request.headers.get("authorization"))  # as HTTPBearer reads it
+    if scheme.lower() != "bearer" or not token:
+        return Unauthenticated(MISSING_TOKEN)
     if _is_operator(request, token):
-        return Forbidden("the operator token cannot act as a robot; register a robot and use its token")
+        return Forbidden(OPERATOR_AS_ROBOT)
     with request.app.state.db.read() as session:
         return None if robot_for_token(session, token) is not None else Unauthenticated("invalid token")
 

@@ -109,6 +109,7 @@ def _param(name: str, column) -> BindParameter:
 _NOW = _param("p_now", _LEASES.c.deadline)
 _DEADLINE = _param("p_deadline", _LEASES.c.deadline)
 _ROBOT_ID = _param("p_robot_id", _TRIALS.c.robot_id)
+_LEASE_ID = _param("p_lease_id", _LEASES.c.id)
 
 _ANY_LEASE_EXPIRED = select(_LEASES.c.id).where(_LEASES.c.state == LeaseState.ACTIVE, _LEASES.c.deadline < _NOW).limit(1)
 
@@ -147,7 +148,7 @@ _WHAT_TO_RUN = (
 )
 
 _EXTENDABLE = (
-    _LEASES.c.id == _param("p_lease_id", _LEASES.c.id),
+    _LEASES.c.id == _LEASE_ID,
     _LEASES.c.robot_id == _ROBOT_ID,
     _LEASES.c.state == LeaseState.ACTIVE,
     _LEASES.c.deadline >= _NOW,
@@ -158,13 +159,13 @@ _EXTEND_WITH_PROGRESS = _EXTEND.values(progress=_param("p_progress", _LEASES.c.p
 _TRIAL_DEADLINE = update(_TRIALS).where(_TRIALS.c.id == _param("p_trial_id", _TRIALS.c.id)).values(lease_deadline=_DEADLINE).returning(_TRIALS.c.run_id)
 _RUN_STATE = select(_RUNS.c.state).where(_RUNS.c.id == _param("p_run_id", _RUNS.c.id))
 _LEASE_OWNER = (
-    select(_LEASES.c.robot_id, _TRIALS.c.run_id).join(_TRIALS, _TRIALS.c.id == _LEASES.c.trial_id).where(_LEASES.c.id == _param("p_lease_id", _LEASES.c.id))
+    select(_LEASES.c.robot_id, _TRIALS.c.run_id).join(_TRIALS, _TRIALS.c.id == _LEASES.c.trial_id).where(_LEASES.c.id == _LEASE_ID)
 )
 _LEASE_TRIAL_INDIVIDUAL = (
     select(Lease, Trial, Individual)
     .join(Trial, Trial.id == Lease.trial_id)
     .join(Individual, Individual.id == Trial.individual_id)
-    .where(Lease.id == bindparam("p_lease_id"))
+    .where(Lease.id == _LEASE_ID)
     # The trial's row too: a claim on another server skips it (SKIP LOCKED)
     # instead of leasing it again under a late result that is counting.
     .with_for_update(of=(_LEASES, _TRIALS))
@@ -212,13 +213,12 @@ def lease_next_trial(session: Session, robot: RobotIdentity, policy: QueuePolicy
     )
 
 
-def _own_lease(session: Session, robot: RobotIdentity, lease_id: int) -> Lease:
-    lease = session.get(Lease, lease_id)
-    if lease is None:
+def _check_owner(lease_id: int, owner_id: int | None, robot: RobotIdentity) -> None:
+    """404 for a lease that does not exist (``owner_id`` None), 403 for another robot's."""
+    if owner_id is None:
         raise NotFound(f"lease {lease_id} does not exist")
-    if lease.robot_id != robot.id:
+    if owner_id != robot.id:
         raise Forbidden(f"lease {lease_id} belongs to another robot")
-    return lease
 
 
 def _lock_own_lease(session: Session, robot: RobotIdentity, lease_id: int) -> tuple[Run, Lease, Trial, Individual]:
@@ -229,10 +229,7 @@ def _lock_own_lease(session: Session, robot: RobotIdentity, lease_id: int) -> tu
     is what that expiry left, never a state from before it.
     """
     owner = session.execute(_LEASE_OWNER, {"p_lease_id": lease_id}).one_or_none()
-    if owner is None:
-        raise NotFound(f"lease {lease_id} does not exist")
-    if owner.robot_id != robot.id:
-        raise Forbidden(f"lease {lease_id} belongs to another robot")
+    _check_owner(lease_id, owner.robot_id if owner else None, robot)
     run = run_service.get_run(session, owner.run_id, for_update=True)
     lease, trial, individual = session.execute(_LEASE_TRIAL_INDIVIDUAL, {"p_lease_id": lease_id}).one()
     return run, lease, trial, individual
@@ -257,7 +254,8 @@ def heartbeat(
 
 def _refuse_heartbeat(session: Session, robot: RobotIdentity, lease_id: int, now: dt.datetime) -> None:
     """Why a heartbeat extended nothing, as the error the robot gets."""
-    lease = _own_lease(session, robot, lease_id)
+    lease = session.get(Lease, lease_id)
+    _check_owner(lease_id, lease.robot_id if lease else None, robot)
     if lease.state == LeaseState.ACTIVE and lease.deadline < now:
         # Too late, as the reaper will say; it records the expiry (this transaction rolls back).
         raise Conflict(f"lease {lease_id} expired at {lease.deadline.isoformat()}; it can no longer be extended")
@@ -274,11 +272,11 @@ def _refuse_heartbeat(session: Session, robot: RobotIdentity, lease_id: int, now
 REPLAY_KEY = "replay"
 
 
-def _raw_to_keep(session: Session, run: Run, trial: Trial, result: TrialResult) -> dict:
+def _raw_to_keep(session: Session, run: Run, individual: Individual, result: TrialResult) -> dict:
     if REPLAY_KEY not in result.raw:
         return result.raw
     best = run_service.best_real_fitness(session, run)  # reference trials only calibrate: never the best
-    reference = session.get(Individual, trial.individual_id).purpose == IndividualPurpose.REFERENCE
+    reference = individual.purpose == IndividualPurpose.REFERENCE
     if not reference and (best is None or run.direction.reaches(result.fitness, best)):
         return result.raw
     return {**{k: v for k, v in result.raw.items() if k != REPLAY_KEY}, "replay_dropped": "not a new best"}
@@ -310,7 +308,7 @@ def record_result(session: Session, robot: RobotIdentity, lease_id: int, result:
     lease.ended_at = now
     trial.state = trial.state.check_transition(TrialState.DONE)
     trial.fitness = result.fitness
-    trial.raw_result = _raw_to_keep(session, run, trial, result)
+    trial.raw_result = _raw_to_keep(session, run, individual, result)
     trial.robot_id = robot.id
     trial.lease_deadline = None
     trial.finished_at = now
@@ -468,15 +466,7 @@ def grant_restart_grace(session: Session, now: dt.datetime, seconds: float, serv
 
 def other_servers_connected(session: Session, server_name: str) -> int:
     """How many connections of other evohil servers the PostgreSQL database has now (0 on SQLite)."""
-    if session.get_bind().dialect.name != "postgresql":
-        return 0
-    return session.execute(
-        text(
-            "SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() "
-            "AND application_name LIKE :prefix AND application_name <> :mine"
-        ),
-        {"prefix": SERVER_NAME_PREFIX + "%", "mine": SERVER_NAME_PREFIX + server_name},
-    ).scalar()
+    return _server_connections(session, "application_name LIKE :prefix AND application_name <> :mine", server_name)
 
 
 def same_name_connected(session: Session, server_name: str) -> int:
@@ -486,11 +476,15 @@ def same_name_connected(session: Session, server_name: str) -> int:
     positive answer means two servers share a name, and each would take the
     other's leases for its own at a restart.
     """
+    return _server_connections(session, "application_name = :mine AND pid <> pg_backend_pid()", server_name)
+
+
+def _server_connections(session: Session, which: str, server_name: str) -> int:
     if session.get_bind().dialect.name != "postgresql":
         return 0
     return session.execute(
-        text("SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() AND application_name = :mine AND pid <> pg_backend_pid()"),
-        {"mine": SERVER_NAME_PREFIX + server_name},
+        text(f"SELECT count(*) FROM pg_stat_activity WHERE datname = current_database() AND {which}"),
+        {"prefix": SERVER_NAME_PREFIX + "%", "mine": SERVER_NAME_PREFIX + server_name},
     ).scalar()
 
 

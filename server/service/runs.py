@@ -561,8 +561,17 @@ def _request_more_real_trials(session: Session, run: Run, individuals: list[Indi
 def enqueue_trial(
     session: Session, run: Run, individual: Individual, copy: int, replaces: Trial | None = None, pinned_robot_id: int | None = None
 ) -> Trial:
-    trial = Trial(
-        pinned_robot_id=replaces.pinned_robot_id if replaces is not None else pinned_robot_id,
+    pinned = replaces.pinned_robot_id if replaces is not None else pinned_robot_id
+    trial = Trial(**_trial_row(run, individual, copy, pinned_robot_id=pinned), replaces_trial_id=replaces.id if replaces else None)
+    session.add(trial)
+    session.flush()
+    return trial
+
+
+def _trial_row(run: Run, individual: Individual, copy: int, pinned_robot_id: int | None = None) -> dict[str, Any]:
+    """A queued trial's columns: one trial (enqueue_trial) or a batch of first trials (_enqueue_first_trials)."""
+    return dict(
+        pinned_robot_id=pinned_robot_id,
         run_id=run.id,
         individual_id=individual.id,
         robot_kind=run.robot_kind,
@@ -571,34 +580,13 @@ def enqueue_trial(
         max_attempts=run.config["max_trial_attempts"],
         trial_seed=trial_seed(run.seed, individual.generation, individual.index_in_generation, copy),
         trial_seconds=run.trial_seconds,
-        replaces_trial_id=replaces.id if replaces else None,
     )
-    session.add(trial)
-    session.flush()
-    return trial
 
 
 def _enqueue_first_trials(session: Session, run: Run, individuals: list[Individual]) -> None:
     """Each individual's first trial, in order, as one bulk insert: one flush a trial held the write lock 6 s for 10,000."""
-    if not individuals:
-        return
-    max_attempts = run.config["max_trial_attempts"]
-    session.connection().execute(
-        insert(Trial.__table__),
-        [
-            dict(
-                run_id=run.id,
-                individual_id=individual.id,
-                robot_kind=run.robot_kind,
-                state=TrialState.QUEUED,
-                attempt=0,
-                max_attempts=max_attempts,
-                trial_seed=trial_seed(run.seed, individual.generation, individual.index_in_generation, 0),
-                trial_seconds=run.trial_seconds,
-            )
-            for individual in individuals
-        ],
-    )
+    if individuals:
+        session.connection().execute(insert(Trial.__table__), [_trial_row(run, individual, copy=0) for individual in individuals])
 
 
 def record_event(session: Session, run: Run, event: str, detail: dict | None = None, trial: Trial | None = None, lease_id: int | None = None) -> None:
