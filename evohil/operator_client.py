@@ -33,11 +33,7 @@ class OperatorClient:
         except httpx.TransportError as exc:
             raise OperatorError(unreachable_message(self.base_url, exc)) from exc
         if response.status_code >= 400:
-            try:
-                detail = response.json().get("detail")
-            except (ValueError, AttributeError):
-                detail = response.text
-            raise OperatorError(f"{method} {path}: HTTP {response.status_code}: {format_detail(detail)}")
+            raise OperatorError(f"{method} {path}: HTTP {response.status_code}: {format_error(response)}")
         return response.json(), response
 
     def health(self) -> dict:
@@ -80,15 +76,15 @@ class OperatorClient:
         return self._call("POST", f"/api/v1/runs/{run_id}/{action}")
 
 
-def format_detail(detail: Any) -> str:
-    """A 422's validation errors as 'field: message' lines (FastAPI's list), anything else as it is."""
-    if isinstance(detail, list) and all(isinstance(e, dict) and "msg" in e for e in detail):
-        from server.evolution.registry import OPTIMIZERS
+def format_error(response: httpx.Response) -> str:
+    """The server's error (schemas.ErrorResponse): a 422's fields one per line, anything else its sentence."""
+    from server.api.errors import field_sentence
 
-        lines = []
-        for error in detail:
-            # The location without the request part and the run config union's tag ("body", "bitstring-ga").
-            loc = [str(part) for part in error.get("loc", []) if part not in ("body", "query", "path") and part not in OPTIMIZERS]
-            lines.append(f"{'.'.join(loc) or '(body)'}: {error['msg']}")
-        return "\n  " + "\n  ".join(lines)
+    try:
+        body = response.json()
+        detail, field_errors = body["detail"], body.get("errors") or []
+    except (ValueError, KeyError, TypeError):
+        return response.text  # not this server's error model: a proxy's page, say
+    if len(field_errors) > 1:
+        return "\n  " + "\n  ".join(field_sentence(e) for e in field_errors)
     return str(detail)

@@ -103,8 +103,12 @@ class RobotKind(ABC):
         }
 
     def trial_seconds_range(self, options: Options) -> tuple[float, float]:
-        """The trial lengths a robot of this kind can run (a run asking for another is refused)."""
-        return 0.0, 24 * 3600.0
+        """The trial lengths a robot of this kind can run (a run asking for another is refused).
+
+        A tenth of a second at least: the daemons time a trial and heartbeat in
+        tenths, and a shorter "trial" (5e-324 s was accepted) measures nothing.
+        """
+        return 0.1, 24 * 3600.0
 
     def details(self, options: Options) -> dict[str, Any]:
         """Facts the kind derives from its options, for operators (JSON values)."""

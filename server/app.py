@@ -1,4 +1,4 @@
-"""The FastAPI application: wiring, error mapping and the lease reaper."""
+"""The FastAPI application: wiring and the lease reaper (the error mapping is server/api/errors.py)."""
 
 from __future__ import annotations
 
@@ -10,44 +10,26 @@ from importlib.resources import files
 from typing import Callable
 
 from fastapi import FastAPI, Request
-from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from evohil import __version__
-from robot_kinds import UnknownKindError
+from server import schemas
 from server.api import kinds, leases, robots, runs
 from server.api.deps import robot_request_refusal
+from server.api.errors import UNPARSABLE_REQUEST, install_error_handlers
 from server.api.limits import AllowedMethods, BodySizeLimit, SecurityHeaders
-from server.evolution.genomes import GenomeError
-from server.evolution.registry import UnknownOptimizerError
 from server.metrics import Metrics, RequestTimer
-from server.service import errors
 from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases, same_name_connected
 from server.service.tokens import hash_token
 from server.settings import Settings
 from server.store import migrate
 from server.store.db import Database
 from server.store.models import utcnow
-from server.store.states import IllegalTransition
 
 log = logging.getLogger("evohil.server")
-
-# Every domain error maps to one status here and nowhere else.
-ERROR_STATUS: dict[type[Exception], int] = {
-    errors.Unauthenticated: 401,
-    errors.Forbidden: 403,
-    errors.NotFound: 404,
-    errors.Conflict: 409,
-    IllegalTransition: 409,
-    errors.InvalidInput: 422,
-    GenomeError: 422,
-    UnknownKindError: 422,
-    UnknownOptimizerError: 422,
-}
-
 
 class LeaseReaper:
     """Expires leases whose robots went silent, even when no robot is asking for work."""
@@ -108,6 +90,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         version=__version__,
         description="Hardware-in-the-loop evolution server: operators run evolutions, robots lease timed trials and post fitness.",
         lifespan=lifespan,
+        responses=UNPARSABLE_REQUEST,
         docs_url=None,  # served below from the package, not from a CDN
         redoc_url=None,
     )
@@ -116,38 +99,11 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     app.state.operator_token_digest = hash_token(settings.operator_token)
     app.state.queue_policy = QueuePolicy(lease_seconds=settings.lease_seconds)
 
-    def handle(request: Request, exc: Exception) -> JSONResponse:
-        status_code = next(code for cls, code in ERROR_STATUS.items() if isinstance(exc, cls))
-        headers = {"WWW-Authenticate": "Bearer"} if status_code == 401 else None
-        return JSONResponse(status_code=status_code, content={"detail": str(exc)}, headers=headers)
+    def robot_refusal(request: Request) -> Exception | None:
+        # A robot endpoint checks its token after validation (in its own transaction).
+        return robot_request_refusal(request) if request.url.path.startswith(leases.router.prefix) else None
 
-    for cls in ERROR_STATUS:
-        app.add_exception_handler(cls, handle)
-
-    def invalid_genome(request: Request, exc: GenomeError) -> JSONResponse:
-        # The same shape as a request validation error, so clients read one format:
-        # "genome[3]" becomes loc ["body", "genome", 3].
-        loc: list[str | int] = ["body"]
-        for part in exc.field.replace("]", "").replace("[", ".").split("."):
-            loc.append(int(part) if part.isdigit() else part)
-        return JSONResponse(status_code=422, content={"detail": [{"loc": loc, "msg": exc.reason, "type": "genome"}]})
-
-    app.add_exception_handler(GenomeError, invalid_genome)
-
-    def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
-        # A robot endpoint checks its token after validation (in its own
-        # transaction): a bad token answers first, as on every other endpoint.
-        if request.url.path.startswith(leases.router.prefix):
-            refusal = robot_request_refusal(request)
-            if refusal is not None:
-                return handle(request, refusal)
-        # FastAPI's default echoes the input back, and a NaN in it cannot be
-        # encoded as JSON (the client would get a 500).  Location and message
-        # say everything the client needs.
-        errors_out = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
-        return JSONResponse(status_code=422, content={"detail": errors_out})
-
-    app.add_exception_handler(RequestValidationError, invalid_request)
+    install_error_handlers(app, robot_refusal)
 
     dashboard = files("server").joinpath("web", "index.html").read_text()  # package data in the wheel
 
@@ -176,7 +132,13 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
             openapi_url=app.openapi_url, title="evohil API", redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js", redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False
         )
 
-    @app.get("/healthz", tags=["meta"], summary="Liveness and the store: a load balancer's check (503 when the store cannot be reached)")
+    @app.get(
+        "/healthz",
+        tags=["meta"],
+        summary="Liveness and the store: a load balancer's check (503 when the store cannot be reached)",
+        response_model=schemas.Health,
+        responses={503: {"model": schemas.Health, "description": "the server runs, but its store cannot be reached"}},
+    )
     def healthz(request: Request) -> JSONResponse:
         db: Database = request.app.state.db
         reachable = db.reachable()

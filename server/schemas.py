@@ -7,9 +7,10 @@ import json
 import math
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationInfo, create_model, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationInfo, WithJsonSchema, create_model, field_validator, model_validator
 
 from robot_kinds import KINDS, get_kind
+from server.evolution.fields import Count, Number
 from server.evolution.noise import NOISE_PRESETS, NoiseSettings
 from server.evolution.registry import OPTIMIZERS
 from server.evolution.sampling import SamplingSettings
@@ -21,14 +22,44 @@ def _known_kind(value: str) -> str:
     return value
 
 
-KnownKind = Annotated[str, AfterValidator(_known_kind)]
+# An enum in OpenAPI; checked here so that the refusal lists the known kinds.
+KnownKind = Annotated[str, AfterValidator(_known_kind), WithJsonSchema({"type": "string", "enum": sorted(KINDS), "description": "a robot kind"})]
 
 
 NoisePreset = Literal[tuple(NOISE_PRESETS)]  # type: ignore[valid-type]
 
 
 class _Strict(BaseModel):
+    # No unknown fields; the numeric fields are Count and Number, which coerce nothing.
     model_config = ConfigDict(extra="forbid")
+
+
+# ---- errors -----------------------------------------------------------------------------
+
+
+class FieldError(BaseModel):
+    """One field that failed validation."""
+
+    loc: list[str | int] = Field(description='where: "body", "path" or "query", then the field\'s path, e.g. ["body", "genome", 3]')
+    msg: str
+    type: str = Field(description="pydantic's error type (e.g. missing, greater_than_equal), or genome for a genome the kind refuses")
+
+
+class ErrorResponse(BaseModel):
+    """Every 4xx answer has this shape: a machine code, a sentence for people, and, on a 422, the fields at fault."""
+
+    code: Literal["unauthenticated", "forbidden", "not_found", "method_not_allowed", "conflict", "body_too_large", "invalid_input"] = Field(
+        description="one per status: 401, 403, 404, 405, 409, 413, 422"
+    )
+    detail: str = Field(description="what is wrong, in a sentence a person can act on")
+    errors: list[FieldError] = Field(default_factory=list, description="422 only: every field at fault (empty when no single field is)")
+
+
+class Health(BaseModel):
+    status: Literal["ok", "store unreachable"]
+    version: str
+    store: Literal["sqlite", "postgresql"]
+    store_reachable: bool
 
 
 # ---- run configuration -----------------------------------------------------------------
@@ -45,18 +76,18 @@ class RunConfigBase(_Strict):
     name: str = Field("", max_length=200)
     robot_kind: KnownKind = Field("rcx-wallfollower", description=f"one of: {', '.join(sorted(KINDS))}")
     kind_options: dict[str, Any] = Field(default_factory=dict, validate_default=True, description="the robot kind's experiment options (e.g. function-nd's function and dimension)")
-    trial_seconds: float | None = Field(None, gt=0, le=24 * 3600, description="default: the kind's trial length")
-    seed: int = Field(0, ge=0, le=2**31 - 1)
-    target_fitness: float | None = Field(
+    trial_seconds: Number | None = Field(None, ge=0.1, le=24 * 3600, description="default: the kind's trial length; each kind has its own range (GET /api/v1/kinds)")
+    seed: Count = Field(0, ge=0, le=2**31 - 1)
+    target_fitness: Number | None = Field(
         None, allow_inf_nan=False, description="stop once a real trial reaches this (at or above when maximising, at or below when minimising)"
     )
-    max_trial_attempts: int | None = Field(None, ge=1, le=100, description="default: the server setting")
+    max_trial_attempts: Count | None = Field(None, ge=1, le=100, description="default: the server setting")
     on_trial_failed: Literal["requeue", "give_up"] = Field(
         "requeue", description="after a trial used up its attempts: queue a fresh copy, or give the individual up"
     )
-    max_requeues: int = Field(2, ge=0, le=100, description="fresh copies per individual before giving up")
+    max_requeues: Count = Field(2, ge=0, le=100, description="fresh copies per individual before giving up")
     surrogate: SamplingSettings = Field(default_factory=SamplingSettings)
-    max_real_trials: int | None = Field(
+    max_real_trials: Count | None = Field(
         None, ge=1, le=10_000_000, description="the real-trial budget: the run ends once this many trials are measured (robot time is the currency)"
     )
     noise: NoisePreset | NoiseSettings | None = Field(
@@ -185,7 +216,7 @@ class RunView(BaseModel):
     )
     best_single_trial: BestIndividual | None = Field(None, description="the genome with the best single real trial")
     best_estimate: BestIndividual | None = Field(None, description="the genome with the best estimate")
-    max_real_trials: int | None = Field(None, description="the real-trial budget, if the run has one")
+    max_real_trials: Count | None = Field(None, description="the real-trial budget, if the run has one")
     race: RaceStatus | None = Field(None, description="the racing finale, once it has begun")
     trials: TrialCounts
     real_trials: int = Field(description="trials that produced a measured result: the robot time used")
@@ -397,8 +428,22 @@ class HeartbeatAck(BaseModel):
     abort: bool = Field(description="true when the run was cancelled: stop the trial and post a failure")
 
 
+def _fitness_ranges() -> str:
+    ranges = []
+    for name in sorted(KINDS):
+        kind = get_kind(name)
+        facts = kind.describe(kind.parse_options({}))
+        ranges.append(f"{name} [{facts['fitness_min']:g}, {facts['fitness_max']:g}] ({facts['direction']})")
+    return "; ".join(ranges)
+
+
 class TrialResult(_Strict):
-    fitness: float = Field(allow_inf_nan=False, strict=True, description="a JSON number; a string or a boolean is refused")
+    fitness: Number = Field(
+        allow_inf_nan=False,
+        description="a JSON number (a string or a boolean is refused) in the run's kind's range, else 422. With the kinds' default options: "
+        + _fitness_ranges()
+        + ". A run's options can change it: GET /api/v1/kinds/{name}?kind_options=... states it.",
+    )
     raw: dict[str, Any] = Field(
         default_factory=dict, description=f"raw measurements, kept with the trial; at most {RAW_MAX_DEPTH} levels and {RAW_MAX_BYTES} bytes, no NaN"
     )

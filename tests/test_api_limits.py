@@ -6,6 +6,12 @@ import json
 
 import pytest
 
+from conftest import STORES
+from server.api.deps import STORE_ID_MAX
+
+# Finding 2 was SQLite's; PostgreSQL's INTEGER ids overflowed at 2**31 (found by bench/api_fuzz.py).
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
+
 
 def test_elitism_not_below_population_size_is_422_not_500(api):
     response = api.client.post("/api/v1/runs", json={"ga": {"elitism": 10}}, headers=api.operator)
@@ -17,9 +23,13 @@ def test_elitism_not_below_population_size_is_422_not_500(api):
     "method, path",
     [
         ("get", "/api/v1/runs/9223372036854775808"),
+        ("get", "/api/v1/runs/9223372036854775806"),
+        ("get", "/api/v1/runs/2147483648"),
         ("get", "/api/v1/runs/1/generations/9223372036854775808/individuals"),
+        ("get", "/api/v1/runs/1/generations/0/individuals?cursor=1000000000000000"),
         ("get", "/api/v1/runs/1/individuals/99999999999999999999"),
         ("post", "/api/v1/runs/9223372036854775808/pause"),
+        ("post", "/api/v1/runs/2147483648/cancel"),
         ("get", "/api/v1/runs/0"),
     ],
 )
@@ -31,11 +41,13 @@ def test_operator_path_ids_outside_the_store_range_are_422_not_500(api, method, 
 def test_lease_ids_outside_the_store_range_are_422_not_500(api):
     token = api.register_robot("r1")
     before = api.snapshot()
-    for path in ("/api/v1/leases/99999999999999999999/result", "/api/v1/leases/9223372036854775808/heartbeat"):
-        response = api.client.post(path, json={"fitness": 1.0, "raw": {}} if path.endswith("result") else {}, headers=api.bearer(token))
+    for path in ("/api/v1/leases/99999999999999999999/result", "/api/v1/leases/9223372036854775808/heartbeat", "/api/v1/leases/2147483648/failure"):
+        body = {"fitness": 1.0, "raw": {}} if path.endswith("result") else {"reason": "x"} if path.endswith("failure") else {}
+        response = api.client.post(path, json=body, headers=api.bearer(token))
         assert response.status_code == 422, response.text
     assert api.snapshot() == before
-    assert api.client.get("/api/v1/runs/9223372036854775807", headers=api.operator).status_code == 404
+    assert api.client.get(f"/api/v1/runs/{STORE_ID_MAX}", headers=api.operator).status_code == 404
+    assert api.client.post(f"/api/v1/leases/{STORE_ID_MAX}/heartbeat", json={}, headers=api.bearer(token)).status_code == 404
 
 
 def nested(depth: int) -> dict:
@@ -125,3 +137,58 @@ def test_options_and_a_405_name_every_method_a_path_takes(api):
     assert (wrong.status_code, wrong.headers["allow"]) == (405, "GET, OPTIONS, POST")
     assert api.client.options("/api/v1/nothing-here").status_code == 404
     assert api.snapshot() == before
+
+
+def test_every_refusal_has_the_one_error_model(api):
+    """Issue 12, finding 6: a domain 422 was {"detail": "<string>"} where the schema promised FastAPI's list; 404s and 405s were Starlette's."""
+    robot = api.register_robot("r1")
+    run = api.create_run()
+    api.client.post(f"/api/v1/runs/{run['id']}/cancel", headers=api.operator)
+    refusals = {
+        "no token": (api.client.get("/api/v1/runs"), 401, "unauthenticated"),
+        "a robot on an operator route": (api.client.get("/api/v1/runs", headers=api.bearer(robot)), 403, "forbidden"),
+        "no such run": (api.client.get("/api/v1/runs/77", headers=api.operator), 404, "not_found"),
+        "no such path": (api.client.get("/api/v1/nothing-here", headers=api.operator), 404, "not_found"),
+        "a method the path does not take": (api.client.delete("/api/v1/robots", headers=api.operator), 405, "method_not_allowed"),
+        "a run already cancelled": (api.client.post(f"/api/v1/runs/{run['id']}/pause", headers=api.operator), 409, "conflict"),
+        "a name taken": (api.client.post("/api/v1/robots", json={"name": "r1", "kind": "rcx-wallfollower"}, headers=api.operator), 409, "conflict"),
+        "a body over the limit": (api.client.post("/api/v1/runs", content=b" " * 300_000, headers={**api.operator, "Content-Type": "application/json"}), 413, "body_too_large"),
+        "a field out of range": (api.client.post("/api/v1/runs", json={"ga": {"population_size": 1}}, headers=api.operator), 422, "invalid_input"),
+        "a domain rule": (api.client.post("/api/v1/runs", json={"optimizer": "cmaes"}, headers=api.operator), 422, "invalid_input"),
+        "a body that is not UTF-8": (api.client.post("/api/v1/runs", content=b'{"name": "\xff\xfe"}', headers={**api.operator, "Content-Type": "application/json"}), 422, "invalid_input"),
+        "a genome the kind refuses": (
+            api.client.post("/api/v1/kinds/rcx-wallfollower/decode", json={"genome": "01"}, headers=api.operator), 422, "invalid_input"),
+    }
+    for why, (response, status, code) in refusals.items():
+        body = response.json()
+        assert (response.status_code, body["code"]) == (status, code), f"{why}: {response.text}"
+        assert set(body) == {"code", "detail", "errors"} and isinstance(body["detail"], str) and body["detail"], why
+    field = refusals["a field out of range"][0].json()
+    assert field["detail"] == "ga.population_size: Input should be greater than or equal to 2"
+    assert field["errors"] == [{"loc": ["body", "bitstring-ga", "ga", "population_size"], "msg": "Input should be greater than or equal to 2", "type": "greater_than_equal"}]
+    assert refusals["a genome the kind refuses"][0].json()["errors"][0]["loc"] == ["body", "genome"]
+    assert refusals["no token"][0].headers["www-authenticate"] == "Bearer"
+
+
+def test_the_openapi_document_declares_every_refusal_and_the_kinds(api):
+    document = api.client.get("/openapi.json").json()
+    kinds = sorted(k["name"] for k in api.client.get("/api/v1/kinds", headers=api.operator).json())
+    for path, operations in document["paths"].items():
+        for method, operation in operations.items():
+            declared = set(operation["responses"])
+            if path.startswith("/api/"):
+                assert {"401", "403"} <= declared, (method, path)
+            if "_id}" in path:  # a stored thing's id (a kind's name is an enum: 422)
+                assert {"404", "422"} <= declared, (method, path)
+            if "requestBody" in operation:
+                assert {"413", "422"} <= declared, (method, path)
+            assert "400" in declared, (method, path)  # uvicorn's, for a request it cannot parse
+            for status, response in operation["responses"].items():
+                if status.startswith("4") and status != "400":
+                    assert response["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorResponse"}, (method, path, status)
+    assert document["components"]["schemas"]["RobotCreate"]["properties"]["kind"]["enum"] == kinds
+    assert "rcx-wallfollower [-1500, 1500]" in document["components"]["schemas"]["TrialResult"]["properties"]["fitness"]["description"]
+    # The limits a lab can use are in the schema, where a client reads them.
+    ga = document["components"]["schemas"]["GAConfig"]["properties"]["population_size"]
+    assert (ga["minimum"], ga["maximum"]) == (2, 10_000)
+    assert document["components"]["schemas"]["SamplingSettings"]["properties"]["warmup_samples"]["maximum"] == 100_000

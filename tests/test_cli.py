@@ -68,9 +68,11 @@ def test_cli_errors_are_clear(live_server, tmp_path):
     bad = tmp_path / "bad.json"
     bad.write_text('{"ga": {"population_size": 1}}')
     refused = evohil("run", "create", str(bad), "--server", live_server.url)
-    assert refused.returncode == 1 and "HTTP 422" in refused.stderr
-    # The validation errors as 'field: message' lines, not a Python repr of FastAPI's list.
-    assert "\n  ga: Value error, population_size must be in [2, 10000]" in refused.stderr
+    assert refused.returncode == 1 and "HTTP 422: ga.population_size: Input should be greater than or equal to 2\n" in refused.stderr
+    # Several errors: one 'field: message' line each, not a Python repr of the server's list.
+    bad.write_text('{"ga": {"population_size": 1, "generations": 0}}')
+    refused = evohil("run", "create", str(bad), "--server", live_server.url)
+    assert "HTTP 422: \n  ga.population_size: Input should be greater than or equal to 2\n  ga.generations: Input should be greater than or equal to 1\n" in refused.stderr
     assert "{'type'" not in refused.stderr and "Traceback" not in refused.stderr
     wrong = evohil("run", "list", "--server", live_server.url, "--token", "evo_wrong")
     assert wrong.returncode == 1 and "HTTP 401" in wrong.stderr

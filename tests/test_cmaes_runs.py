@@ -165,7 +165,7 @@ def test_a_malformed_genome_for_each_kind_gets_422_naming_the_field(api, kind, o
     before = api.snapshot()
     response = api.client.post(f"/api/v1/kinds/{kind}/decode", content=body, headers={**api.operator, "Content-Type": "application/json"})
     assert response.status_code == 422, response.text
-    assert response.json()["detail"][0]["loc"] == loc
+    assert response.json()["errors"][0]["loc"] == loc
     assert api.snapshot() == before
 
 
@@ -240,8 +240,8 @@ def test_an_optimizer_that_fails_mid_run_ends_the_run_as_failed_and_keeps_the_re
 @pytest.mark.parametrize(
     "body, fragment",
     [
-        ({"cmaes": {"sigma0": 1e308}}, "sigma0 must be in"),
-        ({"cmaes": {"sigma0": 1e-320}}, "sigma0 must be in"),
+        ({"cmaes": {"sigma0": 1e308}}, "cmaes.sigma0: Input should be less than or equal to 1000"),
+        ({"cmaes": {"sigma0": 1e-320}}, "cmaes.sigma0: Input should be greater than or equal to 0.000000000001"),
         ({"kind_options": {"function": ["sphere"], "dimension": 3}}, "kind_options.function"),
         ({"kind_options": {"dimension": 1}}, "at least 2 coordinates"),
         ({"kind_options": {"dimension": 1000}}, "kind_options.dimension"),
@@ -260,4 +260,4 @@ def test_odd_kind_queries_and_genomes_get_422_not_500(api):
         "/api/v1/kinds/function-nd/decode", content='{"genome": [1' + "0" * 400 + '], "kind_options": {"dimension": 1}}',
         headers={**api.operator, "Content-Type": "application/json"},
     )
-    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "genome", 0]
+    assert response.status_code == 422 and response.json()["errors"][0]["loc"] == ["body", "genome", 0]

@@ -142,7 +142,7 @@ def test_a_malformed_fsm_from_an_operator_gets_422_naming_the_field(api, breakag
     before = api.snapshot()
     response = api.client.post(f"/api/v1/kinds/{KIND}/decode", json={"genome": genome}, headers=api.operator)
     assert response.status_code == 422
-    assert response.json()["detail"][0]["loc"] == ["body", "genome", *loc]
+    assert response.json()["errors"][0]["loc"] == ["body", "genome", *loc]
     assert api.snapshot() == before
 
 

@@ -161,7 +161,7 @@ def test_a_bad_token_is_refused_before_a_bad_body_is_and_changes_nothing(api):
             assert (response.status_code, response.json()["detail"]) == (status, detail), why
     # The robot's own token with the same bad body: the body's 422, with where it is wrong.
     response = api.client.post(url, json=bad_heartbeat, headers=api.bearer(token))
-    assert response.status_code == 422 and response.json()["detail"][0]["loc"] == ["body", "progress"]
+    assert response.status_code == 422 and response.json()["errors"][0]["loc"] == ["body", "progress"]
     assert api.snapshot() == before
 
 

@@ -67,7 +67,14 @@ def test_run_ends_early_at_the_target_fitness(api):
 def test_bad_run_configs_get_422_with_a_clear_message(api):
     for config, fragment in [
         ({"robot_kind": "toaster"}, "unknown robot kind"),
-        ({"ga": {"population_size": 1}}, "population_size must be in [2, 10000]"),
+        ({"ga": {"population_size": 1}}, "ga.population_size: input should be greater than or equal to 2"),
+        ({"ga": {"population_size": 20000}}, "ga.population_size: input should be less than or equal to 10000"),
+        ({"ga": {"population_size": "12"}}, "ga.population_size: input should be a valid integer"),
+        ({"surrogate": {"tau_target": False}}, "surrogate.tau_target: input should be a valid number"),
+        ({"surrogate": {"warmup_samples": 10**9}}, "surrogate.warmup_samples: input should be less than or equal to 100000"),
+        ({"trial_seconds": 5e-324}, "trial_seconds: input should be greater than or equal to 0.1"),
+        ({"robot_kind": "asguard-gait", "optimizer": "cmaes", "trial_seconds": 0.2}, "trial_seconds must be in [0.5, 65.535] for robot kind asguard-gait"),
+        ({"max_requeues": 2.0}, "max_requeues: input should be a valid integer"),
         ({"ga": {"elitism": 10}}, "elitism must be in [0, population_size)"),
         ({"optimizer": "simulated-annealing"}, "optimizer must be one of: bitstring-ga, cmaes"),
         ({"optimizer": "cmaes"}, "cannot run robot kind rcx-wallfollower"),

@@ -18,9 +18,11 @@ from server.service.tokens import same_token
 from server.settings import Settings
 from server.store.db import Database
 
-# Ids are the store's signed 64-bit integers: anything outside is a 422 here,
-# before a database driver can fail on it with a 500.
-STORE_ID_MAX = 2**63 - 1
+# Ids, generations and indices are INTEGER columns: signed 32-bit on
+# PostgreSQL (64-bit on SQLite), so the range both stores hold.  Anything
+# outside is a 422 here, before a database driver fails on it with a 500
+# (psycopg's NumericValueOutOfRange, SQLite's OverflowError above 2**63 - 1).
+STORE_ID_MAX = 2**31 - 1
 RunId = Annotated[int, Path(ge=1, le=STORE_ID_MAX, description="a run's id")]
 LeaseId = Annotated[int, Path(ge=1, le=STORE_ID_MAX, description="a lease's id")]
 IndividualId = Annotated[int, Path(ge=1, le=STORE_ID_MAX, description="an individual's id")]

@@ -4,14 +4,19 @@ from __future__ import annotations
 
 import json
 
-from fastapi import APIRouter, Depends, Query
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Path, Query
 
 from robot_kinds import KINDS, get_kind
 from server import schemas
 from server.api.deps import require_operator
+from server.api.errors import error_responses
 from server.service.errors import InvalidInput
 
-router = APIRouter(prefix="/api/v1/kinds", tags=["kinds"], dependencies=[Depends(require_operator)])
+KindName = Annotated[schemas.KnownKind, Path(description="a robot kind's name")]
+
+router = APIRouter(prefix="/api/v1/kinds", tags=["kinds"], dependencies=[Depends(require_operator)], responses=error_responses(401, 403))
 
 
 def _view(name: str, raw_options: dict) -> schemas.KindView:
@@ -28,8 +33,8 @@ def list_kinds() -> list[schemas.KindView]:
     return [_view(name, {}) for name in sorted(KINDS)]
 
 
-@router.get("/{name}", response_model=schemas.KindView, summary="One robot kind")
-def show_kind(name: str, kind_options: str = Query("{}", max_length=10_000, description="the kind's options as JSON, e.g. {\"dimension\": 7}")) -> schemas.KindView:
+@router.get("/{name}", response_model=schemas.KindView, summary="One robot kind", responses=error_responses(422))
+def show_kind(name: KindName, kind_options: str = Query("{}", max_length=10_000, description="the kind's options as JSON, e.g. {\"dimension\": 7}")) -> schemas.KindView:
     if len(kind_options) > 10_000:
         raise InvalidInput("kind_options is longer than 10,000 characters")
     try:
@@ -41,8 +46,8 @@ def show_kind(name: str, kind_options: str = Query("{}", max_length=10_000, desc
     return _view(name, raw)
 
 
-@router.post("/{name}/decode", response_model=schemas.GenomeDecoded, summary="Check a genome against a kind and decode it")
-def decode_genome(name: str, body: schemas.GenomeCheck) -> schemas.GenomeDecoded:
+@router.post("/{name}/decode", response_model=schemas.GenomeDecoded, summary="Check a genome against a kind and decode it", responses=error_responses(413, 422))
+def decode_genome(name: KindName, body: schemas.GenomeCheck) -> schemas.GenomeDecoded:
     """A malformed genome gets 422 naming the field that is wrong (``genome[3]: must be finite``)."""
     kind = get_kind(name)
     try:

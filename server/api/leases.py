@@ -6,11 +6,15 @@ from fastapi import APIRouter, Depends, Request, Response, status
 
 from server import schemas
 from server.api.deps import LeaseId, authenticated_robot, get_clock, get_db, get_policy, robot_token
+from server.api.errors import error_responses
 from server.service import queue
 from server.service.queue import QueuePolicy
 from server.store.db import Database
 
-router = APIRouter(prefix="/api/v1/leases", tags=["robots"])
+router = APIRouter(prefix="/api/v1/leases", tags=["robots"], responses=error_responses(401, 403))
+
+# A lease's own routes: no such lease, one that ended or was taken over, a bad id or body.
+ON_A_LEASE = error_responses(404, 409, 413, 422)
 
 
 @router.post(
@@ -48,7 +52,7 @@ def lease_trial(
     )
 
 
-@router.post("/{lease_id}/heartbeat", response_model=schemas.HeartbeatAck, summary="Extend my lease")
+@router.post("/{lease_id}/heartbeat", response_model=schemas.HeartbeatAck, summary="Extend my lease", responses=ON_A_LEASE)
 def heartbeat(
     lease_id: LeaseId,
     body: schemas.Heartbeat,
@@ -63,7 +67,7 @@ def heartbeat(
     return schemas.HeartbeatAck(lease_id=lease_id, lease_deadline=extended.deadline, abort=extended.abort)
 
 
-@router.post("/{lease_id}/result", response_model=schemas.ResultAck, summary="Post the measured fitness")
+@router.post("/{lease_id}/result", response_model=schemas.ResultAck, summary="Post the measured fitness", responses=ON_A_LEASE)
 def post_result(
     request: Request,
     lease_id: LeaseId,
@@ -87,7 +91,7 @@ def post_result(
         )
 
 
-@router.post("/{lease_id}/failure", response_model=schemas.FailureAck, summary="Report that the trial could not be run")
+@router.post("/{lease_id}/failure", response_model=schemas.FailureAck, summary="Report that the trial could not be run", responses=ON_A_LEASE)
 def post_failure(
     lease_id: LeaseId,
     body: schemas.TrialFailure,

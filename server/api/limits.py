@@ -6,6 +6,8 @@ import json
 import re
 from typing import Any, Callable
 
+from server.api.errors import error_body
+
 # The operators' page: its script and style are inline, everything it fetches is this server's own API.
 PAGE_CSP = "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
 SECURITY_HEADERS = [
@@ -58,7 +60,7 @@ class BodySizeLimit:
         await self.app(scope, replay, send)
 
     async def _refuse(self, send: Callable) -> None:
-        body = json.dumps({"detail": f"request body larger than {self.max_bytes} bytes"}).encode()
+        body = json.dumps(error_body(413, f"request body larger than {self.max_bytes} bytes")).encode()
         await send({"type": "http.response.start", "status": 413, "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
         await send({"type": "http.response.body", "body": body})
 

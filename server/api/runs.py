@@ -6,15 +6,19 @@ from fastapi import APIRouter, Depends, Query, Request, Response, status
 
 from server import schemas
 from server.api.deps import STORE_ID_MAX, GenerationNumber, IndividualId, RunId, get_db, get_settings, require_operator
+from server.api.errors import error_responses
 from server.service import runs as run_service
 from server.service import views
 from server.settings import Settings
 from server.store.db import Database
 
-router = APIRouter(prefix="/api/v1/runs", tags=["runs"], dependencies=[Depends(require_operator)])
+router = APIRouter(prefix="/api/v1/runs", tags=["runs"], dependencies=[Depends(require_operator)], responses=error_responses(401, 403))
+
+# The errors a route on one run can answer besides those: no such run, a malformed id.
+ON_A_RUN = error_responses(404, 422)
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunView, summary="Create and start a run")
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunView, summary="Create and start a run", responses=error_responses(413, 422))
 def create_run(
     config: schemas.RunConfig, db: Database = Depends(get_db), settings: Settings = Depends(get_settings)
 ) -> schemas.RunView:
@@ -29,13 +33,13 @@ def list_runs(db: Database = Depends(get_db)) -> list[schemas.RunView]:
         return views.list_runs(session)
 
 
-@router.get("/{run_id}", response_model=schemas.RunView, summary="Show a run")
+@router.get("/{run_id}", response_model=schemas.RunView, summary="Show a run", responses=ON_A_RUN)
 def show_run(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     with db.read() as session:
         return views.run_view(session, run_service.get_run(session, run_id))
 
 
-@router.get("/{run_id}/generations", response_model=list[schemas.GenerationStats], summary="Per-generation statistics")
+@router.get("/{run_id}/generations", response_model=list[schemas.GenerationStats], summary="Per-generation statistics", responses=ON_A_RUN)
 def generations(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.GenerationStats]:
     with db.read() as session:
         return views.generation_stats(session, run_id)
@@ -52,6 +56,7 @@ PAGE_DEFAULT, PAGE_MAX = 500, 1000
     response_model=list[schemas.IndividualView],
     summary="Individuals of a generation, genomes decoded, a page at a time",
     responses={
+        **ON_A_RUN,
         200: {
             "headers": {
                 "Link": {
@@ -79,7 +84,7 @@ def individuals(
     return page
 
 
-@router.get("/{run_id}/individuals/{individual_id}", response_model=schemas.IndividualView, summary="One individual, genome decoded")
+@router.get("/{run_id}/individuals/{individual_id}", response_model=schemas.IndividualView, summary="One individual, genome decoded", responses=ON_A_RUN)
 def individual(run_id: RunId, individual_id: IndividualId, db: Database = Depends(get_db)) -> schemas.IndividualView:
     with db.read() as session:
         return views.one_individual(session, run_id, individual_id)
@@ -89,7 +94,7 @@ def individual(run_id: RunId, individual_id: IndividualId, db: Database = Depend
     "/{run_id}/fsm-structure",
     response_model=list[schemas.FsmStructurePoint],
     summary="FSM runs: state and transition counts of every candidate, in the order asked",
-    responses={409: {"description": "the run's genomes are not FSMs"}},
+    responses={**ON_A_RUN, **error_responses(409)},
 )
 def fsm_structure(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.FsmStructurePoint]:
     with db.read() as session:
@@ -100,7 +105,7 @@ def fsm_structure(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas
     "/{run_id}/replay",
     response_model=schemas.TrialReplay,
     summary="The recorded replay of the run's best trial (robots that record one, e.g. the simulated biped)",
-    responses={404: {"description": "no trial of the run kept a replay"}},
+    responses={**ON_A_RUN, 404: {**ON_A_RUN[404], "description": "no such run, or no trial of the run kept a replay"}},
 )
 def replay(run_id: RunId, db: Database = Depends(get_db)) -> schemas.TrialReplay:
     with db.read() as session:
@@ -111,10 +116,15 @@ def replay(run_id: RunId, db: Database = Depends(get_db)) -> schemas.TrialReplay
     "/{run_id}/in-flight",
     response_model=list[schemas.TrialInFlight],
     summary="Trials on robots now, with their last heartbeated progress",
+    responses=ON_A_RUN,
 )
 def in_flight(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.TrialInFlight]:
     with db.read() as session:
         return views.trials_in_flight(session, run_id)
+
+
+# A state change can also be refused by the run's state (a finished run cannot be paused).
+A_CHANGE = {**ON_A_RUN, **error_responses(409)}
 
 
 def _transition(run_id: int, db: Database, change) -> schemas.RunView:
@@ -123,16 +133,16 @@ def _transition(run_id: int, db: Database, change) -> schemas.RunView:
         return views.run_view(session, run)
 
 
-@router.post("/{run_id}/pause", response_model=schemas.RunView, summary="Pause: no new trials are leased")
+@router.post("/{run_id}/pause", response_model=schemas.RunView, summary="Pause: no new trials are leased", responses=A_CHANGE)
 def pause(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     return _transition(run_id, db, run_service.pause_run)
 
 
-@router.post("/{run_id}/resume", response_model=schemas.RunView, summary="Resume a paused run")
+@router.post("/{run_id}/resume", response_model=schemas.RunView, summary="Resume a paused run", responses=A_CHANGE)
 def resume(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     return _transition(run_id, db, run_service.resume_run)
 
 
-@router.post("/{run_id}/cancel", response_model=schemas.RunView, summary="Cancel: queued trials are dropped, running ones told to abort")
+@router.post("/{run_id}/cancel", response_model=schemas.RunView, summary="Cancel: queued trials are dropped, running ones told to abort", responses=A_CHANGE)
 def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     return _transition(run_id, db, run_service.cancel_run)

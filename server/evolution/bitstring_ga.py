@@ -13,10 +13,12 @@ generation g+1 as the server that died.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any, Sequence
+from typing import Annotated, Any, Sequence
 
 import numpy as np
+from annotated_types import Interval
 
+from server.evolution.fields import Count, Number, check_bounds
 from server.evolution.direction import Direction
 from server.evolution.genomes import BitStrings, GenomeSpace
 from server.evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
@@ -38,31 +40,22 @@ class GAConfig:
     # Read by pydantic at the API edge (the field docstrings become the OpenAPI descriptions).
     __pydantic_config__ = {"use_attribute_docstrings": True, "extra": "forbid"}
 
-    population_size: int = 10
-    """individuals per generation (2-10,000)"""
-    generations: int = 20
+    population_size: Annotated[Count, Interval(ge=2, le=10_000)] = 10
+    """individuals per generation"""
+    generations: Annotated[Count, Interval(ge=1, le=100_000)] = 20
     """the run stops after this many generations"""
-    crossover_probability: float = 0.7
+    crossover_probability: Annotated[Number, Interval(ge=0.0, le=1.0)] = 0.7
     """chance that a pair of parents is recombined by two-point crossover"""
-    mutation_probability: float = 0.01
+    mutation_probability: Annotated[Number, Interval(ge=0.0, le=1.0)] = 0.01
     """chance that a bit flips, per bit"""
-    scaling_multiplier: float = 2.0
+    scaling_multiplier: Annotated[Number, Interval(gt=1.0, le=10.0)] = 2.0
     """Goldberg's linear scaling: copies of the best individual expected in the mating pool (the average one expects 1)"""
-    elitism: int = 0
+    elitism: Annotated[Count, Interval(ge=0, le=9_999)] = 0
     """best individuals copied unchanged into the next generation; off in the seed"""
 
     def __post_init__(self) -> None:
-        if not 2 <= self.population_size <= 10_000:
-            raise ValueError("population_size must be in [2, 10000]")
-        if not 1 <= self.generations <= 100_000:
-            raise ValueError("generations must be in [1, 100000]")
-        if not 0.0 <= self.crossover_probability <= 1.0:
-            raise ValueError("crossover_probability must be in [0, 1]")
-        if not 0.0 <= self.mutation_probability <= 1.0:
-            raise ValueError("mutation_probability must be in [0, 1]")
-        if not 1.0 < self.scaling_multiplier <= 10.0:
-            raise ValueError("scaling_multiplier must be in (1, 10]")
-        if not 0 <= self.elitism < self.population_size:
+        check_bounds(self)
+        if not self.elitism < self.population_size:
             raise ValueError("elitism must be in [0, population_size)")
 
     def to_dict(self) -> dict:

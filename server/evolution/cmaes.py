@@ -34,10 +34,12 @@ import hashlib
 import math
 import warnings
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Annotated, Any, Sequence
 
 import numpy as np
+from annotated_types import Interval
 
+from server.evolution.fields import Count, Number, check_bounds
 from server.evolution.direction import Direction
 from server.evolution.genomes import GenomeSpace, RealVectors
 from server.evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
@@ -54,33 +56,24 @@ class CMAESConfig:
 
     __pydantic_config__ = {"use_attribute_docstrings": True, "extra": "forbid"}
 
-    sigma0: float = 0.5
+    sigma0: Annotated[Number, Interval(ge=1e-12, le=1e3)] = 0.5
     """initial step size, in genome units (the genome box is usually [0, 1])"""
-    popsize: int | None = None
+    popsize: Annotated[Count, Interval(ge=3, le=10_000)] | None = None
     """lambda, candidates per generation; default pycma's 4 + 3 ln N"""
-    tolfun: float = 5e-3
+    tolfun: Annotated[Number, Interval(ge=0.0, le=1e12)] = 5e-3
     """stop when the fitness values of recent generations differ by less than this"""
-    tolx: float = 5e-3
+    tolx: Annotated[Number, Interval(ge=0.0, le=1e12)] = 5e-3
     """stop when the search moves less than this in parameter space"""
-    max_generations: int = 500
+    max_generations: Annotated[Count, Interval(ge=1, le=100_000)] = 500
     """stop after this many generations"""
-    bounds: tuple[float, float] | None = None
+    bounds: tuple[Number, Number] | None = None
     """search box [low, high] for every coordinate; default the robot kind's genome box"""
-    x0: list[float] | None = None
+    x0: list[Number] | None = None
     """initial mean; default uniformly random in the box, drawn from the run seed"""
 
     def __post_init__(self) -> None:
-        # pycma diverges to NaN for a huge sigma0 and fails an assertion for a tiny one.
-        if not (math.isfinite(self.sigma0) and 1e-12 <= self.sigma0 <= 1e3):
-            raise ValueError("sigma0 must be in [1e-12, 1000] (genome units)")
-        if self.popsize is not None and not 3 <= self.popsize <= 10_000:
-            raise ValueError("popsize must be in [3, 10000]")
-        for name in ("tolfun", "tolx"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{name} must be a non-negative number")
-        if not 1 <= self.max_generations <= 100_000:
-            raise ValueError("max_generations must be in [1, 100000]")
+        # sigma0's limits: pycma diverges to NaN for a huge one and fails an assertion for a tiny one.
+        check_bounds(self)
         if self.bounds is not None and not (all(math.isfinite(b) for b in self.bounds) and self.bounds[0] < self.bounds[1]):
             raise ValueError("bounds must be [low, high] with low < high")
 

@@ -27,10 +27,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from typing import Any, Literal, Sequence
+from typing import Annotated, Any, Literal, Sequence
 
 import numpy as np
+from annotated_types import Interval
 
+from server.evolution.fields import Count, Number, check_bounds
 from server.evolution.direction import Direction
 from server.evolution.genomes import GenomeSpace
 from server.evolution.surrogate import Distance, LWRSurrogate
@@ -52,21 +54,21 @@ class NoiseSettings:
 
     estimate: Estimator = "shrunk"
     """a genome's estimate from the real trials: 'mean' of its own, 'shrunk' toward the run's mean, or 'lwr' (the model on all real trials)"""
-    shrink_weight: float = 2.0
-    """w for 'shrunk': the run's mean counts as w trials (0-100)"""
+    shrink_weight: Annotated[Number, Interval(ge=0.0, le=100.0)] = 2.0
+    """w for 'shrunk': the run's mean counts as w trials"""
     report: Literal["single-trial", "estimate"] = "estimate"
     """the reported best: the luckiest single trial (the seed), or the best estimate"""
     select_on: Literal["trial", "pooled", "estimate"] = "trial"
     """what the optimizer is told: each candidate's own trial, its genome's pooled trials shrunk toward the run's mean (as 'shrunk'), or the run's estimate, at that moment"""
-    remeasure_per_generation: int = 0
-    """re-measurements added to each batch, for the genomes with the best estimates (0-100)"""
-    race_fraction: float = 0.0
+    remeasure_per_generation: Annotated[Count, Interval(ge=0, le=100)] = 0
+    """re-measurements added to each batch, for the genomes with the best estimates"""
+    race_fraction: Annotated[Number, Interval(ge=0.0, lt=1.0)] = 0.0
     """share of max_real_trials kept for a successive-halving finale over the best candidates (0 = none, below 1)"""
-    race_candidates: int = 8
-    """genomes entering the finale, best estimates first (2-64)"""
+    race_candidates: Annotated[Count, Interval(ge=2, le=64)] = 8
+    """genomes entering the finale, best estimates first"""
     reference_genome: Any = None
     """a known genome (e.g. the hand-designed controller) measured on each robot every calibrate_every of its trials, in the kind's JSON form"""
-    calibrate_every: int = 0
+    calibrate_every: Annotated[Count, Interval(ge=0, le=10_000)] = 0
     """a robot's trials between its reference trials (0 = no calibration)"""
     calibration: Literal["ratio", "offset"] = "ratio"
     """how a robot's drift is taken out: divide by its speed relative to the fleet (ratio), or subtract its offset"""
@@ -78,16 +80,7 @@ class NoiseSettings:
             raise ValueError("report must be 'single-trial' or 'estimate'")
         if self.select_on not in ("trial", "pooled", "estimate"):
             raise ValueError("select_on must be 'trial', 'pooled' or 'estimate'")
-        if not (isinstance(self.shrink_weight, (int, float)) and 0.0 <= self.shrink_weight <= 100.0):
-            raise ValueError("shrink_weight must be in [0, 100]")
-        if not 0 <= self.remeasure_per_generation <= 100:
-            raise ValueError("remeasure_per_generation must be in [0, 100]")
-        if not (isinstance(self.race_fraction, (int, float)) and 0.0 <= self.race_fraction < 1.0):
-            raise ValueError("race_fraction must be in [0, 1)")
-        if not 2 <= self.race_candidates <= 64:
-            raise ValueError("race_candidates must be in [2, 64]")
-        if not 0 <= self.calibrate_every <= 10_000:
-            raise ValueError("calibrate_every must be in [0, 10000]")
+        check_bounds(self)
         if (self.calibrate_every > 0) != (self.reference_genome is not None):
             raise ValueError("calibration needs both reference_genome and calibrate_every > 0")
         if self.calibration not in ("ratio", "offset"):

@@ -23,10 +23,12 @@ target (at least three pairs are needed before tau is believed).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Literal, Sequence
+from typing import Annotated, Literal, Sequence
 
 import numpy as np
+from annotated_types import Interval
 
+from server.evolution.fields import Count, Flag, Number, check_bounds
 from server.evolution.direction import Direction
 from server.evolution.genomes import GenomeSpace
 from server.evolution.surrogate import Distance, LWRSurrogate, kendall_tau
@@ -44,31 +46,27 @@ class SamplingSettings:
 
     __pydantic_config__ = {"use_attribute_docstrings": True, "extra": "forbid"}
 
-    enabled: bool = False
+    enabled: Flag = False
     """let the model decide which individuals of a generation get real trials"""
-    real_per_generation: int = 3
+    real_per_generation: Annotated[Count, Interval(ge=1, le=10_000)] = 3
     """k: individuals with the best f̂ ± ê that get real trials"""
-    full_real_every: int = 5
+    full_real_every: Annotated[Count, Interval(ge=1, le=100_000)] = 5
     """M: every M-th generation is measured in full"""
-    warmup_samples: int = 20
+    warmup_samples: Annotated[Count, Interval(ge=1, le=100_000)] = 20
     """N: real trials only until the model has this many samples"""
-    adaptive: bool = False
+    adaptive: Flag = False
     """grow k until Kendall tau between model and truth reaches tau_target"""
-    tau_target: float = 0.85
+    tau_target: Annotated[Number, Interval(ge=-1.0, le=1.0)] = 0.85
     """the rank agreement adaptive k stops at"""
-    adaptive_initial: int = 2
+    adaptive_initial: Annotated[Count, Interval(ge=1, le=10_000)] = 2
     """real trials to start an adaptive generation with"""
-    adaptive_batch: int = 1
+    adaptive_batch: Annotated[Count, Interval(ge=1, le=10_000)] = 1
     """real trials added while tau is below target"""
     on_duplicate: Literal["reuse", "remeasure"] = "reuse"
     """a genome measured before: reuse its mean measurement, or measure it again (noise)"""
 
     def __post_init__(self) -> None:
-        for name in ("real_per_generation", "full_real_every", "warmup_samples", "adaptive_initial", "adaptive_batch"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1")
-        if not -1.0 <= self.tau_target <= 1.0:
-            raise ValueError("tau_target must be in [-1, 1]")
+        check_bounds(self)
         if self.on_duplicate not in ("reuse", "remeasure"):
             raise ValueError("on_duplicate must be 'reuse' or 'remeasure'")
 

@@ -35,12 +35,13 @@ candidates out and the offspring bred but not yet asked.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
-from typing import Any, Literal, Sequence
+from typing import Annotated, Any, Literal, Sequence
 
 import numpy as np
+from annotated_types import Interval, MinLen
 
+from server.evolution.fields import Count, Number, check_bounds
 from server.evolution.direction import Direction
 from server.evolution.fsm import Fsm, FsmSpace, crossover, linear_fsm, mutate_parameters, mutate_structure, random_fsm
 from server.evolution.genomes import GenomeSpace
@@ -59,46 +60,35 @@ class SteadyStateConfig:
 
     __pydantic_config__ = {"use_attribute_docstrings": True, "extra": "forbid"}
 
-    population_size: int = 400
+    population_size: Annotated[Count, Interval(ge=2, le=100_000)] = 400
     """individuals in the population (the seed: 400)"""
-    max_evaluations: int = 20_000
+    max_evaluations: Annotated[Count, Interval(ge=2, le=100_000_000)] = 20_000
     """stop once this many candidates have been evaluated (initial population included)"""
-    crossover_probability: float = 0.10
+    crossover_probability: Annotated[Number, Interval(ge=0.0, le=1.0)] = 0.10
     """chance that the two parents swap one state (section 3.2.1)"""
-    structural_mutation_probability: float = 0.02
+    structural_mutation_probability: Annotated[Number, Interval(ge=0.0, le=1.0)] = 0.02
     """chance, per offspring and per each of the five structural mutations of Fig. 3, that it is applied"""
-    parametric_mutation_probability: float = 0.03
+    parametric_mutation_probability: Annotated[Number, Interval(ge=0.0, le=1.0)] = 0.03
     """chance, per value of the FSM, that it creeps (section 3.2.2)"""
-    creep: float = 0.1
+    creep: Annotated[Number, Interval(gt=0.0, le=1.0)] = 0.1
     """a parametric mutation's step: normal, with this fraction of the value's range as standard deviation (the seed: "a small, random amount")"""
-    tournament_size: int = 2
+    tournament_size: Annotated[Count, Interval(ge=1, le=100_000)] = 2
     """individuals per tournament (the seed gives none; 2 is the common choice)"""
-    tournament_probability: float = 0.75
+    tournament_probability: Annotated[Number, Interval(ge=0.0, le=1.0)] = 0.75
     """chance that the best of a tournament wins; otherwise another of its members, at random"""
     initial_population: Literal["linear", "random"] = "linear"
     """linear FSMs from the reference states (state i -> i+1, the last -> 1), or general random FSMs (section 3.3)"""
-    reference_states: list[list[float]] | None = None
+    reference_states: Annotated[list[list[Number]], MinLen(1)] | None = None
     """the rough reference states of linear FSMs, each a full state's variables; default the robot kind's"""
-    random_max_states: int = 4
+    random_max_states: Annotated[Count, Interval(ge=1, le=1000)] = 4
     """a random initial FSM has 1 to this many states"""
 
     def __post_init__(self) -> None:
-        if not 2 <= self.population_size <= 100_000:
-            raise ValueError("population_size must be in [2, 100000]")
-        if not self.population_size <= self.max_evaluations <= 100_000_000:
-            raise ValueError("max_evaluations must be at least population_size and at most 1e8")
-        for name in ("crossover_probability", "structural_mutation_probability", "parametric_mutation_probability", "tournament_probability"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
-                raise ValueError(f"{name} must be in [0, 1]")
-        if not (math.isfinite(self.creep) and 0.0 < self.creep <= 1.0):
-            raise ValueError("creep must be in (0, 1]")
-        if not 1 <= self.tournament_size <= self.population_size:
+        check_bounds(self)
+        if not self.population_size <= self.max_evaluations:
+            raise ValueError("max_evaluations must be at least population_size")
+        if not self.tournament_size <= self.population_size:
             raise ValueError("tournament_size must be in [1, population_size]")
-        if not 1 <= self.random_max_states <= 1000:
-            raise ValueError("random_max_states must be in [1, 1000]")
-        if self.reference_states is not None and not self.reference_states:
-            raise ValueError("reference_states, when given, needs at least one state")
 
 
 @dataclass

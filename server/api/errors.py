@@ -1,0 +1,148 @@
+"""One error model for every 4xx: the status each domain error maps to, the body, and what OpenAPI declares.
+
+Every refusal, whether it comes from a domain rule, request validation, a
+route that does not exist or a body over the size limit, answers
+``{"code": ..., "detail": ..., "errors": [...]}`` (``schemas.ErrorResponse``),
+so a client reads one shape and can always print ``detail``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.exception_handlers import http_exception_handler
+from fastapi.responses import JSONResponse, Response
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from robot_kinds import UnknownKindError
+from server.evolution.genomes import GenomeError
+from server.evolution.registry import OPTIMIZERS, UnknownOptimizerError
+from server.schemas import ErrorResponse
+from server.service import errors
+from server.store.states import IllegalTransition
+
+ERROR_CODES: dict[int, str] = {
+    401: "unauthenticated",
+    403: "forbidden",
+    404: "not_found",
+    405: "method_not_allowed",
+    409: "conflict",
+    413: "body_too_large",
+    422: "invalid_input",
+}
+
+# What each status means on this API, as OpenAPI states it.
+ERROR_MEANINGS: dict[int, str] = {
+    401: "no bearer token, or one that matches no one",
+    403: "a valid token that may not do this: a robot's token on an operator endpoint, the operator's as a robot, another robot's lease",
+    404: "the run, individual, lease or robot kind does not exist",
+    409: "well-formed, but the current state forbids it: a stale or ended lease, a run that is finished, a name already taken",
+    413: "the request body is over the server's limit (EVOHIL_MAX_BODY_BYTES)",
+    422: "a value that is malformed or out of range; errors names each field at fault",
+}
+
+# Every domain error maps to one status here and nowhere else.
+ERROR_STATUS: dict[type[Exception], int] = {
+    errors.Unauthenticated: 401,
+    errors.Forbidden: 403,
+    errors.NotFound: 404,
+    errors.Conflict: 409,
+    IllegalTransition: 409,
+    errors.InvalidInput: 422,
+    UnknownKindError: 422,
+    UnknownOptimizerError: 422,
+}
+
+
+# Answered by uvicorn's HTTP parser, before the app sees the request, so in
+# plain text: a request line or headers over its limit (about 64 KiB), or bytes
+# that are not HTTP.  Any path can get it, so every operation declares it.
+UNPARSABLE_REQUEST = {
+    400: {
+        "description": "the HTTP server could not parse the request (a URL or headers over about 64 KiB): plain text, from uvicorn, before the API sees it",
+        "content": {"text/plain": {"schema": {"type": "string"}}},
+    }
+}
+
+
+def error_body(status: int, detail: str, field_errors: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+    return {"code": ERROR_CODES[status], "detail": detail, "errors": field_errors or []}
+
+
+def error_response(status: int, detail: str, field_errors: list[dict[str, Any]] | None = None) -> JSONResponse:
+    headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
+    return JSONResponse(status_code=status, content=error_body(status, detail, field_errors), headers=headers)
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI ``responses`` of a route for the error statuses it can answer."""
+    return {status: {"model": ErrorResponse, "description": ERROR_MEANINGS[status]} for status in statuses}
+
+
+def field_sentence(error: dict[str, Any]) -> str:
+    """``ga.elitism: elitism must be in [0, population_size)``: the field without the request part and the run config's union tag."""
+    parts = [str(part) for part in error.get("loc", ())]
+    if parts[:1] == ["body"] and parts[1:2] and parts[1] in OPTIMIZERS:
+        del parts[1]  # the tag of the run config's union, which the client never wrote (cmaes.cmaes.sigma0)
+    if parts[:1] and parts[0] in ("body", "query", "path"):
+        del parts[0]
+    return f"{'.'.join(parts) or 'body'}: {str(error.get('msg', '')).removeprefix('Value error, ')}"
+
+
+def _sentence(field_errors: list[dict[str, Any]]) -> str:
+    return "; ".join(field_sentence(e) for e in field_errors)
+
+
+def install_error_handlers(app: FastAPI, refusal_before_validation: Callable[[Request], Exception | None]) -> None:
+    """Map every refusal to the one error model.
+
+    ``refusal_before_validation`` is asked when a request fails validation:
+    an endpoint that checks its token inside its transaction (the robots')
+    still answers a bad token's 401 or 403 before a bad body's 422.
+    """
+
+    def domain_error(request: Request, exc: Exception) -> JSONResponse:
+        status = next(code for cls, code in ERROR_STATUS.items() if isinstance(exc, cls))
+        # A KeyError's str() is its repr: the message is its argument.
+        return error_response(status, exc.args[0] if isinstance(exc, KeyError) and exc.args else str(exc))
+
+    for cls in ERROR_STATUS:
+        app.add_exception_handler(cls, domain_error)
+
+    def invalid_genome(request: Request, exc: GenomeError) -> JSONResponse:
+        # "genome[3]" becomes loc ["body", "genome", 3], as a validation error would name it.
+        loc: list[str | int] = ["body"]
+        for part in exc.field.replace("]", "").replace("[", ".").split("."):
+            loc.append(int(part) if part.isdigit() else part)
+        field_errors = [{"loc": loc, "msg": exc.reason, "type": "genome"}]
+        return error_response(422, _sentence(field_errors), field_errors)
+
+    app.add_exception_handler(GenomeError, invalid_genome)
+
+    def invalid_request(request: Request, exc: RequestValidationError) -> JSONResponse:
+        refusal = refusal_before_validation(request)
+        if refusal is not None:
+            return domain_error(request, refusal)
+        # Not FastAPI's default, which echoes the input back: a NaN in it
+        # cannot be encoded as JSON (the client would get a 500).
+        field_errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+        return error_response(422, _sentence(field_errors), field_errors)
+
+    app.add_exception_handler(RequestValidationError, invalid_request)
+
+    async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
+        if exc.status_code == 400:
+            # FastAPI's 400 for a body it cannot decode (not UTF-8): a malformed body, as invalid JSON's 422 is.
+            field_errors = [{"loc": ["body"], "msg": "the body is not JSON in UTF-8", "type": "json_invalid"}]
+            return error_response(422, _sentence(field_errors), field_errors)
+        # Starlette's own refusals: a path no route has (404), a method a path does not take (405).
+        sentences = {404: f"no such path: {request.url.path}", 405: f"{request.method} is not allowed on {request.url.path}"}
+        if exc.status_code not in sentences:
+            return await http_exception_handler(request, exc)  # none is raised in this app
+        response = error_response(exc.status_code, sentences[exc.status_code])
+        response.headers.update(exc.headers or {})
+        return response
+
+    app.add_exception_handler(StarletteHTTPException, http_error)
