@@ -19,7 +19,7 @@ from evohil import __version__
 from server import schemas
 from server.api import kinds, leases, robots, runs
 from server.api.deps import robot_request_refusal
-from server.api.errors import UNPARSABLE_REQUEST, install_error_handlers
+from server.api.errors import ANY_REQUEST, install_error_handlers, refusals_are_json
 from server.api.limits import AllowedMethods, BodySizeLimit, SecurityHeaders
 from server.metrics import Metrics, RequestTimer
 from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases, same_name_connected
@@ -90,10 +90,18 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         version=__version__,
         description="Hardware-in-the-loop evolution server: operators run evolutions, robots lease timed trials and post fitness.",
         lifespan=lifespan,
-        responses=UNPARSABLE_REQUEST,
+        responses=ANY_REQUEST,
+        # operationIds are the handlers' names (show_run, lease_trial): the OpenAPI links below name them.
+        generate_unique_id_function=lambda route: route.name,
         docs_url=None,  # served below from the package, not from a CDN
         redoc_url=None,
     )
+    documented = app.openapi
+
+    def openapi() -> dict:
+        return refusals_are_json(documented())  # in place, and idempotent: FastAPI caches the document
+
+    app.openapi = openapi  # type: ignore[method-assign]
     app.state.settings = settings
     app.state.clock = clock
     app.state.operator_token_digest = hash_token(settings.operator_token)

@@ -26,6 +26,17 @@ def _known_kind(value: str) -> str:
 KnownKind = Annotated[str, AfterValidator(_known_kind), WithJsonSchema({"type": "string", "enum": sorted(KINDS), "description": "a robot kind"})]
 
 
+def _storable(value: str) -> str:
+    if "\x00" in value:
+        raise ValueError("must not contain NUL (U+0000): PostgreSQL's text columns cannot hold it")
+    return value
+
+
+# Text that goes into a text column: bench/api_fuzz.py found a NUL in a
+# failure's reason answered 500 on PostgreSQL.
+Text = Annotated[str, AfterValidator(_storable), Field(json_schema_extra={"pattern": "^[^\\u0000]*$"})]
+
+
 NoisePreset = Literal[tuple(NOISE_PRESETS)]  # type: ignore[valid-type]
 
 
@@ -73,7 +84,7 @@ DEFAULT_OPTIMIZER = "bitstring-ga"
 
 
 class RunConfigBase(_Strict):
-    name: str = Field("", max_length=200)
+    name: Text = Field("", max_length=200)
     robot_kind: KnownKind = Field("rcx-wallfollower", description=f"one of: {', '.join(sorted(KINDS))}")
     kind_options: dict[str, Any] = Field(default_factory=dict, validate_default=True, description="the robot kind's experiment options (e.g. function-nd's function and dimension)")
     trial_seconds: Number | None = Field(None, ge=0.1, le=24 * 3600, description="default: the kind's trial length; each kind has its own range (GET /api/v1/kinds)")
@@ -98,6 +109,9 @@ class RunConfigBase(_Strict):
     @field_validator("kind_options")
     @classmethod
     def _kind_options(cls, value: dict[str, Any], info: ValidationInfo) -> dict[str, Any]:
+        # First: a kind's refusal quotes an unknown option's name, and one that
+        # is not Unicode would make pydantic itself fail (a 500).
+        bounded_json(value, "kind_options", RAW_MAX_DEPTH, RAW_MAX_BYTES)
         kind = info.data.get("robot_kind")
         return get_kind(kind).parse_options(value) if kind in KINDS else value
 
@@ -127,7 +141,9 @@ def _run_config_model(optimizer: type) -> type[RunConfigBase]:
         f"{words}RunConfig",
         __base__=RunConfigBase,
         __doc__=f"A run with optimizer {optimizer.name}; its settings under {optimizer.settings_field!r}.",
-        optimizer=(Literal[optimizer.name], optimizer.name),
+        # Optional only for the default, so that exactly one of the union's
+        # schemas matches a body without it (the oneOf a client reads).
+        optimizer=(Literal[optimizer.name], optimizer.name if optimizer.name == DEFAULT_OPTIMIZER else ...),
         **{optimizer.settings_field: (optimizer.settings_type, Field(default_factory=optimizer.settings_type))},
     )
 
@@ -394,13 +410,26 @@ PROGRESS_MAX_DEPTH, PROGRESS_MAX_BYTES = 4, 4 * 1024
 RAW_MAX_DEPTH, RAW_MAX_BYTES = 8, 64 * 1024
 
 
+def _is_unicode(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def bounded_json(value: Any, what: str, max_depth: int, max_bytes: int) -> Any:
-    """Refuse NaN and infinity, nesting deeper than ``max_depth`` and more than ``max_bytes`` of JSON."""
+    """Refuse NaN and infinity, text that is not Unicode, nesting deeper than ``max_depth`` and more than ``max_bytes`` of JSON."""
     stack = [(value, 1)]  # iterative: a hostile nesting must not exhaust Python's recursion
     while stack:
         item, depth = stack.pop()
         if isinstance(item, float) and not math.isfinite(item):
             raise ValueError(f"{what} must not contain NaN or infinity")
+        # A lone surrogate ("\\ud800" is valid JSON) was stored, then every
+        # view that served it back failed to encode it: a 500 for good.
+        for text in (item, *item.keys()) if isinstance(item, dict) else (item,):
+            if isinstance(text, str) and not _is_unicode(text):
+                raise ValueError(f"{what} must not contain text that is not Unicode (a lone surrogate such as \\ud800)")
         if isinstance(item, (dict, list)):
             if depth > max_depth:
                 raise ValueError(f"{what} is nested deeper than {max_depth} levels")
@@ -465,7 +494,7 @@ class ResultAck(BaseModel):
 
 
 class TrialFailure(_Strict):
-    reason: str = Field(min_length=1, max_length=2000)
+    reason: Text = Field(min_length=1, max_length=2000)
 
 
 class FailureAck(BaseModel):

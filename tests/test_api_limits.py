@@ -181,8 +181,8 @@ def test_the_openapi_document_declares_every_refusal_and_the_kinds(api):
             if "_id}" in path:  # a stored thing's id (a kind's name is an enum: 422)
                 assert {"404", "422"} <= declared, (method, path)
             if "requestBody" in operation:
-                assert {"413", "422"} <= declared, (method, path)
-            assert "400" in declared, (method, path)  # uvicorn's, for a request it cannot parse
+                assert "422" in declared, (method, path)
+            assert {"400", "413"} <= declared, (method, path)  # uvicorn's for a request it cannot parse; the body limit, met before routing
             for status, response in operation["responses"].items():
                 if status.startswith("4") and status != "400":
                     assert response["content"]["application/json"]["schema"] == {"$ref": "#/components/schemas/ErrorResponse"}, (method, path, status)
@@ -192,3 +192,50 @@ def test_the_openapi_document_declares_every_refusal_and_the_kinds(api):
     ga = document["components"]["schemas"]["GAConfig"]["properties"]["population_size"]
     assert (ga["minimum"], ga["maximum"]) == (2, 10_000)
     assert document["components"]["schemas"]["SamplingSettings"]["properties"]["warmup_samples"]["maximum"] == 100_000
+
+
+def test_text_with_a_nul_is_refused_not_a_500_on_postgresql(api):
+    """bench/api_fuzz.py: a failure's reason with U+0000 answered 500 on PostgreSQL, whose text columns cannot hold it."""
+    token = api.register_robot("r1")
+    api.create_run()
+    lease = api.lease_ok(token)
+    before = api.snapshot()
+    refused = api.client.post(f"/api/v1/leases/{lease['lease_id']}/failure", json={"reason": "bumper\x00stuck"}, headers=api.bearer(token))
+    assert refused.status_code == 422 and "must not contain NUL" in refused.json()["detail"], refused.text
+    assert api.client.post("/api/v1/runs", json={"name": "wall\x00follower"}, headers=api.operator).status_code == 422
+    assert api.snapshot() == before
+    assert api.client.post(f"/api/v1/leases/{lease['lease_id']}/failure", json={"reason": "bumper stuck"}, headers=api.bearer(token)).status_code == 200
+
+
+def test_a_big_body_on_a_route_without_one_gets_the_declared_413(api):
+    """Review: the body limit is met before routing, so a bodiless POST (and a GET) answer 413 too; every operation declares it."""
+    response = api.client.post("/api/v1/leases", content=b"x" * 300_000, headers=api.operator)
+    assert (response.status_code, response.json()["code"]) == (413, "body_too_large")
+
+
+def test_text_that_is_not_unicode_is_refused_and_never_breaks_a_view(api):
+    """Review: a lone surrogate ("\\ud800" is valid JSON) in progress or raw was stored, then /in-flight and /replay answered 500;
+    one in an option's name made the refusal itself fail to encode."""
+    token = api.register_robot("r1")
+    run = api.create_run()
+    lease = api.lease_ok(token)
+    before = api.snapshot()
+    for path, body in (
+        (f"/api/v1/leases/{lease['lease_id']}/heartbeat", '{"progress": {"elapsed_s": "\\ud800"}}'),
+        (f"/api/v1/leases/{lease['lease_id']}/heartbeat", '{"progress": {"\\udfff": 1}}'),
+        (f"/api/v1/leases/{lease['lease_id']}/result", '{"fitness": 1.0, "raw": {"replay": {"a": "\\ud800"}}}'),
+    ):
+        response = api.client.post(path, content=body, headers={**api.bearer(token), "Content-Type": "application/json"})
+        assert response.status_code == 422 and "not Unicode" in response.json()["detail"], (path, response.text)
+    assert api.snapshot() == before
+    refused = api.client.post("/api/v1/runs", content='{"kind_options": {"\\ud800": 1}}', headers={**api.operator, "Content-Type": "application/json"})
+    assert refused.status_code == 422 and refused.json()["code"] == "invalid_input", refused.text
+    assert api.client.get(f"/api/v1/runs/{run['id']}/in-flight", headers=api.operator).status_code == 200
+
+
+def test_malformed_json_is_named_as_such(api):
+    headers = {**api.operator, "Content-Type": "application/json"}
+    truncated = api.client.post("/api/v1/runs", content='{"name": ', headers=headers).json()
+    assert truncated["code"] == "invalid_input" and truncated["detail"].startswith("body: JSON decode error at character "), truncated
+    deep = api.client.post("/api/v1/runs", content='{"kind_options": ' + "[" * 5000 + "]" * 5000 + "}", headers=headers)
+    assert deep.status_code == 422 and "nested too deeply" in deep.json()["detail"], deep.text

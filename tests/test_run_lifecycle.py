@@ -124,6 +124,46 @@ def test_a_restarted_server_continues_the_same_search(settings, clock, tmp_path)
         assert genomes(api) == interrupted
 
 
+def test_a_run_stored_before_a_limit_was_tightened_still_loads(settings, clock):
+    """Review of issue 12: the upper limits it added were checked again whenever a stored run was read, so a run an
+    older server had stored (warmup_samples 200,000, a CMA-ES tolfun of 1e13) made GET /runs and its results 500."""
+    import json
+
+    from conftest import Api, store_location
+
+    with TestClient(create_app(settings, clock=clock)) as client:
+        api = Api(client, store_location(settings.database_url), clock)
+        rcx, function = api.register_robot("r1"), api.register_robot("f1", kind="function-nd")
+        ga = api.create_run(ga={"population_size": 4, "generations": 3}, surrogate={"enabled": True, "warmup_samples": 20})
+        es = api.create_run(optimizer="cmaes", robot_kind="function-nd", kind_options={"dimension": 3})
+
+        def stored(run_id: int, column: str) -> dict:
+            value = api.sql(f"select {column} from runs where id = ?", run_id)[0][0]
+            return value if isinstance(value, dict) else json.loads(value)
+
+        def store(run_id: int, column: str, value: dict) -> None:
+            placeholder = "?::json" if api.store == "postgresql" else "?"
+            api.sql(f"update runs set {column} = {placeholder} where id = ?", json.dumps(value), run_id)
+
+        # As an older server stored them: values the API now refuses.
+        config = stored(ga["id"], "config")
+        config["surrogate"]["warmup_samples"] = 200_000
+        store(ga["id"], "config", config)
+        config, state = stored(es["id"], "config"), stored(es["id"], "optimizer_state")
+        config["cmaes"]["tolfun"] = state["settings"]["tolfun"] = 1e13
+        store(es["id"], "config", config)
+        store(es["id"], "optimizer_state", state)
+    with TestClient(create_app(settings, clock=clock)) as client:  # a new server: nothing cached
+        api = Api(client, store_location(settings.database_url), clock)
+        assert [r["state"] for r in api.client.get("/api/v1/runs", headers=api.operator).json()] == ["running", "running"]
+        for token in (rcx, function):
+            lease = api.lease_ok(token)
+            assert api.result(token, lease["lease_id"], 1.0).status_code == 200
+        assert api.run(es["id"])["config"]["cmaes"]["tolfun"] == 1e13
+        # A new run with such a value is still refused.
+        assert api.client.post("/api/v1/runs", json={"surrogate": {"warmup_samples": 200_000}}, headers=api.operator).status_code == 422
+
+
 def test_openapi_documents_every_endpoint(api):
     spec = api.client.get("/openapi.json").json()
     paths = set(spec["paths"])

@@ -8,6 +8,7 @@ so a client reads one shape and can always print ``detail``.
 
 from __future__ import annotations
 
+import json
 from typing import Any, Callable
 
 from fastapi import FastAPI, Request
@@ -56,14 +57,21 @@ ERROR_STATUS: dict[type[Exception], int] = {
 }
 
 
-# Answered by uvicorn's HTTP parser, before the app sees the request, so in
-# plain text: a request line or headers over its limit (about 64 KiB), or bytes
-# that are not HTTP.  Any path can get it, so every operation declares it.
-UNPARSABLE_REQUEST = {
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI ``responses`` of a route for the error statuses it can answer."""
+    return {status: {"model": ErrorResponse, "description": ERROR_MEANINGS[status]} for status in statuses}
+
+
+# What any operation can answer, whatever its route: declared once, on the app.
+ANY_REQUEST = {
+    # uvicorn's HTTP parser answers it before the app sees the request, so in
+    # plain text: a request line or headers over its limit (about 64 KiB).
     400: {
         "description": "the HTTP server could not parse the request (a URL or headers over about 64 KiB): plain text, from uvicorn, before the API sees it",
         "content": {"text/plain": {"schema": {"type": "string"}}},
-    }
+    },
+    # The body limit is met before routing: a GET or a bodiless POST with a big body gets it too.
+    **error_responses(413),
 }
 
 
@@ -71,14 +79,36 @@ def error_body(status: int, detail: str, field_errors: list[dict[str, Any]] | No
     return {"code": ERROR_CODES[status], "detail": detail, "errors": field_errors or []}
 
 
+class AsciiJSONResponse(JSONResponse):
+    """JSON with every non-ASCII character escaped.
+
+    A refusal may quote what the client sent (an unknown option's name), and
+    a lone surrogate in it (JSON allows "\\ud800") cannot be encoded as
+    UTF-8: the refusal itself would fail with a 500.
+    """
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(content, ensure_ascii=True, allow_nan=False, separators=(",", ":")).encode("ascii")
+
+
 def error_response(status: int, detail: str, field_errors: list[dict[str, Any]] | None = None) -> JSONResponse:
     headers = {"WWW-Authenticate": "Bearer"} if status == 401 else None
-    return JSONResponse(status_code=status, content=error_body(status, detail, field_errors), headers=headers)
+    return AsciiJSONResponse(status_code=status, content=error_body(status, detail, field_errors), headers=headers)
 
 
-def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
-    """The OpenAPI ``responses`` of a route for the error statuses it can answer."""
-    return {status: {"model": ErrorResponse, "description": ERROR_MEANINGS[status]} for status in statuses}
+def refusals_are_json(document: dict[str, Any]) -> dict[str, Any]:
+    """Every declared refusal is ``ErrorResponse`` in JSON, also on a route whose answer is not.
+
+    FastAPI documents a route's extra responses in the route's own media type,
+    so /metrics (plain text) claimed its 413 was plain text too.
+    """
+    schema = {"$ref": "#/components/schemas/ErrorResponse"}
+    for operations in document["paths"].values():
+        for operation in operations.values():
+            for status, response in operation["responses"].items():
+                if int(status) in ERROR_MEANINGS:
+                    response["content"] = {"application/json": {"schema": schema}}
+    return document
 
 
 def field_sentence(error: dict[str, Any]) -> str:
@@ -88,6 +118,8 @@ def field_sentence(error: dict[str, Any]) -> str:
         del parts[1]  # the tag of the run config's union, which the client never wrote (cmaes.cmaes.sigma0)
     if parts[:1] and parts[0] in ("body", "query", "path"):
         del parts[0]
+    if error.get("type") == "json_invalid" and len(parts) == 1 and parts[0].isdigit():
+        return f"body: {error.get('msg', '')} at character {parts[0]}"  # the location is a position, not a field
     return f"{'.'.join(parts) or 'body'}: {str(error.get('msg', '')).removeprefix('Value error, ')}"
 
 
@@ -134,8 +166,8 @@ def install_error_handlers(app: FastAPI, refusal_before_validation: Callable[[Re
 
     async def http_error(request: Request, exc: StarletteHTTPException) -> Response:
         if exc.status_code == 400:
-            # FastAPI's 400 for a body it cannot decode (not UTF-8): a malformed body, as invalid JSON's 422 is.
-            field_errors = [{"loc": ["body"], "msg": "the body is not JSON in UTF-8", "type": "json_invalid"}]
+            # FastAPI's 400 for a body it cannot decode: a malformed body, as invalid JSON's 422 is.
+            field_errors = [{"loc": ["body"], "msg": "cannot be read as JSON: not UTF-8, or nested too deeply", "type": "json_invalid"}]
             return error_response(422, _sentence(field_errors), field_errors)
         # Starlette's own refusals: a path no route has (404), a method a path does not take (405).
         sentences = {404: f"no such path: {request.url.path}", 405: f"{request.method} is not allowed on {request.url.path}"}

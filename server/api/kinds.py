@@ -46,7 +46,7 @@ def show_kind(name: KindName, kind_options: str = Query("{}", max_length=10_000,
     return _view(name, raw)
 
 
-@router.post("/{name}/decode", response_model=schemas.GenomeDecoded, summary="Check a genome against a kind and decode it", responses=error_responses(413, 422))
+@router.post("/{name}/decode", response_model=schemas.GenomeDecoded, summary="Check a genome against a kind and decode it", responses=error_responses(422))
 def decode_genome(name: KindName, body: schemas.GenomeCheck) -> schemas.GenomeDecoded:
     """A malformed genome gets 422 naming the field that is wrong (``genome[3]: must be finite``)."""
     kind = get_kind(name)

@@ -14,13 +14,16 @@ from server.store.db import Database
 router = APIRouter(prefix="/api/v1/leases", tags=["robots"], responses=error_responses(401, 403))
 
 # A lease's own routes: no such lease, one that ended or was taken over, a bad id or body.
-ON_A_LEASE = error_responses(404, 409, 413, 422)
+ON_A_LEASE = error_responses(404, 409, 422)
 
 
 @router.post(
     "",
     response_model=schemas.LeaseGranted,
-    responses={204: {"description": "no trial is waiting for a robot of this kind"}},
+    responses={
+        200: {"links": {name: {"operationId": name, "parameters": {"lease_id": "$response.body#/lease_id"}} for name in ("heartbeat", "post_result", "post_failure")}},
+        204: {"description": "no trial is waiting for a robot of this kind"},
+    },
     summary="Lease the next trial for my kind",
 )
 def lease_trial(

@@ -14,7 +14,7 @@ from server.store.db import Database
 router = APIRouter(prefix="/api/v1/robots", tags=["robots"], dependencies=[Depends(require_operator)], responses=error_responses(401, 403))
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RobotCreated, summary="Register a robot; its token is returned once", responses=error_responses(409, 413, 422))
+@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RobotCreated, summary="Register a robot; its token is returned once", responses=error_responses(409, 422))
 def register(body: schemas.RobotCreate, db: Database = Depends(get_db)) -> schemas.RobotCreated:
     with db.write() as session:
         robot, token = robot_service.register_robot(session, body.name, body.kind)

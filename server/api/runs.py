@@ -18,7 +18,22 @@ router = APIRouter(prefix="/api/v1/runs", tags=["runs"], dependencies=[Depends(r
 ON_A_RUN = error_responses(404, 422)
 
 
-@router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RunView, summary="Create and start a run", responses=error_responses(413, 422))
+# OpenAPI links: where a new run's id leads (a client, or schemathesis's
+# stateful phase, follows them).  Not /replay or /fsm-structure: those exist
+# only for some runs' kinds and once a trial has been measured.
+RUN_LINKS = {
+    name: {"operationId": name, "parameters": {"run_id": "$response.body#/id", **extra}}
+    for name, extra in (("show_run", {}), ("generations", {}), ("individuals", {"generation": 0}), ("in_flight", {}), ("pause", {}), ("resume", {}), ("cancel", {}))
+}
+
+
+@router.post(
+    "",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.RunView,
+    summary="Create and start a run",
+    responses={**error_responses(422), 201: {"links": RUN_LINKS}},
+)
 def create_run(
     config: schemas.RunConfig, db: Database = Depends(get_db), settings: Settings = Depends(get_settings)
 ) -> schemas.RunView:
@@ -58,6 +73,7 @@ PAGE_DEFAULT, PAGE_MAX = 500, 1000
     responses={
         **ON_A_RUN,
         200: {
+            "links": {"individual": {"operationId": "individual", "parameters": {"run_id": "$request.path.run_id", "individual_id": "$response.body#/0/id"}}},
             "headers": {
                 "Link": {
                     "description": 'the next page, `<URL>; rel="next"`, while there is one',

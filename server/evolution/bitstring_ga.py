@@ -18,7 +18,7 @@ from typing import Annotated, Any, Sequence
 import numpy as np
 from annotated_types import Interval
 
-from server.evolution.fields import Count, Number, check_bounds
+from server.evolution.fields import Count, Number, check_bounds, restore
 from server.evolution.direction import Direction
 from server.evolution.genomes import BitStrings, GenomeSpace
 from server.evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
@@ -256,7 +256,7 @@ class BitStringGA(Optimizer):
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any], space: GenomeSpace) -> "BitStringGA":
-        ga = cls(GAConfig(**state["settings"]), space, Direction(state["direction"]), state["seed"])
+        ga = cls(restore(GAConfig, state["settings"]), space, Direction(state["direction"]), state["seed"])
         if space.length != state["genome_bits"]:
             raise ValueError(f"state is for {state['genome_bits']}-bit genomes, the space has {space.length}")
         ga._generation = state["generation"]

@@ -39,7 +39,7 @@ from typing import Annotated, Any, Sequence
 import numpy as np
 from annotated_types import Interval
 
-from server.evolution.fields import Count, Number, check_bounds
+from server.evolution.fields import Count, Number, check_bounds, restore
 from server.evolution.direction import Direction
 from server.evolution.genomes import GenomeSpace, RealVectors
 from server.evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
@@ -198,7 +198,7 @@ class CMAES(Optimizer):
             settings["bounds"] = tuple(settings["bounds"])
         if space.dimension != state["dimension"]:
             raise ValueError(f"state is for {state['dimension']}-D genomes, the space has {space.dimension}")
-        es = cls(CMAESConfig(**settings), space, Direction(state["direction"]), state["seed"])
+        es = cls(restore(CMAESConfig, settings), space, Direction(state["direction"]), state["seed"])
         if es.x0 != state["x0"]:  # drawn from the seed again; a mismatch means numpy's generator changed
             raise RuntimeError("the initial mean drawn from the run seed differs from the stored one; this run cannot continue bit for bit")
         for values in state["told_batches"]:

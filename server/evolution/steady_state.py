@@ -41,7 +41,7 @@ from typing import Annotated, Any, Literal, Sequence
 import numpy as np
 from annotated_types import Interval, MinLen
 
-from server.evolution.fields import Count, Number, check_bounds
+from server.evolution.fields import Count, Number, check_bounds, restore
 from server.evolution.direction import Direction
 from server.evolution.fsm import Fsm, FsmSpace, crossover, linear_fsm, mutate_parameters, mutate_structure, random_fsm
 from server.evolution.genomes import GenomeSpace
@@ -262,7 +262,7 @@ class SteadyStateFsm(Optimizer):
 
     @classmethod
     def from_state_dict(cls, state: dict[str, Any], space: GenomeSpace) -> "SteadyStateFsm":
-        settings = SteadyStateConfig(**state["settings"])
+        settings = restore(SteadyStateConfig, state["settings"])
         optimizer = cls(settings, space, Direction(state["direction"]), state["seed"])
         optimizer._next_number = state["next_number"]
         optimizer._references = [tuple(r) for r in state["references"]]

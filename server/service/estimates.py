@@ -15,6 +15,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from robot_kinds import get_kind
+from server.evolution.fields import restore
 from server.evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, RobotTrial, calibrate, estimate_genomes, reported_order
 from server.store.models import Individual, Run, Trial
 from server.evolution.direction import Direction
@@ -26,7 +27,7 @@ LEGACY_NOISE = "off"
 
 def noise_settings(run: Run) -> NoiseSettings:
     stored = run.config.get("noise")
-    return NoiseSettings(**stored) if stored else NOISE_PRESETS[LEGACY_NOISE]
+    return restore(NoiseSettings, stored) if stored else NOISE_PRESETS[LEGACY_NOISE]
 
 
 def real_measurements(session: Session, run: Run) -> dict[str, list[float]]:

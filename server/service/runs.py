@@ -32,6 +32,7 @@ from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
 from server.evolution.direction import Direction
+from server.evolution.fields import restore
 from server.evolution.genomes import GenomeSpace
 from server.evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, halving_schedule, reported_order
 from server.evolution.optimizer import Candidate, Evaluation, Optimizer
@@ -288,7 +289,7 @@ def _enqueue_batch(session: Session, run: Run, individuals: list[Individual]) ->
 
 
 def sampling_settings(run: Run) -> SamplingSettings:
-    return SamplingSettings(**run.config.get("surrogate", {}))
+    return restore(SamplingSettings, run.config.get("surrogate", {}))
 
 
 # ---- noise-aware evolution: the budget, re-measurements and the racing finale ------------------

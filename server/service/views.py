@@ -11,6 +11,7 @@ from sqlalchemy.orm import Session
 
 from server import schemas
 from server.evolution.direction import Direction
+from server.evolution.fields import restore
 from server.evolution.fsm import FsmSpace
 from server.evolution.registry import optimizer_class
 from server.evolution.surrogate import kendall_tau
@@ -91,7 +92,7 @@ def race_view(rk: RunKind, run: Run) -> schemas.RaceStatus | None:
 
 def generation_limit(run: Run) -> int | None:
     optimizer = optimizer_class(run.optimizer)
-    return optimizer.generation_limit_of(optimizer.settings_type(**run.config[optimizer.settings_field]))
+    return optimizer.generation_limit_of(restore(optimizer.settings_type, run.config[optimizer.settings_field]))
 
 
 RANK_PAIRS = 50  # recent prediction/measurement pairs behind the reported accuracy
