@@ -26,6 +26,7 @@ bench: $(VENV)/.installed
 	$(PY) bench/api_roundtrip.py --json out/api_roundtrip.json
 	$(PY) bench/robot_path_before_after.py --before 62277aa --json out/robot_path_before_after.json
 	$(PY) bench/big_run_lease_latency.py --json out/big_run_lease_latency.json
+	$(PY) bench/api_fuzz.py --json out/api_fuzz.json
 	$(PY) bench/surrogate_predict.py --json out/surrogate_predict.json
 	$(PY) bench/surrogate.py --json out/surrogate.json --plot docs/surrogate.png
 	$(PY) bench/cmaes_server.py --json out/cmaes_server.json
