@@ -83,9 +83,9 @@ services:
     entrypoint: ["sh", "-c"]
     command:
       - >-
-        evohil robot register sim-1 --kind rcx-wallfollower --server http://server-1:8000 --token-file /tokens/sim-1 &&
-        evohil robot register sim-2 --kind rcx-wallfollower --server http://server-1:8000 --token-file /tokens/sim-2 &&
-        evohil robot register biped-1 --kind biped-walk --server http://server-1:8000 --token-file /tokens/biped-1 &&
+        evohil robot register sim-1 --kind rcx-wallfollower --class simulated --server http://server-1:8000 --token-file /tokens/sim-1 &&
+        evohil robot register sim-2 --kind rcx-wallfollower --class simulated --server http://server-1:8000 --token-file /tokens/sim-2 &&
+        evohil robot register biped-1 --kind biped-walk --class simulated --server http://server-1:8000 --token-file /tokens/biped-1 &&
         evohil robot register rover-1 --kind asguard-gait --server http://server-1:8000 --token-file /tokens/rover-1
     volumes:
       - robot-tokens:/tokens

@@ -99,8 +99,8 @@ def cmd_robot_register(args: argparse.Namespace) -> int:
         # Idempotent for bootstrap scripts (docker compose): registered before, its token kept there.
         print(f"robot {args.name}: token already in {token_file}, not registered again")
         return 0
-    robot = _operator_client(args).register_robot(args.name, args.kind)
-    print(f"robot {robot['id']} {robot['name']} ({robot['kind']}) registered.")
+    robot = _operator_client(args).register_robot(args.name, args.kind, args.robot_class)
+    print(f"robot {robot['id']} {robot['name']} ({robot['kind']}, {robot['robot_class']}) registered.")
     if token_file is not None:
         token_file.parent.mkdir(parents=True, exist_ok=True)
         token_file.touch(mode=0o600)
@@ -108,6 +108,28 @@ def cmd_robot_register(args: argparse.Namespace) -> int:
         print(f"token written to {token_file} (mode 600)")
     else:
         print(f"token (shown once, store it now): {robot['token']}")
+    return 0
+
+
+def cmd_robot_list(args: argparse.Namespace) -> int:
+    robots = _operator_client(args).list_robots()
+    print(f"{'name':<20} {'class':<10} {'kind':<18} {'last seen (UTC)':<20} {'done':>5} {'failed':>6} {'expired':>7}")
+    for robot in robots:
+        seen = (robot["last_seen_at"] or "never")[:19].replace("T", " ")
+        state = "  revoked" if robot["revoked_at"] else ""
+        print(f"{robot['name']:<20} {robot['robot_class']:<10} {robot['kind']:<18} {seen:<20} {robot['trials_done']:>5} {robot['trials_failed']:>6} {robot['leases_expired']:>7}{state}")
+    return 0
+
+
+def cmd_robot_revoke(args: argparse.Namespace) -> int:
+    _operator_client(args).revoke_robot(args.name)
+    print(f"robot {args.name} revoked: its token no longer works")
+    return 0
+
+
+def cmd_robot_rotate_token(args: argparse.Namespace) -> int:
+    rotated = _operator_client(args).rotate_token(args.name)
+    print(f"robot {args.name}: new token (shown once, store it now; the old one no longer works): {rotated['token']}")
     return 0
 
 
@@ -283,9 +305,24 @@ def build_parser() -> argparse.ArgumentParser:
     p = robot.add_parser("register", help="register a robot; prints its token once")
     p.add_argument("name")
     p.add_argument("--kind", default="rcx-wallfollower")
+    p.add_argument(
+        "--class", dest="robot_class", choices=("hardware", "simulated"), default="hardware",
+        help="hardware (default): the robot itself measures; simulated: a simulator stands in, and only a simulated backend may use its token",
+    )
     p.add_argument("--token-file", help="write the new robot's token to this file (mode 600) instead of printing it; if it already holds one, do nothing")
     operator_args(p)
     p.set_defaults(func=cmd_robot_register)
+    p = robot.add_parser("list", help="the fleet: class, kind, last seen, trials done and failed")
+    operator_args(p)
+    p.set_defaults(func=cmd_robot_list)
+    p = robot.add_parser("revoke", help="revoke a robot: its token stops working at once")
+    p.add_argument("name")
+    operator_args(p)
+    p.set_defaults(func=cmd_robot_revoke)
+    p = robot.add_parser("rotate-token", help="give a robot a new token (printed once); the old one stops working at once")
+    p.add_argument("name")
+    operator_args(p)
+    p.set_defaults(func=cmd_robot_rotate_token)
     p = robot.add_parser("run", help="the robot daemon: lease, run, post, repeat")
     p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER))
     p.add_argument("--token", help="this robot's token (env EVOHIL_ROBOT_TOKEN)")

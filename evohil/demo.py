@@ -74,7 +74,7 @@ def run_demo(args: argparse.Namespace) -> int:
         print(f"server {url} on {db_path}")
 
         for i in range(1, args.robots + 1):
-            robot = client.register_robot(f"demo-sim-{i}", "rcx-wallfollower")
+            robot = client.register_robot(f"demo-sim-{i}", "rcx-wallfollower", "simulated")
             robot_log = open(workdir / f"robot-{i}.log", "w")
             logs.append(robot_log)
             processes.append(

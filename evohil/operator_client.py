@@ -39,8 +39,17 @@ class OperatorClient:
     def health(self) -> dict:
         return self._call("GET", "/healthz")
 
-    def register_robot(self, name: str, kind: str) -> dict:
-        return self._call("POST", "/api/v1/robots", {"name": name, "kind": kind})
+    def register_robot(self, name: str, kind: str, robot_class: str = "hardware") -> dict:
+        return self._call("POST", "/api/v1/robots", {"name": name, "kind": kind, "robot_class": robot_class})
+
+    def list_robots(self) -> list[dict]:
+        return self._call("GET", "/api/v1/robots")
+
+    def revoke_robot(self, name: str) -> dict:
+        return self._call("POST", f"/api/v1/robots/{name}/revoke")
+
+    def rotate_token(self, name: str) -> dict:
+        return self._call("POST", f"/api/v1/robots/{name}/rotate-token")
 
     def create_run(self, config: dict) -> dict:
         return self._call("POST", "/api/v1/runs", config)

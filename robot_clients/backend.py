@@ -71,6 +71,9 @@ class RobotBackend(abc.ABC):
     name: ClassVar[str]
     #: robot kinds this backend can run trials for
     kinds: ClassVar[tuple[str, ...]]
+    #: whether it is a simulator; the server refuses a simulator's daemon a
+    #: hardware robot's token, and the other way round (None: not declared)
+    simulated: ClassVar[bool | None] = None
 
     @abc.abstractmethod
     def connect(self) -> dict[str, Any]:

@@ -177,7 +177,7 @@ class RobotDaemon:
                 if self._robot_lost and not self._reconnect():
                     continue
                 try:
-                    lease = self.client.lease()
+                    lease = self.client.lease(self._declaration())
                 except ServerUnavailable as exc:
                     self._wait_after_trouble(f"lease request failed: {exc}")
                     continue
@@ -194,6 +194,12 @@ class RobotDaemon:
                     continue
                 self.run_leased_trial(lease)
         return self.stats
+
+    def _declaration(self) -> dict[str, Any]:
+        declared: dict[str, Any] = {"backend": self.backend.name}
+        if self.backend.simulated is not None:
+            declared["simulated"] = self.backend.simulated
+        return declared
 
     def _reconnect(self) -> bool:
         """One try at getting the robot back; False (after a backoff wait) if it is still gone."""

@@ -73,8 +73,9 @@ class ServerClient:
             raise ServerRejected(response.status_code, str(detail))
         return response
 
-    def lease(self) -> dict[str, Any] | None:
-        response = self._post("/api/v1/leases")
+    def lease(self, declaration: dict[str, Any] | None = None) -> dict[str, Any] | None:
+        """The next trial, or None; ``declaration`` says what runs it (the backend's name, whether it is a simulator)."""
+        response = self._post("/api/v1/leases", declaration)
         return None if response.status_code == 204 else response.json()
 
     def heartbeat(self, lease_id: int, progress: dict[str, Any] | None) -> dict[str, Any]:

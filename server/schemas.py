@@ -7,7 +7,7 @@ import json
 import math
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Tag, TypeAdapter, ValidationInfo, WithJsonSchema, create_model, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, TypeAdapter, ValidationInfo, WithJsonSchema, create_model, field_validator, model_validator
 
 from robot_kinds import KINDS, get_kind
 from server.evolution.fields import Count, Number
@@ -73,6 +73,17 @@ class Health(BaseModel):
     store_reachable: bool
 
 
+RobotName = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$")]
+RobotClassName = Literal["hardware", "simulated"]
+
+
+class RobotRestriction(_Strict):
+    """Which robots may measure a run; a lease from any other never gets its trials."""
+
+    robot_class: RobotClassName | None = Field(None, description="only robots of this class (null: either)")
+    names: list[RobotName] | None = Field(None, min_length=1, max_length=1000, description="only these robots, by name (null: any of the run's kind)")
+
+
 # ---- run configuration -----------------------------------------------------------------
 #
 # A run config is one model per optimizer, keyed on "optimizer" (a pydantic
@@ -101,6 +112,7 @@ class RunConfigBase(_Strict):
     max_real_trials: Count | None = Field(
         None, ge=1, le=10_000_000, description="the real-trial budget: the run ends once this many trials are measured (robot time is the currency)"
     )
+    robots: RobotRestriction | None = Field(None, description="which robots may measure the run: a class, an allow-list of names, or both (default: any robot of the kind)")
     noise: NoisePreset | NoiseSettings | None = Field(
         None,
         description=f"noise handling: a preset ({', '.join(NOISE_PRESETS)}) or the settings; default: the robot kind's choice",
@@ -348,15 +360,31 @@ class GenomeDecoded(BaseModel):
 
 
 class RobotCreate(_Strict):
-    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$")
+    name: RobotName
     kind: KnownKind
+    robot_class: RobotClassName = Field(
+        "hardware", description="hardware: the robot itself measures; simulated: a simulator stands in for it. A daemon whose backend is of the other class is refused."
+    )
 
 
 class RobotCreated(BaseModel):
     id: int
     name: str
     kind: str
+    robot_class: RobotClassName
     token: str = Field(description="shown once; the server keeps only its hash")
+
+
+class RobotTokenRotated(BaseModel):
+    name: str
+    token: str = Field(description="the robot's new token, shown once; the old one no longer works")
+
+
+class LeaseRequest(_Strict):
+    """What the daemon asking runs its trials with (robot_clients sends it); every field optional for older daemons."""
+
+    backend: str | None = Field(None, max_length=64, pattern=r"^[A-Za-z0-9._-]+$", description="the backend's name, e.g. rcx or sim-maze")
+    simulated: Annotated[bool, Strict()] | None = Field(None, description="whether the backend is a simulator; refused (403) when the robot's class says otherwise")
 
 
 class TrialInFlight(BaseModel):
@@ -381,8 +409,13 @@ class RobotView(BaseModel):
     id: int
     name: str
     kind: str
+    robot_class: RobotClassName
     created_at: dt.datetime
     last_seen_at: dt.datetime | None
+    revoked_at: dt.datetime | None = Field(None, description="when its token was revoked; it leases nothing since")
+    trials_done: int = Field(0, description="leases it ended with a result")
+    trials_failed: int = Field(0, description="leases it ended with a failure it reported")
+    leases_expired: int = Field(0, description="leases it let expire (went silent)")
 
 
 # ---- leases ---------------------------------------------------------------------------

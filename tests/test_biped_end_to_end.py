@@ -52,7 +52,7 @@ def test_three_robots_at_different_paces_stay_busy_and_a_server_sigkill_loses_no
     daemons = []
     try:
         client = OperatorClient(server.url, OPERATOR_TOKEN)
-        tokens = {name: client.register_robot(name, WALK_KIND)["token"] for name in PACES}
+        tokens = {name: client.register_robot(name, WALK_KIND, "simulated")["token"] for name in PACES}
         run = client.create_run(RUN)
         client.close()
         for name, pace in PACES.items():

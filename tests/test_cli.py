@@ -26,7 +26,7 @@ def test_run_create_and_show_through_the_cli(live_server, tmp_path):
     assert created.returncode == 0, created.stderr
     assert "run 1 created" in created.stdout
 
-    registered = evohil("robot", "register", "cli-robot", "--server", live_server.url)
+    registered = evohil("robot", "register", "cli-robot", "--class", "simulated", "--server", live_server.url)
     token = registered.stdout.strip().split()[-1]
     assert token.startswith("evr_")
 
@@ -51,7 +51,7 @@ def test_run_create_and_show_through_the_cli(live_server, tmp_path):
 
 def test_a_surrogate_run_completes_end_to_end_through_the_daemon(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     run = op.create_run({"ga": {"population_size": 6, "generations": 4}, "seed": 3, "noise": "off",
                          "surrogate": {"enabled": True, "real_per_generation": 2, "full_real_every": 3, "warmup_samples": 6}})
     stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
@@ -142,7 +142,7 @@ def test_backend_option_mistakes_name_the_option_and_what_was_meant(tmp_path):
 
 def test_a_robot_registered_with_a_token_file_runs_from_it_and_registering_again_does_nothing(live_server, tmp_path):
     token_file = tmp_path / "tokens" / "sim-9"
-    first = evohil("robot", "register", "sim-9", "--token-file", str(token_file), "--server", live_server.url)
+    first = evohil("robot", "register", "sim-9", "--class", "simulated", "--token-file", str(token_file), "--server", live_server.url)
     assert first.returncode == 0, first.stderr
     token = token_file.read_text().strip()
     assert token.startswith("evr_") and token not in first.stdout and oct(token_file.stat().st_mode & 0o777) == "0o600"

@@ -57,7 +57,7 @@ def test_cmaes_runs_through_the_daemon_and_resumes_after_a_server_sigkill_with_t
     daemon = None
     try:
         client = OperatorClient(server.url, OPERATOR_TOKEN)
-        token = client.register_robot("f1", "function-nd")["token"]
+        token = client.register_robot("f1", "function-nd", "simulated")["token"]
         run = client.create_run(RUN)
         client.close()
         # realtime_factor 4: a 1 s trial takes 0.25 s, so the kill lands inside a batch.

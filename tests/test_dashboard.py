@@ -54,7 +54,7 @@ def four_digits(x: float) -> str:
 @pytest.fixture
 def finished_run(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     run = op.create_run({"name": "page", "ga": {"population_size": 4, "generations": 5}, "seed": 2, "noise": "off"})
     run_robot_until_idle(live_server.url, token, "sim-maze", tmp_path / "outbox")
     return op.run(run["id"]), op.generations(run["id"])
@@ -88,7 +88,7 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
 
 def test_the_page_shows_the_budget_the_racing_finale_and_the_estimate_beside_the_luckiest_trial(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     config = {"name": "noisy", "ga": {"population_size": 4, "generations": 100}, "seed": 3, "max_real_trials": 24, "noise": {"race_fraction": 0.34, "race_candidates": 4}}
     run = op.create_run(config)
     run_robot_until_idle(live_server.url, token, "sim-maze", tmp_path / "outbox")
@@ -112,7 +112,7 @@ def test_the_page_without_a_token_shows_no_data_and_the_api_refuses_it(live_serv
 
 def test_the_page_shows_each_robot_s_trial_in_flight_with_its_progress(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("lab-pc-3", "rcx-wallfollower")["token"]
+    token = op.register_robot("lab-pc-3", "rcx-wallfollower", "simulated")["token"]
     run = op.create_run({"name": "live", "ga": {"population_size": 4, "generations": 2}, "seed": 5})
     robot = httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {token}"})
     lease = robot.post("/api/v1/leases").json()
@@ -135,7 +135,7 @@ def test_the_page_shows_each_robot_s_trial_in_flight_with_its_progress(live_serv
 def finished_cmaes_run(live_server, tmp_path):
     """CMA-ES minimising the 3-D sphere through the server, measured by a sim-function robot."""
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("fn-1", "function-nd")["token"]
+    token = op.register_robot("fn-1", "function-nd", "simulated")["token"]
     run = op.create_run({
         "name": "sphere", "optimizer": "cmaes", "robot_kind": "function-nd",
         "kind_options": {"function": "sphere", "dimension": 3}, "cmaes": {"popsize": 5, "max_generations": 12}, "seed": 2,

@@ -34,7 +34,7 @@ def test_two_daemons_complete_a_run_through_a_server_sigkill(server, tmp_path):
     daemons = []
     try:
         for i in range(2):
-            token = client.register_robot(f"sim-{i}", "rcx-wallfollower")["token"]
+            token = client.register_robot(f"sim-{i}", "rcx-wallfollower", "simulated")["token"]
             daemons.append(start_daemon(server, token, tmp_path / f"outbox-{i}", tmp_path / f"robot-{i}.log"))
         run = client.create_run({"name": "e2e", "seed": 4, "ga": {"population_size": 6, "generations": 3}, "noise": "off"})
         client.close()
@@ -81,8 +81,8 @@ def test_two_daemons_complete_a_run_through_a_server_sigkill(server, tmp_path):
 
 def test_a_robot_killed_mid_trial_costs_one_attempt_and_another_robot_finishes_the_run(server, tmp_path):
     client = OperatorClient(server.url, OPERATOR_TOKEN)
-    slow_token = client.register_robot("dies", "rcx-wallfollower")["token"]
-    fast_token = client.register_robot("survives", "rcx-wallfollower")["token"]
+    slow_token = client.register_robot("dies", "rcx-wallfollower", "simulated")["token"]
+    fast_token = client.register_robot("survives", "rcx-wallfollower", "simulated")["token"]
     run = client.create_run({"name": "robot-dies", "seed": 5, "ga": {"population_size": 4, "generations": 2}, "noise": "off"})
     # 50 s at 5x real time: 10 s per trial, long enough to be caught mid-trial.
     doomed = start_daemon(server, slow_token, tmp_path / "outbox-dies", tmp_path / "robot-dies.log", realtime_factor=5)

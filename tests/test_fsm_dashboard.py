@@ -74,7 +74,7 @@ def synthetic_replay(genome: dict, frames: int = 60) -> dict:
 
 def drive_fsm_run(url: str, op: OperatorClient, replay: bool = True, max_results: int | None = None, seed: int = 1) -> dict:
     """Register a biped-walk robot, create the run and act as the robot until the run has no trial left (or max_results)."""
-    token = op.register_robot(f"biped-{len(op.list_runs())}", KIND)["token"]
+    token = op.register_robot(f"biped-{len(op.list_runs())}", KIND, "simulated")["token"]
     run = op.create_run({**RUN_CONFIG, "seed": seed})
     posted = 0
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=10) as robot:
@@ -323,7 +323,7 @@ def test_self_loops_are_drawn_as_loops_out_of_their_state(live_server, operator,
 
 
 def test_a_run_of_another_kind_shows_no_fsm_section(live_server, operator, tmp_path):
-    token = operator.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = operator.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     run = operator.create_run({"name": "maze", "ga": {"population_size": 4, "generations": 3}, "seed": 2, "noise": "off"})
     run_robot_until_idle(live_server.url, token, "sim-maze", tmp_path / "outbox")
     run = operator.run(run["id"])
@@ -347,7 +347,7 @@ def screenshot(path: Path, window: str = "1280,1600") -> None:
         settings = Settings(database_url=f"sqlite:///{tmp}/evohil.db", operator_token=OPERATOR_TOKEN, reap_interval_seconds=3600.0)
         with LiveServer(settings) as server:
             op = OperatorClient(server.url, OPERATOR_TOKEN)
-            token = op.register_robot("biped-1", "biped-walk")["token"]
+            token = op.register_robot("biped-1", "biped-walk", "simulated")["token"]
             op.create_run({"name": "biped walk", "optimizer": "steady-state", "robot_kind": "biped-walk", "seed": 1,
                            "steady_state": {"population_size": 40, "max_evaluations": 1500}})
             run_robot_until_idle(server.url, token, "sim-biped", Path(tmp) / "outbox")

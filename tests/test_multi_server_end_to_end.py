@@ -52,7 +52,7 @@ def test_two_servers_on_postgresql_survive_a_sigkill_with_eight_robots(postgres_
     daemons = []
     try:
         client = OperatorClient(servers[0].url, OPERATOR_TOKEN)
-        tokens = [client.register_robot(f"sim-{i}", "rcx-wallfollower")["token"] for i in range(8)]
+        tokens = [client.register_robot(f"sim-{i}", "rcx-wallfollower", "simulated")["token"] for i in range(8)]
         run = client.create_run(RUN)
         client.close()
         for i, token in enumerate(tokens):

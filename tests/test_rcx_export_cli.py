@@ -17,7 +17,7 @@ pytestmark = pytest.mark.skipif(shutil.which("nqc") is None, reason="nqc is not 
 
 def test_export_nqc_of_the_best_and_of_a_chosen_individual_compiles(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     run = op.create_run({"ga": {"population_size": 4, "generations": 2}})
     make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
     best = op.run(run["id"])["best"]

@@ -49,7 +49,7 @@ def operator(url: str) -> OperatorClient:
 
 def test_daemon_runs_a_whole_run_and_posts_true_fitness(live_server, tmp_path):
     op = operator(live_server.url)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     run = op.create_run({"ga": {"population_size": 4, "generations": 2}, "seed": 2, "noise": "off"})
     stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
     assert stats.trials_run == stats.results_delivered == 8
@@ -64,7 +64,7 @@ def test_daemon_runs_a_whole_run_and_posts_true_fitness(live_server, tmp_path):
 def test_a_result_measured_while_the_server_is_down_is_kept_and_posted_later(settings, tmp_path):
     with LiveServer(settings) as server:
         op = operator(server.url)
-        token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+        token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
         op.create_run({"ga": {"population_size": 2, "generations": 1}})
         lease = ServerClient(server.url, token).lease()
     # The server is gone: the trial runs, the post fails, the result stays on disk.
@@ -86,8 +86,8 @@ def test_a_report_the_server_refuses_is_kept_with_the_reason(settings, tmp_path)
     clock = FakeClock()
     with LiveServer(settings, clock) as server:
         op = operator(server.url)
-        slow = op.register_robot("slow", "rcx-wallfollower")["token"]
-        fast = op.register_robot("fast", "rcx-wallfollower")["token"]
+        slow = op.register_robot("slow", "rcx-wallfollower", "simulated")["token"]
+        fast = op.register_robot("fast", "rcx-wallfollower", "simulated")["token"]
         op.create_run({"ga": {"population_size": 2, "generations": 1}})
         stale = ServerClient(server.url, slow).lease()
         clock.advance(settings.lease_seconds + 1)
@@ -102,7 +102,7 @@ def test_a_report_the_server_refuses_is_kept_with_the_reason(settings, tmp_path)
 
 def test_an_injected_robot_fault_is_reported_and_the_trial_requeued(live_server, tmp_path):
     op = operator(live_server.url)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     run = op.create_run({"ga": {"population_size": 2, "generations": 1}})
     daemon = make_daemon(live_server.url, token, tmp_path / "outbox", fail_probability=1.0)
     daemon.run(max_trials=1)
@@ -112,7 +112,7 @@ def test_an_injected_robot_fault_is_reported_and_the_trial_requeued(live_server,
 
 def test_progress_is_heartbeated_to_the_server_during_a_paced_trial(live_server, tmp_path):
     op = operator(live_server.url)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     op.create_run({"ga": {"population_size": 2, "generations": 1}, "trial_seconds": 3})
     lease = ServerClient(live_server.url, token).lease()
     lease["heartbeat_seconds"] = 0.2
@@ -173,7 +173,7 @@ def test_a_second_signal_aborts_the_running_trial_and_it_is_reported(live_server
     import time
 
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     run = op.create_run({"ga": {"population_size": 2, "generations": 1}})
     daemon = subprocess.Popen(
         [sys.executable, "-m", "evohil", "robot", "run", "--server", live_server.url, "--token", token, "-o", "realtime_factor=1",
@@ -197,7 +197,7 @@ def test_an_abort_asked_for_between_lease_and_trial_start_is_not_lost(live_serve
     # The second signal can land while the lease request is still on its way
     # (found by a flake audit): the trial must start aborted, not run 50 s.
     op = operator(live_server.url)
-    token = op.register_robot("sim-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
     run = op.create_run({"ga": {"population_size": 2, "generations": 1}})
     daemon = make_daemon(live_server.url, token, tmp_path / "outbox", realtime_factor=1)  # 50 s at real time
     lease = ServerClient(live_server.url, token).lease()
@@ -226,3 +226,25 @@ def test_the_first_heartbeat_goes_out_soon_after_the_trial_starts_not_an_interva
         assert client.first.wait(timeout=Heartbeater.FIRST_BEAT_S + 20)
     assert client.beats[0] == (7, {"elapsed_s": 0.4, "rotation_count": 3})
     assert len(client.beats) == 1
+
+
+def test_every_backend_says_whether_it_is_a_simulator():
+    """The server refuses a simulator's daemon a hardware robot's token (issue 14): each backend must say which it is."""
+    from robot_clients.backends import BACKENDS, backend_class
+
+    declared = {name: backend_class(name).simulated for name in BACKENDS}
+    assert declared == {"sim-maze": True, "sim-function": True, "sim-biped": True, "rcx": False, "asguard-can": False}
+
+
+def test_a_simulator_daemon_with_a_hardware_robots_token_stops_at_its_first_lease_and_says_why(live_server, tmp_path):
+    """Issue 14: `evohil robot run` defaults to sim-maze; with a real robot's token it ran simulated trials into hardware runs."""
+    from robot_clients.daemon import FatalDaemonError
+
+    op = operator(live_server.url)
+    token = op.register_robot("rcx-1", "rcx-wallfollower")["token"]  # hardware, the default
+    run = op.create_run({"ga": {"population_size": 4, "generations": 2}})
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox")
+    with pytest.raises(FatalDaemonError, match="registered as hardware, and sim-maze is a simulator"):
+        daemon.run(exit_when_idle=True)
+    assert daemon.stats.trials_run == 0
+    assert op.run(run["id"])["trials"]["leased"] == 0 and op.run(run["id"])["real_trials"] == 0

@@ -49,6 +49,7 @@ CONNECT_TIMEOUT_S = 3.0
 
 
 class AsguardCanBackend(RobotBackend):
+    simulated = False  # drives a real board over CAN (or the board emulator behind the same bus)
     name = "asguard-can"
     kinds = (asguard_gait.KIND_NAME,)
 

@@ -75,6 +75,7 @@ def flash_bridge(port: str, target: str = "RCX", progress=None) -> dict[str, Any
 
 
 class RcxBackend(RobotBackend):
+    simulated = False  # drives a real brick (or the emulator, which speaks its protocol)
     name = "rcx"
     kinds = (rcx_wallfollower.KIND_NAME,)
 

@@ -32,6 +32,7 @@ from sim_fallback.biped.trial import MAX_START_JITTER_RAD, TrialInterrupted, sim
 
 
 class SimBipedBackend(RobotBackend):
+    simulated = True  # a simulator: only a robot registered as simulated may use it
     name = "sim-biped"
     kinds = (biped.WALK_KIND, biped.BALANCE_KIND)
 

@@ -29,6 +29,7 @@ PROGRESS_STEPS = 10
 
 
 class SimFunctionBackend(RobotBackend):
+    simulated = True  # a simulator: only a robot registered as simulated may use it
     name = "sim-function"
     kinds = (function_nd.KIND_NAME,)
 

@@ -27,6 +27,7 @@ from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, 
 
 
 class SimMazeBackend(RobotBackend):
+    simulated = True  # a simulator: only a robot registered as simulated may use it
     name = "sim-maze"
     kinds = (rcx_wallfollower.KIND_NAME,)
 

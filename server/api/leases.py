@@ -8,7 +8,10 @@ from server import schemas
 from server.api.deps import LeaseId, authenticated_robot, get_clock, get_db, get_policy, robot_token
 from server.api.errors import error_responses
 from server.service import queue
+from server.service.errors import Forbidden
 from server.service.queue import QueuePolicy
+from server.service.robots import RobotIdentity
+from server.store.states import RobotClass
 from server.store.db import Database
 
 router = APIRouter(prefix="/api/v1/leases", tags=["robots"], responses=error_responses(401, 403))
@@ -23,10 +26,12 @@ ON_A_LEASE = error_responses(404, 409, 422)
     responses={
         200: {"links": {name: {"operationId": name, "parameters": {"lease_id": "$response.body#/lease_id"}} for name in ("heartbeat", "post_result", "post_failure")}},
         204: {"description": "no trial is waiting for a robot of this kind"},
+        **error_responses(422),
     },
     summary="Lease the next trial for my kind",
 )
 def lease_trial(
+    declared: schemas.LeaseRequest | None = None,
     token: str = Depends(robot_token),
     db: Database = Depends(get_db),
     policy: QueuePolicy = Depends(get_policy),
@@ -34,7 +39,10 @@ def lease_trial(
 ) -> schemas.LeaseGranted | Response:
     with db.write() as session:
         now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
-        leased = queue.lease_next_trial(session, authenticated_robot(session, token, now), policy, now, served_by=db.server_name)
+        robot = authenticated_robot(session, token, now)
+        if declared is not None:
+            check_backend_class(robot, declared)
+        leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name)
     if leased is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     rk = leased.run_kind  # decoding needs no transaction: the write lock is already free
@@ -53,6 +61,19 @@ def lease_trial(
         lease_seconds=policy.lease_seconds,
         heartbeat_seconds=policy.heartbeat_seconds,
     )
+
+
+def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) -> None:
+    """A simulator's daemon may not measure for a hardware robot, nor the other way round (issue 14)."""
+    if declared.simulated is None or declared.simulated == (robot.robot_class == RobotClass.SIMULATED):
+        return
+    backend = declared.backend or "this daemon's backend"
+    if declared.simulated:
+        raise Forbidden(
+            f"this token's robot is registered as hardware, and {backend} is a simulator: its numbers would be stored as real measurements. "
+            "Start the daemon with the robot's own backend (e.g. --backend rcx), or register a simulated robot (evohil robot register --class simulated)"
+        )
+    raise Forbidden(f"this token's robot is registered as simulated, and {backend} drives real hardware: register the hardware robot and use its token")
 
 
 @router.post("/{lease_id}/heartbeat", response_model=schemas.HeartbeatAck, summary="Extend my lease", responses=ON_A_LEASE)

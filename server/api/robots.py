@@ -1,27 +1,54 @@
-"""Operator endpoints for robots."""
+"""Operator endpoints for robots: register, list the fleet, revoke, rotate a token."""
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, status
+import datetime as dt
+from typing import Annotated, Callable
+
+from fastapi import APIRouter, Depends, Path, status
 
 from server import schemas
-from server.api.deps import get_db, require_operator
+from server.api.deps import get_clock, get_db, require_operator
 from server.api.errors import error_responses
 from server.service import robots as robot_service
 from server.service import views
 from server.store.db import Database
+from server.store.states import RobotClass
 
 router = APIRouter(prefix="/api/v1/robots", tags=["robots"], dependencies=[Depends(require_operator)], responses=error_responses(401, 403))
+
+RobotNameInPath = Annotated[str, Path(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$", description="the robot's name")]
+ON_A_ROBOT = error_responses(404, 422)
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RobotCreated, summary="Register a robot; its token is returned once", responses=error_responses(409, 422))
 def register(body: schemas.RobotCreate, db: Database = Depends(get_db)) -> schemas.RobotCreated:
     with db.write() as session:
-        robot, token = robot_service.register_robot(session, body.name, body.kind)
-        return schemas.RobotCreated(id=robot.id, name=robot.name, kind=robot.kind, token=token)
+        robot, token = robot_service.register_robot(session, body.name, body.kind, RobotClass(body.robot_class))
+        return schemas.RobotCreated(id=robot.id, name=robot.name, kind=robot.kind, robot_class=robot.robot_class.value, token=token)
 
 
-@router.get("", response_model=list[schemas.RobotView], summary="List robots")
+@router.get("", response_model=list[schemas.RobotView], summary="The fleet: each robot's class, kind, last contact and how its leases ended")
 def list_robots(db: Database = Depends(get_db)) -> list[schemas.RobotView]:
     with db.read() as session:
-        return [views.robot_view(r) for r in robot_service.list_robots(session)]
+        outcomes = robot_service.lease_outcomes(session)
+        return [views.robot_view(r, outcomes.get(r.id, {})) for r in robot_service.list_robots(session)]
+
+
+@router.post("/{name}/revoke", response_model=schemas.RobotView, summary="Revoke a robot: its token stops working at once", responses=ON_A_ROBOT)
+def revoke(name: RobotNameInPath, db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> schemas.RobotView:
+    with db.write() as session:
+        robot = robot_service.revoke_robot(session, name, clock())
+        return views.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}))
+
+
+@router.post(
+    "/{name}/rotate-token",
+    response_model=schemas.RobotTokenRotated,
+    summary="A new token for a robot, returned once; the old one stops working at once",
+    responses={**ON_A_ROBOT, **error_responses(409)},
+)
+def rotate_token(name: RobotNameInPath, db: Database = Depends(get_db)) -> schemas.RobotTokenRotated:
+    with db.write() as session:
+        robot, token = robot_service.rotate_token(session, name)
+        return schemas.RobotTokenRotated(name=robot.name, token=token)

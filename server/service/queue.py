@@ -30,7 +30,7 @@ import json
 import logging
 from dataclasses import dataclass
 
-from sqlalchemy import BindParameter, bindparam, insert, or_, select, text, update
+from sqlalchemy import BindParameter, bindparam, exists, false, insert, or_, select, text, update
 from sqlalchemy.orm import Session
 
 from server.schemas import TrialResult
@@ -38,7 +38,7 @@ from server.store.db import SERVER_NAME_PREFIX
 from server.service import runs as run_service
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
 from server.service.robots import RobotIdentity
-from server.store.models import Individual, Lease, Run, Trial, TrialEvent
+from server.store.models import Individual, Lease, Run, RunRobot, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RunState, TrialState
 
 
@@ -99,7 +99,7 @@ def result_digest(result: TrialResult) -> str:
 # and its cache key cost more than running it (0.26 against 0.12 ms, measured;
 # docs/benchmarks.md).  A result keeps the ORM: it is where the run's rules
 # live (late results, twins, calibration, breeding).
-_LEASES, _TRIALS, _RUNS, _INDIVIDUALS, _EVENTS = (m.__table__ for m in (Lease, Trial, Run, Individual, TrialEvent))
+_LEASES, _TRIALS, _RUNS, _INDIVIDUALS, _EVENTS, _RUN_ROBOTS = (m.__table__ for m in (Lease, Trial, Run, Individual, TrialEvent, RunRobot))
 
 
 def _param(name: str, column) -> BindParameter:
@@ -121,6 +121,12 @@ _NEXT_QUEUED = (
         _TRIALS.c.robot_kind == _param("p_robot_kind", _TRIALS.c.robot_kind),
         _RUNS.c.state == RunState.RUNNING,
         or_(_TRIALS.c.pinned_robot_id.is_(None), _TRIALS.c.pinned_robot_id == _ROBOT_ID),
+        # The run's restrictions (issue 14): a class, and an allow-list.
+        or_(_RUNS.c.robot_class.is_(None), _RUNS.c.robot_class == _param("p_robot_class", _RUNS.c.robot_class)),
+        or_(
+            _RUNS.c.robots_restricted == false(),
+            exists().where(_RUN_ROBOTS.c.run_id == _RUNS.c.id, _RUN_ROBOTS.c.robot_id == _ROBOT_ID),
+        ),
     )
     # A trial pinned to this robot (drift calibration) first, then queue order.
     .order_by(_TRIALS.c.pinned_robot_id.is_(None), _TRIALS.c.id)
@@ -180,7 +186,9 @@ def lease_next_trial(session: Session, robot: RobotIdentity, policy: QueuePolicy
     if session.execute(_ANY_LEASE_EXPIRED, {"p_now": now}).first():
         reap_expired_leases(session, now)
     deadline = now + dt.timedelta(seconds=policy.lease_seconds)
-    claimed = session.execute(_CLAIM, {"p_robot_id": robot.id, "p_robot_kind": robot.kind, "p_deadline": deadline, "p_now": now}).one_or_none()
+    claimed = session.execute(
+        _CLAIM, {"p_robot_id": robot.id, "p_robot_kind": robot.kind, "p_robot_class": robot.robot_class, "p_deadline": deadline, "p_now": now}
+    ).one_or_none()
     if claimed is None:
         return None
     lease_id = session.execute(

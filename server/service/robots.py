@@ -1,35 +1,65 @@
-"""Robot registration and token look-up."""
+"""Robot registration, token look-up, and the fleet: list, revoke, rotate a token."""
 
 from __future__ import annotations
 
 import datetime as dt
 from dataclasses import dataclass
 
-from sqlalchemy import bindparam, select, update
+from sqlalchemy import bindparam, func, select, update
 from sqlalchemy.orm import Session
 
-from server.service.errors import Conflict
+from server.service.errors import Conflict, NotFound
+from server.service.runs import drop_trials_pinned_to
 from server.service.tokens import hash_token, new_robot_token
-from server.store.models import Robot
+from server.store.models import Lease, Robot
+from server.store.states import LeaseState, RobotClass
 
 
-def register_robot(session: Session, name: str, kind: str) -> tuple[Robot, str]:
+def register_robot(session: Session, name: str, kind: str, robot_class: RobotClass = RobotClass.HARDWARE) -> tuple[Robot, str]:
     """Returns the robot and its token; only the token's hash is stored."""
     if session.scalar(select(Robot.id).where(Robot.name == name)) is not None:
         raise Conflict(f"a robot named {name!r} is already registered")
     token = new_robot_token()
-    robot = Robot(name=name, kind=kind, token_hash=hash_token(token))
+    robot = Robot(name=name, kind=kind, token_hash=hash_token(token), robot_class=robot_class)
     session.add(robot)
     session.flush()
     return robot, token
 
 
+def robot_named(session: Session, name: str) -> Robot:
+    robot = session.scalar(select(Robot).where(Robot.name == name))
+    if robot is None:
+        raise NotFound(f"no robot named {name!r}")
+    return robot
+
+
+def revoke_robot(session: Session, name: str, now: dt.datetime) -> Robot:
+    """Its token stops working at once; its leases in flight expire as any silent robot's do."""
+    robot = robot_named(session, name)
+    if robot.revoked_at is None:
+        robot.revoked_at = now
+        session.flush()  # revoked before the runs move on: their capacity no longer counts it
+        drop_trials_pinned_to(session, robot.id)
+    return robot
+
+
+def rotate_token(session: Session, name: str) -> tuple[Robot, str]:
+    """A new token for the robot; the old one stops working at once.  A revoked robot stays revoked."""
+    robot = robot_named(session, name)
+    if robot.revoked_at is not None:
+        raise Conflict(f"robot {name!r} is revoked; register a new robot instead")
+    token = new_robot_token()
+    robot.token_hash = hash_token(token)
+    return robot, token
+
+
 @dataclass(frozen=True)
 class RobotIdentity:
-    """Who is asking, as the queue needs it: a robot's id and kind (no ORM object to load or flush)."""
+    """Who is asking, as the queue needs it: a robot's id, kind and class (no ORM object to load or flush)."""
 
     id: int
     kind: str
+    robot_class: RobotClass = RobotClass.HARDWARE
 
 
 _ROBOTS = Robot.__table__
@@ -37,16 +67,21 @@ _ROBOTS = Robot.__table__
 _SEEN = bindparam("p_now", type_=_ROBOTS.c.last_seen_at.type)
 _SEEN_BY_TOKEN = (
     update(_ROBOTS)
-    .where(_ROBOTS.c.token_hash == bindparam("p_token_hash", type_=_ROBOTS.c.token_hash.type))
+    .where(_ROBOTS.c.token_hash == bindparam("p_token_hash", type_=_ROBOTS.c.token_hash.type), _ROBOTS.c.revoked_at.is_(None))
     .values(last_seen_at=_SEEN)
-    .returning(_ROBOTS.c.id, _ROBOTS.c.kind)
+    .returning(_ROBOTS.c.id, _ROBOTS.c.kind, _ROBOTS.c.robot_class)
 )
-_SEEN_BY_ID = update(_ROBOTS).where(_ROBOTS.c.id == bindparam("p_robot_id", type_=_ROBOTS.c.id.type)).values(last_seen_at=_SEEN).returning(_ROBOTS.c.id, _ROBOTS.c.kind)
+_SEEN_BY_ID = (
+    update(_ROBOTS)
+    .where(_ROBOTS.c.id == bindparam("p_robot_id", type_=_ROBOTS.c.id.type))
+    .values(last_seen_at=_SEEN)
+    .returning(_ROBOTS.c.id, _ROBOTS.c.kind, _ROBOTS.c.robot_class)
+)
 
 
 def _mark_seen(session: Session, statement, params: dict) -> RobotIdentity | None:
     row = session.execute(statement, params).one_or_none()
-    return None if row is None else RobotIdentity(row.id, row.kind)
+    return None if row is None else RobotIdentity(row.id, row.kind, RobotClass(row.robot_class))
 
 
 def authenticate_robot(session: Session, token: str, now: dt.datetime) -> RobotIdentity | None:
@@ -68,8 +103,16 @@ def mark_robot_seen(session: Session, robot_id: int, now: dt.datetime) -> RobotI
 
 
 def robot_for_token(session: Session, token: str) -> Robot | None:
-    return session.scalar(select(Robot).where(Robot.token_hash == hash_token(token)))
+    return session.scalar(select(Robot).where(Robot.token_hash == hash_token(token), Robot.revoked_at.is_(None)))
 
 
 def list_robots(session: Session) -> list[Robot]:
     return list(session.scalars(select(Robot).order_by(Robot.id)).all())
+
+
+def lease_outcomes(session: Session) -> dict[int, dict[LeaseState, int]]:
+    """Per robot, its leases by how they ended (completed: a result; failed: a failure it reported; expired: it went silent)."""
+    counts: dict[int, dict[LeaseState, int]] = {}
+    for robot_id, state, count in session.execute(select(Lease.robot_id, Lease.state, func.count()).group_by(Lease.robot_id, Lease.state)):
+        counts.setdefault(robot_id, {})[LeaseState(state)] = count
+    return counts

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import case, func, insert, select, update
+from sqlalchemy import case, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
@@ -40,8 +40,8 @@ from server.evolution.registry import optimizer_class
 from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
 from server.service.errors import Conflict, InvalidInput, NotFound
 from server.service.estimates import noise_settings, real_measurements, run_estimates, trial_values
-from server.store.models import Individual, Robot, Run, Trial, TrialEvent, utcnow
-from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, RunState, TrialState
+from server.store.models import Individual, Robot, Run, RunRobot, Trial, TrialEvent, utcnow
+from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, RobotClass, RunState, TrialState
 
 OPTIMIZER_CACHE_KEY = "optimizer_cache"
 log = logging.getLogger("evohil.runs")
@@ -149,6 +149,8 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
     )
     session.add(run)
     session.flush()
+    if filled.robots is not None:
+        _restrict_robots(session, run, filled.robots)
     _ask_and_enqueue(session, run, optimizer)
     budget = search_budget(run)
     if budget is not None and (first_batch := committed_trials(session, run)) > budget:
@@ -159,6 +161,26 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
     save_optimizer(session, run, optimizer)
     record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": direction.value})
     return run
+
+
+def _restrict_robots(session: Session, run: Run, restriction: Any) -> None:
+    """Which robots may measure the run (schemas.RobotRestriction): checked here, then by the lease query."""
+    run.robot_class = RobotClass(restriction.robot_class) if restriction.robot_class else None
+    if restriction.names is None:
+        return
+    robots = {r.name: r for r in session.scalars(select(Robot).where(Robot.name.in_(restriction.names)))}
+    for name in restriction.names:
+        robot = robots.get(name)
+        if robot is None:
+            raise InvalidInput(f"robots.names: no robot named {name!r} is registered")
+        if robot.kind != run.robot_kind:
+            raise InvalidInput(f"robots.names: {name} is a {robot.kind} robot, and the run's kind is {run.robot_kind}")
+        if run.robot_class is not None and robot.robot_class != run.robot_class:
+            raise InvalidInput(f"robots.names: {name} is {robot.robot_class.value}, and the run accepts only {run.robot_class.value} robots")
+        if robot.revoked_at is not None:
+            raise InvalidInput(f"robots.names: {name} is revoked")
+    run.robots_restricted = True
+    session.add_all(RunRobot(run_id=run.id, robot_id=robots[name].id) for name in dict.fromkeys(restriction.names))
 
 
 def _check_pairing(kind: RobotKind, options: dict[str, Any], optimizer_type: type[Optimizer], config: Any) -> None:
@@ -209,9 +231,22 @@ def _robot_capacity(session: Session, run: Run) -> int:
     nothing: it waits for the next result, and breeds from it); at least 1
     when nothing is out, so a run with no robot registered yet still starts.
     """
-    robots = session.scalar(select(func.count()).select_from(Robot).where(Robot.kind == run.robot_kind)) or 0
+    may_measure = [Robot.kind == run.robot_kind, Robot.revoked_at.is_(None)]  # as the lease query decides
+    if run.robot_class is not None:
+        may_measure.append(Robot.robot_class == run.robot_class)
+    if run.robots_restricted:
+        may_measure.append(Robot.id.in_(select(RunRobot.robot_id).where(RunRobot.run_id == run.id)))
+    robots = session.scalar(select(func.count()).select_from(Robot).where(*may_measure)) or 0
+    revoked = select(Robot.id).where(Robot.revoked_at.is_not(None))
     out = session.scalar(
-        select(func.count()).select_from(Trial).where(Trial.run_id == run.id, Trial.state.in_([TrialState.QUEUED, TrialState.LEASED]))
+        select(func.count())
+        .select_from(Trial)
+        .where(
+            Trial.run_id == run.id,
+            Trial.state.in_([TrialState.QUEUED, TrialState.LEASED]),
+            # A revoked robot's calibration trial (its lease expired after the revoke) waits for no one.
+            or_(Trial.pinned_robot_id.is_(None), Trial.pinned_robot_id.not_in(revoked)),
+        )
     )
     return max(robots - out, 0 if out else 1)
 
@@ -810,6 +845,22 @@ def _finish(session: Session, run: Run, state: RunState, reason: str) -> None:
     run.finished_at = utcnow()
     _cancel_queued_trials(session, run)
     record_event(session, run, f"run-{state.value}", {"reason": reason})
+
+
+def drop_trials_pinned_to(session: Session, robot_id: int) -> None:
+    """A revoked robot's queued calibration trials: they measure that robot, so nobody else may run them.
+
+    They are cancelled and their runs move on; a steady-state run counted
+    them as out, and bred nothing while they waited (found by a review).
+    """
+    runs = session.scalars(select(Trial.run_id).where(Trial.pinned_robot_id == robot_id, Trial.state == TrialState.QUEUED).distinct()).all()
+    session.execute(
+        update(Trial).where(Trial.pinned_robot_id == robot_id, Trial.state == TrialState.QUEUED).values(state=TrialState.CANCELLED, finished_at=utcnow())
+    )
+    for run_id in runs:
+        run = get_run(session, run_id, for_update=True)
+        if run.state == RunState.RUNNING:
+            advance(session, run)
 
 
 def _cancel_queued_trials(session: Session, run: Run, purpose: IndividualPurpose | None = None) -> None:

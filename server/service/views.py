@@ -319,5 +319,16 @@ def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFligh
     return in_flight
 
 
-def robot_view(robot: Robot) -> schemas.RobotView:
-    return schemas.RobotView(id=robot.id, name=robot.name, kind=robot.kind, created_at=robot.created_at, last_seen_at=robot.last_seen_at)
+def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int]) -> schemas.RobotView:
+    return schemas.RobotView(
+        id=robot.id,
+        name=robot.name,
+        kind=robot.kind,
+        robot_class=robot.robot_class.value,
+        created_at=robot.created_at,
+        last_seen_at=robot.last_seen_at,
+        revoked_at=robot.revoked_at,
+        trials_done=lease_outcomes.get(LeaseState.COMPLETED, 0),
+        trials_failed=lease_outcomes.get(LeaseState.FAILED, 0),
+        leases_expired=lease_outcomes.get(LeaseState.EXPIRED, 0),
+    )

@@ -6,10 +6,11 @@ import datetime as dt
 from typing import Any
 
 from sqlalchemy import JSON, Boolean, DateTime, Enum, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, UniqueConstraint, text
+from sqlalchemy import false as sa_false
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from server.evolution.direction import Direction
-from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RunState, TrialState
+from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RobotClass, RunState, TrialState
 
 
 def utcnow() -> dt.datetime:
@@ -55,6 +56,11 @@ class Robot(Base):
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
     last_seen_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # A daemon whose backend is of the other class is refused (a simulator's
+    # numbers must never pass for a real robot's).
+    robot_class: Mapped[RobotClass] = mapped_column(_enum(RobotClass), default=RobotClass.HARDWARE, server_default=RobotClass.HARDWARE.value)
+    # A revoked robot's token matches no one from that moment on.
+    revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
 
 
 class Run(Base):
@@ -87,8 +93,21 @@ class Run(Base):
     # The noise-aware phases the run service keeps beside the optimizer
     # (the racing finale's rounds and survivors, its winner); None before any.
     noise_state: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # Which robots may measure the run: of this class only (None: any), and
+    # only those in run_robots when restricted.  Checked in the lease query.
+    robot_class: Mapped[RobotClass | None] = mapped_column(_enum(RobotClass), nullable=True)
+    robots_restricted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sa_false())
 
     individuals: Mapped[list["Individual"]] = relationship(back_populates="run", order_by="Individual.id")
+
+
+class RunRobot(Base):
+    """A robot a restricted run allows (runs.robots_restricted)."""
+
+    __tablename__ = "run_robots"
+
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), primary_key=True)
+    robot_id: Mapped[int] = mapped_column(ForeignKey("robots.id"), primary_key=True)
 
 
 class Individual(Base):

@@ -47,6 +47,13 @@ class LeaseState(_StateMachine):
     EXPIRED = "expired"  # not heartbeated before its deadline
 
 
+class RobotClass(str, enum.Enum):
+    """What measures for a robot: the robot itself, or a simulator standing in for it."""
+
+    HARDWARE = "hardware"
+    SIMULATED = "simulated"
+
+
 class FitnessSource(str, enum.Enum):
     REAL = "real"  # measured on a robot (or a simulated one standing in for it)
     PREDICTED = "predicted"  # from a surrogate model; never trains it, never "best"

@@ -1,0 +1,173 @@
+"""Robots of a class, runs that accept only some robots, and the fleet's management (issue 14).
+
+A simulated daemon holding a hardware robot's token ran its trials into live
+hardware runs, and nothing showed it.  Now a robot is hardware or simulated,
+a daemon says what its backend is, and a run can name the robots it accepts.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from conftest import KIND, STORES
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
+
+SIMULATOR = {"backend": "sim-maze", "simulated": True}
+HARDWARE = {"backend": "rcx", "simulated": False}
+
+
+def register(api, name: str, robot_class: str = "hardware", kind: str = KIND) -> str:
+    response = api.client.post("/api/v1/robots", json={"name": name, "kind": kind, "robot_class": robot_class}, headers=api.operator)
+    assert response.status_code == 201, response.text
+    assert response.json()["robot_class"] == robot_class
+    return response.json()["token"]
+
+
+def lease(api, token: str, declared: dict | None = None):
+    return api.client.post("/api/v1/leases", json=declared, headers=api.bearer(token)) if declared else api.lease(token)
+
+
+def test_a_simulator_daemon_holding_a_hardware_robots_token_is_refused_and_measures_nothing(api):
+    hardware = register(api, "rcx-1")
+    api.create_run()
+    before = api.snapshot()
+    refused = lease(api, hardware, SIMULATOR)
+    assert refused.status_code == 403, refused.text
+    assert "registered as hardware, and sim-maze is a simulator" in refused.json()["detail"]
+    assert "--class simulated" in refused.json()["detail"]  # says how to put it right
+    after = api.snapshot()
+    assert after["trials"] == before["trials"] and after["leases"] == before["leases"]
+    assert lease(api, hardware, HARDWARE).status_code == 200  # its own backend is welcome
+
+
+def test_a_hardware_daemon_holding_a_simulated_robots_token_is_refused(api):
+    simulated = register(api, "sim-1", "simulated")
+    api.create_run()
+    refused = lease(api, simulated, HARDWARE)
+    assert refused.status_code == 403 and "registered as simulated, and rcx drives real hardware" in refused.json()["detail"]
+    assert lease(api, simulated, SIMULATOR).status_code == 200
+
+
+def test_a_run_restricted_to_two_robots_never_leases_to_a_third(api):
+    a, b, c = register(api, "a"), register(api, "b"), register(api, "c")
+    run = api.create_run(ga={"population_size": 6, "generations": 2}, robots={"names": ["a", "b"]})
+    assert run["config"]["robots"] == {"robot_class": None, "names": ["a", "b"]}
+    leased_by = []
+    for _ in range(3):
+        assert lease(api, c, HARDWARE).status_code == 204  # trials are queued, none for c
+        for name, token in (("a", a), ("b", b)):
+            granted = lease(api, token, HARDWARE)
+            assert granted.status_code == 200 and granted.json()["run_id"] == run["id"]
+            leased_by.append(name)
+            assert api.result(token, granted.json()["lease_id"], 10.0).status_code == 200
+    assert leased_by == ["a", "b"] * 3
+    robots = api.sql("select distinct r.name from leases l join robots r on r.id = l.robot_id")
+    assert sorted(name for (name,) in robots) == ["a", "b"]
+
+
+def test_a_run_that_requires_hardware_is_never_measured_by_a_simulated_robot(api):
+    simulated, hardware = register(api, "sim-1", "simulated"), register(api, "rcx-1")
+    unrestricted = api.create_run(name="anyone")
+    lab = api.create_run(name="lab only", robots={"robot_class": "hardware"})
+    # The simulated robot takes the unrestricted run's trials, only those.
+    for _ in range(10):
+        granted = lease(api, simulated, SIMULATOR).json()
+        assert granted["run_id"] == unrestricted["id"]
+        api.result(simulated, granted["lease_id"], 1.0)
+    assert lease(api, hardware, HARDWARE).status_code == 200
+    simulated_on_lab = api.sql(
+        "select count(*) from leases l join trials t on t.id = l.trial_id join robots r on r.id = l.robot_id where t.run_id = ? and r.robot_class = 'simulated'",
+        lab["id"],
+    )
+    assert simulated_on_lab == [(0,)]
+
+
+@pytest.mark.parametrize(
+    "robots, fragment",
+    [
+        ({"names": ["ghost"]}, "no robot named 'ghost'"),
+        ({"names": ["fn-1"]}, "fn-1 is a function-nd robot"),
+        ({"names": ["sim-1"], "robot_class": "hardware"}, "sim-1 is simulated, and the run accepts only hardware robots"),
+        ({"names": []}, "robots.names"),
+        ({"robot_class": "quantum"}, "robots.robot_class"),
+    ],
+)
+def test_a_restriction_that_names_the_wrong_robots_is_refused_up_front(api, robots, fragment):
+    register(api, "sim-1", "simulated")
+    register(api, "fn-1", kind="function-nd")
+    response = api.client.post("/api/v1/runs", json={"robots": robots}, headers=api.operator)
+    assert response.status_code == 422 and fragment in response.json()["detail"], response.text
+    assert api.sql("select count(*) from runs") == [(0,)]
+
+
+def test_revoked_and_rotated_tokens_stop_working_at_once(api):
+    old = register(api, "rcx-1")
+    other = register(api, "rcx-2")
+    api.create_run()
+    assert lease(api, old, HARDWARE).status_code == 200
+    rotated = api.client.post("/api/v1/robots/rcx-1/rotate-token", headers=api.operator)
+    assert rotated.status_code == 200
+    new = rotated.json()["token"]
+    assert new != old and lease(api, old, HARDWARE).status_code == 401
+    assert lease(api, new, HARDWARE).status_code == 200
+    revoked = api.client.post("/api/v1/robots/rcx-1/revoke", headers=api.operator)
+    assert revoked.status_code == 200 and revoked.json()["revoked_at"] is not None
+    assert lease(api, new, HARDWARE).status_code == 401
+    again = api.client.post("/api/v1/robots/rcx-1/rotate-token", headers=api.operator)
+    assert again.status_code == 409 and "revoked" in again.json()["detail"]
+    assert lease(api, other, HARDWARE).status_code == 200  # the rest of the fleet is untouched
+    assert api.client.post("/api/v1/robots/nobody/revoke", headers=api.operator).status_code == 404
+
+
+def test_fleet_management_is_for_the_operator_only(api):
+    token = register(api, "rcx-1")
+    for method, path in (("get", "/api/v1/robots"), ("post", "/api/v1/robots/rcx-1/revoke"), ("post", "/api/v1/robots/rcx-1/rotate-token")):
+        assert getattr(api.client, method)(path).status_code == 401, path
+        assert getattr(api.client, method)(path, headers=api.bearer(token)).status_code == 403, path
+        assert getattr(api.client, method)(path, headers=api.bearer("evr_nobody")).status_code == 401, path
+    assert lease(api, token, HARDWARE).status_code in (200, 204)  # none of those changed the robot
+
+
+def test_the_fleet_list_counts_how_each_robots_leases_ended(api):
+    token = register(api, "rcx-1")
+    register(api, "sim-1", "simulated")
+    api.create_run()
+    done = lease(api, token, HARDWARE).json()
+    api.result(token, done["lease_id"], 5.0)
+    failed = lease(api, token, HARDWARE).json()
+    api.failure(token, failed["lease_id"], "bumper stuck")
+    lease(api, token, HARDWARE)
+    api.clock.advance(3600)
+    api.reap()
+    fleet = {r["name"]: r for r in api.client.get("/api/v1/robots", headers=api.operator).json()}
+    assert (fleet["rcx-1"]["trials_done"], fleet["rcx-1"]["trials_failed"], fleet["rcx-1"]["leases_expired"]) == (1, 1, 1)
+    assert fleet["rcx-1"]["robot_class"] == "hardware" and fleet["sim-1"]["robot_class"] == "simulated"
+    assert fleet["sim-1"]["last_seen_at"] is None
+
+
+def test_a_daemon_that_declares_nothing_is_still_served(api):
+    """Daemons from before issue 14 send no declaration; they keep working (the class cannot be checked for them)."""
+    token = register(api, "rcx-1")
+    api.create_run()
+    assert api.lease(token).status_code == 200
+
+
+def test_revoking_a_robot_does_not_stall_a_run_waiting_for_its_calibration_trial(api):
+    """Review: a reference trial pinned to a revoked robot stayed queued for good, and a steady-state run,
+    counting it as out, bred nothing more while it waited."""
+    from test_fsm_runs import KIND as FSM_KIND, reference_fsm
+
+    a, b = register(api, "a", kind=FSM_KIND), register(api, "b", kind=FSM_KIND)
+    noise = {"reference_genome": reference_fsm(), "calibrate_every": 1, "report": "single-trial", "estimate": "mean"}
+    run = api.create_run(optimizer="steady-state", robot_kind=FSM_KIND, seed=1, steady_state={"population_size": 2, "max_evaluations": 6}, noise=noise)
+    first = lease(api, a, HARDWARE).json()
+    assert api.result(a, first["lease_id"], 1.0).status_code == 200
+    assert api.client.post("/api/v1/robots/a/revoke", headers=api.operator).status_code == 200
+    for _ in range(200):
+        granted = lease(api, b, HARDWARE)
+        if granted.status_code == 204:
+            break
+        assert api.result(b, granted.json()["lease_id"], 2.0).status_code == 200
+    assert api.run(run["id"])["state"] == "completed"
+    assert api.sql("select count(*) from trials where pinned_robot_id is not null and state = 'queued'") == [(0,)]
