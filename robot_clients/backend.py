@@ -43,6 +43,10 @@ class TrialSpec:
 class TrialOutcome:
     fitness: float
     raw: dict[str, Any] = field(default_factory=dict)
+    # The robot's supply before and after the trial, where the backend can
+    # read it: stored with the trial (battery drift changes fitness).
+    battery_start_v: float | None = None
+    battery_end_v: float | None = None
 
 
 class TrialFailed(Exception):
@@ -82,6 +86,10 @@ class RobotBackend(abc.ABC):
     @abc.abstractmethod
     def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
         """Run one timed trial.  Call ``progress`` now and then; stop early when ``abort`` is set."""
+
+    def firmware(self) -> str | None:
+        """What runs on the robot, as the backend knows it once connected (the RCX's bridge); stored with every trial."""
+        return None
 
     def close(self) -> None:
         """Release the link.  Safe to call more than once."""

@@ -11,15 +11,23 @@ from __future__ import annotations
 
 import logging
 import random
+import socket
 import sys
 import threading
 from dataclasses import dataclass
+from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, Callable
 
 from robot_clients.backend import RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialSpec
 from robot_clients.outbox import Outbox, PendingReport
 from robot_clients.server_client import ServerClient, ServerRejected, ServerUnavailable
+
+try:  # the installed distribution's version, as evohil --version prints it
+    CLIENT_VERSION = version("evohil")
+except PackageNotFoundError:
+    CLIENT_VERSION = "0.0.0+unknown"
+HOST = socket.gethostname()
 
 log = logging.getLogger("evohil.robot")
 
@@ -196,9 +204,12 @@ class RobotDaemon:
         return self.stats
 
     def _declaration(self) -> dict[str, Any]:
-        declared: dict[str, Any] = {"backend": self.backend.name}
+        """What measures, sent with every lease request and stored with the trial (issue 14's provenance)."""
+        declared: dict[str, Any] = {"backend": self.backend.name, "backend_version": CLIENT_VERSION, "host": HOST[:255]}
         if self.backend.simulated is not None:
             declared["simulated"] = self.backend.simulated
+        if (firmware := self.backend.firmware()) is not None:
+            declared["firmware"] = firmware[:128]
         return declared
 
     def _reconnect(self) -> bool:
@@ -258,7 +269,9 @@ class RobotDaemon:
                 self._robot_lost = isinstance(exc, RobotLost)
             else:
                 # On disk before the first post: from here on the result cannot be lost.
-                report = self.outbox.put(trial.lease_id, "result", {"fitness": outcome.fitness, "raw": outcome.raw})
+                body = {"fitness": outcome.fitness, "raw": outcome.raw}
+                body.update({k: v for k, v in (("battery_start_v", outcome.battery_start_v), ("battery_end_v", outcome.battery_end_v)) if v is not None})
+                report = self.outbox.put(trial.lease_id, "result", body)
             finally:
                 self.display.finish()
         self.stats.trials_run += 1
@@ -289,7 +302,7 @@ class RobotDaemon:
         while True:
             try:
                 if report.kind == "result":
-                    ack = self.client.post_result(report.lease_id, report.body["fitness"], report.body.get("raw", {}))
+                    ack = self.client.post_result(report.lease_id, report.body)
                     self.stats.results_delivered += 1
                     log.info("lease %d: fitness %g recorded%s", report.lease_id, ack["fitness"], " (late)" if ack.get("late") else "")
                 else:

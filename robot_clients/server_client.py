@@ -81,8 +81,9 @@ class ServerClient:
     def heartbeat(self, lease_id: int, progress: dict[str, Any] | None) -> dict[str, Any]:
         return self._post(f"/api/v1/leases/{lease_id}/heartbeat", {"progress": progress}).json()
 
-    def post_result(self, lease_id: int, fitness: float, raw: dict[str, Any]) -> dict[str, Any]:
-        return self._post(f"/api/v1/leases/{lease_id}/result", {"fitness": fitness, "raw": raw}).json()
+    def post_result(self, lease_id: int, body: dict[str, Any]) -> dict[str, Any]:
+        """``body``: fitness, raw, and where the backend read them, battery_start_v and battery_end_v."""
+        return self._post(f"/api/v1/leases/{lease_id}/result", body).json()
 
     def post_failure(self, lease_id: int, reason: str) -> dict[str, Any]:
         return self._post(f"/api/v1/leases/{lease_id}/failure", {"reason": reason}).json()

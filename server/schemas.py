@@ -385,6 +385,9 @@ class LeaseRequest(_Strict):
 
     backend: str | None = Field(None, max_length=64, pattern=r"^[A-Za-z0-9._-]+$", description="the backend's name, e.g. rcx or sim-maze")
     simulated: Annotated[bool, Strict()] | None = Field(None, description="whether the backend is a simulator; refused (403) when the robot's class says otherwise")
+    backend_version: Text | None = Field(None, max_length=64, description="the daemon's version (evohil's)")
+    host: Text | None = Field(None, max_length=255, description="the lab PC the daemon runs on")
+    firmware: Text | None = Field(None, max_length=128, description="what runs on the robot, e.g. the RCX's NQC bridge and its source's digest")
 
 
 class TrialInFlight(BaseModel):
@@ -403,6 +406,30 @@ class TrialInFlight(BaseModel):
     lease_deadline: dt.datetime
     elapsed_s: float | None = Field(None, description="trial seconds done, as the robot last reported")
     progress: dict[str, Any] | None = Field(None, description="the robot's last heartbeated progress, as sent")
+
+
+class TrialRecord(BaseModel):
+    """One attempt at a trial, with where its number came from: a run's audit log (issue 14)."""
+
+    lease_id: int
+    trial_id: int
+    individual_id: int
+    generation: int
+    index: int
+    attempt: int
+    outcome: Literal["active", "completed", "failed", "expired"] = Field(description="completed: a result; failed: the robot reported a failure; expired: it went silent")
+    fitness: float | None = Field(description="the measured fitness, on the attempt that produced it")
+    robot: str
+    robot_class: RobotClassName
+    backend: str | None = Field(description="as the daemon declared it; null for daemons from before issue 14")
+    backend_version: str | None
+    firmware: str | None
+    daemon_host: str | None
+    battery_start_v: float | None
+    battery_end_v: float | None
+    granted_at: dt.datetime
+    ended_at: dt.datetime | None
+    served_by: str | None = Field(description="the server that granted the lease or took its last heartbeat")
 
 
 class RobotView(BaseModel):
@@ -499,7 +526,12 @@ def _fitness_ranges() -> str:
     return "; ".join(ranges)
 
 
+Volts = Annotated[Number, Field(ge=0, le=1000, allow_inf_nan=False)]
+
+
 class TrialResult(_Strict):
+    battery_start_v: Volts | None = Field(None, description="the robot's supply before the trial, where the backend reads it")
+    battery_end_v: Volts | None = Field(None, description="and after it")
     fitness: Number = Field(
         allow_inf_nan=False,
         description="a JSON number (a string or a boolean is refused) in the run's kind's range, else 422. With the kinds' default options: "

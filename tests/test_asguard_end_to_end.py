@@ -82,3 +82,6 @@ def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_
         assert fitness == pytest.approx(expected.distance_m, abs=0.0011)  # one 2 mm step of TRIAL_RESULT
         report = from_json(raw)
         assert report["backend"] == "asguard-can" and report["telemetry_vertical_deviation_mm"] is not None
+    # Issue 14: each measured attempt names its backend, and the board's battery from its heartbeats at the trial's start and end.
+    provenance = sql(server.database_url, "select backend, battery_start_v, battery_end_v from leases where state = 'completed'")
+    assert len(provenance) == 12 and all(backend == "asguard-can" and 0 < end <= start for backend, start, end in provenance), provenance

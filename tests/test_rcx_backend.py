@@ -189,7 +189,13 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
         ).fetchall()
         failures = [r for (r,) in con.execute("select detail from trial_events where event = 'robot-failure'")]
         raws = [r for (r,) in con.execute("select raw_result from trials where state = 'done'")]
+        provenance = con.execute("select backend, firmware, battery_start_v, battery_end_v from leases where state = 'completed'").fetchall()
     assert len(per_individual) == 8 and all(n == 1 for _, n in per_individual)
+    # Issue 14: every measured attempt says it was the rcx backend, which bridge, and the brick's battery around it.
+    assert len(provenance) == 8
+    for backend, firmware, battery_start, battery_end in provenance:
+        assert backend == "rcx" and firmware.startswith("NQC bridge v") and "bridge.nqc sha256:" in firmware
+        assert 5.0 < battery_end <= battery_start < 10.0
     assert any("reset" in f for f in failures), f"the injected reset failed a trial cleanly: {failures}"
     results = [json.loads(raw) for raw in raws]
     assert all(r["bridge_status"] == "OK" for r in results)

@@ -248,3 +248,19 @@ def test_a_simulator_daemon_with_a_hardware_robots_token_stops_at_its_first_leas
         daemon.run(exit_when_idle=True)
     assert daemon.stats.trials_run == 0
     assert op.run(run["id"])["trials"]["leased"] == 0 and op.run(run["id"])["real_trials"] == 0
+
+
+def test_the_daemon_declares_what_measured_and_the_run_lists_it(live_server, tmp_path):
+    """Issue 14's provenance: backend, version and host with every lease, through the real daemon and server."""
+    import socket
+
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"ga": {"population_size": 4, "generations": 1}})
+    make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+    with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}) as http:
+        records = http.get(f"/api/v1/runs/{run['id']}/trials").json()
+    assert len(records) == 4 and {r["outcome"] for r in records} == {"completed"}
+    assert {(r["robot"], r["robot_class"], r["backend"], r["daemon_host"]) for r in records} == {("sim-1", "simulated", "sim-maze", socket.gethostname())}
+    assert all(r["backend_version"] for r in records)
+    assert all(r["firmware"] is None and r["battery_start_v"] is None for r in records)  # a simulator has neither

@@ -171,3 +171,38 @@ def test_revoking_a_robot_does_not_stall_a_run_waiting_for_its_calibration_trial
         assert api.result(b, granted.json()["lease_id"], 2.0).status_code == 200
     assert api.run(run["id"])["state"] == "completed"
     assert api.sql("select count(*) from trials where pinned_robot_id is not null and state = 'queued'") == [(0,)]
+
+
+def test_every_attempt_is_listed_with_its_provenance(api):
+    token = register(api, "rcx-1")
+    run = api.create_run(ga={"population_size": 4, "generations": 1})
+    declared = {**HARDWARE, "backend_version": "0.1.0", "host": "lab-pc-3", "firmware": "NQC bridge v3, bridge.nqc sha256:0123456789abcdef"}
+    measured = lease(api, token, declared).json()
+    result = {"fitness": 42.0, "raw": {}, "battery_start_v": 8.1, "battery_end_v": 7.9}
+    assert api.client.post(f"/api/v1/leases/{measured['lease_id']}/result", json=result, headers=api.bearer(token)).status_code == 200
+    failed = lease(api, token, declared).json()
+    api.failure(token, failed["lease_id"], "cable pulled")
+    old_daemon = api.lease(token).json()  # declares nothing
+    records = api.client.get(f"/api/v1/runs/{run['id']}/trials", headers=api.operator).json()
+    assert [r["lease_id"] for r in records] == [measured["lease_id"], failed["lease_id"], old_daemon["lease_id"]]
+    first = records[0]
+    assert (first["outcome"], first["fitness"], first["robot"], first["robot_class"]) == ("completed", 42.0, "rcx-1", "hardware")
+    assert (first["backend"], first["backend_version"], first["daemon_host"], first["firmware"]) == ("rcx", "0.1.0", "lab-pc-3", declared["firmware"])
+    assert (first["battery_start_v"], first["battery_end_v"]) == (8.1, 7.9) and first["ended_at"] is not None
+    assert (records[1]["outcome"], records[1]["fitness"], records[1]["backend"]) == ("failed", None, "rcx")
+    assert (records[2]["outcome"], records[2]["backend"], records[2]["battery_start_v"]) == ("active", None, None)
+    # A page at a time, as the individuals are.
+    page = api.client.get(f"/api/v1/runs/{run['id']}/trials?limit=2", headers=api.operator)
+    assert [r["lease_id"] for r in page.json()] == [measured["lease_id"], failed["lease_id"]] and 'rel="next"' in page.headers["link"]
+    assert api.client.get(f"/api/v1/runs/{run['id']}/trials", headers=api.bearer(token)).status_code == 403
+
+
+@pytest.mark.parametrize("battery", [-1.0, 1e9, "8.1", True])
+def test_a_battery_reading_that_is_not_a_voltage_is_refused(api, battery):
+    token = register(api, "rcx-1")
+    api.create_run()
+    granted = lease(api, token, HARDWARE).json()
+    before = api.snapshot()
+    response = api.client.post(f"/api/v1/leases/{granted['lease_id']}/result", json={"fitness": 1.0, "battery_start_v": battery}, headers=api.bearer(token))
+    assert response.status_code == 422 and "battery_start_v" in response.json()["detail"]
+    assert api.snapshot() == before

@@ -57,6 +57,7 @@ class TrialFrames:
     undecodable_frames: int = 0
     seconds: float = 0.0  # wall time from TRIAL_START to TRIAL_RESULT
     sim_truth: SimTruth | None = None  # an emulated board's ground truth; a real board sends none
+    first_status: BoardStatus | None = None  # the first heartbeat of the trial: its battery at the start
 
 
 class BoardClient:
@@ -130,7 +131,7 @@ class BoardClient:
         low = contract.trial_id_low(trial_id)
         telemetry: list[ImuTelemetry] = []
         sim_truth: SimTruth | None = None
-        last_status: BoardStatus | None = None
+        first_status = last_status = None
         statuses = undecodable = 0
         last_heartbeat = started  # only the board's own heartbeat counts: other nodes may go on talking when it dies
         while True:
@@ -158,6 +159,7 @@ class BoardClient:
                 last_heartbeat = self._clock()
                 statuses += 1
                 last_status = message
+                first_status = first_status or message
                 if message.trial_id_low == low:  # a heartbeat queued before this trial still shows the last one's fault
                     _check_faults(message, trial_id)
                 if on_status is not None:
@@ -170,7 +172,7 @@ class BoardClient:
                 # FALLEN is a measurement of the gait (the same gait falls again), not a fault to retry.
                 if message.status not in (TrialStatus.OK, TrialStatus.FALLEN):
                     raise BoardEndedTrial(f"the board ended CAN trial id {trial_id} with status {message.status.name}")
-                return TrialFrames(message, telemetry, last_status, statuses, undecodable, self._clock() - started, sim_truth)
+                return TrialFrames(message, telemetry, last_status, statuses, undecodable, self._clock() - started, sim_truth, first_status)
 
     def _abort(self, trial_id: int) -> None:
         """TRIAL_ABORT, then wait a moment for the board's ABORTED result: the next TRIAL_START must find it idle."""

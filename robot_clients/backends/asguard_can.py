@@ -119,7 +119,13 @@ class AsguardCanBackend(RobotBackend):
         if contract.is_at_limit(frames.result, fitness_key):
             # The frame clipped the measurement: the gait did at least this well, or this badly, but not this.
             raise TrialFailed(f"the board's {fitness_key} {raw[fitness_key]} is at the CAN signal's limit: the true value is not known")
-        return TrialOutcome(fitness=raw[fitness_key], raw=raw)
+        first, last = frames.first_status, frames.last_status
+        return TrialOutcome(
+            fitness=raw[fitness_key],
+            raw=raw,
+            battery_start_v=round(first.battery_v, 3) if first else None,
+            battery_end_v=round(last.battery_v, 3) if last else None,
+        )
 
     def _raw_report(self, frames: TrialFrames, gait: asguard_gait.Gait, trial_seconds: float) -> dict[str, Any]:
         raw: dict[str, Any] = {

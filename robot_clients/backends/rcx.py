@@ -23,6 +23,7 @@ layer raises instead of returning it.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import shutil
 import subprocess
 import tempfile
@@ -144,6 +145,11 @@ class RcxBackend(RobotBackend):
                 raise BridgeNotInstalled(f"the bridge does not start on {self.port}; run `evohil robot flash --port {self.port}`")
             time.sleep(0.05)
 
+    def firmware(self) -> str | None:
+        # connect() checked that the brick runs this version; the digest names the source it was built from.
+        digest = hashlib.sha256(BRIDGE_SOURCE.read_bytes()).hexdigest()[:16]
+        return f"NQC bridge v{self.bridge.version}, bridge.nqc sha256:{digest}"
+
     def close(self) -> None:
         if self._link is not None:
             self._link.close()
@@ -196,6 +202,8 @@ class RcxBackend(RobotBackend):
         progress(trial.trial_seconds, {"rotation_count": rotation})
         return TrialOutcome(
             fitness=float(rotation),
+            battery_start_v=battery_before / 1000,
+            battery_end_v=battery_after / 1000,
             raw={
                 "backend": self.name,
                 "rotation_count": rotation,

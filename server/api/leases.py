@@ -42,7 +42,7 @@ def lease_trial(
         robot = authenticated_robot(session, token, now)
         if declared is not None:
             check_backend_class(robot, declared)
-        leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name)
+        leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name, declared=declared)
     if leased is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
     rk = leased.run_kind  # decoding needs no transaction: the write lock is already free

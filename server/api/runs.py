@@ -64,6 +64,7 @@ def generations(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.G
 # and a Link header names the next page while there is one.  A 10,000
 # individual generation was one 14.5 MB response.
 PAGE_DEFAULT, PAGE_MAX = 500, 1000
+NEXT_PAGE = {"Link": {"description": 'the next page, `<URL>; rel="next"`, while there is one', "schema": {"type": "string"}}}
 
 
 @router.get(
@@ -74,12 +75,7 @@ PAGE_DEFAULT, PAGE_MAX = 500, 1000
         **ON_A_RUN,
         200: {
             "links": {"individual": {"operationId": "individual", "parameters": {"run_id": "$request.path.run_id", "individual_id": "$response.body#/0/id"}}},
-            "headers": {
-                "Link": {
-                    "description": 'the next page, `<URL>; rel="next"`, while there is one',
-                    "schema": {"type": "string"},
-                }
-            }
+            "headers": NEXT_PAGE,
         }
     },
 )
@@ -95,8 +91,33 @@ def individuals(
     with db.read() as session:
         page, more = views.generation_individuals(session, run_id, generation, limit=limit, after_index=cursor)
     if more:
-        following = request.url.include_query_params(limit=limit, cursor=page[-1].index)
-        response.headers["Link"] = f'<{following}>; rel="next"'
+        _link_next(request, response, limit, page[-1].index)
+    return page
+
+
+def _link_next(request: Request, response: Response, limit: int, cursor: int) -> None:
+    following = request.url.include_query_params(limit=limit, cursor=cursor)
+    response.headers["Link"] = f'<{following}>; rel="next"'
+
+
+@router.get(
+    "/{run_id}/trials",
+    response_model=list[schemas.TrialRecord],
+    summary="Every attempt at the run's trials, in the order leased, with its provenance: robot, backend, firmware, host, battery, times",
+    responses={**ON_A_RUN, 200: {"headers": NEXT_PAGE}},
+)
+def trials(
+    request: Request,
+    response: Response,
+    run_id: RunId,
+    limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"attempts a page, at most {PAGE_MAX}"),
+    cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the lease id a page starts after (from the Link header)"),
+    db: Database = Depends(get_db),
+) -> list[schemas.TrialRecord]:
+    with db.read() as session:
+        page, more = views.trial_records(session, run_id, limit=limit, after_lease_id=cursor)
+    if more:
+        _link_next(request, response, limit, page[-1].lease_id)
     return page
 
 

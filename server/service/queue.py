@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from sqlalchemy import BindParameter, bindparam, exists, false, insert, or_, select, text, update
 from sqlalchemy.orm import Session
 
-from server.schemas import TrialResult
+from server.schemas import LeaseRequest, TrialResult
 from server.store.db import SERVER_NAME_PREFIX
 from server.service import runs as run_service
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
@@ -146,6 +146,8 @@ _CLAIM = (
     .returning(_TRIALS.c.id, _TRIALS.c.run_id, _TRIALS.c.individual_id, _TRIALS.c.attempt, _TRIALS.c.trial_seconds, _TRIALS.c.trial_seed)
 )
 _NEW_LEASE = insert(_LEASES).returning(_LEASES.c.id)
+# The lease's provenance columns, and the fields of the daemon's declaration they hold.
+_DECLARED = (("backend", "backend"), ("backend_version", "backend_version"), ("firmware", "firmware"), ("daemon_host", "host"))
 _NEW_EVENT = insert(_EVENTS)
 _WHAT_TO_RUN = (
     select(_RUNS.c.robot_kind, _RUNS.c.config, _INDIVIDUALS.c.genome)
@@ -179,8 +181,13 @@ _LEASE_TRIAL_INDIVIDUAL = (
 )
 
 
-def lease_next_trial(session: Session, robot: RobotIdentity, policy: QueuePolicy, now: dt.datetime, served_by: str | None = None) -> LeasedTrial | None:
-    """The next trial for this robot, leased to it; ``served_by`` is this server's name (``Settings.server_name``)."""
+def lease_next_trial(
+    session: Session, robot: RobotIdentity, policy: QueuePolicy, now: dt.datetime, served_by: str | None = None, declared: LeaseRequest | None = None
+) -> LeasedTrial | None:
+    """The next trial for this robot, leased to it; ``served_by`` is this server's name (``Settings.server_name``).
+
+    ``declared`` is what the daemon said measures: stored with the lease.
+    """
     # Leasing also reaps, so a queue keeps moving between reaper passes; the
     # indexed probe keeps that to one cheap query when nothing has expired.
     if session.execute(_ANY_LEASE_EXPIRED, {"p_now": now}).first():
@@ -201,6 +208,7 @@ def lease_next_trial(session: Session, robot: RobotIdentity, policy: QueuePolicy
             "granted_at": now,
             "deadline": deadline,
             "served_by": served_by,
+            **{column: getattr(declared, field, None) for column, field in _DECLARED},
         },
     ).scalar_one()
     session.execute(
@@ -314,6 +322,7 @@ def record_result(session: Session, robot: RobotIdentity, lease_id: int, result:
     lease.state = lease.state.check_transition(LeaseState.COMPLETED)
     lease.result_digest = digest
     lease.ended_at = now
+    lease.battery_start_v, lease.battery_end_v = result.battery_start_v, result.battery_end_v
     trial.state = trial.state.check_transition(TrialState.DONE)
     trial.fitness = result.fitness
     trial.raw_result = _raw_to_keep(session, run, individual, result)

@@ -319,6 +319,46 @@ def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFligh
     return in_flight
 
 
+def trial_records(session: Session, run_id: int, limit: int, after_lease_id: int | None = None) -> tuple[list[schemas.TrialRecord], bool]:
+    """A page of the run's leases in the order granted, with their provenance; and whether more follow."""
+    get_run(session, run_id)
+    query = (
+        select(Lease, Trial, Individual, Robot)
+        .join(Trial, Trial.id == Lease.trial_id)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .join(Robot, Robot.id == Lease.robot_id)
+        .where(Trial.run_id == run_id)
+    )
+    if after_lease_id is not None:
+        query = query.where(Lease.id > after_lease_id)
+    rows = session.execute(query.order_by(Lease.id).limit(limit + 1)).all()
+    records = [
+        schemas.TrialRecord(
+            lease_id=lease.id,
+            trial_id=trial.id,
+            individual_id=individual.id,
+            generation=individual.generation,
+            index=individual.index_in_generation,
+            attempt=lease.attempt,
+            outcome=lease.state.value,
+            fitness=trial.fitness if lease.state == LeaseState.COMPLETED else None,
+            robot=robot.name,
+            robot_class=robot.robot_class.value,
+            backend=lease.backend,
+            backend_version=lease.backend_version,
+            firmware=lease.firmware,
+            daemon_host=lease.daemon_host,
+            battery_start_v=lease.battery_start_v,
+            battery_end_v=lease.battery_end_v,
+            granted_at=lease.granted_at,
+            ended_at=lease.ended_at,
+            served_by=lease.served_by,
+        )
+        for lease, trial, individual, robot in rows[:limit]
+    ]
+    return records, len(rows) > limit
+
+
 def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int]) -> schemas.RobotView:
     return schemas.RobotView(
         id=robot.id,

@@ -208,6 +208,14 @@ class Lease(Base):
     deadline: Mapped[dt.datetime] = mapped_column(UTCDateTime())
     last_heartbeat_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     progress: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
+    # Provenance (issue 14): what measured, as the daemon declared it with
+    # its lease request, and the robot's battery as its result reported it.
+    backend: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    backend_version: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    firmware: Mapped[str | None] = mapped_column(String(128), nullable=True)
+    daemon_host: Mapped[str | None] = mapped_column(String(255), nullable=True)
+    battery_start_v: Mapped[float | None] = mapped_column(Float, nullable=True)
+    battery_end_v: Mapped[float | None] = mapped_column(Float, nullable=True)
     ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     # sha256 of the canonical result body, so a repeated post is recognised.
     result_digest: Mapped[str | None] = mapped_column(String(64), nullable=True)
