@@ -40,7 +40,10 @@ class OperatorClient:
         return self._call("GET", "/healthz")
 
     def register_robot(self, name: str, kind: str, robot_class: str = "hardware") -> dict:
-        return self._call("POST", "/api/v1/robots", {"name": name, "kind": kind, "robot_class": robot_class})
+        body = {"name": name, "kind": kind}
+        if robot_class != "hardware":  # the default is left out: a server from before robot classes refuses the field
+            body["robot_class"] = robot_class
+        return self._call("POST", "/api/v1/robots", body)
 
     def list_robots(self) -> list[dict]:
         return self._call("GET", "/api/v1/robots")
