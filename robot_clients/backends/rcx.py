@@ -97,6 +97,8 @@ class RcxBackend(RobotBackend):
         self.poll_seconds = float(poll_seconds)
         self.tries = int(tries)
         self.bridge: BridgeMap = load_bridge_map()
+        # Once, not per lease request: the bridge source does not change under a running daemon.
+        self._bridge_digest = hashlib.sha256(BRIDGE_SOURCE.read_bytes()).hexdigest()[:16]
         self._link: RcxLink | None = None
         self._rcx: Rcx | None = None
         self._tag = int(time.time()) % 20000  # tags differ across daemon restarts too
@@ -147,8 +149,7 @@ class RcxBackend(RobotBackend):
 
     def firmware(self) -> str | None:
         # connect() checked that the brick runs this version; the digest names the source it was built from.
-        digest = hashlib.sha256(BRIDGE_SOURCE.read_bytes()).hexdigest()[:16]
-        return f"NQC bridge v{self.bridge.version}, bridge.nqc sha256:{digest}"
+        return f"NQC bridge v{self.bridge.version}, bridge.nqc sha256:{self._bridge_digest}"
 
     def close(self) -> None:
         if self._link is not None:
