@@ -116,7 +116,7 @@ def cmd_robot_list(args: argparse.Namespace) -> int:
     print(f"{'name':<20} {'class':<10} {'kind':<18} {'last seen (UTC)':<20} {'done':>5} {'failed':>6} {'expired':>7}")
     for robot in robots:
         seen = (robot["last_seen_at"] or "never")[:19].replace("T", " ")
-        state = "  revoked" if robot["revoked_at"] else ""
+        state = "  revoked" if robot["revoked_at"] else f"  driven from {robot['session_host']}" if robot.get("session_host") else ""
         print(f"{robot['name']:<20} {robot['robot_class']:<10} {robot['kind']:<18} {seen:<20} {robot['trials_done']:>5} {robot['trials_failed']:>6} {robot['leases_expired']:>7}{state}")
     return 0
 

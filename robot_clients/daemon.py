@@ -22,6 +22,7 @@ from typing import Any, Callable
 from robot_clients.backend import RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialSpec
 from robot_clients.outbox import Outbox, PendingReport
 from robot_clients.server_client import ServerClient, ServerRejected, ServerUnavailable
+from robot_clients.session import DaemonSession, SessionInUse
 
 try:  # the installed distribution's version, as evohil --version prints it
     CLIENT_VERSION = version("evohil")
@@ -167,10 +168,22 @@ class RobotDaemon:
         self._abort_requested = False
         self._robot_lost = False  # set by a RobotLost trial: reconnect before the next lease
         self.stats = DaemonStats()
+        self.session = DaemonSession(outbox.directory)
 
     # ---- main loop -------------------------------------------------------------------
 
     def run(self, max_trials: int | None = None, exit_when_idle: bool = False) -> DaemonStats:
+        try:  # before the robot's port is opened: a second daemon must not touch it
+            self.session.claim()
+        except SessionInUse as exc:
+            raise FatalDaemonError(str(exc)) from exc
+        try:
+            return self._run(max_trials, exit_when_idle)
+        finally:
+            self._end_session()
+            self.session.release()
+
+    def _run(self, max_trials: int | None, exit_when_idle: bool) -> DaemonStats:
         try:
             info = self.backend.connect()
         except Exception as exc:  # no port, no brick, no bridge: the operator must act
@@ -192,6 +205,8 @@ class RobotDaemon:
                 except ServerRejected as exc:
                     if exc.status_code in (401, 403):
                         raise FatalDaemonError(f"server refuses this robot: {exc}") from exc
+                    if exc.status_code == 409:  # another daemon drives this robot
+                        raise FatalDaemonError(f"server refuses this daemon: {exc.detail}") from exc
                     self._wait_after_trouble(f"lease request refused: {exc}")
                     continue
                 self.backoff.reset()
@@ -203,9 +218,20 @@ class RobotDaemon:
                 self.run_leased_trial(lease)
         return self.stats
 
+    def _end_session(self) -> None:
+        """Free the robot for another daemon now, not a lease period from now (best effort: it lapses anyway)."""
+        if self.session.session_id is None:
+            return
+        try:
+            self.client.end_session(self.session.session_id)
+        except (ServerUnavailable, ServerRejected) as exc:
+            log.warning("could not end this daemon's session on the server (%s); it lapses a lease period after the last request", exc)
+
     def _declaration(self) -> dict[str, Any]:
         """What measures, sent with every lease request and stored with the trial (issue 14's provenance)."""
         declared: dict[str, Any] = {"backend": self.backend.name, "backend_version": CLIENT_VERSION, "host": HOST[:255]}
+        if self.session.session_id is not None:
+            declared["session"] = self.session.session_id
         if self.backend.simulated is not None:
             declared["simulated"] = self.backend.simulated
         if (firmware := self.backend.firmware()) is not None:

@@ -59,8 +59,11 @@ class ServerClient:
         self._http.close()
 
     def _post(self, path: str, body: dict[str, Any] | None = None) -> httpx.Response:
+        return self._send("POST", path, body if body is not None else {})
+
+    def _send(self, method: str, path: str, body: dict[str, Any] | None = None) -> httpx.Response:
         try:
-            response = self._http.post(path, json=body if body is not None else {})
+            response = self._http.request(method, path, json=body)
         except httpx.TransportError as exc:  # connect errors, resets, timeouts
             raise ServerUnavailable(unreachable_message(self.base_url, exc)) from exc
         if response.status_code >= 500 or response.status_code == 429:
@@ -87,3 +90,7 @@ class ServerClient:
 
     def post_failure(self, lease_id: int, reason: str) -> dict[str, Any]:
         return self._post(f"/api/v1/leases/{lease_id}/failure", {"reason": reason}).json()
+
+    def end_session(self, session_id: str) -> None:
+        """Free the robot for another daemon at once (the daemon is shutting down)."""
+        self._send("DELETE", f"/api/v1/sessions/{session_id}")

@@ -109,7 +109,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
 
     def robot_refusal(request: Request) -> Exception | None:
         # A robot endpoint checks its token after validation (in its own transaction).
-        return robot_request_refusal(request) if request.url.path.startswith(leases.router.prefix) else None
+        robot_paths = (leases.router.prefix, leases.sessions.prefix)
+        return robot_request_refusal(request) if request.url.path.startswith(robot_paths) else None
 
     install_error_handlers(app, robot_refusal)
 
@@ -167,4 +168,5 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     app.include_router(runs.router)
     app.include_router(robots.router)
     app.include_router(leases.router)
+    app.include_router(leases.sessions)
     return app

@@ -380,6 +380,9 @@ class RobotTokenRotated(BaseModel):
     token: str = Field(description="the robot's new token, shown once; the old one no longer works")
 
 
+SESSION_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"
+
+
 class LeaseRequest(_Strict):
     """What the daemon asking runs its trials with (robot_clients sends it); every field optional for older daemons."""
 
@@ -388,6 +391,12 @@ class LeaseRequest(_Strict):
     backend_version: Text | None = Field(None, max_length=64, description="the daemon's version (evohil's)")
     host: Text | None = Field(None, max_length=255, description="the lab PC the daemon runs on")
     firmware: Text | None = Field(None, max_length=128, description="what runs on the robot, e.g. the RCX's NQC bridge and its source's digest")
+    session: str | None = Field(
+        None,
+        pattern=SESSION_ID_PATTERN,
+        description="the daemon's session id: a robot serves one session at a time, and another daemon's session gets 409 until this one ends "
+        "(DELETE /api/v1/sessions/{session_id}) or goes a lease period without a request or a lease in flight",
+    )
 
 
 class TrialInFlight(BaseModel):
@@ -443,6 +452,11 @@ class RobotView(BaseModel):
     trials_done: int = Field(0, description="leases it ended with a result")
     trials_failed: int = Field(0, description="leases it ended with a failure it reported")
     leases_expired: int = Field(0, description="leases it let expire (went silent)")
+    session_host: str | None = Field(None, description="the host of the daemon session that drives it, if one does (or did, until it lapses)")
+    session_started_at: dt.datetime | None = None
+    session_expires_at: dt.datetime | None = Field(
+        None, description="when the session lapses unless its daemon asks again; a lease in flight holds it beyond that"
+    )
 
 
 # ---- leases ---------------------------------------------------------------------------

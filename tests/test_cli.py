@@ -155,3 +155,24 @@ def test_a_robot_registered_with_a_token_file_runs_from_it_and_registering_again
     robots = httpx.get(f"{live_server.url}/api/v1/robots", headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}).json()
     assert [r["name"] for r in robots] == ["sim-9"]
     assert OperatorClient(live_server.url, OPERATOR_TOKEN).list_runs()[-1]["real_trials"] == 2
+
+
+def test_robot_list_revoke_and_rotate_token_through_the_cli(live_server):
+    server = ("--server", live_server.url)
+    token = evohil("robot", "register", "rcx-1", *server).stdout.strip().split()[-1]
+    evohil("robot", "register", "sim-1", "--class", "simulated", *server)
+    with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {token}"}) as robot:
+        assert robot.post("/api/v1/leases", json={"backend": "rcx", "session": "cli-test-session", "host": "lab-pc-7"}).status_code == 204
+    listed = evohil("robot", "list", *server)
+    assert listed.returncode == 0, listed.stderr
+    rows = {line.split()[0]: line for line in listed.stdout.splitlines()[1:]}
+    assert rows["rcx-1"].split()[1:3] == ["hardware", "rcx-wallfollower"] and rows["rcx-1"].endswith("driven from lab-pc-7")
+    assert rows["sim-1"].split()[1] == "simulated" and "never" in rows["sim-1"]
+    rotated = evohil("robot", "rotate-token", "rcx-1", *server)
+    assert rotated.returncode == 0 and "the old one no longer works" in rotated.stdout
+    new_token = rotated.stdout.strip().split()[-1]
+    assert new_token.startswith("evr_") and new_token != token
+    assert evohil("robot", "revoke", "rcx-1", *server).stdout.strip() == "robot rcx-1 revoked: its token no longer works"
+    assert evohil("robot", "list", *server).stdout.splitlines()[1].endswith("revoked")
+    again = evohil("robot", "rotate-token", "rcx-1", *server)
+    assert again.returncode != 0 and "revoked" in again.stderr and "Traceback" not in again.stderr

@@ -264,3 +264,32 @@ def test_the_daemon_declares_what_measured_and_the_run_lists_it(live_server, tmp
     assert {(r["robot"], r["robot_class"], r["backend"], r["daemon_host"]) for r in records} == {("sim-1", "simulated", "sim-maze", socket.gethostname())}
     assert all(r["backend_version"] for r in records)
     assert all(r["firmware"] is None and r["battery_start_v"] is None for r in records)  # a simulator has neither
+
+
+def test_a_second_daemon_for_one_robot_is_refused_and_may_start_once_the_first_has_stopped(live_server, tmp_path):
+    from robot_clients.daemon import FatalDaemonError
+
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    op.create_run({"ga": {"population_size": 2, "generations": 50}, "noise": "off"})
+    first = make_daemon(live_server.url, token, tmp_path / "first", realtime_factor=20)
+    runner = threading.Thread(target=first.run)
+    runner.start()
+    try:
+        for _ in range(500):  # until the first daemon has asked for a lease (its session is on the server)
+            if op.list_robots()[0]["session_host"] is not None:
+                break
+            threading.Event().wait(0.02)
+        # Another PC (another outbox): the server refuses it with the reason.
+        with pytest.raises(FatalDaemonError, match="already driven by another daemon session"):
+            make_daemon(live_server.url, token, tmp_path / "second").run(max_trials=1)
+        # This PC, the same outbox: stopped before it opens the robot's port.
+        with pytest.raises(FatalDaemonError, match="already running with the outbox"):
+            make_daemon(live_server.url, token, tmp_path / "first").run(max_trials=1)
+    finally:
+        first.abort_current_trial()
+        runner.join(timeout=30)
+    assert not runner.is_alive()
+    assert op.list_robots()[0]["session_host"] is None  # ended cleanly on shutdown
+    stats = make_daemon(live_server.url, token, tmp_path / "second").run(max_trials=1)
+    assert stats.trials_run == 1

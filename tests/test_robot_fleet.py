@@ -206,3 +206,64 @@ def test_a_battery_reading_that_is_not_a_voltage_is_refused(api, battery):
     response = api.client.post(f"/api/v1/leases/{granted['lease_id']}/result", json={"fitness": 1.0, "battery_start_v": battery}, headers=api.bearer(token))
     assert response.status_code == 422 and "battery_start_v" in response.json()["detail"]
     assert api.snapshot() == before
+
+
+# ---- one daemon session per robot -----------------------------------------------------
+
+FIRST = {**HARDWARE, "session": "first-daemon-0001", "host": "lab-pc-1"}
+SECOND = {**HARDWARE, "session": "second-daemon-002", "host": "lab-pc-2"}
+
+
+def test_a_second_daemon_session_for_one_robot_gets_409_until_the_first_ends_cleanly(api):
+    token = register(api, "rcx-1")
+    other = register(api, "rcx-2")
+    api.create_run()
+    assert lease(api, token, FIRST).status_code == 200
+    before = api.snapshot()
+    refused = lease(api, token, SECOND)
+    assert refused.status_code == 409, refused.text
+    detail = refused.json()["detail"]
+    assert "already driven by another daemon session (on lab-pc-1" in detail and "Stop that daemon first" in detail
+    assert api.snapshot() == before  # the refusal changed nothing
+    assert api.lease(token).status_code == 409  # a daemon that names no session is refused too
+    assert lease(api, other, SECOND).status_code == 200  # the session is per robot, not per daemon
+    fleet = {r["name"]: r for r in api.client.get("/api/v1/robots", headers=api.operator).json()}
+    assert fleet["rcx-1"]["session_host"] == "lab-pc-1" and fleet["rcx-1"]["session_started_at"] is not None
+    # The first daemon ends its session on shutdown: the second may start at once.
+    ended = api.client.delete("/api/v1/sessions/first-daemon-0001", headers=api.bearer(token))
+    assert ended.status_code == 204, ended.text
+    assert lease(api, token, SECOND).status_code == 200
+    fleet = {r["name"]: r for r in api.client.get("/api/v1/robots", headers=api.operator).json()}
+    assert fleet["rcx-1"]["session_host"] == "lab-pc-2"
+
+
+def test_a_session_keeps_its_start_and_lapses_a_lease_period_after_its_daemon_went_silent(api):
+    token = register(api, "rcx-1")
+    api.create_run()
+    granted = lease(api, token, FIRST).json()
+    started = api.client.get("/api/v1/robots", headers=api.operator).json()[0]["session_started_at"]
+    api.result(token, granted["lease_id"], 3.0)
+    api.clock.advance(20)  # within the 30 s lease period: the session is extended, its start kept
+    assert lease(api, token, FIRST).status_code == 200
+    assert api.client.get("/api/v1/robots", headers=api.operator).json()[0]["session_started_at"] == started
+    # A lease in flight holds the session past its own expiry (the daemon is heartbeating a long trial).
+    api.clock.advance(25)
+    assert lease(api, token, SECOND).status_code == 409
+    # The daemon died: its lease expires, and its session with it.
+    api.clock.advance(31)
+    assert lease(api, token, SECOND).status_code == 200
+
+
+def test_only_the_robot_itself_may_end_its_session(api):
+    token = register(api, "rcx-1")
+    other = register(api, "rcx-2")
+    api.create_run()
+    assert lease(api, token, FIRST).status_code == 200
+    path = "/api/v1/sessions/first-daemon-0001"
+    assert api.client.delete(path).status_code == 401
+    assert api.client.delete(path, headers=api.operator).status_code == 403
+    assert api.client.delete(path, headers=api.bearer(other)).status_code == 204  # rcx-2 holds no such session: nothing ends
+    assert lease(api, token, SECOND).status_code == 409
+    assert api.client.delete("/api/v1/sessions/bad id!", headers=api.bearer(token)).status_code == 422
+    bad = api.client.post("/api/v1/leases", json={**HARDWARE, "session": "short"}, headers=api.bearer(token))
+    assert bad.status_code == 422 and bad.json()["errors"][0]["loc"] == ["body", "session"]

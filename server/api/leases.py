@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request, Response, status
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Path, Request, Response, status
 
 from server import schemas
 from server.api.deps import LeaseId, authenticated_robot, get_clock, get_db, get_policy, robot_token
@@ -10,7 +12,7 @@ from server.api.errors import error_responses
 from server.service import queue
 from server.service.errors import Forbidden
 from server.service.queue import QueuePolicy
-from server.service.robots import RobotIdentity
+from server.service.robots import RobotIdentity, end_daemon_session, hold_daemon_session
 from server.store.states import RobotClass
 from server.store.db import Database
 
@@ -26,7 +28,7 @@ ON_A_LEASE = error_responses(404, 409, 422)
     responses={
         200: {"links": {name: {"operationId": name, "parameters": {"lease_id": "$response.body#/lease_id"}} for name in ("heartbeat", "post_result", "post_failure")}},
         204: {"description": "no trial is waiting for a robot of this kind"},
-        **error_responses(422),
+        **error_responses(409, 422),
     },
     summary="Lease the next trial for my kind",
 )
@@ -42,6 +44,7 @@ def lease_trial(
         robot = authenticated_robot(session, token, now)
         if declared is not None:
             check_backend_class(robot, declared)
+        hold_daemon_session(session, robot, declared.session if declared else None, declared.host if declared else None, now, policy.lease_seconds)
         leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name, declared=declared)
     if leased is None:
         return Response(status_code=status.HTTP_204_NO_CONTENT)
@@ -127,3 +130,25 @@ def post_failure(
         now = clock()
         lease, trial = queue.record_failure(session, authenticated_robot(session, token, now), lease_id, body.reason, now)
         return schemas.FailureAck(lease_id=lease.id, trial_id=trial.id, trial_state=trial.state.value, recorded_at=lease.ended_at)
+
+
+sessions = APIRouter(prefix="/api/v1/sessions", tags=["robots"], responses=error_responses(401, 403))
+
+
+@sessions.delete(
+    "/{session_id}",
+    status_code=status.HTTP_204_NO_CONTENT,
+    responses=error_responses(422),
+    summary="End my daemon session",
+    description="A daemon that shuts down ends its session, so another daemon may drive the robot at once. "
+    "Ending a session the robot does not hold (any more) changes nothing and answers the same.",
+)
+def end_session(
+    session_id: Annotated[str, Path(pattern=schemas.SESSION_ID_PATTERN)],
+    token: str = Depends(robot_token),
+    db: Database = Depends(get_db),
+    clock=Depends(get_clock),
+) -> Response:
+    with db.write() as session:
+        end_daemon_session(session, authenticated_robot(session, token, clock()), session_id)
+    return Response(status_code=status.HTTP_204_NO_CONTENT)

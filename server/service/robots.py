@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from dataclasses import dataclass
 
-from sqlalchemy import bindparam, func, select, update
+from sqlalchemy import and_, bindparam, case, exists, func, or_, select, update
 from sqlalchemy.orm import Session
 
 from server.service.errors import Conflict, NotFound
@@ -116,3 +116,69 @@ def lease_outcomes(session: Session) -> dict[int, dict[LeaseState, int]]:
     for robot_id, state, count in session.execute(select(Lease.robot_id, Lease.state, func.count()).group_by(Lease.robot_id, Lease.state)):
         counts.setdefault(robot_id, {})[LeaseState(state)] = count
     return counts
+
+
+# ---- one daemon session per robot (issue 14) -------------------------------------------
+#
+# A daemon names its session (a random id it keeps for as long as it runs, and
+# across a restart on the same PC: robot_clients/session.py).  A robot's
+# session is held while its daemon keeps asking for leases (each request
+# extends it by a lease period) or holds a lease in flight (heartbeats keep
+# that alive); a second session is refused until the first ends cleanly
+# (DELETE /api/v1/sessions/{id}) or lapses.
+
+_SESSION_ID = bindparam("p_session_id", type_=_ROBOTS.c.session_id.type)
+_SESSION_NOW = bindparam("p_now", type_=_ROBOTS.c.session_expires_at.type)
+_LEASES = Lease.__table__
+_LEASE_IN_FLIGHT = exists().where(
+    _LEASES.c.robot_id == _ROBOTS.c.id, _LEASES.c.state == LeaseState.ACTIVE, _LEASES.c.deadline >= _SESSION_NOW
+)
+_SESSION_FREE = or_(
+    _ROBOTS.c.session_id.is_(None),
+    and_(_ROBOTS.c.session_expires_at < _SESSION_NOW, ~_LEASE_IN_FLIGHT),
+)
+_CLAIM_SESSION = (
+    update(_ROBOTS)
+    .where(_ROBOTS.c.id == bindparam("p_robot_id"), or_(_ROBOTS.c.session_id == _SESSION_ID, _SESSION_FREE))
+    .values(
+        session_id=_SESSION_ID,
+        session_host=bindparam("p_host", type_=_ROBOTS.c.session_host.type),
+        # SET sees the row as it was: a session that goes on keeps its start.
+        session_started_at=case((_ROBOTS.c.session_id == _SESSION_ID, _ROBOTS.c.session_started_at), else_=_SESSION_NOW),
+        session_expires_at=bindparam("p_expires", type_=_ROBOTS.c.session_expires_at.type),
+    )
+    .returning(_ROBOTS.c.id)
+)
+_NO_SESSION_HELD = select(_ROBOTS.c.id).where(_ROBOTS.c.id == bindparam("p_robot_id"), _SESSION_FREE)
+_END_SESSION = (
+    update(_ROBOTS)
+    .where(_ROBOTS.c.id == bindparam("p_robot_id"), _ROBOTS.c.session_id == _SESSION_ID)
+    .values(session_id=None, session_host=None, session_started_at=None, session_expires_at=None)
+)
+
+
+def hold_daemon_session(session: Session, robot: RobotIdentity, session_id: str | None, host: str | None, now: dt.datetime, lease_seconds: float) -> None:
+    """Start or extend this daemon's session on the robot; Conflict (409) if another daemon holds it.
+
+    A daemon that names no session (one from before sessions) is served only
+    while no other daemon holds one, and starts none.
+    """
+    params = {"p_robot_id": robot.id, "p_now": now}
+    if session_id is None:
+        held = session.execute(_NO_SESSION_HELD, params).first() is None
+    else:
+        expires = now + dt.timedelta(seconds=lease_seconds)
+        held = session.execute(_CLAIM_SESSION, {**params, "p_session_id": session_id, "p_host": host, "p_expires": expires}).first() is None
+    if held:
+        holder = session.get(Robot, robot.id)
+        since = holder.session_started_at.isoformat(timespec="seconds") if holder.session_started_at else "an unknown time"
+        raise Conflict(
+            f"robot {holder.name!r} is already driven by another daemon session (on {holder.session_host or 'an unnamed host'}, since {since}); "
+            "two daemons on one robot would run trials over each other. Stop that daemon first; if it died, its session lapses "
+            "a lease period after its last request or lease"
+        )
+
+
+def end_daemon_session(session: Session, robot: RobotIdentity, session_id: str) -> bool:
+    """The daemon is shutting down: the robot is free for another session at once.  False if it held none."""
+    return session.execute(_END_SESSION, {"p_robot_id": robot.id, "p_session_id": session_id}).rowcount > 0

@@ -371,4 +371,7 @@ def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int]) -> schemas.R
         trials_done=lease_outcomes.get(LeaseState.COMPLETED, 0),
         trials_failed=lease_outcomes.get(LeaseState.FAILED, 0),
         leases_expired=lease_outcomes.get(LeaseState.EXPIRED, 0),
+        session_host=robot.session_host if robot.session_id else None,
+        session_started_at=robot.session_started_at if robot.session_id else None,
+        session_expires_at=robot.session_expires_at if robot.session_id else None,
     )

@@ -61,6 +61,12 @@ class Robot(Base):
     robot_class: Mapped[RobotClass] = mapped_column(_enum(RobotClass), default=RobotClass.HARDWARE, server_default=RobotClass.HARDWARE.value)
     # A revoked robot's token matches no one from that moment on.
     revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # The one daemon session that may use the token now (server/service/sessions.py):
+    # a second daemon is refused until this one ends or goes silent past session_expires_at.
+    session_id: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    session_host: Mapped[str | None] = mapped_column(String(255), nullable=True)
+    session_started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    session_expires_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
 
 
 class Run(Base):
@@ -216,6 +222,8 @@ class Lease(Base):
     daemon_host: Mapped[str | None] = mapped_column(String(255), nullable=True)
     battery_start_v: Mapped[float | None] = mapped_column(Float, nullable=True)
     battery_end_v: Mapped[float | None] = mapped_column(Float, nullable=True)
+    # Start-pose policy "operator": when someone confirmed the robot is placed for this attempt.
+    placed_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     ended_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     # sha256 of the canonical result body, so a repeated post is recognised.
     result_digest: Mapped[str | None] = mapped_column(String(64), nullable=True)
