@@ -127,6 +127,12 @@ def cmd_robot_revoke(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_robot_placed(args: argparse.Namespace) -> int:
+    placed = _operator_client(args).robot_placed(args.name)
+    print(f"robot {args.name} is placed: its daemon starts trial {placed['trial_id']} (run {placed['run_id']}) at its next heartbeat")
+    return 0
+
+
 def cmd_robot_rotate_token(args: argparse.Namespace) -> int:
     rotated = _operator_client(args).rotate_token(args.name)
     print(f"robot {args.name}: new token (shown once, store it now; the old one no longer works): {rotated['token']}")
@@ -323,6 +329,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name")
     operator_args(p)
     p.set_defaults(func=cmd_robot_rotate_token)
+    p = robot.add_parser("placed", help="start-pose policy operator: the robot is in its start pose, so its daemon may start the trial it holds")
+    p.add_argument("name")
+    operator_args(p)
+    p.set_defaults(func=cmd_robot_placed)
     p = robot.add_parser("run", help="the robot daemon: lease, run, post, repeat")
     p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER))
     p.add_argument("--token", help="this robot's token (env EVOHIL_ROBOT_TOKEN)")
@@ -367,6 +377,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", metavar="PRESET", help="noise handling preset (off = the seed's GA bit for bit; default: the kind's choice)")
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     p.add_argument("--database", metavar="PATH", help="SQLite file to keep (default: a temporary one)")
+    p.add_argument(
+        "--start-pose", choices=("random-walk", "none", "seeded"), default="random-walk",
+        help="between trials each simulated robot stays where it stopped, as a real one does, and drives a random walk (default), "
+        "or nothing (none); seeded: an ideal operator puts it at a fresh random pose before every trial (how the maze benchmarks measure)",
+    )
     p.set_defaults(func=cmd_demo)
     return parser
 

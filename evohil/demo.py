@@ -28,6 +28,12 @@ from evohil.report import format_best, format_generation_table
 REMEASURE_SEEDS = range(10_000, 10_020)
 
 
+START_POSE_TEXT = {
+    "random-walk": "each robot stays where its last trial left it and drives a random walk before the next",
+    "none": "each robot stays where its last trial left it, wedged or not",
+    "seeded": "an ideal operator puts each robot at a fresh random pose before every trial",
+}
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -80,7 +86,8 @@ def run_demo(args: argparse.Namespace) -> int:
             processes.append(
                 subprocess.Popen(
                     [sys.executable, "-m", "evohil", "robot", "run", "--server", url, "--token", robot["token"],
-                     "--backend", "sim-maze", "--outbox", str(workdir / f"outbox-{i}"), "--poll-seconds", "0.05", "--no-progress"],
+                     "--backend", "sim-maze", "--outbox", str(workdir / f"outbox-{i}"), "--poll-seconds", "0.05", "--no-progress",
+                     *(("-o", "placement=seeded") if args.start_pose == "seeded" else ())],
                     env=env, stdout=robot_log, stderr=subprocess.STDOUT,
                 )
             )
@@ -91,9 +98,11 @@ def run_demo(args: argparse.Namespace) -> int:
                   "ga": {"population_size": args.population, "generations": args.generations}, "max_real_trials": budget}
         if args.noise:
             config["noise"] = args.noise
+        config["start_pose"] = {"policy": "none" if args.start_pose == "seeded" else args.start_pose}
         run = client.create_run(config)
         print(f"run {run['id']}: population {args.population}, at most {args.generations} generations and {budget} real trials, seed {args.seed}")
-        print(f"noise handling: {args.noise or 'the robot kind default'} {json.dumps(run['config']['noise'])}\n")
+        print(f"noise handling: {args.noise or 'the robot kind default'} {json.dumps(run['config']['noise'])}")
+        print(f"start pose: {START_POSE_TEXT[args.start_pose]} {json.dumps(run['config']['start_pose'])}\n")
 
         shown = 0
         started = time.monotonic()
@@ -148,6 +157,7 @@ def run_demo(args: argparse.Namespace) -> int:
                 "reported": {"estimate": best["estimate"], "trials": best["trials"], "stderr": best["stderr"]},
                 "best_single_trial": {"genome": luckiest["genome"], "fitness": luckiest["fitness"], "remeasured_mean": luckiest_mean},
                 "noise": run["config"]["noise"],
+                "start_pose": args.start_pose,
                 "reference": {"hand_designed_mean": hand_mean, "remeasure_poses": len(REMEASURE_SEEDS), "initial_population_best": initial_best},
             }
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)  # `--json out/demo.json` in a fresh clone

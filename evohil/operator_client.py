@@ -51,6 +51,10 @@ class OperatorClient:
     def revoke_robot(self, name: str) -> dict:
         return self._call("POST", f"/api/v1/robots/{name}/revoke")
 
+    def robot_placed(self, name: str) -> dict:
+        """Start-pose policy operator: the robot is in its start pose, its daemon may start the trial."""
+        return self._call("POST", f"/api/v1/robots/{name}/placed")
+
     def rotate_token(self, name: str) -> dict:
         return self._call("POST", f"/api/v1/robots/{name}/rotate-token")
 

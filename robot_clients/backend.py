@@ -26,6 +26,14 @@ ProgressCallback = Callable[[float, dict[str, Any]], None]
 
 
 @dataclass(frozen=True)
+class StartPoseOrder:
+    """The run's start-pose policy for this trial (robot_kinds.base.START_POSE_POLICIES)."""
+
+    policy: str = "none"
+    walk_seconds: float = 5.0
+
+
+@dataclass(frozen=True)
 class TrialSpec:
     """What a backend needs to run one trial; filled from the server's lease."""
 
@@ -37,6 +45,8 @@ class TrialSpec:
     trial_seed: int
     decoded: list[dict[str, Any]] = field(default_factory=list)
     kind_options: dict[str, Any] = field(default_factory=dict)
+    # random-walk is the backend's to drive (before the trial, not timed with it); the daemon handles operator.
+    start_pose: StartPoseOrder = field(default_factory=StartPoseOrder)
 
 
 @dataclass(frozen=True)
@@ -78,6 +88,9 @@ class RobotBackend(abc.ABC):
     #: whether it is a simulator; the server refuses a simulator's daemon a
     #: hardware robot's token, and the other way round (None: not declared)
     simulated: ClassVar[bool | None] = None
+    #: whether run_trial drives the random walk of start-pose policy random-walk
+    #: before the trial (a trial asking for it from a backend that cannot is failed)
+    can_random_walk: ClassVar[bool] = False
 
     @abc.abstractmethod
     def connect(self) -> dict[str, Any]:

@@ -14,12 +14,14 @@ import random
 import socket
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, Callable
 
-from robot_clients.backend import RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialSpec
+from robot_clients.backend import RobotBackend, RobotLost, StartPoseOrder, TrialAborted, TrialFailed, TrialSpec
+from robot_kinds.base import START_POSE_OPERATOR, START_POSE_POLICIES, START_POSE_RANDOM_WALK
 from robot_clients.outbox import Outbox, PendingReport
 from robot_clients.server_client import ServerClient, ServerRejected, ServerUnavailable
 from robot_clients.session import DaemonSession, SessionInUse
@@ -103,6 +105,9 @@ class Heartbeater:
         self._stop = threading.Event()
         self._progress: dict[str, Any] = {}
         self.lease_lost: str | None = None
+        # Start-pose policy operator: set once the server says someone confirmed the robot is placed.
+        self.placed = threading.Event()
+        self.awaiting_placement = False
         self._thread = threading.Thread(target=self._loop, name=f"heartbeat-{lease_id}", daemon=True)
 
     def update(self, elapsed: float, measured: dict[str, Any]) -> None:
@@ -119,11 +124,14 @@ class Heartbeater:
     # The first beat goes out this soon after the trial starts, so the operator
     # sees the trial running (and its first progress) at once, not an interval later.
     FIRST_BEAT_S = 1.0
+    # While the robot waits to be placed, beat this often: the trial starts within a second of the operator's click.
+    PLACEMENT_POLL_S = 1.0
 
     def _loop(self) -> None:
         wait = min(self.FIRST_BEAT_S, self._interval)
         while not self._stop.wait(wait):
-            wait = self._interval
+            waiting = self.awaiting_placement and not self.placed.is_set()
+            wait = min(self.PLACEMENT_POLL_S, self._interval) if waiting else self._interval
             try:
                 ack = self._client.heartbeat(self._lease_id, self._progress)
             except ServerUnavailable as exc:
@@ -142,6 +150,8 @@ class Heartbeater:
                 log.warning("server asks to abort lease %d (run cancelled)", self._lease_id)
                 self._abort.set()
                 return
+            if ack.get("placed"):
+                self.placed.set()
 
 
 class RobotDaemon:
@@ -271,10 +281,16 @@ class RobotDaemon:
             trial_seed=lease["trial_seed"],
             decoded=lease.get("decoded", []),
             kind_options=lease.get("kind_options", {}),
+            start_pose=_start_pose_order(lease.get("start_pose") or {}),
         )
         if trial.robot_kind not in self.backend.kinds:
             self._report(self.outbox.put(trial.lease_id, "failure", {"reason": f"backend {self.backend.name} cannot run kind {trial.robot_kind}"}))
             raise FatalDaemonError(f"backend {self.backend.name} cannot run robot kind {trial.robot_kind}")
+        policy = trial.start_pose.policy
+        if policy not in START_POSE_POLICIES or (policy == START_POSE_RANDOM_WALK and not self.backend.can_random_walk):
+            why = f"backend {self.backend.name} cannot carry out the start-pose policy {policy}"
+            self._report(self.outbox.put(trial.lease_id, "failure", {"reason": why}))
+            raise FatalDaemonError(why)
         log.info("leased trial %d (lease %d, attempt %d, %.0f s)", trial.trial_id, trial.lease_id, lease["attempt"], trial.trial_seconds)
         abort = self._trial_abort = threading.Event()
         if self._abort_requested:
@@ -287,7 +303,10 @@ class RobotDaemon:
                 show(elapsed, measured)
 
             try:
+                waited = self._await_placement(trial, heart, abort) if policy == START_POSE_OPERATOR else None
                 outcome = self.backend.run_trial(trial, progress, abort)
+                if waited is not None:
+                    outcome.raw.update(start_pose_policy=policy, waited_for_placement_s=round(waited, 1))
             except TrialAborted as exc:
                 report = self.outbox.put(trial.lease_id, "failure", {"reason": f"aborted: {exc}"})
             except TrialFailed as exc:
@@ -302,6 +321,21 @@ class RobotDaemon:
                 self.display.finish()
         self.stats.trials_run += 1
         self._report(report)
+
+    def _await_placement(self, trial: TrialSpec, heart: Heartbeater, abort: threading.Event) -> float:
+        """Start-pose policy operator: heartbeat until someone confirms the robot is placed; the seconds it took."""
+        started = time.monotonic()
+        heart.awaiting_placement = True
+        heart.update(0.0, {"awaiting_placement": True})
+        log.warning("trial %d waits for the robot to be placed: put it in its start pose, then confirm on the page or with `evohil robot placed NAME`", trial.trial_id)
+        while not heart.placed.wait(0.1):
+            if abort.is_set():
+                raise TrialAborted("stopped while waiting for the robot to be placed")
+            if heart.lease_lost is not None:
+                raise TrialAborted(f"the lease ended while waiting for the robot to be placed: {heart.lease_lost}")
+        heart.update(0.0, {})
+        log.info("trial %d: the robot is placed; starting", trial.trial_id)
+        return time.monotonic() - started
 
     def abort_current_trial(self) -> None:
         """Stop the trial on the robot now; the daemon reports it as a failure and the server re-queues it.
@@ -351,6 +385,11 @@ class RobotDaemon:
             self.backoff.reset()
             self.outbox.delivered(report)
             return
+
+
+def _start_pose_order(granted: dict[str, Any]) -> StartPoseOrder:
+    default = StartPoseOrder()  # a server from before start poses sends none: nothing happens between trials
+    return StartPoseOrder(str(granted.get("policy", default.policy)), float(granted.get("walk_seconds", default.walk_seconds)))
 
 
 def default_outbox_dir(token: str) -> Path:

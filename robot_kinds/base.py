@@ -38,9 +38,18 @@ from server.evolution.surrogate import Distance
 
 Options = Mapping[str, Any]
 
+# Start-pose policies (issue 14): what happens to a robot between two trials.
+# A real robot stays where the last trial left it, wedged or not.
+START_POSE_NONE = "none"  # nothing: the next trial starts where the last one ended
+START_POSE_RANDOM_WALK = "random-walk"  # the robot drives a short random manoeuvre first (its backend must know how)
+START_POSE_OPERATOR = "operator"  # the daemon waits until someone confirms the robot is placed
+START_POSE_POLICIES = (START_POSE_NONE, START_POSE_RANDOM_WALK, START_POSE_OPERATOR)
+
 
 class RobotKind(ABC):
     name: ClassVar[str]
+    #: the start-pose policies its backends carry out (a run asking another is refused)
+    start_pose_policies: ClassVar[tuple[str, ...]] = (START_POSE_NONE, START_POSE_OPERATOR)
     #: one line for operators
     description: ClassVar[str]
     trial_seconds_default: ClassVar[float]

@@ -49,7 +49,7 @@ import enum
 from dataclasses import dataclass
 from typing import Any
 
-from robot_kinds.base import Options, RobotKind
+from robot_kinds.base import START_POSE_POLICIES, Options, RobotKind
 from server.evolution.direction import Direction
 from server.evolution.genomes import BitStrings, GenomeError
 from server.evolution.surrogate import Distance, HammingDistance
@@ -276,8 +276,40 @@ def format_table(genome: str) -> str:
     return "\n".join(lines)
 
 
+# The walk of the start-pose policy random-walk drives these actions (both
+# forward, turn right, turn left, both back): bridge.nqc's Random(WALK_ACTIONS)
+# picks the code, and the maze simulator's walk draws from the same four.
+WALK_ACTIONS = MOTOR_ACTIONS[:4]
+# A trial whose tail-wheel count never got further than this from zero (as
+# sampled about once a second, and at the end) is reported as probably wedged
+# (raw["wedged"]): the seed's S1 drives both wheels forward whenever nothing
+# touches, so a robot that got nowhere in a whole trial was held by a wall, or
+# its genome froze it against one, or it turned on the spot.  Either way the
+# next trial starts from the same spot unless the run's start_pose moves it.
+WEDGED_MAX_COUNTS = 2
+WEDGED_MIN_TRIAL_SECONDS = 5.0
+
+
+def looks_wedged(farthest_count: int, trial_seconds: float) -> bool:
+    """``farthest_count``: the largest |rotation count| seen during the trial."""
+    return trial_seconds >= WEDGED_MIN_TRIAL_SECONDS and abs(farthest_count) <= WEDGED_MAX_COUNTS
+
+
+def wedge_report(farthest_count: int, trial_seconds: float) -> dict[str, Any]:
+    """What a backend puts in raw about a wedge, the same for the brick and the simulator."""
+    wedged = looks_wedged(farthest_count, trial_seconds)
+    report: dict[str, Any] = {"wedged": wedged, "farthest_count": farthest_count}
+    if wedged:
+        report["wedged_why"] = (
+            f"in {trial_seconds:g} s the tail wheel never got more than {abs(farthest_count)} counts from where it started "
+            f"(at most {WEDGED_MAX_COUNTS}: the robot got nowhere); the next trial starts from the same spot unless the run's start_pose moves the robot"
+        )
+    return report
+
+
 class RcxWallFollower(RobotKind):
     name = KIND_NAME
+    start_pose_policies = START_POSE_POLICIES  # the NQC bridge and the maze simulator both drive the random walk
     description = "LEGO RCX tactile wall-follower: 64-bit sensor-state -> motor-action table, tail-wheel rotation count after the trial"
     trial_seconds_default = TRIAL_SECONDS_DEFAULT
     display_columns = (

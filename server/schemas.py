@@ -10,6 +10,7 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, TypeAdapter, ValidationInfo, WithJsonSchema, create_model, field_validator, model_validator
 
 from robot_kinds import KINDS, get_kind
+from robot_kinds.base import START_POSE_NONE, START_POSE_POLICIES
 from server.evolution.fields import Count, Number
 from server.evolution.noise import NOISE_PRESETS, NoiseSettings
 from server.evolution.registry import OPTIMIZERS
@@ -84,6 +85,18 @@ class RobotRestriction(_Strict):
     names: list[RobotName] | None = Field(None, min_length=1, max_length=1000, description="only these robots, by name (null: any of the run's kind)")
 
 
+class StartPose(_Strict):
+    """What happens to the robot between two of the run's trials (README, "Start pose between trials")."""
+
+    policy: Literal[START_POSE_POLICIES] = Field(  # type: ignore[valid-type]
+        START_POSE_NONE,
+        description="none: the trial starts where the last one left the robot (as a real robot does); "
+        "random-walk: the robot first drives a random manoeuvre of walk_seconds, not counted in the fitness; "
+        "operator: the daemon waits until someone confirms the robot is placed (the page, or evohil robot placed NAME)",
+    )
+    walk_seconds: Number = Field(5.0, ge=0.5, le=120, allow_inf_nan=False, description="random-walk only: how long the manoeuvre drives")
+
+
 # ---- run configuration -----------------------------------------------------------------
 #
 # A run config is one model per optimizer, keyed on "optimizer" (a pydantic
@@ -113,6 +126,7 @@ class RunConfigBase(_Strict):
         None, ge=1, le=10_000_000, description="the real-trial budget: the run ends once this many trials are measured (robot time is the currency)"
     )
     robots: RobotRestriction | None = Field(None, description="which robots may measure the run: a class, an allow-list of names, or both (default: any robot of the kind)")
+    start_pose: StartPose = Field(default_factory=StartPose, description="what happens to the robot between trials; default none")
     noise: NoisePreset | NoiseSettings | None = Field(
         None,
         description=f"noise handling: a preset ({', '.join(NOISE_PRESETS)}) or the settings; default: the robot kind's choice",
@@ -138,6 +152,14 @@ class RunConfigBase(_Strict):
             low, high = get_kind(self.robot_kind).trial_seconds_range(self.kind_options)
             if not low <= self.trial_seconds <= high:
                 raise ValueError(f"trial_seconds must be in [{low:g}, {high:g}] for robot kind {self.robot_kind} with these kind_options, got {self.trial_seconds:g}")
+        return self
+
+    @model_validator(mode="after")
+    def _start_pose_the_kind_can_do(self) -> "RunConfigBase":
+        if self.robot_kind in KINDS and self.start_pose.policy not in (policies := get_kind(self.robot_kind).start_pose_policies):
+            raise ValueError(
+                f"start_pose.policy {self.start_pose.policy} is not carried out by the backends of robot kind {self.robot_kind}; it has: {', '.join(policies)}"
+            )
         return self
 
     @model_validator(mode="after")
@@ -380,6 +402,14 @@ class RobotTokenRotated(BaseModel):
     token: str = Field(description="the robot's new token, shown once; the old one no longer works")
 
 
+class RobotPlaced(BaseModel):
+    name: str
+    lease_id: int
+    trial_id: int
+    run_id: int
+    placed_at: dt.datetime
+
+
 SESSION_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"
 
 
@@ -439,6 +469,10 @@ class TrialRecord(BaseModel):
     granted_at: dt.datetime
     ended_at: dt.datetime | None
     served_by: str | None = Field(description="the server that granted the lease or took its last heartbeat")
+    placed_at: dt.datetime | None = Field(None, description="start-pose policy operator: when someone confirmed the robot was placed for this attempt")
+    raw: dict[str, Any] | None = Field(
+        None, description="with ?raw=true, the completed attempt's raw measurements as the robot posted them (e.g. wedged, the start pose, timing)"
+    )
 
 
 class RobotView(BaseModel):
@@ -476,6 +510,7 @@ class LeaseGranted(BaseModel):
     lease_deadline: dt.datetime
     lease_seconds: float
     heartbeat_seconds: float = Field(description="heartbeat at least this often to keep the lease")
+    start_pose: StartPose = Field(default_factory=StartPose, description="the run's start-pose policy: what the daemon does before the trial")
 
 
 # What a robot may send as free-form JSON: small and shallow, because the
@@ -529,6 +564,7 @@ class HeartbeatAck(BaseModel):
     lease_id: int
     lease_deadline: dt.datetime
     abort: bool = Field(description="true when the run was cancelled: stop the trial and post a failure")
+    placed: bool = Field(False, description="start-pose policy operator: someone confirmed the robot is placed, so the trial may start")
 
 
 def _fitness_ranges() -> str:

@@ -29,13 +29,19 @@ def server(tmp_path, database_url):
     proc.stop()
 
 
+# Each trial starts from the pose its seed draws, so that the checks below can
+# recompute every credited fitness from its genome and seed alone: they test
+# that no number is lost or corrupted between the robot and the store.
+SEEDED_POSES = ("placement=seeded",)
+
+
 def test_two_daemons_complete_a_run_through_a_server_sigkill(server, tmp_path):
     client = OperatorClient(server.url, OPERATOR_TOKEN)
     daemons = []
     try:
         for i in range(2):
             token = client.register_robot(f"sim-{i}", "rcx-wallfollower", "simulated")["token"]
-            daemons.append(start_daemon(server, token, tmp_path / f"outbox-{i}", tmp_path / f"robot-{i}.log"))
+            daemons.append(start_daemon(server, token, tmp_path / f"outbox-{i}", tmp_path / f"robot-{i}.log", options=SEEDED_POSES))
         run = client.create_run({"name": "e2e", "seed": 4, "ga": {"population_size": 6, "generations": 3}, "noise": "off"})
         client.close()
 
@@ -85,7 +91,7 @@ def test_a_robot_killed_mid_trial_costs_one_attempt_and_another_robot_finishes_t
     fast_token = client.register_robot("survives", "rcx-wallfollower", "simulated")["token"]
     run = client.create_run({"name": "robot-dies", "seed": 5, "ga": {"population_size": 4, "generations": 2}, "noise": "off"})
     # 50 s at 5x real time: 10 s per trial, long enough to be caught mid-trial.
-    doomed = start_daemon(server, slow_token, tmp_path / "outbox-dies", tmp_path / "robot-dies.log", realtime_factor=5)
+    doomed = start_daemon(server, slow_token, tmp_path / "outbox-dies", tmp_path / "robot-dies.log", realtime_factor=5, options=SEEDED_POSES)
     survivor = None
     db = server.database_url
 
@@ -102,7 +108,7 @@ def test_a_robot_killed_mid_trial_costs_one_attempt_and_another_robot_finishes_t
         lease_id, trial_id = heartbeated_lease()
         doomed.send_signal(signal.SIGKILL)  # the lab PC loses power: no failure report, no goodbye
         doomed.wait(timeout=10)
-        survivor = start_daemon(server, fast_token, tmp_path / "outbox-survives", tmp_path / "robot-survives.log")
+        survivor = start_daemon(server, fast_token, tmp_path / "outbox-survives", tmp_path / "robot-survives.log", options=SEEDED_POSES)
         wait_for(lambda: client.run(run["id"])["state"] == "completed", 180, "the run to complete", processes=(survivor,))
     finally:
         for process in (doomed, survivor):

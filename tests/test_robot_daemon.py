@@ -68,7 +68,7 @@ def test_a_result_measured_while_the_server_is_down_is_kept_and_posted_later(set
         op.create_run({"ga": {"population_size": 2, "generations": 1}})
         lease = ServerClient(server.url, token).lease()
     # The server is gone: the trial runs, the post fails, the result stays on disk.
-    daemon = make_daemon(server.url, token, tmp_path / "outbox", stop_after_failed_posts=3)
+    daemon = make_daemon(server.url, token, tmp_path / "outbox", stop_after_failed_posts=3, placement="seeded")
     daemon.run_leased_trial(lease)
     pending = daemon.outbox.pending()
     assert [p.lease_id for p in pending] == [lease["lease_id"]]

@@ -12,9 +12,12 @@ Options (``-o key=value``):
 * ``echo`` — ``auto`` (default: the serial tower echoes, the USB tower does
   not), ``on`` or ``off``.
 
-Per trial: write the genome, the duration and a fresh tag, start, poll
-(progress, abort), then read the count and credit it only if the bridge says
-done, status OK and the tag is the one written.  A brick that reset reads
+Per trial: write the genome, the duration, the random walk's length (the
+run's start-pose policy random-walk; 0 otherwise) and a fresh tag, start,
+poll (progress, abort), then read the count and credit it only if the bridge
+says done, status OK and the tag is the one written.  The walk runs on the
+brick before the trial, timed apart; raw reports how long it took, and
+whether the robot got nowhere in the trial (``wedged``).  A brick that reset reads
 version 0 / status NONE: the trial fails cleanly and the server re-queues it.
 No fitness is ever taken from a packet that failed its checks: the link
 layer raises instead of returning it.
@@ -34,6 +37,7 @@ from pathlib import Path
 from typing import Any
 
 from robot_kinds import rcx_wallfollower
+from robot_kinds.base import START_POSE_RANDOM_WALK
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 from robot_clients.rcx.bridge_map import BRIDGE_SOURCE, BridgeMap, load_bridge_map
 from robot_clients.rcx.commands import Rcx
@@ -79,6 +83,7 @@ class RcxBackend(RobotBackend):
     simulated = False  # drives a real brick (or the emulator, which speaks its protocol)
     name = "rcx"
     kinds = (rcx_wallfollower.KIND_NAME,)
+    can_random_walk = True  # the bridge drives it on the brick (bridge.nqc, random_walk())
 
     def __init__(
         self,
@@ -182,6 +187,8 @@ class RcxBackend(RobotBackend):
             for variable, value in bridge.genome_bytes(trial.genome).items():
                 rcx.set_variable(variable, value)
             rcx.set_variable(bridge.var("duration"), bridge.duration_units(trial.trial_seconds))
+            walk_s = trial.start_pose.walk_seconds if trial.start_pose.policy == START_POSE_RANDOM_WALK else 0.0
+            rcx.set_variable(bridge.var("walk_duration"), bridge.duration_units(walk_s) if walk_s else 0)
             rcx.set_variable(bridge.var("trial_tag"), tag)
             try:
                 rcx.set_variable(bridge.var("command"), bridge.Command.START)
@@ -189,13 +196,16 @@ class RcxBackend(RobotBackend):
                 self._abort_quietly()  # the START may have arrived even though its reply did not
                 raise
         try:
-            rotation, status, result_read = self._await_result(trial, tag, progress, abort)
+            rotation, status, result_read, timing = self._await_result(trial, tag, progress, abort, walk_s)
         except BaseException:
             # Whatever ends the wait early, the brick must not go on driving a
             # trial nobody will read: the next one would wait for it.
             self._abort_quietly()
             raise
 
+        farthest = timing.pop("farthest_count")
+        # The brick's own clock (the polls' wall times are kept too; the emulator's virtual time runs faster than the wall's).
+        timing["random_walk_s"] = rcx.get_variable(bridge.var("walk_time")) * bridge.duration_unit_ms / 1000 if walk_s else 0.0
         status = bridge.Status(status)
         if status != bridge.Status.OK:
             raise TrialFailed(f"the bridge ended the trial with status {status.name}")
@@ -212,19 +222,38 @@ class RcxBackend(RobotBackend):
                 "battery_mv_before": battery_before,
                 "battery_mv_after": battery_after,
                 "bridge_status": status.name,
+                "start_pose_policy": trial.start_pose.policy,
+                # The walk's time on the brick's clock, and the walk's and the trial's as the PC's polls saw them.
+                "timing": timing,
+                **rcx_wallfollower.wedge_report(max(farthest, abs(rotation)), trial.trial_seconds),
                 # The per-trial link cost is kept small: genome + start, and the final poll.
                 "overhead": {"download_and_start": download.figures, "result_read": result_read.figures},
                 "link": asdict(self._link.stats),
             },
         )
 
-    def _await_result(self, trial: TrialSpec, tag: int, progress: ProgressCallback, abort: threading.Event):
-        """Poll until the bridge has finished *this* trial; returns (rotation, status, link figures of the last poll)."""
+    def _await_result(self, trial: TrialSpec, tag: int, progress: ProgressCallback, abort: threading.Event, walk_s: float = 0.0):
+        """Poll until the bridge has finished *this* trial.
+
+        Returns (rotation, status, link figures of the last poll, timing): the
+        timing holds the walk's and the trial's seconds as the polls saw them,
+        and the farthest count any poll read (for the wedge report).
+        """
         rcx, bridge = self._rcx, self.bridge
         started = time.monotonic()
         # The bridge times the trial itself; past this the brick is not doing what we asked.
-        deadline = started + trial.trial_seconds * RESULT_DEADLINE_FACTOR + RESULT_DEADLINE_MARGIN_S
+        # The walk may back off for WALK_CLEAR_MAX units after its time.
+        walk_budget = walk_s + bridge.number("WALK_CLEAR_MAX") * bridge.duration_unit_ms / 1000 if walk_s else 0.0
+        deadline = started + (trial.trial_seconds + walk_budget) * RESULT_DEADLINE_FACTOR + RESULT_DEADLINE_MARGIN_S
+        trial_started: float | None = None
+        farthest = 0
         failed_polls = 0
+
+        def timing() -> dict[str, Any]:
+            now = time.monotonic()
+            began = trial_started if trial_started is not None else now
+            return {"polled_walk_s": round(began - started, 2), "polled_trial_s": round(now - began, 2), "farthest_count": farthest}
+
         while True:
             if abort.is_set():
                 raise TrialAborted("trial aborted on request; the brick was told to stop")
@@ -242,9 +271,15 @@ class RcxBackend(RobotBackend):
                         # A reset between the reads above would leave rotation 0: done must still be 1.
                         if rcx.get_variable(bridge.var("done")) != 1:
                             raise TrialFailed("the brick reset while its result was read; the trial must be run again")
-                        return rotation, status, poll
-                    if status == bridge.Status.RUNNING:
-                        progress(time.monotonic() - started, {"rotation_count": rcx.get_variable(bridge.var("rotation"))})
+                        return rotation, status, poll, timing()
+                    if status == bridge.Status.WALKING:
+                        progress(0.0, {"random_walk_s": round(time.monotonic() - started, 1)})
+                    elif status == bridge.Status.RUNNING:
+                        if trial_started is None:
+                            trial_started = time.monotonic()
+                        count = rcx.get_variable(bridge.var("rotation"))
+                        farthest = max(farthest, abs(count))
+                        progress(time.monotonic() - trial_started, {"rotation_count": count})
                     failed_polls = 0
                 except LinkError:
                     failed_polls += 1
@@ -255,11 +290,12 @@ class RcxBackend(RobotBackend):
     def _stop_leftover_trial(self, timeout_s: float = 5.0) -> None:
         """A trial still running on the brick (one we gave up on) is stopped before a new one starts."""
         rcx, bridge = self._rcx, self.bridge
-        if rcx.get_variable(bridge.var("status")) != bridge.Status.RUNNING:
+        busy = (bridge.Status.RUNNING, bridge.Status.WALKING)
+        if rcx.get_variable(bridge.var("status")) not in busy:
             return
         rcx.set_variable(bridge.var("command"), bridge.Command.ABORT)
         deadline = time.monotonic() + timeout_s
-        while rcx.get_variable(bridge.var("status")) == bridge.Status.RUNNING:
+        while rcx.get_variable(bridge.var("status")) in busy:
             if time.monotonic() > deadline:
                 raise TrialFailed("the brick keeps running an earlier trial and does not stop")
             time.sleep(0.05)

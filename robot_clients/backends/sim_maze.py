@@ -8,6 +8,14 @@ Options (``-o key=value`` on the command line):
 * ``fail_probability`` — fault injection: this fraction of trials fails
   half-way, as a robot that tips over or loses its cable would (default 0).
 * ``fault_seed`` — seed of the fault draws, so a faulty run is repeatable.
+* ``placement`` — ``kept`` (default): the robot stays where its last trial
+  left it, as a real robot does, so a trial that ends wedged in a corner
+  leaves the next one wedged unless the run's start-pose policy moves it;
+  ``seeded``: every trial starts from the random pose drawn from its trial
+  seed, as if an ideal operator placed the robot afresh each time without
+  being asked (what ``simulate_trial`` does, and the maze benchmarks assume).
+* ``pose_seed`` — where a ``kept`` robot stands before its first trial: the
+  random pose drawn from this seed (default 0).
 * ``wheel_speed``, ``battery_sag``, ``battery_trials`` — a robot that drifts
   (sim_fallback/maze/drift.py): this robot's motor speed (1 = nominal), the
   share of it a battery loses by its end, and the trials a battery lasts.
@@ -23,13 +31,26 @@ import time
 from typing import Any
 
 from robot_kinds import rcx_wallfollower
+from robot_kinds.base import START_POSE_OPERATOR, START_POSE_RANDOM_WALK
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
+from robot_clients.rcx.bridge_map import BridgeMap, load_bridge_map
+
+PLACEMENTS = ("kept", "seeded")
+
+
+def walk_plan_of(bridge: BridgeMap):
+    """The random walk's numbers from bridge.nqc, for the maze simulator's copy of the brick's walk."""
+    from sim_fallback.maze import WalkPlan
+
+    minimum, spread, clear_move, clear_max = (bridge.number(name) for name in ("WALK_MOVE_MIN", "WALK_MOVE_SPREAD", "WALK_CLEAR_MOVE", "WALK_CLEAR_MAX"))
+    return WalkPlan(bridge.duration_unit_ms // bridge.control_tick_ms, (minimum, minimum + spread), clear_move, clear_max)
 
 
 class SimMazeBackend(RobotBackend):
     simulated = True  # a simulator: only a robot registered as simulated may use it
     name = "sim-maze"
     kinds = (rcx_wallfollower.KIND_NAME,)
+    can_random_walk = True  # simulated with the NQC bridge's own walk numbers
 
     def __init__(
         self,
@@ -39,6 +60,8 @@ class SimMazeBackend(RobotBackend):
         wheel_speed: float = 1.0,
         battery_sag: float = 0.0,
         battery_trials: int = 100,
+        placement: str = "kept",
+        pose_seed: int = 0,
     ) -> None:
         from sim_fallback.maze.drift import DriftingRobot
 
@@ -50,6 +73,12 @@ class SimMazeBackend(RobotBackend):
         if not 0.0 <= self.fail_probability <= 1.0:
             raise ValueError("fail_probability must be in [0, 1]")
         self._faults = random.Random(fault_seed)
+        if placement not in PLACEMENTS:
+            raise ValueError(f"placement must be one of {', '.join(PLACEMENTS)}, not {placement!r}")
+        self.placement = placement
+        self.pose_seed = pose_seed
+        self._pose: tuple[float, float, float] | None = None  # where the robot stands now (placement kept)
+        self._walk_plan = walk_plan_of(load_bridge_map())
 
     def connect(self) -> dict[str, Any]:
         from sim_fallback.maze import default_maze
@@ -62,15 +91,43 @@ class SimMazeBackend(RobotBackend):
             "fail_probability": self.fail_probability,
             "wheel_speed": self.drift.wheel_speed,
             "battery_sag": self.drift.battery_sag,
+            "placement": self.placement,
         }
+
+    def _start_pose(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
+        """Where this trial starts (None: the pose drawn from its seed), after the run's start-pose policy; and what to tell raw about it."""
+        from sim_fallback.maze import default_maze, random_walk, trial_conditions
+
+        world = default_maze()
+        policy = trial.start_pose.policy
+        report: dict[str, Any] = {"placement": self.placement, "start_pose_policy": policy}
+        if self.placement == "seeded" or policy == START_POSE_OPERATOR:
+            pose = None  # placed afresh: the operator's random pose is the one the trial seed draws
+        else:
+            if self._pose is None:
+                self._pose = trial_conditions(world, self.pose_seed)[0]
+            pose = self._pose
+        if policy == START_POSE_RANDOM_WALK:
+            seconds = trial.start_pose.walk_seconds
+            progress(0.0, {"random_walk_s": seconds})
+            if self.realtime_factor > 0 and abort.wait(seconds / self.realtime_factor):
+                raise TrialAborted("trial aborted on request, during the random walk")
+            from_pose = pose if pose is not None else trial_conditions(world, trial.trial_seed)[0]
+            gains = trial_conditions(world, trial.trial_seed)[1]  # this trial's motors
+            pose, moves, driven_s = random_walk(world, from_pose, seconds, random.Random(trial.trial_seed), self._walk_plan, gains)
+            report.update(timing={"random_walk_s": round(driven_s, 2)}, random_walk_moves=moves)
+        return pose, report
+
 
     def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
         from sim_fallback.maze import simulate_trial
 
         started = time.monotonic()
         fail_at = trial.trial_seconds / 2 if self._faults.random() < self.fail_probability else None
+        farthest = [0]  # the largest |count| seen, sampled each simulated second as the brick's poll does
 
         def on_progress(sim_seconds: float, rotation_count: int) -> None:
+            farthest[0] = max(farthest[0], abs(rotation_count))
             if abort.is_set():
                 raise TrialAborted("trial aborted on request")
             if fail_at is not None and sim_seconds >= fail_at:
@@ -84,8 +141,15 @@ class SimMazeBackend(RobotBackend):
 
         motor_scale = self.drift.speed
         self.drift.trials_run += 1
-        result = simulate_trial(trial.genome, seed=trial.trial_seed, duration_s=trial.trial_seconds, progress=on_progress, motor_scale=motor_scale)
+        pose, report = self._start_pose(trial, progress, abort)
+        started = time.monotonic()  # the walk is not paced as part of the trial
+        result = simulate_trial(
+            trial.genome, seed=trial.trial_seed, duration_s=trial.trial_seconds, progress=on_progress, motor_scale=motor_scale, start_pose=pose
+        )
+        self._pose = result.end_pose  # the next trial starts here (placement kept)
         raw = result.as_dict()
         raw["motor_scale"] = motor_scale
         raw["backend"] = self.name
+        raw.update(report)
+        raw.update(rcx_wallfollower.wedge_report(max(farthest[0], abs(result.rotation_count)), trial.trial_seconds))
         return TrialOutcome(fitness=float(result.rotation_count), raw=raw)

@@ -127,6 +127,13 @@ class BridgeMap:
         except KeyError:
             raise BridgeMapError(f"bridge.nqc has no VAR_{name.upper()}") from None
 
+    def number(self, name: str) -> int:
+        """The value of a numeric ``#define`` (``bridge.number("WALK_MOVE_MIN")``)."""
+        try:
+            return int(self.defines[name], 0)
+        except (KeyError, ValueError):
+            raise BridgeMapError(f"bridge.nqc has no numeric #define {name}") from None
+
     def genome_bytes(self, genome: str) -> dict[int, int]:
         """{variable: 0-255} to write for a genome, s1 the most significant bit of each byte."""
         validate_genome(genome)

@@ -63,6 +63,7 @@ def lease_trial(
         lease_deadline=leased.deadline,
         lease_seconds=policy.lease_seconds,
         heartbeat_seconds=policy.heartbeat_seconds,
+        start_pose=schemas.StartPose.model_validate(leased.start_pose),
     )
 
 
@@ -91,7 +92,7 @@ def heartbeat(
     with db.write(durable=False) as session:  # a lost heartbeat only shortens the lease
         now = clock()
         extended = queue.heartbeat(session, authenticated_robot(session, token, now), lease_id, body.progress, policy, now, served_by=db.server_name)
-    return schemas.HeartbeatAck(lease_id=lease_id, lease_deadline=extended.deadline, abort=extended.abort)
+    return schemas.HeartbeatAck(lease_id=lease_id, lease_deadline=extended.deadline, abort=extended.abort, placed=extended.placed)
 
 
 @router.post("/{lease_id}/result", response_model=schemas.ResultAck, summary="Post the measured fitness", responses=ON_A_LEASE)

@@ -10,6 +10,7 @@ from fastapi import APIRouter, Depends, Path, status
 from server import schemas
 from server.api.deps import get_clock, get_db, require_operator
 from server.api.errors import error_responses
+from server.service import queue
 from server.service import robots as robot_service
 from server.service import views
 from server.store.db import Database
@@ -52,3 +53,17 @@ def rotate_token(name: RobotNameInPath, db: Database = Depends(get_db)) -> schem
     with db.write() as session:
         robot, token = robot_service.rotate_token(session, name)
         return schemas.RobotTokenRotated(name=robot.name, token=token)
+
+
+@router.post(
+    "/{name}/placed",
+    response_model=schemas.RobotPlaced,
+    summary="Confirm the robot is placed for its trial",
+    description="For a run whose start_pose policy is operator: the robot's daemon waits, heartbeating, until this is called, and then starts the trial. "
+    "409 when the robot holds no trial, or its trial's run does not wait for placement.",
+    responses={**ON_A_ROBOT, **error_responses(409)},
+)
+def placed(name: RobotNameInPath, db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> schemas.RobotPlaced:
+    with db.write() as session:
+        lease, run_id = queue.confirm_placed(session, name, clock())
+        return schemas.RobotPlaced(name=name, lease_id=lease.id, trial_id=lease.trial_id, run_id=run_id, placed_at=lease.placed_at)

@@ -112,12 +112,13 @@ def trials(
     run_id: RunId,
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"attempts a page, at most {PAGE_MAX}"),
     cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the lease id a page starts after (from the Link header)"),
+    raw: bool = Query(False, description="include each completed attempt's raw measurements (up to 64 KiB each)"),
     db: Database = Depends(get_db),
 ) -> list[schemas.TrialRecord]:
     with db.read() as session:
-        page, more = views.trial_records(session, run_id, limit=limit, after_lease_id=cursor)
+        page, more = views.trial_records(session, run_id, limit=limit, after_lease_id=cursor, with_raw=raw)
     if more:
-        _link_next(request, response, limit, page[-1].lease_id)
+        _link_next(request, response, limit, page[-1].lease_id)  # raw=true, if asked, stays in the link
     return page
 
 

@@ -37,7 +37,8 @@ from server.schemas import LeaseRequest, TrialResult
 from server.store.db import SERVER_NAME_PREFIX
 from server.service import runs as run_service
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
-from server.service.robots import RobotIdentity
+from server.service.robots import RobotIdentity, robot_named
+from robot_kinds.base import START_POSE_OPERATOR
 from server.store.models import Individual, Lease, Run, RunRobot, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RunState, TrialState
 
@@ -68,12 +69,14 @@ class LeasedTrial:
     trial_seed: int
     genome: str  # the stored genome text (run_kind.genome_value gives its JSON form)
     run_kind: run_service.RunKind
+    start_pose: dict  # the run config's start_pose, as stored ({} for runs from before it existed)
 
 
 @dataclass(frozen=True)
 class Heartbeat:
     deadline: dt.datetime
     abort: bool  # the run was cancelled: stop the trial
+    placed: bool = False  # start-pose policy operator: the robot was confirmed placed
 
 
 @dataclass
@@ -162,7 +165,7 @@ _EXTENDABLE = (
     _LEASES.c.deadline >= _NOW,
 )
 _SERVED_BY = _param("p_served_by", _LEASES.c.served_by)
-_EXTEND = update(_LEASES).where(*_EXTENDABLE).values(deadline=_DEADLINE, last_heartbeat_at=_NOW, served_by=_SERVED_BY).returning(_LEASES.c.trial_id)
+_EXTEND = update(_LEASES).where(*_EXTENDABLE).values(deadline=_DEADLINE, last_heartbeat_at=_NOW, served_by=_SERVED_BY).returning(_LEASES.c.trial_id, _LEASES.c.placed_at)
 _EXTEND_WITH_PROGRESS = _EXTEND.values(progress=_param("p_progress", _LEASES.c.progress))
 _TRIAL_DEADLINE = update(_TRIALS).where(_TRIALS.c.id == _param("p_trial_id", _TRIALS.c.id)).values(lease_deadline=_DEADLINE).returning(_TRIALS.c.run_id)
 _RUN_STATE = select(_RUNS.c.state).where(_RUNS.c.id == _param("p_run_id", _RUNS.c.id))
@@ -226,7 +229,25 @@ def lease_next_trial(
         trial_seed=claimed.trial_seed,
         genome=genome,
         run_kind=run_service.run_kind_of(robot_kind, config),
+        start_pose=config.get("start_pose") or {},
     )
+
+
+def confirm_placed(session: Session, robot_name: str, now: dt.datetime) -> tuple[Lease, int]:
+    """Start-pose policy operator: someone put the robot in place for the trial it holds; its daemon starts it at the next heartbeat."""
+    robot = robot_named(session, robot_name)
+    waiting = session.scalars(
+        select(Lease).where(Lease.robot_id == robot.id, Lease.state == LeaseState.ACTIVE, Lease.deadline >= now).order_by(Lease.id.desc()).limit(1)
+    ).first()
+    if waiting is None:
+        raise Conflict(f"robot {robot_name!r} holds no trial right now: there is nothing to place it for")
+    run = run_service.get_run(session, session.get(Trial, waiting.trial_id).run_id)
+    if (run.config.get("start_pose") or {}).get("policy") != START_POSE_OPERATOR:
+        raise Conflict(f"run {run.id}, whose trial robot {robot_name!r} holds, does not wait for the robot to be placed (its start_pose policy is not operator)")
+    if waiting.placed_at is None:
+        waiting.placed_at = now
+        session.add(TrialEvent(run_id=run.id, trial_id=waiting.trial_id, lease_id=waiting.id, at=now, event="placed", detail={"robot_id": robot.id}))
+    return waiting, run.id
 
 
 def _check_owner(lease_id: int, owner_id: int | None, robot: RobotIdentity) -> None:
@@ -258,14 +279,14 @@ def heartbeat(
     deadline = now + dt.timedelta(seconds=policy.lease_seconds)
     params = {"p_lease_id": lease_id, "p_robot_id": robot.id, "p_now": now, "p_deadline": deadline, "p_served_by": served_by}
     if progress is None:  # no progress sent: the last one stays
-        trial_id = session.execute(_EXTEND, params).scalar_one_or_none()
+        extended = session.execute(_EXTEND, params).one_or_none()
     else:
-        trial_id = session.execute(_EXTEND_WITH_PROGRESS, {**params, "p_progress": progress}).scalar_one_or_none()
-    if trial_id is None:
+        extended = session.execute(_EXTEND_WITH_PROGRESS, {**params, "p_progress": progress}).one_or_none()
+    if extended is None:
         _refuse_heartbeat(session, robot, lease_id, now)
-    run_id = session.execute(_TRIAL_DEADLINE, {"p_trial_id": trial_id, "p_deadline": deadline}).scalar_one()
+    run_id = session.execute(_TRIAL_DEADLINE, {"p_trial_id": extended.trial_id, "p_deadline": deadline}).scalar_one()
     run_state = session.execute(_RUN_STATE, {"p_run_id": run_id}).scalar_one()
-    return Heartbeat(deadline, abort=run_state == RunState.CANCELLED)
+    return Heartbeat(deadline, abort=run_state == RunState.CANCELLED, placed=extended.placed_at is not None)
 
 
 def _refuse_heartbeat(session: Session, robot: RobotIdentity, lease_id: int, now: dt.datetime) -> None:

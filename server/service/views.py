@@ -319,8 +319,10 @@ def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFligh
     return in_flight
 
 
-def trial_records(session: Session, run_id: int, limit: int, after_lease_id: int | None = None) -> tuple[list[schemas.TrialRecord], bool]:
-    """A page of the run's leases in the order granted, with their provenance; and whether more follow."""
+def trial_records(
+    session: Session, run_id: int, limit: int, after_lease_id: int | None = None, with_raw: bool = False
+) -> tuple[list[schemas.TrialRecord], bool]:
+    """A page of the run's leases in the order granted, with their provenance (and the result's raw data); and whether more follow."""
     get_run(session, run_id)
     query = (
         select(Lease, Trial, Individual, Robot)
@@ -353,6 +355,8 @@ def trial_records(session: Session, run_id: int, limit: int, after_lease_id: int
             granted_at=lease.granted_at,
             ended_at=lease.ended_at,
             served_by=lease.served_by,
+            placed_at=lease.placed_at,
+            raw=trial.raw_result if with_raw and lease.state == LeaseState.COMPLETED else None,
         )
         for lease, trial, individual, robot in rows[:limit]
     ]

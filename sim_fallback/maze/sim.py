@@ -43,6 +43,8 @@ from typing import Callable, Iterable
 
 from robot_kinds.rcx_wallfollower import (
     DEFAULT_ACTION,
+    WALK_ACTIONS,
+    MotorCommand,
     SensorState,
     StateAction,
     TouchReadings,
@@ -645,6 +647,7 @@ def simulate_trial(
     progress: ProgressCallback | None = None,
     engine: str = "auto",
     motor_scale: float = 1.0,
+    start_pose: tuple[float, float, float] | None = None,
 ) -> MazeTrialResult:
     """One trial of ``genome`` (64-bit rcx-wallfollower string); the fitness is
     ``result.rotation_count``.  ``engine`` as for run_controller.
@@ -652,6 +655,11 @@ def simulate_trial(
     ``motor_scale`` multiplies both motors' speed: a particular robot's
     wheels, or a sagging battery (sim_fallback/maze/drift.py).  At 1.0 the
     trial is exactly the undrifted one.
+
+    ``start_pose`` None places the robot at the random pose drawn from
+    ``seed`` (an ideal operator's fresh placement); a pose continues from
+    there, as a real robot continues from where its last trial left it
+    (the seed still draws the motor gains).
     """
     world = world if world is not None else default_maze()
     table = controller_table(genome)
@@ -660,7 +668,9 @@ def simulate_trial(
         if not 0.05 <= motor_scale <= 2.0:
             raise ValueError("motor_scale must be in [0.05, 2]")
         gains = (gains[0] * motor_scale, gains[1] * motor_scale)
-    result = run_controller(world, table, pose, duration_s, gains, progress, engine=engine)
+    if start_pose is not None:
+        pose = start_pose
+    result = run_controller(world, table, pose, duration_s, gains, progress, engine=engine, check_start=start_pose is None)
     result.genome = genome
     result.seed = seed
     return result
@@ -676,3 +686,65 @@ def mean_rotation_count(genome: str, seeds: Iterable[int], duration_s: float = 5
     if not counts:
         raise ValueError("need at least one start-pose seed")
     return sum(counts) / len(counts)
+
+
+@dataclass(frozen=True)
+class WalkPlan:
+    """The numbers of the start-pose random walk, as firmware/rcx/bridge.nqc defines them (in timer units)."""
+
+    unit_ticks: int  # control ticks per timer unit (100 ms / 10 ms)
+    move_units: tuple[int, int]  # a move lasts this many units, uniform, inclusive
+    clear_move_units: int  # each back-off move once the time is up
+    clear_max_units: int  # at most this long backing off
+
+
+def _constant_table(action: tuple) -> dict[SensorState, StateAction]:
+    left, right = action
+    return {state: StateAction(state, MotorCommand(left, 0), MotorCommand(right, 0)) for state in SensorState}
+
+
+_WALK_TABLES = [_constant_table(action) for action in WALK_ACTIONS]
+_STRAIGHT_MOVES = tuple(i for i, (left, right) in enumerate(WALK_ACTIONS) if left == right)
+
+
+def random_walk(
+    world: MazeWorld,
+    start_pose: tuple[float, float, float],
+    seconds: float,
+    rng: random.Random,
+    plan: WalkPlan,
+    motor_gains: tuple[float, float] = (1.0, 1.0),
+) -> tuple[tuple[float, float, float], int, float]:
+    """The NQC bridge's random walk (bridge.nqc, random_walk()) from ``start_pose``; returns (end pose, moves driven, seconds driven).
+
+    The same algorithm as the brick's, with its numbers (``plan``), but not its
+    random draws: each move is one of WALK_ACTIONS, equally likely, for a
+    whole number of timer units; a straight move whose tail wheel stops
+    turning for a unit ends, and the next move is another action; once the
+    time is up, while a touch switch is pressed, the robot turns or backs
+    off (never forward) for ``clear_move_units`` at a time, up to ``clear_max_units``.
+    """
+    unit_s = plan.unit_ticks * rb.TICK_S
+    total = round(seconds / unit_s)
+
+    def drive(pose, action: int, units: int):
+        return run_controller(world, _WALK_TABLES[action], pose, units * unit_s, motor_gains, check_start=False)
+
+    pose, done, moves, stuck = start_pose, 0, 0, None
+    while done < total:
+        action = rng.randrange(len(WALK_ACTIONS))
+        if action == stuck:
+            action = (action + 1 + rng.randrange(len(WALK_ACTIONS) - 1)) % len(WALK_ACTIONS)
+        stuck = None
+        moves += 1
+        for _ in range(min(rng.randint(*plan.move_units), total - done)):
+            step = drive(pose, action, 1)
+            pose, done = step.end_pose, done + 1
+            if action in _STRAIGHT_MOVES and step.rotation_count == 0:
+                stuck = action
+                break
+    backed = 0
+    while perceive(world, pose) != SensorState.NO_CONTACT and backed < plan.clear_max_units:
+        pose = drive(pose, 1 + rng.randrange(len(WALK_ACTIONS) - 1), plan.clear_move_units).end_pose
+        backed, moves = backed + plan.clear_move_units, moves + 1
+    return pose, moves, (done + backed) * unit_s
