@@ -252,6 +252,30 @@ def cmd_export_nqc(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_export_trials(args: argparse.Namespace) -> int:
+    """Every attempt with its provenance (GET /api/v1/runs/{id}/trials), as CSV or JSON."""
+    import csv
+    import io
+
+    records = _operator_client(args).trials(args.run_id, raw=args.format == "json" and args.raw)
+    if args.format == "json":
+        text = json.dumps(records, indent=2) + "\n"
+    else:
+        out = io.StringIO()
+        columns = [c for c in (records[0] if records else {"lease_id": None}) if c != "raw"]
+        writer = csv.DictWriter(out, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(records)
+        text = out.getvalue()
+    if args.output:
+        Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.output).write_text(text)
+        print(f"wrote {args.output}: {len(records)} attempts of run {args.run_id}")
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
 # ---- simulators ----------------------------------------------------------------------------
 
 
@@ -363,6 +387,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="write here instead of standard output")
     operator_args(p)
     p.set_defaults(func=cmd_export_nqc)
+    p = export.add_parser("trials", help="every attempt at a run's trials with its provenance (robot, class, backend, firmware, host, battery, times)")
+    p.add_argument("run_id", type=int)
+    p.add_argument("--format", choices=("csv", "json"), default="csv")
+    p.add_argument("--raw", action="store_true", help="JSON only: with each result's raw measurements")
+    p.add_argument("-o", "--output", help="write here instead of to stdout")
+    operator_args(p)
+    p.set_defaults(func=cmd_export_trials)
 
     sim = sub.add_parser("sim", help="simulated robots").add_subparsers(dest="sim_command", required=True)
     # Listed for --help only: main() hands `sim rcx ...` and `sim asguard ...` to the emulators' own parsers.

@@ -83,6 +83,16 @@ class OperatorClient:
             url = response.links.get("next", {}).get("url")
         return found
 
+    def trials(self, run_id: int, raw: bool = False) -> list[dict]:
+        """Every attempt at the run's trials with its provenance, following the server's pages."""
+        found: list[dict] = []
+        url: str | None = f"/api/v1/runs/{run_id}/trials?limit=1000" + ("&raw=true" if raw else "")
+        while url is not None:
+            page, response = self._call_with_response("GET", url)
+            found.extend(page)
+            url = response.links.get("next", {}).get("url")
+        return found
+
     def individual(self, run_id: int, individual_id: int) -> dict:
         return self._call("GET", f"/api/v1/runs/{run_id}/individuals/{individual_id}")
 

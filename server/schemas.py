@@ -311,6 +311,19 @@ class FsmView(BaseModel):
     transitions: int = Field(description="transition conditions in all")
 
 
+class Measurement(BaseModel):
+    """One real trial behind an individual's fitness: who measured it, with what (the rest is in GET .../trials)."""
+
+    lease_id: int
+    trial_id: int
+    fitness: float
+    robot: str
+    robot_class: RobotClassName
+    backend: str | None = Field(description="as the daemon declared it; null for daemons from before issue 14 and for the server's own simulated robot")
+    firmware: str | None
+    ended_at: dt.datetime | None
+
+
 class IndividualView(BaseModel):
     id: int
     generation: int
@@ -330,6 +343,9 @@ class IndividualView(BaseModel):
     told: bool = Field(description="its fitness (or 'given up') has been told to the optimizer")
     purpose: Literal["search", "remeasure", "race", "reference"] = Field(
         "search", description="search: asked by the optimizer; the others are trials the run service added (re-measurement, racing finale, calibration)"
+    )
+    measured_by: list[Measurement] = Field(
+        default_factory=list, description="its real trials, in the order measured: the robot, its class, the backend and firmware of each"
     )
 
 
@@ -425,7 +441,7 @@ class LeaseRequest(_Strict):
         None,
         pattern=SESSION_ID_PATTERN,
         description="the daemon's session id: a robot serves one session at a time, and another daemon's session gets 409 until this one ends "
-        "(DELETE /api/v1/sessions/{session_id}) or goes a lease period without a request or a lease in flight",
+        "(DELETE /api/v1/sessions/{session}) or goes a lease period without a request or a lease in flight",
     )
 
 

@@ -176,3 +176,23 @@ def test_robot_list_revoke_and_rotate_token_through_the_cli(live_server):
     assert evohil("robot", "list", *server).stdout.splitlines()[1].endswith("revoked")
     again = evohil("robot", "rotate-token", "rcx-1", *server)
     assert again.returncode != 0 and "revoked" in again.stderr and "Traceback" not in again.stderr
+
+
+def test_a_runs_trials_export_with_their_provenance_as_csv_and_json(live_server, tmp_path):
+    import csv
+
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"ga": {"population_size": 3, "generations": 1}, "noise": "off"})
+    make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+    out = tmp_path / "export" / "trials.csv"
+    written = evohil("export", "trials", str(run["id"]), "-o", str(out), "--server", live_server.url)
+    assert written.returncode == 0, written.stderr
+    assert written.stdout.strip() == f"wrote {out}: 3 attempts of run {run['id']}"
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 3 and {r["outcome"] for r in rows} == {"completed"}
+    assert {(r["robot"], r["robot_class"], r["backend"]) for r in rows} == {("sim-1", "simulated", "sim-maze")}
+    assert all(r["daemon_host"] and r["granted_at"] and r["fitness"] for r in rows)
+    as_json = json.loads(evohil("export", "trials", str(run["id"]), "--format", "json", "--raw", "--server", live_server.url).stdout)
+    assert [r["lease_id"] for r in as_json] == [int(r["lease_id"]) for r in rows]
+    assert all(r["raw"]["backend"] == "sim-maze" and "wedged" in r["raw"] for r in as_json)

@@ -77,6 +77,8 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
     assert f"<code id=\"best-genome\">{run['best']['genome']}</code>" in dom
     assert f"best single trial {run['best']['fitness']:.0f}" in dom and "by its luckiest single trial (noise off)" in dom
     assert "on robots now: none" in dom
+    assert '<p id="best-measured-by" class="muted">measured by: sim-1 (simulated, sim-maze)</p>' in dom
+    assert "measured by any robot of the kind; between trials: nothing" in dom
     # A finished run accepts no control: every button is disabled.
     for action in ("pause", "resume", "cancel"):
         assert re.search(rf'<button id="control-{action}"[^>]*disabled', dom), action
@@ -128,6 +130,30 @@ def test_the_page_shows_each_robot_s_trial_in_flight_with_its_progress(live_serv
     # A running run can be paused or cancelled, not resumed.
     assert not re.search(r'<button id="control-pause"[^>]*disabled', dom)
     assert re.search(r'<button id="control-resume"[^>]*disabled', dom)
+    op.close()
+
+
+def test_the_page_shows_the_fleet_and_a_robot_waiting_to_be_placed(live_server, tmp_path):
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("rcx-1", "rcx-wallfollower")["token"]
+    op.register_robot("sim-1", "rcx-wallfollower", "simulated")
+    op.register_robot("old-rcx", "rcx-wallfollower")
+    op.revoke_robot("old-rcx")
+    run = op.create_run({"name": "placed by hand", "robots": {"robot_class": "hardware", "names": ["rcx-1"]}, "start_pose": {"policy": "operator"}})
+    robot = httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {token}"})
+    lease = robot.post("/api/v1/leases", json={"backend": "rcx", "simulated": False, "host": "lab-pc-9", "session": "page-test-session"}).json()
+    assert robot.post(f"/api/v1/leases/{lease['lease_id']}/heartbeat", json={"progress": {"awaiting_placement": True}}).status_code == 200
+    robot.close()
+    dom = chromium("--dump-dom", f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}", profile=tmp_path / "profile").stdout
+    fleet = {name: cells for name, cells in re.findall(r'<tr data-robot="([^"]+)"[^>]*>(.*?)</tr>', dom)}
+    assert set(fleet) == {"rcx-1", "sim-1", "old-rcx"}
+    cells = re.findall(r"<td[^>]*>(.*?)</td>", fleet["rcx-1"])
+    assert cells[1:3] + cells[4:] == ["hardware", "rcx-wallfollower", "lab-pc-9", "0 / 0 / 0"] and re.fullmatch(r"\d+ s ago", cells[3])
+    assert '<td class="class-simulated">simulated</td>' in fleet["sim-1"] and "<td>never</td>" in fleet["sim-1"]
+    assert "<td>revoked</td>" in fleet["old-rcx"] and '<tr data-robot="old-rcx" class="revoked">' in dom
+    assert "measured by hardware robots, only rcx-1; between trials: the operator places the robot" in dom
+    row = re.search(rf'<tr data-lease="{lease["lease_id"]}">(.*?)</tr>', dom).group(1)
+    assert 'waiting to be placed <button class="placed" data-robot="rcx-1">robot placed</button>' in row
     op.close()
 
 

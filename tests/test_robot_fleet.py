@@ -197,6 +197,27 @@ def test_every_attempt_is_listed_with_its_provenance(api):
     assert api.client.get(f"/api/v1/runs/{run['id']}/trials", headers=api.bearer(token)).status_code == 403
 
 
+def test_each_individual_names_who_measured_its_real_trials(api):
+    hardware, simulated = register(api, "rcx-1"), register(api, "sim-1", "simulated")
+    run = api.create_run(ga={"population_size": 2, "generations": 1})
+    declared = {**HARDWARE, "firmware": "NQC bridge v2, bridge.nqc sha256:0123456789abcdef"}
+    first = lease(api, hardware, declared).json()
+    api.result(hardware, first["lease_id"], 7.0)
+    second = lease(api, simulated, SIMULATOR).json()
+    api.failure(simulated, second["lease_id"], "tipped over")  # a failed attempt measured nothing
+    again = lease(api, simulated, SIMULATOR).json()
+    api.result(simulated, again["lease_id"], 9.0)
+    individuals = api.client.get(f"/api/v1/runs/{run['id']}/generations/0/individuals", headers=api.operator).json()
+    by_id = {i["id"]: i["measured_by"] for i in individuals}
+    one = api.client.get(f"/api/v1/runs/{run['id']}/individuals/{individuals[0]['id']}", headers=api.operator).json()
+    assert one["measured_by"] == by_id[individuals[0]["id"]]
+    measurements = sorted((m for ms in by_id.values() for m in ms), key=lambda m: m["lease_id"])
+    assert [(m["robot"], m["robot_class"], m["backend"], m["fitness"]) for m in measurements] == [
+        ("rcx-1", "hardware", "rcx", 7.0), ("sim-1", "simulated", "sim-maze", 9.0)
+    ]
+    assert measurements[0]["firmware"] == declared["firmware"] and measurements[1]["lease_id"] == again["lease_id"]
+
+
 @pytest.mark.parametrize("battery", [-1.0, 1e9, "8.1", True])
 def test_a_battery_reading_that_is_not_a_voltage_is_refused(api, battery):
     token = register(api, "rcx-1")

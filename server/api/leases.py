@@ -137,7 +137,7 @@ sessions = APIRouter(prefix="/api/v1/sessions", tags=["robots"], responses=error
 
 
 @sessions.delete(
-    "/{session_id}",
+    "/{session}",
     status_code=status.HTTP_204_NO_CONTENT,
     responses=error_responses(422),
     summary="End my daemon session",
@@ -145,11 +145,12 @@ sessions = APIRouter(prefix="/api/v1/sessions", tags=["robots"], responses=error
     "Ending a session the robot does not hold (any more) changes nothing and answers the same.",
 )
 def end_session(
-    session_id: Annotated[str, Path(pattern=schemas.SESSION_ID_PATTERN)],
+    # Not "{session_id}": ending a session that is not (or no longer) held is not a 404, it changes nothing.
+    session: Annotated[str, Path(pattern=schemas.SESSION_ID_PATTERN, description="the daemon's session id, as its lease requests send it")],
     token: str = Depends(robot_token),
     db: Database = Depends(get_db),
     clock=Depends(get_clock),
 ) -> Response:
-    with db.write() as session:
-        end_daemon_session(session, authenticated_robot(session, token, clock()), session_id)
+    with db.write() as transaction:
+        end_daemon_session(transaction, authenticated_robot(transaction, token, clock()), session)
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -188,7 +188,37 @@ def generation_individuals(
     individuals = session.scalars(query.limit(limit + 1) if limit is not None else query).all()
     more = limit is not None and len(individuals) > limit
     rk = run_kind(run)
-    return [individual_view(rk, ind) for ind in individuals[:limit]], more
+    page = individuals[:limit]
+    measured = measurements_of(session, [ind.id for ind in page])
+    return [individual_view(rk, ind, measured.get(ind.id, [])) for ind in page], more
+
+
+def measurements_of(session: Session, individual_ids: list[int]) -> dict[int, list[schemas.Measurement]]:
+    """Per individual, the attempts that produced a result, with who measured them (one query for a page)."""
+    if not individual_ids:
+        return {}
+    rows = session.execute(
+        select(Trial.individual_id, Lease, Trial.fitness, Robot.name, Robot.robot_class)
+        .join(Trial, Trial.id == Lease.trial_id)
+        .join(Robot, Robot.id == Lease.robot_id)
+        .where(Trial.individual_id.in_(individual_ids), Lease.state == LeaseState.COMPLETED)
+        .order_by(Lease.id)
+    ).all()
+    found: dict[int, list[schemas.Measurement]] = {}
+    for individual_id, lease, fitness, robot, robot_class in rows:
+        found.setdefault(individual_id, []).append(
+            schemas.Measurement(
+                lease_id=lease.id,
+                trial_id=lease.trial_id,
+                fitness=fitness,
+                robot=robot,
+                robot_class=robot_class.value,
+                backend=lease.backend,
+                firmware=lease.firmware,
+                ended_at=lease.ended_at,
+            )
+        )
+    return found
 
 
 def one_individual(session: Session, run_id: int, individual_id: int) -> schemas.IndividualView:
@@ -196,10 +226,10 @@ def one_individual(session: Session, run_id: int, individual_id: int) -> schemas
     individual = session.get(Individual, individual_id)
     if individual is None or individual.run_id != run_id:
         raise NotFound(f"run {run_id} has no individual {individual_id}")
-    return individual_view(run_kind(run), individual)
+    return individual_view(run_kind(run), individual, measurements_of(session, [individual.id]).get(individual.id, []))
 
 
-def individual_view(rk: RunKind, ind: Individual) -> schemas.IndividualView:
+def individual_view(rk: RunKind, ind: Individual, measured_by: list[schemas.Measurement] | None = None) -> schemas.IndividualView:
     genome = rk.genome_value(ind.genome)
     return schemas.IndividualView(
         id=ind.id,
@@ -219,6 +249,7 @@ def individual_view(rk: RunKind, ind: Individual) -> schemas.IndividualView:
         real_trials=ind.fitness_trials,
         told=ind.told,
         purpose=ind.purpose.value,
+        measured_by=measured_by or [],
     )
 
 
