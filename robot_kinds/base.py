@@ -50,6 +50,8 @@ class RobotKind(ABC):
     name: ClassVar[str]
     #: the start-pose policies its backends carry out (a run asking another is refused)
     start_pose_policies: ClassVar[tuple[str, ...]] = (START_POSE_NONE, START_POSE_OPERATOR)
+    #: the policy of a run that names none
+    default_start_pose: ClassVar[str] = START_POSE_NONE
     #: one line for operators
     description: ClassVar[str]
     trial_seconds_default: ClassVar[float]
@@ -108,6 +110,8 @@ class RobotKind(ABC):
             "fitness_max": high,
             "trial_seconds_default": self.trial_seconds_default,
             "display_columns": [{"key": k, "label": label} for k, label in self.display_columns],
+            "start_pose_policies": list(self.start_pose_policies),
+            "default_start_pose": self.default_start_pose,
             "details": self.details(options),
         }
 

@@ -49,7 +49,7 @@ import enum
 from dataclasses import dataclass
 from typing import Any
 
-from robot_kinds.base import START_POSE_POLICIES, Options, RobotKind
+from robot_kinds.base import START_POSE_POLICIES, START_POSE_RANDOM_WALK, Options, RobotKind
 from server.evolution.direction import Direction
 from server.evolution.genomes import BitStrings, GenomeError
 from server.evolution.surrogate import Distance, HammingDistance
@@ -310,6 +310,9 @@ def wedge_report(farthest_count: int, trial_seconds: float) -> dict[str, Any]:
 class RcxWallFollower(RobotKind):
     name = KIND_NAME
     start_pose_policies = START_POSE_POLICIES  # the NQC bridge and the maze simulator both drive the random walk
+    # A robot a genome left wedged starts every later trial wedged: bench/start_pose.py measured
+    # the reported genome at 2.0x with a 5 s walk against none (docs/benchmarks.md, "Start pose").
+    default_start_pose = START_POSE_RANDOM_WALK
     description = "LEGO RCX tactile wall-follower: 64-bit sensor-state -> motor-action table, tail-wheel rotation count after the trial"
     trial_seconds_default = TRIAL_SECONDS_DEFAULT
     display_columns = (

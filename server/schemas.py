@@ -126,7 +126,9 @@ class RunConfigBase(_Strict):
         None, ge=1, le=10_000_000, description="the real-trial budget: the run ends once this many trials are measured (robot time is the currency)"
     )
     robots: RobotRestriction | None = Field(None, description="which robots may measure the run: a class, an allow-list of names, or both (default: any robot of the kind)")
-    start_pose: StartPose = Field(default_factory=StartPose, description="what happens to the robot between trials; default none")
+    start_pose: StartPose | None = Field(
+        None, description="what happens to the robot between trials; default: the robot kind's choice (GET /api/v1/kinds: default_start_pose)"
+    )
     noise: NoisePreset | NoiseSettings | None = Field(
         None,
         description=f"noise handling: a preset ({', '.join(NOISE_PRESETS)}) or the settings; default: the robot kind's choice",
@@ -156,7 +158,11 @@ class RunConfigBase(_Strict):
 
     @model_validator(mode="after")
     def _start_pose_the_kind_can_do(self) -> "RunConfigBase":
-        if self.robot_kind in KINDS and self.start_pose.policy not in (policies := get_kind(self.robot_kind).start_pose_policies):
+        if self.robot_kind not in KINDS:
+            return self
+        if self.start_pose is None:
+            self.start_pose = StartPose(policy=get_kind(self.robot_kind).default_start_pose)
+        if self.start_pose.policy not in (policies := get_kind(self.robot_kind).start_pose_policies):
             raise ValueError(
                 f"start_pose.policy {self.start_pose.policy} is not carried out by the backends of robot kind {self.robot_kind}; it has: {', '.join(policies)}"
             )
@@ -379,6 +385,8 @@ class KindView(BaseModel):
     fitness_max: float
     trial_seconds_default: float
     display_columns: list[dict[str, str]] = Field(description="key and label of the decoded rows' columns")
+    start_pose_policies: list[str] = Field(description="the start-pose policies this kind's backends carry out")
+    default_start_pose: str = Field(description="the start-pose policy of a run that names none")
     details: dict[str, Any] = Field(default_factory=dict, description="what the kind derives from these options (e.g. omega_max of an AsGuard gait)")
 
 

@@ -78,7 +78,7 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
     assert f"best single trial {run['best']['fitness']:.0f}" in dom and "by its luckiest single trial (noise off)" in dom
     assert "on robots now: none" in dom
     assert '<p id="best-measured-by" class="muted">measured by: sim-1 (simulated, sim-maze)</p>' in dom
-    assert "measured by any robot of the kind; between trials: nothing" in dom
+    assert "measured by any robot of the kind; between trials: a 5 s random walk" in dom  # the kind's default start pose
     # A finished run accepts no control: every button is disabled.
     for action in ("pause", "resume", "cancel"):
         assert re.search(rf'<button id="control-{action}"[^>]*disabled', dom), action

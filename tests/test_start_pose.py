@@ -47,8 +47,13 @@ def test_every_lease_carries_its_runs_start_pose(api):
     assert api.lease_ok(token)["start_pose"] == {"policy": "random-walk", "walk_seconds": 3.0}
     api.client.post("/api/v1/runs/1/cancel", headers=api.operator)
     plain = api.create_run()
-    assert plain["config"]["start_pose"] == {"policy": "none", "walk_seconds": 5.0}  # the default: nothing happens between trials
-    assert api.lease_ok(token)["start_pose"]["policy"] == "none"
+    assert plain["config"]["start_pose"] == {"policy": "random-walk", "walk_seconds": 5.0}  # the kind's choice: default_start_pose
+    assert api.lease_ok(token)["start_pose"]["policy"] == "random-walk"
+    other = api.client.post("/api/v1/runs", json={"robot_kind": "function-nd", "optimizer": "cmaes"}, headers=api.operator).json()
+    assert other["config"]["start_pose"] == {"policy": "none", "walk_seconds": 5.0}
+    kinds = {k["name"]: k for k in api.client.get("/api/v1/kinds", headers=api.operator).json()}
+    assert (kinds["rcx-wallfollower"]["default_start_pose"], kinds["function-nd"]["default_start_pose"]) == ("random-walk", "none")
+    assert kinds["function-nd"]["start_pose_policies"] == ["none", "operator"]
 
 
 @on_both_stores
@@ -140,8 +145,9 @@ def test_the_simulated_maze_robot_starts_each_trial_where_the_last_one_left_it()
     assert second.raw["start_pose"] == first.raw["end_pose"] and second.raw["placement"] == "kept"
     assert first.raw["start_pose"] == list(trial_conditions(default_maze(), 0)[0])  # pose_seed 0 before the first trial
     seeded = create_backend("sim-maze", {"placement": "seeded"})
-    outcome = run_trials(seeded, [spec(1, HAND_DESIGNED_GENOME), spec(2, HAND_DESIGNED_GENOME)])[1]
+    outcome = run_trials(seeded, [spec(1, HAND_DESIGNED_GENOME), spec(2, HAND_DESIGNED_GENOME, "random-walk")])[1]
     assert outcome.fitness == simulate_trial(HAND_DESIGNED_GENOME, seed=1002).rotation_count  # an ideal operator's fresh pose
+    assert outcome.raw["random_walk_skipped"] is True  # placed right before the trial: the walk would change nothing
     with pytest.raises(ValueError, match="placement must be one of kept, seeded"):
         create_backend("sim-maze", {"placement": "teleport"})
 

@@ -12,8 +12,9 @@ Options (``-o key=value`` on the command line):
   left it, as a real robot does, so a trial that ends wedged in a corner
   leaves the next one wedged unless the run's start-pose policy moves it;
   ``seeded``: every trial starts from the random pose drawn from its trial
-  seed, as if an ideal operator placed the robot afresh each time without
-  being asked (what ``simulate_trial`` does, and the maze benchmarks assume).
+  seed, as if an ideal operator placed the robot afresh right before each
+  trial without being asked (what ``simulate_trial`` does, and the maze
+  benchmarks assume); the run's random walk is then skipped (raw says so).
 * ``pose_seed`` — where a ``kept`` robot stands before its first trial: the
   random pose drawn from this seed (default 0).
 * ``wheel_speed``, ``battery_sag``, ``battery_trials`` — a robot that drifts
@@ -101,7 +102,11 @@ class SimMazeBackend(RobotBackend):
         world = default_maze()
         policy = trial.start_pose.policy
         report: dict[str, Any] = {"placement": self.placement, "start_pose_policy": policy}
-        if self.placement == "seeded" or policy == START_POSE_OPERATOR:
+        if self.placement == "seeded":
+            # The ideal operator places the robot last, right before the trial: a walk would change nothing it keeps.
+            report["random_walk_skipped"] = policy == START_POSE_RANDOM_WALK
+            return None, report
+        if policy == START_POSE_OPERATOR:
             pose = None  # placed afresh: the operator's random pose is the one the trial seed draws
         else:
             if self._pose is None:
