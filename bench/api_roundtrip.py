@@ -71,9 +71,15 @@ COMMITS_PER_ROUND_TRIP = 2  # durable ones
 
 
 def robot_loop(
-    url: str, token: str, trips: int, timings: list[float], lock: threading.Lock, start: threading.Barrier, interval: float | None = None, phase: float = 0.0
+    url: str, token: str, trips: int, timings: list[float], lock: threading.Lock, start: threading.Barrier, interval: float | None = None, phase: float = 0.0,
+    declare: bool = False,
 ) -> None:
-    """Round trips back to back, or (``interval``) one every ``interval`` seconds from ``phase`` on, as robots with trials to run."""
+    """Round trips back to back, or (``interval``) one every ``interval`` seconds from ``phase`` on, as robots with trials to run.
+
+    ``declare``: each lease request says what measures and names a daemon session, as today's daemon does
+    (a server from before issue 14 refuses that body).
+    """
+    declaration = {"backend": "bench", "simulated": False, "host": "bench", "session": f"bench-session-{token[-12:]}"} if declare else None
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {token}"}, timeout=120) as http:
         start.wait()
         begin = time.perf_counter()
@@ -81,7 +87,7 @@ def robot_loop(
             if interval is not None:
                 time.sleep(max(0.0, begin + phase + k * interval - time.perf_counter()))
             t0 = time.perf_counter()
-            lease = http.post("/api/v1/leases")
+            lease = http.post("/api/v1/leases", json=declaration) if declare else http.post("/api/v1/leases")
             if lease.status_code == 204:
                 return
             lease_id = lease.json()["lease_id"]
@@ -98,7 +104,8 @@ def _own_cpu() -> float:
 
 
 def measure(
-    servers: list[ServedProcess], client: OperatorClient, robots: int, trips_per_robot: int, level: str, postgres_url: str | None, offered_rate: float | None = None
+    servers: list[ServedProcess], client: OperatorClient, robots: int, trips_per_robot: int, level: str, postgres_url: str | None, offered_rate: float | None = None,
+    declare: bool = False,
 ) -> dict:
     """One level: ``robots`` robots back to back (a closed loop: latency is queueing once the server is saturated), or paced at ``offered_rate`` round trips a second in all."""
     urls = [s.url for s in servers]
@@ -112,7 +119,7 @@ def measure(
     threads = [
         threading.Thread(
             target=robot_loop,
-            args=(urls[i % len(urls)], t, trips_per_robot, timings, lock, start, interval, (interval or 0) * i / robots),
+            args=(urls[i % len(urls)], t, trips_per_robot, timings, lock, start, interval, (interval or 0) * i / robots, declare),
         )
         for i, t in enumerate(tokens)
     ]

@@ -4,7 +4,9 @@ Both servers run from this virtual environment on their own SQLite file; the
 earlier revision's code comes from ``git archive`` into a temporary
 directory.  Each robot level runs on each server in turn, ``--rounds``
 times; figures are medians.  Round trips as in bench/api_roundtrip.py
-(lease + heartbeat + result, no trial work in between).
+(lease + heartbeat + result, no trial work in between).  With
+``--declared``, a third variant runs on this revision's server: robots
+whose lease requests carry today's daemon declaration and session id.
 
     python bench/robot_path_before_after.py --before 62277aa --json out/robot_path_before_after.json
 """
@@ -58,6 +60,7 @@ def main() -> None:
     parser.add_argument("--levels", default="1,8,32")
     parser.add_argument("--trips", type=int, default=320, help="round trips per level and round")
     parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--declared", action="store_true", help="also measure this revision with the daemon's declaration and session on every lease")
     args = parser.parse_args()
     levels = [int(x) for x in args.levels.split(",")]
     with tempfile.TemporaryDirectory() as tmp:
@@ -67,11 +70,14 @@ def main() -> None:
         figures = []
         try:
             for robots in levels:
-                rounds: dict[str, list[dict]] = {name: [] for name in trees}
+                variants = [(name, name, False) for name in trees] + ([("after_declared", "after", True)] if args.declared else [])
+                rounds: dict[str, list[dict]] = {variant: [] for variant, _, _ in variants}
                 for k in range(args.rounds):
-                    for name, (_, served) in servers.items():
-                        rounds[name].append(
-                            api_roundtrip.measure([served], clients[name], robots, max(1, args.trips // robots), f"{name}-{robots}-{k}", None)
+                    for variant, name, declare in variants:
+                        rounds[variant].append(
+                            api_roundtrip.measure(
+                                [servers[name][1]], clients[name], robots, max(1, args.trips // robots), f"{variant}-{robots}-{k}", None, declare=declare
+                            )
                         )
                 level = {"robots": robots}
                 for name, measured in rounds.items():
@@ -81,6 +87,8 @@ def main() -> None:
                         "server_cpu_ms_per_round_trip": statistics.median(r["cpu_ms_per_round_trip"]["servers"] for r in measured),
                     }
                 level["after_vs_before"] = round(level["after"]["round_trips_per_s"] / level["before"]["round_trips_per_s"], 2)
+                if args.declared:
+                    level["after_declared_vs_before"] = round(level["after_declared"]["round_trips_per_s"] / level["before"]["round_trips_per_s"], 2)
                 print(f"{robots:>3} robots: before {level['before']['round_trips_per_s']}, after {level['after']['round_trips_per_s']} round trips/s; "
                       f"server CPU {level['before']['server_cpu_ms_per_round_trip']} -> {level['after']['server_cpu_ms_per_round_trip']} ms", file=sys.stderr)
                 figures.append(level)

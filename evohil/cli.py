@@ -128,7 +128,7 @@ def cmd_robot_revoke(args: argparse.Namespace) -> int:
 
 
 def cmd_robot_placed(args: argparse.Namespace) -> int:
-    placed = _operator_client(args).robot_placed(args.name)
+    placed = _operator_client(args).robot_placed(args.name, args.lease)
     print(f"robot {args.name} is placed: its daemon starts trial {placed['trial_id']} (run {placed['run_id']}) at its next heartbeat")
     return 0
 
@@ -257,7 +257,9 @@ def cmd_export_trials(args: argparse.Namespace) -> int:
     import csv
     import io
 
-    records = _operator_client(args).trials(args.run_id, raw=args.format == "json" and args.raw)
+    if args.raw and args.format != "json":
+        raise SystemExit("error: --raw needs --format json (raw measurements are nested, they do not fit a CSV column)")
+    records = _operator_client(args).trials(args.run_id, raw=args.raw)
     if args.format == "json":
         text = json.dumps(records, indent=2) + "\n"
     else:
@@ -355,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_robot_rotate_token)
     p = robot.add_parser("placed", help="start-pose policy operator: the robot is in its start pose, so its daemon may start the trial it holds")
     p.add_argument("name")
+    p.add_argument("--lease", type=int, help="only if the robot still holds this lease (as `run show` lists it)")
     operator_args(p)
     p.set_defaults(func=cmd_robot_placed)
     p = robot.add_parser("run", help="the robot daemon: lease, run, post, repeat")

@@ -51,9 +51,9 @@ class OperatorClient:
     def revoke_robot(self, name: str) -> dict:
         return self._call("POST", f"/api/v1/robots/{name}/revoke")
 
-    def robot_placed(self, name: str) -> dict:
-        """Start-pose policy operator: the robot is in its start pose, its daemon may start the trial."""
-        return self._call("POST", f"/api/v1/robots/{name}/placed")
+    def robot_placed(self, name: str, lease_id: int | None = None) -> dict:
+        """Start-pose policy operator: the robot is in its start pose, its daemon may start the trial (that lease's, if given)."""
+        return self._call("POST", f"/api/v1/robots/{name}/placed", {"lease_id": lease_id} if lease_id is not None else None)
 
     def rotate_token(self, name: str) -> dict:
         return self._call("POST", f"/api/v1/robots/{name}/rotate-token")

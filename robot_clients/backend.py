@@ -92,6 +92,14 @@ class RobotBackend(abc.ABC):
     #: before the trial (a trial asking for it from a backend that cannot is failed)
     can_random_walk: ClassVar[bool] = False
 
+    def check_local(self) -> None:
+        """Check what this PC needs without talking to the robot (a serial device that exists); raise if it is missing.
+
+        The daemon calls it before it claims the robot on the server, so a local
+        mistake stops it at once, and ``connect`` only after the claim, so a
+        second daemon never disturbs a robot in the middle of another's trial.
+        """
+
     @abc.abstractmethod
     def connect(self) -> dict[str, Any]:
         """Open the link and check the robot answers; returns a description for the log."""

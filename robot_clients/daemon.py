@@ -179,19 +179,52 @@ class RobotDaemon:
         self._robot_lost = False  # set by a RobotLost trial: reconnect before the next lease
         self.stats = DaemonStats()
         self.session = DaemonSession(outbox.directory)
+        self._server_has_sessions = True
 
     # ---- main loop -------------------------------------------------------------------
 
     def run(self, max_trials: int | None = None, exit_when_idle: bool = False) -> DaemonStats:
-        try:  # before the robot's port is opened: a second daemon must not touch it
+        # Both before the robot's port is opened: a second daemon, on this PC or
+        # another, must not touch a robot that may be in the middle of a trial.
+        try:
             self.session.claim()
         except SessionInUse as exc:
             raise FatalDaemonError(str(exc)) from exc
         try:
+            try:
+                self.backend.check_local()
+            except Exception as exc:  # a missing device: the operator must act, whatever the server says
+                raise FatalDaemonError(f"backend {self.backend.name} could not connect to its robot: {exc}") from exc
+            if max_trials is not None and max_trials <= 0:  # only the outbox to deliver: the robot is not needed
+                self.flush_outbox()
+                return self.stats
+            if not self._claim_robot_on_server():
+                return self.stats  # asked to stop while the server was still unreachable
             return self._run(max_trials, exit_when_idle)
         finally:
             self._end_session()
             self.session.release()
+
+    def _claim_robot_on_server(self) -> bool:
+        """Wait (backing off) until the server gives this session the robot; False if asked to stop first."""
+        while not self.stop_requested.is_set():
+            try:
+                held = self.client.claim_session(self._declaration())
+            except ServerUnavailable as exc:
+                self._wait_after_trouble(f"claiming the robot failed: {exc}; the robot is not touched until the server answers")
+                continue
+            except ServerRejected as exc:
+                if exc.status_code == 409:
+                    raise FatalDaemonError(f"server refuses this daemon: {exc.detail}") from exc
+                raise FatalDaemonError(f"server refuses this robot: {exc}") from exc
+            self.backoff.reset()
+            if held is None:  # a server from before sessions: it would refuse the field
+                log.warning("the server has no daemon sessions (it is older than this daemon); a second daemon for this robot would not be refused")
+                self._server_has_sessions = False
+            else:
+                log.info("daemon session %s holds robot %s", held["session"], held["robot"])
+            return True
+        return False
 
     def _run(self, max_trials: int | None, exit_when_idle: bool) -> DaemonStats:
         try:
@@ -230,7 +263,7 @@ class RobotDaemon:
 
     def _end_session(self) -> None:
         """Free the robot for another daemon now, not a lease period from now (best effort: it lapses anyway)."""
-        if self.session.session_id is None:
+        if self.session.session_id is None or not self._server_has_sessions:
             return
         try:
             self.client.end_session(self.session.session_id)
@@ -240,7 +273,7 @@ class RobotDaemon:
     def _declaration(self) -> dict[str, Any]:
         """What measures, sent with every lease request and stored with the trial (issue 14's provenance)."""
         declared: dict[str, Any] = {"backend": self.backend.name, "backend_version": CLIENT_VERSION, "host": HOST[:255]}
-        if self.session.session_id is not None:
+        if self.session.session_id is not None and self._server_has_sessions:
             declared["session"] = self.session.session_id
         if self.backend.simulated is not None:
             declared["simulated"] = self.backend.simulated

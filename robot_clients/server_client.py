@@ -91,6 +91,15 @@ class ServerClient:
     def post_failure(self, lease_id: int, reason: str) -> dict[str, Any]:
         return self._post(f"/api/v1/leases/{lease_id}/failure", {"reason": reason}).json()
 
+    def claim_session(self, declaration: dict[str, Any]) -> dict[str, Any] | None:
+        """Claim the robot for this daemon's session; None from a server that has no sessions (before issue 14)."""
+        try:
+            return self._post("/api/v1/sessions", declaration).json()
+        except ServerRejected as exc:
+            if exc.status_code in (404, 405):
+                return None
+            raise
+
     def end_session(self, session_id: str) -> None:
         """Free the robot for another daemon at once (the daemon is shutting down)."""
         self._send("DELETE", f"/api/v1/sessions/{session_id}")

@@ -13,8 +13,12 @@ from __future__ import annotations
 
 import fcntl
 import os
+import re
 import secrets
 from pathlib import Path
+
+
+_SESSION_ID = re.compile(r"[A-Za-z0-9_-]{8,64}")
 
 
 class SessionInUse(RuntimeError):
@@ -50,7 +54,7 @@ class DaemonSession:
             self.session_id = id_file.read_text().strip()
         except FileNotFoundError:
             self.session_id = ""
-        if not (8 <= len(self.session_id) <= 64 and self.session_id.replace("-", "").replace("_", "").isalnum()):
+        if not _SESSION_ID.fullmatch(self.session_id):  # missing or damaged: a new one (the server's pattern, ASCII only)
             self.session_id = secrets.token_hex(16)
             tmp = id_file.with_suffix(".tmp")
             tmp.write_text(self.session_id + "\n")

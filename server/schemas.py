@@ -221,6 +221,19 @@ class TrialCounts(BaseModel):
     cancelled: int = 0
 
 
+class Measurement(BaseModel):
+    """One real trial behind an individual's fitness: who measured it, with what (the rest is in GET .../trials)."""
+
+    lease_id: int
+    trial_id: int
+    fitness: float
+    robot: str
+    robot_class: RobotClassName
+    backend: str | None = Field(description="as the daemon declared it; null for daemons from before issue 14 and for the server's own simulated robot")
+    firmware: str | None
+    ended_at: dt.datetime | None
+
+
 class BestIndividual(BaseModel):
     individual_id: int = Field(description="the first individual that measured this genome")
     generation: int
@@ -230,6 +243,9 @@ class BestIndividual(BaseModel):
     mean: float = Field(description="the mean of those trials")
     stderr: float | None = Field(None, description="standard error of that mean (the run's trial noise / sqrt(trials)); null before the run has a noise figure")
     estimate: float = Field(description="what the run estimates the genome is worth (see the run's noise.estimate)")
+    measured_by: list[Measurement] | None = Field(
+        None, description="the reported best only: every real trial of the genome in the run, pooled over all its individuals as the estimate is"
+    )
 
 
 class RaceStatus(BaseModel):
@@ -315,19 +331,6 @@ class FsmView(BaseModel):
 
     states: list[FsmStateView]
     transitions: int = Field(description="transition conditions in all")
-
-
-class Measurement(BaseModel):
-    """One real trial behind an individual's fitness: who measured it, with what (the rest is in GET .../trials)."""
-
-    lease_id: int
-    trial_id: int
-    fitness: float
-    robot: str
-    robot_class: RobotClassName
-    backend: str | None = Field(description="as the daemon declared it; null for daemons from before issue 14 and for the server's own simulated robot")
-    firmware: str | None
-    ended_at: dt.datetime | None
 
 
 class IndividualView(BaseModel):
@@ -426,6 +429,10 @@ class RobotTokenRotated(BaseModel):
     token: str = Field(description="the robot's new token, shown once; the old one no longer works")
 
 
+class PlacementConfirmation(_Strict):
+    lease_id: Count | None = Field(None, ge=1, le=2**31 - 1, description="the attempt the robot was placed for (the page sends it); default: the one it holds now")
+
+
 class RobotPlaced(BaseModel):
     name: str
     lease_id: int
@@ -451,6 +458,18 @@ class LeaseRequest(_Strict):
         description="the daemon's session id: a robot serves one session at a time, and another daemon's session gets 409 until this one ends "
         "(DELETE /api/v1/sessions/{session}) or goes a lease period without a request or a lease in flight",
     )
+
+
+class SessionClaim(LeaseRequest):
+    """A daemon claims its robot before it touches it: the same declaration as a lease request's, with the session required."""
+
+    session: str = Field(pattern=SESSION_ID_PATTERN, description="the daemon's session id (it keeps it across restarts on the same PC)")
+
+
+class SessionHeld(BaseModel):
+    session: str
+    robot: str
+    expires_at: dt.datetime = Field(description="unless the daemon speaks to the server again before then (a lease request, heartbeat or result)")
 
 
 class TrialInFlight(BaseModel):
@@ -510,7 +529,7 @@ class RobotView(BaseModel):
     trials_done: int = Field(0, description="leases it ended with a result")
     trials_failed: int = Field(0, description="leases it ended with a failure it reported")
     leases_expired: int = Field(0, description="leases it let expire (went silent)")
-    session_host: str | None = Field(None, description="the host of the daemon session that drives it, if one does (or did, until it lapses)")
+    session_host: str | None = Field(None, description="the host of the daemon session that drives it now, if one does")
     session_started_at: dt.datetime | None = None
     session_expires_at: dt.datetime | None = Field(
         None, description="when the session lapses unless its daemon asks again; a lease in flight holds it beyond that"

@@ -29,9 +29,18 @@ def test_the_rcx_run_reproduces_its_golden_figures(name):
 
 @pytest.mark.e2e
 def test_the_demo_reproduces_the_golden_generation_table_and_best(tmp_path):
-    """`evohil demo` itself: a server process and two robot daemons measuring in parallel."""
+    """`evohil demo` itself: a server process and two robot daemons measuring in parallel.
+
+    With seeded start poses (an ideal operator places each robot afresh), as the
+    golden figures were recorded: a trial's count then depends on its genome and
+    seed alone, whichever daemon measures it.  The default demo keeps each
+    robot's pose between trials, which makes the order the two daemons take
+    trials in matter.
+    """
     out = tmp_path / "demo.json"
-    done = subprocess.run([sys.executable, "-m", "evohil", "demo", "--noise", "off", "--json", str(out)], capture_output=True, text=True, timeout=300)
+    done = subprocess.run(
+        [sys.executable, "-m", "evohil", "demo", "--noise", "off", "--start-pose", "seeded", "--json", str(out)], capture_output=True, text=True, timeout=300
+    )
     assert done.returncode == 0, done.stdout + done.stderr
     figures, golden = json.loads(out.read_text()), json.loads((GOLDEN_DIR / "demo-seed1-subprocess.json").read_text())
     keys = ("generation", "max", "mean", "min", "real_trials")

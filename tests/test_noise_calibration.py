@@ -108,8 +108,9 @@ def test_the_sim_maze_backend_drifts_as_told_and_says_so_in_its_raw_result():
     from robot_clients.backend import TrialSpec
     from robot_clients.backends import create_backend
 
-    nominal = create_backend("sim-maze", {})
-    slow = create_backend("sim-maze", {"wheel_speed": "0.8", "battery_sag": "0.5", "battery_trials": "2"})
+    # Each trial from the pose its seed draws: the counts below differ by the drift alone.
+    nominal = create_backend("sim-maze", {"placement": "seeded"})
+    slow = create_backend("sim-maze", {"wheel_speed": "0.8", "battery_sag": "0.5", "battery_trials": "2", "placement": "seeded"})
     spec = TrialSpec(trial_id=1, lease_id=1, robot_kind="rcx-wallfollower", genome=HAND_DESIGNED_GENOME, trial_seconds=50.0, trial_seed=7_000_003)
     counts = [slow.run_trial(spec, lambda *_: None, threading.Event()) for _ in range(3)]
     reference = nominal.run_trial(spec, lambda *_: None, threading.Event())

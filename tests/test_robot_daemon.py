@@ -280,9 +280,11 @@ def test_a_second_daemon_for_one_robot_is_refused_and_may_start_once_the_first_h
             if op.list_robots()[0]["session_host"] is not None:
                 break
             threading.Event().wait(0.02)
-        # Another PC (another outbox): the server refuses it with the reason.
+        # Another PC (another outbox): the server refuses it with the reason, before it touches the robot.
+        second = make_daemon(live_server.url, token, tmp_path / "second")
+        second.backend.connect = lambda: pytest.fail("the refused daemon opened the robot's link")
         with pytest.raises(FatalDaemonError, match="already driven by another daemon session"):
-            make_daemon(live_server.url, token, tmp_path / "second").run(max_trials=1)
+            second.run(max_trials=1)
         # This PC, the same outbox: stopped before it opens the robot's port.
         with pytest.raises(FatalDaemonError, match="already running with the outbox"):
             make_daemon(live_server.url, token, tmp_path / "first").run(max_trials=1)

@@ -216,6 +216,10 @@ def test_each_individual_names_who_measured_its_real_trials(api):
         ("rcx-1", "hardware", "rcx", 7.0), ("sim-1", "simulated", "sim-maze", 9.0)
     ]
     assert measurements[0]["firmware"] == declared["firmware"] and measurements[1]["lease_id"] == again["lease_id"]
+    # The reported best names every real trial its estimate pools; the run's other bests name none.
+    shown = api.run(run["id"])
+    assert [m["lease_id"] for m in shown["best"]["measured_by"]] == [again["lease_id"]]  # fitness 9.0, the best of the two
+    assert shown["best_single_trial"]["measured_by"] is None
 
 
 @pytest.mark.parametrize("battery", [-1.0, 1e9, "8.1", True])
@@ -239,7 +243,8 @@ def test_a_second_daemon_session_for_one_robot_gets_409_until_the_first_ends_cle
     token = register(api, "rcx-1")
     other = register(api, "rcx-2")
     api.create_run()
-    assert lease(api, token, FIRST).status_code == 200
+    first = lease(api, token, FIRST)
+    assert first.status_code == 200
     before = api.snapshot()
     refused = lease(api, token, SECOND)
     assert refused.status_code == 409, refused.text
@@ -250,7 +255,8 @@ def test_a_second_daemon_session_for_one_robot_gets_409_until_the_first_ends_cle
     assert lease(api, other, SECOND).status_code == 200  # the session is per robot, not per daemon
     fleet = {r["name"]: r for r in api.client.get("/api/v1/robots", headers=api.operator).json()}
     assert fleet["rcx-1"]["session_host"] == "lab-pc-1" and fleet["rcx-1"]["session_started_at"] is not None
-    # The first daemon ends its session on shutdown: the second may start at once.
+    # The first daemon finishes its trial and ends its session on shutdown: the second may start at once.
+    api.result(token, first.json()["lease_id"], 2.0)
     ended = api.client.delete("/api/v1/sessions/first-daemon-0001", headers=api.bearer(token))
     assert ended.status_code == 204, ended.text
     assert lease(api, token, SECOND).status_code == 200
@@ -267,12 +273,48 @@ def test_a_session_keeps_its_start_and_lapses_a_lease_period_after_its_daemon_we
     api.clock.advance(20)  # within the 30 s lease period: the session is extended, its start kept
     assert lease(api, token, FIRST).status_code == 200
     assert api.client.get("/api/v1/robots", headers=api.operator).json()[0]["session_started_at"] == started
-    # A lease in flight holds the session past its own expiry (the daemon is heartbeating a long trial).
-    api.clock.advance(25)
+    # A trial longer than the lease period: its heartbeats keep the session, and its result does.
+    long_trial = lease(api, token, FIRST).json()
+    for _ in range(3):
+        api.clock.advance(20)
+        assert api.heartbeat(token, long_trial["lease_id"]).status_code == 200
+        assert lease(api, token, SECOND).status_code == 409
+    api.clock.advance(20)
+    api.result(token, long_trial["lease_id"], 4.0)  # 80 s into the trial: between two trials, the robot is still FIRST's
+    api.clock.advance(20)
     assert lease(api, token, SECOND).status_code == 409
-    # The daemon died: its lease expires, and its session with it.
-    api.clock.advance(31)
+    # The daemon died: a lease period after it last spoke, the robot is free.
+    api.clock.advance(11)
     assert lease(api, token, SECOND).status_code == 200
+
+
+def test_a_session_is_not_granted_while_a_trial_of_the_robot_is_in_flight(api):
+    """Review: a daemon from before sessions mid-trial, or one that ended its session with a trial still
+    running, left the robot free for a new session at once."""
+    token = register(api, "rcx-1")
+    api.create_run()
+    old = api.lease_ok(token)  # a daemon that names no session
+    assert lease(api, token, FIRST).status_code == 409
+    api.result(token, old["lease_id"], 1.0)
+    running = lease(api, token, FIRST).json()
+    assert api.client.delete("/api/v1/sessions/first-daemon-0001", headers=api.bearer(token)).status_code == 204
+    assert lease(api, token, SECOND).status_code == 409  # FIRST's trial still runs on the robot
+    api.failure(token, running["lease_id"], "stopped")
+    assert lease(api, token, SECOND).status_code == 200
+
+
+def test_a_daemon_claims_its_robot_before_it_touches_it(api):
+    token = register(api, "rcx-1")
+    claim = api.client.post("/api/v1/sessions", json=FIRST, headers=api.bearer(token))
+    assert claim.status_code == 200, claim.text
+    assert (claim.json()["session"], claim.json()["robot"]) == ("first-daemon-0001", "rcx-1")
+    refused = api.client.post("/api/v1/sessions", json=SECOND, headers=api.bearer(token))
+    assert refused.status_code == 409 and "on lab-pc-1" in refused.json()["detail"]
+    simulator = api.client.post("/api/v1/sessions", json={**SIMULATOR, "session": "third-daemon-03"}, headers=api.bearer(token))
+    assert simulator.status_code == 403  # a simulator for a hardware robot: refused before it runs anything
+    missing = api.client.post("/api/v1/sessions", json=HARDWARE, headers=api.bearer(token))
+    assert missing.status_code == 422 and missing.json()["errors"][0]["loc"] == ["body", "session"]
+    assert api.client.post("/api/v1/sessions", json=FIRST, headers=api.operator).status_code == 403
 
 
 def test_only_the_robot_itself_may_end_its_session(api):

@@ -79,13 +79,17 @@ def test_an_operator_policy_trial_waits_until_someone_confirms_the_robot_is_plac
     run = api.create_run(start_pose={"policy": "operator"})
     lease = api.lease_ok(token)
     assert lease["start_pose"]["policy"] == "operator"
+    early = api.client.post("/api/v1/robots/rcx-1/placed", headers=api.operator)  # before the daemon says it waits
+    assert early.status_code == 409 and "has not said yet that it waits" in early.json()["detail"]
     assert api.heartbeat(token, lease["lease_id"], {"awaiting_placement": True}).json()["placed"] is False
+    stale = api.client.post("/api/v1/robots/rcx-1/placed", json={"lease_id": lease["lease_id"] + 1}, headers=api.operator)
+    assert stale.status_code == 409 and f"it holds lease {lease['lease_id']} now" in stale.json()["detail"]
     # Operator only, for a robot that holds a trial of a run that waits.
     assert api.client.post("/api/v1/robots/rcx-1/placed", headers=api.bearer(token)).status_code == 403
     nothing = api.client.post("/api/v1/robots/rcx-2/placed", headers=api.operator)
     assert nothing.status_code == 409 and "holds no trial" in nothing.json()["detail"]
     assert api.client.post("/api/v1/robots/nobody/placed", headers=api.operator).status_code == 404
-    placed = api.client.post("/api/v1/robots/rcx-1/placed", headers=api.operator)
+    placed = api.client.post("/api/v1/robots/rcx-1/placed", json={"lease_id": lease["lease_id"]}, headers=api.operator)
     assert placed.status_code == 200, placed.text
     assert (placed.json()["lease_id"], placed.json()["run_id"]) == (lease["lease_id"], run["id"])
     assert api.heartbeat(token, lease["lease_id"]).json()["placed"] is True
@@ -150,6 +154,20 @@ def test_the_simulated_maze_robot_starts_each_trial_where_the_last_one_left_it()
     assert outcome.raw["random_walk_skipped"] is True  # placed right before the trial: the walk would change nothing
     with pytest.raises(ValueError, match="placement must be one of kept, seeded"):
         create_backend("sim-maze", {"placement": "teleport"})
+
+
+def test_a_simulated_trial_that_fails_half_way_leaves_the_robot_where_it_stopped():
+    """Review: the simulated robot went back to where the failed trial began, so its retry was a replay."""
+    from robot_clients.backend import TrialFailed
+
+    failing = create_backend("sim-maze", {"fail_probability": 1.0})
+    start = trial_conditions(default_maze(), 0)[0]
+    with pytest.raises(TrialFailed, match="injected fault at 25.0 s"):
+        run_trials(failing, [spec(1, HAND_DESIGNED_GENOME)])
+    failing.fail_probability = 0.0
+    retry = run_trials(failing, [spec(1, HAND_DESIGNED_GENOME)])[0]
+    stopped = simulate_trial(HAND_DESIGNED_GENOME, seed=1001, duration_s=25.0, start_pose=start).end_pose
+    assert retry.raw["start_pose"] == list(stopped) != list(start)
 
 
 def test_a_wedged_simulated_robot_is_reported_in_raw_and_a_random_walk_frees_it():

@@ -110,6 +110,10 @@ class RcxBackend(RobotBackend):
 
     # ---- connection --------------------------------------------------------------------
 
+    def check_local(self) -> None:
+        if self.port != "usb" and not Path(self.port).exists():
+            raise RuntimeError(f"no serial device {self.port} on this PC (is the IR tower plugged in? choose it with -o port=...)")
+
     def connect(self) -> dict[str, Any]:
         self._link = RcxLink(self.port, tries=self.tries, echo=self.echo)
         self._rcx = Rcx(self._link)
@@ -205,7 +209,11 @@ class RcxBackend(RobotBackend):
 
         farthest = timing.pop("farthest_count")
         # The brick's own clock (the polls' wall times are kept too; the emulator's virtual time runs faster than the wall's).
-        timing["random_walk_s"] = rcx.get_variable(bridge.var("walk_time")) * bridge.duration_unit_ms / 1000 if walk_s else 0.0
+        # The result is already final: a lost reply here costs the figure, never the measurement.
+        try:
+            timing["random_walk_s"] = rcx.get_variable(bridge.var("walk_time")) * bridge.duration_unit_ms / 1000 if walk_s else 0.0
+        except LinkError:
+            timing["random_walk_s"] = None
         status = bridge.Status(status)
         if status != bridge.Status.OK:
             raise TrialFailed(f"the bridge ended the trial with status {status.name}")

@@ -95,7 +95,9 @@ class SimMazeBackend(RobotBackend):
             "placement": self.placement,
         }
 
-    def _start_pose(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
+    def _start_pose(
+        self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event, motor_scale: float
+    ) -> tuple[tuple[float, float, float] | None, dict[str, Any]]:
         """Where this trial starts (None: the pose drawn from its seed), after the run's start-pose policy; and what to tell raw about it."""
         from sim_fallback.maze import default_maze, random_walk, trial_conditions
 
@@ -118,7 +120,7 @@ class SimMazeBackend(RobotBackend):
             if self.realtime_factor > 0 and abort.wait(seconds / self.realtime_factor):
                 raise TrialAborted("trial aborted on request, during the random walk")
             from_pose = pose if pose is not None else trial_conditions(world, trial.trial_seed)[0]
-            gains = trial_conditions(world, trial.trial_seed)[1]  # this trial's motors
+            gains = tuple(g * motor_scale for g in trial_conditions(world, trial.trial_seed)[1])  # this trial's motors, as drifted
             pose, moves, driven_s = random_walk(world, from_pose, seconds, random.Random(trial.trial_seed), self._walk_plan, gains)
             report.update(timing={"random_walk_s": round(driven_s, 2)}, random_walk_moves=moves)
         return pose, report
@@ -130,9 +132,11 @@ class SimMazeBackend(RobotBackend):
         started = time.monotonic()
         fail_at = trial.trial_seconds / 2 if self._faults.random() < self.fail_probability else None
         farthest = [0]  # the largest |count| seen, sampled each simulated second as the brick's poll does
+        reached = [0.0]  # simulated seconds done: where a trial that stops early left the robot
 
         def on_progress(sim_seconds: float, rotation_count: int) -> None:
             farthest[0] = max(farthest[0], abs(rotation_count))
+            reached[0] = sim_seconds
             if abort.is_set():
                 raise TrialAborted("trial aborted on request")
             if fail_at is not None and sim_seconds >= fail_at:
@@ -146,11 +150,21 @@ class SimMazeBackend(RobotBackend):
 
         motor_scale = self.drift.speed
         self.drift.trials_run += 1
-        pose, report = self._start_pose(trial, progress, abort)
+        pose, report = self._start_pose(trial, progress, abort, motor_scale)
         started = time.monotonic()  # the walk is not paced as part of the trial
-        result = simulate_trial(
-            trial.genome, seed=trial.trial_seed, duration_s=trial.trial_seconds, progress=on_progress, motor_scale=motor_scale, start_pose=pose
-        )
+        try:
+            result = simulate_trial(
+                trial.genome, seed=trial.trial_seed, duration_s=trial.trial_seconds, progress=on_progress, motor_scale=motor_scale, start_pose=pose
+            )
+        except TrialFailed:
+            # A real robot stays where it stopped: the same trial, replayed up to that second, says where.
+            if self.placement == "kept" and reached[0] > 0:
+                self._pose = simulate_trial(
+                    trial.genome, seed=trial.trial_seed, duration_s=reached[0], motor_scale=motor_scale, start_pose=pose
+                ).end_pose
+            elif self.placement == "kept" and pose is not None:
+                self._pose = pose  # stopped before the first simulated second: where the walk left it
+            raise
         self._pose = result.end_pose  # the next trial starts here (placement kept)
         raw = result.as_dict()
         raw["motor_scale"] = motor_scale

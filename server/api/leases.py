@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime as dt
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Request, Response, status
@@ -12,7 +13,7 @@ from server.api.errors import error_responses
 from server.service import queue
 from server.service.errors import Forbidden
 from server.service.queue import QueuePolicy
-from server.service.robots import RobotIdentity, end_daemon_session, hold_daemon_session
+from server.service.robots import RobotIdentity, end_daemon_session, hold_daemon_session, robot_name, touch_daemon_session
 from server.store.states import RobotClass
 from server.store.db import Database
 
@@ -91,7 +92,9 @@ def heartbeat(
 ) -> schemas.HeartbeatAck:
     with db.write(durable=False) as session:  # a lost heartbeat only shortens the lease
         now = clock()
-        extended = queue.heartbeat(session, authenticated_robot(session, token, now), lease_id, body.progress, policy, now, served_by=db.server_name)
+        robot = authenticated_robot(session, token, now)
+        extended = queue.heartbeat(session, robot, lease_id, body.progress, policy, now, served_by=db.server_name)
+        touch_daemon_session(session, robot.id, extended.deadline)
     return schemas.HeartbeatAck(lease_id=lease_id, lease_deadline=extended.deadline, abort=extended.abort, placed=extended.placed)
 
 
@@ -102,11 +105,14 @@ def post_result(
     body: schemas.TrialResult,
     token: str = Depends(robot_token),
     db: Database = Depends(get_db),
+    policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.ResultAck:
     with db.write() as session:
         now = clock()
-        recorded = queue.record_result(session, authenticated_robot(session, token, now), lease_id, body, now)
+        robot = authenticated_robot(session, token, now)
+        recorded = queue.record_result(session, robot, lease_id, body, now)
+        touch_daemon_session(session, robot.id, now + dt.timedelta(seconds=policy.lease_seconds))
         if not recorded.repeated:  # a re-post of the same result is not a second trial
             request.app.state.metrics.trial_seconds.observe(max(0.0, (now - recorded.lease.granted_at).total_seconds()))
         return schemas.ResultAck(
@@ -125,15 +131,42 @@ def post_failure(
     body: schemas.TrialFailure,
     token: str = Depends(robot_token),
     db: Database = Depends(get_db),
+    policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.FailureAck:
     with db.write() as session:
         now = clock()
-        lease, trial = queue.record_failure(session, authenticated_robot(session, token, now), lease_id, body.reason, now)
+        robot = authenticated_robot(session, token, now)
+        lease, trial = queue.record_failure(session, robot, lease_id, body.reason, now)
+        touch_daemon_session(session, robot.id, now + dt.timedelta(seconds=policy.lease_seconds))
         return schemas.FailureAck(lease_id=lease.id, trial_id=trial.id, trial_state=trial.state.value, recorded_at=lease.ended_at)
 
 
 sessions = APIRouter(prefix="/api/v1/sessions", tags=["robots"], responses=error_responses(401, 403))
+
+
+@sessions.post(
+    "",
+    response_model=schemas.SessionHeld,
+    responses=error_responses(409, 422),
+    summary="Claim my robot for this daemon session",
+    description="A daemon calls this before it opens its robot's port: a second daemon for the robot gets 409 before it can disturb a trial, "
+    "and one whose backend is of the other class than the robot gets 403. Lease requests that name the session extend it.",
+)
+def claim_session(
+    claim: schemas.SessionClaim,
+    token: str = Depends(robot_token),
+    db: Database = Depends(get_db),
+    policy: QueuePolicy = Depends(get_policy),
+    clock=Depends(get_clock),
+) -> schemas.SessionHeld:
+    with db.write() as transaction:
+        now = clock()
+        robot = authenticated_robot(transaction, token, now)
+        check_backend_class(robot, claim)
+        hold_daemon_session(transaction, robot, claim.session, claim.host, now, policy.lease_seconds)
+        name = robot_name(transaction, robot.id)
+    return schemas.SessionHeld(session=claim.session, robot=name, expires_at=now + dt.timedelta(seconds=policy.lease_seconds))
 
 
 @sessions.delete(

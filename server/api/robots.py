@@ -30,17 +30,18 @@ def register(body: schemas.RobotCreate, db: Database = Depends(get_db)) -> schem
 
 
 @router.get("", response_model=list[schemas.RobotView], summary="The fleet: each robot's class, kind, last contact and how its leases ended")
-def list_robots(db: Database = Depends(get_db)) -> list[schemas.RobotView]:
+def list_robots(db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> list[schemas.RobotView]:
     with db.read() as session:
-        outcomes = robot_service.lease_outcomes(session)
-        return [views.robot_view(r, outcomes.get(r.id, {})) for r in robot_service.list_robots(session)]
+        outcomes, now = robot_service.lease_outcomes(session), clock()
+        return [views.robot_view(r, outcomes.get(r.id, {}), now) for r in robot_service.list_robots(session)]
 
 
 @router.post("/{name}/revoke", response_model=schemas.RobotView, summary="Revoke a robot: its token stops working at once", responses=ON_A_ROBOT)
 def revoke(name: RobotNameInPath, db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> schemas.RobotView:
     with db.write() as session:
-        robot = robot_service.revoke_robot(session, name, clock())
-        return views.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}))
+        now = clock()
+        robot = robot_service.revoke_robot(session, name, now)
+        return views.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
 
 
 @router.post(
@@ -60,10 +61,16 @@ def rotate_token(name: RobotNameInPath, db: Database = Depends(get_db)) -> schem
     response_model=schemas.RobotPlaced,
     summary="Confirm the robot is placed for its trial",
     description="For a run whose start_pose policy is operator: the robot's daemon waits, heartbeating, until this is called, and then starts the trial. "
-    "409 when the robot holds no trial, or its trial's run does not wait for placement.",
+    "409 when the robot holds no trial (or, with lease_id, not that one any more), its trial's run does not wait for placement, "
+    "or its daemon has not said yet that it waits.",
     responses={**ON_A_ROBOT, **error_responses(409)},
 )
-def placed(name: RobotNameInPath, db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> schemas.RobotPlaced:
+def placed(
+    name: RobotNameInPath,
+    body: schemas.PlacementConfirmation | None = None,
+    db: Database = Depends(get_db),
+    clock: Callable[[], dt.datetime] = Depends(get_clock),
+) -> schemas.RobotPlaced:
     with db.write() as session:
-        lease, run_id = queue.confirm_placed(session, name, clock())
+        lease, run_id = queue.confirm_placed(session, name, clock(), body.lease_id if body else None)
         return schemas.RobotPlaced(name=name, lease_id=lease.id, trial_id=lease.trial_id, run_id=run_id, placed_at=lease.placed_at)

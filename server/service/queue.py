@@ -233,18 +233,27 @@ def lease_next_trial(
     )
 
 
-def confirm_placed(session: Session, robot_name: str, now: dt.datetime) -> tuple[Lease, int]:
-    """Start-pose policy operator: someone put the robot in place for the trial it holds; its daemon starts it at the next heartbeat."""
+def confirm_placed(session: Session, robot_name: str, now: dt.datetime, lease_id: int | None = None) -> tuple[Lease, int]:
+    """Start-pose policy operator: someone put the robot in place for the trial it holds; its daemon starts it at the next heartbeat.
+
+    Only a daemon that said it waits (its heartbeat's ``awaiting_placement``) is
+    confirmed, and with ``lease_id`` only that attempt: a late or repeated click
+    must not pass for a placement of the robot's next trial.
+    """
     robot = robot_named(session, robot_name)
     waiting = session.scalars(
         select(Lease).where(Lease.robot_id == robot.id, Lease.state == LeaseState.ACTIVE, Lease.deadline >= now).order_by(Lease.id.desc()).limit(1)
     ).first()
     if waiting is None:
         raise Conflict(f"robot {robot_name!r} holds no trial right now: there is nothing to place it for")
+    if lease_id is not None and waiting.id != lease_id:
+        raise Conflict(f"robot {robot_name!r} no longer holds lease {lease_id} (it holds lease {waiting.id} now); confirm the placement for that one")
     run = run_service.get_run(session, session.get(Trial, waiting.trial_id).run_id)
     if (run.config.get("start_pose") or {}).get("policy") != START_POSE_OPERATOR:
         raise Conflict(f"run {run.id}, whose trial robot {robot_name!r} holds, does not wait for the robot to be placed (its start_pose policy is not operator)")
     if waiting.placed_at is None:
+        if (waiting.progress or {}).get("awaiting_placement") is not True:
+            raise Conflict(f"robot {robot_name!r}'s daemon has not said yet that it waits to be placed for lease {waiting.id}; confirm once the page shows it waiting")
         waiting.placed_at = now
         session.add(TrialEvent(run_id=run.id, trial_id=waiting.trial_id, lease_id=waiting.id, at=now, event="placed", detail={"robot_id": robot.id}))
     return waiting, run.id

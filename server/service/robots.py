@@ -26,6 +26,10 @@ def register_robot(session: Session, name: str, kind: str, robot_class: RobotCla
     return robot, token
 
 
+def robot_name(session: Session, robot_id: int) -> str:
+    return session.scalar(select(Robot.name).where(Robot.id == robot_id))
+
+
 def robot_named(session: Session, name: str) -> Robot:
     robot = session.scalar(select(Robot).where(Robot.name == name))
     if robot is None:
@@ -122,39 +126,50 @@ def lease_outcomes(session: Session) -> dict[int, dict[LeaseState, int]]:
 #
 # A daemon names its session (a random id it keeps for as long as it runs, and
 # across a restart on the same PC: robot_clients/session.py).  A robot's
-# session is held while its daemon keeps asking for leases (each request
-# extends it by a lease period) or holds a lease in flight (heartbeats keep
-# that alive); a second session is refused until the first ends cleanly
-# (DELETE /api/v1/sessions/{id}) or lapses.
+# session is held while its daemon keeps talking to the server: every lease
+# request, heartbeat, result and failure report moves its expiry a lease
+# period on (touch_daemon_session), and a lease in flight holds it too.  A
+# second session is refused until the first ends cleanly
+# (DELETE /api/v1/sessions/{session}) or lapses.
 
 _SESSION_ID = bindparam("p_session_id", type_=_ROBOTS.c.session_id.type)
 _SESSION_NOW = bindparam("p_now", type_=_ROBOTS.c.session_expires_at.type)
+_SESSION_EXPIRES = bindparam("p_expires", type_=_ROBOTS.c.session_expires_at.type)
 _LEASES = Lease.__table__
 _LEASE_IN_FLIGHT = exists().where(
     _LEASES.c.robot_id == _ROBOTS.c.id, _LEASES.c.state == LeaseState.ACTIVE, _LEASES.c.deadline >= _SESSION_NOW
 )
-_SESSION_FREE = or_(
-    _ROBOTS.c.session_id.is_(None),
-    and_(_ROBOTS.c.session_expires_at < _SESSION_NOW, ~_LEASE_IN_FLIGHT),
-)
+_HELD = and_(_ROBOTS.c.session_id.is_not(None), or_(_ROBOTS.c.session_expires_at >= _SESSION_NOW, _LEASE_IN_FLIGHT))
 _CLAIM_SESSION = (
     update(_ROBOTS)
-    .where(_ROBOTS.c.id == bindparam("p_robot_id"), or_(_ROBOTS.c.session_id == _SESSION_ID, _SESSION_FREE))
+    # Free: no live session, and no lease in flight either (a daemon from before
+    # sessions mid-trial, or one that ended its session with a trial still running).
+    .where(_ROBOTS.c.id == bindparam("p_robot_id"), or_(_ROBOTS.c.session_id == _SESSION_ID, and_(~_HELD, ~_LEASE_IN_FLIGHT)))
     .values(
         session_id=_SESSION_ID,
         session_host=bindparam("p_host", type_=_ROBOTS.c.session_host.type),
         # SET sees the row as it was: a session that goes on keeps its start.
         session_started_at=case((_ROBOTS.c.session_id == _SESSION_ID, _ROBOTS.c.session_started_at), else_=_SESSION_NOW),
-        session_expires_at=bindparam("p_expires", type_=_ROBOTS.c.session_expires_at.type),
+        session_expires_at=_SESSION_EXPIRES,
     )
     .returning(_ROBOTS.c.id)
 )
-_NO_SESSION_HELD = select(_ROBOTS.c.id).where(_ROBOTS.c.id == bindparam("p_robot_id"), _SESSION_FREE)
+_SESSION_HELD = select(_ROBOTS.c.id).where(_ROBOTS.c.id == bindparam("p_robot_id"), _HELD)
+_TOUCH_SESSION = (
+    update(_ROBOTS)
+    .where(_ROBOTS.c.id == bindparam("p_robot_id"), _ROBOTS.c.session_id.is_not(None), _ROBOTS.c.session_expires_at < _SESSION_EXPIRES)
+    .values(session_expires_at=_SESSION_EXPIRES)
+)
 _END_SESSION = (
     update(_ROBOTS)
     .where(_ROBOTS.c.id == bindparam("p_robot_id"), _ROBOTS.c.session_id == _SESSION_ID)
     .values(session_id=None, session_host=None, session_started_at=None, session_expires_at=None)
 )
+
+
+def touch_daemon_session(session: Session, robot_id: int, expires: dt.datetime) -> None:
+    """The robot's daemon is alive (a heartbeat, a result, a failure): its session, if it has one, lasts until ``expires``."""
+    session.execute(_TOUCH_SESSION, {"p_robot_id": robot_id, "p_expires": expires})
 
 
 def hold_daemon_session(session: Session, robot: RobotIdentity, session_id: str | None, host: str | None, now: dt.datetime, lease_seconds: float) -> None:
@@ -165,7 +180,7 @@ def hold_daemon_session(session: Session, robot: RobotIdentity, session_id: str 
     """
     params = {"p_robot_id": robot.id, "p_now": now}
     if session_id is None:
-        held = session.execute(_NO_SESSION_HELD, params).first() is None
+        held = session.execute(_SESSION_HELD, params).first() is not None
     else:
         expires = now + dt.timedelta(seconds=lease_seconds)
         held = session.execute(_CLAIM_SESSION, {**params, "p_session_id": session_id, "p_host": host, "p_expires": expires}).first() is None
@@ -175,7 +190,7 @@ def hold_daemon_session(session: Session, robot: RobotIdentity, session_id: str 
         raise Conflict(
             f"robot {holder.name!r} is already driven by another daemon session (on {holder.session_host or 'an unnamed host'}, since {since}); "
             "two daemons on one robot would run trials over each other. Stop that daemon first; if it died, its session lapses "
-            "a lease period after its last request or lease"
+            "a lease period after it last spoke to the server, once no trial of it is in flight"
         )
 
 

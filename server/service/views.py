@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import datetime as dt
+
 import json
 import math
 from collections import defaultdict
@@ -43,7 +45,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         trial_seconds=run.trial_seconds,
         target_fitness=run.target_fitness,
         end_reason=run.end_reason,
-        best=best_view(rk, reported),
+        best=best_view(rk, reported, genome_measurements(session, run, reported)),
         best_basis=basis,
         best_single_trial=best_view(rk, single),
         best_estimate=best_view(rk, estimated),
@@ -59,7 +61,40 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
     )
 
 
-def best_view(rk: RunKind, best: ReportedBest | None) -> schemas.BestIndividual | None:
+def genome_measurements(session: Session, run: Run, best: ReportedBest | None) -> list[schemas.Measurement] | None:
+    """Every real trial of the best's genome in the run, with who measured it: what its estimate pools."""
+    if best is None:
+        return None
+    rows = session.execute(
+        select(Lease, Trial.fitness, Robot.name, Robot.robot_class)
+        .join(Trial, Trial.id == Lease.trial_id)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .join(Robot, Robot.id == Lease.robot_id)
+        .where(
+            Individual.run_id == run.id,
+            Individual.genome == best.estimate.key,
+            Individual.purpose != IndividualPurpose.REFERENCE,
+            Lease.state == LeaseState.COMPLETED,
+        )
+        .order_by(Lease.id)
+    ).all()
+    return [_measurement(lease, fitness, robot, robot_class) for lease, fitness, robot, robot_class in rows]
+
+
+def _measurement(lease: Lease, fitness: float, robot: str, robot_class) -> schemas.Measurement:
+    return schemas.Measurement(
+        lease_id=lease.id,
+        trial_id=lease.trial_id,
+        fitness=fitness,
+        robot=robot,
+        robot_class=robot_class.value,
+        backend=lease.backend,
+        firmware=lease.firmware,
+        ended_at=lease.ended_at,
+    )
+
+
+def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.Measurement] | None = None) -> schemas.BestIndividual | None:
     if best is None:
         return None
     e = best.estimate
@@ -72,6 +107,7 @@ def best_view(rk: RunKind, best: ReportedBest | None) -> schemas.BestIndividual 
         mean=e.mean,
         stderr=e.stderr if math.isfinite(e.stderr) else None,
         estimate=e.estimate,
+        measured_by=measured_by,
     )
 
 
@@ -206,18 +242,7 @@ def measurements_of(session: Session, individual_ids: list[int]) -> dict[int, li
     ).all()
     found: dict[int, list[schemas.Measurement]] = {}
     for individual_id, lease, fitness, robot, robot_class in rows:
-        found.setdefault(individual_id, []).append(
-            schemas.Measurement(
-                lease_id=lease.id,
-                trial_id=lease.trial_id,
-                fitness=fitness,
-                robot=robot,
-                robot_class=robot_class.value,
-                backend=lease.backend,
-                firmware=lease.firmware,
-                ended_at=lease.ended_at,
-            )
-        )
+        found.setdefault(individual_id, []).append(_measurement(lease, fitness, robot, robot_class))
     return found
 
 
@@ -394,7 +419,9 @@ def trial_records(
     return records, len(rows) > limit
 
 
-def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int]) -> schemas.RobotView:
+def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int], now: dt.datetime) -> schemas.RobotView:
+    # A session shows while it lasts: its daemon spoke to the server within a lease period (a lapsed one drives nothing).
+    live = robot.session_id is not None and robot.revoked_at is None and robot.session_expires_at is not None and robot.session_expires_at >= now
     return schemas.RobotView(
         id=robot.id,
         name=robot.name,
@@ -406,7 +433,7 @@ def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int]) -> schemas.R
         trials_done=lease_outcomes.get(LeaseState.COMPLETED, 0),
         trials_failed=lease_outcomes.get(LeaseState.FAILED, 0),
         leases_expired=lease_outcomes.get(LeaseState.EXPIRED, 0),
-        session_host=robot.session_host if robot.session_id else None,
-        session_started_at=robot.session_started_at if robot.session_id else None,
-        session_expires_at=robot.session_expires_at if robot.session_id else None,
+        session_host=robot.session_host if live else None,
+        session_started_at=robot.session_started_at if live else None,
+        session_expires_at=robot.session_expires_at if live else None,
     )

@@ -61,7 +61,7 @@ class Robot(Base):
     robot_class: Mapped[RobotClass] = mapped_column(_enum(RobotClass), default=RobotClass.HARDWARE, server_default=RobotClass.HARDWARE.value)
     # A revoked robot's token matches no one from that moment on.
     revoked_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
-    # The one daemon session that may use the token now (server/service/sessions.py):
+    # The one daemon session that may use the token now (server/service/robots.py, hold_daemon_session):
     # a second daemon is refused until this one ends or goes silent past session_expires_at.
     session_id: Mapped[str | None] = mapped_column(String(64), nullable=True)
     session_host: Mapped[str | None] = mapped_column(String(255), nullable=True)
