@@ -100,8 +100,12 @@ class TrialProgressDisplay:
 class Heartbeater:
     """Keeps the lease alive from a background thread while the backend runs the trial."""
 
-    def __init__(self, client: ServerClient, lease_id: int, interval: float, abort: threading.Event) -> None:
+    def __init__(
+        self, client: ServerClient, lease_id: int, interval: float, abort: threading.Event, keep_session: Callable[[], bool | None] | None = None
+    ) -> None:
         self._client, self._lease_id, self._interval, self._abort = client, lease_id, interval, abort
+        # Once the lease is lost, heartbeats no longer keep the daemon's session: this does (False: another daemon took the robot).
+        self._keep_session = keep_session
         self._stop = threading.Event()
         self._progress: dict[str, Any] = {}
         self.lease_lost: str | None = None
@@ -142,6 +146,7 @@ class Heartbeater:
                 # trial over, the server still accepts the late result.
                 self.lease_lost = exc.detail
                 log.warning("lease %d lost: %s; finishing the trial anyway", self._lease_id, exc.detail)
+                self._hold_session_while_measuring()
                 return
             except Exception:  # never let the heartbeat die silently while the trial runs on
                 log.exception("heartbeat for lease %d failed unexpectedly; retrying", self._lease_id)
@@ -152,6 +157,19 @@ class Heartbeater:
                 return
             if ack.get("placed"):
                 self.placed.set()
+
+    def _hold_session_while_measuring(self) -> None:
+        """The robot is still ours while this trial runs: say so every interval, and stop the trial if another daemon took it."""
+        if self._keep_session is None:
+            return
+        while not self._stop.wait(self._interval):
+            if self._keep_session() is False:
+                self.session_taken = True
+                log.error("another daemon took this robot while lease %d's trial ran on; stopping the trial", self._lease_id)
+                self._abort.set()
+                return
+
+    session_taken = False
 
 
 class RobotDaemon:
@@ -179,7 +197,9 @@ class RobotDaemon:
         self._robot_lost = False  # set by a RobotLost trial: reconnect before the next lease
         self.stats = DaemonStats()
         self.session = DaemonSession(outbox.directory)
-        self._server_has_sessions = True
+        self._server_has_sessions: bool | None = None  # unknown until the first claim
+        self._claimed = False
+        self._session_lease_seconds: float | None = None
 
     # ---- main loop -------------------------------------------------------------------
 
@@ -191,13 +211,15 @@ class RobotDaemon:
         except SessionInUse as exc:
             raise FatalDaemonError(str(exc)) from exc
         try:
+            # Reports from an earlier run first: they need no robot, and the claim below
+            # gives back whatever lease of this robot is still active.
+            self.flush_outbox()
+            if (max_trials is not None and max_trials <= 0) or self.stop_requested.is_set():
+                return self.stats  # only the outbox to deliver: the robot is not needed
             try:
                 self.backend.check_local()
             except Exception as exc:  # a missing device: the operator must act, whatever the server says
                 raise FatalDaemonError(f"backend {self.backend.name} could not connect to its robot: {exc}") from exc
-            if max_trials is not None and max_trials <= 0:  # only the outbox to deliver: the robot is not needed
-                self.flush_outbox()
-                return self.stats
             if not self._claim_robot_on_server():
                 return self.stats  # asked to stop while the server was still unreachable
             return self._run(max_trials, exit_when_idle)
@@ -209,7 +231,7 @@ class RobotDaemon:
         """Wait (backing off) until the server gives this session the robot; False if asked to stop first."""
         while not self.stop_requested.is_set():
             try:
-                held = self.client.claim_session(self._declaration())
+                held = self.client.claim_session({**self._declaration(with_session=True), "starting": True})
             except ServerUnavailable as exc:
                 self._wait_after_trouble(f"claiming the robot failed: {exc}; the robot is not touched until the server answers")
                 continue
@@ -221,10 +243,30 @@ class RobotDaemon:
             if held is None:  # a server from before sessions: it would refuse the field
                 log.warning("the server has no daemon sessions (it is older than this daemon); a second daemon for this robot would not be refused")
                 self._server_has_sessions = False
-            else:
-                log.info("daemon session %s holds robot %s", held["session"], held["robot"])
+                return True
+            self._server_has_sessions = self._claimed = True
+            self._session_lease_seconds = float(held["lease_seconds"])
+            log.info("daemon session %s holds robot %s", held["session"], held["robot"])
+            if held["leases_given_back"]:
+                log.warning("leases %s of this robot were left active by this daemon's previous run; the server queued their trials again", held["leases_given_back"])
+            if held["kind"] not in self.backend.kinds:  # before the robot is touched, not at the first trial
+                raise FatalDaemonError(f"robot {held['robot']} is of kind {held['kind']}, which backend {self.backend.name} cannot run ({', '.join(self.backend.kinds)})")
             return True
         return False
+
+    def _keep_session(self) -> bool | None:
+        """Tell the server this daemon still drives its robot: True, False when another daemon holds it now, None if unknown."""
+        if not self._claimed:
+            return None
+        try:
+            self.client.claim_session({**self._declaration(with_session=True), "starting": False})
+        except ServerUnavailable:
+            return None
+        except ServerRejected as exc:
+            if exc.status_code == 409:
+                return False
+            return None
+        return True
 
     def _run(self, max_trials: int | None, exit_when_idle: bool) -> DaemonStats:
         try:
@@ -256,24 +298,25 @@ class RobotDaemon:
                 if lease is None:
                     if exit_when_idle:
                         break
-                    self._sleep(self.idle_poll_seconds)
+                    # Each poll keeps the session: never let a lease period pass without one.
+                    self._sleep(min(self.idle_poll_seconds, self._session_lease_seconds / 3) if self._session_lease_seconds else self.idle_poll_seconds)
                     continue
                 self.run_leased_trial(lease)
         return self.stats
 
     def _end_session(self) -> None:
         """Free the robot for another daemon now, not a lease period from now (best effort: it lapses anyway)."""
-        if self.session.session_id is None or not self._server_has_sessions:
+        if not self._claimed:
             return
         try:
             self.client.end_session(self.session.session_id)
         except (ServerUnavailable, ServerRejected) as exc:
             log.warning("could not end this daemon's session on the server (%s); it lapses a lease period after the last request", exc)
 
-    def _declaration(self) -> dict[str, Any]:
+    def _declaration(self, with_session: bool | None = None) -> dict[str, Any]:
         """What measures, sent with every lease request and stored with the trial (issue 14's provenance)."""
         declared: dict[str, Any] = {"backend": self.backend.name, "backend_version": CLIENT_VERSION, "host": HOST[:255]}
-        if self.session.session_id is not None and self._server_has_sessions:
+        if self.session.session_id is not None and (with_session or self._claimed):
             declared["session"] = self.session.session_id
         if self.backend.simulated is not None:
             declared["simulated"] = self.backend.simulated
@@ -287,6 +330,9 @@ class RobotDaemon:
             self.backend.close()
         except Exception as exc:  # a dead link may not close politely; connecting again is what matters
             log.warning("closing the lost robot's link failed (%s); connecting again anyway", exc)
+        # No leases while the robot is gone: this keeps the session, and stops a daemon whose robot another took meanwhile.
+        if self._keep_session() is False:
+            raise FatalDaemonError("another daemon took this robot while it was unreachable; this daemon stops without touching it")
         try:
             info = self.backend.connect()
         except Exception as exc:  # the robot is still off, or its cable still out
@@ -329,7 +375,7 @@ class RobotDaemon:
         if self._abort_requested:
             abort.set()
         show = self.display.start(trial)
-        with Heartbeater(self.client, trial.lease_id, lease["heartbeat_seconds"], abort) as heart:
+        with Heartbeater(self.client, trial.lease_id, lease["heartbeat_seconds"], abort, self._keep_session) as heart:
 
             def progress(elapsed: float, measured: dict[str, Any]) -> None:
                 heart.update(elapsed, measured)

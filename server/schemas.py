@@ -464,12 +464,20 @@ class SessionClaim(LeaseRequest):
     """A daemon claims its robot before it touches it: the same declaration as a lease request's, with the session required."""
 
     session: str = Field(pattern=SESSION_ID_PATTERN, description="the daemon's session id (it keeps it across restarts on the same PC)")
+    starting: Annotated[bool, Strict()] = Field(
+        True, description="the daemon is starting and holds no trial: leases of the robot still active are its previous run's, and are failed"
+    )
 
 
 class SessionHeld(BaseModel):
     session: str
     robot: str
+    kind: str = Field(description="the robot's kind: a daemon whose backend cannot run it stops before it touches the robot")
     expires_at: dt.datetime = Field(description="unless the daemon speaks to the server again before then (a lease request, heartbeat or result)")
+    lease_seconds: float = Field(description="how long the session, and a lease, lasts without word from the daemon")
+    leases_given_back: list[int] = Field(
+        default_factory=list, description="leases of the robot still active from this daemon's previous run (it crashed mid-trial), failed now so their trials are queued again"
+    )
 
 
 class TrialInFlight(BaseModel):

@@ -295,3 +295,27 @@ def test_a_second_daemon_for_one_robot_is_refused_and_may_start_once_the_first_h
     assert op.list_robots()[0]["session_host"] is None  # ended cleanly on shutdown
     stats = make_daemon(live_server.url, token, tmp_path / "second").run(max_trials=1)
     assert stats.trials_run == 1
+
+
+def test_a_daemon_whose_backend_cannot_run_its_robots_kind_stops_before_it_touches_the_robot(live_server, tmp_path):
+    from robot_clients.daemon import FatalDaemonError
+
+    op = operator(live_server.url)
+    token = op.register_robot("fn-1", "function-nd", "simulated")["token"]
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox")  # sim-maze: rcx-wallfollower only
+    daemon.backend.connect = lambda: pytest.fail("the daemon opened a robot it cannot run")
+    with pytest.raises(FatalDaemonError, match="robot fn-1 is of kind function-nd, which backend sim-maze cannot run"):
+        daemon.run(max_trials=1)
+    assert op.list_robots()[0]["session_host"] is None  # and it left the robot free
+
+
+def test_a_trial_whose_lease_was_lost_stops_when_another_daemon_takes_the_robot(live_server):
+    """Review: once its lease was lost, a daemon measured on with no word to the server, and another could take the robot meanwhile."""
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    abort = threading.Event()
+    answers = iter([True, False])  # the session holds once, then another daemon has it
+    heart = Heartbeater(ServerClient(live_server.url, token), 999_999, 0.05, abort, keep_session=lambda: next(answers))
+    with heart:  # lease 999999 does not exist: the first heartbeat loses it
+        assert abort.wait(10), "the trial was not stopped"
+    assert heart.lease_lost is not None and heart.session_taken

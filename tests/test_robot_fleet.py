@@ -330,3 +330,20 @@ def test_only_the_robot_itself_may_end_its_session(api):
     assert api.client.delete("/api/v1/sessions/bad id!", headers=api.bearer(token)).status_code == 422
     bad = api.client.post("/api/v1/leases", json={**HARDWARE, "session": "short"}, headers=api.bearer(token))
     assert bad.status_code == 422 and bad.json()["errors"][0]["loc"] == ["body", "session"]
+
+
+def test_a_daemon_restarted_after_a_crash_gives_back_the_trial_its_previous_run_left_active(api):
+    """Review: the crashed run's lease stayed active until its deadline, burning an attempt and showing as in flight."""
+    token = register(api, "rcx-1")
+    api.create_run()
+    crashed = lease(api, token, FIRST).json()
+    again = api.client.post("/api/v1/sessions", json={**FIRST, "starting": True}, headers=api.bearer(token))
+    assert again.status_code == 200 and again.json()["leases_given_back"] == [crashed["lease_id"]]
+    assert api.sql("select state, failure_reason from leases where id = ?", crashed["lease_id"]) == [
+        ("failed", "the robot's daemon restarted before it finished this trial")
+    ]
+    assert api.sql("select state from trials where id = ?", crashed["trial_id"]) == [("queued",)]
+    # A daemon that is only keeping its session (the robot was unreachable a while) gives nothing back.
+    running = lease(api, token, FIRST).json()
+    kept = api.client.post("/api/v1/sessions", json={**FIRST, "starting": False}, headers=api.bearer(token))
+    assert kept.json()["leases_given_back"] == [] and api.sql("select state from leases where id = ?", running["lease_id"]) == [("active",)]

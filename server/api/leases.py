@@ -150,8 +150,10 @@ sessions = APIRouter(prefix="/api/v1/sessions", tags=["robots"], responses=error
     response_model=schemas.SessionHeld,
     responses=error_responses(409, 422),
     summary="Claim my robot for this daemon session",
-    description="A daemon calls this before it opens its robot's port: a second daemon for the robot gets 409 before it can disturb a trial, "
-    "and one whose backend is of the other class than the robot gets 403. Lease requests that name the session extend it.",
+    description="A daemon calls this when it starts, before it opens its robot's port: a second daemon for the robot gets 409 before it can "
+    "disturb a trial, and one whose backend is of the other class than the robot gets 403. Leases of the robot still active from this "
+    "daemon's previous run (it crashed mid-trial) are failed, so their trials are queued again at once. Lease requests, heartbeats and "
+    "reports extend the session.",
 )
 def claim_session(
     claim: schemas.SessionClaim,
@@ -165,8 +167,16 @@ def claim_session(
         robot = authenticated_robot(transaction, token, now)
         check_backend_class(robot, claim)
         hold_daemon_session(transaction, robot, claim.session, claim.host, now, policy.lease_seconds)
+        given_back = queue.give_back_abandoned_leases(transaction, robot, now) if claim.starting else []
         name = robot_name(transaction, robot.id)
-    return schemas.SessionHeld(session=claim.session, robot=name, expires_at=now + dt.timedelta(seconds=policy.lease_seconds))
+    return schemas.SessionHeld(
+        session=claim.session,
+        robot=name,
+        kind=robot.kind,
+        expires_at=now + dt.timedelta(seconds=policy.lease_seconds),
+        lease_seconds=policy.lease_seconds,
+        leases_given_back=given_back,
+    )
 
 
 @sessions.delete(

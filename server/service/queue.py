@@ -451,6 +451,16 @@ def record_failure(session: Session, robot: RobotIdentity, lease_id: int, reason
     return lease, trial
 
 
+def give_back_abandoned_leases(session: Session, robot: RobotIdentity, now: dt.datetime) -> list[int]:
+    """A daemon (re)starting its session holds no trial yet: a lease of the robot still active is one its
+    previous run never finished (it crashed mid-trial).  Each is failed now, as that daemon would have
+    reported, so its trial goes back to the queue at once instead of waiting out its deadline."""
+    abandoned = session.scalars(select(Lease.id).where(Lease.robot_id == robot.id, Lease.state == LeaseState.ACTIVE).order_by(Lease.id)).all()
+    for lease_id in abandoned:
+        record_failure(session, robot, lease_id, "the robot's daemon restarted before it finished this trial", now)
+    return list(abandoned)
+
+
 # ---- expiry ----------------------------------------------------------------------------
 
 
