@@ -82,7 +82,9 @@ def test_the_reported_best_is_the_best_shrunk_estimate_and_the_luckiest_trial_is
     luckiest = max(every)
     assert shown["best_single_trial"]["fitness"] == luckiest
     assert luckiest in pooled[shown["best_single_trial"]["genome"]]
-    assert shown["best_estimate"] == best
+    # The same genome as the best estimate; only the reported best names who measured what it pools.
+    assert shown["best_estimate"] == {**best, "measured_by": None}
+    assert len(best["measured_by"]) == best["trials"] and sorted(m["fitness"] for m in best["measured_by"]) == sorted(pooled[expected])
     # Re-measurement put more than one trial behind the genomes the run believes in.
     assert best["trials"] > 1
     assert api.sql("select count(*) from individuals where run_id = ? and purpose = 'remeasure'", run["id"]) == [(4 * 3,)]
@@ -93,7 +95,7 @@ def test_noise_off_reports_the_luckiest_single_trial_as_the_seed_does(api):
     run = api.create_run(ga={"population_size": 8, "generations": 4}, seed=4, noise="off")
     drain_noisy(api, token)
     shown = api.run(run["id"])
-    assert shown["best_basis"] == "single-trial" and shown["best"] == shown["best_single_trial"]
+    assert shown["best_basis"] == "single-trial" and {**shown["best"], "measured_by": None} == shown["best_single_trial"]
     (top,) = api.sql("select max(fitness) from trials where run_id = ? and state = 'done'", run["id"])[0]
     assert shown["best"]["fitness"] == top
     assert api.sql("select count(*) from individuals where run_id = ? and purpose != 'search'", run["id"]) == [(0,)]
