@@ -109,6 +109,7 @@ class Heartbeater:
         self._stop = threading.Event()
         self._progress: dict[str, Any] = {}
         self.lease_lost: str | None = None
+        self.session_taken = False  # another daemon took the robot while this trial ran on
         # Start-pose policy operator: set once the server says someone confirmed the robot is placed.
         self.placed = threading.Event()
         self.awaiting_placement = False
@@ -169,8 +170,6 @@ class Heartbeater:
                 self._abort.set()
                 return
 
-    session_taken = False
-
 
 class RobotDaemon:
     def __init__(
@@ -197,8 +196,7 @@ class RobotDaemon:
         self._robot_lost = False  # set by a RobotLost trial: reconnect before the next lease
         self.stats = DaemonStats()
         self.session = DaemonSession(outbox.directory)
-        self._server_has_sessions: bool | None = None  # unknown until the first claim
-        self._claimed = False
+        self._claimed = False  # the server gave this session the robot (a server from before sessions gives none)
         self._session_lease_seconds: float | None = None
 
     # ---- main loop -------------------------------------------------------------------
@@ -242,9 +240,8 @@ class RobotDaemon:
             self.backoff.reset()
             if held is None:  # a server from before sessions: it would refuse the field
                 log.warning("the server has no daemon sessions (it is older than this daemon); a second daemon for this robot would not be refused")
-                self._server_has_sessions = False
                 return True
-            self._server_has_sessions = self._claimed = True
+            self._claimed = True
             self._session_lease_seconds = float(held["lease_seconds"])
             log.info("daemon session %s holds robot %s", held["session"], held["robot"])
             if held["leases_given_back"]:
@@ -313,7 +310,7 @@ class RobotDaemon:
         except (ServerUnavailable, ServerRejected) as exc:
             log.warning("could not end this daemon's session on the server (%s); it lapses a lease period after the last request", exc)
 
-    def _declaration(self, with_session: bool | None = None) -> dict[str, Any]:
+    def _declaration(self, with_session: bool = False) -> dict[str, Any]:
         """What measures, sent with every lease request and stored with the trial (issue 14's provenance)."""
         declared: dict[str, Any] = {"backend": self.backend.name, "backend_version": CLIENT_VERSION, "host": HOST[:255]}
         if self.session.session_id is not None and (with_session or self._claimed):
