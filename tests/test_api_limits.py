@@ -239,3 +239,21 @@ def test_malformed_json_is_named_as_such(api):
     assert truncated["code"] == "invalid_input" and truncated["detail"].startswith("body: JSON decode error at character "), truncated
     deep = api.client.post("/api/v1/runs", content='{"kind_options": ' + "[" * 5000 + "]" * 5000 + "}", headers=headers)
     assert deep.status_code == 422 and "nested too deeply" in deep.json()["detail"], deep.text
+
+
+@pytest.mark.parametrize(
+    "path, body, sentence",
+    [
+        ("/api/v1/runs", {"ga": {"mutaton_probability": 0.1}}, "ga.mutaton_probability: unknown field; did you mean 'mutation_probability'?"),
+        ("/api/v1/runs", {"sed": 3}, "sed: unknown field; did you mean 'seed'?"),
+        ("/api/v1/runs", {"optimizer": "cmaes", "robot_kind": "function-nd", "cmaes": {"sigma": 1.0}}, "cmaes.sigma: unknown field; did you mean 'sigma0'?"),
+        ("/api/v1/runs", {"start_pose": {"polcy": "none"}}, "start_pose.polcy: unknown field; did you mean 'policy'?"),
+        ("/api/v1/runs", {"robots": {"zzz": 1}}, "robots.zzz: unknown field; the fields here are: robot_class, names"),
+        ("/api/v1/robots", {"name": "rcx-1", "kind": "rcx-wallfollower", "robot_clas": "simulated"}, "robot_clas: unknown field; did you mean 'robot_class'?"),
+    ],
+)
+def test_an_unknown_field_is_named_with_the_closest_known_one(api, path, body, sentence):
+    """Issue 15: a typo in a run config got pydantic's 'Extra inputs are not permitted', with no hint."""
+    response = api.client.post(path, json=body, headers=api.operator)
+    assert response.status_code == 422 and sentence in response.json()["detail"], response.text
+    assert api.sql("select count(*) from runs") == [(0,)] and api.sql("select count(*) from robots") == [(0,)]

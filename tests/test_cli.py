@@ -196,3 +196,12 @@ def test_a_runs_trials_export_with_their_provenance_as_csv_and_json(live_server,
     as_json = json.loads(evohil("export", "trials", str(run["id"]), "--format", "json", "--raw", "--server", live_server.url).stdout)
     assert [r["lease_id"] for r in as_json] == [int(r["lease_id"]) for r in rows]
     assert all(r["raw"]["backend"] == "sim-maze" and "wedged" in r["raw"] for r in as_json)
+
+
+def test_a_typo_in_a_run_config_is_named_with_the_field_meant(live_server, tmp_path):
+    config = tmp_path / "run.json"
+    config.write_text(json.dumps({"sed": 3, "ga": {"population_sise": 10}}))
+    refused = evohil("run", "create", str(config), "--server", live_server.url)
+    assert refused.returncode != 0 and "Traceback" not in refused.stderr
+    assert "sed: unknown field; did you mean 'seed'?" in refused.stderr
+    assert "ga.population_sise: unknown field; did you mean 'population_size'?" in refused.stderr

@@ -182,7 +182,7 @@ def test_a_bad_x0_or_kind_option_gets_422_and_creates_nothing(api):
         ({"kind_options": {"dimension": 0}}, "kind_options.dimension"),
         ({"kind_options": {"function": "ackley"}}, "kind_options.function"),
         ({"kind_options": {"dimensions": 3}}, "unknown kind_options"),
-        ({"optimizer": "bitstring-ga", "cmaes": {}}, "Extra inputs are not permitted"),
+        ({"optimizer": "bitstring-ga", "cmaes": {}}, 'cmaes: unknown field for optimizer bitstring-ga; cmaes settings go with \\"optimizer\\": \\"cmaes\\"'),
     ]:
         config = {"optimizer": "cmaes", "robot_kind": KIND, "kind_options": OPTIONS, **body}
         response = api.client.post("/api/v1/runs", json=config, headers=api.operator)

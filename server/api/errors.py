@@ -18,6 +18,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from robot_kinds import UnknownKindError
+from server.api.suggest import UNKNOWN_FIELD_ERRORS, unknown_field_message
 from server.evolution.genomes import GenomeError
 from server.evolution.registry import OPTIMIZERS, UnknownOptimizerError
 from server.schemas import ErrorResponse
@@ -123,6 +124,25 @@ def field_sentence(error: dict[str, Any]) -> str:
     return f"{'.'.join(parts) or 'body'}: {str(error.get('msg', '')).removeprefix('Value error, ')}"
 
 
+def _suggest_known_fields(request: Request, field_errors: list[dict[str, Any]]) -> None:
+    """An unknown key in a body gets the closest known name (or the names there are), from the model it was validated against."""
+    route = request.scope.get("route")
+    body_field = getattr(route, "body_field", None)
+    if body_field is None:
+        return
+    settings_of = {cls.settings_field: name for name, cls in OPTIMIZERS.items()}
+    for error in field_errors:
+        if error["type"] not in UNKNOWN_FIELD_ERRORS or error["loc"][:1] != ["body"]:
+            continue
+        loc = error["loc"]
+        if len(loc) == 3 and loc[1] in OPTIMIZERS and loc[2] in settings_of:  # {"optimizer": "bitstring-ga", "cmaes": {...}}
+            error["msg"] = f"unknown field for optimizer {loc[1]}; {loc[2]} settings go with \"optimizer\": \"{settings_of[loc[2]]}\""
+            continue
+        message = unknown_field_message(body_field.field_info.annotation, loc[1:])
+        if message is not None:
+            error["msg"] = message
+
+
 def _sentence(field_errors: list[dict[str, Any]]) -> str:
     return "; ".join(field_sentence(e) for e in field_errors)
 
@@ -160,6 +180,7 @@ def install_error_handlers(app: FastAPI, refusal_before_validation: Callable[[Re
         # Not FastAPI's default, which echoes the input back: a NaN in it
         # cannot be encoded as JSON (the client would get a 500).
         field_errors = [{"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")} for e in exc.errors()]
+        _suggest_known_fields(request, field_errors)
         return error_response(422, _sentence(field_errors), field_errors)
 
     app.add_exception_handler(RequestValidationError, invalid_request)
