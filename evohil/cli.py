@@ -35,7 +35,10 @@ def cmd_server(args: argparse.Namespace) -> int:
     settings = Settings(**overrides)
     if not settings.operator_token:
         raise SystemExit("error: set EVOHIL_OPERATOR_TOKEN to the operator's bearer token before starting the server")
-    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level)
+    from server.events import configure_server_logging
+
+    configure_server_logging(settings.log_format, settings.log_level)
+    uvicorn.run(create_app(settings), host=settings.host, port=settings.port, log_level=args.log_level, access_log=settings.access_log)
     return 0
 
 

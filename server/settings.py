@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import socket
+from typing import Literal
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -32,6 +33,11 @@ class Settings(BaseSettings):
     # host's name and the port.  ASCII letters, digits, ".", "_", "-", at most
     # 49: PostgreSQL keeps it in application_name (63 bytes, ASCII only).
     server_name: str = Field(default="", pattern=r"^[A-Za-z0-9._-]{0,49}$")
+    # The server's own log (server/events.py): domain events at INFO, one line each.
+    log_format: Literal["keyvalue", "json"] = "keyvalue"
+    log_level: Literal["debug", "info", "warning", "error"] = "info"
+    # uvicorn's line per request: off by default, the domain events say what happened.
+    access_log: bool = False
 
     def effective_server_name(self) -> str:
         return self.server_name or f"{socket.gethostname()[:40]}-{self.port}"

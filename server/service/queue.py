@@ -255,7 +255,7 @@ def confirm_placed(session: Session, robot_name: str, now: dt.datetime, lease_id
         if (waiting.progress or {}).get("awaiting_placement") is not True:
             raise Conflict(f"robot {robot_name!r}'s daemon has not said yet that it waits to be placed for lease {waiting.id}; confirm once the page shows it waiting")
         waiting.placed_at = now
-        session.add(TrialEvent(run_id=run.id, trial_id=waiting.trial_id, lease_id=waiting.id, at=now, event="placed", detail={"robot_id": robot.id}))
+        run_service.record_event(session, run, "placed", {"robot_id": robot.id}, trial=session.get(Trial, waiting.trial_id), lease_id=waiting.id)
     return waiting, run.id
 
 

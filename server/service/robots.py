@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from sqlalchemy import and_, bindparam, case, exists, func, or_, select, update
 from sqlalchemy.orm import Session
 
+from server import events
 from server.service.errors import Conflict, NotFound
 from server.service.runs import drop_trials_pinned_to
 from server.service.tokens import hash_token, new_robot_token
@@ -23,6 +24,7 @@ def register_robot(session: Session, name: str, kind: str, robot_class: RobotCla
     robot = Robot(name=name, kind=kind, token_hash=hash_token(token), robot_class=robot_class)
     session.add(robot)
     session.flush()
+    events.pending(session, "robot-registered", robot_id=robot.id, robot=name, kind=kind, robot_class=robot_class.value)
     return robot, token
 
 
@@ -42,6 +44,7 @@ def revoke_robot(session: Session, name: str, now: dt.datetime) -> Robot:
     robot = robot_named(session, name)
     if robot.revoked_at is None:
         robot.revoked_at = now
+        events.pending(session, "robot-revoked", robot_id=robot.id, robot=name)
         session.flush()  # revoked before the runs move on: their capacity no longer counts it
         drop_trials_pinned_to(session, robot.id)
     return robot
@@ -152,7 +155,7 @@ _CLAIM_SESSION = (
         session_started_at=case((_ROBOTS.c.session_id == _SESSION_ID, _ROBOTS.c.session_started_at), else_=_SESSION_NOW),
         session_expires_at=_SESSION_EXPIRES,
     )
-    .returning(_ROBOTS.c.id)
+    .returning(_ROBOTS.c.id, _ROBOTS.c.session_started_at)
 )
 _SESSION_HELD = select(_ROBOTS.c.id).where(_ROBOTS.c.id == bindparam("p_robot_id"), _HELD)
 _TOUCH_SESSION = (
@@ -183,7 +186,10 @@ def hold_daemon_session(session: Session, robot: RobotIdentity, session_id: str 
         held = session.execute(_SESSION_HELD, params).first() is not None
     else:
         expires = now + dt.timedelta(seconds=lease_seconds)
-        held = session.execute(_CLAIM_SESSION, {**params, "p_session_id": session_id, "p_host": host, "p_expires": expires}).first() is None
+        claimed = session.execute(_CLAIM_SESSION, {**params, "p_session_id": session_id, "p_host": host, "p_expires": expires}).first()
+        held = claimed is None
+        if claimed is not None and claimed.session_started_at == now:  # a new session, not one that goes on
+            events.pending(session, "daemon-session-started", robot_id=robot.id, session=session_id, host=host)
     if held:
         holder = session.get(Robot, robot.id)
         since = holder.session_started_at.isoformat(timespec="seconds") if holder.session_started_at else "an unknown time"
@@ -196,4 +202,7 @@ def hold_daemon_session(session: Session, robot: RobotIdentity, session_id: str 
 
 def end_daemon_session(session: Session, robot: RobotIdentity, session_id: str) -> bool:
     """The daemon is shutting down: the robot is free for another session at once.  False if it held none."""
-    return session.execute(_END_SESSION, {"p_robot_id": robot.id, "p_session_id": session_id}).rowcount > 0
+    ended = session.execute(_END_SESSION, {"p_robot_id": robot.id, "p_session_id": session_id}).rowcount > 0
+    if ended:
+        events.pending(session, "daemon-session-ended", robot_id=robot.id, session=session_id)
+    return ended

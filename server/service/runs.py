@@ -31,6 +31,7 @@ from sqlalchemy import case, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
+from server import events
 from server.evolution.direction import Direction
 from server.evolution.fields import restore
 from server.evolution.genomes import GenomeSpace
@@ -627,6 +628,8 @@ def _enqueue_first_trials(session: Session, run: Run, individuals: list[Individu
 
 def record_event(session: Session, run: Run, event: str, detail: dict | None = None, trial: Trial | None = None, lease_id: int | None = None) -> None:
     session.add(TrialEvent(run_id=run.id, trial_id=trial.id if trial else None, lease_id=lease_id, event=event, detail=detail))
+    ids = {"run_id": run.id, "trial_id": trial.id if trial else None, "lease_id": lease_id}
+    events.pending(session, event, **{k: v for k, v in ids.items() if v is not None}, **(detail or {}))
 
 
 def handle_failed_trial(session: Session, run: Run, trial: Trial) -> None:
