@@ -211,7 +211,7 @@ def test_late_result_is_accepted_when_nobody_took_the_trial_over(api):
         ('{"fitness": Infinity}', "finite"),
         ('{"fitness": -Infinity}', "finite"),
         ('{"fitness": "lots"}', "valid number"),
-        ('{"fitness": 12, "extra": 1}', "Extra inputs"),
+        ('{"fitness": 12, "extra": 1}', "extra: unknown field; the fields here are: battery_start_v, battery_end_v, fitness, raw"),
         ('{"fitness": 12, "raw": {"v": NaN}}', "NaN"),
         ('{"raw": {}}', "Field required"),
         ("not json", "JSON"),

@@ -78,7 +78,7 @@ def test_bad_run_configs_get_422_with_a_clear_message(api):
         ({"ga": {"elitism": 10}}, "elitism must be in [0, population_size)"),
         ({"optimizer": "simulated-annealing"}, "optimizer must be one of: bitstring-ga, cmaes"),
         ({"optimizer": "cmaes"}, "cannot run robot kind rcx-wallfollower"),
-        ({"populaton": 10}, "extra inputs"),
+        ({"populaton": 10}, "populaton: unknown field; did you mean 'ga.population_size'?"),
         ({"target_fitness": float("inf")}, "finite"),
     ]:
         response = api.client.post("/api/v1/runs", json=config, headers=api.operator) if "target_fitness" not in config else api.client.post(

@@ -71,6 +71,11 @@ def unknown_field_message(annotation: Any, location: list[Any]) -> str | None:
     close = difflib.get_close_matches(location[-1], known, n=1, cutoff=0.6)
     if close:
         return f"unknown field; did you mean {close[0]!r}?"
+    # One level down: {"populaton": 10} meant ga.population_size.
+    nested = [f"{name}.{inner}" for name in known for inner in field_names_at(annotation, [*location[:-1], name]) or ()]
+    close = difflib.get_close_matches(location[-1], {path.split(".")[1]: path for path in nested}, n=1, cutoff=0.6)
+    if close:
+        return f"unknown field; did you mean {next(p for p in nested if p.split('.')[1] == close[0])!r}?"
     if len(known) <= LIST_AT_MOST:
         return f"unknown field; the fields here are: {', '.join(known)}"
     return "unknown field"
