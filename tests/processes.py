@@ -105,10 +105,10 @@ def wait_for(predicate, timeout: float, what: str, processes: tuple = ()) -> Non
     raise AssertionError(f"timed out after {timeout:.0f} s waiting for {what}")
 
 
-def restart_server_mid_run(server: ServerProcess, run_id: int, processes: tuple = (), timeout: float = 180) -> tuple[int, dict]:
-    """SIGKILL the server, start it again on the same database, wait for the run to end: (results done at the kill, the run)."""
+def restart_server_mid_run(server: ServerProcess, run_id: int, processes: tuple = (), timeout: float = 180) -> tuple[set[int], dict]:
+    """SIGKILL the server, start it again on the same database, wait for the run to end: (ids of the trials done at the kill, the run)."""
     server.kill()
-    at_kill = len(done_results(server.database_url))
+    at_kill = {trial_id for trial_id, _ in done_results(server.database_url)}
     server.start()
     client = OperatorClient(server.url, OPERATOR_TOKEN)
     try:

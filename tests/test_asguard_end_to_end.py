@@ -68,7 +68,7 @@ def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_
         assert emulator.wait(timeout=20) == 0, "the emulator did not stop cleanly on SIGTERM"
         server.stop()
 
-    assert 4 <= at_kill < 12, "the kill did not land mid-run"
+    assert 4 <= len(at_kill) < 12, "the kill did not land mid-run"
     assert shown["state"] == "completed" and shown["real_trials"] == 12 and shown["direction"] == "maximize"
     stored = sql(server.database_url, "select t.id, i.genome, t.fitness, t.raw_result from trials t join individuals i on i.id = t.individual_id "
                  "where t.state = 'done' order by t.id")

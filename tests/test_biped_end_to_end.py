@@ -57,9 +57,10 @@ def test_three_robots_at_different_paces_stay_busy_and_a_server_sigkill_loses_no
         client.close()
         for name, pace in PACES.items():
             daemons.append(start_daemon(server, tokens[name], tmp_path / f"outbox-{name}", tmp_path / f"{name}.log", realtime_factor=pace, backend="sim-biped"))
-        wait_for(lambda: len(done_results(server.database_url)) >= EVALUATIONS // 3, 120, "a third of the evaluations", processes=tuple(daemons))
+        # The kill lands after half the evaluations: enough trials before it to compare the robots' paces.
+        wait_for(lambda: len(done_results(server.database_url)) >= EVALUATIONS // 2, 120, "half the evaluations", processes=tuple(daemons))
         at_kill, shown = restart_server_mid_run(server, run["id"], processes=tuple(daemons))
-        assert at_kill < EVALUATIONS
+        assert len(at_kill) < EVALUATIONS
         assert shown["state"] == "completed", shown["end_reason"]
         assert shown["end_reason"] == f"{EVALUATIONS} evaluations, the limit"
 
@@ -70,14 +71,18 @@ def test_three_robots_at_different_paces_stay_busy_and_a_server_sigkill_loses_no
             "where i.purpose = 'search' group by i.id",
         )
         told = sql(db, "select count(*) from individuals where purpose = 'search' and told = ?", True)[0][0]
-        per_robot = dict(sql(db, "select r.name, count(*) from trials t join robots r on r.id = t.robot_id where t.state = 'done' group by r.name"))
+        done_by = dict(sql(db, "select t.id, r.name from trials t join robots r on r.id = t.robot_id where t.state = 'done'"))
+        per_robot = {name: sum(1 for robot in done_by.values() if robot == name) for name in PACES}
+        before_kill = {name: sum(1 for trial_id in at_kill if done_by[trial_id] == name) for name in PACES}
         # Every evaluation measured exactly once and told once: nothing lost at the kill, nothing measured twice.
         assert sorted(n for n, _ in per_individual) == list(range(EVALUATIONS)) and all(c == 1 for _, c in per_individual)
         assert told == EVALUATIONS
-        # The fast robot did more than the slow one (7.5 times its pace): nobody waited for the slow one.
-        # Not "more than medium" (2.5 times): after the kill each daemon waits a random back-off before it
-        # retries, and a fall ends a trial early, so medium can come out ahead (seen in about 1 run in 6).
-        assert per_robot["fast"] > per_robot["slow"] and min(per_robot.values()) >= 1, per_robot
+        # Before the kill, the fast robot did more than the slow one (7.5 times its pace): nobody waited for the slow one.
+        # Counted before the kill only: after it each daemon waits a random, growing back-off until the server is
+        # back, so a busy machine can leave the fast one idle the longest (CI once saw fast 8, slow 10 in all).
+        # Not "more than medium" (2.5 times): a fall ends a trial early, so medium can come out ahead.
+        assert before_kill["fast"] > before_kill["slow"], before_kill
+        assert min(per_robot.values()) >= 1, per_robot
         gaps = idle_gaps(db)
         # Outside the restart, a robot waits for its next trial far less than the slow robot's trial (1.5 s), which a barrier would cost it.
         assert sorted(gaps["fast"])[len(gaps["fast"]) * 3 // 4] < 0.5, gaps["fast"]

@@ -70,7 +70,7 @@ def test_cmaes_runs_through_the_daemon_and_resumes_after_a_server_sigkill_with_t
             daemon.wait(timeout=20)
         server.stop()
 
-    assert 6 < at_kill < 36, "the kill did not land mid-run"
+    assert 6 < len(at_kill) < 36, "the kill did not land mid-run"
     assert shown["state"] == "completed" and shown["end_reason"] == "pycma stopped: maxiter 6"
     assert shown["real_trials"] == 36 and shown["direction"] == "minimize"
     assert asked(server.database_url) == uninterrupted(settings, clock, tmp_path)
