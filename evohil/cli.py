@@ -82,8 +82,7 @@ def cmd_run_show(args: argparse.Namespace) -> int:
 def cmd_run_list(args: argparse.Namespace) -> int:
     for run in _operator_client(args).list_runs():
         best = run["best"]["fitness"] if run["best"] else None
-        limit = run["generations"] if run["generations"] is not None else "-"
-        print(f"{run['id']:>4}  {run['state']:<10} {run['optimizer']:<13} gen {run['generation'] + 1:>3}/{limit:<3} best {best}  {run['name']}")
+        print(f"{run['id']:>4}  {run['state']:<10} {run['optimizer']:<13} {run['generation_label']:<20} best {best}  {run['name']}")
     return 0
 
 
@@ -255,27 +254,27 @@ def cmd_export_nqc(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_export_trials(args: argparse.Namespace) -> int:
-    """Every attempt with its provenance (GET /api/v1/runs/{id}/trials), as CSV or JSON."""
+EXPORT_WHAT = {
+    "generations": "generations",
+    "individuals": "individuals",
+    "trials": "attempts",
+    "events": "events",
+}
+
+
+def cmd_export_table(args: argparse.Namespace) -> int:
+    """A run's table as the server writes it (GET /api/v1/runs/{id}/export/{table}): the page's downloads, as files."""
     import csv
     import io
 
     if args.raw and args.format != "json":
         raise SystemExit("error: --raw needs --format json (raw measurements are nested, they do not fit a CSV column)")
-    records = _operator_client(args).trials(args.run_id, raw=args.raw)
-    if args.format == "json":
-        text = json.dumps(records, indent=2) + "\n"
-    else:
-        out = io.StringIO()
-        columns = [c for c in (records[0] if records else {"lease_id": None}) if c != "raw"]
-        writer = csv.DictWriter(out, fieldnames=columns, extrasaction="ignore", lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(records)
-        text = out.getvalue()
+    text = _operator_client(args).export_table(args.run_id, args.table, args.format, raw=args.raw)
     if args.output:
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         Path(args.output).write_text(text)
-        print(f"wrote {args.output}: {len(records)} attempts of run {args.run_id}")
+        rows = len(json.loads(text)) if args.format == "json" else max(0, sum(1 for _ in csv.reader(io.StringIO(text))) - 1)
+        print(f"wrote {args.output}: {rows} {EXPORT_WHAT[args.table]} of run {args.run_id}")
     else:
         sys.stdout.write(text)
     return 0
@@ -393,13 +392,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--output", help="write here instead of standard output")
     operator_args(p)
     p.set_defaults(func=cmd_export_nqc)
-    p = export.add_parser("trials", help="every attempt at a run's trials with its provenance (robot, class, backend, firmware, host, battery, times)")
-    p.add_argument("run_id", type=int)
-    p.add_argument("--format", choices=("csv", "json"), default="csv")
-    p.add_argument("--raw", action="store_true", help="JSON only: with each result's raw measurements")
-    p.add_argument("-o", "--output", help="write here instead of to stdout")
-    operator_args(p)
-    p.set_defaults(func=cmd_export_trials)
+    for table, text in (
+        ("trials", "every attempt at a run's trials with its provenance (robot, class, backend, firmware, host, battery, times)"),
+        ("generations", "max / mean / min fitness, real trials and attempts per generation"),
+        ("individuals", "every individual: genome, operator, parents, fitness and its source, who measured it"),
+        ("events", "the run's event log: leases, results, failures, expiries, requeues, placements, batches, state changes"),
+    ):
+        p = export.add_parser(table, help=text)
+        p.add_argument("run_id", type=int)
+        p.add_argument("--format", choices=("csv", "json"), default="csv")
+        if table == "trials":
+            p.add_argument("--raw", action="store_true", help="JSON only: with each result's raw measurements")
+        p.add_argument("-o", "--output", help="write here instead of to stdout")
+        operator_args(p)
+        p.set_defaults(func=cmd_export_table, table=table, raw=False)
 
     sim = sub.add_parser("sim", help="simulated robots").add_subparsers(dest="sim_command", required=True)
     # Listed for --help only: main() hands `sim rcx ...` and `sim asguard ...` to the emulators' own parsers.

@@ -112,7 +112,7 @@ def run_demo(args: argparse.Namespace) -> int:
             complete = [g for g in generations if g["evaluated"] + g["predicted"] == g["individuals"] or run["state"] != "running"]
             for g in complete[shown:]:
                 if g["max"] is not None:
-                    print(f"  generation {g['generation']:>3}: max {g['max']:>6.0f}  mean {g['mean']:>7.1f}  ({time.monotonic() - started:5.1f} s)", flush=True)
+                    print(f"  generation {g['generation'] + 1:>3}: max {g['max']:>6.0f}  mean {g['mean']:>7.1f}  ({time.monotonic() - started:5.1f} s)", flush=True)
             shown = len(complete)
             if run["state"] not in ("running", "paused"):
                 break

@@ -93,6 +93,17 @@ class OperatorClient:
             url = response.links.get("next", {}).get("url")
         return found
 
+    def export_table(self, run_id: int, table: str, format: str = "csv", raw: bool = False) -> str:
+        """A run's table whole, as the server writes the download (GET /api/v1/runs/{id}/export/{table})."""
+        path = f"/api/v1/runs/{run_id}/export/{table}?format={format}" + ("&raw=true" if raw else "")
+        try:
+            response = self._http.get(path)
+        except httpx.TransportError as exc:
+            raise OperatorError(unreachable_message(self.base_url, exc)) from exc
+        if response.status_code >= 400:
+            raise OperatorError(f"GET {path}: HTTP {response.status_code}: {format_error(response)}")
+        return response.text
+
     def individual(self, run_id: int, individual_id: int) -> dict:
         return self._call("GET", f"/api/v1/runs/{run_id}/individuals/{individual_id}")
 

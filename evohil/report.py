@@ -12,6 +12,9 @@ CHART_WIDTH = 40
 def format_generation_table(generations: list[dict], direction: str = "maximize") -> str:
     """Max / mean / min per generation with a bar chart, like the seed's Fig. 3.
 
+    Generations are numbered from 1, as RunView.generation_label counts them
+    (the API's ``generation`` is an index from 0).
+
     In the bars, '#' runs to the mean and '=' on to the max.  A minimised
     fitness (CMA-ES on a test function falls by orders of magnitude) gets
     the best value per generation on a log scale instead.
@@ -24,12 +27,12 @@ def format_generation_table(generations: list[dict], direction: str = "maximize"
     lines = [f"{'gen':>4} {'max':>8} {'mean':>8} {'min':>8} {'trials':>7}  real fitness ('#' mean, '=' max)"]
     for g in generations:
         if g["max"] is None:
-            lines.append(f"{g['generation']:>4} {'-':>8} {'-':>8} {'-':>8} {g['real_trials']:>7}")
+            lines.append(f"{g['generation'] + 1:>4} {'-':>8} {'-':>8} {'-':>8} {g['real_trials']:>7}")
             continue
         mean_len = max(0, round(g["mean"] * scale))
         max_len = max(0, round(g["max"] * scale))
         bar = "#" * mean_len + "=" * max(0, max_len - mean_len)
-        lines.append(f"{g['generation']:>4} {g['max']:>8.0f} {g['mean']:>8.1f} {g['min']:>8.0f} {g['real_trials']:>7}  {bar}")
+        lines.append(f"{g['generation'] + 1:>4} {g['max']:>8.0f} {g['mean']:>8.1f} {g['min']:>8.0f} {g['real_trials']:>7}  {bar}")
     return "\n".join(lines)
 
 
@@ -43,11 +46,11 @@ def _minimised_table(generations: list[dict]) -> str:
     lines = [f"{'gen':>4} {'best (min)':>12} {'mean':>12} {'trials':>7}  best on a log scale, 1e{math.floor(low)} .. 1e{math.ceil(high)} ('#')"]
     for g in generations:
         if g["min"] is None:
-            lines.append(f"{g['generation']:>4} {'-':>12} {'-':>12} {g['real_trials']:>7}")
+            lines.append(f"{g['generation'] + 1:>4} {'-':>12} {'-':>12} {g['real_trials']:>7}")
             continue
         value = g["min"]
         bar = "#" * (1 + round((math.log10(value) - low) / span * (CHART_WIDTH - 1))) if value > 0 else ""
-        lines.append(f"{g['generation']:>4} {value:>12.4g} {g['mean']:>12.4g} {g['real_trials']:>7}  {bar}")
+        lines.append(f"{g['generation'] + 1:>4} {value:>12.4g} {g['mean']:>12.4g} {g['real_trials']:>7}  {bar}")
     return "\n".join(lines)
 
 
@@ -73,7 +76,7 @@ def format_best(run: dict) -> str:
     genome = best["genome"] if isinstance(best["genome"], str) else json.dumps(best["genome"])
     basis = BASIS_WORDS.get(run.get("best_basis") or "single-trial", run.get("best_basis"))
     lines = [
-        f"reported best, by {basis}: individual {best['individual_id']} (generation {best['generation']}), {run['direction']}d",
+        f"reported best, by {basis}: individual {best['individual_id']} (generation {best['generation'] + 1}), {run['direction']}d",
         f"  {format_estimate(best)}",
     ]
     single = run.get("best_single_trial")
@@ -130,10 +133,19 @@ def format_in_flight(in_flight: list[dict]) -> str:
         done = "no heartbeat yet" if t["elapsed_s"] is None else f"{t['elapsed_s']:.0f}/{t['trial_seconds']:g} s"
         extra = {k: v for k, v in (t["progress"] or {}).items() if k != "elapsed_s"}
         lines.append(
-            f"  {t['robot']}: trial {t['trial_id']} (individual {t['individual_id']}, generation {t['generation']}), "
+            f"  {t['robot']}: trial {t['trial_id']} (individual {t['individual_id']}, generation {t['generation'] + 1}), "
             f"attempt {t['attempt']}, {done}" + (f" {extra}" if extra else "")
         )
     return "\n".join(lines)
+
+
+def format_robot_time(seconds: float) -> str:
+    """'52 s', '14.2 min', '3.1 h': robot time at the scale a lab plans in."""
+    if seconds < 120:
+        return f"{seconds:.0f} s"
+    if seconds < 7200:
+        return f"{seconds / 60:.1f} min"
+    return f"{seconds / 3600:.1f} h"
 
 
 def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None = None) -> str:
@@ -141,8 +153,8 @@ def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None 
     lines = [
         f"run {run['id']} {run['name']!r}: {run['state']}" + (f" ({run['end_reason']})" if run["end_reason"] else ""),
         f"kind {run['robot_kind']}{_options(run)}, optimizer {run['optimizer']} ({run['direction']}), seed {run['seed']}, {run['trial_seconds']:g} s trials",
-        f"at generation {run['generation']}" + (f" of 0..{run['generations'] - 1}" if run["generations"] else "")
-        + f"; real trials {run['real_trials']}; individuals bred {run['individuals_bred']}",
+        f"at {run['generation_label']}; real trials {run['real_trials']} ({format_robot_time(run['robot_seconds'])} of robot time, measured); "
+        f"individuals bred {run['individuals_bred']}",
         f"trials: {counts or 'none'}",
         *([budget] if (budget := format_budget(run)) else []),
         format_surrogate(run["surrogate"]),

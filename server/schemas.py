@@ -274,8 +274,11 @@ class RunView(BaseModel):
     optimizer: str
     direction: Literal["maximize", "minimize"] = Field(description="whether larger or smaller fitness is better; best, curves and target follow it")
     state: str
-    generation: int
+    generation: int = Field(description="the generation being bred or measured, as an index from 0 (the initial population)")
     generations: int | None = Field(description="the optimizer's generation limit, where it has one")
+    generation_label: str = Field(
+        description="the same for people, counted from 1 as everywhere people read it (CLI, page): 'generation 5 of 20'"
+    )
     seed: int
     trial_seconds: float
     target_fitness: float | None
@@ -292,6 +295,9 @@ class RunView(BaseModel):
     race: RaceStatus | None = Field(None, description="the racing finale, once it has begun")
     trials: TrialCounts
     real_trials: int = Field(description="trials that produced a measured result: the robot time used")
+    robot_seconds: float = Field(
+        0.0, description="robot time measured, not nominal: the seconds from grant to end of every lease of the run that ended, failed ones too"
+    )
     individuals_bred: int
     surrogate: SurrogateStatus
     created_at: dt.datetime
@@ -502,6 +508,7 @@ class TrialRecord(BaseModel):
     """One attempt at a trial, with where its number came from: a run's audit log (issue 14)."""
 
     lease_id: int
+    run_id: int
     trial_id: int
     individual_id: int
     generation: int
@@ -668,3 +675,18 @@ class FailureAck(BaseModel):
     trial_id: int
     trial_state: str
     recorded_at: dt.datetime
+
+
+class RunEventRecord(BaseModel):
+    """One entry of a run's event log: what happened to its trials and to the run, in the order it happened."""
+
+    id: int
+    at: dt.datetime
+    event: str = Field(description="e.g. run-created, batch-asked, leased, result, robot-failure, lease-expired, requeued, placed, run-paused, run-completed")
+    trial_id: int | None
+    lease_id: int | None
+    detail: dict[str, Any] | None = Field(description="what the event carries: a fitness, a failure's reason, a robot, ...")
+
+
+EXPORT_TABLES = ("generations", "individuals", "trials", "events")
+ExportTable = Literal["generations", "individuals", "trials", "events"]

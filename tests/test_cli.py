@@ -196,6 +196,16 @@ def test_a_runs_trials_export_with_their_provenance_as_csv_and_json(live_server,
     as_json = json.loads(evohil("export", "trials", str(run["id"]), "--format", "json", "--raw", "--server", live_server.url).stdout)
     assert [r["lease_id"] for r in as_json] == [int(r["lease_id"]) for r in rows]
     assert all(r["raw"]["backend"] == "sim-maze" and "wedged" in r["raw"] for r in as_json)
+    # The other tables, the same way: the event log names each result's lease.
+    events = tmp_path / "events.json"
+    written = evohil("export", "events", str(run["id"]), "--format", "json", "-o", str(events), "--server", live_server.url)
+    logged = json.loads(events.read_text())
+    assert written.stdout.strip() == f"wrote {events}: {len(logged)} events of run {run['id']}"
+    assert {e["lease_id"] for e in logged if e["event"] == "result"} == {r["lease_id"] for r in as_json}
+    generations = evohil("export", "generations", str(run["id"]), "--server", live_server.url).stdout
+    assert list(csv.DictReader(generations.splitlines()))[0]["real_trials"] == "3"
+    refused = evohil("export", "events", str(run["id"]), "--raw", "--server", live_server.url)
+    assert refused.returncode == 2 and "unrecognized arguments: --raw" in refused.stderr
 
 
 def test_a_typo_in_a_run_config_is_named_with_the_field_meant(live_server, tmp_path):

@@ -49,7 +49,7 @@ def test_runs_trials_and_robots_are_logged_once_committed_with_their_ids(api, ca
     assert api.client.post(f"/api/v1/leases/{first['lease_id']}/failure", json={"reason": "late"}, headers=api.bearer(token)).status_code == 409
     logged = [(r.evohil_event, r.evohil_fields) for r in caplog.records if hasattr(r, "evohil_event")]
     names = [name for name, _ in logged]
-    assert names[:3] == ["robot-registered", "batch-asked", "run-created"]
+    assert names[:3] == ["robot-registered", "run-created", "batch-asked"]
     assert ("result", {"run_id": run["id"], "trial_id": first["trial_id"], "lease_id": first["lease_id"], "fitness": 12.0, "late": False}) in logged
     failed = next(fields for name, fields in logged if name == "robot-failure")
     assert (failed["lease_id"], failed["reason"]) == (second["lease_id"], "cable pulled")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Callable
 
-from fastapi import APIRouter, Depends, Path, status
+from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
 
 from server import schemas
-from server.api.deps import get_clock, get_db, require_operator
+from server.api.deps import STORE_ID_MAX, get_clock, get_db, require_operator
 from server.api.errors import error_responses
 from server.service import queue
 from server.service import robots as robot_service
@@ -34,6 +34,30 @@ def list_robots(db: Database = Depends(get_db), clock: Callable[[], dt.datetime]
     with db.read() as session:
         outcomes, now = robot_service.lease_outcomes(session), clock()
         return [views.robot_view(r, outcomes.get(r.id, {}), now) for r in robot_service.list_robots(session)]
+
+
+@router.get(
+    "/{name}/trials",
+    response_model=list[schemas.TrialRecord],
+    summary="One robot's attempts over all runs, newest first, with their provenance and outcome",
+    description="What this robot measured lately and how each lease ended: the per-robot view of the page. Older pages follow the Link header.",
+    responses={**ON_A_ROBOT, 200: {"headers": {"Link": {"description": 'the next (older) page, `<URL>; rel="next"`, while there is one', "schema": {"type": "string"}}}}},
+)
+def robot_trials(
+    request: Request,
+    response: Response,
+    name: RobotNameInPath,
+    limit: int = Query(50, ge=1, le=1000, description="attempts a page, at most 1000"),
+    cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the lease id a page starts before (from the Link header)"),
+    db: Database = Depends(get_db),
+) -> list[schemas.TrialRecord]:
+    with db.read() as session:
+        robot_service.robot_named(session, name)  # 404 for a robot that does not exist, not an empty list
+        page, more = views.trial_records(session, None, limit=limit, after_lease_id=cursor, robot_name=name, newest_first=True)
+    if more:
+        following = request.url.include_query_params(limit=limit, cursor=page[-1].lease_id)
+        response.headers["Link"] = f'<{following}>; rel="next"'
+    return page
 
 
 @router.post("/{name}/revoke", response_model=schemas.RobotView, summary="Revoke a robot: its token stops working at once", responses=ON_A_ROBOT)

@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import Literal
+
 from fastapi import APIRouter, Depends, Query, Request, Response, status
 
 from server import schemas
 from server.api.deps import STORE_ID_MAX, GenerationNumber, IndividualId, RunId, get_db, get_settings, require_operator
 from server.api.errors import error_responses
+from server.service import export
+from server.service.errors import InvalidInput
 from server.service import runs as run_service
 from server.service import views
 from server.settings import Settings
@@ -113,13 +117,89 @@ def trials(
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"attempts a page, at most {PAGE_MAX}"),
     cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the lease id a page starts after (from the Link header)"),
     raw: bool = Query(False, description="include each completed attempt's raw measurements (up to 64 KiB each)"),
+    robot: str | None = Query(None, min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$", description="only this robot's attempts"),
     db: Database = Depends(get_db),
 ) -> list[schemas.TrialRecord]:
     with db.read() as session:
-        page, more = views.trial_records(session, run_id, limit=limit, after_lease_id=cursor, with_raw=raw)
+        page, more = views.trial_records(session, run_id, limit=limit, after_lease_id=cursor, with_raw=raw, robot_name=robot)
     if more:
         _link_next(request, response, limit, page[-1].lease_id)  # raw=true, if asked, stays in the link
     return page
+
+
+@router.get(
+    "/{run_id}/events",
+    response_model=list[schemas.RunEventRecord],
+    summary="The run's event log, oldest first: leases, results, failures, expiries, requeues, placements, batches, state changes",
+    description=(
+        "The append-only history the server keeps of a run, a page at a time (follow the Link header). "
+        "The same events reach the server log at INFO once committed; this is where they stay."
+    ),
+    responses={**ON_A_RUN, 200: {"headers": NEXT_PAGE}},
+)
+def events(
+    request: Request,
+    response: Response,
+    run_id: RunId,
+    limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"events a page, at most {PAGE_MAX}"),
+    cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the event id a page starts after (from the Link header)"),
+    db: Database = Depends(get_db),
+) -> list[schemas.RunEventRecord]:
+    with db.read() as session:
+        page, more = views.run_events(session, run_id, limit=limit, after_id=cursor)
+    if more:
+        _link_next(request, response, limit, page[-1].id)
+    return page
+
+
+EXPORT_MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
+
+
+@router.get(
+    "/{run_id}/export/{table}",
+    summary="Download a table of the run whole, as CSV or JSON: generations, individuals, trials (with provenance) or events",
+    description=(
+        "One file, not pages: what the page's download buttons and `evohil export` save. "
+        "In CSV, nested values (a genome, parent ids, who measured an individual, an event's detail) are compact JSON in their cell; "
+        "the decoded genome table and raw measurements are in the JSON only."
+    ),
+    response_class=Response,
+    responses={**ON_A_RUN, 200: {"content": {EXPORT_MEDIA["csv"]: {}, EXPORT_MEDIA["json"]: {}}, "description": "the table, as an attachment"}},
+)
+def export_table(
+    run_id: RunId,
+    table: schemas.ExportTable,
+    format: Literal["csv", "json"] = Query("csv", description="csv for spreadsheets, json for scripts"),
+    raw: bool = Query(False, description="trials, JSON only: each completed attempt's raw measurements too"),
+    db: Database = Depends(get_db),
+) -> Response:
+    if raw and (table != "trials" or format != "json"):
+        raise InvalidInput("raw: only the trials table in JSON carries raw measurements (they are nested; they do not fit a CSV column)")
+    with db.read() as session:
+        records, model = _whole_table(session, run_id, table, raw)
+    text = export.as_csv(records, model) if format == "csv" else export.as_json(records)
+    filename = f"run-{run_id}-{table}.{format}"
+    return Response(text, media_type=EXPORT_MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{filename}"'})
+
+
+def _whole_table(session, run_id: int, table: str, raw: bool):
+    if table == "generations":
+        return views.generation_stats(session, run_id), schemas.GenerationStats
+    if table == "individuals":
+        return views.run_individuals(session, run_id), schemas.IndividualView
+    if table == "trials":
+        return _all_pages(lambda after: views.trial_records(session, run_id, limit=PAGE_MAX, after_lease_id=after, with_raw=raw), "lease_id"), schemas.TrialRecord
+    return _all_pages(lambda after: views.run_events(session, run_id, limit=PAGE_MAX, after_id=after), "id"), schemas.RunEventRecord
+
+
+def _all_pages(page_after, cursor_field: str) -> list:
+    found, after = [], None
+    while True:
+        page, more = page_after(after)
+        found.extend(page)
+        if not more:
+            return found
+        after = getattr(page[-1], cursor_field)
 
 
 @router.get("/{run_id}/individuals/{individual_id}", response_model=schemas.IndividualView, summary="One individual, genome decoded", responses=ON_A_RUN)

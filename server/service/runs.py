@@ -152,6 +152,8 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
     session.flush()
     if filled.robots is not None:
         _restrict_robots(session, run, filled.robots)
+    # Before the first batch, so the event log reads in the order things happened (a refused run rolls both back).
+    record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": direction.value})
     _ask_and_enqueue(session, run, optimizer)
     budget = search_budget(run)
     if budget is not None and (first_batch := committed_trials(session, run)) > budget:
@@ -160,7 +162,6 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
             f"but its first batch alone needs {first_batch}"
         )
     save_optimizer(session, run, optimizer)
-    record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": direction.value})
     return run
 
 

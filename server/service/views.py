@@ -21,7 +21,7 @@ from server.service.errors import Conflict, NotFound
 from server.service.queue import REPLAY_KEY
 from server.service.estimates import ReportedBest, reported_bests
 from server.service.runs import RunKind, get_run, run_kind
-from server.store.models import Individual, Lease, Robot, Run, Trial
+from server.store.models import Individual, Lease, Robot, Run, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, LeaseState, TrialState
 
 
@@ -40,7 +40,8 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         direction=run.direction.value,
         state=run.state.value,
         generation=run.generation,
-        generations=generation_limit(run),
+        generations=(limit := generation_limit(run)),
+        generation_label=generation_label(run.generation, limit),
         seed=run.seed,
         trial_seconds=run.trial_seconds,
         target_fitness=run.target_fitness,
@@ -53,6 +54,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         race=race_view(rk, run),
         trials=schemas.TrialCounts(**{state.value: n for state, n in counts.items()}),
         real_trials=done_trials,
+        robot_seconds=robot_seconds(session, run),
         individuals_bred=bred,
         surrogate=surrogate_status(session, run),
         created_at=run.created_at,
@@ -124,6 +126,23 @@ def race_view(rk: RunKind, run: Run) -> schemas.RaceStatus | None:
         trials=planned if race["phase"] == "racing" else sum(s * t for s, t in race["schedule"]),
         budget=race["budget"],
     )
+
+
+def generation_label(index: int, limit: int | None) -> str:
+    """A generation as people count it, from 1: 'generation 5 of 20', or 'generation 5' with no limit.
+
+    The one place the API's 0-based index becomes a person's number; the CLI and
+    the page show this label, and number their tables' generations the same way.
+    """
+    return f"generation {index + 1}" + (f" of {limit}" if limit is not None else "")
+
+
+def robot_seconds(session: Session, run: Run) -> float:
+    """Robot time the run used, measured: grant to end of every ended lease (a failed attempt costs robot time too)."""
+    rows = session.execute(
+        select(Lease.granted_at, Lease.ended_at).join(Trial, Trial.id == Lease.trial_id).where(Trial.run_id == run.id, Lease.ended_at.is_not(None))
+    ).all()
+    return round(sum(max(0.0, (ended - granted).total_seconds()) for granted, ended in rows), 3)
 
 
 def generation_limit(run: Run) -> int | None:
@@ -376,23 +395,38 @@ def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFligh
 
 
 def trial_records(
-    session: Session, run_id: int, limit: int, after_lease_id: int | None = None, with_raw: bool = False
+    session: Session,
+    run_id: int | None,
+    limit: int,
+    after_lease_id: int | None = None,
+    with_raw: bool = False,
+    robot_name: str | None = None,
+    newest_first: bool = False,
 ) -> tuple[list[schemas.TrialRecord], bool]:
-    """A page of the run's leases in the order granted, with their provenance (and the result's raw data); and whether more follow."""
-    get_run(session, run_id)
+    """A page of leases in the order granted (or newest first), with their provenance (and the result's raw data); and whether more follow.
+
+    Of one run, of one robot, or of one robot in one run; ``after_lease_id`` is
+    the page's cursor, in the page's order.
+    """
+    if run_id is not None:
+        get_run(session, run_id)
     query = (
         select(Lease, Trial, Individual, Robot)
         .join(Trial, Trial.id == Lease.trial_id)
         .join(Individual, Individual.id == Trial.individual_id)
         .join(Robot, Robot.id == Lease.robot_id)
-        .where(Trial.run_id == run_id)
     )
+    if run_id is not None:
+        query = query.where(Trial.run_id == run_id)
+    if robot_name is not None:
+        query = query.where(Robot.name == robot_name)
     if after_lease_id is not None:
-        query = query.where(Lease.id > after_lease_id)
-    rows = session.execute(query.order_by(Lease.id).limit(limit + 1)).all()
+        query = query.where(Lease.id < after_lease_id if newest_first else Lease.id > after_lease_id)
+    rows = session.execute(query.order_by(Lease.id.desc() if newest_first else Lease.id).limit(limit + 1)).all()
     records = [
         schemas.TrialRecord(
             lease_id=lease.id,
+            run_id=trial.run_id,
             trial_id=trial.id,
             individual_id=individual.id,
             generation=individual.generation,
@@ -437,3 +471,29 @@ def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int], now: dt.date
         session_started_at=robot.session_started_at if live else None,
         session_expires_at=robot.session_expires_at if live else None,
     )
+
+
+def run_events(session: Session, run_id: int, limit: int, after_id: int | None = None) -> tuple[list[schemas.RunEventRecord], bool]:
+    """A page of the run's event log, oldest first; and whether more follow."""
+    get_run(session, run_id)
+    query = select(TrialEvent).where(TrialEvent.run_id == run_id)
+    if after_id is not None:
+        query = query.where(TrialEvent.id > after_id)
+    rows = session.scalars(query.order_by(TrialEvent.id).limit(limit + 1)).all()
+    page = [
+        schemas.RunEventRecord(id=e.id, at=e.at, event=e.event, trial_id=e.trial_id, lease_id=e.lease_id, detail=e.detail) for e in rows[:limit]
+    ]
+    return page, len(rows) > limit
+
+
+def run_individuals(session: Session, run_id: int) -> list[schemas.IndividualView]:
+    """Every individual of the run, by generation and index, genomes decoded: the individuals download."""
+    run = get_run(session, run_id)
+    rk = run_kind(run)
+    individuals = session.scalars(
+        select(Individual).where(Individual.run_id == run_id).order_by(Individual.generation, Individual.index_in_generation, Individual.id)
+    ).all()
+    measured: dict[int, list[schemas.Measurement]] = {}
+    for start in range(0, len(individuals), 500):  # bounded IN lists, whatever the run's size
+        measured.update(measurements_of(session, [ind.id for ind in individuals[start : start + 500]]))
+    return [individual_view(rk, ind, measured.get(ind.id, [])) for ind in individuals]

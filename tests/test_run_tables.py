@@ -1,0 +1,106 @@
+"""A run's tables for people and scripts (issue 15): downloads, the event log, one robot's attempts, measured robot time, generation labels."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import pytest
+
+from conftest import STORES
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
+
+
+@pytest.fixture
+def measured_run(api):
+    """Two robots, one generation of 4: two results (one with raw data), a failure, an expiry; two results in generation 2."""
+    a, b = api.register_robot("rcx-a"), api.register_robot("rcx-b")
+    run = api.create_run(ga={"population_size": 4, "generations": 3})
+    first = api.lease_ok(a)
+    api.clock.advance(50)
+    assert api.result(a, first["lease_id"], 412.0, raw={"wedged": False, "rotations": 412}).status_code == 200
+    second = api.lease_ok(b)
+    api.clock.advance(10)
+    api.failure(b, second["lease_id"], "cable pulled")
+    third = api.lease_ok(a)
+    api.clock.advance(31)  # past the 30 s lease period with no heartbeat
+    assert api.reap() == 1
+    for token in (a, b, a, b, a):
+        lease = api.lease(token)
+        if lease.status_code == 204:
+            break
+        api.clock.advance(5)
+        assert api.result(token, lease.json()["lease_id"], 100.0).status_code == 200
+    return run["id"], (a, b), (first, second, third)
+
+
+def test_a_run_shows_its_generation_for_people_and_the_robot_time_it_measured(api, measured_run):
+    run_id, _, _ = measured_run
+    run = api.run(run_id)
+    assert run["generation"] in (0, 1)
+    assert run["generation_label"] == f"generation {run['generation'] + 1} of 3"
+    # 50 s + 10 s (the failure) + 31 s (the expiry, ended when reaped) + 5 s for each later result.
+    later = run["real_trials"] - 1
+    assert run["robot_seconds"] == pytest.approx(50 + 10 + 31 + 5 * later)
+
+
+def test_the_event_log_lists_what_happened_in_order_a_page_at_a_time(api, measured_run):
+    run_id, _, (first, second, third) = measured_run
+    events = api.client.get(f"/api/v1/runs/{run_id}/events", headers=api.operator).json()
+    names = [e["event"] for e in events]
+    assert names[:2] == ["run-created", "batch-asked"], names
+    ids = [e["id"] for e in events]
+    assert ids == sorted(ids) and len(set(ids)) == len(ids)
+    by_lease = {(e["lease_id"], e["event"]) for e in events}
+    assert {(first["lease_id"], "result"), (second["lease_id"], "robot-failure"), (third["lease_id"], "lease-expired")} <= by_lease, sorted(names)
+    failure = next(e for e in events if e["event"] == "robot-failure")
+    assert "cable pulled" in json.dumps(failure["detail"])
+    page = api.client.get(f"/api/v1/runs/{run_id}/events?limit=2", headers=api.operator)
+    assert [e["id"] for e in page.json()] == ids[:2] and 'rel="next"' in page.headers["link"]
+    assert api.client.get(f"/api/v1/runs/{run_id + 100}/events", headers=api.operator).status_code == 404
+
+
+def test_one_robot_s_attempts_newest_first_over_runs_and_within_a_run(api, measured_run):
+    run_id, (a, _), (first, second, third) = measured_run
+    mine = api.client.get("/api/v1/robots/rcx-b/trials", headers=api.operator).json()
+    assert mine and all(r["robot"] == "rcx-b" and r["run_id"] == run_id for r in mine)
+    assert [r["lease_id"] for r in mine] == sorted((r["lease_id"] for r in mine), reverse=True)
+    assert mine[-1]["lease_id"] == second["lease_id"] and mine[-1]["outcome"] == "failed"
+    older = api.client.get("/api/v1/robots/rcx-a/trials?limit=1", headers=api.operator)
+    assert 'rel="next"' in older.headers["link"]
+    following = api.client.get(older.headers["link"].split(">")[0].lstrip("<"), headers=api.operator).json()
+    assert following and following[0]["lease_id"] < older.json()[0]["lease_id"]
+    in_run = api.client.get(f"/api/v1/runs/{run_id}/trials?robot=rcx-a", headers=api.operator).json()
+    assert {r["robot"] for r in in_run} == {"rcx-a"} and in_run[0]["lease_id"] == first["lease_id"]
+    assert api.client.get("/api/v1/robots/nobody/trials", headers=api.operator).status_code == 404
+    assert api.client.get("/api/v1/robots/rcx-a/trials", headers=api.bearer(a)).status_code == 403
+
+
+def test_each_table_downloads_whole_as_csv_and_json(api, measured_run):
+    run_id, _, (first, _, _) = measured_run
+    for table, key in (("generations", "generation"), ("individuals", "id"), ("trials", "lease_id"), ("events", "id")):
+        as_csv = api.client.get(f"/api/v1/runs/{run_id}/export/{table}", headers=api.operator)
+        assert as_csv.status_code == 200, as_csv.text
+        assert as_csv.headers["content-type"].startswith("text/csv")
+        assert as_csv.headers["content-disposition"] == f'attachment; filename="run-{run_id}-{table}.csv"'
+        rows = list(csv.DictReader(io.StringIO(as_csv.text)))
+        as_json = api.client.get(f"/api/v1/runs/{run_id}/export/{table}?format=json", headers=api.operator)
+        assert as_json.headers["content-disposition"].endswith(f'.json"')
+        records = as_json.json()
+        # The same rows in both, in the same order, whole (no page limit).
+        assert [r[key] for r in rows] == [str(r[key]) for r in records] and records, table
+    individuals = api.client.get(f"/api/v1/runs/{run_id}/export/individuals?format=json", headers=api.operator).json()
+    assert len(individuals) == api.sql("select count(*) from individuals where run_id = ?", run_id)[0][0]
+    rows = list(csv.DictReader(io.StringIO(api.client.get(f"/api/v1/runs/{run_id}/export/individuals", headers=api.operator).text)))
+    assert "decoded" not in rows[0] and json.loads(rows[0]["parent_ids"]) == individuals[0]["parent_ids"]
+    measured = next(r for r in rows if r["real_trials"] != "0")
+    assert json.loads(measured["measured_by"])[0]["robot"] in ("rcx-a", "rcx-b")  # nested values are JSON in their cell
+    # Raw measurements: trials in JSON only, with a clear refusal otherwise.
+    raw = api.client.get(f"/api/v1/runs/{run_id}/export/trials?format=json&raw=true", headers=api.operator).json()
+    assert next(r for r in raw if r["lease_id"] == first["lease_id"])["raw"]["rotations"] == 412
+    refused = api.client.get(f"/api/v1/runs/{run_id}/export/trials?raw=true", headers=api.operator)
+    assert refused.status_code == 422 and "only the trials table in JSON" in refused.text
+    assert api.client.get(f"/api/v1/runs/{run_id}/export/robots", headers=api.operator).status_code == 422
+    assert api.client.get(f"/api/v1/runs/{run_id}/export/trials", headers=api.bearer(api.register_robot("rcx-c"))).status_code == 403
