@@ -65,11 +65,12 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
     page = f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}"
     dom = chromium("--dump-dom", page, profile=tmp_path / "profile").stdout
     assert 'id="run-state">completed<' in dom
-    assert f"real trials {run['real_trials']}" in dom
+    # Robot time as measured (the leases' grant to end), not the nominal 50 s a trial.
+    assert f"measured ({run['real_trials']} real trials, " in dom and "nominal 50 s" in dom and run["robot_seconds"] > 0
     for series in ("max", "mean", "min"):
         assert len(series_points(dom, series)) == len(generations)
     assert 'data-scale="linear"' in dom and "max real fitness (best)" in dom and "min real fitness (best)" not in dom
-    assert "rcx-wallfollower, bitstring-ga, maximize, seed 2" in dom and f"generation {run['generation']} of 5 (0–4)" in dom
+    assert "rcx-wallfollower, bitstring-ga, maximize, seed 2" in dom and f"generation {run['generation'] + 1} of 5" in dom and run["generation_label"] == "generation 5 of 5"
     # The seed's Table 1 of the best, in the kind's display columns: S1..S9, one row each.
     table = re.search(r'<table id="best-table">(.*?)</table>', dom).group(1)
     assert re.findall(r"<th>(.*?)</th>", table) == ["state", "sensor state", "left", "left ms", "right", "right ms"]
@@ -150,7 +151,7 @@ def test_the_page_shows_the_fleet_and_a_robot_waiting_to_be_placed(live_server, 
     cells = re.findall(r"<td[^>]*>(.*?)</td>", fleet["rcx-1"])
     assert cells[1:3] + cells[4:] == ["hardware", "rcx-wallfollower", "lab-pc-9", "0 / 0 / 0"] and re.fullmatch(r"\d+ s ago", cells[3])
     assert '<td class="class-simulated">simulated</td>' in fleet["sim-1"] and "<td>never</td>" in fleet["sim-1"]
-    assert "<td>revoked</td>" in fleet["old-rcx"] and '<tr data-robot="old-rcx" class="revoked">' in dom
+    assert "<td>revoked</td>" in fleet["old-rcx"] and '<tr data-robot="old-rcx" class="robot revoked">' in dom
     assert "measured by hardware robots, only rcx-1; between trials: the operator places the robot" in dom
     row = re.search(rf'<tr data-lease="{lease["lease_id"]}">(.*?)</tr>', dom).group(1)
     assert 'waiting to be placed <button class="placed" data-robot="rcx-1">robot placed</button>' in row
@@ -179,7 +180,7 @@ def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_colu
     shown = dom.split("<script>")[0]  # what is rendered, not the page's code
     assert 'id="run-state">completed<' in shown and "NaN" not in shown and "undefined" not in shown
     assert "function-nd (function sphere, dimension 3), cmaes, minimize, seed 2" in dom
-    assert f"generation {run['generation']} of 12 (0–11); {run['end_reason']}" in dom
+    assert f"{run['generation_label']}; {run['end_reason']}" in dom and run["generation_label"] == "generation 12 of 12"
     for series in ("max", "mean", "min"):
         assert len(series_points(dom, series)) == len(generations)
     assert "min real fitness (best)" in dom and "max real fitness (best)" not in dom
@@ -205,9 +206,9 @@ def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_colu
     assert json.loads(code.group(1)) == best["genome"]
     listed = json.loads(code.group(2))
     assert isinstance(listed, list) and listed == pytest.approx(best["genome"], rel=1e-3) and len(code.group(2)) < 40
-    # The runs table: gen as generation/last, best fitness not rounded to an integer.
+    # The runs table: gen as generation/limit counted from 1, best fitness not rounded to an integer.
     row = re.search(rf'<tr class="run selected" data-run="{run["id"]}">(.*?)</tr>', dom).group(1)
-    assert f"<td>{run['generation']}/11</td>" in row and f"<td>{four_digits(best['fitness'])}</td>" in row
+    assert '<td title="generation 12 of 12">12/12</td>' in row and f"<td>{four_digits(best['fitness'])}</td>" in row
 
     shot = tmp_path / "page.png"
     chromium(f"--screenshot={shot}", "--window-size=1400,900", page, profile=tmp_path / "profile")

@@ -59,7 +59,12 @@ def test_the_event_log_lists_what_happened_in_order_a_page_at_a_time(api, measur
     assert "cable pulled" in json.dumps(failure["detail"])
     page = api.client.get(f"/api/v1/runs/{run_id}/events?limit=2", headers=api.operator)
     assert [e["id"] for e in page.json()] == ids[:2] and 'rel="next"' in page.headers["link"]
+    newest = api.client.get(f"/api/v1/runs/{run_id}/events?order=newest&limit=3", headers=api.operator)
+    assert [e["id"] for e in newest.json()] == ids[::-1][:3]
+    older = api.client.get(newest.headers["link"].split(">")[0].lstrip("<"), headers=api.operator).json()
+    assert [e["id"] for e in older] == ids[::-1][3:6]
     assert api.client.get(f"/api/v1/runs/{run_id + 100}/events", headers=api.operator).status_code == 404
+    assert api.client.get(f"/api/v1/runs/{run_id}/events?order=latest", headers=api.operator).status_code == 422
 
 
 def test_one_robot_s_attempts_newest_first_over_runs_and_within_a_run(api, measured_run):
@@ -74,6 +79,8 @@ def test_one_robot_s_attempts_newest_first_over_runs_and_within_a_run(api, measu
     assert following and following[0]["lease_id"] < older.json()[0]["lease_id"]
     in_run = api.client.get(f"/api/v1/runs/{run_id}/trials?robot=rcx-a", headers=api.operator).json()
     assert {r["robot"] for r in in_run} == {"rcx-a"} and in_run[0]["lease_id"] == first["lease_id"]
+    latest = api.client.get(f"/api/v1/runs/{run_id}/trials?robot=rcx-a&order=newest", headers=api.operator).json()
+    assert [r["lease_id"] for r in latest] == [r["lease_id"] for r in in_run][::-1]
     assert api.client.get("/api/v1/robots/nobody/trials", headers=api.operator).status_code == 404
     assert api.client.get("/api/v1/robots/rcx-a/trials", headers=api.bearer(a)).status_code == 403
 
@@ -87,7 +94,7 @@ def test_each_table_downloads_whole_as_csv_and_json(api, measured_run):
         assert as_csv.headers["content-disposition"] == f'attachment; filename="run-{run_id}-{table}.csv"'
         rows = list(csv.DictReader(io.StringIO(as_csv.text)))
         as_json = api.client.get(f"/api/v1/runs/{run_id}/export/{table}?format=json", headers=api.operator)
-        assert as_json.headers["content-disposition"].endswith(f'.json"')
+        assert as_json.headers["content-disposition"].endswith('.json"')
         records = as_json.json()
         # The same rows in both, in the same order, whole (no page limit).
         assert [r[key] for r in rows] == [str(r[key]) for r in records] and records, table
@@ -104,3 +111,15 @@ def test_each_table_downloads_whole_as_csv_and_json(api, measured_run):
     assert refused.status_code == 422 and "only the trials table in JSON" in refused.text
     assert api.client.get(f"/api/v1/runs/{run_id}/export/robots", headers=api.operator).status_code == 422
     assert api.client.get(f"/api/v1/runs/{run_id}/export/trials", headers=api.bearer(api.register_robot("rcx-c"))).status_code == 403
+
+
+@pytest.mark.parametrize("optimizer", ["bitstring-ga", "cmaes", "steady-state"])
+def test_a_run_s_config_as_the_server_filled_it_in_creates_the_same_run_again(api, optimizer):
+    """The page's 'clone' puts a run's stored config in the new-run form; posted back, it must be accepted as it is."""
+    kinds = {"bitstring-ga": "rcx-wallfollower", "cmaes": "function-nd", "steady-state": "biped-walk"}  # steady-state: FSM evolution
+    created = api.client.post("/api/v1/runs", json={"name": "first", "robot_kind": kinds[optimizer], "optimizer": optimizer, "seed": 4}, headers=api.operator)
+    assert created.status_code == 201, created.text
+    config = {**created.json()["config"], "name": "first (copy)"}
+    clone = api.client.post("/api/v1/runs", json=config, headers=api.operator)
+    assert clone.status_code == 201, clone.text
+    assert {**clone.json()["config"], "name": "first"} == created.json()["config"]

@@ -68,6 +68,7 @@ def generations(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.G
 # and a Link header names the next page while there is one.  A 10,000
 # individual generation was one 14.5 MB response.
 PAGE_DEFAULT, PAGE_MAX = 500, 1000
+Order = Literal["oldest", "newest"]
 NEXT_PAGE = {"Link": {"description": 'the next page, `<URL>; rel="next"`, while there is one', "schema": {"type": "string"}}}
 
 
@@ -115,13 +116,16 @@ def trials(
     response: Response,
     run_id: RunId,
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"attempts a page, at most {PAGE_MAX}"),
-    cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the lease id a page starts after (from the Link header)"),
+    cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the lease id a page starts after, in the page's order (from the Link header)"),
     raw: bool = Query(False, description="include each completed attempt's raw measurements (up to 64 KiB each)"),
     robot: str | None = Query(None, min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$", description="only this robot's attempts"),
+    order: Order = Query("oldest", description="oldest first (an audit, page by page) or newest first (what happened lately)"),
     db: Database = Depends(get_db),
 ) -> list[schemas.TrialRecord]:
     with db.read() as session:
-        page, more = views.trial_records(session, run_id, limit=limit, after_lease_id=cursor, with_raw=raw, robot_name=robot)
+        page, more = views.trial_records(
+            session, run_id, limit=limit, after_lease_id=cursor, with_raw=raw, robot_name=robot, newest_first=order == "newest"
+        )
     if more:
         _link_next(request, response, limit, page[-1].lease_id)  # raw=true, if asked, stays in the link
     return page
@@ -142,11 +146,12 @@ def events(
     response: Response,
     run_id: RunId,
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"events a page, at most {PAGE_MAX}"),
-    cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the event id a page starts after (from the Link header)"),
+    cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the event id a page starts after, in the page's order (from the Link header)"),
+    order: Order = Query("oldest", description="oldest first or newest first"),
     db: Database = Depends(get_db),
 ) -> list[schemas.RunEventRecord]:
     with db.read() as session:
-        page, more = views.run_events(session, run_id, limit=limit, after_id=cursor)
+        page, more = views.run_events(session, run_id, limit=limit, after_id=cursor, newest_first=order == "newest")
     if more:
         _link_next(request, response, limit, page[-1].id)
     return page

@@ -473,13 +473,15 @@ def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int], now: dt.date
     )
 
 
-def run_events(session: Session, run_id: int, limit: int, after_id: int | None = None) -> tuple[list[schemas.RunEventRecord], bool]:
-    """A page of the run's event log, oldest first; and whether more follow."""
+def run_events(
+    session: Session, run_id: int, limit: int, after_id: int | None = None, newest_first: bool = False
+) -> tuple[list[schemas.RunEventRecord], bool]:
+    """A page of the run's event log, oldest (or newest) first; and whether more follow."""
     get_run(session, run_id)
     query = select(TrialEvent).where(TrialEvent.run_id == run_id)
     if after_id is not None:
-        query = query.where(TrialEvent.id > after_id)
-    rows = session.scalars(query.order_by(TrialEvent.id).limit(limit + 1)).all()
+        query = query.where(TrialEvent.id < after_id if newest_first else TrialEvent.id > after_id)
+    rows = session.scalars(query.order_by(TrialEvent.id.desc() if newest_first else TrialEvent.id).limit(limit + 1)).all()
     page = [
         schemas.RunEventRecord(id=e.id, at=e.at, event=e.event, trial_id=e.trial_id, lease_id=e.lease_id, detail=e.detail) for e in rows[:limit]
     ]
