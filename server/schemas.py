@@ -540,6 +540,7 @@ class RobotView(BaseModel):
     robot_class: RobotClassName
     created_at: dt.datetime
     last_seen_at: dt.datetime | None
+    first_seen_at: dt.datetime | None = Field(None, description="its first contact with the server (for robots from before 0011: its last one then)")
     revoked_at: dt.datetime | None = Field(None, description="when its token was revoked; it leases nothing since")
     trials_done: int = Field(0, description="leases it ended with a result")
     trials_failed: int = Field(0, description="leases it ended with a failure it reported")

@@ -5,13 +5,14 @@ Before, it held uvicorn's access lines only: nothing about runs, generations or 
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import logging
 
 import httpx
 import pytest
 
-from conftest import STORES
+from conftest import STORES, as_datetime
 from evohil.operator_client import OperatorClient
 from processes import OPERATOR_TOKEN, ServerProcess
 from server.events import EventFormatter
@@ -77,3 +78,21 @@ def test_the_server_process_logs_events_as_json_and_no_access_lines_by_default(t
     assert events["robot-registered"]["robot"] == "sim-1" and events["robot-registered"]["robot_class"] == "simulated"
     assert events["daemon-session-started"]["host"] == "lab-pc-5"
     assert "POST /api/v1/runs" not in (tmp_path / "server.log").read_text()  # uvicorn's access log is off
+
+
+@pytest.mark.parametrize("store", STORES, indirect=True)
+def test_a_robot_s_first_contact_is_logged_once_and_kept(api, caplog):
+    caplog.set_level(logging.INFO, logger="evohil.events")
+    token = api.register_robot("rcx-1")
+    api.create_run(ga={"population_size": 2, "generations": 2})
+    before = api.client.get("/api/v1/robots", headers=api.operator).json()[0]
+    assert before["first_seen_at"] is None and before["last_seen_at"] is None
+    first = api.lease_ok(token)
+    api.clock.advance(5)
+    api.result(token, first["lease_id"], 12.0)
+    api.clock.advance(5)
+    api.lease_ok(token)
+    seen = [r.evohil_fields for r in caplog.records if getattr(r, "evohil_event", None) == "robot-first-seen"]
+    assert seen == [{"robot": "rcx-1", "robot_id": 1, "kind": "rcx-wallfollower", "robot_class": "hardware"}]
+    after = api.client.get("/api/v1/robots", headers=api.operator).json()[0]
+    assert as_datetime(after["last_seen_at"]) - as_datetime(after["first_seen_at"]) == dt.timedelta(seconds=10)

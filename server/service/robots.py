@@ -72,23 +72,32 @@ class RobotIdentity:
 _ROBOTS = Robot.__table__
 # Built once (see the hot-path note in server/service/queue.py).
 _SEEN = bindparam("p_now", type_=_ROBOTS.c.last_seen_at.type)
+# Set once, in the same statement: RETURNING tells whether this contact was the first.
+_FIRST_SEEN = func.coalesce(_ROBOTS.c.first_seen_at, _SEEN)
+_SEEN_RETURNS = (_ROBOTS.c.id, _ROBOTS.c.kind, _ROBOTS.c.robot_class, _ROBOTS.c.name, _ROBOTS.c.first_seen_at, _ROBOTS.c.last_seen_at)
 _SEEN_BY_TOKEN = (
     update(_ROBOTS)
     .where(_ROBOTS.c.token_hash == bindparam("p_token_hash", type_=_ROBOTS.c.token_hash.type), _ROBOTS.c.revoked_at.is_(None))
-    .values(last_seen_at=_SEEN)
-    .returning(_ROBOTS.c.id, _ROBOTS.c.kind, _ROBOTS.c.robot_class)
+    .values(last_seen_at=_SEEN, first_seen_at=_FIRST_SEEN)
+    .returning(*_SEEN_RETURNS)
 )
 _SEEN_BY_ID = (
     update(_ROBOTS)
     .where(_ROBOTS.c.id == bindparam("p_robot_id", type_=_ROBOTS.c.id.type))
-    .values(last_seen_at=_SEEN)
-    .returning(_ROBOTS.c.id, _ROBOTS.c.kind, _ROBOTS.c.robot_class)
+    .values(last_seen_at=_SEEN, first_seen_at=_FIRST_SEEN)
+    .returning(*_SEEN_RETURNS)
 )
 
 
 def _mark_seen(session: Session, statement, params: dict) -> RobotIdentity | None:
     row = session.execute(statement, params).one_or_none()
-    return None if row is None else RobotIdentity(row.id, row.kind, RobotClass(row.robot_class))
+    if row is None:
+        return None
+    # Both set to now by this statement: the robot's first contact (or, with a clock that stands still, as the
+    # tests' fake one does, any contact at that same instant; a real clock has moved on by the next request).
+    if row.first_seen_at == row.last_seen_at:
+        events.pending(session, "robot-first-seen", robot=row.name, robot_id=row.id, kind=row.kind, robot_class=RobotClass(row.robot_class).value)
+    return RobotIdentity(row.id, row.kind, RobotClass(row.robot_class))
 
 
 def authenticate_robot(session: Session, token: str, now: dt.datetime) -> RobotIdentity | None:

@@ -463,6 +463,7 @@ def robot_view(robot: Robot, lease_outcomes: dict[LeaseState, int], now: dt.date
         robot_class=robot.robot_class.value,
         created_at=robot.created_at,
         last_seen_at=robot.last_seen_at,
+        first_seen_at=robot.first_seen_at,
         revoked_at=robot.revoked_at,
         trials_done=lease_outcomes.get(LeaseState.COMPLETED, 0),
         trials_failed=lease_outcomes.get(LeaseState.FAILED, 0),

@@ -56,6 +56,7 @@ class Robot(Base):
     token_hash: Mapped[str] = mapped_column(String(64), unique=True)
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
     last_seen_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    first_seen_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     # A daemon whose backend is of the other class is refused (a simulator's
     # numbers must never pass for a real robot's).
     robot_class: Mapped[RobotClass] = mapped_column(_enum(RobotClass), default=RobotClass.HARDWARE, server_default=RobotClass.HARDWARE.value)
