@@ -149,6 +149,9 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         responses={503: {"model": schemas.Health, "description": "the server runs, but its store cannot be reached"}},
     )
     def healthz(request: Request) -> JSONResponse:
+        """Needs no token. 200 when a query reaches the store; 503, with the same body and store_reachable false, when it does not. Both name
+        the server's version and its store (sqlite or postgresql).
+        """
         db: Database = request.app.state.db
         reachable = db.reachable()
         body = {"status": "ok" if reachable else "store unreachable", "version": __version__, "store": db.store, "store_reachable": reachable}
@@ -157,6 +160,9 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     @app.get("/metrics", tags=["meta"], summary="Prometheus metrics: queue depth, leases in flight and ended, trial durations, request latency",
              response_class=PlainTextResponse)
     def metrics(request: Request) -> PlainTextResponse:
+        """Needs no token; Prometheus's text format. Queue depth, leases in flight and ended leases are counted in the database at each scrape,
+        so any one server on a shared database reports the whole fleet; trial durations and request latency are this server process's own.
+        """
         # Counts only, nothing of a run's content: open, as Prometheus scrapes expect.
         return PlainTextResponse(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
 

@@ -30,11 +30,17 @@ def _view(name: str, raw_options: dict) -> schemas.KindView:
 
 @router.get("", response_model=list[schemas.KindView], summary="Robot kinds, with their default options")
 def list_kinds() -> list[schemas.KindView]:
+    """Operator token only. Every kind the server knows, by name: its genome space, fitness range and direction, default trial length,
+    start-pose policies and display columns, as its default options make them.
+    """
     return [_view(name, {}) for name in sorted(KINDS)]
 
 
 @router.get("/{name}", response_model=schemas.KindView, summary="One robot kind", responses=error_responses(422))
 def show_kind(name: KindName, kind_options: str = Query("{}", max_length=10_000, description="the kind's options as JSON, e.g. {\"dimension\": 7}")) -> schemas.KindView:
+    """Operator token only. The kind as kind_options make it (its defaults when none are given): a run's options can change its genome space
+    and fitness range. 422 for a name that is not a known kind, or kind_options that are not a JSON object or that the kind refuses.
+    """
     if len(kind_options) > 10_000:
         raise InvalidInput("kind_options is longer than 10,000 characters")
     try:

@@ -40,6 +40,10 @@ def lease_trial(
     policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.LeaseGranted | Response:
+    """A robot's own token only (the operator's gets 403). The trial comes with its genome, length and seed, a lease deadline, and how often to
+    heartbeat. 204 when no trial of a running run is waiting for this robot (its kind, and the run's class and robot restrictions); 403 when
+    the declared backend is a simulator and the robot hardware, or the other way round; 409 when another daemon session holds the robot.
+    """
     with db.write() as session:
         now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
         robot = authenticated_robot(session, token, now)
@@ -90,6 +94,10 @@ def heartbeat(
     policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.HeartbeatAck:
+    """A robot's own token, on its own lease only (403 for another robot's). Moves the deadline a lease period on and stores progress if sent;
+    abort true means the run was cancelled, placed true that the operator confirmed the start pose. 404 no such lease; 409 a lease that
+    expired or ended, which can no longer be extended.
+    """
     with db.write(durable=False) as session:  # a lost heartbeat only shortens the lease
         now = clock()
         robot = authenticated_robot(session, token, now)
@@ -108,6 +116,11 @@ def post_result(
     policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.ResultAck:
+    """A robot's own token, on its own lease only (403 for another robot's). Posting the same result again answers the same and stores it once.
+    A result on an expired lease still counts (late true) while nobody has taken the trial over; 409 when someone has, when the lease
+    already has a different result or was reported failed, or when a failed trial's late result would overrun the run's real-trial budget.
+    404 no such lease; 422 a fitness outside the run's kind's range.
+    """
     with db.write() as session:
         now = clock()
         robot = authenticated_robot(session, token, now)
@@ -134,6 +147,10 @@ def post_failure(
     policy: QueuePolicy = Depends(get_policy),
     clock=Depends(get_clock),
 ) -> schemas.FailureAck:
+    """A robot's own token, on its own lease only (403 for another robot's). The trial goes back to the queue for another attempt, is failed
+    once it has used up its attempts, or is cancelled if its run has ended. Reporting the same reason again answers the same; 409 a lease
+    that expired, has a result, or was reported failed with another reason. 404 no such lease.
+    """
     with db.write() as session:
         now = clock()
         robot = authenticated_robot(session, token, now)

@@ -24,6 +24,9 @@ ON_A_ROBOT = error_responses(404, 422)
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RobotCreated, summary="Register a robot; its token is returned once", responses=error_responses(409, 422))
 def register(body: schemas.RobotCreate, db: Database = Depends(get_db)) -> schemas.RobotCreated:
+    """Operator token only. The server keeps only the token's hash, so save the token now: it cannot be shown again (rotate-token makes a new
+    one). 409 when a robot of that name exists already; 422 an invalid name, kind or class.
+    """
     with db.write() as session:
         robot, token = robot_service.register_robot(session, body.name, body.kind, RobotClass(body.robot_class))
         return schemas.RobotCreated(id=robot.id, name=robot.name, kind=robot.kind, robot_class=robot.robot_class.value, token=token)
@@ -31,6 +34,9 @@ def register(body: schemas.RobotCreate, db: Database = Depends(get_db)) -> schem
 
 @router.get("", response_model=list[schemas.RobotView], summary="The fleet: each robot's class, kind, last contact and how its leases ended")
 def list_robots(db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> list[schemas.RobotView]:
+    """Operator token only. Every registered robot, revoked ones included, with counts of its results, reported failures and expired leases; a
+    daemon session shows only while it lasts.
+    """
     with db.read() as session:
         outcomes, now = robot_service.lease_outcomes(session), clock()
         return [views.robot_view(r, outcomes.get(r.id, {}), now) for r in robot_service.list_robots(session)]
@@ -62,6 +68,9 @@ def robot_trials(
 
 @router.post("/{name}/revoke", response_model=schemas.RobotView, summary="Revoke a robot: its token stops working at once", responses=ON_A_ROBOT)
 def revoke(name: RobotNameInPath, db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> schemas.RobotView:
+    """Operator token only. Its leases in flight expire as any silent robot's do, and calibration trials queued for it alone are cancelled.
+    Revoking a revoked robot changes nothing; 404 no such robot.
+    """
     with db.write() as session:
         now = clock()
         robot = robot_service.revoke_robot(session, name, now)
@@ -75,6 +84,9 @@ def revoke(name: RobotNameInPath, db: Database = Depends(get_db), clock: Callabl
     responses={**ON_A_ROBOT, **error_responses(409)},
 )
 def rotate_token(name: RobotNameInPath, db: Database = Depends(get_db)) -> schemas.RobotTokenRotated:
+    """Operator token only. Only the token changes: the robot keeps its name, kind and history, and a daemon still using the old token gets 401
+    from now on. 404 no such robot; 409 a revoked robot (it stays revoked: register a new one).
+    """
     with db.write() as session:
         robot, token = robot_service.rotate_token(session, name)
         return schemas.RobotTokenRotated(name=robot.name, token=token)

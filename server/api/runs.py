@@ -41,6 +41,10 @@ RUN_LINKS = {
 def create_run(
     config: schemas.RunConfig, db: Database = Depends(get_db), settings: Settings = Depends(get_settings)
 ) -> schemas.RunView:
+    """Operator token only. The run starts in the running state and its first batch of trials is queued at once, for robots of its kind to
+    lease. 422 for a config that is malformed or that cannot run as given: an optimizer or surrogate the kind does not support, robots.names
+    naming an unknown, revoked or other-kind robot, or a max_real_trials too small for the first batch.
+    """
     with db.write() as session:
         run = run_service.create_run(session, config, settings.max_trial_attempts)
         return views.run_view(session, run)
@@ -48,18 +52,25 @@ def create_run(
 
 @router.get("", response_model=list[schemas.RunView], summary="List runs")
 def list_runs(db: Database = Depends(get_db)) -> list[schemas.RunView]:
+    """Operator token only. Every run, oldest first, each as GET /api/v1/runs/{run_id} shows it; not paged."""
     with db.read() as session:
         return views.list_runs(session)
 
 
 @router.get("/{run_id}", response_model=schemas.RunView, summary="Show a run", responses=ON_A_RUN)
 def show_run(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
+    """Operator token only. The run's state, current generation, trial counts by state, robot time used and best individual so far, with its
+    config. 404 no such run.
+    """
     with db.read() as session:
         return views.run_view(session, run_service.get_run(session, run_id))
 
 
 @router.get("/{run_id}/generations", response_model=list[schemas.GenerationStats], summary="Per-generation statistics", responses=ON_A_RUN)
 def generations(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.GenerationStats]:
+    """Operator token only. One entry per generation of the optimizer's own candidates (re-measurements, race and calibration trials are left
+    out): max, mean and min over measured fitness only, with counts of predicted individuals, real trials and attempts. 404 no such run.
+    """
     with db.read() as session:
         return views.generation_stats(session, run_id)
 
@@ -93,6 +104,9 @@ def individuals(
     cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the index in the generation a page starts after (from the Link header)"),
     db: Database = Depends(get_db),
 ) -> list[schemas.IndividualView]:
+    """Operator token only. In index order, each with who measured it; follow the Link header for the next page. A generation not bred yet
+    gives an empty list; 404 only when the run does not exist.
+    """
     with db.read() as session:
         page, more = views.generation_individuals(session, run_id, generation, limit=limit, after_index=cursor)
     if more:
@@ -122,6 +136,9 @@ def trials(
     order: Order = Query("oldest", description="oldest first (an audit, page by page) or newest first (what happened lately)"),
     db: Database = Depends(get_db),
 ) -> list[schemas.TrialRecord]:
+    """Operator token only. One entry per lease, so an expired or failed attempt shows beside the one that gave the result; filter by robot,
+    and follow the Link header for the next page. 404 no such run.
+    """
     with db.read() as session:
         page, more = views.trial_records(
             session, run_id, limit=limit, after_lease_id=cursor, with_raw=raw, robot_name=robot, newest_first=order == "newest"
@@ -209,6 +226,9 @@ def _all_pages(page_after, cursor_field: str) -> list:
 
 @router.get("/{run_id}/individuals/{individual_id}", response_model=schemas.IndividualView, summary="One individual, genome decoded", responses=ON_A_RUN)
 def individual(run_id: RunId, individual_id: IndividualId, db: Database = Depends(get_db)) -> schemas.IndividualView:
+    """Operator token only. Its genome decoded, its parents and how it was bred, its fitness and whether that was measured or predicted, and
+    each measurement of it with the robot that made it. 404 when the run does not exist or has no individual with that id.
+    """
     with db.read() as session:
         return views.one_individual(session, run_id, individual_id)
 
@@ -220,6 +240,9 @@ def individual(run_id: RunId, individual_id: IndividualId, db: Database = Depend
     responses={**ON_A_RUN, **error_responses(409)},
 )
 def fsm_structure(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.FsmStructurePoint]:
+    """Operator token only. For each candidate the optimizer asked for, its size, its fitness once measured, and the size of the best so far.
+    404 no such run; 409 when the run's kind does not evolve finite-state machines.
+    """
     with db.read() as session:
         return views.fsm_structure(session, run_id)
 
@@ -231,6 +254,9 @@ def fsm_structure(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas
     responses={**ON_A_RUN, 404: {**ON_A_RUN[404], "description": "no such run, or no trial of the run kept a replay"}},
 )
 def replay(run_id: RunId, db: Database = Depends(get_db)) -> schemas.TrialReplay:
+    """Operator token only. The server keeps a trial's replay only when its result was a new best (or a tie), so this is the best measured
+    trial that kept one. 404 when the run does not exist or none of its trials kept a replay.
+    """
     with db.read() as session:
         return views.best_replay(session, run_id)
 
@@ -242,6 +268,9 @@ def replay(run_id: RunId, db: Database = Depends(get_db)) -> schemas.TrialReplay
     responses=ON_A_RUN,
 )
 def in_flight(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.TrialInFlight]:
+    """Operator token only. The run's active leases, oldest first: which robot holds each trial, its attempt and lease deadline, and the
+    progress its daemon last sent. 404 no such run.
+    """
     with db.read() as session:
         return views.trials_in_flight(session, run_id)
 
@@ -258,14 +287,23 @@ def _transition(run_id: int, db: Database, change) -> schemas.RunView:
 
 @router.post("/{run_id}/pause", response_model=schemas.RunView, summary="Pause: no new trials are leased", responses=A_CHANGE)
 def pause(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
+    """Operator token only. Trials already on a robot go on, and their results still count. Pausing a paused run answers the same; 404 no such
+    run, 409 a finished run.
+    """
     return _transition(run_id, db, run_service.pause_run)
 
 
 @router.post("/{run_id}/resume", response_model=schemas.RunView, summary="Resume a paused run", responses=A_CHANGE)
 def resume(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
+    """Operator token only. Its queued trials can be leased again. Resuming a running run answers the same; 404 no such run, 409 a finished
+    run.
+    """
     return _transition(run_id, db, run_service.resume_run)
 
 
 @router.post("/{run_id}/cancel", response_model=schemas.RunView, summary="Cancel: queued trials are dropped, running ones told to abort", responses=A_CHANGE)
 def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
+    """Operator token only. The run ends as cancelled; a robot running one of its trials gets abort at its next heartbeat. 404 no such run, 409
+    a run that is already finished (cancelled included).
+    """
     return _transition(run_id, db, run_service.cancel_run)
