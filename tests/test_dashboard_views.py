@@ -184,3 +184,31 @@ def test_with_no_run_yet_the_page_says_so_and_the_generation_is_counted_from_1_e
         assert browser.js(f"document.querySelector('tr.run[data-run=\"{run['id']}\"] td:nth-child(4)').textContent") == "1/20"
         assert "generation 1 of 20" in browser.text("#run-info") and run["generation_label"] == "generation 1 of 20"
     op.close()
+
+
+def test_the_best_maze_trial_is_replayed_from_the_path_the_simulated_robot_sent(live_server, two_runs):
+    op, run, _ = two_runs
+    replay = httpx.get(f"{live_server.url}/api/v1/runs/{run['id']}/replay", headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}).json()
+    assert replay["replay"]["kind"] == "maze-path" and replay["fitness"] == run["best_single_trial"]["fitness"]
+    assert len(replay["replay"]["t"]) == 201 and replay["replay"]["t"][-1] == 50.0
+    # Only a new best keeps its path: the other trials say it was dropped.
+    kept = [r for r in op.trials(run["id"], raw=True) if r["raw"] and "replay" in r["raw"]]
+    assert replay["trial_id"] in {r["trial_id"] for r in kept} and len(kept) < run["real_trials"]
+    with Browser() as browser:
+        browser.open(f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}")
+        shown(browser, "#maze-replay")
+        assert browser.js("Number(document.querySelector('#maze-replay').dataset.trial)") == replay["trial_id"]
+        assert browser.js("document.querySelector('#maze-path').getAttribute('points').split(' ').length") == 201
+        assert browser.js("document.querySelectorAll('#maze-replay .maze-island').length") == len(replay["replay"]["maze"]["islands"])
+        start = browser.js("document.querySelector('#maze-robot').getAttribute('transform')")
+        assert start.startswith(f"translate({replay['replay']['x'][0]},{-replay['replay']['y'][0]})")
+        browser.click("#maze-play")
+        browser.wait_for("Number(document.querySelector('#maze-slider').value) > 4", what="the replay to play")
+        assert browser.js("document.querySelector('#maze-robot').getAttribute('transform')") != start
+        # The slider puts the robot where the path says it was at that time; the 2 s refresh keeps it there.
+        browser.js("(() => { const s = document.querySelector('#maze-slider'); s.value = 200; s.dispatchEvent(new Event('input')); })()")
+        assert browser.text("#maze-time") == "50 of 50 s"
+        end = f"translate({replay['replay']['x'][200]},{-replay['replay']['y'][200]})"
+        assert browser.js("document.querySelector('#maze-robot').getAttribute('transform')").startswith(end)
+        time.sleep(2.5)
+        assert browser.js("document.querySelector('#maze-robot').getAttribute('transform')").startswith(end)

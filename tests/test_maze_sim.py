@@ -337,3 +337,21 @@ def test_a_world_whose_grid_is_replaced_gets_fresh_compiled_tables(box):
     python = run_controller(world, table, (-20.0, 0.0, 0.0), 10.0, engine="python", shortcuts=False)
     assert walled.collisions == 1 and walled.rotation_count < free.rotation_count
     assert _full(walled) == _full(python)
+
+
+@pytest.mark.parametrize("seed", [0, 3, 11])
+def test_a_trial_s_path_is_sampled_every_quarter_second_and_changes_nothing(seed):
+    """The page's maze replay: the pose every 0.25 s, the same from the C loop and the Python one, and the trial unchanged."""
+    from sim_fallback.maze import simulate_trial
+
+    genome = "".join(random.Random(seed).choice("01") for _ in range(64))
+    plain = simulate_trial(genome, seed=seed)
+    compiled, python = [], []
+    with_path = simulate_trial(genome, seed=seed, path=compiled, progress=lambda s, c: None)
+    assert (with_path.rotation_count, with_path.end_pose, with_path.collisions) == (plain.rotation_count, plain.end_pose, plain.collisions)
+    simulate_trial(genome, seed=seed, path=python, engine="python")
+    assert [p[0] for p in compiled] == [p[0] for p in python] == [i * 0.25 for i in range(201)]
+    assert compiled[0][1:] == pytest.approx(plain.start_pose) and compiled[-1][1:] == pytest.approx(plain.end_pose)
+    assert np.allclose(np.array(compiled), np.array(python), atol=1e-6)
+    # The body centre moves at most ~26 cm/s (the motors' top speed), so samples are never far apart.
+    assert max(math.dist(a[1:3], b[1:3]) for a, b in zip(compiled, compiled[1:])) < 8.0

@@ -17,6 +17,9 @@ Options (``-o key=value`` on the command line):
   benchmarks assume); the run's random walk is then skipped (raw says so).
 * ``pose_seed`` — where a ``kept`` robot stands before its first trial: the
   random pose drawn from this seed (default 0).
+* ``record`` — send the trial's path (the robot's pose every 0.25 s) and the
+  maze's walls with every result (default true); the server keeps it for a
+  new best only, and the page replays the best trial from it.
 * ``wheel_speed``, ``battery_sag``, ``battery_trials`` — a robot that drifts
   (sim_fallback/maze/drift.py): this robot's motor speed (1 = nominal), the
   share of it a battery loses by its end, and the trials a battery lasts.
@@ -47,6 +50,22 @@ def walk_plan_of(bridge: BridgeMap):
     return WalkPlan(bridge.duration_unit_ms // bridge.control_tick_ms, (minimum, minimum + spread), clear_move, clear_max)
 
 
+def maze_replay(path: list[tuple[float, float, float, float]]) -> dict[str, Any]:
+    """What the page draws a maze trial from: the walls, and the pose over time (cm, rad; 0.1 mm and 0.1 mrad)."""
+    from sim_fallback.maze.robot import BODY_LENGTH_CM, BODY_WIDTH_CM
+    from sim_fallback.maze.world import default_maze
+
+    return {
+        "kind": "maze-path",
+        "maze": default_maze().description(),
+        "body_cm": [BODY_LENGTH_CM, BODY_WIDTH_CM],
+        "t": [round(p[0], 2) for p in path],
+        "x": [round(p[1], 2) for p in path],
+        "y": [round(p[2], 2) for p in path],
+        "heading": [round(p[3], 4) for p in path],
+    }
+
+
 class SimMazeBackend(RobotBackend):
     simulated = True  # a simulator: only a robot registered as simulated may use it
     name = "sim-maze"
@@ -63,6 +82,7 @@ class SimMazeBackend(RobotBackend):
         battery_trials: int = 100,
         placement: str = "kept",
         pose_seed: int = 0,
+        record: bool = True,
     ) -> None:
         from sim_fallback.maze.drift import DriftingRobot
 
@@ -78,6 +98,7 @@ class SimMazeBackend(RobotBackend):
             raise ValueError(f"placement must be one of {', '.join(PLACEMENTS)}, not {placement!r}")
         self.placement = placement
         self.pose_seed = pose_seed
+        self.record = record
         self._pose: tuple[float, float, float] | None = None  # where the robot stands now (placement kept)
         self._walk_plan = walk_plan_of(load_bridge_map())
 
@@ -152,9 +173,11 @@ class SimMazeBackend(RobotBackend):
         self.drift.trials_run += 1
         pose, report = self._start_pose(trial, progress, abort, motor_scale)
         started = time.monotonic()  # the walk is not paced as part of the trial
+        path: list | None = [] if self.record else None
         try:
             result = simulate_trial(
-                trial.genome, seed=trial.trial_seed, duration_s=trial.trial_seconds, progress=on_progress, motor_scale=motor_scale, start_pose=pose
+                trial.genome, seed=trial.trial_seed, duration_s=trial.trial_seconds, progress=on_progress, motor_scale=motor_scale, start_pose=pose,
+                path=path,
             )
         except TrialFailed:
             # A real robot stays where it stopped: the same trial, replayed up to that second, says where.
@@ -171,4 +194,6 @@ class SimMazeBackend(RobotBackend):
         raw["backend"] = self.name
         raw.update(report)
         raw.update(rcx_wallfollower.wedge_report(max(farthest[0], abs(result.rotation_count)), trial.trial_seconds))
+        if path is not None:
+            raw["replay"] = maze_replay(path)
         return TrialOutcome(fitness=float(result.rotation_count), raw=raw)

@@ -63,6 +63,8 @@ except ImportError:  # pragma: no cover - exercised only where no C compiler was
 MOTOR_GAIN_SPREAD = 0.02
 START_CLEARANCE_CM = 1.0
 TICKS_PER_PROGRESS = 100  # progress() about once per simulated second
+PATH_EVERY_TICKS = 25  # a replay's pose every 0.25 s: 201 poses in a 50 s trial, a few KB of JSON
+assert TICKS_PER_PROGRESS % PATH_EVERY_TICKS == 0
 # Before an S1 jump a group is re-measured if its budget would stop the jump
 # within this many ticks and it has used up at least _JUMP_REFRESH_USED_CM
 # since it was last measured (re-measuring can win back at most that much).
@@ -209,8 +211,13 @@ def run_controller(
     check_start: bool = True,
     shortcuts: bool = True,
     engine: str = "auto",
+    path: list | None = None,
 ) -> MazeTrialResult:
     """Run a controller table (S1..S9 -> StateAction) from a given pose.
+
+    ``path``, if given, receives (seconds, x, y, heading) at the start and
+    every PATH_EVERY_TICKS ticks: what the page's replay draws.  Unlike
+    ``trace`` it costs the compiled engine nothing but the calls.
 
     Raises ValueError if the body outline at ``start_pose`` already reads as
     inside an obstacle on the grid (it could never move then); ``check_start``
@@ -239,7 +246,14 @@ def run_controller(
     if engine == "compiled" or (engine == "auto" and _plainstep is not None and trace is None):
         if trace is not None:
             raise ValueError("the compiled engine keeps no trace; use engine='python'")
-        return _compiled_plain_run(world, table, start_pose, duration_s, motor_gains, progress, check_start)
+        return _compiled_plain_run(world, table, start_pose, duration_s, motor_gains, progress, check_start, path)
+    if path is not None:  # the Python loop: sampled from its trace, stepped plainly so every tick is in it (jumps would skip poses)
+        steps: list = []
+        result = run_controller(world, table, start_pose, duration_s, motor_gains, progress, steps, check_start, False, "python")
+        if trace is not None:
+            trace.extend(steps)
+        path.extend(_sampled_path(start_pose, steps, int(round(duration_s / rb.TICK_S))))
+        return result
     G = _groups_for(world.cell_cm)
     cells, W = world.cells, world.grid_w
     ih = 1.0 / world.cell_cm
@@ -580,6 +594,17 @@ def _initial_state(start_pose: tuple[float, float, float]) -> array:
     return array("d", [x, y, th, 0.0, 0.0, 0, 0, 0, 0, 0, rb.FWD, rb.FWD, 1, 0] + [0] * 10)
 
 
+def _sampled_path(start_pose: tuple[float, float, float], steps: list, n_ticks: int) -> list[tuple[float, float, float, float]]:
+    """(seconds, x, y, heading) every PATH_EVERY_TICKS from a trace: the last pose reached by each sample's tick."""
+    out, pose, i = [], tuple(start_pose), 0
+    for tick in range(0, n_ticks + 1, PATH_EVERY_TICKS):
+        while i < len(steps) and steps[i][0] <= tick:
+            pose = steps[i][1:4]
+            i += 1
+        out.append((tick * rb.TICK_S, *pose))
+    return out
+
+
 def _compiled_plain_run(
     world: MazeWorld,
     table: dict[SensorState, StateAction],
@@ -588,19 +613,27 @@ def _compiled_plain_run(
     motor_gains: tuple[float, float],
     progress: ProgressCallback | None,
     check_start: bool,
+    path: list | None = None,
 ) -> MazeTrialResult:
-    """run_controller's plain loop in C; progress is reported between 1 s chunks."""
+    """run_controller's plain loop in C; progress is reported between 1 s chunks (the path sampled between smaller ones)."""
     if check_start:
         _check_start_pose(world, _groups_for(world.cell_cm), start_pose)
     cells, points, ints, reals = _step_tables(world, table, motor_gains)
     st = _initial_state(start_pose)
     n_ticks = int(round(duration_s / rb.TICK_S))
-    if progress is None:
+    if progress is None and path is None:
         _plainstep.run(cells, points, ints, reals, st, n_ticks)
     else:
-        for until in range(TICKS_PER_PROGRESS, n_ticks + TICKS_PER_PROGRESS, TICKS_PER_PROGRESS):
+        # The C loop runs to a given tick and stops; run in chunks gives the very same steps.
+        chunk = PATH_EVERY_TICKS if path is not None else TICKS_PER_PROGRESS
+        if path is not None:
+            path.append((0.0, *start_pose))
+        for until in range(chunk, n_ticks + chunk, chunk):
             _plainstep.run(cells, points, ints, reals, st, min(until, n_ticks))
-            progress(st[_ST_TICK] * rb.TICK_S, rb.rotation_count(st[_ST_TAIL]))
+            if path is not None:
+                path.append((min(until, n_ticks) * rb.TICK_S, st[_ST_X], st[_ST_Y], st[_ST_TH]))
+            if progress is not None and (until % TICKS_PER_PROGRESS == 0 or until >= n_ticks):
+                progress(st[_ST_TICK] * rb.TICK_S, rb.rotation_count(st[_ST_TAIL]))
     count = rb.rotation_count(st[_ST_TAIL])
     state_ticks = st[_ST_STATE_TICKS:]
     return MazeTrialResult(
@@ -648,9 +681,10 @@ def simulate_trial(
     engine: str = "auto",
     motor_scale: float = 1.0,
     start_pose: tuple[float, float, float] | None = None,
+    path: list | None = None,
 ) -> MazeTrialResult:
     """One trial of ``genome`` (64-bit rcx-wallfollower string); the fitness is
-    ``result.rotation_count``.  ``engine`` as for run_controller.
+    ``result.rotation_count``.  ``engine`` and ``path`` as for run_controller.
 
     ``motor_scale`` multiplies both motors' speed: a particular robot's
     wheels, or a sagging battery (sim_fallback/maze/drift.py).  At 1.0 the
@@ -670,7 +704,7 @@ def simulate_trial(
         gains = (gains[0] * motor_scale, gains[1] * motor_scale)
     if start_pose is not None:
         pose = start_pose
-    result = run_controller(world, table, pose, duration_s, gains, progress, engine=engine, check_start=start_pose is None)
+    result = run_controller(world, table, pose, duration_s, gains, progress, engine=engine, check_start=start_pose is None, path=path)
     result.genome = genome
     result.seed = seed
     return result
