@@ -229,25 +229,13 @@ def cmd_robot_flash(args: argparse.Namespace) -> int:
 
 
 def cmd_export_nqc(args: argparse.Namespace) -> int:
-    from robot_clients.rcx.export import export_nqc
-
-    client = _operator_client(args)
-    run = client.run(args.run_id)
-    if run["robot_kind"] != "rcx-wallfollower":
-        raise SystemExit(f"error: run {args.run_id} is a {run['robot_kind']} run; NQC export is for rcx-wallfollower behaviours")
-    if args.individual is not None:
-        individual = client.individual(args.run_id, args.individual)
-        genome, label = individual["genome"], f"individual {individual['id']} of run {args.run_id}"
-    else:
-        best = run["best"]
-        if best is None:
-            raise SystemExit(f"error: run {args.run_id} has no measured individual yet")
-        basis = run.get("best_basis") or "single-trial"
-        worth = f"best single trial {best['fitness']:g}" if basis == "single-trial" else f"estimate {best['estimate']:.4g} over {best['trials']} trials"
-        genome, label = best["genome"], f"reported best individual {best['individual_id']} of run {args.run_id} ({worth})"
-    source = export_nqc(genome, duration_s=args.duration, title=f"evohil: {label}")
+    """The run's best (or an individual) as the server writes the NQC program (GET /api/v1/runs/{id}/export/nqc)."""
+    query = {k: v for k, v in (("individual", args.individual), ("duration", args.duration)) if v is not None}
+    source = _operator_client(args).export_text(f"/api/v1/runs/{args.run_id}/export/nqc", query)
     if args.output:
         Path(args.output).write_text(source)
+        # The program's first line says what it is: "// evohil: reported best individual 17 of run 3 (...) for the LEGO RCX".
+        label = source.splitlines()[0].removeprefix("// evohil: ").removesuffix(" for the LEGO RCX")
         print(f"wrote {args.output}: {label}; compile and download with `nqc -TRCX -d {args.output}`")
     else:
         sys.stdout.write(source)
@@ -269,7 +257,8 @@ def cmd_export_table(args: argparse.Namespace) -> int:
 
     if args.raw and args.format != "json":
         raise SystemExit("error: --raw needs --format json (raw measurements are nested, they do not fit a CSV column)")
-    text = _operator_client(args).export_table(args.run_id, args.table, args.format, raw=args.raw)
+    query = {"format": args.format, **({"raw": "true"} if args.raw else {})}
+    text = _operator_client(args).export_text(f"/api/v1/runs/{args.run_id}/export/{args.table}", query)
     if args.output:
         Path(args.output).parent.mkdir(parents=True, exist_ok=True)
         Path(args.output).write_text(text)

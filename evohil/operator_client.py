@@ -93,11 +93,10 @@ class OperatorClient:
             url = response.links.get("next", {}).get("url")
         return found
 
-    def export_table(self, run_id: int, table: str, format: str = "csv", raw: bool = False) -> str:
-        """A run's table whole, as the server writes the download (GET /api/v1/runs/{id}/export/{table})."""
-        path = f"/api/v1/runs/{run_id}/export/{table}?format={format}" + ("&raw=true" if raw else "")
+    def export_text(self, path: str, query: dict | None = None) -> str:
+        """A download as the server writes it (GET /api/v1/runs/{id}/export/...): a table as CSV or JSON, an NQC program."""
         try:
-            response = self._http.get(path)
+            response = self._http.get(path, params=query or {})
         except httpx.TransportError as exc:
             raise OperatorError(unreachable_message(self.base_url, exc)) from exc
         if response.status_code >= 400:

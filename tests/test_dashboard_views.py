@@ -141,6 +141,14 @@ def test_every_table_downloads_from_its_button_as_the_server_writes_it(live_serv
                 assert saved.exists(), f"{saved.name} was not downloaded: {sorted(p.name for p in folder.iterdir())}"
                 served = httpx.get(f"{live_server.url}/api/v1/runs/{run['id']}/export/{table}?format={fmt}", headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"})
                 assert saved.read_text() == served.text
+        # The reported best as an NQC program for the brick, as the server writes it.
+        browser.click("#download-nqc")
+        saved = folder / f"run-{run['id']}-best.nqc"
+        deadline = time.monotonic() + 20
+        while not saved.exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        served = httpx.get(f"{live_server.url}/api/v1/runs/{run['id']}/export/nqc", headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"})
+        assert saved.read_text() == served.text and f"reported best individual {run['best']['individual_id']} of run {run['id']}" in served.text
 
 
 def test_a_half_measured_generation_is_drawn_as_partial_with_round_ticks_and_the_robot_time_left(live_server, tmp_path):

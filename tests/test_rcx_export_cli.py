@@ -36,3 +36,26 @@ def test_export_nqc_of_the_best_and_of_a_chosen_individual_compiles(live_server,
 
     missing = evohil("export", "nqc", str(run["id"]), "--individual", "9999", "--server", live_server.url)
     assert missing.returncode == 1 and "HTTP 404" in missing.stderr
+
+
+def test_the_server_writes_the_program_the_page_downloads_and_refuses_what_it_cannot(live_server, tmp_path):
+    import httpx
+
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    operator = {"Authorization": f"Bearer {OPERATOR_TOKEN}"}
+    fresh = op.create_run({"ga": {"population_size": 4, "generations": 2}})
+    unmeasured = httpx.get(f"{live_server.url}/api/v1/runs/{fresh['id']}/export/nqc", headers=operator)
+    assert unmeasured.status_code == 404 and "no measured individual yet" in unmeasured.text
+    cmaes = op.create_run({"optimizer": "cmaes", "robot_kind": "function-nd"})
+    other_kind = httpx.get(f"{live_server.url}/api/v1/runs/{cmaes['id']}/export/nqc", headers=operator)
+    assert other_kind.status_code == 409 and "NQC programs are for rcx-wallfollower behaviours" in other_kind.text
+    refused = evohil("export", "nqc", str(cmaes["id"]), "--server", live_server.url)
+    assert refused.returncode == 1 and "NQC programs are for rcx-wallfollower" in refused.stderr and "Traceback" not in refused.stderr
+    chosen = op.individuals(fresh["id"], 0)[2]
+    program = httpx.get(f"{live_server.url}/api/v1/runs/{fresh['id']}/export/nqc?individual={chosen['id']}&duration=50", headers=operator)
+    assert program.headers["content-disposition"] == f'attachment; filename="run-{fresh["id"]}-individual-{chosen["id"]}.nqc"'
+    (tmp_path / "chosen.nqc").write_text(program.text)
+    compiled = subprocess.run(["nqc", "-TRCX", f"-O{tmp_path / 'chosen.rcx'}", str(tmp_path / "chosen.nqc")], capture_output=True, text=True)
+    assert compiled.returncode == 0, compiled.stderr
+    assert f"// genome {chosen['genome']}" in program.text
+    op.close()

@@ -10,7 +10,7 @@ from server import schemas
 from server.api.deps import STORE_ID_MAX, GenerationNumber, IndividualId, RunId, get_db, get_settings, require_operator
 from server.api.errors import error_responses
 from server.service import export
-from server.service.errors import InvalidInput
+from server.service.errors import Conflict, InvalidInput, NotFound
 from server.service import runs as run_service
 from server.service import views
 from server.settings import Settings
@@ -175,6 +175,42 @@ def events(
 
 
 EXPORT_MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
+
+
+@router.get(
+    "/{run_id}/export/nqc",
+    summary="rcx-wallfollower runs: the reported best (or an individual) as a standalone NQC program for the brick",
+    description=(
+        "The bridge's controller with the genome baked in as constants (robot_clients/rcx/export.py, what `evohil export nqc` writes): "
+        "compile and download it with `nqc -TRCX -d FILE` and it runs on the RCX with no PC. "
+        "404 no such run or individual, or no measured best yet; 409 a run of another kind."
+    ),
+    response_class=Response,
+    responses={**ON_A_RUN, **error_responses(409), 200: {"content": {"text/plain": {}}, "description": "the NQC source, as an attachment"}},
+)
+def export_nqc_program(
+    run_id: RunId,
+    individual: int | None = Query(None, ge=1, le=STORE_ID_MAX, description="an individual's id (default: the run's reported best)"),
+    duration: float | None = Query(None, gt=0, le=3600, description="stop the motors after this many seconds (default: run until stopped)"),
+    db: Database = Depends(get_db),
+) -> Response:
+    from robot_clients.rcx.export import export_nqc  # the RCX's own program text: only this route needs it
+
+    with db.read() as session:
+        run = views.run_view(session, run_service.get_run(session, run_id))
+        if run.robot_kind != "rcx-wallfollower":
+            raise Conflict(f"run {run_id} is a {run.robot_kind} run; NQC programs are for rcx-wallfollower behaviours")
+        if individual is not None:
+            chosen = views.one_individual(session, run_id, individual)
+            genome, label, name = chosen.genome, f"individual {chosen.id} of run {run_id}", f"run-{run_id}-individual-{chosen.id}.nqc"
+        elif run.best is None:
+            raise NotFound(f"run {run_id} has no measured individual yet")
+        else:
+            genome, name = run.best.genome, f"run-{run_id}-best.nqc"
+            worth = f"best single trial {run.best.fitness:g}" if run.best_basis == "single-trial" else f"estimate {run.best.estimate:.4g} over {run.best.trials} trials"
+            label = f"reported best individual {run.best.individual_id} of run {run_id} ({worth})"
+    source = export_nqc(genome, duration_s=duration, title=f"evohil: {label}")
+    return Response(source, media_type="text/plain; charset=utf-8", headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 
 @router.get(
