@@ -122,3 +122,14 @@ def test_random_initial_fsms_and_settings_are_checked():
         SteadyStateFsm(SteadyStateConfig(), RealVectors(3), Direction.MAXIMIZE, 0)
     with pytest.raises(ValueError, match="variables"):
         make(reference_states=[[0.0]])
+
+
+@pytest.mark.parametrize("evaluations, population, generations", [(1500, 40, 38), (30, 6, 5), (31, 6, 6), (6, 6, 1)])
+def test_the_generation_limit_counts_the_initial_population_as_generation_1_of_it(evaluations, population, generations):
+    """RunView.generation_label ends at "generation N of N": generations 0..N-1 exist, the last one's offspring maybe partial."""
+    from server.evolution.steady_state import SteadyStateConfig, SteadyStateFsm
+
+    settings = SteadyStateConfig(population_size=population, max_evaluations=evaluations)
+    assert SteadyStateFsm.generation_limit_of(settings) == generations
+    last_offspring = evaluations - population - 1
+    assert (1 + last_offspring // population if last_offspring >= 0 else 0) == generations - 1

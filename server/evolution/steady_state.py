@@ -134,7 +134,10 @@ class SteadyStateFsm(Optimizer):
 
     @classmethod
     def generation_limit_of(cls, settings: SteadyStateConfig) -> int:
-        return -(-(settings.max_evaluations - settings.population_size) // settings.population_size)
+        # The initial population is generation 0 and offspring k is 1 + k // P, so 1500 evaluations of
+        # P = 40 make generations 0..37: 38 of them, as a GA's "generations" counts its own.
+        offspring = max(0, settings.max_evaluations - settings.population_size)
+        return 1 + -(-offspring // settings.population_size)
 
     def _asked(self) -> int:
         return self._next_number - len(self._spare)
