@@ -43,7 +43,7 @@ def test_a_run_shows_its_generation_for_people_and_the_robot_time_it_measured(ap
     assert run["generation_label"] == f"generation {run['generation'] + 1} of 3"
     # 50 s + 10 s (the failure) + 31 s (the expiry, ended when reaped) + 5 s for each later result.
     later = run["real_trials"] - 1
-    assert run["robot_seconds"] == pytest.approx(50 + 10 + 31 + 5 * later)
+    assert run["robot_seconds"] == pytest.approx(50 + 10 + 31 + 5 * later, abs=0.01)  # summed by the database
 
 
 def test_the_event_log_lists_what_happened_in_order_a_page_at_a_time(api, measured_run):

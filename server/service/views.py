@@ -138,11 +138,20 @@ def generation_label(index: int, limit: int | None) -> str:
 
 
 def robot_seconds(session: Session, run: Run) -> float:
-    """Robot time the run used, measured: grant to end of every ended lease (a failed attempt costs robot time too)."""
-    rows = session.execute(
-        select(Lease.granted_at, Lease.ended_at).join(Trial, Trial.id == Lease.trial_id).where(Trial.run_id == run.id, Lease.ended_at.is_not(None))
-    ).all()
-    return round(sum(max(0.0, (ended - granted).total_seconds()) for granted, ended in rows), 3)
+    """Robot time the run used, measured: grant to end of every ended lease (a failed attempt costs robot time too).
+
+    Summed in the database: GET /runs shows it for every run every 2 s on the page,
+    and a long run has tens of thousands of leases.  SQLite keeps naive UTC text
+    (julianday, to about 0.1 ms), PostgreSQL timestamps with a zone (an interval's epoch).
+    """
+    if session.get_bind().dialect.name == "sqlite":
+        seconds = (func.julianday(Lease.ended_at) - func.julianday(Lease.granted_at)) * 86400.0
+    else:
+        seconds = func.extract("epoch", Lease.ended_at - Lease.granted_at)
+    total = session.scalar(
+        select(func.coalesce(func.sum(seconds), 0.0)).join(Trial, Trial.id == Lease.trial_id).where(Trial.run_id == run.id, Lease.ended_at.is_not(None))
+    )
+    return round(max(0.0, float(total)), 3)
 
 
 def generation_limit(run: Run) -> int | None:
