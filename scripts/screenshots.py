@@ -58,6 +58,7 @@ def cmaes_run(op: OperatorClient, url: str, outbox: Path, quick: bool) -> int:
 
 
 def shoot(browser: Browser, url: str, ready: str, path: Path, full_page: bool = True) -> None:
+    browser.open("about:blank")  # a new page load: the last view's chart is not mistaken for this one's
     browser.open(url)
     browser.wait_for(f"!!document.querySelector({ready!r})", timeout=30, what=ready)
     time.sleep(0.3)  # the last refresh's layout settles

@@ -310,6 +310,7 @@ class GenerationStats(BaseModel):
     individuals: int
     evaluated: int = Field(description="individuals with a real fitness")
     predicted: int = Field(0, description="individuals with a predicted fitness")
+    pending: int = Field(0, description="individuals still waiting for a trial; 0 once the generation is settled (given-up individuals settle it too)")
     max: float | None
     mean: float | None
     min: float | None
@@ -349,6 +350,9 @@ class IndividualView(BaseModel):
     decoded: list[dict[str, Any]]
     operator: str
     parent_ids: list[int]
+    parent_generations: list[int | None] = Field(
+        default_factory=list, description="each parent's generation, in parent_ids' order (a steady-state parent may be of any earlier one)"
+    )
     status: str
     fitness: float | None
     fitness_source: str | None

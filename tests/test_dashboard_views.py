@@ -87,9 +87,12 @@ def test_each_view_of_a_run_is_a_click_away_and_shows_what_the_api_holds(live_se
         browser.click(f'#compare-runs input[data-run="{other["id"]}"]')
         browser.wait_for("document.querySelectorAll('#compare-chart polyline.compare-run').length === 1", what="one line left")
         assert browser.js("location.hash") == f"#run={run['id']}&view=compare&compare={run['id']}"
-        # Each line ends at the run's best single trial after all its real trials.
-        end = browser.js("document.querySelector('#compare-chart polyline.compare-run').getAttribute('points').split(' ').length")
-        assert end >= 1
+        # A step line: a point per generation, and one more at each step up.
+        points = browser.js("document.querySelector('#compare-chart polyline.compare-run').getAttribute('points').split(' ')")
+        assert len(points) == 2 * len(generations) - 1, points
+        # It ends at the run's best single trial, after all its real trials (the x axis's right end).
+        ends = browser.js("(() => { const p = document.querySelector('#compare-chart polyline.compare-run').getAttribute('points').split(' ').map((v) => v.split(',').map(Number)); return [Math.max(...p.map((q) => q[0])), p[p.length - 1][0]]; })()")
+        assert ends[0] == ends[1]
 
         # Surrogate: one dot per individual that was predicted and then measured.
         browser.click('button.tab[data-view="surrogate"]')
@@ -220,3 +223,37 @@ def test_the_best_maze_trial_is_replayed_from_the_path_the_simulated_robot_sent(
         assert browser.js("document.querySelector('#maze-robot').getAttribute('transform')").startswith(end)
         time.sleep(2.5)
         assert browser.js("document.querySelector('#maze-robot').getAttribute('transform')").startswith(end)
+
+
+def test_the_page_s_drawing_holds_for_the_awkward_cases(live_server):
+    """The page's own functions on made-up inputs: gaps between partial generations, equal values, a budget and a limit."""
+    def generation(g, pending=0, best=100.0):
+        return {"generation": g, "individuals": 4, "evaluated": 4 - pending, "predicted": 0, "pending": pending, "max": best, "mean": best / 2, "min": 0.0, "best": best, "real_trials": 4 - pending, "attempts": 4}
+
+    running = {"state": "running", "direction": "maximize", "max_real_trials": None, "generations": 8, "real_trials": 10}
+    with Browser() as browser:
+        browser.open(f"{live_server.url}/#token={OPERATOR_TOKEN}")
+        shown(browser, "#no-run")
+        gens = [generation(0), generation(1, pending=2), generation(2), generation(3, pending=1), generation(4, pending=3)]
+        chart = f"fitnessChart({json.dumps(gens)}, {json.dumps(running)})"
+        drawn = browser.js(f"(() => {{ const svg = {chart}; return {{ partial: svg.dataset.partial, solid: [...svg.querySelectorAll('.series-max')].map((p) => p.getAttribute('points').split(' ').length),"
+                           f" dashed: svg.querySelector('.partial-max').getAttribute('points').split(' ').length, notes: [...svg.querySelectorAll('.partial-note')].map((t) => t.textContent), nan: svg.outerHTML.includes('NaN') }}; }})()")
+        # Whole generations 1 and 3 are one solid piece each (not one line across 2), the dashed line runs through all five.
+        assert drawn == {"partial": "2,4,5", "solid": [1, 1], "dashed": 5, "nan": False,
+                         "notes": ["generation 2: 2 of 4 so far; generation 4: 3 of 4 so far; generation 5: 1 of 4 so far"]}, drawn
+        # A given-up individual settles its generation (pending 0), and a paused run is still under way.
+        settled = {**generation(1), "evaluated": 3, "real_trials": 3}
+        paused = {**running, "state": "paused"}
+        assert browser.js(f"fitnessChart({json.dumps([generation(0), settled, generation(2, pending=1)])}, {json.dumps(paused)}).dataset.partial") == "3"
+        # Left: the budget or the generation limit, whichever ends the run first.
+        whole = [generation(0), generation(1)]
+        assert browser.js(f"remainingTrials({json.dumps({**running, 'max_real_trials': 10000})}, {json.dumps(whole)})") == 4 * 6
+        assert browser.js(f"remainingTrials({json.dumps({**running, 'max_real_trials': 15})}, {json.dumps(whole)})") == 5
+        assert browser.js(f"remainingTrials({json.dumps({**running, 'state': 'completed'})}, {json.dumps(whole)})") is None
+        # Every value equal (a flat curve, a single run in the comparison): a finite axis, no NaN.
+        flat = [generation(g, best=-3.0) | {"min": -3.0, "mean": -3.0} for g in range(3)]
+        assert "NaN" not in browser.js(f"fitnessChart({json.dumps(flat)}, {json.dumps(running)}).outerHTML")
+        # A parent of an older generation (steady-state) links to that generation.
+        child = {"id": 90, "generation": 6, "index": 0, "parent_ids": [12, 40], "parent_generations": [2, 5]}
+        links = browser.js(f"[...parentsCell({json.dumps(child)}, new Map()).querySelectorAll('a.parent')].map((a) => a.textContent)")
+        assert links == ["id 12 (gen 3)", "id 40 (gen 6)"]

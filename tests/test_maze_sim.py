@@ -355,3 +355,22 @@ def test_a_trial_s_path_is_sampled_every_quarter_second_and_changes_nothing(seed
     assert np.allclose(np.array(compiled), np.array(python), atol=1e-6)
     # The body centre moves at most ~26 cm/s (the motors' top speed), so samples are never far apart.
     assert max(math.dist(a[1:3], b[1:3]) for a, b in zip(compiled, compiled[1:])) < 8.0
+
+
+def test_a_long_trial_s_replay_is_thinned_to_stay_far_inside_the_server_s_raw_limit():
+    import json
+    import threading
+
+    from robot_clients.backend import TrialSpec
+    from robot_clients.backends import create_backend
+    from robot_clients.backends.sim_maze import REPLAY_MAX_POSES
+
+    backend = create_backend("sim-maze", {})
+    backend.connect()
+    outcome = backend.run_trial(TrialSpec(1, 1, "rcx-wallfollower", "0" * 64, 600.0, 7), lambda s, p: None, threading.Event())
+    replay = outcome.raw["replay"]
+    assert len(replay["t"]) == REPLAY_MAX_POSES and replay["t"][0] == 0.0 and replay["t"][-1] == 600.0
+    assert len(json.dumps(outcome.raw)) < 32_768  # half the server's 64 KiB: a 600 s trial was refused at 67 KB before
+    off = create_backend("sim-maze", {"record": "false"})
+    off.connect()
+    assert "replay" not in off.run_trial(TrialSpec(2, 2, "rcx-wallfollower", "0" * 64, 50.0, 7), lambda s, p: None, threading.Event()).raw

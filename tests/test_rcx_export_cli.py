@@ -58,4 +58,8 @@ def test_the_server_writes_the_program_the_page_downloads_and_refuses_what_it_ca
     compiled = subprocess.run(["nqc", "-TRCX", f"-O{tmp_path / 'chosen.rcx'}", str(tmp_path / "chosen.nqc")], capture_output=True, text=True)
     assert compiled.returncode == 0, compiled.stderr
     assert f"// genome {chosen['genome']}" in program.text
+    # A length the bridge's 100 ms units cannot hold is the request's fault, not the server's.
+    for duration in (0.01, 3300):
+        too = httpx.get(f"{live_server.url}/api/v1/runs/{fresh['id']}/export/nqc?individual={chosen['id']}&duration={duration}", headers=operator)
+        assert too.status_code == 422 and "duration" in too.text, too.text
     op.close()

@@ -123,3 +123,27 @@ def test_a_run_s_config_as_the_server_filled_it_in_creates_the_same_run_again(ap
     clone = api.client.post("/api/v1/runs", json=config, headers=api.operator)
     assert clone.status_code == 201, clone.text
     assert {**clone.json()["config"], "name": "first"} == created.json()["config"]
+
+
+def test_a_csv_cell_that_a_spreadsheet_would_run_as_a_formula_is_quoted(api):
+    token = api.register_robot("rcx-1")
+    run = api.create_run(ga={"population_size": 2, "generations": 1})
+    lease = api.client.post("/api/v1/leases", json={"backend": "rcx", "simulated": False, "firmware": "=HYPERLINK(\"http://x\")", "host": "@lab"}, headers=api.bearer(token)).json()
+    api.failure(token, lease["lease_id"], "-cable pulled")
+    rows = list(csv.DictReader(io.StringIO(api.client.get(f"/api/v1/runs/{run['id']}/export/trials", headers=api.operator).text)))
+    assert (rows[0]["firmware"], rows[0]["daemon_host"]) == ("'=HYPERLINK(\"http://x\")", "'@lab")
+    # JSON keeps the text as it was sent.
+    records = api.client.get(f"/api/v1/runs/{run['id']}/export/trials?format=json", headers=api.operator).json()
+    assert records[0]["firmware"] == "=HYPERLINK(\"http://x\")"
+
+
+def test_a_generation_with_a_given_up_individual_is_settled(api):
+    token = api.register_robot("rcx-1")
+    run = api.create_run(ga={"population_size": 2, "generations": 3}, on_trial_failed="give_up", max_trial_attempts=1)
+    first = api.lease_ok(token)
+    api.failure(token, first["lease_id"], "cable pulled")
+    second = api.lease_ok(token)
+    assert api.result(token, second["lease_id"], 50.0).status_code == 200
+    stats = api.client.get(f"/api/v1/runs/{run['id']}/generations", headers=api.operator).json()
+    assert (stats[0]["evaluated"], stats[0]["pending"], stats[0]["individuals"]) == (1, 0, 2)
+    assert len(stats) == 2 and stats[1]["pending"] == 2  # the run went on: generation 2 waits for its trials

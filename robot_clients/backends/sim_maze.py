@@ -50,10 +50,17 @@ def walk_plan_of(bridge: BridgeMap):
     return WalkPlan(bridge.duration_unit_ms // bridge.control_tick_ms, (minimum, minimum + spread), clear_move, clear_max)
 
 
+REPLAY_MAX_POSES = 401  # a 50 s trial's every 0.25 s; a longer one is thinned to this, so its raw data stays far inside the server's 64 KiB
+
+
 def maze_replay(path: list[tuple[float, float, float, float]]) -> dict[str, Any]:
     """What the page draws a maze trial from: the walls, and the pose over time (cm, rad; 0.1 mm and 0.1 mrad)."""
     from sim_fallback.maze.robot import BODY_LENGTH_CM, BODY_WIDTH_CM
     from sim_fallback.maze.world import default_maze
+
+    if len(path) > REPLAY_MAX_POSES:
+        stride = -(-(len(path) - 1) // (REPLAY_MAX_POSES - 1))
+        path = path[::stride] + ([path[-1]] if (len(path) - 1) % stride else [])
 
     return {
         "kind": "maze-path",

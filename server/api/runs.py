@@ -191,7 +191,9 @@ EXPORT_MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
 def export_nqc_program(
     run_id: RunId,
     individual: int | None = Query(None, ge=1, le=STORE_ID_MAX, description="an individual's id (default: the run's reported best)"),
-    duration: float | None = Query(None, gt=0, le=3600, description="stop the motors after this many seconds (default: run until stopped)"),
+    duration: float | None = Query(
+        None, ge=0.05, le=3276.7, description="stop the motors after this many seconds, 0.05-3276.7 (the bridge's 100 ms units); default: run until stopped"
+    ),
     db: Database = Depends(get_db),
 ) -> Response:
     from robot_clients.rcx.export import export_nqc  # the RCX's own program text: only this route needs it
@@ -209,7 +211,10 @@ def export_nqc_program(
             genome, name = run.best.genome, f"run-{run_id}-best.nqc"
             worth = f"best single trial {run.best.fitness:g}" if run.best_basis == "single-trial" else f"estimate {run.best.estimate:.4g} over {run.best.trials} trials"
             label = f"reported best individual {run.best.individual_id} of run {run_id} ({worth})"
-    source = export_nqc(genome, duration_s=duration, title=f"evohil: {label}")
+    try:
+        source = export_nqc(genome, duration_s=duration, title=f"evohil: {label}")
+    except ValueError as exc:  # the bridge's limits (BridgeMapError, ExportError): the request's fault, said as such
+        raise InvalidInput(f"duration: {exc}") from exc
     return Response(source, media_type="text/plain; charset=utf-8", headers={"Content-Disposition": f'attachment; filename="{name}"'})
 
 

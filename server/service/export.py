@@ -18,9 +18,16 @@ from pydantic import BaseModel
 CSV_OMITTED = {"decoded", "fsm", "raw"}
 
 
+# Text a robot or an operator wrote (a firmware string, a host name, a failure's reason) could start with what a
+# spreadsheet reads as a formula; such a cell gets a leading apostrophe (OWASP's advice for CSV injection).
+FORMULA_STARTS = ("=", "+", "-", "@", "\t", "\r")
+
+
 def _cell(value: Any) -> Any:
     if isinstance(value, (dict, list)):
-        return json.dumps(value, separators=(",", ":"), sort_keys=True)
+        value = json.dumps(value, separators=(",", ":"), sort_keys=True)
+    if isinstance(value, str) and value.startswith(FORMULA_STARTS):
+        return "'" + value
     return value
 
 

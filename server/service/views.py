@@ -22,7 +22,7 @@ from server.service.queue import REPLAY_KEY
 from server.service.estimates import ReportedBest, reported_bests
 from server.service.runs import RunKind, get_run, run_kind
 from server.store.models import Individual, Lease, Robot, Run, Trial, TrialEvent
-from server.store.states import FitnessSource, IndividualPurpose, LeaseState, TrialState
+from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, TrialState
 
 
 def run_view(session: Session, run: Run) -> schemas.RunView:
@@ -229,6 +229,7 @@ def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationSt
                 individuals=len(by_gen[gen]),
                 evaluated=len(real),
                 predicted=predicted,
+                pending=sum(1 for i in by_gen[gen] if i.status == IndividualStatus.PENDING),
                 max=max(real) if real else None,
                 mean=sum(real) / len(real) if real else None,
                 min=min(real) if real else None,
@@ -254,7 +255,8 @@ def generation_individuals(
     rk = run_kind(run)
     page = individuals[:limit]
     measured = measurements_of(session, [ind.id for ind in page])
-    return [individual_view(rk, ind, measured.get(ind.id, [])) for ind in page], more
+    parents = generations_of_parents(session, page)
+    return [individual_view(rk, ind, measured.get(ind.id, []), parents) for ind in page], more
 
 
 def measurements_of(session: Session, individual_ids: list[int]) -> dict[int, list[schemas.Measurement]]:
@@ -279,11 +281,25 @@ def one_individual(session: Session, run_id: int, individual_id: int) -> schemas
     individual = session.get(Individual, individual_id)
     if individual is None or individual.run_id != run_id:
         raise NotFound(f"run {run_id} has no individual {individual_id}")
-    return individual_view(run_kind(run), individual, measurements_of(session, [individual.id]).get(individual.id, []))
+    return individual_view(
+        run_kind(run), individual, measurements_of(session, [individual.id]).get(individual.id, []), generations_of_parents(session, [individual])
+    )
 
 
-def individual_view(rk: RunKind, ind: Individual, measured_by: list[schemas.Measurement] | None = None) -> schemas.IndividualView:
+def generations_of_parents(session: Session, individuals: list[Individual]) -> dict[int, int]:
+    """The generation of every parent of these individuals, one query (a steady-state parent may be of any earlier generation)."""
+    ids = sorted({p for ind in individuals for p in (ind.parent_a_id, ind.parent_b_id) if p is not None})
+    found: dict[int, int] = {}
+    for start in range(0, len(ids), 500):
+        found.update(session.execute(select(Individual.id, Individual.generation).where(Individual.id.in_(ids[start : start + 500]))).all())
+    return found
+
+
+def individual_view(
+    rk: RunKind, ind: Individual, measured_by: list[schemas.Measurement] | None = None, parent_generation: dict[int, int] | None = None
+) -> schemas.IndividualView:
     genome = rk.genome_value(ind.genome)
+    parents = [p for p in (ind.parent_a_id, ind.parent_b_id) if p is not None]
     return schemas.IndividualView(
         id=ind.id,
         generation=ind.generation,
@@ -293,7 +309,8 @@ def individual_view(rk: RunKind, ind: Individual, measured_by: list[schemas.Meas
         fsm=fsm_view(rk.space, genome) if isinstance(rk.space, FsmSpace) else None,
         decoded=rk.decode(ind.genome),
         operator=ind.operator,
-        parent_ids=[p for p in (ind.parent_a_id, ind.parent_b_id) if p is not None],
+        parent_ids=parents,
+        parent_generations=[(parent_generation or {}).get(p) for p in parents],
         status=ind.status.value,
         fitness=ind.fitness,
         fitness_source=ind.fitness_source.value if ind.fitness_source else None,
@@ -508,4 +525,5 @@ def run_individuals(session: Session, run_id: int) -> list[schemas.IndividualVie
     measured: dict[int, list[schemas.Measurement]] = {}
     for start in range(0, len(individuals), 500):  # bounded IN lists, whatever the run's size
         measured.update(measurements_of(session, [ind.id for ind in individuals[start : start + 500]]))
-    return [individual_view(rk, ind, measured.get(ind.id, [])) for ind in individuals]
+    generation_of = {ind.id: ind.generation for ind in individuals}  # every parent is of the run
+    return [individual_view(rk, ind, measured.get(ind.id, []), generation_of) for ind in individuals]
