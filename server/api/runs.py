@@ -209,7 +209,7 @@ def export_nqc_program(
             raise NotFound(f"run {run_id} has no measured individual yet")
         else:
             genome, name = run.best.genome, f"run-{run_id}-best.nqc"
-            worth = f"best single trial {run.best.fitness:g}" if run.best_basis == "single-trial" else f"estimate {run.best.estimate:.4g} over {run.best.trials} trials"
+            worth = f"best single trial {run.best.fitness:g}" if run.best_basis == "single-trial" else f"estimate {run.best.estimate:.4g} over {run.best.trials} trial{'' if run.best.trials == 1 else 's'}"
             label = f"reported best individual {run.best.individual_id} of run {run_id} ({worth})"
     try:
         source = export_nqc(genome, duration_s=duration, title=f"evohil: {label}")
