@@ -409,6 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise", metavar="PRESET", help="noise handling preset (off = the seed's GA bit for bit; default: the kind's choice)")
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     p.add_argument("--database", metavar="PATH", help="SQLite file to keep (default: a temporary one)")
+    p.add_argument("--keep", action="store_true", help="keep the temporary folder (its database and the server's and robots' logs) and say how to serve it")
     p.add_argument(
         "--start-pose", choices=("random-walk", "none", "seeded"), default="random-walk",
         help="between trials each simulated robot stays where it stopped, as a real one does, and drives a random walk (default), "

@@ -175,5 +175,10 @@ def run_demo(args: argparse.Namespace) -> int:
                 p.kill()
         for fh in logs:
             fh.close()
-        if succeeded and not args.database:
+        keep = getattr(args, "keep", False)
+        if succeeded and not args.database and not keep:
             shutil.rmtree(workdir, ignore_errors=True)  # logs are kept when something went wrong
+        if succeeded and (keep or args.database):
+            # The operator token is a setting, not stored: any new one serves the kept database.
+            print(f"\nkept {db_path}" + (f" (and the logs in {workdir})" if keep else "") + "; to look at the run on the web page:\n"
+                  f"  EVOHIL_DATABASE_URL=sqlite:///{db_path} EVOHIL_OPERATOR_TOKEN=evo_choose_one evohil server --port 8000")

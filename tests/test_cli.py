@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import httpx
 
@@ -215,3 +217,23 @@ def test_a_typo_in_a_run_config_is_named_with_the_field_meant(live_server, tmp_p
     assert refused.returncode != 0 and "Traceback" not in refused.stderr
     assert "sed: unknown field; did you mean 'seed'?" in refused.stderr
     assert "ga.population_sise: unknown field; did you mean 'population_size'?" in refused.stderr
+
+
+def test_the_demo_keeps_its_database_and_logs_when_asked_and_says_how_to_serve_them(tmp_path):
+    import re
+    import sqlite3
+
+    kept = subprocess.run(
+        [sys.executable, "-m", "evohil", "demo", "--generations", "2", "--population", "4", "--robots", "1", "--start-pose", "seeded", "--keep"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )
+    assert kept.returncode == 0, kept.stderr[-2000:]
+    where = re.search(r"kept (\S+evohil\.db) \(and the logs in (\S+)\); to look at the run on the web page:\n  EVOHIL_DATABASE_URL=sqlite:///(\S+) ", kept.stdout)
+    assert where, kept.stdout[-1500:]
+    database, folder = Path(where.group(1)), Path(where.group(2))
+    try:
+        assert where.group(3) == str(database) and database.parent == folder and any(folder.glob("*.log"))
+        with sqlite3.connect(database) as db:
+            assert db.execute("select state from runs").fetchall() == [("completed",)]
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)

@@ -139,8 +139,18 @@ def test_a_server_restarting_beside_another_extends_only_its_own_leases_and_alon
             deadlines = {name: s.get(Lease, leased.lease_id).deadline for name, leased in (("own", own), ("other", other), ("moved", moved))}
         assert deadlines == {"own": later + dt.timedelta(seconds=30), "other": other.deadline, "moved": t0 + dt.timedelta(seconds=30)}
         running.dispose()  # the other server is gone too: now this start could have interrupted every lease
+        # A closed connection's backend leaves pg_stat_activity a moment later (CI once still saw it): wait for that.
+        import time
+
+        deadline = time.monotonic() + 10
+        while True:
+            with restarting.read() as s:
+                left = queue.other_servers_connected(s, restarting.server_name)
+            if left == 0 or time.monotonic() > deadline:
+                break
+            time.sleep(0.05)
+        assert left == 0
         with restarting.write() as s:
-            assert queue.other_servers_connected(s, restarting.server_name) == 0
             assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 2
         with restarting.read() as s:
             assert {s.get(Lease, leased.lease_id).deadline for leased in (own, other, moved)} == {later + dt.timedelta(seconds=30)}

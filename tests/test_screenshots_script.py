@@ -23,10 +23,11 @@ def png_size(path: Path) -> tuple[int, int]:
 
 
 def test_the_script_draws_each_view_of_real_runs(tmp_path):
-    views = "overview,individuals,compare,surrogate,events,robot,cmaes"
+    # Three views of two kinds; tests/test_dashboard_views.py clicks through every view.
+    views = "overview,events,cmaes"
     made = subprocess.run([sys.executable, str(SCRIPT), "--quick", "--out", str(tmp_path), "--only", views], capture_output=True, text=True, timeout=300)
     assert made.returncode == 0, made.stderr[-3000:]
-    names = ["dashboard.png", "dashboard-individuals.png", "dashboard-compare.png", "dashboard-surrogate.png", "dashboard-events.png", "dashboard-robot.png", "dashboard-cmaes.png"]
+    names = ["dashboard.png", "dashboard-events.png", "dashboard-cmaes.png"]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(names)
     for name in names:
         width, height = png_size(tmp_path / name)
