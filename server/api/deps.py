@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 from typing import Annotated, Callable
 
-from fastapi import Depends, Path, Request
+from fastapi import Depends, Path, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.security.utils import get_authorization_scheme_param
@@ -115,3 +115,14 @@ def authenticated_robot(session: Session, token: str, now: dt.datetime) -> Robot
     if robot is None:
         raise Unauthenticated("invalid token")
     return robot
+
+
+# A page of a listing, GitHub's way: the body stays a list, and a Link header
+# names the next page while there is one (individuals, trials, events, a robot's trials).
+NEXT_PAGE = {"Link": {"description": 'the next page, `<URL>; rel="next"`, while there is one', "schema": {"type": "string"}}}
+
+
+def link_next_page(request: Request, response: Response, limit: int, cursor: int) -> None:
+    """Point the Link header at the page after ``cursor``; the request's other query parameters (raw, order, robot) stay."""
+    following = request.url.include_query_params(limit=limit, cursor=cursor)
+    response.headers["Link"] = f'<{following}>; rel="next"'

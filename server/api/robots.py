@@ -8,7 +8,7 @@ from typing import Annotated, Callable
 from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
 
 from server import schemas
-from server.api.deps import STORE_ID_MAX, get_clock, get_db, require_operator
+from server.api.deps import STORE_ID_MAX, get_clock, get_db, link_next_page, require_operator
 from server.api.errors import error_responses
 from server.service import queue
 from server.service import robots as robot_service
@@ -61,8 +61,7 @@ def robot_trials(
         robot_service.robot_named(session, name)  # 404 for a robot that does not exist, not an empty list
         page, more = views.trial_records(session, None, limit=limit, after_lease_id=cursor, robot_name=name, newest_first=True)
     if more:
-        following = request.url.include_query_params(limit=limit, cursor=page[-1].lease_id)
-        response.headers["Link"] = f'<{following}>; rel="next"'
+        link_next_page(request, response, limit, page[-1].lease_id)
     return page
 
 

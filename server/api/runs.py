@@ -7,7 +7,7 @@ from typing import Literal
 from fastapi import APIRouter, Depends, Query, Request, Response, status
 
 from server import schemas
-from server.api.deps import STORE_ID_MAX, GenerationNumber, IndividualId, RunId, get_db, get_settings, require_operator
+from server.api.deps import NEXT_PAGE, STORE_ID_MAX, GenerationNumber, IndividualId, RunId, get_db, get_settings, link_next_page, require_operator
 from server.api.errors import error_responses
 from server.service import export
 from server.service.errors import Conflict, InvalidInput, NotFound
@@ -80,7 +80,6 @@ def generations(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.G
 # individual generation was one 14.5 MB response.
 PAGE_DEFAULT, PAGE_MAX = 500, 1000
 Order = Literal["oldest", "newest"]
-NEXT_PAGE = {"Link": {"description": 'the next page, `<URL>; rel="next"`, while there is one', "schema": {"type": "string"}}}
 
 
 @router.get(
@@ -110,13 +109,8 @@ def individuals(
     with db.read() as session:
         page, more = views.generation_individuals(session, run_id, generation, limit=limit, after_index=cursor)
     if more:
-        _link_next(request, response, limit, page[-1].index)
+        link_next_page(request, response, limit, page[-1].index)
     return page
-
-
-def _link_next(request: Request, response: Response, limit: int, cursor: int) -> None:
-    following = request.url.include_query_params(limit=limit, cursor=cursor)
-    response.headers["Link"] = f'<{following}>; rel="next"'
 
 
 @router.get(
@@ -144,7 +138,7 @@ def trials(
             session, run_id, limit=limit, after_lease_id=cursor, with_raw=raw, robot_name=robot, newest_first=order == "newest"
         )
     if more:
-        _link_next(request, response, limit, page[-1].lease_id)  # raw=true, if asked, stays in the link
+        link_next_page(request, response, limit, page[-1].lease_id)  # raw=true, if asked, stays in the link
     return page
 
 
@@ -170,7 +164,7 @@ def events(
     with db.read() as session:
         page, more = views.run_events(session, run_id, limit=limit, after_id=cursor, newest_first=order == "newest")
     if more:
-        _link_next(request, response, limit, page[-1].id)
+        link_next_page(request, response, limit, page[-1].id)
     return page
 
 
