@@ -92,6 +92,28 @@ def cmd_run_state(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_run_remeasure(args: argparse.Namespace) -> int:
+    client = _operator_client(args)
+    if args.withdraw:
+        answer = client.withdraw_remeasurements(args.run_id)
+        print(f"run {args.run_id}: {answer['withdrawn']} queued re-measurement(s) withdrawn; {_remeasure_counts(answer['remeasurements'])}")
+        return 0
+    order = client.remeasure(args.run_id, args.trials, args.individual)
+    from evohil.report import format_robot_time
+
+    print(
+        f"run {args.run_id}: {len(order['trial_ids'])} re-measurement(s) of individual {order['individual_id']} queued "
+        f"(about {format_robot_time(order['nominal_robot_seconds'])} of robot time); {_remeasure_counts(order['remeasurements'])}"
+    )
+    return 0
+
+
+def _remeasure_counts(counts: dict) -> str:
+    from evohil.report import format_remeasurements
+
+    return format_remeasurements(counts) or "re-measurements asked: none"
+
+
 # ---- robots -----------------------------------------------------------------------------
 
 
@@ -323,6 +345,17 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("run_id", type=int)
         operator_args(p)
         p.set_defaults(func=cmd_run_state, action=action)
+
+    p = run.add_parser(
+        "remeasure",
+        help="queue real trials of the run's reported best (or of --individual), on top of its budget; a finished run is measured too",
+    )
+    p.add_argument("run_id", type=int)
+    p.add_argument("--trials", type=int, default=5, help="how many (1-100; default 5), each from a start pose of its own")
+    p.add_argument("--individual", type=int, help="re-measure this individual's genome instead of the reported best's")
+    p.add_argument("--withdraw", action="store_true", help="cancel the re-measurements no robot has leased yet")
+    operator_args(p)
+    p.set_defaults(func=cmd_run_remeasure)
 
     robot = sub.add_parser("robot", help="register robots and run the robot daemon").add_subparsers(dest="robot_command", required=True)
     p = robot.add_parser("register", help="register a robot; prints its token once")

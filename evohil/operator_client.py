@@ -106,6 +106,13 @@ class OperatorClient:
     def individual(self, run_id: int, individual_id: int) -> dict:
         return self._call("GET", f"/api/v1/runs/{run_id}/individuals/{individual_id}")
 
+    def remeasure(self, run_id: int, trials: int, individual_id: int | None = None) -> dict:
+        body = {"trials": trials} if individual_id is None else {"trials": trials, "individual_id": individual_id}
+        return self._call("POST", f"/api/v1/runs/{run_id}/remeasure", body)
+
+    def withdraw_remeasurements(self, run_id: int) -> dict:
+        return self._call("DELETE", f"/api/v1/runs/{run_id}/remeasure")
+
     def change_state(self, run_id: int, action: str) -> dict:
         if action not in ("pause", "resume", "cancel"):
             raise ValueError(action)

@@ -114,6 +114,12 @@ def format_budget(run: dict) -> str | None:
     return line
 
 
+def format_remeasurements(counts: dict | None) -> str | None:
+    """'re-measurements asked: 3 done, 2 queued', or None when the operator asked for none."""
+    shown = [f"{n} {state}" for state, n in (counts or {}).items() if n]
+    return "re-measurements asked: " + ", ".join(shown) if shown else None
+
+
 def format_surrogate(status: dict) -> str:
     if not status["enabled"]:
         return "surrogate: off (every individual gets a real trial)"
@@ -157,6 +163,7 @@ def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None 
         f"individuals bred {run['individuals_bred']}",
         f"trials: {counts or 'none'}",
         *([budget] if (budget := format_budget(run)) else []),
+        *([asked] if (asked := format_remeasurements(run.get("remeasurements"))) else []),
         format_surrogate(run["surrogate"]),
         *([format_in_flight(in_flight)] if in_flight is not None else []),
         "",

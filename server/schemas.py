@@ -292,6 +292,11 @@ class RunView(BaseModel):
     best_single_trial: BestIndividual | None = Field(None, description="the genome with the best single real trial")
     best_estimate: BestIndividual | None = Field(None, description="the genome with the best estimate")
     max_real_trials: Count | None = Field(None, description="the real-trial budget, if the run has one")
+    remeasurements: TrialCounts = Field(
+        default_factory=TrialCounts,
+        description="the re-measurements the operator asked for (POST /api/v1/runs/{run_id}/remeasure), by trial state: on top of the budget, "
+        "and leased even after the run ended; trials counts them too",
+    )
     race: RaceStatus | None = Field(None, description="the racing finale, once it has begun")
     trials: TrialCounts
     real_trials: int = Field(description="trials that produced a measured result: the robot time used")
@@ -360,8 +365,8 @@ class IndividualView(BaseModel):
     predicted_error: float | None = Field(None, description="the surrogate's ê where the fitness is predicted")
     real_trials: int = Field(description="real measurements behind the fitness (reused ones included)")
     told: bool = Field(description="its fitness (or 'given up') has been told to the optimizer")
-    purpose: Literal["search", "remeasure", "race", "reference"] = Field(
-        "search", description="search: asked by the optimizer; the others are trials the run service added (re-measurement, racing finale, calibration)"
+    purpose: Literal["search", "remeasure", "race", "reference", "verify"] = Field(
+        "search", description="search: asked by the optimizer; remeasure, race and reference: trials the run service added (re-measurement, racing finale, calibration); verify: a re-measurement the operator asked for (POST /api/v1/runs/{run_id}/remeasure)"
     )
     measured_by: list[Measurement] = Field(
         default_factory=list, description="its real trials, in the order measured: the robot, its class, the backend and firmware of each"
@@ -441,6 +446,33 @@ class RobotTokenRotated(BaseModel):
 
 class PlacementConfirmation(_Strict):
     lease_id: Count | None = Field(None, ge=1, le=2**31 - 1, description="the attempt the robot was placed for (the page sends it); default: the one it holds now")
+
+
+MAX_QUEUED_REMEASUREMENTS = 200  # an operator's re-measurements waiting at once, per run: a typo of 5000 would hold the fleet for days
+
+
+class RemeasureRequest(_Strict):
+    """What an operator asks to re-measure: the reported best by default, or one individual's genome."""
+
+    trials: Count = Field(5, ge=1, le=100, description="real trials to add, each from its own start pose (trial seed)")
+    individual_id: Count | None = Field(
+        None, ge=1, le=2**31 - 1, description="the individual whose genome to re-measure; default: the run's reported best (GET /api/v1/runs/{run_id}: best)"
+    )
+
+
+class RemeasureOrder(BaseModel):
+    run_id: int
+    individual_id: int = Field(description="the individual whose genome is re-measured (the reported best's, unless one was named)")
+    genome: Any = Field(description="the genome, in the kind's canonical JSON form")
+    trial_ids: list[int] = Field(description="the trials queued, one per re-measurement; they are GET /api/v1/runs/{run_id}/trials rows like any other")
+    nominal_robot_seconds: float = Field(description="what they cost at the run's trial_seconds each, before any start-pose manoeuvre")
+    remeasurements: TrialCounts = Field(description="every re-measurement the operator asked for in this run, these included, by trial state")
+
+
+class RemeasureWithdrawal(BaseModel):
+    run_id: int
+    withdrawn: int = Field(description="queued re-measurements cancelled; those already on a robot finish and count")
+    remeasurements: TrialCounts
 
 
 class RobotPlaced(BaseModel):

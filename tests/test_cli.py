@@ -237,3 +237,37 @@ def test_the_demo_keeps_its_database_and_logs_when_asked_and_says_how_to_serve_t
             assert db.execute("select state from runs").fetchall() == [("completed",)]
     finally:
         shutil.rmtree(folder, ignore_errors=True)
+
+
+def test_a_finished_runs_best_is_re_measured_through_the_cli_and_the_daemon(live_server, tmp_path):
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    empty = op.create_run({"ga": {"population_size": 4, "generations": 1}, "seed": 5, "noise": "off"})
+    refused = evohil("run", "remeasure", str(empty["id"]), "--server", live_server.url)
+    assert refused.returncode != 0 and "no measured best yet" in refused.stderr and "Traceback" not in refused.stderr
+    op.change_state(empty["id"], "cancel")
+
+    run = op.create_run({"ga": {"population_size": 4, "generations": 2}, "seed": 3, "noise": "off"})
+    make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+    before = op.run(run["id"])
+    assert before["state"] == "completed"
+
+    asked = evohil("run", "remeasure", str(run["id"]), "--trials", "3", "--server", live_server.url)
+    assert asked.returncode == 0, asked.stderr
+    assert f"3 re-measurement(s) of individual {before['best']['individual_id']} queued (about 2.5 min of robot time)" in asked.stdout
+    assert "re-measurements asked: 3 queued" in asked.stdout
+    stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+    assert stats.results_delivered == 3
+
+    shown = evohil("run", "show", str(run["id"]), "--server", live_server.url)
+    assert shown.returncode == 0, shown.stderr
+    assert "completed" in shown.stdout and "re-measurements asked: 3 done" in shown.stdout
+    after = op.run(run["id"])
+    # Noise off reports the luckiest single trial: trials of the same genome cannot hand that to another one.
+    assert after["best"]["genome"] == before["best"]["genome"] and after["best"]["trials"] == before["best"]["trials"] + 3
+    assert f"over {after['best']['trials']} trial" in shown.stdout
+
+    evohil("run", "remeasure", str(run["id"]), "--trials", "2", "--server", live_server.url)
+    withdrawn = evohil("run", "remeasure", str(run["id"]), "--withdraw", "--server", live_server.url)
+    assert withdrawn.returncode == 0, withdrawn.stderr
+    assert "2 queued re-measurement(s) withdrawn; re-measurements asked: 3 done, 2 cancelled" in withdrawn.stdout

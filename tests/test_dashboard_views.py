@@ -257,3 +257,49 @@ def test_the_page_s_drawing_holds_for_the_awkward_cases(live_server):
         child = {"id": 90, "generation": 6, "index": 0, "parent_ids": [12, 40], "parent_generations": [2, 5]}
         links = browser.js(f"[...parentsCell({json.dumps(child)}, new Map()).querySelectorAll('a.parent')].map((a) => a.textContent)")
         assert links == ["id 12 (gen 3)", "id 40 (gen 6)"]
+
+
+def test_the_best_is_re_measured_from_its_button_and_the_page_shows_the_trials_come_in(live_server, tmp_path):
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"name": "to re-measure", "ga": {"population_size": 4, "generations": 2}, "seed": 3, "noise": "off"})
+    run_robot_until_idle(live_server.url, token, "sim-maze", tmp_path / "outbox")
+    before = op.run(run["id"])
+    assert before["state"] == "completed"
+    with Browser() as browser:
+        browser.open(f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}")
+        shown(browser, "#remeasure-button")
+        assert "no re-measurements asked yet" in browser.text("#remeasure-status")
+        assert "the run stays completed" in browser.text("#remeasure-cost")
+        # Typed as a person types: the field focused and its text replaced.
+        browser.click("#remeasure-trials")
+        browser.js("document.querySelector('#remeasure-trials').select()")
+        browser.page("Input.insertText", {"text": "3"})
+        browser.wait_for("document.querySelector('#remeasure-cost').textContent.includes('2.5 min')", what="the cost of 3 trials of 50 s")
+        # The 2 s refresh rebuilds the panel; what is being typed keeps its focus and text.
+        stamp = browser.text("#status")
+        browser.wait_for(f"document.querySelector('#status').textContent !== {json.dumps(stamp)}", timeout=10, what="a refresh")
+        assert browser.js("[document.activeElement.id, document.activeElement.value]") == ["remeasure-trials", "3"]
+
+        browser.click("#remeasure-button")
+        browser.wait_for("document.querySelector('#remeasure-status').textContent.includes('3 queued')", what="the order shown")
+        assert f"queued 3 re-measurements of individual {before['best']['individual_id']}" in browser.text("#remeasure-status")
+        assert op.run(run["id"])["remeasurements"]["queued"] == 3
+
+        run_robot_until_idle(live_server.url, token, "sim-maze", tmp_path / "outbox")
+        after = op.run(run["id"])
+        assert after["remeasurements"]["done"] == 3 and after["best"]["trials"] == before["best"]["trials"] + 3
+        browser.wait_for("document.querySelector('#remeasure-status').textContent.includes('3 done')", what="the trials in")
+        assert f"over {after['best']['trials']} real trials" in browser.text("#best-estimate")
+        assert browser.text("#run-state") == "completed"
+
+        # Two more asked, then withdrawn before any robot takes them.
+        browser.click("#remeasure-trials")
+        browser.js("document.querySelector('#remeasure-trials').select()")
+        browser.page("Input.insertText", {"text": "2"})
+        browser.click("#remeasure-button")
+        shown(browser, "#remeasure-withdraw")
+        browser.click("#remeasure-withdraw")
+        browser.wait_for("document.querySelector('#remeasure-status').textContent.includes('withdrew 2 queued re-measurements')", what="the withdrawal")
+        assert op.run(run["id"])["remeasurements"] == {"queued": 0, "leased": 0, "done": 3, "failed": 0, "cancelled": 2}
+    op.close()

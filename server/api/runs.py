@@ -342,3 +342,45 @@ def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     a run that is already finished (cancelled included).
     """
     return _transition(run_id, db, run_service.cancel_run)
+
+
+@router.post(
+    "/{run_id}/remeasure",
+    status_code=status.HTTP_201_CREATED,
+    response_model=schemas.RemeasureOrder,
+    summary="Queue re-measurements of the reported best (or of one individual)",
+    responses=A_CHANGE,
+)
+def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: Database = Depends(get_db)) -> schemas.RemeasureOrder:
+    """Operator token only. Queues `trials` real trials of the reported best's genome, or of `individual_id`'s, each from a start pose of its
+    own. They are on top of the run's max_real_trials, are leased in any state but paused (a completed, failed or cancelled run included, whose
+    state and end reason stay), and pool into the genome's estimate like any real trial, so the reported best and its mean follow them. A
+    cancel leaves one on a robot running. 404 no such run or individual in it, 409 no measured best yet, a calibration individual, or more than
+    200 re-measurements waiting at once, 422 a count outside 1-100.
+    """
+    with db.write() as session:
+        source, trials = run_service.order_remeasurements(session, run_id, order.trials, order.individual_id)
+        run = run_service.get_run(session, run_id)
+        return schemas.RemeasureOrder(
+            run_id=run_id,
+            individual_id=source.id,
+            genome=run_service.run_kind(run).genome_value(source.genome),
+            trial_ids=[t.id for t in trials],
+            nominal_robot_seconds=sum(t.trial_seconds for t in trials),
+            remeasurements=run_service.remeasurement_counts(session, run_id),
+        )
+
+
+@router.delete(
+    "/{run_id}/remeasure",
+    response_model=schemas.RemeasureWithdrawal,
+    summary="Withdraw the queued re-measurements",
+    responses=ON_A_RUN,
+)
+def withdraw_remeasurements(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RemeasureWithdrawal:
+    """Operator token only. Cancels the re-measurements asked with POST …/remeasure that no robot has leased yet; one on a robot finishes and
+    counts. Withdrawing none is not an error. 404 no such run.
+    """
+    with db.write() as session:
+        withdrawn = run_service.withdraw_remeasurements(session, run_id)
+        return schemas.RemeasureWithdrawal(run_id=run_id, withdrawn=withdrawn, remeasurements=run_service.remeasurement_counts(session, run_id))

@@ -122,7 +122,9 @@ _NEXT_QUEUED = (
     .where(
         _TRIALS.c.state == TrialState.QUEUED,
         _TRIALS.c.robot_kind == _param("p_robot_kind", _TRIALS.c.robot_kind),
-        _RUNS.c.state == RunState.RUNNING,
+        # A paused run's trials wait.  A finished run's queue is empty (_finish
+        # cancels it) but for the re-measurements its operator asked since.
+        _RUNS.c.state != RunState.PAUSED,
         or_(_TRIALS.c.pinned_robot_id.is_(None), _TRIALS.c.pinned_robot_id == _ROBOT_ID),
         # The run's restrictions (issue 14): a class, and an allow-list.
         or_(_RUNS.c.robot_class.is_(None), _RUNS.c.robot_class == _param("p_robot_class", _RUNS.c.robot_class)),
@@ -167,8 +169,11 @@ _EXTENDABLE = (
 _SERVED_BY = _param("p_served_by", _LEASES.c.served_by)
 _EXTEND = update(_LEASES).where(*_EXTENDABLE).values(deadline=_DEADLINE, last_heartbeat_at=_NOW, served_by=_SERVED_BY).returning(_LEASES.c.trial_id, _LEASES.c.placed_at)
 _EXTEND_WITH_PROGRESS = _EXTEND.values(progress=_param("p_progress", _LEASES.c.progress))
-_TRIAL_DEADLINE = update(_TRIALS).where(_TRIALS.c.id == _param("p_trial_id", _TRIALS.c.id)).values(lease_deadline=_DEADLINE).returning(_TRIALS.c.run_id)
+_TRIAL_DEADLINE = (
+    update(_TRIALS).where(_TRIALS.c.id == _param("p_trial_id", _TRIALS.c.id)).values(lease_deadline=_DEADLINE).returning(_TRIALS.c.run_id, _TRIALS.c.individual_id)
+)
 _RUN_STATE = select(_RUNS.c.state).where(_RUNS.c.id == _param("p_run_id", _RUNS.c.id))
+_PURPOSE = select(_INDIVIDUALS.c.purpose).where(_INDIVIDUALS.c.id == _param("p_individual_id", _INDIVIDUALS.c.id))
 _LEASE_OWNER = (
     select(_LEASES.c.robot_id, _TRIALS.c.run_id).join(_TRIALS, _TRIALS.c.id == _LEASES.c.trial_id).where(_LEASES.c.id == _LEASE_ID)
 )
@@ -293,9 +298,12 @@ def heartbeat(
         extended = session.execute(_EXTEND_WITH_PROGRESS, {**params, "p_progress": progress}).one_or_none()
     if extended is None:
         _refuse_heartbeat(session, robot, lease_id, now)
-    run_id = session.execute(_TRIAL_DEADLINE, {"p_trial_id": extended.trial_id, "p_deadline": deadline}).scalar_one()
+    run_id, individual_id = session.execute(_TRIAL_DEADLINE, {"p_trial_id": extended.trial_id, "p_deadline": deadline}).one()
     run_state = session.execute(_RUN_STATE, {"p_run_id": run_id}).scalar_one()
-    return Heartbeat(deadline, abort=run_state == RunState.CANCELLED, placed=extended.placed_at is not None)
+    # A cancel stops the run's own trials; a re-measurement its operator asked for runs on
+    # (queued ones were cancelled with the run; one asked since is wanted after the cancel).
+    abort = run_state == RunState.CANCELLED and session.execute(_PURPOSE, {"p_individual_id": individual_id}).scalar_one() != IndividualPurpose.VERIFY
+    return Heartbeat(deadline, abort=abort, placed=extended.placed_at is not None)
 
 
 def _refuse_heartbeat(session: Session, robot: RobotIdentity, lease_id: int, now: dt.datetime) -> None:
@@ -346,7 +354,7 @@ def record_result(session: Session, robot: RobotIdentity, lease_id: int, result:
     trial_was_failed = trial.state == TrialState.FAILED
     if lease.state == LeaseState.EXPIRED:
         fresh_copies = _late_result_allowed(session, lease, trial)
-        if trial_was_failed and not fresh_copies:
+        if trial_was_failed and not fresh_copies and individual.purpose != IndividualPurpose.VERIFY:  # the operator's are on top of the budget
             _budget_has_room(session, run, lease)
 
     lease.state = lease.state.check_transition(LeaseState.COMPLETED)
@@ -571,7 +579,7 @@ def _release(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None
         trial.finished_at = now
         run_service.record_event(session, run, "trial-failed", {"attempts": trial.attempt}, trial=trial)
         run_service.handle_failed_trial(session, run, trial)
-    elif run.state.is_finished():
+    elif run.state.is_finished() and session.get(Individual, trial.individual_id).purpose != IndividualPurpose.VERIFY:
         trial.state = trial.state.check_transition(TrialState.CANCELLED)
         trial.finished_at = now
     else:

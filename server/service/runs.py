@@ -31,7 +31,7 @@ from sqlalchemy import case, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
-from server import events
+from server import events, schemas
 from server.evolution.direction import Direction
 from server.evolution.fields import restore
 from server.evolution.genomes import GenomeSpace
@@ -40,7 +40,7 @@ from server.evolution.optimizer import Candidate, Evaluation, Optimizer
 from server.evolution.registry import optimizer_class
 from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
 from server.service.errors import Conflict, InvalidInput, NotFound
-from server.service.estimates import noise_settings, real_measurements, run_estimates, trial_values
+from server.service.estimates import noise_settings, real_measurements, reported_bests, run_estimates, trial_values
 from server.store.models import Individual, Robot, Run, RunRobot, Trial, TrialEvent, utcnow
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, RobotClass, RunState, TrialState
 
@@ -342,9 +342,19 @@ def search_budget(run: Run) -> int | None:
 
 
 def committed_trials(session: Session, run: Run) -> int:
-    """Trials measured or on their way to be: what the budget has promised.  A failed trial measured nothing and frees its place."""
+    """Trials measured or on their way to be: what the budget has promised.  A failed trial measured nothing and frees its place.
+
+    The operator's own re-measurements are on top of the budget (see order_remeasurements).
+    """
     return session.scalar(
-        select(func.count()).select_from(Trial).where(Trial.run_id == run.id, Trial.state.in_([TrialState.QUEUED, TrialState.LEASED, TrialState.DONE]))
+        select(func.count())
+        .select_from(Trial)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(
+            Trial.run_id == run.id,
+            Trial.state.in_([TrialState.QUEUED, TrialState.LEASED, TrialState.DONE]),
+            Individual.purpose != IndividualPurpose.VERIFY,
+        )
     )
 
 
@@ -395,6 +405,79 @@ def _add_remeasurements(session: Session, run: Run, batch: int) -> None:
     if keys:
         _add_extra_trials(session, run, keys, IndividualPurpose.REMEASURE, batch, "remeasure")
         record_event(session, run, "remeasure-asked", {"generation": run.generation, "genomes": len(keys)})
+
+
+# ---- re-measurements the operator asks for -----------------------------------------------
+#
+# "Is the reported best really the best?" is a question an operator asks
+# while a run goes on and, most of all, once it has ended.  The answer costs
+# robot time, so a person asks for it, and sees its price: these trials are
+# on top of the run's max_real_trials (a finished run has no budget left to
+# take them from, and a running one should not end its search early for
+# them), they are leased even after the run ended (nothing else is ever
+# queued in a finished run: _finish cancels the queue), and they pool into
+# the genome's estimate like any other real trial, so the reported best and
+# its mean move with them.  The run's state does not change: a completed
+# run stays completed, with its end reason.
+
+
+def order_remeasurements(session: Session, run_id: int, trials: int, individual_id: int | None) -> tuple[Individual, list[Trial]]:
+    """Queue ``trials`` re-measurements of the reported best's genome (or of one individual's), each with a start pose of its own."""
+    run = get_run(session, run_id, for_update=True)
+    if individual_id is None:
+        _basis, reported, _single, _estimated = reported_bests(session, run)
+        if reported is None:
+            raise Conflict(f"run {run.id} has no measured best yet: there is nothing to re-measure (name an individual_id to re-measure one)")
+        source = reported.individual
+    else:
+        source = session.get(Individual, individual_id)
+        if source is None or source.run_id != run.id:
+            raise NotFound(f"individual {individual_id} is not in run {run.id}")
+        if source.purpose == IndividualPurpose.REFERENCE:
+            raise Conflict(f"individual {individual_id} is a calibration trial of the run's reference genome: it measures a robot's drift, not a candidate")
+    waiting = remeasurement_counts(session, run.id)
+    if waiting.queued + trials > schemas.MAX_QUEUED_REMEASUREMENTS:
+        raise Conflict(
+            f"run {run.id} already has {waiting.queued} re-measurements queued; at most {schemas.MAX_QUEUED_REMEASUREMENTS} may wait at once "
+            f"(withdraw them with DELETE /api/v1/runs/{run.id}/remeasure, or ask for fewer)"
+        )
+    added = _add_extra_trials(session, run, [source.genome] * trials, IndividualPurpose.VERIFY, None, "operator-remeasure")
+    queued = session.scalars(select(Trial).where(Trial.individual_id.in_([i.id for i in added])).order_by(Trial.id)).all()
+    record_event(
+        session, run, "remeasure-ordered", {"individual_id": source.id, "trials": trials, "first_trial_id": queued[0].id, "run_state": run.state.value}
+    )
+    return source, list(queued)
+
+
+def withdraw_remeasurements(session: Session, run_id: int) -> int:
+    """Cancel the operator's re-measurements still queued; those on a robot finish and count.  Returns how many were withdrawn."""
+    run = get_run(session, run_id, for_update=True)
+    queued = session.scalars(
+        select(Trial)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run.id, Trial.state == TrialState.QUEUED, Individual.purpose == IndividualPurpose.VERIFY)
+        .with_for_update(of=Trial)
+    ).all()
+    now = utcnow()
+    for trial in queued:
+        trial.state = trial.state.check_transition(TrialState.CANCELLED)
+        trial.finished_at = now
+        session.get(Individual, trial.individual_id).status = IndividualStatus.GIVEN_UP  # settled: nothing will measure it
+    if queued:
+        record_event(session, run, "remeasure-withdrawn", {"trials": len(queued)})
+        advance(session, run)  # a running run's batch of them is settled now
+    return len(queued)
+
+
+def remeasurement_counts(session: Session, run_id: int) -> schemas.TrialCounts:
+    """The operator's re-measurements of a run, by trial state (schemas.TrialCounts)."""
+    rows = session.execute(
+        select(Trial.state, func.count())
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run_id, Individual.purpose == IndividualPurpose.VERIFY)
+        .group_by(Trial.state)
+    ).all()
+    return schemas.TrialCounts(**{state.value: n for state, n in rows})
 
 
 def calibrate_robot(session: Session, run: Run, robot: Robot) -> None:

@@ -20,7 +20,7 @@ from server.evolution.surrogate import kendall_tau
 from server.service.errors import Conflict, NotFound
 from server.service.queue import REPLAY_KEY
 from server.service.estimates import ReportedBest, reported_bests
-from server.service.runs import RunKind, get_run, run_kind
+from server.service.runs import RunKind, get_run, remeasurement_counts, run_kind
 from server.store.models import Individual, Lease, Robot, Run, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, TrialState
 
@@ -51,6 +51,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         best_single_trial=best_view(rk, single),
         best_estimate=best_view(rk, estimated),
         max_real_trials=run.config.get("max_real_trials"),
+        remeasurements=remeasurement_counts(session, run.id),
         race=race_view(rk, run),
         trials=schemas.TrialCounts(**{state.value: n for state, n in counts.items()}),
         real_trials=done_trials,

@@ -104,3 +104,6 @@ class IndividualPurpose(str, enum.Enum):
     REMEASURE = "remeasure"  # another trial of a genome with a good estimate (noise.remeasure_per_generation)
     RACE = "race"  # a trial of the successive-halving finale
     REFERENCE = "reference"  # a drift calibration trial of the run's reference genome
+    # A re-measurement the operator asked for (POST /runs/{id}/remeasure): on top
+    # of the run's budget, and leased even once the run has ended.
+    VERIFY = "verify"
