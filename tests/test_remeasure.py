@@ -10,7 +10,7 @@ from __future__ import annotations
 import pytest
 
 from conftest import STORES
-from test_noise_runs import drain_noisy, noisy
+from test_noise_runs import drain_noisy
 from test_run_lifecycle import drain
 
 pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
