@@ -658,7 +658,7 @@ class Heartbeat(_Strict):
 class HeartbeatAck(BaseModel):
     lease_id: int
     lease_deadline: dt.datetime
-    abort: bool = Field(description="true when the run was cancelled: stop the trial and post a failure")
+    abort: bool = Field(description="true when the run was cancelled: stop the trial and post a failure (a re-measurement the operator asked for is never aborted)")
     placed: bool = Field(False, description="start-pose policy operator: someone confirmed the robot is placed, so the trial may start")
 
 

@@ -95,7 +95,7 @@ def heartbeat(
     clock=Depends(get_clock),
 ) -> schemas.HeartbeatAck:
     """A robot's own token, on its own lease only (403 for another robot's). Moves the deadline a lease period on and stores progress if sent;
-    abort true means the run was cancelled, placed true that the operator confirmed the start pose. 404 no such lease; 409 a lease that
+    abort true means the run was cancelled (never for a re-measurement its operator asked for, POST /api/v1/runs/{run_id}/remeasure), placed true that the operator confirmed the start pose. 404 no such lease; 409 a lease that
     expired or ended, which can no longer be extended.
     """
     with db.write(durable=False) as session:  # a lost heartbeat only shortens the lease
@@ -148,7 +148,7 @@ def post_failure(
     clock=Depends(get_clock),
 ) -> schemas.FailureAck:
     """A robot's own token, on its own lease only (403 for another robot's). The trial goes back to the queue for another attempt, is failed
-    once it has used up its attempts, or is cancelled if its run has ended. Reporting the same reason again answers the same; 409 a lease
+    once it has used up its attempts, or is cancelled if its run has ended (an operator's re-measurement goes back to the queue even then). Reporting the same reason again answers the same; 409 a lease
     that expired, has a result, or was reported failed with another reason. 404 no such lease.
     """
     with db.write() as session:
