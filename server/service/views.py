@@ -8,7 +8,7 @@ import json
 import math
 from collections import defaultdict
 
-from sqlalchemy import func, select
+from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from server import schemas
@@ -68,20 +68,22 @@ def genome_measurements(session: Session, run: Run, best: ReportedBest | None) -
     """Every real trial of the best's genome in the run, with who measured it: what its estimate pools."""
     if best is None:
         return None
-    rows = session.execute(
-        select(Lease, Trial.fitness, Robot.name, Robot.robot_class)
+    rows = _measured_leases(
+        Individual.run_id == run.id, Individual.genome == best.estimate.key, Individual.purpose != IndividualPurpose.REFERENCE, session=session
+    )
+    return [_measurement(lease, fitness, robot, robot_class) for _individual_id, lease, fitness, robot, robot_class in rows]
+
+
+def _measured_leases(*where, session: Session) -> list:
+    """(individual id, lease, fitness, robot name, robot class) of every lease that produced a result, in lease order, where ``where`` holds."""
+    return session.execute(
+        select(Trial.individual_id, Lease, Trial.fitness, Robot.name, Robot.robot_class)
         .join(Trial, Trial.id == Lease.trial_id)
         .join(Individual, Individual.id == Trial.individual_id)
         .join(Robot, Robot.id == Lease.robot_id)
-        .where(
-            Individual.run_id == run.id,
-            Individual.genome == best.estimate.key,
-            Individual.purpose != IndividualPurpose.REFERENCE,
-            Lease.state == LeaseState.COMPLETED,
-        )
+        .where(Lease.state == LeaseState.COMPLETED, *where)
         .order_by(Lease.id)
     ).all()
-    return [_measurement(lease, fitness, robot, robot_class) for lease, fitness, robot, robot_class in rows]
 
 
 def _measurement(lease: Lease, fitness: float, robot: str, robot_class) -> schemas.Measurement:
@@ -264,15 +266,8 @@ def measurements_of(session: Session, individual_ids: list[int]) -> dict[int, li
     """Per individual, the attempts that produced a result, with who measured them (one query for a page)."""
     if not individual_ids:
         return {}
-    rows = session.execute(
-        select(Trial.individual_id, Lease, Trial.fitness, Robot.name, Robot.robot_class)
-        .join(Trial, Trial.id == Lease.trial_id)
-        .join(Robot, Robot.id == Lease.robot_id)
-        .where(Trial.individual_id.in_(individual_ids), Lease.state == LeaseState.COMPLETED)
-        .order_by(Lease.id)
-    ).all()
     found: dict[int, list[schemas.Measurement]] = {}
-    for individual_id, lease, fitness, robot, robot_class in rows:
+    for individual_id, lease, fitness, robot, robot_class in _measured_leases(Trial.individual_id.in_(individual_ids), session=session):
         found.setdefault(individual_id, []).append(_measurement(lease, fitness, robot, robot_class))
     return found
 
@@ -291,8 +286,8 @@ def generations_of_parents(session: Session, individuals: list[Individual]) -> d
     """The generation of every parent of these individuals, one query (a steady-state parent may be of any earlier generation)."""
     ids = sorted({p for ind in individuals for p in (ind.parent_a_id, ind.parent_b_id) if p is not None})
     found: dict[int, int] = {}
-    for start in range(0, len(ids), 500):
-        found.update(session.execute(select(Individual.id, Individual.generation).where(Individual.id.in_(ids[start : start + 500]))).all())
+    for chunk in _chunks(ids):
+        found.update(session.execute(select(Individual.id, Individual.generation).where(Individual.id.in_(chunk))).all())
     return found
 
 
@@ -421,6 +416,20 @@ def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFligh
     return in_flight
 
 
+def _keyset_page(query: Select, key, limit: int, after: int | None, newest_first: bool) -> Select:
+    """``query``'s page after the cursor ``after``, ordered by the id column ``key`` (or newest first), with one row more than
+    ``limit``: the caller sees whether more follow."""
+    if after is not None:
+        query = query.where(key < after if newest_first else key > after)
+    return query.order_by(key.desc() if newest_first else key).limit(limit + 1)
+
+
+def _chunks(ids: list[int], size: int = 500):
+    """Bounded IN lists, whatever the run's size."""
+    for start in range(0, len(ids), size):
+        yield ids[start : start + size]
+
+
 def trial_records(
     session: Session,
     run_id: int | None,
@@ -447,9 +456,7 @@ def trial_records(
         query = query.where(Trial.run_id == run_id)
     if robot_name is not None:
         query = query.where(Robot.name == robot_name)
-    if after_lease_id is not None:
-        query = query.where(Lease.id < after_lease_id if newest_first else Lease.id > after_lease_id)
-    rows = session.execute(query.order_by(Lease.id.desc() if newest_first else Lease.id).limit(limit + 1)).all()
+    rows = session.execute(_keyset_page(query, Lease.id, limit, after_lease_id, newest_first)).all()
     records = [
         schemas.TrialRecord(
             lease_id=lease.id,
@@ -506,10 +513,7 @@ def run_events(
 ) -> tuple[list[schemas.RunEventRecord], bool]:
     """A page of the run's event log, oldest (or newest) first; and whether more follow."""
     get_run(session, run_id)
-    query = select(TrialEvent).where(TrialEvent.run_id == run_id)
-    if after_id is not None:
-        query = query.where(TrialEvent.id < after_id if newest_first else TrialEvent.id > after_id)
-    rows = session.scalars(query.order_by(TrialEvent.id.desc() if newest_first else TrialEvent.id).limit(limit + 1)).all()
+    rows = session.scalars(_keyset_page(select(TrialEvent).where(TrialEvent.run_id == run_id), TrialEvent.id, limit, after_id, newest_first)).all()
     page = [
         schemas.RunEventRecord(id=e.id, at=e.at, event=e.event, trial_id=e.trial_id, lease_id=e.lease_id, detail=e.detail) for e in rows[:limit]
     ]
@@ -524,7 +528,7 @@ def run_individuals(session: Session, run_id: int) -> list[schemas.IndividualVie
         select(Individual).where(Individual.run_id == run_id).order_by(Individual.generation, Individual.index_in_generation, Individual.id)
     ).all()
     measured: dict[int, list[schemas.Measurement]] = {}
-    for start in range(0, len(individuals), 500):  # bounded IN lists, whatever the run's size
-        measured.update(measurements_of(session, [ind.id for ind in individuals[start : start + 500]]))
+    for chunk in _chunks([ind.id for ind in individuals]):
+        measured.update(measurements_of(session, chunk))
     generation_of = {ind.id: ind.generation for ind in individuals}  # every parent is of the run
     return [individual_view(rk, ind, measured.get(ind.id, []), generation_of) for ind in individuals]
