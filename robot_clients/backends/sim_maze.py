@@ -32,6 +32,7 @@ from __future__ import annotations
 import random
 import threading
 import time
+from functools import lru_cache
 from typing import Any
 
 from robot_kinds import rcx_wallfollower
@@ -53,10 +54,17 @@ def walk_plan_of(bridge: BridgeMap):
 REPLAY_MAX_POSES = 401  # a 50 s trial's every 0.25 s; a longer one is thinned to this, so its raw data stays far inside the server's 64 KiB
 
 
+@lru_cache(maxsize=1)
+def _maze_description() -> dict[str, Any]:
+    # The same walls for every trial (about 1 KB of lists): built once; only ever serialised, never changed.
+    from sim_fallback.maze.world import default_maze
+
+    return default_maze().description()
+
+
 def maze_replay(path: list[tuple[float, float, float, float]]) -> dict[str, Any]:
     """What the page draws a maze trial from: the walls, and the pose over time (cm, rad; 0.1 mm and 0.1 mrad)."""
     from sim_fallback.maze.robot import BODY_LENGTH_CM, BODY_WIDTH_CM
-    from sim_fallback.maze.world import default_maze
 
     if len(path) > REPLAY_MAX_POSES:
         stride = -(-(len(path) - 1) // (REPLAY_MAX_POSES - 1))
@@ -64,7 +72,7 @@ def maze_replay(path: list[tuple[float, float, float, float]]) -> dict[str, Any]
 
     return {
         "kind": "maze-path",
-        "maze": default_maze().description(),
+        "maze": _maze_description(),
         "body_cm": [BODY_LENGTH_CM, BODY_WIDTH_CM],
         "t": [round(p[0], 2) for p in path],
         "x": [round(p[1], 2) for p in path],
