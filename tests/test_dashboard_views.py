@@ -127,6 +127,15 @@ def test_a_run_s_config_is_cloned_into_the_form_and_created_again(live_server, t
     assert {**clone["config"], "name": run["name"]} == run["config"]
 
 
+def downloaded(saved, seconds: float = 20):
+    """The file the browser saves, once it is there (Chromium writes it a moment after the click)."""
+    deadline = time.monotonic() + seconds
+    while not saved.exists() and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert saved.exists(), f"{saved.name} was not downloaded: {sorted(p.name for p in saved.parent.iterdir())}"
+    return saved
+
+
 def test_every_table_downloads_from_its_button_as_the_server_writes_it(live_server, two_runs, tmp_path):
     _, run, _ = two_runs
     folder = tmp_path / "downloads"
@@ -137,19 +146,12 @@ def test_every_table_downloads_from_its_button_as_the_server_writes_it(live_serv
         for table in ("generations", "individuals", "trials", "events"):
             for fmt in ("csv", "json"):
                 browser.click(f'button.download[data-table="{table}"][data-format="{fmt}"]')
-                saved = folder / f"run-{run['id']}-{table}.{fmt}"
-                deadline = time.monotonic() + 20
-                while not saved.exists() and time.monotonic() < deadline:
-                    time.sleep(0.1)
-                assert saved.exists(), f"{saved.name} was not downloaded: {sorted(p.name for p in folder.iterdir())}"
+                saved = downloaded(folder / f"run-{run['id']}-{table}.{fmt}")
                 served = httpx.get(f"{live_server.url}/api/v1/runs/{run['id']}/export/{table}?format={fmt}", headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"})
                 assert saved.read_text() == served.text
         # The reported best as an NQC program for the brick, as the server writes it.
         browser.click("#download-nqc")
-        saved = folder / f"run-{run['id']}-best.nqc"
-        deadline = time.monotonic() + 20
-        while not saved.exists() and time.monotonic() < deadline:
-            time.sleep(0.1)
+        saved = downloaded(folder / f"run-{run['id']}-best.nqc")
         served = httpx.get(f"{live_server.url}/api/v1/runs/{run['id']}/export/nqc", headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"})
         assert saved.read_text() == served.text and f"reported best individual {run['best']['individual_id']} of run {run['id']}" in served.text
 
