@@ -93,12 +93,14 @@ def cmd_run_state(args: argparse.Namespace) -> int:
 
 
 def cmd_run_remeasure(args: argparse.Namespace) -> int:
+    if args.withdraw and (args.individual is not None or args.trials is not None):
+        raise SystemExit("error: --withdraw cancels what is queued; it takes no --trials or --individual")
     client = _operator_client(args)
     if args.withdraw:
         answer = client.withdraw_remeasurements(args.run_id)
         print(f"run {args.run_id}: {answer['withdrawn']} queued re-measurement(s) withdrawn; {_remeasure_counts(answer['remeasurements'])}")
         return 0
-    order = client.remeasure(args.run_id, args.trials, args.individual)
+    order = client.remeasure(args.run_id, 5 if args.trials is None else args.trials, args.individual)
     from evohil.report import format_robot_time
 
     print(
@@ -351,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="queue real trials of the run's reported best (or of --individual), on top of its budget; a finished run is measured too",
     )
     p.add_argument("run_id", type=int)
-    p.add_argument("--trials", type=int, default=5, help="how many (1-100; default 5), each from a start pose of its own")
+    p.add_argument("--trials", type=int, help="how many (1-100; default 5), each from a start pose of its own")
     p.add_argument("--individual", type=int, help="re-measure this individual's genome instead of the reported best's")
     p.add_argument("--withdraw", action="store_true", help="cancel the re-measurements no robot has leased yet")
     operator_args(p)

@@ -105,7 +105,7 @@ def format_fsm_structure(genome: dict) -> str:
 def format_budget(run: dict) -> str | None:
     if not run.get("max_real_trials"):
         return None
-    used, budget = run["real_trials"], run["max_real_trials"]
+    used, budget = run.get("budget_used", run["real_trials"]), run["max_real_trials"]  # an older server has no budget_used
     filled = round(CHART_WIDTH * min(1.0, used / budget))
     line = f"real-trial budget: {used} of {budget} [{'#' * filled}{'.' * (CHART_WIDTH - filled)}]"
     race = run.get("race")
@@ -115,7 +115,7 @@ def format_budget(run: dict) -> str | None:
 
 
 def format_remeasurements(counts: dict | None) -> str | None:
-    """'re-measurements asked: 3 done, 2 queued', or None when the operator asked for none."""
+    """'re-measurements asked: 2 queued, 3 done' (by trial state), or None when the operator asked for none."""
     shown = [f"{n} {state}" for state, n in (counts or {}).items() if n]
     return "re-measurements asked: " + ", ".join(shown) if shown else None
 

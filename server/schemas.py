@@ -287,7 +287,9 @@ class RunView(BaseModel):
         None, description="the reported best, chosen as best_basis says; only real trials count, predicted fitness never does"
     )
     best_basis: Literal["single-trial", "estimate", "race"] | None = Field(
-        None, description="how best was chosen: the luckiest single trial (noise off), the best estimate, or the racing finale's survivor"
+        None,
+        description="how best was chosen: the luckiest single trial (noise off), the best estimate, or the racing finale's survivor "
+        "(once the operator's re-measurements have measured something, a raced run reports by the estimate, which pools them)",
     )
     best_single_trial: BestIndividual | None = Field(None, description="the genome with the best single real trial")
     best_estimate: BestIndividual | None = Field(None, description="the genome with the best estimate")
@@ -300,6 +302,7 @@ class RunView(BaseModel):
     race: RaceStatus | None = Field(None, description="the racing finale, once it has begun")
     trials: TrialCounts
     real_trials: int = Field(description="trials that produced a measured result: the robot time used")
+    budget_used: int = Field(0, description="of those, the ones max_real_trials counts: all but the operator's re-measurements")
     robot_seconds: float = Field(
         0.0, description="robot time measured, not nominal: the seconds from grant to end of every lease of the run that ended, failed ones too"
     )

@@ -278,10 +278,20 @@ def test_the_best_is_re_measured_from_its_button_and_the_page_shows_the_trials_c
         browser.js("document.querySelector('#remeasure-trials').select()")
         browser.page("Input.insertText", {"text": "3"})
         browser.wait_for("document.querySelector('#remeasure-cost').textContent.includes('2.5 min')", what="the cost of 3 trials of 50 s")
-        # The 2 s refresh rebuilds the panel; what is being typed keeps its focus and text.
+        # A count outside 1-100 is not sent: the button is off, and the page says why.
+        browser.page("Input.insertText", {"text": "00"})  # "300"
+        assert browser.js("document.querySelector('#remeasure-button').disabled") is True
+        assert "a whole number of trials from 1 to 100" in browser.text("#remeasure-cost")
+        # The 2 s refresh rebuilds the panel; what is being typed keeps its focus and text, and its checks.
         stamp = browser.text("#status")
         browser.wait_for(f"document.querySelector('#status').textContent !== {json.dumps(stamp)}", timeout=10, what="a refresh")
-        assert browser.js("[document.activeElement.id, document.activeElement.value]") == ["remeasure-trials", "3"]
+        assert browser.js("[document.activeElement.id, document.activeElement.value]") == ["remeasure-trials", "300"]
+        assert browser.js("document.querySelector('#remeasure-button').disabled") is True
+        browser.page("Input.dispatchKeyEvent", {"type": "keyDown", "key": "Backspace", "code": "Backspace", "windowsVirtualKeyCode": 8})
+        browser.page("Input.dispatchKeyEvent", {"type": "keyUp", "key": "Backspace", "code": "Backspace", "windowsVirtualKeyCode": 8})
+        browser.page("Input.dispatchKeyEvent", {"type": "keyDown", "key": "Backspace", "code": "Backspace", "windowsVirtualKeyCode": 8})
+        browser.page("Input.dispatchKeyEvent", {"type": "keyUp", "key": "Backspace", "code": "Backspace", "windowsVirtualKeyCode": 8})
+        browser.wait_for("document.querySelector('#remeasure-trials').value === '3' && !document.querySelector('#remeasure-button').disabled", what="3 again")
 
         browser.click("#remeasure-button")
         browser.wait_for("document.querySelector('#remeasure-status').textContent.includes('3 queued')", what="the order shown")

@@ -82,9 +82,14 @@ def test_the_reported_best_follows_re_measurements_that_show_it_was_lucky(api):
     for _ in range(6):
         lease = api.lease_ok(token)
         assert api.result(token, lease["lease_id"], 0.0).status_code == 200  # it was luck: zero every time now
-    after = api.run(run["id"])["best"]
-    assert after["genome"] != best["genome"]
-    assert after["estimate"] >= api.run(run["id"])["best_estimate"]["estimate"] - 1e-9
+    after = api.run(run["id"])
+    assert after["best"]["genome"] != best["genome"] and after["best_basis"] == "estimate"
+    # The genome re-measured is now worth less than the new best: its estimate pooled the zeros.
+    zeros = [f for (f,) in api.sql(
+        "select t.fitness from trials t join individuals i on i.id = t.individual_id where t.run_id = ? and t.state = 'done' and i.genome = ?",
+        run["id"], best["genome"],
+    )]
+    assert zeros.count(0.0) == 6 and len(zeros) == best["trials"] + 6
 
 
 def test_re_measurements_of_a_running_run_are_on_top_of_its_budget(api):
@@ -97,7 +102,7 @@ def test_re_measurements_of_a_running_run_are_on_top_of_its_budget(api):
     total = drain(api, token)
     shown = api.run(run["id"])
     assert shown["state"] == "completed" and "real-trial budget: 24 of 25" in shown["end_reason"]  # the search spent all it would have
-    assert shown["real_trials"] == 8 + total == 24 + 3
+    assert shown["real_trials"] == 8 + total == 24 + 3 and shown["budget_used"] == 24
     assert shown["remeasurements"]["done"] == 3
     assert [r[0] for r in verify_rows(api, run["id"])] == ["done"] * 3
 
@@ -199,6 +204,7 @@ def test_bad_orders_are_refused_and_change_nothing(api):
     before = api.snapshot()
     no_best = remeasure(api, fresh["id"])
     assert no_best.status_code == 409 and "no measured best yet" in no_best.json()["detail"]
+    assert api.snapshot() == before
     drain(api, token)
     before = api.snapshot()
     foreign = api.client.get(f"/api/v1/runs/{other['id']}/generations/0/individuals", headers=api.operator).json()[0]
@@ -262,3 +268,116 @@ def test_the_late_result_of_a_failed_re_measurement_counts_though_the_budget_is_
     late = api.result(token, lease["lease_id"], 3.0)
     assert late.status_code == 200, late.text
     assert api.run(run["id"])["remeasurements"]["done"] == 1
+
+
+def test_a_run_that_ends_by_its_own_rules_keeps_the_re_measurements_queued_in_it(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 2}, seed=2)
+    for _ in range(5):
+        lease = api.lease_ok(token)
+        assert api.result(token, lease["lease_id"], float(lease["genome"].count("1"))).status_code == 200
+    assert remeasure(api, run["id"], trials=2).status_code == 201  # behind the last generation's 3 trials
+    for _ in range(3):
+        lease = api.lease_ok(token)
+        assert api.result(token, lease["lease_id"], float(lease["genome"].count("1"))).status_code == 200
+    shown = api.run(run["id"])
+    assert shown["state"] == "completed" and shown["remeasurements"]["queued"] == 2
+    assert drain(api, token) == 2
+    assert api.run(run["id"])["remeasurements"]["done"] == 2
+
+
+def test_a_paused_run_whose_last_trial_ends_it_keeps_its_re_measurements(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
+    for _ in range(3):
+        lease = api.lease_ok(token)
+        assert api.result(token, lease["lease_id"], 2.0).status_code == 200
+    last = api.lease_ok(token)
+    assert api.client.post(f"/api/v1/runs/{run['id']}/pause", headers=api.operator).status_code == 200
+    assert remeasure(api, run["id"], trials=1).status_code == 201
+    assert api.result(token, last["lease_id"], 2.0).status_code == 200  # the paused run completes with it
+    assert api.run(run["id"])["state"] == "completed"
+    assert drain(api, token) == 1
+
+
+def test_a_cancel_gives_up_the_queued_re_measurements_too(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 2}, seed=2)
+    lease = api.lease_ok(token)
+    assert api.result(token, lease["lease_id"], 2.0).status_code == 200
+    assert remeasure(api, run["id"], trials=2).status_code == 201
+    assert api.client.post(f"/api/v1/runs/{run['id']}/cancel", headers=api.operator).status_code == 200
+    assert api.run(run["id"])["remeasurements"]["cancelled"] == 2
+    assert [r[3] for r in verify_rows(api, run["id"])] == ["given_up", "given_up"]
+    assert api.lease(token).status_code == 204
+
+
+def test_a_raced_runs_reported_best_follows_re_measurements_after_the_finale(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 6, "generations": 100}, seed=4, max_real_trials=40, noise="race")
+    drain_noisy(api, token)
+    before = api.run(run["id"])
+    assert before["best_basis"] == "race" and before["race"]["phase"] == "decided"
+    assert remeasure(api, run["id"], trials=10).status_code == 201
+    for _ in range(10):
+        lease = api.lease_ok(token)
+        assert api.result(token, lease["lease_id"], 0.0).status_code == 200
+    after = api.run(run["id"])
+    assert after["best_basis"] == "estimate" and after["best"]["genome"] == after["best_estimate"]["genome"] != before["best"]["genome"]
+
+
+def test_a_lucky_re_measurement_names_the_genomes_own_individual_not_the_re_measurement(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 2}, seed=2)  # noise off: the luckiest single trial is reported
+    drain(api, token)
+    best = api.run(run["id"])["best"]
+    assert remeasure(api, run["id"], trials=1).status_code == 201
+    lease = api.lease_ok(token)
+    assert api.result(token, lease["lease_id"], best["fitness"] + 10).status_code == 200
+    after = api.run(run["id"])["best"]
+    assert after["fitness"] == best["fitness"] + 10 and after["genome"] == best["genome"]
+    assert (after["individual_id"], after["generation"]) == (best["individual_id"], best["generation"])
+
+
+def test_withdrawing_keeps_a_re_measurement_whose_robot_may_still_post_it(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
+    drain(api, token)
+    assert remeasure(api, run["id"], trials=1).status_code == 201
+    lease = api.lease_ok(token)
+    api.clock.advance(3600)
+    assert api.reap() == 1  # back in the queue, for a second attempt
+    assert api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator).json()["withdrawn"] == 0
+    late = api.result(token, lease["lease_id"], 2.0)
+    assert late.status_code == 200 and late.json()["late"] is True
+
+
+def test_re_measurements_do_not_call_for_reference_trials_the_budget_pays_for(api):
+    from test_noise_calibration import HAND_DESIGNED_GENOME
+
+    token = api.register_robot("r1")
+    noise = {"reference_genome": HAND_DESIGNED_GENOME, "calibrate_every": 3}
+    run = api.create_run(ga={"population_size": 4, "generations": 100}, seed=2, max_real_trials=60, noise=noise)
+
+    def references() -> int:
+        return api.sql("select count(*) from trials t join individuals i on i.id = t.individual_id where t.run_id = ? and i.purpose = 'reference'", run["id"])[0][0]
+
+    def measure(lease) -> None:
+        api.clock.advance(60)  # a robot's trials since its last reference are counted by their end times
+        assert api.result(token, lease["lease_id"], float(lease["genome"].count("1"))).status_code == 200
+
+    for _ in range(6):
+        measure(api.lease_ok(token))
+    asked = references()
+    assert remeasure(api, run["id"], trials=9).status_code == 201
+    verify_done = 0
+    while verify_done < 9:
+        lease = api.lease_ok(token)
+        purpose = api.sql("select i.purpose from trials t join individuals i on i.id = t.individual_id where t.id = ?", lease["trial_id"])[0][0]
+        verify_done += purpose == "verify"
+        measure(lease)
+    search_since = api.sql(
+        "select count(*) from trials t join individuals i on i.id = t.individual_id where t.run_id = ? and t.state = 'done' and i.purpose = 'search'", run["id"]
+    )[0][0] - 6
+    # One reference per 3 of the robot's budgeted trials, whatever the 9 re-measurements in between.
+    assert references() - asked <= search_since // 3 + 1

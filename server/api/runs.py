@@ -353,10 +353,11 @@ def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
 )
 def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: Database = Depends(get_db)) -> schemas.RemeasureOrder:
     """Operator token only. Queues `trials` real trials of the reported best's genome, or of `individual_id`'s, each from a start pose of its
-    own. They are on top of the run's max_real_trials, are leased in any state but paused (a completed, failed or cancelled run included, whose
-    state and end reason stay), and pool into the genome's estimate like any real trial, so the reported best and its mean follow them. A
-    cancel leaves one on a robot running. 404 no such run or individual in it, 409 no measured best yet, a calibration individual, or more than
-    200 re-measurements waiting at once, 422 a count outside 1-100.
+    own. They are on top of the run's max_real_trials (budget_used leaves them out), are leased in any state but paused (a completed, failed
+    or cancelled run included, whose state and end reason stay), and pool into the genome's estimate like any real trial, so the reported
+    best and its mean follow them (a decided race then reports by the estimate). A run that ends by its own rules keeps the queued ones; a
+    cancel gives them up, but not one on a robot. 404 no such run or individual in it, 409 no measured best yet, a calibration individual,
+    or more than 200 re-measurements waiting at once, 422 a count outside 1-100.
     """
     with db.write() as session:
         source, trials = run_service.order_remeasurements(session, run_id, order.trials, order.individual_id)
@@ -379,7 +380,7 @@ def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: Database = Dep
 )
 def withdraw_remeasurements(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RemeasureWithdrawal:
     """Operator token only. Cancels the re-measurements asked with POST …/remeasure that no robot has leased yet; one on a robot finishes and
-    counts. Withdrawing none is not an error. 404 no such run.
+    counts, and so may one whose lease expired (its robot's late result still counts). Withdrawing none is not an error. 404 no such run.
     """
     with db.write() as session:
         withdrawn = run_service.withdraw_remeasurements(session, run_id)

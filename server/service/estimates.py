@@ -110,7 +110,7 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
     estimate_key = reported_order(estimates, run.direction)[0].key
     settings = noise_settings(run)
     winner = (run.noise_state or {}).get("race", {}).get("winner")
-    if winner is not None and winner in estimates:
+    if winner is not None and winner in estimates and not _remeasured_by_operator(session, run.id):
         basis, reported_key = "race", winner
     elif settings.report == "estimate":
         basis, reported_key = "estimate", estimate_key
@@ -118,14 +118,29 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
         basis, reported_key = "single-trial", single_key
     carriers = _measured_by(session, run.id, {single_key, estimate_key, reported_key})
 
+    # The single-trial report names the individual whose trial it was, unless that is a re-measurement the
+    # run service or the operator added (of the last generation, whatever the genome's age): then, as the
+    # other reports do, the genome's first individual.
+    luckiest_shown = luckiest if luckiest.purpose == IndividualPurpose.SEARCH else carriers[single_key][0][0]
+
     def make(key: str) -> ReportedBest:
         best_trial = max(measurements[key], key=lambda v: sign * v)
-        # The single-trial report names the individual whose trial it was; the others the genome's first.
-        individual = luckiest if key == single_key and basis == "single-trial" else carriers[key][0][0]
+        individual = luckiest_shown if key == single_key and basis == "single-trial" else carriers[key][0][0]
         return ReportedBest(estimates[key], best_trial, individual)
 
-    single = ReportedBest(estimates[single_key], max(measurements[single_key], key=lambda v: sign * v), luckiest)
+    single = ReportedBest(estimates[single_key], max(measurements[single_key], key=lambda v: sign * v), luckiest_shown)
     return basis, make(reported_key), single, make(estimate_key)
+
+
+def _remeasured_by_operator(session: Session, run_id: int) -> bool:
+    """Whether the operator's re-measurements (POST .../remeasure) have measured anything: a decided race then reports by the estimate,
+    which pools them; the finale's verdict alone would ignore what they showed."""
+    return session.scalar(
+        select(Trial.id)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run_id, Trial.state == TrialState.DONE, Individual.purpose == IndividualPurpose.VERIFY)
+        .limit(1)
+    ) is not None
 
 
 def _measured_by(session: Session, run_id: int, keys: set[str]) -> dict[str, list[tuple[Individual, float]]]:

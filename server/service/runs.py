@@ -450,22 +450,29 @@ def order_remeasurements(session: Session, run_id: int, trials: int, individual_
 
 
 def withdraw_remeasurements(session: Session, run_id: int) -> int:
-    """Cancel the operator's re-measurements still queued; those on a robot finish and count.  Returns how many were withdrawn."""
+    """Cancel the operator's re-measurements that no robot has taken yet; those on a robot finish and count.  Returns how many were withdrawn.
+
+    A queued one that a robot held before (its lease expired) stays: that
+    robot's late result may still come, and would be refused for a cancelled trial.
+    """
     run = get_run(session, run_id, for_update=True)
-    queued = session.scalars(
-        select(Trial)
-        .join(Individual, Individual.id == Trial.individual_id)
-        .where(Trial.run_id == run.id, Trial.state == TrialState.QUEUED, Individual.purpose == IndividualPurpose.VERIFY)
-        .with_for_update(of=Trial)
-    ).all()
+    withdrawn = _give_up_queued_remeasurements(session, run, never_leased=True)
+    if withdrawn:
+        record_event(session, run, "remeasure-withdrawn", {"trials": withdrawn})
+        advance(session, run)  # a running run's batch of them is settled now
+    return withdrawn
+
+
+def _give_up_queued_remeasurements(session: Session, run: Run, never_leased: bool = False) -> int:
+    where = [Trial.run_id == run.id, Trial.state == TrialState.QUEUED, Individual.purpose == IndividualPurpose.VERIFY]
+    if never_leased:
+        where.append(Trial.attempt == 0)
+    queued = session.scalars(select(Trial).join(Individual, Individual.id == Trial.individual_id).where(*where).with_for_update(of=Trial)).all()
     now = utcnow()
     for trial in queued:
         trial.state = trial.state.check_transition(TrialState.CANCELLED)
         trial.finished_at = now
         session.get(Individual, trial.individual_id).status = IndividualStatus.GIVEN_UP  # settled: nothing will measure it
-    if queued:
-        record_event(session, run, "remeasure-withdrawn", {"trials": len(queued)})
-        advance(session, run)  # a running run's batch of them is settled now
     return len(queued)
 
 
@@ -504,9 +511,17 @@ def calibrate_robot(session: Session, run: Run, robot: Robot) -> None:
         return
     last = max((at for state, at in rows if state == TrialState.DONE), default=None)
     if last is not None:
+        # The operator's re-measurements are not counted: the references they would call for would be charged to the budget.
         since = session.scalar(
-            select(func.count()).select_from(Trial).where(
-                Trial.run_id == run.id, Trial.robot_id == robot.id, Trial.state == TrialState.DONE, Trial.finished_at > last
+            select(func.count())
+            .select_from(Trial)
+            .join(Individual, Individual.id == Trial.individual_id)
+            .where(
+                Trial.run_id == run.id,
+                Trial.robot_id == robot.id,
+                Trial.state == TrialState.DONE,
+                Trial.finished_at > last,
+                Individual.purpose != IndividualPurpose.VERIFY,
             )
         )
         if since < settings.calibrate_every:
@@ -930,7 +945,11 @@ def _finish(session: Session, run: Run, state: RunState, reason: str) -> None:
     run.state = run.state.check_transition(state)
     run.end_reason = reason
     run.finished_at = utcnow()
-    _cancel_queued_trials(session, run)
+    if state == RunState.CANCELLED:  # the operator stops everything of the run's that waits, what they asked included
+        _give_up_queued_remeasurements(session, run)
+        _cancel_queued_trials(session, run)
+    else:  # a run that ends by its own rules keeps the re-measurements its operator asked for: they are why it is watched
+        _cancel_queued_trials(session, run, but_purpose=IndividualPurpose.VERIFY)
     record_event(session, run, f"run-{state.value}", {"reason": reason})
 
 
@@ -950,10 +969,12 @@ def drop_trials_pinned_to(session: Session, robot_id: int) -> None:
             advance(session, run)
 
 
-def _cancel_queued_trials(session: Session, run: Run, purpose: IndividualPurpose | None = None) -> None:
+def _cancel_queued_trials(session: Session, run: Run, purpose: IndividualPurpose | None = None, but_purpose: IndividualPurpose | None = None) -> None:
     where = [Trial.run_id == run.id, Trial.state == TrialState.QUEUED]
     if purpose is not None:
         where.append(Trial.individual_id.in_(select(Individual.id).where(Individual.run_id == run.id, Individual.purpose == purpose)))
+    if but_purpose is not None:
+        where.append(Trial.individual_id.not_in(select(Individual.id).where(Individual.run_id == run.id, Individual.purpose == but_purpose)))
     session.execute(update(Trial).where(*where).values(state=TrialState.CANCELLED, finished_at=utcnow()))
 
 

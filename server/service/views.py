@@ -31,6 +31,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
     basis, reported, single, estimated = reported_bests(session, run)
     bred = session.scalar(select(func.count()).select_from(Individual).where(Individual.run_id == run.id))
     done_trials = counts.get(TrialState.DONE, 0)
+    remeasured = remeasurement_counts(session, run.id)
     return schemas.RunView(
         id=run.id,
         name=run.name,
@@ -51,10 +52,11 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         best_single_trial=best_view(rk, single),
         best_estimate=best_view(rk, estimated),
         max_real_trials=run.config.get("max_real_trials"),
-        remeasurements=remeasurement_counts(session, run.id),
+        remeasurements=remeasured,
         race=race_view(rk, run),
         trials=schemas.TrialCounts(**{state.value: n for state, n in counts.items()}),
         real_trials=done_trials,
+        budget_used=done_trials - remeasured.done,
         robot_seconds=robot_seconds(session, run),
         individuals_bred=bred,
         surrogate=surrogate_status(session, run),
