@@ -20,6 +20,13 @@ def remeasure(api, run_id: int, **body):
     return api.client.post(f"/api/v1/runs/{run_id}/remeasure", json=body, headers=api.operator)
 
 
+def measure(api, token: str, trials: int, value: float | None = None) -> None:
+    """The robot takes the next ``trials`` trials and measures each (its genome's ones, or ``value``)."""
+    for _ in range(trials):
+        lease = api.lease_ok(token)
+        assert api.result(token, lease["lease_id"], float(lease["genome"].count("1")) if value is None else value).status_code == 200
+
+
 def verify_rows(api, run_id: int) -> list[tuple]:
     return api.sql(
         "select t.state, i.genome, i.operator, i.status from trials t join individuals i on i.id = t.individual_id "
@@ -79,9 +86,7 @@ def test_the_reported_best_follows_re_measurements_that_show_it_was_lucky(api):
     drain(api, token)
     best = api.run(run["id"])["best"]
     assert remeasure(api, run["id"], trials=6).status_code == 201
-    for _ in range(6):
-        lease = api.lease_ok(token)
-        assert api.result(token, lease["lease_id"], 0.0).status_code == 200  # it was luck: zero every time now
+    measure(api, token, 6, value=0.0)  # it was luck: zero every time now
     after = api.run(run["id"])
     assert after["best"]["genome"] != best["genome"] and after["best_basis"] == "estimate"
     # The genome re-measured is now worth less than the new best: its estimate pooled the zeros.
@@ -95,9 +100,7 @@ def test_the_reported_best_follows_re_measurements_that_show_it_was_lucky(api):
 def test_re_measurements_of_a_running_run_are_on_top_of_its_budget(api):
     token = api.register_robot("r1")
     run = api.create_run(ga={"population_size": 6, "generations": 100}, seed=3, max_real_trials=25, noise="estimate")
-    for _ in range(8):  # into the second generation, so that there is a best
-        lease = api.lease_ok(token)
-        assert api.result(token, lease["lease_id"], float(lease["genome"].count("1"))).status_code == 200
+    measure(api, token, 8)  # into the second generation, so that there is a best
     assert remeasure(api, run["id"], trials=3).status_code == 201
     total = drain(api, token)
     shown = api.run(run["id"])
@@ -123,9 +126,7 @@ def test_a_paused_runs_re_measurements_wait_and_a_resumed_run_leases_them(api):
 def test_a_cancelled_run_can_still_be_re_measured_and_only_its_own_trials_are_aborted(api):
     token, other = api.register_robot("r1"), api.register_robot("r2")
     run = api.create_run(ga={"population_size": 4, "generations": 3}, seed=2)
-    for _ in range(3):
-        lease = api.lease_ok(token)
-        assert api.result(token, lease["lease_id"], float(lease["genome"].count("1"))).status_code == 200
+    measure(api, token, 3)
     search = api.lease_ok(other)  # the generation's last trial, on a robot when the run is cancelled
     assert remeasure(api, run["id"], trials=1).status_code == 201
     asked_before_cancel = api.lease_ok(token)  # a re-measurement (queued behind the batch), on a robot when the run is cancelled
@@ -273,13 +274,9 @@ def test_the_late_result_of_a_failed_re_measurement_counts_though_the_budget_is_
 def test_a_run_that_ends_by_its_own_rules_keeps_the_re_measurements_queued_in_it(api):
     token = api.register_robot("r1")
     run = api.create_run(ga={"population_size": 4, "generations": 2}, seed=2)
-    for _ in range(5):
-        lease = api.lease_ok(token)
-        assert api.result(token, lease["lease_id"], float(lease["genome"].count("1"))).status_code == 200
+    measure(api, token, 5)
     assert remeasure(api, run["id"], trials=2).status_code == 201  # behind the last generation's 3 trials
-    for _ in range(3):
-        lease = api.lease_ok(token)
-        assert api.result(token, lease["lease_id"], float(lease["genome"].count("1"))).status_code == 200
+    measure(api, token, 3)
     shown = api.run(run["id"])
     assert shown["state"] == "completed" and shown["remeasurements"]["queued"] == 2
     assert drain(api, token) == 2
@@ -289,9 +286,7 @@ def test_a_run_that_ends_by_its_own_rules_keeps_the_re_measurements_queued_in_it
 def test_a_paused_run_whose_last_trial_ends_it_keeps_its_re_measurements(api):
     token = api.register_robot("r1")
     run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
-    for _ in range(3):
-        lease = api.lease_ok(token)
-        assert api.result(token, lease["lease_id"], 2.0).status_code == 200
+    measure(api, token, 3, value=2.0)
     last = api.lease_ok(token)
     assert api.client.post(f"/api/v1/runs/{run['id']}/pause", headers=api.operator).status_code == 200
     assert remeasure(api, run["id"], trials=1).status_code == 201
@@ -319,9 +314,7 @@ def test_a_raced_runs_reported_best_follows_re_measurements_after_the_finale(api
     before = api.run(run["id"])
     assert before["best_basis"] == "race" and before["race"]["phase"] == "decided"
     assert remeasure(api, run["id"], trials=10).status_code == 201
-    for _ in range(10):
-        lease = api.lease_ok(token)
-        assert api.result(token, lease["lease_id"], 0.0).status_code == 200
+    measure(api, token, 10, value=0.0)
     after = api.run(run["id"])
     assert after["best_basis"] == "estimate" and after["best"]["genome"] == after["best_estimate"]["genome"] != before["best"]["genome"]
 
@@ -362,12 +355,12 @@ def test_re_measurements_do_not_call_for_reference_trials_the_budget_pays_for(ap
     def references() -> int:
         return api.sql("select count(*) from trials t join individuals i on i.id = t.individual_id where t.run_id = ? and i.purpose = 'reference'", run["id"])[0][0]
 
-    def measure(lease) -> None:
+    def measure_one(lease) -> None:
         api.clock.advance(60)  # a robot's trials since its last reference are counted by their end times
         assert api.result(token, lease["lease_id"], float(lease["genome"].count("1"))).status_code == 200
 
     for _ in range(6):
-        measure(api.lease_ok(token))
+        measure_one(api.lease_ok(token))
     asked = references()
     assert remeasure(api, run["id"], trials=9).status_code == 201
     verify_done = 0
@@ -375,7 +368,7 @@ def test_re_measurements_do_not_call_for_reference_trials_the_budget_pays_for(ap
         lease = api.lease_ok(token)
         purpose = api.sql("select i.purpose from trials t join individuals i on i.id = t.individual_id where t.id = ?", lease["trial_id"])[0][0]
         verify_done += purpose == "verify"
-        measure(lease)
+        measure_one(lease)
     search_since = api.sql(
         "select count(*) from trials t join individuals i on i.id = t.individual_id where t.run_id = ? and t.state = 'done' and i.purpose = 'search'", run["id"]
     )[0][0] - 6
