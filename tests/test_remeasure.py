@@ -310,6 +310,13 @@ def test_a_cancel_gives_up_the_queued_re_measurements_too(api):
 def test_a_raced_runs_reported_best_follows_re_measurements_after_the_finale(api):
     token = api.register_robot("r1")
     run = api.create_run(ga={"population_size": 6, "generations": 100}, seed=4, max_real_trials=40, noise="race")
+    while api.run(run["id"])["race"] is None:
+        measure(api, token, 1, value=1.0)
+    # During the finale its survivors are measured alike: no trials of one of them on top.
+    before = api.snapshot()
+    racing = remeasure(api, run["id"], trials=2)
+    assert racing.status_code == 409 and "racing finale" in racing.json()["detail"]
+    assert api.snapshot() == before
     drain_noisy(api, token)
     before = api.run(run["id"])
     assert before["best_basis"] == "race" and before["race"]["phase"] == "decided"

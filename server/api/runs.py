@@ -357,7 +357,7 @@ def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: Database = Dep
     or cancelled run included, whose state and end reason stay), and pool into the genome's estimate like any real trial, so the reported
     best and its mean follow them (a decided race then reports by the estimate). A run that ends by its own rules keeps the queued ones; a
     cancel gives them up, but not one on a robot. 404 no such run or individual in it, 409 no measured best yet, a calibration individual,
-    or more than 200 re-measurements waiting at once, 422 a count outside 1-100.
+    a racing finale under way, or more than 200 re-measurements waiting at once, 422 a count outside 1-100.
     """
     with db.write() as session:
         source, trials = run_service.order_remeasurements(session, run_id, order.trials, order.individual_id)
