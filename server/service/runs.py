@@ -415,10 +415,12 @@ def _add_remeasurements(session: Session, run: Run, batch: int) -> None:
 # on top of the run's max_real_trials (a finished run has no budget left to
 # take them from, and a running one should not end its search early for
 # them), they are leased even after the run ended (nothing else is ever
-# queued in a finished run: _finish cancels the queue), and they pool into
-# the genome's estimate like any other real trial, so the reported best and
-# its mean move with them.  The run's state does not change: a completed
-# run stays completed, with its end reason.
+# queued in a finished run: _finish cancels the rest of the queue), and
+# they pool into the genome's estimate like any other real trial, so the
+# reported best and its mean move with them.  A finished run's state does
+# not change: a completed run stays completed, with its end reason.  In a
+# running run they are real trials like any other (one can reach the
+# target); a cancel gives up the queued ones.
 
 
 def order_remeasurements(session: Session, run_id: int, trials: int, individual_id: int | None) -> tuple[Individual, list[Trial]]:
