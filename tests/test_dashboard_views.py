@@ -252,6 +252,11 @@ def test_the_page_s_drawing_holds_for_the_awkward_cases(live_server):
         assert browser.js(f"remainingTrials({json.dumps({**running, 'max_real_trials': 10000})}, {json.dumps(whole)})") == 4 * 6
         assert browser.js(f"remainingTrials({json.dumps({**running, 'max_real_trials': 15})}, {json.dumps(whole)})") == 5
         assert browser.js(f"remainingTrials({json.dumps({**running, 'state': 'completed'})}, {json.dumps(whole)})") is None
+        # The operator's re-measurements: not counted by the budget, and still to come, whatever the run's state.
+        asked = {"queued": 2, "leased": 1, "done": 3, "failed": 0, "cancelled": 0}
+        budgeted = {**running, "max_real_trials": 15, "real_trials": 13, "budget_used": 10, "remeasurements": asked}
+        assert browser.js(f"remainingTrials({json.dumps(budgeted)}, {json.dumps(whole)})") == 5 + 3
+        assert browser.js(f"remainingTrials({json.dumps({**budgeted, 'state': 'completed'})}, {json.dumps(whole)})") == 3
         # Every value equal (a flat curve, a single run in the comparison): a finite axis, no NaN.
         flat = [generation(g, best=-3.0) | {"min": -3.0, "mean": -3.0} for g in range(3)]
         assert "NaN" not in browser.js(f"fitnessChart({json.dumps(flat)}, {json.dumps(running)}).outerHTML")
