@@ -16,8 +16,11 @@ $(VENV)/.installed: pyproject.toml setup.py sim_fallback/maze/_plainstep.c
 demo: $(VENV)/.installed
 	$(PY) -m evohil demo $(DEMO_ARGS)
 
+# Two pytest-xdist workers, one per core of the machines we test on; PYTEST_WORKERS=0 runs in one process.
+PYTEST_WORKERS ?= 2
+
 test: $(VENV)/.installed
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 bench: $(VENV)/.installed
 	$(PY) -m pip install --quiet -e '.[test,bench]'
