@@ -231,7 +231,7 @@ def test_an_abort_is_answered_at_once_even_while_positioning_and_the_next_trial_
     heard = listen(pc, 61, 1.0)
     assert heard.result.status == TrialStatus.ABORTED and heard.result.distance_m == 0.0
     assert heard.sim_truths == [SimTruth(61, 0.0, 0.0)]  # nothing timed yet
-    assert heard.wall_s < 0.1
+    assert heard.wall_s < 0.25  # at once: positioning alone takes 0.5 s (the bound leaves room for a second test worker on 2 cores)
     start_trial(pc, 62, duration_s=0.2)  # no waiting for the aborted simulation to unwind
     assert listen(pc, 62, 3.0).result.status == TrialStatus.OK
 

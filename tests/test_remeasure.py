@@ -381,3 +381,104 @@ def test_re_measurements_do_not_call_for_reference_trials_the_budget_pays_for(ap
     )[0][0] - 6
     # One reference per 3 of the robot's budgeted trials, whatever the 9 re-measurements in between.
     assert references() - asked <= search_since // 3 + 1
+
+
+def purpose_of(api, trial_id: int) -> str:
+    return api.sql("select i.purpose from trials t join individuals i on i.id = t.individual_id where t.id = ?", trial_id)[0][0]
+
+
+def test_re_measurements_still_queued_when_a_racing_finale_starts_are_given_up(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 6, "generations": 100}, seed=4, max_real_trials=40, noise="race")
+    measure(api, token, 8, value=1.0)
+    while True:  # ask with every result, so that some are queued the moment the finale starts
+        lease = api.lease_ok(token)
+        assert remeasure(api, run["id"], trials=3).status_code == 201
+        assert api.result(token, lease["lease_id"], 1.0).status_code == 200
+        if api.run(run["id"])["race"] is not None:
+            break
+        api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator)
+    assert api.run(run["id"])["remeasurements"]["queued"] == 0
+    events = api.client.get(f"/api/v1/runs/{run['id']}/events?order=newest&limit=50", headers=api.operator).json()
+    assert any(e["event"] == "remeasure-given-up" and e["detail"]["trials"] == 3 for e in events)
+    while (response := api.lease(token)).status_code == 200:
+        lease = response.json()
+        assert purpose_of(api, lease["trial_id"]) != "verify"  # none is measured while the finale runs
+        assert api.result(token, lease["lease_id"], 1.0).status_code == 200
+    assert api.run(run["id"])["race"]["phase"] == "decided"
+
+
+def test_a_raced_run_that_reports_single_trials_reports_by_the_estimate_once_re_measured(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 6, "generations": 100}, seed=4, max_real_trials=40, noise={"report": "single-trial", "race_fraction": 0.3})
+    drain_noisy(api, token)
+    assert api.run(run["id"])["best_basis"] == "race"
+    assert remeasure(api, run["id"], trials=1).status_code == 201
+    measure(api, token, 1, value=0.0)
+    after = api.run(run["id"])
+    assert after["best_basis"] == "estimate" and after["best"]["genome"] == after["best_estimate"]["genome"]
+
+
+def test_a_predicted_individual_re_measured_to_the_top_is_named_by_its_own_id(api):
+    token = api.register_robot("r1")
+    surrogate = {"enabled": True, "real_per_generation": 2, "full_real_every": 3, "warmup_samples": 6}
+    run = api.create_run(ga={"population_size": 6, "generations": 3}, seed=2, surrogate=surrogate)
+    drain(api, token)
+    unmeasured = [
+        (i, g) for i, g in api.sql("select id, genome from individuals where run_id = ? and fitness_source = 'predicted' order by id", run["id"])
+        if not api.sql("select count(*) from trials t join individuals i on i.id = t.individual_id where i.run_id = ? and i.genome = ? and t.state = 'done'", run["id"], g)[0][0]
+    ]
+    predicted_id, genome = unmeasured[0]
+    assert remeasure(api, run["id"], trials=1, individual_id=predicted_id).status_code == 201
+    measure(api, token, 1, value=1000.0)  # the best single trial of the run by far
+    best = api.run(run["id"])["best"]
+    first = api.sql("select min(id) from individuals where run_id = ? and genome = ? and purpose = 'search'", run["id"], genome)[0][0]
+    assert best["genome"] == genome and best["individual_id"] == first and best["fitness"] == 1000.0
+
+
+def test_a_re_measurement_whose_robot_reported_a_failure_can_be_withdrawn(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
+    drain(api, token)
+    assert remeasure(api, run["id"], trials=1).status_code == 201
+    lease = api.lease_ok(token)
+    assert api.failure(token, lease["lease_id"], "battery low").status_code == 200
+    assert api.run(run["id"])["remeasurements"]["queued"] == 1  # back in the queue for its second attempt
+    assert api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator).json()["withdrawn"] == 1
+    assert api.lease(token).status_code == 204
+
+
+def test_a_cancelled_runs_re_measurement_whose_lease_expires_is_given_up_not_queued_again(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 3}, seed=3)
+    measure(api, token, 4)
+    assert remeasure(api, run["id"], trials=1).status_code == 201  # queued behind the second generation
+    measure(api, token, 4)
+    on_robot = api.lease_ok(token)
+    assert purpose_of(api, on_robot["trial_id"]) == "verify"
+    assert api.client.post(f"/api/v1/runs/{run['id']}/cancel", headers=api.operator).status_code == 200
+    assert api.heartbeat(token, on_robot["lease_id"]).json()["abort"] is False
+    api.clock.advance(3600)
+    assert api.reap() == 1
+    assert api.run(run["id"])["remeasurements"] == {"queued": 0, "leased": 0, "done": 0, "failed": 0, "cancelled": 1}
+    assert [r[3] for r in verify_rows(api, run["id"])] == ["given_up"]
+    assert api.lease(token).status_code == 204
+
+
+def test_a_robots_first_result_being_a_re_measurement_calls_for_no_reference(api):
+    from test_noise_calibration import HAND_DESIGNED_GENOME
+
+    first, second = api.register_robot("r1"), api.register_robot("r2")
+    noise = {"reference_genome": HAND_DESIGNED_GENOME, "calibrate_every": 3}
+    run = api.create_run(ga={"population_size": 4, "generations": 100}, seed=2, max_real_trials=60, noise=noise)
+    measure(api, first, 1)
+    measure(api, first, 1)  # its reference, pinned to it and leased first
+    assert remeasure(api, run["id"], trials=1).status_code == 201
+    while True:
+        lease = api.lease_ok(second)
+        if purpose_of(api, lease["trial_id"]) == "verify":
+            break
+        api.failure(second, lease["lease_id"], "not this one")  # back in the queue, for the other robot
+    assert api.result(second, lease["lease_id"], 2.0).status_code == 200
+    pinned = api.sql("select count(*) from trials t join robots r on r.id = t.pinned_robot_id where t.run_id = ? and r.name = 'r2'", run["id"])[0][0]
+    assert pinned == 0

@@ -338,7 +338,8 @@ def resume(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
 
 @router.post("/{run_id}/cancel", response_model=schemas.RunView, summary="Cancel: queued trials are dropped, running ones told to abort", responses=A_CHANGE)
 def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
-    """Operator token only. The run ends as cancelled; a robot running one of its trials gets abort at its next heartbeat. 404 no such run, 409
+    """Operator token only. The run ends as cancelled; a robot running one of its trials gets abort at its next heartbeat, except for a
+    re-measurement the operator asked for (POST …/remeasure), which finishes and counts; the queued ones are given up. 404 no such run, 409
     a run that is already finished (cancelled included).
     """
     return _transition(run_id, db, run_service.cancel_run)
@@ -379,8 +380,9 @@ def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: Database = Dep
     responses=ON_A_RUN,
 )
 def withdraw_remeasurements(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RemeasureWithdrawal:
-    """Operator token only. Cancels the re-measurements asked with POST …/remeasure that no robot has leased yet; one on a robot finishes and
-    counts, and so may one whose lease expired (its robot's late result still counts). Withdrawing none is not an error. 404 no such run.
+    """Operator token only. Cancels the re-measurements asked with POST …/remeasure that wait in the queue; one on a robot finishes and
+    counts, and one whose last lease expired stays queued (its robot's late result may still come and count). Withdrawing none is not an
+    error. 404 no such run.
     """
     with db.write() as session:
         withdrawn = run_service.withdraw_remeasurements(session, run_id)

@@ -109,38 +109,64 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
     single_key = luckiest.genome
     estimate_key = reported_order(estimates, run.direction)[0].key
     settings = noise_settings(run)
-    winner = (run.noise_state or {}).get("race", {}).get("winner")
-    if winner is not None and winner in estimates and not _remeasured_by_operator(session, run.id):
+    race = (run.noise_state or {}).get("race", {})
+    winner = race.get("winner")
+    if winner is not None and winner in estimates and _remeasured_by_operator(session, run.id, after_trial_id=race.get("last_trial_id")):
+        basis, reported_key = "estimate", estimate_key  # what the operator's re-measurements showed, pooled, overrules the verdict
+    elif winner is not None and winner in estimates:
         basis, reported_key = "race", winner
     elif settings.report == "estimate":
         basis, reported_key = "estimate", estimate_key
     else:
         basis, reported_key = "single-trial", single_key
-    carriers = _measured_by(session, run.id, {single_key, estimate_key, reported_key})
+    keys = {single_key, estimate_key, reported_key}
+    carriers = _measured_by(session, run.id, keys)
+    searched = _first_search_individuals(session, run.id, keys)
 
-    # The single-trial report names the individual whose trial it was, unless that is a re-measurement the
-    # run service or the operator added (of the last generation, whatever the genome's age): then, as the
-    # other reports do, the genome's first individual.
-    luckiest_shown = luckiest if luckiest.purpose == IndividualPurpose.SEARCH else carriers[single_key][0][0]
+    def shown(key: str) -> Individual:
+        # A genome is named by the first of the optimizer's individuals that measured it, else the first
+        # that carried it (a predicted one), and only else by a trial the run service or the operator
+        # added, whose generation is the one it was asked in, whatever the genome's age.
+        measured = [individual for individual, _fitness in carriers[key]]
+        return next((i for i in measured if i.purpose == IndividualPurpose.SEARCH), None) or searched.get(key) or measured[0]
+
+    # The single-trial report names the individual whose trial it was, if it is the optimizer's own.
+    luckiest_shown = luckiest if luckiest.purpose == IndividualPurpose.SEARCH else shown(single_key)
 
     def make(key: str) -> ReportedBest:
         best_trial = max(measurements[key], key=lambda v: sign * v)
-        individual = luckiest_shown if key == single_key and basis == "single-trial" else carriers[key][0][0]
+        individual = luckiest_shown if key == single_key and basis == "single-trial" else shown(key)
         return ReportedBest(estimates[key], best_trial, individual)
 
     single = ReportedBest(estimates[single_key], max(measurements[single_key], key=lambda v: sign * v), luckiest_shown)
     return basis, make(reported_key), single, make(estimate_key)
 
 
-def _remeasured_by_operator(session: Session, run_id: int) -> bool:
-    """Whether the operator's re-measurements (POST .../remeasure) have measured anything: a decided race then reports by the estimate,
-    which pools them; the finale's verdict alone would ignore what they showed."""
-    return session.scalar(
+def _remeasured_by_operator(session: Session, run_id: int, after_trial_id: int | None) -> bool:
+    """Whether the operator's re-measurements (POST .../remeasure) have measured anything since the race was decided (its last trial's id;
+    None for a race decided before that was kept): the run then reports by the estimate, which pools them, as the finale's verdict alone
+    would not.  Those measured before the finale were pooled in its ranking already."""
+    query = (
         select(Trial.id)
         .join(Individual, Individual.id == Trial.individual_id)
         .where(Trial.run_id == run_id, Trial.state == TrialState.DONE, Individual.purpose == IndividualPurpose.VERIFY)
-        .limit(1)
-    ) is not None
+    )
+    if after_trial_id is not None:
+        query = query.where(Trial.id > after_trial_id)
+    return session.scalar(query.limit(1)) is not None
+
+
+def _first_search_individuals(session: Session, run_id: int, keys: set[str]) -> dict[str, Individual]:
+    """Genome key -> the first of the optimizer's individuals that carried it, measured or not."""
+    rows = session.scalars(
+        select(Individual)
+        .where(Individual.run_id == run_id, Individual.genome.in_(keys), Individual.purpose == IndividualPurpose.SEARCH)
+        .order_by(Individual.id)
+    ).all()
+    first: dict[str, Individual] = {}
+    for individual in rows:
+        first.setdefault(individual.genome, individual)
+    return first
 
 
 def _measured_by(session: Session, run_id: int, keys: set[str]) -> dict[str, list[tuple[Individual, float]]]:

@@ -382,7 +382,7 @@ def record_result(session: Session, robot: RobotIdentity, lease_id: int, result:
         # shown (and counts for the run's best), but never told a second time.
         run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
         return RecordedResult(lease, trial, late)
-    run_service.calibrate_robot(session, run, robot)
+    run_service.calibrate_robot(session, run, robot, after=individual.purpose)
     if run_service.sampling_settings(run).enabled and individual.purpose == IndividualPurpose.SEARCH:  # only the sampling plan makes twins
         run_service.settle_twins(session, individual, late=bool(fresh_copies) or trial_was_failed)
     run_service.advance(session, run)
@@ -579,9 +579,13 @@ def _release(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None
         trial.finished_at = now
         run_service.record_event(session, run, "trial-failed", {"attempts": trial.attempt}, trial=trial)
         run_service.handle_failed_trial(session, run, trial)
-    elif run.state.is_finished() and session.get(Individual, trial.individual_id).purpose != IndividualPurpose.VERIFY:
+    elif run.state.is_finished() and (run.state == RunState.CANCELLED or session.get(Individual, trial.individual_id).purpose != IndividualPurpose.VERIFY):
+        # A finished run's own trials end here; the operator's re-measurements go on, unless the run was cancelled.
         trial.state = trial.state.check_transition(TrialState.CANCELLED)
         trial.finished_at = now
+        individual = session.get(Individual, trial.individual_id)
+        if individual.purpose == IndividualPurpose.VERIFY:
+            individual.status = IndividualStatus.GIVEN_UP
     else:
         trial.state = trial.state.check_transition(TrialState.QUEUED)
         run_service.record_event(session, run, "requeued", {"next_attempt": trial.attempt + 1}, trial=trial)

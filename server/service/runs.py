@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import case, func, insert, or_, select, update
+from sqlalchemy import case, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
@@ -41,8 +41,8 @@ from server.evolution.registry import optimizer_class
 from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
 from server.service.errors import Conflict, InvalidInput, NotFound
 from server.service.estimates import noise_settings, real_measurements, reported_bests, run_estimates, trial_values
-from server.store.models import Individual, Robot, Run, RunRobot, Trial, TrialEvent, utcnow
-from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, RobotClass, RunState, TrialState
+from server.store.models import Individual, Lease, Robot, Run, RunRobot, Trial, TrialEvent, utcnow
+from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RobotClass, RunState, TrialState
 
 OPTIMIZER_CACHE_KEY = "optimizer_cache"
 log = logging.getLogger("evohil.runs")
@@ -456,23 +456,25 @@ def order_remeasurements(session: Session, run_id: int, trials: int, individual_
 
 
 def withdraw_remeasurements(session: Session, run_id: int) -> int:
-    """Cancel the operator's re-measurements that no robot has taken yet; those on a robot finish and count.  Returns how many were withdrawn.
+    """Cancel the operator's re-measurements waiting in the queue; those on a robot finish and count.  Returns how many were withdrawn.
 
-    A queued one that a robot held before (its lease expired) stays: that
-    robot's late result may still come, and would be refused for a cancelled trial.
+    One whose last lease expired stays: that robot's late result may still
+    come, and would be refused for a cancelled trial.  (One whose robot
+    reported a failure has nothing more to come, and is withdrawn.)
     """
     run = get_run(session, run_id, for_update=True)
-    withdrawn = _give_up_queued_remeasurements(session, run, never_leased=True)
+    withdrawn = _give_up_queued_remeasurements(session, run, keep_awaiting_late_results=True)
     if withdrawn:
         record_event(session, run, "remeasure-withdrawn", {"trials": withdrawn})
         advance(session, run)  # a running run's batch of them is settled now
     return withdrawn
 
 
-def _give_up_queued_remeasurements(session: Session, run: Run, never_leased: bool = False) -> int:
+def _give_up_queued_remeasurements(session: Session, run: Run, keep_awaiting_late_results: bool = False) -> int:
     where = [Trial.run_id == run.id, Trial.state == TrialState.QUEUED, Individual.purpose == IndividualPurpose.VERIFY]
-    if never_leased:
-        where.append(Trial.attempt == 0)
+    if keep_awaiting_late_results:
+        expired = exists().where(Lease.trial_id == Trial.id, Lease.attempt == Trial.attempt, Lease.state == LeaseState.EXPIRED)
+        where.append(~expired)
     queued = session.scalars(select(Trial).join(Individual, Individual.id == Trial.individual_id).where(*where).with_for_update(of=Trial)).all()
     now = utcnow()
     for trial in queued:
@@ -493,7 +495,7 @@ def remeasurement_counts(session: Session, run_id: int) -> schemas.TrialCounts:
     return schemas.TrialCounts(**{state.value: n for state, n in rows})
 
 
-def calibrate_robot(session: Session, run: Run, robot: Robot) -> None:
+def calibrate_robot(session: Session, run: Run, robot: Robot, after: IndividualPurpose = IndividualPurpose.SEARCH) -> None:
     """After a robot's result: queue it a reference trial when its last one is calibrate_every trials ago (or it has none).
 
     The reference trial is pinned to the robot and leased before anything
@@ -503,6 +505,8 @@ def calibrate_robot(session: Session, run: Run, robot: Robot) -> None:
     """
     settings = noise_settings(run)
     if not settings.calibrates or run.state.is_finished() or _race(run) is not None:
+        return
+    if after == IndividualPurpose.VERIFY:  # the operator's re-measurement: the reference it would call for is the budget's
         return
     budget = search_budget(run)
     if budget is not None and committed_trials(session, run) + 1 > budget:
@@ -558,6 +562,9 @@ def _start_race(session: Session, run: Run, why: str) -> None:
         return
     survivors = [e.key for e in ranked[: schedule[0].survivors]]
     _cancel_queued_trials(session, run, purpose=IndividualPurpose.SEARCH)  # a steady-state search may have offspring queued
+    # Re-measurements asked before the finale would be leased during it, ahead of its rounds, and tip them.
+    if given_up := _give_up_queued_remeasurements(session, run):
+        record_event(session, run, "remeasure-given-up", {"trials": given_up, "why": "the racing finale measures its survivors alike"})
     run.noise_state = {
         **(run.noise_state or {}),
         "race": {
@@ -592,7 +599,14 @@ def _race_step(session: Session, run: Run) -> None:
         _enqueue_race_round(session, run)
         return
     winner = estimates[ranked[0]]
-    race.update(phase="decided", round=len(race["schedule"]) - 1, survivors=ranked[:1], winner=winner.key)
+    race.update(
+        phase="decided",
+        round=len(race["schedule"]) - 1,
+        survivors=ranked[:1],
+        winner=winner.key,
+        # Re-measurements measured after this trial overrule the verdict (estimates.reported_bests).
+        last_trial_id=session.scalar(select(func.max(Trial.id)).where(Trial.run_id == run.id)),
+    )
     run.noise_state = {**run.noise_state, "race": race}
     record_event(session, run, "race-decided", {"estimate": winner.estimate, "trials": winner.trials, "mean": winner.mean})
     _finish(
@@ -952,7 +966,8 @@ def _finish(session: Session, run: Run, state: RunState, reason: str) -> None:
     run.end_reason = reason
     run.finished_at = utcnow()
     if state == RunState.CANCELLED:  # the operator stops everything of the run's that waits, what they asked included
-        _give_up_queued_remeasurements(session, run)
+        if given_up := _give_up_queued_remeasurements(session, run):
+            record_event(session, run, "remeasure-given-up", {"trials": given_up, "why": "the run was cancelled"})
         _cancel_queued_trials(session, run)
     else:  # a run that ends by its own rules keeps the re-measurements its operator asked for: they are why it is watched
         _cancel_queued_trials(session, run, but_purpose=IndividualPurpose.VERIFY)
@@ -993,7 +1008,7 @@ def resume_run(session: Session, run_id: int) -> Run:
 
 
 def cancel_run(session: Session, run_id: int) -> Run:
-    """Queued trials are cancelled; trials on a robot right now are told to abort at their next heartbeat."""
+    """Queued trials are cancelled; trials on a robot right now are told to abort at their next heartbeat (the operator's re-measurements are not)."""
     run = get_run(session, run_id, for_update=True)
     if not run.state.can_become(RunState.CANCELLED):
         raise Conflict(f"run {run_id} is {run.state.value} and cannot be cancelled")
