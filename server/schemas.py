@@ -552,6 +552,9 @@ class TrialRecord(BaseModel):
     individual_id: int
     generation: int
     index: int
+    purpose: Literal["search", "remeasure", "race", "reference", "verify"] = Field(
+        "search", description="why the trial exists, as IndividualView.purpose says: verify is a re-measurement the operator asked for"
+    )
     attempt: int
     outcome: Literal["active", "completed", "failed", "expired"] = Field(description="completed: a result; failed: the robot reported a failure; expired: it went silent")
     fitness: float | None = Field(description="the measured fitness, on the attempt that produced it")

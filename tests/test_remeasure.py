@@ -482,3 +482,17 @@ def test_a_robots_first_result_being_a_re_measurement_calls_for_no_reference(api
     assert api.result(second, lease["lease_id"], 2.0).status_code == 200
     pinned = api.sql("select count(*) from trials t join robots r on r.id = t.pinned_robot_id where t.run_id = ? and r.name = 'r2'", run["id"])[0][0]
     assert pinned == 0
+
+
+def test_the_trials_listing_and_its_export_say_which_attempts_were_re_measurements(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
+    drain(api, token)
+    assert remeasure(api, run["id"], trials=2).status_code == 201
+    drain(api, token)
+    listed = api.client.get(f"/api/v1/runs/{run['id']}/trials", headers=api.operator).json()
+    assert [r["purpose"] for r in listed] == ["search"] * 4 + ["verify"] * 2
+    csv_text = api.client.get(f"/api/v1/runs/{run['id']}/export/trials?format=csv", headers=api.operator).text
+    header, *rows = csv_text.strip().splitlines()
+    column = header.split(",").index("purpose")
+    assert [row.split(",")[column] for row in rows] == ["search"] * 4 + ["verify"] * 2

@@ -467,6 +467,7 @@ def trial_records(
             individual_id=individual.id,
             generation=individual.generation,
             index=individual.index_in_generation,
+            purpose=individual.purpose.value,
             attempt=lease.attempt,
             outcome=lease.state.value,
             fitness=trial.fitness if lease.state == LeaseState.COMPLETED else None,
