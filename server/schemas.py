@@ -213,6 +213,10 @@ def parse_run_config(body: dict[str, Any]) -> RunConfigBase:
 # ---- runs ---------------------------------------------------------------------------
 
 
+# Why an individual, and so its trials, exists (server.store.states.IndividualPurpose's values).
+PurposeName = Literal["search", "remeasure", "race", "reference", "verify"]
+
+
 class TrialCounts(BaseModel):
     queued: int = 0
     leased: int = 0
@@ -368,7 +372,7 @@ class IndividualView(BaseModel):
     predicted_error: float | None = Field(None, description="the surrogate's ê where the fitness is predicted")
     real_trials: int = Field(description="real measurements behind the fitness (reused ones included)")
     told: bool = Field(description="its fitness (or 'given up') has been told to the optimizer")
-    purpose: Literal["search", "remeasure", "race", "reference", "verify"] = Field(
+    purpose: PurposeName = Field(
         "search", description="search: asked by the optimizer; remeasure, race and reference: trials the run service added (re-measurement, racing finale, calibration); verify: a re-measurement the operator asked for (POST /api/v1/runs/{run_id}/remeasure)"
     )
     measured_by: list[Measurement] = Field(
@@ -552,7 +556,7 @@ class TrialRecord(BaseModel):
     individual_id: int
     generation: int
     index: int
-    purpose: Literal["search", "remeasure", "race", "reference", "verify"] = Field(
+    purpose: PurposeName = Field(
         "search", description="why the trial exists, as IndividualView.purpose says: verify is a re-measurement the operator asked for"
     )
     attempt: int

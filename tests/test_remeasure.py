@@ -20,6 +20,17 @@ def remeasure(api, run_id: int, **body):
     return api.client.post(f"/api/v1/runs/{run_id}/remeasure", json=body, headers=api.operator)
 
 
+def withdraw(api, run_id: int):
+    return api.client.delete(f"/api/v1/runs/{run_id}/remeasure", headers=api.operator)
+
+
+def finished_run(api, token: str) -> dict:
+    """A run of one generation of 4, measured by the robot and completed."""
+    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
+    drain(api, token)
+    return run
+
+
 def measure(api, token: str, trials: int, value: float | None = None) -> None:
     """The robot takes the next ``trials`` trials and measures each (its genome's ones, or ``value``)."""
     for _ in range(trials):
@@ -145,8 +156,7 @@ def test_a_cancelled_run_can_still_be_re_measured_and_only_its_own_trials_are_ab
 
 def test_a_re_measurement_whose_lease_expires_after_the_run_ended_goes_back_to_the_queue(api):
     token, other = api.register_robot("r1"), api.register_robot("r2")
-    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
-    drain(api, token)
+    run = finished_run(api, token)
     assert api.run(run["id"])["state"] == "completed"
     assert remeasure(api, run["id"], trials=1).status_code == 201
     silent = api.lease_ok(token)
@@ -160,8 +170,7 @@ def test_a_re_measurement_whose_lease_expires_after_the_run_ended_goes_back_to_t
 
 def test_a_named_individual_is_re_measured(api):
     token = api.register_robot("r1")
-    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
-    drain(api, token)
+    run = finished_run(api, token)
     individuals = api.client.get(f"/api/v1/runs/{run['id']}/generations/0/individuals", headers=api.operator).json()
     worst = min(individuals, key=lambda i: i["fitness"])
     order = remeasure(api, run["id"], trials=2, individual_id=worst["id"]).json()
@@ -173,16 +182,15 @@ def test_a_named_individual_is_re_measured(api):
 
 def test_withdrawing_cancels_the_queued_ones_and_lets_the_leased_one_finish(api):
     token = api.register_robot("r1")
-    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
-    drain(api, token)
+    run = finished_run(api, token)
     assert remeasure(api, run["id"], trials=3).status_code == 201
     on_robot = api.lease_ok(token)
-    response = api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator)
+    response = withdraw(api, run["id"])
     assert response.status_code == 200, response.text
     assert response.json()["withdrawn"] == 2 and response.json()["remeasurements"] == {"queued": 0, "leased": 1, "done": 0, "failed": 0, "cancelled": 2}
     assert api.lease(token).status_code == 204
     assert api.result(token, on_robot["lease_id"], 2.0).status_code == 200
-    again = api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator)
+    again = withdraw(api, run["id"])
     assert again.status_code == 200 and again.json()["withdrawn"] == 0
     assert [r[3] for r in verify_rows(api, run["id"])] == ["evaluated", "given_up", "given_up"]
 
@@ -193,7 +201,7 @@ def test_a_running_runs_withdrawn_re_measurements_do_not_hold_it_up(api):
     lease = api.lease_ok(token)
     assert api.result(token, lease["lease_id"], 3.0).status_code == 200
     assert remeasure(api, run["id"], trials=2).status_code == 201
-    assert api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator).json()["withdrawn"] == 2
+    assert withdraw(api, run["id"]).json()["withdrawn"] == 2
     assert drain(api, token) == 11
     assert api.run(run["id"])["state"] == "completed"
 
@@ -229,8 +237,7 @@ def test_bad_orders_are_refused_and_change_nothing(api):
 
 def test_no_more_than_200_re_measurements_wait_at_once(api):
     token = api.register_robot("r1")
-    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
-    drain(api, token)
+    run = finished_run(api, token)
     assert remeasure(api, run["id"], trials=100).status_code == 201
     assert remeasure(api, run["id"], trials=100).status_code == 201
     refused = remeasure(api, run["id"], trials=1)
@@ -341,13 +348,12 @@ def test_a_lucky_re_measurement_names_the_genomes_own_individual_not_the_re_meas
 
 def test_withdrawing_keeps_a_re_measurement_whose_robot_may_still_post_it(api):
     token = api.register_robot("r1")
-    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
-    drain(api, token)
+    run = finished_run(api, token)
     assert remeasure(api, run["id"], trials=1).status_code == 201
     lease = api.lease_ok(token)
     api.clock.advance(3600)
     assert api.reap() == 1  # back in the queue, for a second attempt
-    assert api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator).json()["withdrawn"] == 0
+    assert withdraw(api, run["id"]).json()["withdrawn"] == 0
     late = api.result(token, lease["lease_id"], 2.0)
     assert late.status_code == 200 and late.json()["late"] is True
 
@@ -397,7 +403,7 @@ def test_re_measurements_still_queued_when_a_racing_finale_starts_are_given_up(a
         assert api.result(token, lease["lease_id"], 1.0).status_code == 200
         if api.run(run["id"])["race"] is not None:
             break
-        api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator)
+        withdraw(api, run["id"])
     assert api.run(run["id"])["remeasurements"]["queued"] == 0
     events = api.client.get(f"/api/v1/runs/{run['id']}/events?order=newest&limit=50", headers=api.operator).json()
     assert any(e["event"] == "remeasure-given-up" and e["detail"]["trials"] == 3 for e in events)
@@ -438,13 +444,12 @@ def test_a_predicted_individual_re_measured_to_the_top_is_named_by_its_own_id(ap
 
 def test_a_re_measurement_whose_robot_reported_a_failure_can_be_withdrawn(api):
     token = api.register_robot("r1")
-    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
-    drain(api, token)
+    run = finished_run(api, token)
     assert remeasure(api, run["id"], trials=1).status_code == 201
     lease = api.lease_ok(token)
     assert api.failure(token, lease["lease_id"], "battery low").status_code == 200
     assert api.run(run["id"])["remeasurements"]["queued"] == 1  # back in the queue for its second attempt
-    assert api.client.delete(f"/api/v1/runs/{run['id']}/remeasure", headers=api.operator).json()["withdrawn"] == 1
+    assert withdraw(api, run["id"]).json()["withdrawn"] == 1
     assert api.lease(token).status_code == 204
 
 
@@ -486,8 +491,7 @@ def test_a_robots_first_result_being_a_re_measurement_calls_for_no_reference(api
 
 def test_the_trials_listing_and_its_export_say_which_attempts_were_re_measurements(api):
     token = api.register_robot("r1")
-    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
-    drain(api, token)
+    run = finished_run(api, token)
     assert remeasure(api, run["id"], trials=2).status_code == 201
     drain(api, token)
     listed = api.client.get(f"/api/v1/runs/{run['id']}/trials", headers=api.operator).json()

@@ -148,7 +148,7 @@ def post_failure(
     clock=Depends(get_clock),
 ) -> schemas.FailureAck:
     """A robot's own token, on its own lease only (403 for another robot's). The trial goes back to the queue for another attempt, is failed
-    once it has used up its attempts, or is cancelled if its run has ended (an operator's re-measurement goes back to the queue even then). Reporting the same reason again answers the same; 409 a lease
+    once it has used up its attempts, or is cancelled if its run has ended (an operator's re-measurement goes back to the queue even then, unless the run was cancelled). Reporting the same reason again answers the same; 409 a lease
     that expired, has a result, or was reported failed with another reason. 404 no such lease.
     """
     with db.write() as session:

@@ -121,14 +121,14 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
         basis, reported_key = "single-trial", single_key
     keys = {single_key, estimate_key, reported_key}
     carriers = _measured_by(session, run.id, keys)
-    searched = _first_search_individuals(session, run.id, keys)
 
     def shown(key: str) -> Individual:
         # A genome is named by the first of the optimizer's individuals that measured it, else the first
         # that carried it (a predicted one), and only else by a trial the run service or the operator
         # added, whose generation is the one it was asked in, whatever the genome's age.
         measured = [individual for individual, _fitness in carriers[key]]
-        return next((i for i in measured if i.purpose == IndividualPurpose.SEARCH), None) or searched.get(key) or measured[0]
+        searched = next((i for i in measured if i.purpose == IndividualPurpose.SEARCH), None)
+        return searched or _first_search_individual(session, run.id, key) or measured[0]  # the query only in that rare case
 
     # The single-trial report names the individual whose trial it was, if it is the optimizer's own.
     luckiest_shown = luckiest if luckiest.purpose == IndividualPurpose.SEARCH else shown(single_key)
@@ -156,17 +156,14 @@ def _remeasured_by_operator(session: Session, run_id: int, after_trial_id: int |
     return session.scalar(query.limit(1)) is not None
 
 
-def _first_search_individuals(session: Session, run_id: int, keys: set[str]) -> dict[str, Individual]:
-    """Genome key -> the first of the optimizer's individuals that carried it, measured or not."""
-    rows = session.scalars(
+def _first_search_individual(session: Session, run_id: int, key: str) -> Individual | None:
+    """The first of the optimizer's individuals that carried the genome, measured or not."""
+    return session.scalars(
         select(Individual)
-        .where(Individual.run_id == run_id, Individual.genome.in_(keys), Individual.purpose == IndividualPurpose.SEARCH)
+        .where(Individual.run_id == run_id, Individual.genome == key, Individual.purpose == IndividualPurpose.SEARCH)
         .order_by(Individual.id)
-    ).all()
-    first: dict[str, Individual] = {}
-    for individual in rows:
-        first.setdefault(individual.genome, individual)
-    return first
+        .limit(1)
+    ).first()
 
 
 def _measured_by(session: Session, run_id: int, keys: set[str]) -> dict[str, list[tuple[Individual, float]]]:

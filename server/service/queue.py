@@ -571,6 +571,11 @@ def _expire(session: Session, lease: Lease, now: dt.datetime) -> bool:
     return True
 
 
+def _outlives_its_run(session: Session, run: Run, trial: Trial) -> bool:
+    """A finished run's own trials end with it; the operator's re-measurements go on, unless the run was cancelled."""
+    return run.state != RunState.CANCELLED and session.get(Individual, trial.individual_id).purpose == IndividualPurpose.VERIFY
+
+
 def _release(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None:
     """The trial's current lease ended without a result: back to the queue, or failed."""
     trial.lease_deadline = None
@@ -579,12 +584,11 @@ def _release(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None
         trial.finished_at = now
         run_service.record_event(session, run, "trial-failed", {"attempts": trial.attempt}, trial=trial)
         run_service.handle_failed_trial(session, run, trial)
-    elif run.state.is_finished() and (run.state == RunState.CANCELLED or session.get(Individual, trial.individual_id).purpose != IndividualPurpose.VERIFY):
-        # A finished run's own trials end here; the operator's re-measurements go on, unless the run was cancelled.
+    elif run.state.is_finished() and not _outlives_its_run(session, run, trial):
         trial.state = trial.state.check_transition(TrialState.CANCELLED)
         trial.finished_at = now
         individual = session.get(Individual, trial.individual_id)
-        if individual.purpose == IndividualPurpose.VERIFY:
+        if individual.purpose == IndividualPurpose.VERIFY:  # a cancelled run's: nothing will measure it now
             individual.status = IndividualStatus.GIVEN_UP
     else:
         trial.state = trial.state.check_transition(TrialState.QUEUED)
