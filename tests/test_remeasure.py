@@ -198,8 +198,7 @@ def test_withdrawing_cancels_the_queued_ones_and_lets_the_leased_one_finish(api)
 def test_a_running_runs_withdrawn_re_measurements_do_not_hold_it_up(api):
     token = api.register_robot("r1")
     run = api.create_run(ga={"population_size": 4, "generations": 3}, seed=2)
-    lease = api.lease_ok(token)
-    assert api.result(token, lease["lease_id"], 3.0).status_code == 200
+    measure(api, token, 1, value=3.0)
     assert remeasure(api, run["id"], trials=2).status_code == 201
     assert withdraw(api, run["id"]).json()["withdrawn"] == 2
     assert drain(api, token) == 11
@@ -305,8 +304,7 @@ def test_a_paused_run_whose_last_trial_ends_it_keeps_its_re_measurements(api):
 def test_a_cancel_gives_up_the_queued_re_measurements_too(api):
     token = api.register_robot("r1")
     run = api.create_run(ga={"population_size": 4, "generations": 2}, seed=2)
-    lease = api.lease_ok(token)
-    assert api.result(token, lease["lease_id"], 2.0).status_code == 200
+    measure(api, token, 1, value=2.0)
     assert remeasure(api, run["id"], trials=2).status_code == 201
     assert api.client.post(f"/api/v1/runs/{run['id']}/cancel", headers=api.operator).status_code == 200
     assert api.run(run["id"])["remeasurements"]["cancelled"] == 2
