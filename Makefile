@@ -4,7 +4,7 @@ PYTHON ?= python3
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: demo test bench clean
+.PHONY: demo lint test bench clean
 
 # setup.py builds the maze simulator's C loop: editing it must reinstall.
 $(VENV)/.installed: pyproject.toml setup.py sim_fallback/maze/_plainstep.c
@@ -15,6 +15,10 @@ $(VENV)/.installed: pyproject.toml setup.py sim_fallback/maze/_plainstep.c
 
 demo: $(VENV)/.installed
 	$(PY) -m evohil demo $(DEMO_ARGS)
+
+# ruff with the rules of pyproject.toml's [tool.ruff]
+lint: $(VENV)/.installed
+	$(PY) -m ruff check .
 
 # Two pytest-xdist workers, one per core of the machines we test on; PYTEST_WORKERS=0 runs in one process.
 PYTEST_WORKERS ?= 2

@@ -92,7 +92,7 @@ class RobotBackend(abc.ABC):
     #: before the trial (a trial asking for it from a backend that cannot is failed)
     can_random_walk: ClassVar[bool] = False
 
-    def check_local(self) -> None:
+    def check_local(self) -> None:  # noqa: B027 - a hook: only a backend with local needs (a serial device) overrides it
         """Check what this PC needs without talking to the robot (a serial device that exists); raise if it is missing.
 
         The daemon calls it before it claims the robot on the server, so a local
@@ -112,7 +112,7 @@ class RobotBackend(abc.ABC):
         """What runs on the robot, as the backend knows it once connected (the RCX's bridge); stored with every trial."""
         return None
 
-    def close(self) -> None:
+    def close(self) -> None:  # noqa: B027 - a hook: a simulator has no link to release
         """Release the link.  Safe to call more than once."""
 
     def __enter__(self) -> "RobotBackend":

@@ -302,7 +302,7 @@ def test_the_compiled_stepper_refuses_wrong_tables_and_never_reads_outside_the_g
     for what, (index, value) in bad_tables.items():
         wrong = array("i", ints)
         wrong[index] = value
-        with pytest.raises(ValueError, match="offsets|sensor state|drive code"):
+        with pytest.raises(ValueError, match=what):
             sim._plainstep.run(cells, points, wrong, reals, state, 10)
     for index, value in ((12, 5e7), (10, 5e7), (8, -1.0), (12, math.nan)):
         wrong_state = array("d", state)

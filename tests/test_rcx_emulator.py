@@ -284,6 +284,15 @@ def test_a_repeated_opcode_byte_is_acknowledged_but_not_executed(open_field):
     assert brick.variables[1] == 9
 
 
+def test_every_direct_command_the_reader_accepts_is_answered(open_field):
+    emulator = RcxEmulator.for_maze(0, world=open_field, echo=False)
+    for command, length in p.DATA_LENGTH.items():
+        # All-zero arguments are valid for each (variable 0, task 0, an empty block ...).
+        data = bytes(length + (1 if command == p.TRANSFER else 0))
+        reply = emulator.receive(p.frame(command, data))
+        assert reply[len(p.HEADER) : len(p.HEADER) + 2] == bytes((p.reply_opcode(command), command)), hex(command)
+
+
 def test_a_broken_complement_or_checksum_gets_no_reply(open_field):
     emulator = RcxEmulator.for_maze(0, world=open_field, echo=False)
     good = bytearray(p.frame(0x14, bytes((1, 2, 5, 0))))

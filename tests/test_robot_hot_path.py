@@ -196,21 +196,20 @@ def test_only_the_heartbeat_commits_without_waiting_for_the_disk(api):
     listener = lambda _conn, _cursor, statement, *_rest: statements.append(statement)  # noqa: E731
     token = api.register_robot("r1")
     api.create_run()
+
+    def relaxed_by(call):
+        """What ``call`` returned, and whether its commit was relaxed."""
+        statements.clear()
+        outcome = call()
+        return outcome, relaxing in statements
+
     event.listen(engine, "before_cursor_execute", listener)
     try:
-        relaxed = {}
-        for step, call in (
-            ("lease", lambda: api.lease_ok(token)),
-            ("heartbeat", lambda: api.heartbeat(token, lease["lease_id"])),
-            ("result", lambda: api.result(token, lease["lease_id"], 2.0)),
-        ):
-            statements.clear()
-            outcome = call()
-            if step == "lease":
-                lease = outcome
-            else:
-                assert outcome.status_code == 200, outcome.text
-            relaxed[step] = relaxing in statements
+        lease, relaxed_lease = relaxed_by(lambda: api.lease_ok(token))
+        heartbeat, relaxed_heartbeat = relaxed_by(lambda: api.heartbeat(token, lease["lease_id"]))
+        result, relaxed_result = relaxed_by(lambda: api.result(token, lease["lease_id"], 2.0))
     finally:
         event.remove(engine, "before_cursor_execute", listener)
-    assert relaxed == {"lease": False, "heartbeat": True, "result": False}
+    assert heartbeat.status_code == 200, heartbeat.text
+    assert result.status_code == 200, result.text
+    assert (relaxed_lease, relaxed_heartbeat, relaxed_result) == (False, True, False)

@@ -12,7 +12,7 @@ generation g+1 as the server that died.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Annotated, Any, Sequence
 
 import numpy as np
@@ -57,9 +57,6 @@ class GAConfig:
         check_bounds(self)
         if not self.elitism < self.population_size:
             raise ValueError("elitism must be in [0, population_size)")
-
-    def to_dict(self) -> dict:
-        return asdict(self)
 
 
 @dataclass(frozen=True)

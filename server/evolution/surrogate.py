@@ -62,12 +62,6 @@ _SAMPLES_PER_BLOCK = 16384
 _FOLD_BLOCK_ELEMENTS = 1 << 18
 
 
-def lwr_kernel(d: np.ndarray) -> np.ndarray:
-    """Seed eq. 3: K(d) = 1 / (1 + d^2), maximal at d = 0, never zero."""
-    d = np.asarray(d, dtype=float)
-    return 1.0 / (1.0 + d * d)
-
-
 class Distance(ABC):
     """How genomes are compared: encode once, then distances between encoded rows."""
 

@@ -25,7 +25,6 @@ Two drive states go beyond the seed's forward/reverse/float:
 from __future__ import annotations
 
 import math
-import random
 
 from robot_kinds.rcx_wallfollower import TouchReadings
 
@@ -66,10 +65,6 @@ class MazeRobot:
         """Placed as ``simulate_trial(genome, seed)`` places it: same start pose, same motor gains."""
         pose, gains = trial_conditions(world, seed)
         return cls(world, pose, gains)
-
-    @classmethod
-    def random_placement(cls, world: MazeWorld, rng: random.Random) -> "MazeRobot":
-        return cls.for_trial(world, rng.randrange(2**31))
 
     @property
     def pose(self) -> tuple[float, float, float]:

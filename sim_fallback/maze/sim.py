@@ -234,18 +234,12 @@ def run_controller(
     plots and slows the run down.
 
     ``engine``: "compiled" steps plainly in C (_plainstep.c), giving the very
-    doubles the Python plain loop gives; "python" runs the loop below;
+    doubles the Python plain loop gives; "python" runs _PythonLoop below;
     "auto" (the default) takes the compiled one when it is built and no
     trace is asked for.  Rotation counts, collisions and state ticks are the
     same whichever runs.
     """
-    if engine not in ("auto", "compiled", "python"):
-        raise ValueError(f"engine must be 'auto', 'compiled' or 'python', not {engine!r}")
-    if engine == "compiled" and _plainstep is None:
-        raise RuntimeError("the compiled maze stepper (sim_fallback.maze._plainstep) is not built; reinstall with a C compiler")
-    if engine == "compiled" or (engine == "auto" and _plainstep is not None and trace is None):
-        if trace is not None:
-            raise ValueError("the compiled engine keeps no trace; use engine='python'")
+    if _use_compiled_engine(engine, trace):
         return _compiled_plain_run(world, table, start_pose, duration_s, motor_gains, progress, check_start, path)
     if path is not None:  # the Python loop: sampled from its trace, stepped plainly so every tick is in it (jumps would skip poses)
         steps: list = []
@@ -254,269 +248,403 @@ def run_controller(
             trace.extend(steps)
         path.extend(_sampled_path(start_pose, steps, int(round(duration_s / rb.TICK_S))))
         return result
-    G = _groups_for(world.cell_cm)
-    cells, W = world.cells, world.grid_w
-    ih = 1.0 / world.cell_cm
-    gx0, gy0 = world.grid_x0, world.grid_y0
-    # With shortcuts off every budget comes out -inf, so every group is re-measured.
-    slack = world.lookup_slack if shortcuts else math.inf
-    points, reach, thr = G.points, G.reach, G.threshold
-    dt = rb.TICK_S
+    loop = _PythonLoop(world, table, start_pose, duration_s, motor_gains, shortcuts)
+    if check_start:
+        _check_start_pose(world, loop.groups, start_pose)
+    return loop.run(progress, trace)
 
-    rows = _rows(table)
-    motion = _motion_table(motor_gains)
-    max_hold = max(max(r[1], r[3]) for r in rows)
-    arcs = [[rb.arc_step(m[0], m[1], k * dt) for k in range(max_hold + 1)] for m in motion]
 
-    x, y, th = start_pose
-    c, s = math.cos(th), math.sin(th)
-    lin = ang = 0.0  # accumulated bounds on translation and rotation
-    n_groups = len(points)
-    lin0 = [0.0] * n_groups
-    ang0 = [0.0] * n_groups
-    clear = [-1.0] * n_groups  # start with every budget spent
+def _use_compiled_engine(engine: str, trace: list | None) -> bool:
+    """Whether run_controller's ``engine`` (with or without a ``trace``) means the compiled loop."""
+    if engine not in ("auto", "compiled", "python"):
+        raise ValueError(f"engine must be 'auto', 'compiled' or 'python', not {engine!r}")
+    if engine == "compiled" and _plainstep is None:
+        raise RuntimeError("the compiled maze stepper (sim_fallback.maze._plainstep) is not built; reinstall with a C compiler")
+    if engine == "compiled" or (engine == "auto" and _plainstep is not None and trace is None):
+        if trace is not None:
+            raise ValueError("the compiled engine keeps no trace; use engine='python'")
+        return True
+    return False
 
-    def group_min(g: int, xb: float, yb: float, c: float, s: float) -> float:
-        return min([cells[int(yb + s * px + c * py) * W + int(xb + c * px - s * py)] for px, py in points[g]])
 
-    def remaining(g: int) -> float:
-        return clear[g] - (lin - lin0[g]) - (ang - ang0[g]) * reach[g]
+class _PythonLoop:
+    """run_controller's Python engine: one trial's state and the steps of its loop.
 
-    def refresh(g: int, xb: float, yb: float) -> float:
-        m = group_min(g, xb, yb, c, s)
-        lin0[g], ang0[g], clear[g] = lin, ang, m - thr[g] - slack
-        return m
+    Each tick: when a motor's hold has run out, read the sensors and take the
+    new commands (``_take_commands``), then either jump over free driving
+    (``_jump_free_driving``), hold both commands in one arc
+    (``_held_arc_ticks``, ``_drive_held_arc``) or step one tick
+    (``_step_one_tick``), which a wall may refuse (``_stall``).
 
-    def antenna_bend(k: int, xb: float, yb: float) -> int:
-        """0 no contact, 1 bent to the robot's left (CCW), 2 to its right."""
-        g = G.ANTENNAS[k]
-        if clear[g] - (lin - lin0[g]) - (ang - ang0[g]) * reach[g] > 0:
-            return 0
-        pts = points[g]
-        vals = [cells[int(yb + s * px + c * py) * W + int(xb + c * px - s * py)] for px, py in pts]
-        m = min(vals)
-        lin0[g], ang0[g], clear[g] = lin, ang, m - thr[g] - slack
-        if m >= thr[g]:
-            return 0
-        px, py = pts[vals.index(m)]
-        ix, iy = int(xb + c * px - s * py), int(yb + s * px + c * py)
-        ngx = cells[iy * W + ix + 1] - cells[iy * W + ix - 1]  # contact normal ~ grad sdf
-        ngy = cells[(iy + 1) * W + ix] - cells[(iy - 1) * W + ix]
-        ux, uy = G.antenna_dir[k]
-        wx, wy = c * ux - s * uy, s * ux + c * uy
-        # torque of the wall force about the root, (p - root) x n, p - root || u
-        return 1 if wx * ngy - wy * ngx >= 0 else 2
+    Clearance budgets (the module docstring's "Speed"): ``travel_cm`` and
+    ``turn_rad`` add up |v| dt and |omega| dt since the start; group g's
+    budget ``clearance[g]`` was measured when they stood at ``travel_at[g]``
+    and ``turn_at[g]``.  Every float operation is the one, in the order, of
+    _plainstep.c when ``shortcuts`` is off: the two engines give the very
+    same doubles.
+    """
 
-    def bumper_pressed(g: int, xb: float, yb: float) -> bool:
-        if clear[g] - (lin - lin0[g]) - (ang - ang0[g]) * reach[g] > 0:
+    __slots__ = (
+        # the world and the robot, fixed for the trial
+        "groups", "cells", "grid_w", "inv_cell_cm", "grid_x0", "grid_y0", "slack",
+        "points", "reach", "threshold", "rows", "motion", "arcs", "forward", "forward_step",
+        "n_ticks", "shortcuts", "world_name", "start_pose", "motor_gains",
+        # the pose and its clearance budgets
+        "x", "y", "heading", "cos_h", "sin_h", "travel_cm", "turn_rad", "travel_at", "turn_at", "clearance",
+        # the controller
+        "left_drive", "left_hold", "right_drive", "right_hold", "state", "moved_since_sense", "stalled",
+        # the counts and the speed-ups' bookkeeping
+        "tick", "tail_cm", "path_cm", "collisions", "stalled_ticks", "state_ticks",
+        "fixed_point_tick", "cycle_skipped_ticks", "next_progress", "jump_limiter", "decisions",
+    )
+
+    def __init__(
+        self,
+        world: MazeWorld,
+        table: dict[SensorState, StateAction],
+        start_pose: tuple[float, float, float],
+        duration_s: float,
+        motor_gains: tuple[float, float],
+        shortcuts: bool,
+    ) -> None:
+        self.world_name = world.name
+        self.start_pose, self.motor_gains = tuple(start_pose), tuple(motor_gains)
+        groups = self.groups = _groups_for(world.cell_cm)
+        self.cells, self.grid_w = world.cells, world.grid_w
+        self.inv_cell_cm = 1.0 / world.cell_cm
+        self.grid_x0, self.grid_y0 = world.grid_x0, world.grid_y0
+        # With shortcuts off every budget comes out -inf, so every group is re-measured.
+        self.slack = world.lookup_slack if shortcuts else math.inf
+        self.points, self.reach, self.threshold = groups.points, groups.reach, groups.threshold
+        self.shortcuts = shortcuts
+        self.n_ticks = int(round(duration_s / rb.TICK_S))
+
+        self.rows = rows = _rows(table)
+        self.motion = motion = _motion_table(motor_gains)
+        max_hold = max(max(row[1], row[3]) for row in rows)
+        # arcs[drive code][k]: the body-frame displacement of holding that code for k ticks
+        self.arcs = [[rb.arc_step(m[0], m[1], k * rb.TICK_S) for k in range(max_hold + 1)] for m in motion]
+        self.forward = motion[rb.FWD * 3 + rb.FWD]
+        self.forward_step = [self.forward[5] + self.forward[6] * self.reach[g] for g in _Groups.ALL]
+
+        self.x, self.y, self.heading = start_pose
+        self.cos_h, self.sin_h = math.cos(self.heading), math.sin(self.heading)
+        self.travel_cm = self.turn_rad = 0.0
+        n_groups = len(self.points)
+        self.travel_at = [0.0] * n_groups
+        self.turn_at = [0.0] * n_groups
+        self.clearance = [-1.0] * n_groups  # start with every budget spent
+
+        self.left_drive = self.right_drive = rb.FWD
+        self.left_hold = self.right_hold = 0  # nothing held: the first tick senses
+        self.state = 1
+        self.moved_since_sense = True
+        self.stalled = False
+
+        self.tick = 0
+        self.tail_cm = self.path_cm = 0.0
+        self.collisions = self.stalled_ticks = 0
+        self.state_ticks = [0] * 10
+        self.fixed_point_tick = None
+        self.cycle_skipped_ticks = 0
+        self.next_progress = TICKS_PER_PROGRESS
+        self.jump_limiter = 0  # the group that cut the last S1 jump attempt short
+        # decision snapshots for cycle detection: key -> (tick, tail, path, collisions, stalled, state_ticks)
+        self.decisions: dict | None = {} if shortcuts else None
+
+    def run(self, progress: ProgressCallback | None, trace: list | None) -> MazeTrialResult:
+        """Step to the end of the trial (or to a fixed point) and return its result."""
+        reporting = progress is not None or trace is not None
+        while self.tick < self.n_ticks:
+            if self.left_hold == 0 or self.right_hold == 0:
+                self._take_commands()
+                if self.decisions is not None and self.state != 1 and self._skip_limit_cycle():
+                    break
+                if self.shortcuts and self._jump_free_driving():
+                    if reporting:
+                        self._report(progress, trace)
+                    continue
+            drive_code = self.left_drive * 3 + self.right_drive
+            ticks = self._held_arc_ticks(drive_code)
+            if ticks > 1:
+                self._drive_held_arc(drive_code, ticks)
+            elif not self._step_one_tick(self.motion[drive_code]) and self._stall():
+                break  # frozen for good: _stall booked the rest of the trial
+            self.left_hold -= ticks
+            self.right_hold -= ticks
+            self.tick += ticks
+            self.state_ticks[self.state] += ticks
+            if reporting:
+                self._report(progress, trace)
+        return self._result(progress)
+
+    # -- sensing, against the clearance budgets
+
+    def _group_min(self, group: int, xb: float, yb: float, cos_h: float, sin_h: float) -> float:
+        """The least grid distance under a group's points with the body at (xb, yb) in grid units."""
+        cells, width = self.cells, self.grid_w
+        return min([cells[int(yb + sin_h * px + cos_h * py) * width + int(xb + cos_h * px - sin_h * py)] for px, py in self.points[group]])
+
+    def _remaining(self, group: int) -> float:
+        """What is left of a group's clearance budget (<= 0: it may touch something)."""
+        return self.clearance[group] - (self.travel_cm - self.travel_at[group]) - (self.turn_rad - self.turn_at[group]) * self.reach[group]
+
+    def _record(self, group: int, group_min: float) -> None:
+        """A fresh budget for a group just measured at the current travel and turn."""
+        self.travel_at[group], self.turn_at[group] = self.travel_cm, self.turn_rad
+        self.clearance[group] = group_min - self.threshold[group] - self.slack
+
+    def _measure(self, group: int, xb: float, yb: float) -> float:
+        group_min = self._group_min(group, xb, yb, self.cos_h, self.sin_h)
+        self._record(group, group_min)
+        return group_min
+
+    def _grid_xy(self, x: float, y: float) -> tuple[float, float]:
+        return (x - self.grid_x0) * self.inv_cell_cm, (y - self.grid_y0) * self.inv_cell_cm
+
+    def _bumper_pressed(self, group: int, xb: float, yb: float) -> bool:
+        if self._remaining(group) > 0:
             return False
-        return refresh(g, xb, yb) < thr[g]
+        return self._measure(group, xb, yb) < self.threshold[group]
 
-    def sense() -> int:
-        xb, yb = (x - gx0) * ih, (y - gy0) * ih
-        centre = bumper_pressed(G.BUMPER_CENTRE, xb, yb)
-        bits = (centre or bumper_pressed(G.BUMPER_LEFT, xb, yb)) | (centre or bumper_pressed(G.BUMPER_RIGHT, xb, yb)) << 1
+    def _antenna_bend(self, side: int, xb: float, yb: float) -> int:
+        """0 no contact, 1 bent to the robot's left (CCW), 2 to its right."""
+        group = _Groups.ANTENNAS[side]
+        if self._remaining(group) > 0:
+            return 0
+        cells, width, cos_h, sin_h = self.cells, self.grid_w, self.cos_h, self.sin_h
+        points = self.points[group]
+        values = [cells[int(yb + sin_h * px + cos_h * py) * width + int(xb + cos_h * px - sin_h * py)] for px, py in points]
+        group_min = min(values)
+        self._record(group, group_min)
+        if group_min >= self.threshold[group]:
+            return 0
+        px, py = points[values.index(group_min)]
+        ix, iy = int(xb + cos_h * px - sin_h * py), int(yb + sin_h * px + cos_h * py)
+        normal_x = cells[iy * width + ix + 1] - cells[iy * width + ix - 1]  # contact normal ~ grad sdf
+        normal_y = cells[(iy + 1) * width + ix] - cells[(iy - 1) * width + ix]
+        ux, uy = self.groups.antenna_dir[side]
+        wx, wy = cos_h * ux - sin_h * uy, sin_h * ux + cos_h * uy
+        # torque of the wall force about the root, (p - root) x n, p - root || u
+        return 1 if wx * normal_y - wy * normal_x >= 0 else 2
+
+    def _sense(self) -> int:
+        """The sensor state S1..S9 at the current pose."""
+        xb, yb = self._grid_xy(self.x, self.y)
+        centre = self._bumper_pressed(_Groups.BUMPER_CENTRE, xb, yb)
+        bits = (centre or self._bumper_pressed(_Groups.BUMPER_LEFT, xb, yb)) | (
+            centre or self._bumper_pressed(_Groups.BUMPER_RIGHT, xb, yb)
+        ) << 1
         if _ANTENNAS_MATTER[bits]:
-            left = antenna_bend(0, xb, yb)  # CCW bends the left antenna outwards
-            right = antenna_bend(1, xb, yb)  # CCW bends the right antenna inwards
+            left = self._antenna_bend(0, xb, yb)  # CCW bends the left antenna outwards
+            right = self._antenna_bend(1, xb, yb)  # CCW bends the right antenna inwards
             bits |= (left == 2) << 2 | (left == 1) << 3 | (right == 1) << 4 | (right == 2) << 5
         return _CLASSIFY[bits]
 
-    if check_start:
-        _check_start_pose(world, G, start_pose)
+    def _outline_in_reach(self, travel_cm: float, turn_rad: float) -> list[int]:
+        """The outline groups whose budgets a pose at this travel and turn may have spent."""
+        travel_at, turn_at, reach, clearance = self.travel_at, self.turn_at, self.reach, self.clearance
+        return [g for g in _Groups.OUTLINE if (travel_cm - travel_at[g]) + (turn_rad - turn_at[g]) * reach[g] >= clearance[g]]
 
-    n_ticks = int(round(duration_s / dt))
-    tick = 0
-    tl = tr = 0
-    dl = dr = rb.FWD
-    state = 1
-    moved_since_sense = True
-    stalled = False
-    tail_cm = path_cm = 0.0
-    collisions = stalled_ticks = 0
-    fixed_point_tick = None
-    cycle_skipped_ticks = 0
-    state_ticks = [0] * 10
-    next_progress = TICKS_PER_PROGRESS
-    ff = motion[rb.FWD * 3 + rb.FWD]
-    ff_step = [ff[5] + ff[6] * reach[g] for g in G.ALL]
-    jump_limiter = 0  # the group that cut the last S1 jump attempt short
-    # decision snapshots for cycle detection: key -> (tick, tail, path, collisions, stalled, state_ticks)
-    seen: dict | None = {} if shortcuts else None
+    # -- the controller
 
-    while tick < n_ticks:
-        if tl == 0 or tr == 0:
-            state = sense()
-            moved_since_sense = False
-            row = rows[state]
-            if tl == 0:
-                dl, tl = row[0], row[1]
-            if tr == 0:
-                dr, tr = row[2], row[3]
-            # A limit cycle cannot consist of S1 decisions only (straight driving
-            # never returns to a pose), so recording the others is enough.
-            if seen is not None and state != 1:
-                key = (round(x, 6), round(y, 6), round(th, 8), dl, dr, tl, tr, state, stalled)
-                prev = seen.get(key)
-                if prev is None:
-                    seen[key] = (tick, tail_cm, path_cm, collisions, stalled_ticks, state_ticks[:])
-                else:
-                    # The same decision at the same pose (to float noise): a limit
-                    # cycle.  Repeat it as often as it fits, then finish normally.
-                    period = tick - prev[0]
-                    reps = (n_ticks - tick) // period
-                    tick += reps * period
-                    tail_cm += reps * (tail_cm - prev[1])
-                    path_cm += reps * (path_cm - prev[2])
-                    collisions += reps * (collisions - prev[3])
-                    stalled_ticks += reps * (stalled_ticks - prev[4])
-                    for i in range(10):
-                        state_ticks[i] += reps * (state_ticks[i] - prev[5][i])
-                    cycle_skipped_ticks = reps * period
-                    seen = None
-                    if tick >= n_ticks:
-                        break
+    def _take_commands(self) -> None:
+        """Read the sensors; each motor whose hold has run out takes the state's command."""
+        self.state = state = self._sense()
+        self.moved_since_sense = False
+        row = self.rows[state]
+        if self.left_hold == 0:
+            self.left_drive, self.left_hold = row[0], row[1]
+        if self.right_hold == 0:
+            self.right_drive, self.right_hold = row[2], row[3]
+
+    def _skip_limit_cycle(self) -> bool:
+        """Record a decision; on the same decision at the same pose (to float
+        noise) repeat the cycle since as often as it fits.  True if that
+        reaches the end of the trial.
+
+        A limit cycle cannot consist of S1 decisions only (straight driving
+        never returns to a pose), so the caller records the others only.
+        """
+        key = (
+            round(self.x, 6), round(self.y, 6), round(self.heading, 8),
+            self.left_drive, self.right_drive, self.left_hold, self.right_hold, self.state, self.stalled,
+        )
+        earlier = self.decisions.get(key)
+        if earlier is None:
+            self.decisions[key] = (self.tick, self.tail_cm, self.path_cm, self.collisions, self.stalled_ticks, self.state_ticks[:])
+            return False
+        then_tick, then_tail_cm, then_path_cm, then_collisions, then_stalled_ticks, then_state_ticks = earlier
+        period = self.tick - then_tick
+        repeats = (self.n_ticks - self.tick) // period
+        self.tick += repeats * period
+        self.tail_cm += repeats * (self.tail_cm - then_tail_cm)
+        self.path_cm += repeats * (self.path_cm - then_path_cm)
+        self.collisions += repeats * (self.collisions - then_collisions)
+        self.stalled_ticks += repeats * (self.stalled_ticks - then_stalled_ticks)
+        for state in range(10):
+            self.state_ticks[state] += repeats * (self.state_ticks[state] - then_state_ticks[state])
+        self.cycle_skipped_ticks = repeats * period
+        self.decisions = None
+        return self.tick >= self.n_ticks
+
+    # -- motion
+
+    def _jump_free_driving(self) -> bool:
+        """In S1 with both motors forward for a tick, jump to the first tick at
+        which anything could touch; False (nothing moved) if that is under 2 ticks away."""
+        if not (
+            self.state == 1
+            and self.left_hold == 1
+            and self.right_hold == 1
+            and self.left_drive == rb.FWD
+            and self.right_drive == rb.FWD
+            and self._remaining(self.jump_limiter) >= 2 * self.forward_step[self.jump_limiter]
+        ):
+            return False
+        ticks = self._free_driving_ticks()
+        if ticks < 2:
+            return False
+        forward = self.forward
+        self._move_along_arc(rb.arc_step(forward[0], forward[1], ticks * rb.TICK_S), ticks, forward)
+        self.left_hold = self.right_hold = 0
+        self.tick += ticks
+        self.state_ticks[1] += ticks
+        return True
+
+    def _free_driving_ticks(self) -> int:
+        """How many ticks of straight driving no group can touch anything in,
+        at most to the end of the trial.  A group whose budget would stop it
+        early is measured again first; the group that limits it is kept in
+        ``jump_limiter``, to try first next time."""
+        ticks = self.n_ticks - self.tick
+        xb, yb = self._grid_xy(self.x, self.y)
+        for group in _Groups.ALL:
+            step = self.forward_step[group]
+            remaining = self._remaining(group)
             if (
-                shortcuts
-                and state == 1
-                and tl == 1
-                and tr == 1
-                and dl == rb.FWD
-                and dr == rb.FWD
-                and remaining(jump_limiter) >= 2 * ff_step[jump_limiter]
+                remaining < _JUMP_REFRESH_TICKS * step
+                and (
+                    (self.travel_cm - self.travel_at[group]) + (self.turn_rad - self.turn_at[group]) * self.reach[group] >= _JUMP_REFRESH_USED_CM
+                    or remaining < 2 * step
+                )
+                and (self.travel_at[group] != self.travel_cm or self.turn_at[group] != self.turn_rad)
             ):
-                # Free driving: jump to the first tick at which anything could touch.
-                n = n_ticks - tick
-                xb, yb = (x - gx0) * ih, (y - gy0) * ih
-                for g in G.ALL:
-                    step = ff_step[g]
-                    rem = remaining(g)
-                    if (
-                        rem < _JUMP_REFRESH_TICKS * step
-                        and ((lin - lin0[g]) + (ang - ang0[g]) * reach[g] >= _JUMP_REFRESH_USED_CM or rem < 2 * step)
-                        and (lin0[g] != lin or ang0[g] != ang)
-                    ):
-                        refresh(g, xb, yb)
-                        rem = remaining(g)
-                    k = int(rem / step) if rem > 0 else 0
-                    if k * step >= rem:
-                        k -= 1
-                    if k < n:
-                        n = k
-                        jump_limiter = g
-                if n >= 2:
-                    jdx, jdy, jdth = rb.arc_step(ff[0], ff[1], n * dt)
-                    x += c * jdx - s * jdy
-                    y += s * jdx + c * jdy
-                    th += jdth
-                    c, s = math.cos(th), math.sin(th)
-                    lin += n * ff[5]
-                    ang += n * ff[6]
-                    tail_cm += n * ff[0] * dt
-                    path_cm += n * ff[5]
-                    stalled = False
-                    tl = tr = 0
-                    tick += n
-                    state_ticks[1] += n
-                    if trace is not None:
-                        trace.append((tick, x, y, th, 1))
-                    if progress is not None and tick >= next_progress:
-                        progress(tick * dt, rb.rotation_count(tail_cm))
-                        next_progress = (tick // TICKS_PER_PROGRESS + 1) * TICKS_PER_PROGRESS
-                    continue
+                self._measure(group, xb, yb)
+                remaining = self._remaining(group)
+            group_ticks = int(remaining / step) if remaining > 0 else 0
+            if group_ticks * step >= remaining:
+                group_ticks -= 1
+            if group_ticks < ticks:
+                ticks = group_ticks
+                self.jump_limiter = group
+        return ticks
 
-        code = dl * 3 + dr
-        v, om, mdx, mdy, mdth, mlin, mang = motion[code]
-        # Hold both commands until the first one runs out, in one arc if no
-        # outline group can reach an obstacle meanwhile.
-        k = min(tl, tr, n_ticks - tick)
-        if k > 1:
-            klin, kang = lin + k * mlin, ang + k * mang
-            for g in G.OUTLINE:
-                if (klin - lin0[g]) + (kang - ang0[g]) * reach[g] >= clear[g]:
-                    k = 1
-                    break
-        if k > 1:
-            mdx, mdy, mdth = arcs[code][k]
-            x += c * mdx - s * mdy
-            y += s * mdx + c * mdy
-            th += mdth
-            c, s = math.cos(th), math.sin(th)
-            lin, ang = klin, kang
-            tail_cm += k * v * dt
-            path_cm += k * mlin
-            moved_since_sense = True
-            stalled = False
-        else:
-            k = 1
-            nx = x + c * mdx - s * mdy
-            ny = y + s * mdx + c * mdy
-            nth = th + mdth
-            nc, ns = math.cos(nth), math.sin(nth)
-            nlin, nang = lin + mlin, ang + mang
-            blocked = False
-            checked = []
-            xb, yb = (nx - gx0) * ih, (ny - gy0) * ih
-            for g in G.OUTLINE:
-                if (nlin - lin0[g]) + (nang - ang0[g]) * reach[g] < clear[g]:
-                    continue
-                m = group_min(g, xb, yb, nc, ns)
-                if m < 0.0:
-                    blocked = True
-                    break
-                checked.append((g, m))
-            if not blocked:
-                x, y, th, c, s, lin, ang = nx, ny, nth, nc, ns, nlin, nang
-                for g, m in checked:
-                    lin0[g], ang0[g], clear[g] = lin, ang, m - thr[g] - slack
-                tail_cm += v * dt  # the tail wheel rolls with the longitudinal speed only
-                path_cm += mlin
-                moved_since_sense = True
-                stalled = False
-            else:
-                if not stalled:
-                    collisions += 1
-                stalled = True
-                stalled_ticks += 1
-                row = rows[state]
-                if shortcuts and not moved_since_sense and dl == row[0] and dr == row[2]:
-                    # Same pose, same perception, same commands: frozen for good.
-                    fixed_point_tick = tick
-                    rest = n_ticks - tick
-                    state_ticks[state] += rest
-                    stalled_ticks += rest - 1
-                    tick = n_ticks
-                    break
-        tl -= k
-        tr -= k
-        tick += k
-        state_ticks[state] += k
+    def _held_arc_ticks(self, drive_code: int) -> int:
+        """For how many ticks both commands can be held in one arc: until the
+        first one runs out, if no outline group can reach an obstacle meanwhile, else 1."""
+        ticks = min(self.left_hold, self.right_hold, self.n_ticks - self.tick)
+        if ticks > 1:
+            motion = self.motion[drive_code]
+            if self._outline_in_reach(self.travel_cm + ticks * motion[5], self.turn_rad + ticks * motion[6]):
+                return 1
+            return ticks
+        return 1
+
+    def _drive_held_arc(self, drive_code: int, ticks: int) -> None:
+        self._move_along_arc(self.arcs[drive_code][ticks], ticks, self.motion[drive_code])
+        self.moved_since_sense = True
+
+    def _move_along_arc(self, arc: tuple[float, float, float], ticks: int, motion: tuple[float, ...]) -> None:
+        """Move by a body-frame arc (dx, dy, dheading) driven for ``ticks`` ticks of ``motion``."""
+        dx, dy, dheading = arc
+        cos_h, sin_h = self.cos_h, self.sin_h
+        self.x += cos_h * dx - sin_h * dy
+        self.y += sin_h * dx + cos_h * dy
+        self.heading += dheading
+        self.cos_h, self.sin_h = math.cos(self.heading), math.sin(self.heading)
+        self.travel_cm += ticks * motion[5]
+        self.turn_rad += ticks * motion[6]
+        self.tail_cm += ticks * motion[0] * rb.TICK_S
+        self.path_cm += ticks * motion[5]
+        self.stalled = False
+
+    def _step_one_tick(self, motion: tuple[float, ...]) -> bool:
+        """One tick of ``motion``, refused whole (False, nothing moved) if an
+        outline point would go into an obstacle."""
+        speed, _, dx, dy, dheading, tick_travel_cm, tick_turn_rad = motion
+        cos_h, sin_h = self.cos_h, self.sin_h
+        x = self.x + cos_h * dx - sin_h * dy
+        y = self.y + sin_h * dx + cos_h * dy
+        heading = self.heading + dheading
+        new_cos, new_sin = math.cos(heading), math.sin(heading)
+        travel_cm, turn_rad = self.travel_cm + tick_travel_cm, self.turn_rad + tick_turn_rad
+        xb, yb = self._grid_xy(x, y)
+        measured = []
+        for group in self._outline_in_reach(travel_cm, turn_rad):
+            group_min = self._group_min(group, xb, yb, new_cos, new_sin)
+            if group_min < 0.0:
+                return False
+            measured.append((group, group_min))
+        self.x, self.y, self.heading, self.cos_h, self.sin_h = x, y, heading, new_cos, new_sin
+        self.travel_cm, self.turn_rad = travel_cm, turn_rad
+        for group, group_min in measured:
+            self._record(group, group_min)
+        self.tail_cm += speed * rb.TICK_S  # the tail wheel rolls with the longitudinal speed only
+        self.path_cm += tick_travel_cm
+        self.moved_since_sense = True
+        self.stalled = False
+        return True
+
+    def _stall(self) -> bool:
+        """Book a refused tick; True if the robot is frozen for good, with the
+        rest of the trial booked as stalled."""
+        if not self.stalled:
+            self.collisions += 1
+        self.stalled = True
+        self.stalled_ticks += 1
+        row = self.rows[self.state]
+        if self.shortcuts and not self.moved_since_sense and self.left_drive == row[0] and self.right_drive == row[2]:
+            # Same pose, same perception, same commands: frozen for good.
+            self.fixed_point_tick = self.tick
+            rest = self.n_ticks - self.tick
+            self.state_ticks[self.state] += rest
+            self.stalled_ticks += rest - 1
+            self.tick = self.n_ticks
+            return True
+        return False
+
+    # -- reporting
+
+    def _report(self, progress: ProgressCallback | None, trace: list | None) -> None:
         if trace is not None:
-            trace.append((tick, x, y, th, state))
-        if progress is not None and tick >= next_progress:
-            progress(tick * dt, rb.rotation_count(tail_cm))
-            next_progress = (tick // TICKS_PER_PROGRESS + 1) * TICKS_PER_PROGRESS
+            trace.append((self.tick, self.x, self.y, self.heading, self.state))
+        if progress is not None and self.tick >= self.next_progress:
+            progress(self.tick * rb.TICK_S, rb.rotation_count(self.tail_cm))
+            self.next_progress = (self.tick // TICKS_PER_PROGRESS + 1) * TICKS_PER_PROGRESS
 
-    count = rb.rotation_count(tail_cm)
-    if progress is not None and next_progress - TICKS_PER_PROGRESS < n_ticks:
-        progress(n_ticks * dt, count)
-    return MazeTrialResult(
-        genome=None,
-        seed=None,
-        rotation_count=count,
-        sim_seconds=n_ticks * dt,
-        distance_m=count * rb.CM_PER_COUNT / 100.0,
-        path_m=path_cm / 100.0,
-        collisions=collisions,
-        stalled_seconds=stalled_ticks * dt,
-        start_pose=tuple(start_pose),
-        end_pose=(x, y, th),
-        motor_gains=tuple(motor_gains),
-        state_ticks={f"S{i}": state_ticks[i] for i in range(1, 10)},
-        fixed_point_at_s=None if fixed_point_tick is None else fixed_point_tick * dt,
-        cycle_skipped_s=cycle_skipped_ticks * dt,
-        world=world.name,
-    )
+    def _result(self, progress: ProgressCallback | None) -> MazeTrialResult:
+        count = rb.rotation_count(self.tail_cm)
+        if progress is not None and self.next_progress - TICKS_PER_PROGRESS < self.n_ticks:
+            progress(self.n_ticks * rb.TICK_S, count)
+        dt = rb.TICK_S
+        return MazeTrialResult(
+            genome=None,
+            seed=None,
+            rotation_count=count,
+            sim_seconds=self.n_ticks * dt,
+            distance_m=count * rb.CM_PER_COUNT / 100.0,
+            path_m=self.path_cm / 100.0,
+            collisions=self.collisions,
+            stalled_seconds=self.stalled_ticks * dt,
+            start_pose=self.start_pose,
+            end_pose=(self.x, self.y, self.heading),
+            motor_gains=self.motor_gains,
+            state_ticks={f"S{i}": self.state_ticks[i] for i in range(1, 10)},
+            fixed_point_at_s=None if self.fixed_point_tick is None else self.fixed_point_tick * dt,
+            cycle_skipped_s=self.cycle_skipped_ticks * dt,
+            world=self.world_name,
+        )
 
 
 def _rows(table: dict[SensorState, StateAction]) -> list[tuple[int, int, int, int]]:

@@ -22,6 +22,7 @@ the task being replaced is stopped.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from . import brick as bk
@@ -48,6 +49,7 @@ class DirectCommands:
         self._previous_reply: bytes | None = None
         self._download: _Download | None = None
         self.executed: list[int] = []  # plain commands executed, for tests and logs
+        self._handlers = self._command_table()
 
     def forget(self) -> None:
         """After a reset: no remembered opcode, no open download."""
@@ -69,97 +71,56 @@ class DirectCommands:
 
     # -- the commands --------------------------------------------------------
     def _execute(self, cmd: int, d: bytes) -> bytes | None:
-        b = self.brick
-        if cmd == p.ALIVE:
-            return b""
-        if cmd == p.GET_VALUE:
-            return self._get_value(d[0], d[1])
-        if cmd == p.SET_VARIABLE:
-            var, src, arg = d[0], d[1], d[2] | d[3] << 8
-            if var >= bk.N_VARIABLES:
-                return None
-            try:
-                b.variables[var] = bk.wrap16(b.value(src, bk.wrap16(arg) if src == bk.SRC_CONSTANT else arg))
-            except bk.BrickFault:
-                return None
-            return b""
-        if cmd == p.GET_VERSIONS:
-            return bytes(x for v in (*ROM_VERSION, *FIRMWARE_VERSION) for x in (v >> 8, v & 0xFF))
-        if cmd == p.BATTERY:
-            return bytes((b.battery_mv & 0xFF, b.battery_mv >> 8 & 0xFF))
-        if cmd in (p.BEGIN_TASK, p.BEGIN_SUB):
-            return bytes((self._begin_download("task" if cmd == p.BEGIN_TASK else "sub", d),))
-        if cmd == p.TRANSFER:
-            return bytes((self._transfer(d),))
-        if cmd == p.DELETE_TASKS:
-            b.stop_all()
-            b.program.tasks.clear()
-            return b""
-        if cmd == p.DELETE_SUBS:
-            b.program.subs.clear()
-            return b""
-        if cmd == p.STOP_ALL:
-            b.stop_all()
-            return b""
-        if cmd == p.START_TASK:
-            b.start_task(d[0])
-            return b""
-        if cmd == p.STOP_TASK:
-            b.stop_task(d[0])
-            return b""
-        if cmd == p.SELECT_PROGRAM:
-            if d[0] < bk.N_PROGRAMS:
-                b.stop_all()
-                b.current_program = d[0]
-            return b""
-        if cmd == p.PLAY_SOUND:
-            b.play("sound", d[0])
-            return b""
-        if cmd == p.PLAY_TONE:
-            b.play("tone", d[0] | d[1] << 8, d[2])
-            return b""
-        if cmd == p.MOTOR_ON_OFF:
-            b.set_outputs(d[0])
-            return b""
-        if cmd == p.MOTOR_DIRECTION:
-            b.set_directions(d[0])
-            return b""
-        if cmd == p.MOTOR_POWER:
-            try:
-                b.set_power(d[0], b.value(d[1], d[2]))
-            except bk.BrickFault:
-                return None
-            return b""
-        if cmd == p.SENSOR_TYPE:
-            b.set_sensor_type(d[0], d[1])
-            return b""
-        if cmd == p.SENSOR_MODE:
-            b.set_sensor_mode(d[0], d[1])
-            return b""
-        if cmd == p.SENSOR_CLEAR:
-            b.clear_sensor(d[0])
-            return b""
-        if cmd == p.CLEAR_TIMER:
-            b.clear_timer(d[0])
-            return b""
-        if cmd == p.CLEAR_MESSAGE:
-            b.message = 0
-            return b""
-        if cmd == p.SET_DATALOG:
-            return bytes((b.create_datalog(d[0] | d[1] << 8),))
-        if cmd == p.UPLOAD_DATALOG:
-            return self._upload_datalog(d[0] | d[1] << 8, d[2] | d[3] << 8)
-        if cmd == p.SET_WATCH:
-            b.watch_minutes = d[0] * 60 + d[1] - b.tick // 6000
-            return b""
-        if cmd in (p.SELECT_DISPLAY, p.SET_TX_RANGE, p.AUTO_OFF):
-            return b""
-        if cmd == p.POWER_OFF:
-            b.stop_all()
-            return b""
-        return None
+        handler = self._handlers.get(cmd)
+        return None if handler is None else handler(d)
 
-    def _get_value(self, source: int, arg: int) -> bytes | None:
+    def _command_table(self) -> dict[int, Callable[[bytes], bytes | None]]:
+        """Plain opcode -> the method that executes it and returns the reply data.
+
+        Every command of ``protocol.DATA_LENGTH`` has one; SetMessage is handled
+        by ``handle`` itself (no reply, no toggle)."""
+        return {
+            p.ALIVE: self._acknowledge,
+            p.GET_VALUE: self._get_value,
+            p.SET_VARIABLE: self._set_variable,
+            p.GET_VERSIONS: self._get_versions,
+            p.BATTERY: self._battery,
+            p.BEGIN_TASK: self._begin_task,
+            p.BEGIN_SUB: self._begin_sub,
+            p.TRANSFER: self._transfer,
+            p.DELETE_TASKS: self._delete_tasks,
+            p.DELETE_SUBS: self._delete_subs,
+            p.STOP_ALL: self._stop_all,
+            p.START_TASK: self._start_task,
+            p.STOP_TASK: self._stop_task,
+            p.SELECT_PROGRAM: self._select_program,
+            p.PLAY_SOUND: self._play_sound,
+            p.PLAY_TONE: self._play_tone,
+            p.MOTOR_ON_OFF: self._motor_on_off,
+            p.MOTOR_DIRECTION: self._motor_direction,
+            p.MOTOR_POWER: self._motor_power,
+            p.SENSOR_TYPE: self._sensor_type,
+            p.SENSOR_MODE: self._sensor_mode,
+            p.SENSOR_CLEAR: self._sensor_clear,
+            p.CLEAR_TIMER: self._clear_timer,
+            p.CLEAR_MESSAGE: self._clear_message,
+            p.SET_DATALOG: self._set_datalog,
+            p.UPLOAD_DATALOG: self._upload_datalog,
+            p.SET_WATCH: self._set_watch,
+            # The emulator has no display, IR range or sleep timer: acknowledged only.
+            p.SELECT_DISPLAY: self._acknowledge,
+            p.SET_TX_RANGE: self._acknowledge,
+            p.AUTO_OFF: self._acknowledge,
+            # Nothing to switch off but the outputs and tasks.
+            p.POWER_OFF: self._stop_all,
+        }
+
+    def _acknowledge(self, d: bytes) -> bytes:
+        return b""
+
+    # -- values --
+    def _get_value(self, d: bytes) -> bytes | None:
+        source, arg = d[0], d[1]
         if source in (bk.SRC_CONSTANT, bk.SRC_RANDOM):
             return None  # GetValue refuses these
         try:
@@ -168,8 +129,33 @@ class DirectCommands:
             return None
         return bytes((v & 0xFF, v >> 8))
 
+    def _set_variable(self, d: bytes) -> bytes | None:
+        b = self.brick
+        var, src, arg = d[0], d[1], _word(d, 2)
+        if var >= bk.N_VARIABLES:
+            return None
+        try:
+            b.variables[var] = bk.wrap16(b.value(src, bk.wrap16(arg) if src == bk.SRC_CONSTANT else arg))
+        except bk.BrickFault:
+            return None
+        return b""
+
+    def _get_versions(self, d: bytes) -> bytes:
+        return bytes(x for v in (*ROM_VERSION, *FIRMWARE_VERSION) for x in (v >> 8, v & 0xFF))
+
+    def _battery(self, d: bytes) -> bytes:
+        mv = self.brick.battery_mv
+        return bytes((mv & 0xFF, mv >> 8 & 0xFF))
+
+    # -- programs and tasks --
+    def _begin_task(self, d: bytes) -> bytes:
+        return bytes((self._begin_download("task", d),))
+
+    def _begin_sub(self, d: bytes) -> bytes:
+        return bytes((self._begin_download("sub", d),))
+
     def _begin_download(self, kind: str, d: bytes) -> int:
-        index, length = d[1], d[3] | d[4] << 8
+        index, length = d[1], _word(d, 3)
         limit = bk.N_TASKS if kind == "task" else bk.N_SUBS
         if index >= limit:
             return 2
@@ -181,8 +167,11 @@ class DirectCommands:
         self._download = _Download(kind, index, length)
         return 0
 
-    def _transfer(self, d: bytes) -> int:
-        seq, length = d[0] | d[1] << 8, d[2] | d[3] << 8
+    def _transfer(self, d: bytes) -> bytes:
+        return bytes((self._transfer_block(d),))
+
+    def _transfer_block(self, d: bytes) -> int:
+        seq, length = _word(d, 0), _word(d, 2)
         block, block_sum = d[4 : 4 + length], d[4 + length]
         dl = self._download
         if dl is None:
@@ -206,9 +195,93 @@ class DirectCommands:
             b.program.subs[dl.index] = bytes(dl.code)
         return 0
 
-    def _upload_datalog(self, first: int, count: int) -> bytes:
+    def _delete_tasks(self, d: bytes) -> bytes:
+        self.brick.stop_all()
+        self.brick.program.tasks.clear()
+        return b""
+
+    def _delete_subs(self, d: bytes) -> bytes:
+        self.brick.program.subs.clear()
+        return b""
+
+    def _stop_all(self, d: bytes) -> bytes:
+        self.brick.stop_all()
+        return b""
+
+    def _start_task(self, d: bytes) -> bytes:
+        self.brick.start_task(d[0])
+        return b""
+
+    def _stop_task(self, d: bytes) -> bytes:
+        self.brick.stop_task(d[0])
+        return b""
+
+    def _select_program(self, d: bytes) -> bytes:
+        if d[0] < bk.N_PROGRAMS:
+            self.brick.stop_all()
+            self.brick.current_program = d[0]
+        return b""
+
+    # -- sound --
+    def _play_sound(self, d: bytes) -> bytes:
+        self.brick.play("sound", d[0])
+        return b""
+
+    def _play_tone(self, d: bytes) -> bytes:
+        self.brick.play("tone", _word(d, 0), d[2])
+        return b""
+
+    # -- outputs --
+    def _motor_on_off(self, d: bytes) -> bytes:
+        self.brick.set_outputs(d[0])
+        return b""
+
+    def _motor_direction(self, d: bytes) -> bytes:
+        self.brick.set_directions(d[0])
+        return b""
+
+    def _motor_power(self, d: bytes) -> bytes | None:
+        b = self.brick
+        try:
+            b.set_power(d[0], b.value(d[1], d[2]))
+        except bk.BrickFault:
+            return None
+        return b""
+
+    # -- sensors, timers, message --
+    def _sensor_type(self, d: bytes) -> bytes:
+        self.brick.set_sensor_type(d[0], d[1])
+        return b""
+
+    def _sensor_mode(self, d: bytes) -> bytes:
+        self.brick.set_sensor_mode(d[0], d[1])
+        return b""
+
+    def _sensor_clear(self, d: bytes) -> bytes:
+        self.brick.clear_sensor(d[0])
+        return b""
+
+    def _clear_timer(self, d: bytes) -> bytes:
+        self.brick.clear_timer(d[0])
+        return b""
+
+    def _clear_message(self, d: bytes) -> bytes:
+        self.brick.message = 0
+        return b""
+
+    def _set_watch(self, d: bytes) -> bytes:
+        b = self.brick
+        b.watch_minutes = d[0] * 60 + d[1] - b.tick // 6000
+        return b""
+
+    # -- datalog --
+    def _set_datalog(self, d: bytes) -> bytes:
+        return bytes((self.brick.create_datalog(_word(d, 0)),))
+
+    def _upload_datalog(self, d: bytes) -> bytes:
         """Entry 0 is the header (type 0xFF, number of entries including it);
         entries 1.. are (source, value) in the order logged."""
+        first, count = _word(d, 0), _word(d, 2)
         b = self.brick
         entries = [(DATALOG_HEADER_TYPE, len(b.datalog) + 1)] + b.datalog
         out = bytearray()
@@ -216,3 +289,8 @@ class DirectCommands:
             v = value & 0xFFFF
             out += bytes((kind, v & 0xFF, v >> 8))
         return bytes(out)
+
+
+def _word(d: bytes, at: int) -> int:
+    """The little-endian 16-bit argument at ``d[at]``, ``d[at + 1]``."""
+    return d[at] | d[at + 1] << 8
