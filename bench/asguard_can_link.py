@@ -34,8 +34,8 @@ import can
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, percentile, write_json  # noqa: E402
 
-from robot_clients.asguard import contract  # noqa: E402
-from robot_clients.asguard.contract import TrialResult, TrialStatus  # noqa: E402
+from protocols.asguard import contract  # noqa: E402
+from protocols.asguard.contract import TrialResult, TrialStatus  # noqa: E402
 from sim_fallback.asguard.board import BoardEmulator, BoardSettings  # noqa: E402
 from sim_fallback.asguard.slcan_device import SlcanDevice  # noqa: E402
 

@@ -37,7 +37,7 @@ from _common import machine  # noqa: E402
 from surrogate import quartiles, score  # noqa: E402
 
 from robot_clients.backends.sim_maze import walk_plan_of  # noqa: E402
-from robot_clients.rcx.bridge_map import load_bridge_map  # noqa: E402
+from protocols.rcx.bridge_map import load_bridge_map  # noqa: E402
 from robot_kinds.rcx_wallfollower import looks_wedged  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
 from server.service import runs as run_service  # noqa: E402

@@ -121,7 +121,7 @@ class OperatorClient:
 
 def format_error(response: httpx.Response) -> str:
     """The server's error (schemas.ErrorResponse): a 422's fields one per line, anything else its sentence."""
-    from server.api.errors import field_sentence
+    from server.api.field_errors import field_sentence  # the server's own wording, without its web framework
 
     try:
         body = response.json()

@@ -24,12 +24,18 @@ Rules for a kind:
   'lwr' estimate, and are refused up front).
 * ``decode(genome, options)`` gives rows for display (a list of dicts whose
   keys are ``display_columns``); ``format_table`` the same as plain text.
-* Methods are pure: no I/O, no global state.
+* ``export_program(format, genome, options, ...)`` writes a genome as a
+  standalone program for the robot's own toolchain (rcx-wallfollower: NQC),
+  in one of ``program_formats``, or returns None; a kind without one keeps
+  the defaults (no formats, None), and the server's export route answers 409.
+* Methods are pure: no I/O, no global state (``export_program`` alone reads
+  the kind's firmware source, which ships with it).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
 
 from server.evolution.direction import Direction
@@ -46,6 +52,15 @@ START_POSE_OPERATOR = "operator"  # the daemon waits until someone confirms the 
 START_POSE_POLICIES = (START_POSE_NONE, START_POSE_RANDOM_WALK, START_POSE_OPERATOR)
 
 
+@dataclass(frozen=True)
+class ProgramExport:
+    """One genome as a standalone program: the robot runs it with no PC."""
+
+    media_type: str
+    extension: str  # the file name's ending, without the dot ("nqc")
+    text: str
+
+
 class RobotKind(ABC):
     name: ClassVar[str]
     #: the start-pose policies its backends carry out (a run asking another is refused)
@@ -57,6 +72,8 @@ class RobotKind(ABC):
     trial_seconds_default: ClassVar[float]
     #: (key, label) of the columns of decode()'s rows, in display order
     display_columns: ClassVar[tuple[tuple[str, str], ...]]
+    #: the formats export_program() writes ("nqc"), as the server's export route names them
+    program_formats: ClassVar[tuple[str, ...]] = ()
 
     def default_noise(self, options: Options) -> str:
         """The noise preset (server/evolution/noise.py) of a run that names none.
@@ -98,6 +115,16 @@ class RobotKind(ABC):
         lines = ["  ".join(c.ljust(w) for c, w in zip(line, widths)).rstrip() for line in cells]
         lines.insert(1, "-" * len(lines[0]))
         return "\n".join(lines)
+
+    def export_program(
+        self, format: str, genome: Any, options: Options, *, duration_s: float | None = None, title: str | None = None
+    ) -> ProgramExport | None:
+        """``genome`` as a standalone program in ``format``, or None when the kind writes none in that format.
+
+        The program runs until stopped, or for ``duration_s`` seconds; ``title``
+        heads it.  A duration the program cannot hold raises ``ValueError``.
+        """
+        return None
 
     def describe(self, options: Options) -> dict[str, Any]:
         low, high = self.fitness_range(options)

@@ -49,7 +49,7 @@ import enum
 from dataclasses import dataclass
 from typing import Any
 
-from robot_kinds.base import START_POSE_POLICIES, START_POSE_RANDOM_WALK, Options, RobotKind
+from robot_kinds.base import START_POSE_POLICIES, START_POSE_RANDOM_WALK, Options, ProgramExport, RobotKind
 from server.evolution.direction import Direction
 from server.evolution.genomes import BitStrings, GenomeError
 from server.evolution.surrogate import Distance, HammingDistance
@@ -323,6 +323,7 @@ class RcxWallFollower(RobotKind):
         ("right_direction", "right"),
         ("right_delay_ms", "right ms"),
     )
+    program_formats = ("nqc",)
 
     def genome_space(self, options: Options) -> BitStrings:
         return GENOME_SPACE
@@ -346,6 +347,15 @@ class RcxWallFollower(RobotKind):
 
     def format_table(self, genome: Any, options: Options) -> str:
         return format_table(genome)
+
+    def export_program(
+        self, format: str, genome: Any, options: Options, *, duration_s: float | None = None, title: str | None = None
+    ) -> ProgramExport | None:
+        if format not in self.program_formats:
+            return None
+        from robot_kinds import rcx_nqc  # it imports this module, and reads bridge.nqc only when a program is written
+
+        return ProgramExport(rcx_nqc.MEDIA_TYPE, "nqc", rcx_nqc.export_nqc(genome, duration_s=duration_s, title=title))
 
 
 KIND = RcxWallFollower()

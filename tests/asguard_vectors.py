@@ -4,7 +4,7 @@ A :class:`Vector` is one command for ``firmware/asguard/vectors_main.c`` (its
 line format is documented there) and the output line the Python side
 produces for it: ``robot_kinds.asguard_gait`` for the controller,
 ``robot_kinds.asguard_imu`` for the deviation filter, and
-``robot_clients.asguard.contract`` (cantools over asguard.dbc) for the frames.
+``protocols.asguard.contract`` (cantools over asguard.dbc) for the frames.
 tests/test_asguard_firmware.py feeds the commands to the compiled harness and
 compares.  Every input is generated here from fixed seeds; no expected value
 is written by hand.
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import can
 
-from robot_clients.asguard import contract
+from protocols.asguard import contract
 from robot_kinds import asguard_gait, asguard_imu
 from robot_kinds.asguard_gait import (
     DISTANCE_OMEGA_MAX,
@@ -224,7 +224,7 @@ def filter_vectors() -> Iterator[Vector]:
         yield Vector(f"chain_gain({frequency}, {cutoff})", f"gain {number(frequency)} {number(cutoff)}", f"gain {number(chain_gain(frequency, cutoff))}")
 
 
-# -- the frames (robot_clients/asguard/contract.py over asguard.dbc) ------------
+# -- the frames (protocols/asguard/contract.py over asguard.dbc) ------------
 
 NAN, INF = float("nan"), float("inf")
 HALF_STEPS = [(k + 0.5) / 511 for k in (0, 1, 255, 510)]  # exactly between two 9-bit codes

@@ -13,8 +13,8 @@ import time
 import can
 import pytest
 
-from robot_clients.asguard import contract
-from robot_clients.asguard.contract import Fault
+from protocols.asguard import contract
+from protocols.asguard.contract import Fault
 from robot_clients.backend import RobotLost, TrialAborted, TrialFailed, TrialSpec
 from robot_clients.backends import BackendOptionError, create_backend
 from robot_kinds.asguard_gait import KIND, KIND_NAME, TROT

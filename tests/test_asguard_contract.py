@@ -12,8 +12,8 @@ import cantools
 import pytest
 
 from asguard_vectors import frame
-from robot_clients.asguard import contract
-from robot_clients.asguard.contract import (
+from protocols.asguard import contract
+from protocols.asguard.contract import (
     BoardState,
     BoardStatus,
     ContractError,

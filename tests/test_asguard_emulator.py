@@ -20,8 +20,8 @@ from pathlib import Path
 import can
 import pytest
 
-from robot_clients.asguard import contract
-from robot_clients.asguard.contract import BoardState, BoardStatus, Fault, FitnessMode, ImuTelemetry, SimTruth, TrialResult, TrialStatus
+from protocols.asguard import contract
+from protocols.asguard.contract import BoardState, BoardStatus, Fault, FitnessMode, ImuTelemetry, SimTruth, TrialResult, TrialStatus
 from robot_kinds.asguard_gait import DISTANCE_OMEGA_MAX, MODES, TROT, Gait
 from sim_fallback.asguard import simulate_trial
 from sim_fallback.asguard.board import BoardEmulator, BoardSettings, MotorFaultPlan, trial_seed

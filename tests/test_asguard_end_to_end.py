@@ -18,7 +18,7 @@ import pytest
 from conftest import STORES, from_json
 from evohil.operator_client import OperatorClient
 from processes import OPERATOR_TOKEN, ServerProcess, done_results, restart_server_mid_run, sql, start_daemon, wait_for
-from robot_clients.asguard import contract
+from protocols.asguard import contract
 from robot_kinds.asguard_gait import KIND, KIND_NAME
 from sim_fallback.asguard.board import trial_seed
 from sim_fallback.asguard.rover import simulate_trial

@@ -17,8 +17,8 @@ from pathlib import Path
 import pytest
 
 import asguard_vectors as av
-from robot_clients.asguard import contract
-from robot_clients.asguard.contract import FIRMWARE_DIR
+from protocols.asguard import contract
+from protocols.asguard.contract import FIRMWARE_DIR
 
 GCC = shutil.which("gcc")
 pytestmark = pytest.mark.skipif(GCC is None, reason="gcc is not installed")

@@ -24,7 +24,7 @@ from robot_kinds.rcx_wallfollower import GENOME_BITS
 from evohil.operator_client import OperatorClient
 from robot_clients.backend import TrialFailed, TrialSpec
 from robot_clients.backends.rcx import BridgeNotInstalled, RcxBackend, compile_bridge, flash_bridge
-from robot_clients.rcx.bridge_map import BRIDGE_SOURCE
+from protocols.rcx.bridge_map import BRIDGE_SOURCE
 from sim_fallback.maze import HAND_DESIGNED_GENOME, simulate_trial
 from test_end_to_end import OPERATOR_TOKEN, ServerProcess, wait_for
 

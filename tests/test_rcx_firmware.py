@@ -19,9 +19,9 @@ from robot_kinds.rcx_wallfollower import (
     encode_genome,
     encode_state,
 )
-from robot_clients.rcx.bridge_map import BRIDGE_SOURCE, FIRMWARE_DIR, genome_variable_refs, load_bridge_map
-from robot_clients.rcx.export import export_nqc
-from robot_clients.rcx.rcxfile import load_rcx
+from protocols.rcx.bridge_map import BRIDGE_SOURCE, genome_variable_refs, load_bridge_map
+from protocols.rcx.rcxfile import load_rcx
+from robot_kinds.rcx_nqc import FIRMWARE_DIR, export_nqc
 from test_rcx_kind import SEED_TABLE_1  # the seed's Table 1, written once for the tests
 
 NQC = shutil.which("nqc")

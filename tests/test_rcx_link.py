@@ -12,7 +12,7 @@ import tty
 import pytest
 
 from robot_clients.rcx.commands import Rcx, Source
-from robot_clients.rcx.bridge_map import BRIDGE_SOURCE, load_bridge_map
+from protocols.rcx.bridge_map import BRIDGE_SOURCE, load_bridge_map
 from robot_clients.rcx.link import (
     BadChecksum,
     CorruptReply,
@@ -23,7 +23,7 @@ from robot_clients.rcx.link import (
     decode_reply,
     encode_packet,
 )
-from robot_clients.rcx.rcxfile import FragmentKind, RcxFileError, load_rcx, parse_rcx
+from protocols.rcx.rcxfile import FragmentKind, RcxFileError, load_rcx, parse_rcx
 
 NQC = shutil.which("nqc")
 

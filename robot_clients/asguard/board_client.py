@@ -1,7 +1,7 @@
 """The PC's side of one AsGuard trial over CAN: frames in order, deadlines, and what the board said.
 
 The middle layer of the CAN side (STYLE.md: DBC codec -> board client ->
-backend).  It knows the contract's messages (robot_clients/asguard/contract.py)
+backend).  It knows the contract's messages (protocols/asguard/contract.py)
 and the trial sequence of firmware/asguard/README.md; it knows nothing about
 genomes, leases or the server.  It talks to any python-can bus; which one
 (socketcan, slcan, virtual) is the caller's configuration.
@@ -23,8 +23,8 @@ from dataclasses import dataclass, field
 
 import can
 
-from robot_clients.asguard import contract
-from robot_clients.asguard.contract import BoardState, BoardStatus, ContractError, Fault, ImuTelemetry, SimTruth, TrialResult, TrialStatus
+from protocols.asguard import contract
+from protocols.asguard.contract import BoardState, BoardStatus, ContractError, Fault, ImuTelemetry, SimTruth, TrialResult, TrialStatus
 
 RECEIVE_SLICE_S = 0.05  # how long one recv() may block: abort and deadlines are checked this often
 ABORT_ACK_TIMEOUT_S = 2.0  # a board stops within one control chunk; this is generous

@@ -39,7 +39,7 @@ from typing import Any
 
 import can
 
-from robot_clients.asguard import contract
+from protocols.asguard import contract
 from robot_clients.asguard.board_client import BoardClient, BoardLost, BoardTrialAborted, BoardTrialError, TrialFrames
 from robot_clients.backend import ProgressCallback, RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 from robot_kinds import asguard_gait

@@ -39,10 +39,10 @@ from typing import Any
 from robot_kinds import rcx_wallfollower
 from robot_kinds.base import START_POSE_RANDOM_WALK
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
-from robot_clients.rcx.bridge_map import BRIDGE_SOURCE, BridgeMap, load_bridge_map
+from protocols.rcx.bridge_map import BRIDGE_SOURCE, BridgeMap, load_bridge_map
 from robot_clients.rcx.commands import Rcx
 from robot_clients.rcx.link import LinkError, RcxError, RcxLink
-from robot_clients.rcx.rcxfile import parse_rcx
+from protocols.rcx.rcxfile import parse_rcx
 
 # How many consecutive failed polls mean the brick is gone (not a noisy byte).
 LOST_CONTACT_POLLS = 3

@@ -26,8 +26,7 @@ import time
 from typing import Any
 
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
-from robot_kinds import biped
-from server.evolution.genomes import GenomeError
+from robot_kinds import GenomeError, biped
 from sim_fallback.biped.trial import MAX_START_JITTER_RAD, TrialInterrupted, simulate_trial
 
 

@@ -38,7 +38,7 @@ from typing import Any
 from robot_kinds import rcx_wallfollower
 from robot_kinds.base import START_POSE_OPERATOR, START_POSE_RANDOM_WALK
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
-from robot_clients.rcx.bridge_map import BridgeMap, load_bridge_map
+from protocols.rcx.bridge_map import BridgeMap, load_bridge_map
 
 PLACEMENTS = ("kept", "seeded")
 

@@ -2,9 +2,11 @@
 
 * :mod:`robot_clients.rcx.link` — bytes: framing, toggle bit, echo, retries.
 * :mod:`robot_clients.rcx.commands` — typed RCX direct commands and program
-  download on top of the link (:mod:`robot_clients.rcx.rcxfile` parses ``.rcx``).
-* :mod:`robot_clients.rcx.bridge_map` — the variable map and wiring of the NQC
-  bridge, parsed from ``firmware/rcx/bridge.nqc``.
+  download on top of the link (:mod:`protocols.rcx.rcxfile` parses ``.rcx``).
+* :mod:`protocols.rcx.bridge_map` — the variable map and wiring of the NQC
+  bridge, parsed from ``firmware/rcx/bridge.nqc`` (a contract the emulator
+  speaks too, so it sits beneath both).
 
-:mod:`robot_clients.rcx.export` writes a standalone NQC program for one genome.
+The standalone NQC program for one genome is the kind's business
+(:mod:`robot_kinds.rcx_nqc`, through ``RobotKind.export_program``).
 """

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from typing import Callable
 
 from robot_clients.rcx.link import Nak, RcxLink
-from robot_clients.rcx.rcxfile import Fragment, FragmentKind, RcxImage
+from protocols.rcx.rcxfile import Fragment, FragmentKind, RcxImage
 
 CHUNK_SIZE = 20  # data bytes per transfer packet, as nqc -d
 DOWNLOAD_REPLY_TIMEOUT = 0.3  # nqc waits 300 ms for each chunk's reply
@@ -61,7 +61,6 @@ _ALIVE = (0x10, 0)
 _GET_VALUE = (0x12, 2)
 _SET_VARIABLE = (0x14, 0)
 _GET_VERSIONS = (0x15, 8)
-_PLAY_TONE = (0x23, 0)
 _MOTOR_ON_OFF = (0x21, 0)
 _BEGIN_TASK = (0x25, 1)
 _BATTERY = (0x30, 2)
@@ -160,9 +159,6 @@ class Rcx:
 
     def play_sound(self, sound: Sound | int) -> None:
         self._call(_PLAY_SOUND, _u8("sound", sound, 5))
-
-    def play_tone(self, frequency_hz: int, duration_10ms: int) -> None:
-        self._call(_PLAY_TONE, *_le16(frequency_hz), _u8("duration", duration_10ms))
 
     def set_message(self, value: int) -> None:
         """The IR message byte; the brick does not acknowledge it."""

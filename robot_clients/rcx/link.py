@@ -4,7 +4,7 @@ This is the only module that sees bytes.  Callers hand it a request payload
 (opcode + arguments) and the number of reply data bytes they expect, and get
 the verified reply data back or a typed exception.  It knows nothing about
 what the commands mean (:mod:`robot_clients.rcx.commands`) or about the
-bridge's variables (:mod:`robot_clients.rcx.bridge_map`).
+bridge's variables (:mod:`protocols.rcx.bridge_map`).
 
 The protocol facts it relies on, from NQC's own sources (rcxlib) and Proudfoot's "RCX Internals",
 each checked against the stock nqc 3.1 talking to a fake brick (tests/test_rcx_link.py):

@@ -18,6 +18,7 @@ from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from robot_kinds import UnknownKindError
+from server.api.field_errors import field_sentence
 from server.api.suggest import UNKNOWN_FIELD_ERRORS, unknown_field_message
 from server.evolution.genomes import GenomeError
 from server.evolution.registry import OPTIMIZERS, UnknownOptimizerError
@@ -110,18 +111,6 @@ def refusals_are_json(document: dict[str, Any]) -> dict[str, Any]:
                 if int(status) in ERROR_MEANINGS:
                     response["content"] = {"application/json": {"schema": schema}}
     return document
-
-
-def field_sentence(error: dict[str, Any]) -> str:
-    """``ga.elitism: elitism must be in [0, population_size)``: the field without the request part and the run config's union tag."""
-    parts = [str(part) for part in error.get("loc", ())]
-    if parts[:1] == ["body"] and parts[1:2] and parts[1] in OPTIMIZERS:
-        del parts[1]  # the tag of the run config's union, which the client never wrote (cmaes.cmaes.sigma0)
-    if parts[:1] and parts[0] in ("body", "query", "path"):
-        del parts[0]
-    if error.get("type") == "json_invalid" and len(parts) == 1 and parts[0].isdigit():
-        return f"body: {error.get('msg', '')} at character {parts[0]}"  # the location is a position, not a field
-    return f"{'.'.join(parts) or 'body'}: {str(error.get('msg', '')).removeprefix('Value error, ')}"
 
 
 def _suggest_known_fields(request: Request, field_errors: list[dict[str, Any]]) -> None:

@@ -6,6 +6,7 @@ from typing import Literal
 
 from fastapi import APIRouter, Depends, Query, Request, Response, status
 
+from robot_kinds import KINDS, get_kind
 from server import schemas
 from server.api.deps import NEXT_PAGE, STORE_ID_MAX, GenerationNumber, IndividualId, RunId, get_db, get_settings, link_next_page, require_operator
 from server.api.errors import error_responses
@@ -169,13 +170,19 @@ def events(
 
 
 EXPORT_MEDIA = {"csv": "text/csv; charset=utf-8", "json": "application/json"}
+# The kinds whose export_program writes NQC (the RCX's own language): the route asks the kind, and names none itself.
+NQC_KINDS = ", ".join(name for name, kind in KINDS.items() if "nqc" in kind.program_formats)
+
+
+def _no_nqc_program(run_id: int, robot_kind: str) -> Conflict:
+    return Conflict(f"run {run_id} is a {robot_kind} run; NQC programs are for {NQC_KINDS} behaviours")
 
 
 @router.get(
     "/{run_id}/export/nqc",
-    summary="rcx-wallfollower runs: the reported best (or an individual) as a standalone NQC program for the brick",
+    summary=f"{NQC_KINDS} runs: the reported best (or an individual) as a standalone NQC program for the brick",
     description=(
-        "The bridge's controller with the genome baked in as constants (robot_clients/rcx/export.py, what `evohil export nqc` writes): "
+        "The bridge's controller with the genome baked in as constants (the kind's export_program, robot_kinds/rcx_nqc.py; what `evohil export nqc` writes): "
         "compile and download it with `nqc -TRCX -d FILE` and it runs on the RCX with no PC. "
         "404 no such run or individual, or no measured best yet; 409 a run of another kind."
     ),
@@ -190,26 +197,27 @@ def export_nqc_program(
     ),
     db: Database = Depends(get_db),
 ) -> Response:
-    from robot_clients.rcx.export import export_nqc  # the RCX's own program text: only this route needs it
-
     with db.read() as session:
         run = views.run_view(session, run_service.get_run(session, run_id))
-        if run.robot_kind != "rcx-wallfollower":
-            raise Conflict(f"run {run_id} is a {run.robot_kind} run; NQC programs are for rcx-wallfollower behaviours")
+        kind = get_kind(run.robot_kind)
+        if "nqc" not in kind.program_formats:
+            raise _no_nqc_program(run_id, run.robot_kind)
         if individual is not None:
             chosen = views.one_individual(session, run_id, individual)
-            genome, label, name = chosen.genome, f"individual {chosen.id} of run {run_id}", f"run-{run_id}-individual-{chosen.id}.nqc"
+            genome, label, name = chosen.genome, f"individual {chosen.id} of run {run_id}", f"run-{run_id}-individual-{chosen.id}"
         elif run.best is None:
             raise NotFound(f"run {run_id} has no measured individual yet")
         else:
-            genome, name = run.best.genome, f"run-{run_id}-best.nqc"
+            genome, name = run.best.genome, f"run-{run_id}-best"
             worth = f"best single trial {run.best.fitness:g}" if run.best_basis == "single-trial" else f"estimate {run.best.estimate:.4g} over {run.best.trials} trial{'' if run.best.trials == 1 else 's'}"
             label = f"reported best individual {run.best.individual_id} of run {run_id} ({worth})"
     try:
-        source = export_nqc(genome, duration_s=duration, title=f"evohil: {label}")
-    except ValueError as exc:  # the bridge's limits (BridgeMapError, ExportError): the request's fault, said as such
+        program = kind.export_program("nqc", genome, run.kind_options, duration_s=duration, title=f"evohil: {label}")
+    except ValueError as exc:  # a length the program's timer cannot hold: the request's fault, said as such
         raise InvalidInput(f"duration: {exc}") from exc
-    return Response(source, media_type="text/plain; charset=utf-8", headers={"Content-Disposition": f'attachment; filename="{name}"'})
+    if program is None:
+        raise _no_nqc_program(run_id, run.robot_kind)
+    return Response(program.text, media_type=program.media_type, headers={"Content-Disposition": f'attachment; filename="{name}.{program.extension}"'})
 
 
 @router.get(

@@ -56,8 +56,8 @@ from typing import Callable, Protocol
 import can
 import numpy as np
 
-from robot_clients.asguard import contract
-from robot_clients.asguard.contract import BoardState, ContractError, Fault, GaitParams, TrialAbort, TrialStart, TrialStatus
+from protocols.asguard import contract
+from protocols.asguard.contract import BoardState, ContractError, Fault, GaitParams, TrialAbort, TrialStart, TrialStatus
 from robot_kinds.asguard_gait import Gait
 
 from .rover import DROP_SETTLE_SECONDS, RoverSettings, RoverSimulation, RoverTrial

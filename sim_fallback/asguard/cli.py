@@ -16,7 +16,7 @@ import signal
 import sys
 import threading
 
-from robot_clients.asguard.contract import BITRATE, Fault
+from protocols.asguard.contract import BITRATE, Fault
 
 from .board import BoardEmulator, BoardSettings, MotorFaultPlan
 from .slcan_device import SlcanAdapter, SlcanDevice

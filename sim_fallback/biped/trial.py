@@ -66,9 +66,9 @@ from robot_kinds.biped import (
     TORQUE_RATE_LIMIT_NM_S,
     WALK_KIND,
     BipedController,
+    Fsm,
     posture_deviation,
 )
-from server.evolution.fsm import Fsm
 
 from . import model as biped
 

@@ -39,7 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def preload_program(brick: bk.Brick, rcx_image: bytes, slot: int = 0) -> None:
     """Put an .rcx image into program memory without a download (flash once, keep it)."""
-    from robot_clients.rcx.rcxfile import FragmentKind, parse_rcx
+    from protocols.rcx.rcxfile import FragmentKind, parse_rcx
 
     image = parse_rcx(rcx_image)
     brick.programs[slot] = bk.Program(

@@ -2,7 +2,7 @@
 sits on which input behind which resistor, which output drives which side,
 and what a rotation-sensor count is.  The numbers come from the firmware's
 single definition (the #defines of firmware/rcx/bridge.nqc, parsed by
-robot_clients/rcx/bridge_map.py); this module only turns them into the
+protocols/rcx/bridge_map.py); this module only turns them into the
 emulator's terms.
 
 Outputs (seed section 4: one motor per side):
@@ -32,7 +32,7 @@ from __future__ import annotations
 import math
 
 from robot_kinds.rcx_wallfollower import TouchReadings
-from robot_clients.rcx.bridge_map import load_bridge_map
+from protocols.rcx.bridge_map import load_bridge_map
 from sim_fallback.maze.robot import CM_PER_COUNT
 
 # The wiring is the firmware's: firmware/rcx/bridge.nqc states it once in its

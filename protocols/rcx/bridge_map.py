@@ -1,9 +1,11 @@
 """The PC side of the NQC bridge's variable map and wiring.
 
 Every number here is parsed from the ``#define`` lines of
-``firmware/rcx/bridge.nqc``, the one place they are written.  This layer knows
-which variable holds what; it knows nothing about bytes on the wire (that is
-:mod:`robot_clients.rcx.link`) nor about leases and trials (the backend).
+``firmware/rcx/bridge.nqc``, the one place they are written (the kind's
+:mod:`robot_kinds.rcx_nqc` reads the file).  This layer knows which variable
+holds what; it knows nothing about bytes on the wire (that is the daemon's
+``robot_clients.rcx.link``, or the emulator's own) nor about leases and
+trials (the backend).  The daemon and the RCX emulator both read it.
 """
 
 from __future__ import annotations
@@ -12,9 +14,9 @@ import enum
 import functools
 import re
 from dataclasses import dataclass, field
-from importlib.resources import files
 from pathlib import Path
 
+from robot_kinds.rcx_nqc import BRIDGE_SOURCE, BridgeSourceError, duration_units, numeric_defines, parse_defines
 from robot_kinds.rcx_wallfollower import (
     BITS_PER_STATE,
     GENOME_STATES,
@@ -23,32 +25,12 @@ from robot_kinds.rcx_wallfollower import (
     validate_genome,
 )
 
-# firmware/rcx/ in the repository, package evohil_firmware.rcx in the wheel (see setup.py).
-FIRMWARE_DIR = Path(str(files("evohil_firmware.rcx")))
-BRIDGE_SOURCE = FIRMWARE_DIR / "bridge.nqc"
-
-_DEFINE = re.compile(r"^\s*#define\s+(\w+)\s+(.+?)\s*(?://.*)?$")
 _RESERVE = re.compile(r"^\s*#pragma\s+reserve\s+(\d+)\s+(\d+)")
-_NUMBER = re.compile(r"^(0[xX][0-9a-fA-F]+|-?\d+)$")
 _VARIABLE_REF = re.compile(r"^@\((\w+)\)$")
 
 
-class BridgeMapError(ValueError):
+class BridgeMapError(BridgeSourceError):
     """bridge.nqc lacks a definition the PC side needs, or defines it oddly."""
-
-
-def parse_defines(source: str) -> dict[str, str]:
-    """``#define NAME VALUE`` lines -> {NAME: VALUE text}, comments stripped."""
-    defines: dict[str, str] = {}
-    for line in source.splitlines():
-        match = _DEFINE.match(line)
-        if match:
-            defines[match.group(1)] = match.group(2)
-    return defines
-
-
-def numeric_defines(defines: dict[str, str]) -> dict[str, int]:
-    return {name: int(value, 0) for name, value in defines.items() if _NUMBER.match(value)}
 
 
 def _prefixed(numbers: dict[str, int], prefix: str) -> dict[str, int]:
@@ -143,10 +125,7 @@ class BridgeMap:
         }
 
     def duration_units(self, seconds: float) -> int:
-        units = round(seconds * 1000 / self.duration_unit_ms)
-        if not 0 < units <= 32767:
-            raise BridgeMapError(f"trial of {seconds} s is outside 1-32767 units of {self.duration_unit_ms} ms")
-        return units
+        return duration_units(seconds, self.duration_unit_ms)
 
 
 def _wiring(numbers: dict[str, int], defines: dict[str, str]) -> Wiring:
