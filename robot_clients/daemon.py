@@ -293,10 +293,12 @@ class RobotDaemon:
                     continue
                 self.backoff.reset()
                 if lease is None:
-                    if exit_when_idle:
+                    coming = self.client.retry_after_seconds  # a run of this kind is being bred: not idle
+                    if exit_when_idle and coming is None:
                         break
                     # Each poll keeps the session: never let a lease period pass without one.
-                    self._sleep(min(self.idle_poll_seconds, self._session_lease_seconds / 3) if self._session_lease_seconds else self.idle_poll_seconds)
+                    wait = min(self.idle_poll_seconds, self._session_lease_seconds / 3) if self._session_lease_seconds else self.idle_poll_seconds
+                    self._sleep(wait if coming is None else min(wait, coming))
                     continue
                 self.run_leased_trial(lease)
         return self.stats

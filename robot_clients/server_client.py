@@ -48,6 +48,7 @@ def unreachable_message(url: str, exc: httpx.TransportError) -> str:
 class ServerClient:
     def __init__(self, base_url: str, token: str, timeout: float = 10.0, transport: httpx.BaseTransport | None = None) -> None:
         self.base_url = check_server_url(base_url)
+        self.retry_after_seconds: float | None = None  # the last 204's hint (lease)
         self._http = httpx.Client(
             base_url=self.base_url,
             headers={"Authorization": f"Bearer {token}", "User-Agent": "evohil-robot"},
@@ -77,9 +78,18 @@ class ServerClient:
         return response
 
     def lease(self, declaration: dict[str, Any] | None = None) -> dict[str, Any] | None:
-        """The next trial, or None; ``declaration`` says what runs it (the backend's name, whether it is a simulator)."""
+        """The next trial, or None; ``declaration`` says what runs it (the backend's name, whether it is a simulator).
+
+        After None, ``retry_after_seconds`` is the server's hint that a trial is
+        coming (a run of the robot's kind is being bred: ask again then), or None.
+        """
         response = self._post("/api/v1/leases", declaration)
-        return None if response.status_code == 204 else response.json()
+        if response.status_code != 204:
+            self.retry_after_seconds = None
+            return response.json()
+        hint = response.headers.get("Retry-After", "")
+        self.retry_after_seconds = float(hint) if hint.isdigit() else None
+        return None
 
     def heartbeat(self, lease_id: int, progress: dict[str, Any] | None) -> dict[str, Any]:
         return self._post(f"/api/v1/leases/{lease_id}/heartbeat", {"progress": progress}).json()

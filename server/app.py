@@ -15,19 +15,20 @@ from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
 from fastapi.staticfiles import StaticFiles
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
-from evohil import __version__
 from server import schemas
 from server.api import kinds, leases, robots, runs
 from server.api.deps import robot_request_refusal
 from server.api.errors import ANY_REQUEST, install_error_handlers, refusals_are_json
 from server.api.limits import AllowedMethods, BodySizeLimit, SecurityHeaders
 from server.metrics import Metrics, RequestTimer
+from server.service.conductor import ConductAfterResponse, Conductor
 from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases, same_name_connected
 from server.service.tokens import hash_token
 from server.settings import Settings
 from server.store import migrate
 from server.store.db import Database
 from server.store.models import utcnow
+from server.version import __version__
 
 log = logging.getLogger("evohil.server")
 
@@ -77,12 +78,18 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
             extended = grant_restart_grace(session, clock(), settings.lease_seconds, server_name=db.server_name)
         if extended:
             log.info("gave %d lease(s) in flight a fresh %g s after the restart", extended, settings.lease_seconds)
+        # Before the reaper: an expiry it commits wakes the conductor.  Its first pass
+        # conducts whatever a crash left due.
+        conductor = Conductor(db, settings.conduct_interval_seconds, on_conducted=app.state.metrics.conducting_seconds.observe)
+        app.state.conductor = conductor
+        conductor.start()
         reaper = LeaseReaper(db, settings.reap_interval_seconds, clock)
         reaper.start()
         try:
             yield
         finally:
             reaper.stop()
+            conductor.stop()
             db.dispose()
 
     app = FastAPI(
@@ -170,6 +177,8 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
     app.add_middleware(BodySizeLimit, max_bytes=settings.max_body_bytes)
     app.add_middleware(SecurityHeaders)
     app.add_middleware(RequestTimer)
+    # Outermost: what a request marked due is conducted after its response is sent, outside its timing.
+    app.add_middleware(ConductAfterResponse)
     app.include_router(kinds.router)
     app.include_router(runs.router)
     app.include_router(robots.router)

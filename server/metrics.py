@@ -34,6 +34,8 @@ from server.store.states import LeaseState, TrialState
 # A real trial is seconds to minutes (50 s on an RCX); simulated ones far less.
 TRIAL_SECONDS_BUCKETS = (0.1, 0.5, 1, 2, 5, 10, 20, 30, 60, 120, 300, 600, 1800)
 REQUEST_SECONDS_BUCKETS = (0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1, 2, 5)
+# One conducting: a few ms for a GA generation of 10, seconds for a model-based optimizer's tell.
+CONDUCTING_SECONDS_BUCKETS = (0.001, 0.002, 0.003, 0.005, 0.0075, 0.01, 0.015, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2, 0.3, 0.5, 1, 2, 5, 10, 30)
 
 
 class StoreCollector(Collector):
@@ -68,6 +70,10 @@ class Metrics:
         self.request_seconds = Histogram(
             "evohil_request_duration_seconds", "request latency by route template, method and status class",
             labelnames=["route", "method", "status"], buckets=REQUEST_SECONDS_BUCKETS, registry=self.registry,
+        )
+        self.conducting_seconds = Histogram(
+            "evohil_conducting_seconds", "one advance of a run by this server's conductor (rehearsed tell, then the write transaction)",
+            buckets=CONDUCTING_SECONDS_BUCKETS, registry=self.registry,
         )
 
 

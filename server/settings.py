@@ -21,6 +21,10 @@ class Settings(BaseSettings):
     # How often the server looks for expired leases on its own (they are also
     # reaped whenever a robot asks for work).
     reap_interval_seconds: float = Field(default=2.0, gt=0)
+    # How often the conductor looks for runs due on its own (server/service/conductor.py):
+    # a robot's result is conducted right after its response; this pass takes the
+    # rest (the reaper's expiries, another server's marks, what a crash left).
+    conduct_interval_seconds: float = Field(default=1.0, gt=0)
     # Leases a trial may use up (expired or failed) before it is marked failed.
     max_trial_attempts: int = Field(default=3, ge=1)
     # A request body larger than this gets 413 before any work is done.

@@ -94,7 +94,9 @@ class Api:
         from server.service.queue import reap_expired_leases
 
         with self.client.app.state.db.write() as session:
-            return reap_expired_leases(session, self.clock())
+            reaped = reap_expired_leases(session, self.clock())
+        self.client.app.state.conductor.conduct_due()  # the reaper's commit wakes the conductor; here it is done before the test goes on
+        return reaped
 
     def snapshot(self) -> dict[str, list[tuple]]:
         """Every row of every table: 'changes nothing' means this is equal before and after."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import time
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Request, Response, status
@@ -28,12 +29,17 @@ ON_A_LEASE = error_responses(404, 409, 422)
     response_model=schemas.LeaseGranted,
     responses={
         200: {"links": {name: {"operationId": name, "parameters": {"lease_id": "$response.body#/lease_id"}} for name in ("heartbeat", "post_result", "post_failure")}},
-        204: {"description": "no trial is waiting for a robot of this kind"},
+        204: {
+            "description": "no trial is waiting for a robot of this kind; with Retry-After (seconds), a run of its kind is being bred "
+            "and its next trials are coming: ask again then",
+            "headers": {"Retry-After": {"description": "seconds until a trial is likely (only while a run of the robot's kind is being bred)", "schema": {"type": "integer"}}},
+        },
         **error_responses(409, 422),
     },
     summary="Lease the next trial for my kind",
 )
 def lease_trial(
+    request: Request,
     declared: schemas.LeaseRequest | None = None,
     token: str = Depends(robot_token),
     db: Database = Depends(get_db),
@@ -41,18 +47,23 @@ def lease_trial(
     clock=Depends(get_clock),
 ) -> schemas.LeaseGranted | Response:
     """A robot's own token only (the operator's gets 403). The trial comes with its genome, length and seed, a lease deadline, and how often to
-    heartbeat. 204 when no trial of a running run is waiting for this robot (its kind, and the run's class and robot restrictions); 403 when
+    heartbeat. While a run of the robot's kind is being bred, the request waits up to 2 s for its next trials. 204 when no trial of a running
+    run is waiting for this robot (its kind, and the run's class and robot restrictions), with Retry-After while one is still being bred; 403 when
     the declared backend is a simulator and the robot hardware, or the other way round; 409 when another daemon session holds the robot.
     """
-    with db.write() as session:
-        now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
-        robot = authenticated_robot(session, token, now)
-        if declared is not None:
-            check_backend_class(robot, declared)
-        hold_daemon_session(session, robot, declared.session if declared else None, declared.host if declared else None, now, policy.lease_seconds)
-        leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name, declared=declared)
+    conductor = request.app.state.conductor
+    leased, coming = _lease_once(declared, token, db, policy, clock)
+    # A run of this kind is being bred: its next trials come within moments, so the
+    # request waits for them (a long poll, up to LEASE_WAIT_SECONDS) rather than
+    # sending the robot away for a whole idle poll.  Robots with a trial queued
+    # for them never get here.
+    waited_until = time.monotonic() + LEASE_WAIT_SECONDS
+    while leased is None and coming and (left := waited_until - time.monotonic()) > 0:
+        conductor.wait_for_conducting(min(left, CROSS_SERVER_POLL_SECONDS))  # another server's conductor notifies no one here
+        leased, coming = _lease_once(declared, token, db, policy, clock)
     if leased is None:
-        return Response(status_code=status.HTTP_204_NO_CONTENT)
+        # Retry-After: still being bred, so ask again in a second rather than at an idle poll's pace.
+        return Response(status_code=status.HTTP_204_NO_CONTENT, headers={"Retry-After": "1"} if coming else None)
     rk = leased.run_kind  # decoding needs no transaction: the write lock is already free
     return schemas.LeaseGranted(
         lease_id=leased.lease_id,
@@ -70,6 +81,23 @@ def lease_trial(
         heartbeat_seconds=policy.heartbeat_seconds,
         start_pose=schemas.StartPose.model_validate(leased.start_pose),
     )
+
+
+def _lease_once(declared: schemas.LeaseRequest | None, token: str, db: Database, policy: QueuePolicy, clock) -> tuple[queue.LeasedTrial | None, bool]:
+    """One try at a lease, in its own transaction: the trial, or None and whether one is coming."""
+    with db.write() as session:
+        now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
+        robot = authenticated_robot(session, token, now)
+        if declared is not None:
+            check_backend_class(robot, declared)
+        hold_daemon_session(session, robot, declared.session if declared else None, declared.host if declared else None, now, policy.lease_seconds)
+        leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name, declared=declared)
+        return leased, leased is None and queue.trial_coming(session, robot)
+
+
+# How long a lease request waits for a run being bred (see lease_trial), and how often it looks meanwhile.
+LEASE_WAIT_SECONDS = 2.0
+CROSS_SERVER_POLL_SECONDS = 0.25
 
 
 def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) -> None:

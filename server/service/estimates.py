@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from robot_kinds import get_kind
@@ -71,17 +71,40 @@ def trial_values(session: Session, run: Run) -> list[tuple[int, str, float]]:
     return sorted(kept)  # trial order, as the uncalibrated path
 
 
+ESTIMATES_CACHE_KEY = "estimates_cache"  # Session.info key: the process's computed estimates (Database.estimates_cache)
+
+
 def run_estimates(
     session: Session, run: Run, measurements: dict[str, list[float]] | None = None, settings: NoiseSettings | None = None
 ) -> dict[str, GenomeEstimate]:
-    """Every measured genome's estimate, by the run's noise settings (or ``settings``)."""
-    measurements = real_measurements(session, run) if measurements is None else measurements
+    """Every measured genome's estimate, by the run's noise settings (or ``settings``).
+
+    Computed once per set of real trials: a run's estimates are a function of
+    its done trials alone (their values, genomes, robots and order never change
+    once done, and a trial never leaves done), so the count of them keys the
+    process's cache.  One conductor's pass asks up to four times (what it
+    tells, the target, re-measurements, the finale) and the page once per
+    view; with LWR each is an O(n²) fit.  The caller must not change the dict.
+    """
     settings = noise_settings(run) if settings is None else settings
+    cache = session.info.get(ESTIMATES_CACHE_KEY) if measurements is None else None
+    key = (run.id, repr(settings), _done_trials(session, run.id)) if cache is not None else None
+    if key is not None and (known := cache.peek(key)) is not None:
+        return known
+    measurements = real_measurements(session, run) if measurements is None else measurements
     options = run.config.get("kind_options", {})
     kind = get_kind(run.robot_kind)
     if settings.estimate == "lwr":
-        return estimate_genomes(measurements, settings, kind.genome_space(options), kind.surrogate_distance(options))
-    return estimate_genomes(measurements, settings)
+        estimates = estimate_genomes(measurements, settings, kind.genome_space(options), kind.surrogate_distance(options))
+    else:
+        estimates = estimate_genomes(measurements, settings)
+    if key is not None:
+        cache.put(key, estimates)
+    return estimates
+
+
+def _done_trials(session: Session, run_id: int) -> int:
+    return session.scalar(select(func.count()).select_from(Trial).where(Trial.run_id == run_id, Trial.state == TrialState.DONE))
 
 
 @dataclass(frozen=True)
@@ -96,7 +119,7 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
     measurements = real_measurements(session, run)
     if not measurements:
         return None, None, None, None
-    estimates = run_estimates(session, run, measurements)
+    estimates = run_estimates(session, run)  # the cache's, once the same trials were estimated before
     sign = run.direction.sign
     # The seed's report: the individual with the luckiest single trial, the earliest on a tie.
     best_first = Individual.fitness.desc() if run.direction is Direction.MAXIMIZE else Individual.fitness.asc()

@@ -1,7 +1,7 @@
 """A robot in this process: lease every queued trial of a kind, measure it with a function, record the result.
 
 No HTTP and no daemon: the same queue and run-service calls the API makes,
-one transaction each.  The benchmarks and the golden-figure checks use it to
+one transaction each, and the conductor's work right after each result.  The benchmarks and the golden-figure checks use it to
 run whole evolutions fast and deterministically (one robot, trials in queue
 order).
 """
@@ -12,6 +12,7 @@ from typing import Any, Callable
 
 from server.schemas import TrialResult
 from server.service import queue
+from server.service.conductor import conduct_due_runs
 from server.service.robots import mark_robot_seen
 from server.store.db import Database
 from server.store.models import utcnow
@@ -48,6 +49,7 @@ def measure_round_robin(db: Database, robots: list[tuple[int, Measure]], after_e
             with db.write() as session:
                 now = utcnow()
                 queue.record_result(session, mark_robot_seen(session, robot_id, now), lease_id, TrialResult(fitness=float(fitness)), now)
+            conduct_due_runs(db)  # as a server's conductor would, right after the result
             measured += 1
             if after_each is not None:
                 after_each()

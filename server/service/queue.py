@@ -100,8 +100,8 @@ def result_digest(result: TrialResult) -> str:
 # heartbeats are Core statements on the tables, not ORM loads and flushes,
 # and each is built once, here, with bound parameters: building a statement
 # and its cache key cost more than running it (0.26 against 0.12 ms, measured;
-# docs/benchmarks.md).  A result keeps the ORM: it is where the run's rules
-# live (late results, twins, calibration, breeding).
+# docs/benchmarks.md).  A result keeps the ORM for the queue's rules (late
+# results, repeats); twins, calibration and breeding are the conductor's.
 _LEASES, _TRIALS, _RUNS, _INDIVIDUALS, _EVENTS, _RUN_ROBOTS = (m.__table__ for m in (Lease, Trial, Run, Individual, TrialEvent, RunRobot))
 
 
@@ -236,6 +236,21 @@ def lease_next_trial(
         run_kind=run_service.run_kind_of(robot_kind, config),
         start_pose=config.get("start_pose") or {},
     )
+
+
+_BEING_BRED = (
+    select(_RUNS.c.id)
+    .where(_RUNS.c.due_at.is_not(None), _RUNS.c.state == RunState.RUNNING, _RUNS.c.robot_kind == _param("p_robot_kind", _RUNS.c.robot_kind))
+    .limit(1)
+)
+
+
+def trial_coming(session: Session, robot: RobotIdentity) -> bool:
+    """Nothing to lease now, but a running run of the robot's kind waits for the conductor: its next trials are coming.
+
+    (Its class or robot restrictions may still leave this robot out: the hint only says when to ask again.)
+    """
+    return session.execute(_BEING_BRED, {"p_robot_kind": robot.kind}).first() is not None
 
 
 def confirm_placed(session: Session, robot_name: str, now: dt.datetime, lease_id: int | None = None) -> tuple[Lease, int]:
@@ -382,10 +397,8 @@ def record_result(session: Session, robot: RobotIdentity, lease_id: int, result:
         # shown (and counts for the run's best), but never told a second time.
         run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
         return RecordedResult(lease, trial, late)
-    run_service.calibrate_robot(session, run, robot, after=individual.purpose)
-    if run_service.sampling_settings(run).enabled and individual.purpose == IndividualPurpose.SEARCH:  # only the sampling plan makes twins
-        run_service.settle_twins(session, individual, late=bool(fresh_copies) or trial_was_failed)
-    run_service.advance(session, run)
+    # Twins, calibration, telling and breeding are the conductor's, beside this request.
+    run_service.result_landed(session, run, trial, now)
     return RecordedResult(lease, trial, late)
 
 

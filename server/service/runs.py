@@ -20,7 +20,9 @@ The flow for one batch:
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+import datetime as dt
 import logging
 import uuid
 from dataclasses import dataclass
@@ -466,7 +468,7 @@ def withdraw_remeasurements(session: Session, run_id: int) -> int:
     withdrawn = _give_up_queued_remeasurements(session, run, keep_awaiting_late_results=True)
     if withdrawn:
         record_event(session, run, "remeasure-withdrawn", {"trials": withdrawn})
-        advance(session, run)  # a running run's batch of them is settled now
+        mark_due(session, run)  # a running run's batch of them is settled now
     return withdrawn
 
 
@@ -680,11 +682,12 @@ def settle_twins(session: Session, individual: Individual, late: bool = False) -
             _set_fitness(twin, individual.fitness, individual.fitness_source, individual.fitness_trials)
 
 
-def _request_more_real_trials(session: Session, run: Run, individuals: list[Individual]) -> bool:
-    """Adaptive k: while the model ranks this batch poorly, measure the next ones in model order."""
+def _more_real_trials_wanted(session: Session, run: Run, individuals: list[Individual]) -> tuple[list[Individual], int]:
+    """Adaptive k: while the model ranks this batch poorly, the next ones in model order to measure, and the
+    (prediction, measurement) pairs it judged by; reads only."""
     settings = sampling_settings(run)
     if not (settings.enabled and settings.adaptive):
-        return False
+        return [], 0
     measured_ids = set(
         session.scalars(
             select(Trial.individual_id).where(
@@ -701,16 +704,21 @@ def _request_more_real_trials(session: Session, run: Run, individuals: list[Indi
         if by_index[index].genome not in genomes_seen:  # one trial per genome; copies become twins
             genomes_seen.add(by_index[index].genome)
             remaining.append(index)
-    batch = next_adaptive_batch(pairs, remaining, settings)
-    if not batch:
+    return [by_index[index] for index in next_adaptive_batch(pairs, remaining, settings)], len(pairs)
+
+
+def _request_more_real_trials(session: Session, run: Run, individuals: list[Individual]) -> bool:
+    """Adaptive k: queue the trials ``_more_real_trials_wanted`` chose; False if it chose none."""
+    wanted, pairs = _more_real_trials_wanted(session, run, individuals)
+    if not wanted:
         return False
-    for index in batch:
-        measured = by_index[index]
+    predicted_only = [i for i in individuals if i.fitness_source == FitnessSource.PREDICTED]
+    for measured in wanted:
         enqueue_trial(session, run, measured, copy=0)
         for individual in predicted_only:
             if individual.genome == measured.genome:  # the measured one, and its twins waiting for it
                 individual.fitness, individual.fitness_source, individual.status = None, None, IndividualStatus.PENDING
-    record_event(session, run, "adaptive-more-real", {"generation": individuals[0].generation, "added": len(batch), "pairs": len(pairs)})
+    record_event(session, run, "adaptive-more-real", {"generation": individuals[0].generation, "added": len(wanted), "pairs": pairs})
     return True
 
 
@@ -764,27 +772,72 @@ def handle_failed_trial(session: Session, run: Run, trial: Trial) -> None:
     if individual.purpose == IndividualPurpose.SEARCH:  # only the sampling plan's own individuals have twins
         settle_twins(session, individual)
     record_event(session, run, "individual-given-up", {"individual_id": individual.id, "policy": policy, "copies": copies}, trial=trial)
-    advance(session, run)
+    mark_due(session, run)  # its batch may be settled now: the conductor tells it
 
 
 # ---- telling: settled batches go back to the optimizer -----------------------------------
 
 
-def advance(session: Session, run: Run) -> None:
-    """Tell the optimizer every batch that is settled, then end the run or ask for more.
+def mark_due(session: Session, run: Run, now: dt.datetime | None = None) -> None:
+    """The run has something for the conductor (server/service/conductor.py): settled results to tell, a batch to breed.
 
-    A batch can be settled the moment it is asked: with ``on_duplicate:
-    reuse`` every genome may have been measured before, so it queues no trial
-    and no result will ever arrive to move it on.  So keep going until a batch
-    waits for a trial or the run ends (the bench found a run stalled at
-    generation 16 this way).
+    Written in the caller's transaction; once it commits, the conductor is
+    woken (``Database.write`` runs the commit hooks).  The earliest mark stands:
+    ``due_at`` says how long the run has waited.
     """
-    while _advance_once(session, run):
-        pass
+    if run.due_at is None:
+        run.due_at = now or utcnow()
+    session.info.setdefault(DUE_RUN_IDS, set()).add(run.id)
+
+
+DUE_RUN_IDS = "evohil_due_runs"  # Session.info key: the runs this transaction marked due
+
+
+def result_landed(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None:
+    """The queue's one hook into the run service: a robot's result is stored, the rest is the conductor's."""
+    trial.awaiting_conductor = True
+    mark_due(session, run, now)
+
+
+def apply_landed_results(session: Session, run: Run) -> int:
+    """The per-trial rules of results the queue stored: twins share the measurement, a robot may be due a reference trial.
+
+    In the order the robots finished them, as they would have run in the
+    requests themselves.  Returns how many results were applied.
+    """
+    landed = session.scalars(
+        select(Trial).where(Trial.run_id == run.id, Trial.awaiting_conductor.is_(True)).order_by(Trial.finished_at, Trial.id)
+    ).all()
+    sampling = sampling_settings(run).enabled
+    for trial in landed:
+        trial.awaiting_conductor = False
+        individual = session.get(Individual, trial.individual_id)
+        if individual.told:  # told as given up before this late result: kept and shown, never told again
+            continue
+        calibrate_robot(session, run, session.get(Robot, trial.robot_id), after=individual.purpose)
+        if sampling and individual.purpose == IndividualPurpose.SEARCH:  # only the sampling plan makes twins
+            # late=True also shares a late result with twins already given up with this individual; a twin
+            # is only ever given up with its measured individual, so for an on-time result there are none.
+            settle_twins(session, individual, late=True)
+    return len(landed)
+
+
+def advance_step(session: Session, run: Run, plan: TellPlan | None, strict: bool) -> None:
+    """The conductor's advance: tell the optimizer every settled batch (as rehearsed in ``plan``), then end the run or ask for more.
+
+    ``strict``: a batch the plan does not cover raises TellNotRehearsed
+    rather than being told under the write lock.  A batch can be settled
+    the moment it is asked (with ``on_duplicate: reuse`` every genome may
+    have been measured before, so no result will ever arrive to move it on:
+    the bench found a run stalled at generation 16 this way); that leaves
+    the run due, so the next conducting rehearses and tells it.
+    """
+    if _advance_once(session, run, plan, strict) and _settled_batches(session, run):
+        mark_due(session, run)
 
 
 def _settled_batches(session: Session, run: Run) -> list[int]:
-    # Called on every result: one grouped, indexed query answers "nothing to tell yet".
+    # Called on every advance: one grouped, indexed query answers "nothing to tell yet".
     pending = func.sum(case((Individual.status == IndividualStatus.PENDING, 1), else_=0))
     return list(
         session.scalars(
@@ -797,8 +850,99 @@ def _settled_batches(session: Session, run: Run) -> list[int]:
     )
 
 
-def _advance_once(session: Session, run: Run) -> bool:
-    """One step of advance(); True if it asked for a batch to look at again."""
+def _batch_individuals(session: Session, run: Run, batch: int) -> list[Individual]:
+    return list(session.scalars(select(Individual).where(Individual.run_id == run.id, Individual.batch == batch).order_by(Individual.number)).all())
+
+
+def _search_of(individuals: list[Individual]) -> list[Individual]:
+    return [i for i in individuals if i.purpose == IndividualPurpose.SEARCH]
+
+
+@dataclass
+class TellPlan:
+    """Batches told to a copy of a run's optimizer outside the write transaction (the conductor's rehearsal).
+
+    A slow ``tell`` (a model-based optimizer's fit) then holds no write lock:
+    the write transaction takes the told optimizer if the run's optimizer is
+    still in the state it was copied from and the same batches are still
+    settled with the same outcomes (``_fingerprint``), and tells them itself
+    otherwise.  The values told are those of the rehearsal's snapshot, as if
+    the conductor had written at that moment.
+    """
+
+    run_id: int
+    state_id: str
+    batches: list[tuple[int, tuple]]  # (batch, fingerprint of its search individuals), in telling order
+    optimizer: Optimizer | None
+    failure: Exception | None = None  # what the optimizer raised in the rehearsal (its state is then unusable)
+
+
+def _fingerprint(search: list[Individual]) -> tuple:
+    return tuple((i.id, i.status.value, i.fitness, i.fitness_source.value if i.fitness_source else None) for i in search)
+
+
+def rehearse_tell(session: Session, run: Run, live_optimizers: Any) -> TellPlan | None:
+    """Tell a copy of the optimizer the run's settled batches, reading only (a read session will do); None if there is nothing to tell.
+
+    A batch that adaptive sampling answers with more real trials is not told,
+    as ``_advance_once`` decides on the same rows.
+    """
+    if run.state.is_finished() or run.optimizer_state_id is None:
+        return None
+    told = []
+    for batch in _settled_batches(session, run):
+        search = _search_of(_batch_individuals(session, run, batch))
+        if search and not _more_real_trials_wanted(session, run, search)[0]:
+            told.append((batch, search))
+    if not told:
+        return None
+    key = (run.id, run.optimizer_state_id)
+    live = live_optimizers.take(key)
+    if live is None:
+        live = optimizer_class(run.optimizer).from_state_dict(run.optimizer_state, run_kind(run).space)
+    rehearsed = copy.deepcopy(live)
+    live_optimizers.put(key, live)  # the write transaction falls back on it if the plan no longer matches
+    batches = [(batch, _fingerprint(search)) for batch, search in told]
+    try:
+        for _batch, search in told:
+            rehearsed.tell([Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))])
+    except OPTIMIZER_FAILURES as exc:  # the write transaction ends the run with it, as if it had told
+        return TellPlan(run.id, run.optimizer_state_id, batches, None, failure=exc)
+    return TellPlan(run.id, run.optimizer_state_id, batches, rehearsed)
+
+
+class TellNotRehearsed(Exception):
+    """The conductor's write transaction would have to tell a batch its rehearsal did not (a result landed in between).
+
+    Raised instead of telling under the write lock; the conductor rolls back and rehearses again.
+    """
+
+
+def _told_optimizer(session: Session, run: Run, told: list[tuple[int, list[Individual]]], plan: TellPlan | None, strict: bool = False) -> Optimizer:
+    """The run's optimizer told these batches: the rehearsal's where it still holds, the rest told here (``strict``: raise instead)."""
+    planned = len(plan.batches) if plan is not None else 0
+    if (
+        plan is not None
+        and plan.run_id == run.id
+        and plan.state_id == run.optimizer_state_id
+        and [(batch, _fingerprint(search)) for batch, search in told[:planned]] == plan.batches
+    ):
+        if plan.failure is not None:
+            raise plan.failure
+        optimizer, rest = plan.optimizer, told[planned:]
+    else:
+        optimizer, rest = None, told
+    if rest and strict:
+        raise TellNotRehearsed(f"run {run.id}: batches {[batch for batch, _ in rest]} settled after the rehearsal")
+    if optimizer is None:
+        optimizer = load_optimizer(session, run)
+    for _batch, search in rest:
+        optimizer.tell([Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))])
+    return optimizer
+
+
+def _advance_once(session: Session, run: Run, plan: TellPlan | None = None, strict: bool = False) -> bool:
+    """Tell, then end or ask (advance_step); True if it asked for a batch to look at again."""
     if run.state.is_finished():
         return False
     batches = _settled_batches(session, run)
@@ -807,11 +951,10 @@ def _advance_once(session: Session, run: Run) -> bool:
     optimizer, race_round_in = None, False
     try:
         with session.begin_nested():  # an optimizer failure undoes its half-done batch, nothing else
+            told: list[tuple[int, list[Individual]]] = []
             for batch in batches:
-                individuals = session.scalars(
-                    select(Individual).where(Individual.run_id == run.id, Individual.batch == batch).order_by(Individual.number)
-                ).all()
-                search = [i for i in individuals if i.purpose == IndividualPurpose.SEARCH]
+                individuals = _batch_individuals(session, run, batch)
+                search = _search_of(individuals)
                 if search and _request_more_real_trials(session, run, search):
                     continue
                 for individual in individuals:
@@ -819,8 +962,9 @@ def _advance_once(session: Session, run: Run) -> bool:
                 if not search:
                     race_round_in = race_round_in or any(i.purpose == IndividualPurpose.RACE for i in individuals)
                     continue
-                optimizer = optimizer or load_optimizer(session, run)
-                optimizer.tell([Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))])
+                told.append((batch, search))
+            if told:
+                optimizer = _told_optimizer(session, run, told, plan, strict)
             if race_round_in and _race(run) and _race(run)["phase"] == "racing":
                 _race_step(session, run)
             if optimizer is None and _steady_state_waits_for_nothing(session, run):
@@ -839,7 +983,7 @@ def _advance_once(session: Session, run: Run) -> bool:
         log.exception("run %d: optimizer %s failed", run.id, run.optimizer)
         _finish(session, run, RunState.FAILED, f"optimizer {run.optimizer} failed: {type(exc).__name__}: {exc}")
         return False
-    save_optimizer(session, run, optimizer)  # in the transaction of the result that completed the batch
+    save_optimizer(session, run, optimizer)  # in the conductor's transaction, with the batch it told and the one it asked
     return asked
 
 
@@ -987,7 +1131,7 @@ def drop_trials_pinned_to(session: Session, robot_id: int) -> None:
     for run_id in runs:
         run = get_run(session, run_id, for_update=True)
         if run.state == RunState.RUNNING:
-            advance(session, run)
+            mark_due(session, run)
 
 
 def _cancel_queued_trials(session: Session, run: Run, purpose: IndividualPurpose | None = None, but_purpose: IndividualPurpose | None = None) -> None:

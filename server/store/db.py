@@ -16,7 +16,7 @@ import os
 import socket
 import threading
 from collections import OrderedDict
-from collections.abc import Hashable, Iterator
+from collections.abc import Callable, Hashable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +97,14 @@ class LiveObjectCache:
         self._max_entries = max_entries
         self._lock = threading.Lock()
 
+    def peek(self, key: Hashable) -> Any | None:
+        """The entry, left in place (for values nobody mutates)."""
+        with self._lock:
+            value = self._entries.get(key)
+            if value is not None:
+                self._entries.move_to_end(key)
+            return value
+
     def take(self, key: Hashable) -> Any | None:
         with self._lock:
             return self._entries.pop(key, None)
@@ -128,11 +136,17 @@ class Database:
         self.read_engine = make_engine(url, immediate=False, server_name=self.server_name) if self.is_sqlite else self.write_engine
         # Write sessions carry the process's live optimizers (see LiveObjectCache).
         self.optimizer_cache = LiveObjectCache()
-        self._write_sessions = sessionmaker(self.write_engine, expire_on_commit=False, info={"optimizer_cache": self.optimizer_cache})
-        self._read_sessions = sessionmaker(self.read_engine, expire_on_commit=False)
+        # Both kinds of session share the runs' computed estimates (server/service/estimates.py).
+        self.estimates_cache = LiveObjectCache(max_entries=256)
+        self._write_sessions = sessionmaker(
+            self.write_engine, expire_on_commit=False, info={"optimizer_cache": self.optimizer_cache, "estimates_cache": self.estimates_cache}
+        )
+        self._read_sessions = sessionmaker(self.read_engine, expire_on_commit=False, info={"estimates_cache": self.estimates_cache})
         # SQLite only: PostgreSQL's writers lock the rows they touch (FOR UPDATE,
         # SKIP LOCKED on a claim) and run side by side, in this process and others.
         self._write_lock = threading.Lock() if self.is_sqlite else contextlib.nullcontext()
+        # Called with each write session once it has committed (the conductor is woken this way).
+        self.commit_hooks: list[Callable[[Session], None]] = []
 
     @property
     def is_sqlite(self) -> bool:
@@ -171,6 +185,8 @@ class Database:
                 else:
                     session.execute(text("SET LOCAL synchronous_commit TO OFF"))
             yield session
+        for hook in self.commit_hooks:  # committed, and the write lock is free again
+            hook(session)
 
     @contextlib.contextmanager
     def read(self) -> Iterator[Session]:

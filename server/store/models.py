@@ -104,6 +104,9 @@ class Run(Base):
     # only those in run_robots when restricted.  Checked in the lease query.
     robot_class: Mapped[RobotClass | None] = mapped_column(_enum(RobotClass), nullable=True)
     robots_restricted: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sa_false())
+    # Since when the conductor has work here (server/service/conductor.py): a robot's
+    # request sets it, the conductor's transaction clears it with the work done.
+    due_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
 
     individuals: Mapped[list["Individual"]] = relationship(back_populates="run", order_by="Individual.id")
 
@@ -166,7 +169,10 @@ class Individual(Base):
 
 class Trial(Base):
     __tablename__ = "trials"
-    __table_args__ = (Index("ix_trials_state_kind", "state", "robot_kind"),)
+    __table_args__ = (
+        Index("ix_trials_state_kind", "state", "robot_kind"),
+        Index("ix_trials_awaiting_conductor", "run_id", sqlite_where=text("awaiting_conductor"), postgresql_where=text("awaiting_conductor")),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"), index=True)
@@ -194,6 +200,8 @@ class Trial(Base):
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
     leased_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # A result the conductor has not applied its per-trial rules to yet (twins, calibration).
+    awaiting_conductor: Mapped[bool] = mapped_column(Boolean, default=False, server_default=sa_false())
 
 
 class Lease(Base):

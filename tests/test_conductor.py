@@ -1,0 +1,214 @@
+"""The conductor (issue 25): a robot's request records and answers; telling, asking and breeding happen beside it.
+
+Each test pins one promise: the result request does none of the optimizer's
+work, a robot of another run leases while an optimizer is stuck in its tell,
+a run left due by a crash is conducted by the next server exactly as it would
+have been, one conductor at a time across servers, and a 204 says when a
+trial is coming.
+"""
+
+from __future__ import annotations
+
+import threading
+
+import httpx
+import pytest
+from sqlalchemy import text
+
+from conftest import OPERATOR_TOKEN, STORES, LiveServer
+from server.evolution.bitstring_ga import BitStringGA
+from server.schemas import TrialResult, parse_run_config
+from server.service import conductor, queue
+from server.service import runs as run_service
+from server.service.robots import mark_robot_seen, register_robot
+from server.store.db import Database
+from server.store.migrate import upgrade
+from server.store.models import Individual, Run, utcnow
+
+pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
+
+GA_RUN = {"robot_kind": "rcx-wallfollower", "ga": {"population_size": 4, "generations": 3}, "noise": "off", "seed": 7}
+POLICY = queue.QueuePolicy(lease_seconds=600)
+
+
+def _database(database_url: str) -> Database:
+    upgrade(database_url)
+    return Database(database_url)
+
+
+def _measure_one(db: Database, robot_id: int, fitness: float = 10.0) -> int:
+    """Lease the next trial and post its result, as the API's two requests do, with no conductor behind them; the run's id."""
+    with db.write() as session:
+        now = utcnow()
+        leased = queue.lease_next_trial(session, mark_robot_seen(session, robot_id, now), POLICY, now)
+    with db.write() as session:
+        now = utcnow()
+        queue.record_result(session, mark_robot_seen(session, robot_id, now), leased.lease_id, TrialResult(fitness=fitness), now)
+    return leased.run_id
+
+
+def _generation_of(db: Database, run_id: int) -> tuple[int, str | None, list[str]]:
+    with db.read() as session:
+        run = session.get(Run, run_id)
+        genomes = session.scalars(select_genomes(run_id)).all()
+        return run.generation, run.optimizer_state_id, list(genomes)
+
+
+def select_genomes(run_id: int):
+    from sqlalchemy import select
+
+    return select(Individual.genome).where(Individual.run_id == run_id).order_by(Individual.number)
+
+
+def test_a_result_records_and_marks_the_run_due_and_the_conductor_tells_and_breeds(database_url):
+    db = _database(database_url)
+    try:
+        with db.write() as session:
+            robot_id = register_robot(session, "r1", "rcx-wallfollower")[0].id
+            run_id = run_service.create_run(session, parse_run_config(GA_RUN), default_max_attempts=3).id
+        before = _generation_of(db, run_id)
+        for _ in range(4):  # the whole first generation
+            _measure_one(db, robot_id)
+        # The robots' requests told nothing: same optimizer state, no new individual, and the run is due.
+        assert _generation_of(db, run_id) == before
+        with db.read() as session:
+            assert session.get(Run, run_id).due_at is not None
+            assert session.scalar(text("SELECT count(*) FROM trials WHERE awaiting_conductor")) == 4
+        assert conductor.conduct_due_runs(db) == 1
+        generation, state_id, genomes = _generation_of(db, run_id)
+        assert generation == 1 and state_id != before[1] and len(genomes) == 8
+        with db.read() as session:
+            assert session.get(Run, run_id).due_at is None
+            assert session.scalar(text("SELECT count(*) FROM trials WHERE awaiting_conductor")) == 0
+        assert conductor.conduct_due_runs(db) == 0  # nothing is due now: conducting again does nothing
+    finally:
+        db.dispose()
+
+
+def test_a_run_left_due_by_a_crash_is_bred_exactly_as_an_uninterrupted_one(database_url, tmp_path):
+    """Two runs with the same seed: one conducted after each result, one whose results all landed while no conductor ran."""
+    db = _database(database_url)
+    try:
+        with db.write() as session:
+            # One robot each: a robot's next lease is then always its own run's.
+            robots = [register_robot(session, name, "rcx-wallfollower")[0].id for name in ("r1", "r2")]
+            steady, crashed = (
+                run_service.create_run(session, parse_run_config({**GA_RUN, "robots": {"names": [name]}}), default_max_attempts=3).id for name in ("r1", "r2")
+            )
+        for fitness in (3.0, 1.0, 4.0, 1.5):
+            _measure_one(db, robots[0], fitness)
+            conductor.conduct_due_runs(db)
+        for fitness in (3.0, 1.0, 4.0, 1.5):
+            _measure_one(db, robots[1], fitness)
+        db.dispose()
+        db = _database(database_url)  # a new process's handle: nothing of the first one's memory
+        assert conductor.conduct_due_runs(db) == 1
+        assert _generation_of(db, crashed)[2] == _generation_of(db, steady)[2]
+    finally:
+        db.dispose()
+
+
+def test_a_robot_of_another_run_leases_while_an_optimizer_is_stuck_in_its_tell(settings, monkeypatch):
+    """The tell blocks until the test lets it go: the result was answered already, and the other run's robot is served meanwhile."""
+    in_tell, let_go = threading.Event(), threading.Event()
+    told = BitStringGA.tell
+
+    def stuck_tell(self, evaluations):
+        in_tell.set()
+        assert let_go.wait(60), "the test never let the tell go"
+        return told(self, evaluations)
+
+    monkeypatch.setattr(BitStringGA, "tell", stuck_tell)
+    operator = {"Authorization": f"Bearer {OPERATOR_TOKEN}"}
+    with LiveServer(settings) as server, httpx.Client(base_url=server.url, timeout=30) as http:
+        tokens = {}
+        for name, kind in (("rcx-1", "rcx-wallfollower"), ("fn-1", "function-nd")):
+            response = http.post("/api/v1/robots", json={"name": name, "kind": kind, "robot_class": "simulated"}, headers=operator)
+            assert response.status_code == 201, response.text
+            tokens[name] = {"Authorization": f"Bearer {response.json()['token']}"}
+        stuck_run = http.post("/api/v1/runs", json={**GA_RUN, "ga": {"population_size": 2, "generations": 3}}, headers=operator).json()["id"]
+        other = {"robot_kind": "function-nd", "kind_options": {"dimension": 3}, "optimizer": "cmaes", "cmaes": {"popsize": 4, "max_generations": 10}, "noise": "off"}
+        assert http.post("/api/v1/runs", json=other, headers=operator).status_code == 201
+        for _ in range(2):
+            lease = http.post("/api/v1/leases", headers=tokens["rcx-1"]).json()
+            result = http.post(f"/api/v1/leases/{lease['lease_id']}/result", json={"fitness": 5.0, "raw": {}}, headers=tokens["rcx-1"])
+            assert result.status_code == 200, result.text  # answered, whatever the conductor does next
+        assert in_tell.wait(30), "the generation's last result did not reach the optimizer"
+        try:
+            # The optimizer is inside tell now: the other run's robot leases and reports all the same.
+            for _ in range(3):
+                lease = http.post("/api/v1/leases", headers=tokens["fn-1"])
+                assert lease.status_code == 200, lease.text
+                done = http.post(f"/api/v1/leases/{lease.json()['lease_id']}/result", json={"fitness": 1.0, "raw": {}}, headers=tokens["fn-1"])
+                assert done.status_code == 200, done.text
+            # The stuck run's robot is told a trial is coming, not that the run is idle.
+            waiting = http.post("/api/v1/leases", headers=tokens["rcx-1"])
+            assert waiting.status_code == 204 and waiting.headers.get("Retry-After") == "1"
+            assert http.get(f"/api/v1/runs/{stuck_run}", headers=operator).json()["generation"] == 0
+        finally:
+            let_go.set()
+        for _ in range(100):  # the conductor finishes the tell and breeds generation 1
+            lease = http.post("/api/v1/leases", headers=tokens["rcx-1"])
+            if lease.status_code == 200:
+                break
+            threading.Event().wait(0.1)
+        assert lease.status_code == 200 and lease.json()["run_id"] == stuck_run
+        assert http.get(f"/api/v1/runs/{stuck_run}", headers=operator).json()["generation"] == 1
+
+
+def test_an_idle_robot_gets_no_retry_hint(api):
+    token = api.register_robot("r1")
+    response = api.lease(token)
+    assert response.status_code == 204 and "Retry-After" not in response.headers
+
+
+def test_one_conductor_at_a_time_a_run_claimed_elsewhere_is_left_to_its_claimant(database_url, store):
+    if store != "postgresql":
+        pytest.skip("across servers only PostgreSQL: a SQLite store has one server, whose per-run lock is the claim")
+    db = _database(database_url)
+    other_server = Database(database_url)
+    try:
+        with db.write() as session:
+            robot_id = register_robot(session, "r1", "rcx-wallfollower")[0].id
+            run_id = run_service.create_run(session, parse_run_config(GA_RUN), default_max_attempts=3).id
+        for _ in range(4):
+            _measure_one(db, robot_id)
+        here = conductor.Conductor(db)  # not started: the test calls it
+        with other_server.write_engine.connect() as claimant:
+            locked = claimant.execute(text("SELECT pg_try_advisory_lock(:c, :r)"), {"c": conductor.CONDUCTOR_LOCK_CLASS, "r": run_id}).scalar()
+            claimant.commit()
+            assert locked
+            here.conduct([run_id])
+            assert conductor.is_due(db, run_id) and _generation_of(db, run_id)[0] == 0  # left to the other server
+            claimant.execute(text("SELECT pg_advisory_unlock(:c, :r)"), {"c": conductor.CONDUCTOR_LOCK_CLASS, "r": run_id})
+            claimant.commit()
+        here.conduct([run_id])
+        assert not conductor.is_due(db, run_id) and _generation_of(db, run_id)[0] == 1
+    finally:
+        other_server.dispose()
+        db.dispose()
+
+
+def test_estimates_are_computed_once_per_set_of_trials(database_url, monkeypatch):
+    from server.service import estimates
+
+    calls = []
+    computed = estimates.estimate_genomes
+    monkeypatch.setattr(estimates, "estimate_genomes", lambda *a, **k: calls.append(1) or computed(*a, **k))
+    db = _database(database_url)
+    try:
+        with db.write() as session:
+            robot_id = register_robot(session, "r1", "rcx-wallfollower")[0].id
+            config = {**GA_RUN, "noise": {"select_on": "estimate", "estimate": "shrunk", "remeasure_per_generation": 1}}
+            run_id = run_service.create_run(session, parse_run_config(config), default_max_attempts=3).id
+        for _ in range(4):
+            _measure_one(db, robot_id)
+        calls.clear()
+        conductor.conduct_due_runs(db)
+        # The tell and the re-measurement's ranking ask for the same estimates: one fit serves both (and the rehearsal).
+        assert len(calls) == 1
+        with db.read() as session:
+            estimates.run_estimates(session, session.get(Run, run_id))
+        assert len(calls) == 1  # the page's view of the same trials: no new fit
+    finally:
+        db.dispose()
