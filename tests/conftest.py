@@ -72,6 +72,14 @@ class Api:
     def run(self, run_id: int) -> dict:
         return self.client.get(f"/api/v1/runs/{run_id}", headers=self.operator).json()
 
+    def optimizer_state(self, run_id: int) -> dict:
+        """The run's optimizer's state now, rebuilt from the stored snapshot and the asks and tells after it (no cache)."""
+        from server.service.optimizer_store import rebuild_optimizer
+        from server.store.models import Run
+
+        with self.client.app.state.db.read() as session:
+            return rebuild_optimizer(session, session.get(Run, run_id)).state_dict()
+
     def lease(self, token: str):
         return self.client.post("/api/v1/leases", headers=self.bearer(token))
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import STORES, from_json
+from conftest import STORES
 from robot_kinds.function_nd import to_point
 from server.evolution.cmaes import CMAES
 from server.evolution.genomes import RealVectors
@@ -83,7 +83,7 @@ def test_target_fitness_of_a_minimised_run_is_reached_from_above(api):
 
 
 def _optimizer_state(api, run_id: int) -> dict:
-    return from_json(api.sql("select optimizer_state from runs where id = ?", run_id)[0][0])
+    return api.optimizer_state(run_id)
 
 
 def test_a_given_up_candidate_reaches_tell_as_given_up(api):

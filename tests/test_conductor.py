@@ -212,3 +212,56 @@ def test_estimates_are_computed_once_per_set_of_trials(database_url, monkeypatch
         assert len(calls) == 1  # the page's view of the same trials: no new fit
     finally:
         db.dispose()
+
+
+def test_the_optimizers_state_grows_by_rows_and_a_rebuild_from_the_last_snapshot_is_the_live_optimizer(database_url):
+    """A steady-state run: each conducting appends its ask and tell; the state is written whole every SNAPSHOT_EVERY_OPS operations."""
+    from server.service.optimizer_store import SNAPSHOT_EVERY_OPS, rebuild_optimizer
+
+    db = _database(database_url)
+    try:
+        with db.write() as session:
+            robot_id = register_robot(session, "b1", "biped-walk")[0].id
+            config = {"optimizer": "steady-state", "robot_kind": "biped-walk", "seed": 3, "steady_state": {"population_size": 6, "max_evaluations": 200}}
+            run_id = run_service.create_run(session, parse_run_config(config), default_max_attempts=3).id
+        snapshots = set()
+        for k in range(60):
+            _measure_one(db, robot_id, fitness=float(k % 7))
+            conductor.conduct_due_runs(db)
+            with db.read() as session:
+                run = session.get(Run, run_id)
+                snapshots.add(run.optimizer_snapshot_seq)
+                assert run.optimizer_seq - run.optimizer_snapshot_seq < SNAPSHOT_EVERY_OPS
+        with db.read() as session:
+            run = session.get(Run, run_id)
+            ops = session.scalar(text("SELECT count(*) FROM optimizer_ops WHERE run_id = :r"), {"r": run_id})
+            assert ops == run.optimizer_seq and ops >= 2 * 60 - 6  # a tell and an ask per result once breeding runs
+            assert len(snapshots) >= 2  # written whole now and then, not after every result
+            live = db.optimizer_cache.peek((run_id, run.optimizer_state_id))
+            assert live is not None
+            assert rebuild_optimizer(session, run).state_dict() == live.state_dict()
+    finally:
+        db.dispose()
+
+
+def test_a_replayed_ask_that_does_not_match_the_journal_is_refused_with_the_reason(database_url):
+    from server.service.optimizer_store import rebuild_optimizer
+    from server.store.models import OptimizerOp
+
+    db = _database(database_url)
+    try:
+        with db.write() as session:
+            robot_id = register_robot(session, "r1", "rcx-wallfollower")[0].id
+            run_id = run_service.create_run(session, parse_run_config(GA_RUN), default_max_attempts=3).id
+        for _ in range(4):
+            _measure_one(db, robot_id)
+        conductor.conduct_due_runs(db)
+        with db.write() as session:  # a journal that another optimizer wrote: its ask gave other numbers
+            for row in session.query(OptimizerOp).filter(OptimizerOp.run_id == run_id):
+                if "ask" in row.op:
+                    row.op = {"ask": 1, "first": 99, "count": 4}
+        with db.read() as session:
+            with pytest.raises(RuntimeError, match="replaying the optimizer's journal"):
+                rebuild_optimizer(session, session.get(Run, run_id))
+    finally:
+        db.dispose()

@@ -8,7 +8,7 @@ from collections import defaultdict
 
 import pytest
 
-from conftest import STORES, from_json
+from conftest import STORES
 from test_run_lifecycle import drain, ones
 
 pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
@@ -109,8 +109,7 @@ def test_selection_on_the_estimate_tells_the_optimizer_the_estimate_not_the_tria
     for _ in range(6):  # generation 0 only
         lease = api.lease_ok(token)
         assert api.result(token, lease["lease_id"], ones(lease["genome"]) * 3).status_code == 200
-    (state,) = api.sql("select optimizer_state from runs where id = ?", run["id"])[0]
-    parents = from_json(state)["parents"]
+    parents = api.optimizer_state(run["id"])["parents"]
     raw = {g: f for g, f in api.sql("select genome, fitness from individuals where run_id = ? and generation = 0", run["id"])}
     mu = sum(raw.values()) / len(raw)
     assert len(parents) == 6

@@ -53,6 +53,11 @@ CONDUCTOR_LOCK_CLASS = 0x65766F02
 MAX_ROUNDS_IN_A_ROW = 50
 # Rehearsals of a run's tell before the conductor tells under the write lock (results kept landing in between).
 REHEARSALS = 3
+# A tell slower than this is never repeated under the write lock, and is rehearsed on a copy of the optimizer
+# (rebuilding it would replay slow tells).  A GA's or a steady-state FSM search's tell takes a few ms.
+SLOW_TELL_SECONDS = 0.05
+# The last rehearsed tell's seconds, by run (this process's; a new process learns it at the run's first tell).
+_tell_seconds: dict[int, float] = {}
 
 # The runs that the transactions of the request being served marked due; None outside a request.
 _DUE_IN_THIS_REQUEST: ContextVar[set[int] | None] = ContextVar("evohil_due_in_this_request", default=None)
@@ -73,11 +78,13 @@ def conduct_run(db: Database, run_id: int) -> bool:
     """Advance one run if it is due: rehearse the tell on a snapshot, then do the work in one write transaction.
 
     True if it did the work, False if the run was not (or no longer) due.
-    If a result landed between the rehearsal and the write transaction, the
-    transaction rolls back and the rehearsal starts again, so that no tell
-    runs under the write lock; after REHEARSALS tries it tells there, so that
-    a run whose results never stop landing still moves.  The caller holds
-    the run's claim (``Conductor``), or is the only writer
+    If results landed between the rehearsal and the write transaction, the
+    transaction tells them itself when the rehearsal's tell was quick; when
+    it was slow (over SLOW_TELL_SECONDS), or there was nothing to rehearse,
+    it rolls back and the rehearsal starts again, so that no slow tell runs
+    under the write lock.  After REHEARSALS tries it tells there anyway, so
+    that a run whose results never stop landing still moves.  The caller
+    holds the run's claim (``Conductor``), or is the only writer
     (``conduct_due_runs``).
     """
     for attempt in range(REHEARSALS + 1):
@@ -85,7 +92,10 @@ def conduct_run(db: Database, run_id: int) -> bool:
             run = session.get(Run, run_id)
             if run is None or run.due_at is None:
                 return False
-            plan = run_service.rehearse_tell(session, run, db.optimizer_cache)
+            plan = run_service.rehearse_tell(session, run, db.optimizer_cache, keep_original=_tell_seconds.get(run_id, 0.0) > SLOW_TELL_SECONDS)
+        if plan is not None and plan.failure is None:
+            _tell_seconds[run_id] = plan.tell_seconds
+        strict = attempt < REHEARSALS and (plan is None or plan.tell_seconds > SLOW_TELL_SECONDS)
         try:
             with db.write() as session:
                 run = run_service.get_run(session, run_id, for_update=True)
@@ -93,10 +103,10 @@ def conduct_run(db: Database, run_id: int) -> bool:
                     return False
                 run.due_at = None
                 run_service.apply_landed_results(session, run)
-                run_service.advance_step(session, run, plan, strict=attempt < REHEARSALS)
+                run_service.advance_step(session, run, plan, strict)
             return True
         except run_service.TellNotRehearsed:
-            log.debug("run %d: a result landed after the rehearsal; rehearsing again", run_id)
+            log.debug("run %d: results landed after the rehearsal; rehearsing again", run_id)
     raise AssertionError("unreachable: the last attempt is not strict")
 
 

@@ -398,7 +398,7 @@ def record_result(session: Session, robot: RobotIdentity, lease_id: int, result:
         run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
         return RecordedResult(lease, trial, late)
     # Twins, calibration, telling and breeding are the conductor's, beside this request.
-    run_service.result_landed(session, run, trial, now)
+    run_service.result_landed(session, run, trial, individual, now)
     return RecordedResult(lease, trial, late)
 
 

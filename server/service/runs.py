@@ -24,7 +24,7 @@ import copy
 import dataclasses
 import datetime as dt
 import logging
-import uuid
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,11 +42,11 @@ from server.evolution.optimizer import Candidate, Evaluation, Optimizer
 from server.evolution.registry import optimizer_class
 from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
 from server.service.errors import Conflict, InvalidInput, NotFound
+from server.service.optimizer_store import JournaledOptimizer, load_optimizer, save_optimizer, tell_op
 from server.service.estimates import noise_settings, real_measurements, reported_bests, run_estimates, trial_values
 from server.store.models import Individual, Lease, Robot, Run, RunRobot, Trial, TrialEvent, utcnow
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RobotClass, RunState, TrialState
 
-OPTIMIZER_CACHE_KEY = "optimizer_cache"
 log = logging.getLogger("evohil.runs")
 
 
@@ -82,36 +82,6 @@ def run_kind(run: Run) -> RunKind:
 def run_kind_of(robot_kind: str, config: dict[str, Any]) -> RunKind:
     """The same from a run's stored columns (the lease path reads them with Core, without loading the run)."""
     return RunKind(get_kind(robot_kind), config.get("kind_options", {}))
-
-
-# ---- the optimizer's state ---------------------------------------------------------------
-
-
-def load_optimizer(session: Session, run: Run) -> Optimizer:
-    """The run's optimizer as of its stored state.
-
-    Rebuilding CMA-ES replays every tell (see server/evolution/cmaes.py), so
-    live optimizers are kept in the database handle's cache, keyed by the
-    random id written with each saved state (``runs.optimizer_state_id``): a
-    state from a rolled-back transaction or another server process has
-    another id, so it can never be mistaken for this one, and a hit reads
-    neither the state nor a digest of it (a steady-state run of 400 FSMs
-    keeps 1.4 MB there).
-    """
-    cache = session.info.get(OPTIMIZER_CACHE_KEY)
-    key = (run.id, run.optimizer_state_id)
-    optimizer = cache.take(key) if cache is not None and run.optimizer_state_id is not None else None
-    if optimizer is None:
-        optimizer = optimizer_class(run.optimizer).from_state_dict(run.optimizer_state, run_kind(run).space)
-    return optimizer
-
-
-def save_optimizer(session: Session, run: Run, optimizer: Optimizer) -> None:
-    run.optimizer_state = optimizer.state_dict()
-    run.optimizer_state_id = uuid.uuid4().hex
-    cache = session.info.get(OPTIMIZER_CACHE_KEY)
-    if cache is not None:
-        cache.put((run.id, run.optimizer_state_id), optimizer)
 
 
 # ---- creating a run ------------------------------------------------------------------------
@@ -793,10 +763,24 @@ def mark_due(session: Session, run: Run, now: dt.datetime | None = None) -> None
 DUE_RUN_IDS = "evohil_due_runs"  # Session.info key: the runs this transaction marked due
 
 
-def result_landed(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None:
-    """The queue's one hook into the run service: a robot's result is stored, the rest is the conductor's."""
+def result_landed(session: Session, run: Run, trial: Trial, individual: Individual, now: dt.datetime) -> None:
+    """The queue's one hook into the run service: a robot's result is stored, the rest is the conductor's.
+
+    The run is due when the result settles its batch (something to tell), or
+    at once where per-trial rules apply (a robot's drift calibration, twins
+    sharing the result); otherwise the result waits, marked, for the batch's
+    last one, and a generation of 1,000 costs one conducting, not 1,000.
+    """
     trial.awaiting_conductor = True
-    mark_due(session, run, now)
+    if noise_settings(run).calibrates or sampling_settings(run).enabled or not _batch_waits(session, run, individual.batch):
+        mark_due(session, run, now)
+
+
+def _batch_waits(session: Session, run: Run, batch: int) -> bool:
+    """Some individual of the batch still waits for a measurement."""
+    return session.scalar(
+        select(exists().where(Individual.run_id == run.id, Individual.batch == batch, Individual.status == IndividualStatus.PENDING))
+    )
 
 
 def apply_landed_results(session: Session, run: Run) -> int:
@@ -860,20 +844,22 @@ def _search_of(individuals: list[Individual]) -> list[Individual]:
 
 @dataclass
 class TellPlan:
-    """Batches told to a copy of a run's optimizer outside the write transaction (the conductor's rehearsal).
+    """Batches told to a run's live optimizer outside the write transaction (the conductor's rehearsal).
 
     A slow ``tell`` (a model-based optimizer's fit) then holds no write lock:
     the write transaction takes the told optimizer if the run's optimizer is
-    still in the state it was copied from and the same batches are still
-    settled with the same outcomes (``_fingerprint``), and tells them itself
-    otherwise.  The values told are those of the rehearsal's snapshot, as if
-    the conductor had written at that moment.
+    still in the state the rehearsal started from and the same batches are
+    still settled with the same outcomes (``_fingerprint``), and tells the
+    batches settled since itself.  The values told are those of the
+    rehearsal's snapshot, as if the conductor had written at that moment.
     """
 
     run_id: int
     state_id: str
     batches: list[tuple[int, tuple]]  # (batch, fingerprint of its search individuals), in telling order
+    tells: list[dict[str, Any]]  # the journal's record of them (optimizer_store.tell_op)
     optimizer: Optimizer | None
+    tell_seconds: float = 0.0
     failure: Exception | None = None  # what the optimizer raised in the rehearsal (its state is then unusable)
 
 
@@ -881,11 +867,16 @@ def _fingerprint(search: list[Individual]) -> tuple:
     return tuple((i.id, i.status.value, i.fitness, i.fitness_source.value if i.fitness_source else None) for i in search)
 
 
-def rehearse_tell(session: Session, run: Run, live_optimizers: Any) -> TellPlan | None:
-    """Tell a copy of the optimizer the run's settled batches, reading only (a read session will do); None if there is nothing to tell.
+def rehearse_tell(session: Session, run: Run, live_optimizers: Any, keep_original: bool = False) -> TellPlan | None:
+    """Tell the run's optimizer its settled batches, reading only (a read session will do); None if there is nothing to tell.
 
-    A batch that adaptive sampling answers with more real trials is not told,
-    as ``_advance_once`` decides on the same rows.
+    The live optimizer is taken out of ``live_optimizers`` and told: the plan
+    owns it.  If the write transaction cannot use the plan, the optimizer is
+    rebuilt from the database, which replays up to SNAPSHOT_EVERY_OPS asks
+    and tells; ``keep_original`` (for an optimizer whose tell is slow) tells
+    a copy instead and leaves the original in the cache.  A batch that
+    adaptive sampling answers with more real trials is not told, as
+    ``_advance_once`` decides on the same rows.
     """
     if run.state.is_finished() or run.optimizer_state_id is None:
         return None
@@ -896,19 +887,19 @@ def rehearse_tell(session: Session, run: Run, live_optimizers: Any) -> TellPlan 
             told.append((batch, search))
     if not told:
         return None
-    key = (run.id, run.optimizer_state_id)
-    live = live_optimizers.take(key)
-    if live is None:
-        live = optimizer_class(run.optimizer).from_state_dict(run.optimizer_state, run_kind(run).space)
-    rehearsed = copy.deepcopy(live)
-    live_optimizers.put(key, live)  # the write transaction falls back on it if the plan no longer matches
+    optimizer = load_optimizer(session, run, live_optimizers)
+    if keep_original:
+        live_optimizers.put((run.id, run.optimizer_state_id), optimizer)
+        optimizer = copy.deepcopy(optimizer)
     batches = [(batch, _fingerprint(search)) for batch, search in told]
+    tells = [[Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))] for _batch, search in told]
+    started = time.perf_counter()
     try:
-        for _batch, search in told:
-            rehearsed.tell([Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))])
+        for evaluations in tells:
+            optimizer.tell(evaluations)
     except OPTIMIZER_FAILURES as exc:  # the write transaction ends the run with it, as if it had told
-        return TellPlan(run.id, run.optimizer_state_id, batches, None, failure=exc)
-    return TellPlan(run.id, run.optimizer_state_id, batches, rehearsed)
+        return TellPlan(run.id, run.optimizer_state_id, batches, [], None, failure=exc)
+    return TellPlan(run.id, run.optimizer_state_id, batches, [tell_op(e) for e in tells], optimizer, time.perf_counter() - started)
 
 
 class TellNotRehearsed(Exception):
@@ -918,7 +909,9 @@ class TellNotRehearsed(Exception):
     """
 
 
-def _told_optimizer(session: Session, run: Run, told: list[tuple[int, list[Individual]]], plan: TellPlan | None, strict: bool = False) -> Optimizer:
+def _told_optimizer(
+    session: Session, run: Run, told: list[tuple[int, list[Individual]]], plan: TellPlan | None, strict: bool = False
+) -> JournaledOptimizer:
     """The run's optimizer told these batches: the rehearsal's where it still holds, the rest told here (``strict``: raise instead)."""
     planned = len(plan.batches) if plan is not None else 0
     if (
@@ -929,13 +922,13 @@ def _told_optimizer(session: Session, run: Run, told: list[tuple[int, list[Indiv
     ):
         if plan.failure is not None:
             raise plan.failure
-        optimizer, rest = plan.optimizer, told[planned:]
+        optimizer, rest = JournaledOptimizer(plan.optimizer, plan.tells), told[planned:]
     else:
         optimizer, rest = None, told
     if rest and strict:
         raise TellNotRehearsed(f"run {run.id}: batches {[batch for batch, _ in rest]} settled after the rehearsal")
     if optimizer is None:
-        optimizer = load_optimizer(session, run)
+        optimizer = JournaledOptimizer(load_optimizer(session, run))
     for _batch, search in rest:
         optimizer.tell([Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))])
     return optimizer
@@ -971,7 +964,7 @@ def _advance_once(session: Session, run: Run, plan: TellPlan | None = None, stri
                 # Only a service-added trial (a calibration reference) settled, while a
                 # steady-state search has nothing out: it asked 0 while that trial held
                 # the robot, so nothing else would ever ask it again.
-                optimizer = load_optimizer(session, run)
+                optimizer = JournaledOptimizer(load_optimizer(session, run))
             if optimizer is None:
                 return False
             # A search result that comes in during the racing finale is told (the

@@ -86,6 +86,10 @@ class Run(Base):
     # A fresh random id with every save of optimizer_state: the key of the live
     # optimizer kept in memory (server/service/runs.py), read without the state.
     optimizer_state_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    # optimizer_state is a snapshot as of operation optimizer_snapshot_seq; the asks and
+    # tells after it, up to optimizer_seq, are rows of optimizer_ops (server/service/optimizer_store.py).
+    optimizer_seq: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    optimizer_snapshot_seq: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
     # Whether larger or smaller fitness is better: "best", curves, sampling order and target follow it.
     direction: Mapped[Direction] = mapped_column(_enum(Direction), default=Direction.MAXIMIZE)
     state: Mapped[RunState] = mapped_column(_enum(RunState), default=RunState.RUNNING)
@@ -240,6 +244,19 @@ class Lease(Base):
     # The server that granted the lease or took its last heartbeat (Settings.server_name):
     # a server's restart could only have interrupted the robots it was serving.
     served_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
+
+
+class OptimizerOp(Base):
+    """One ask or tell of a run's optimizer, in order: replayed on top of the last snapshot to rebuild it."""
+
+    __tablename__ = "optimizer_ops"
+    __table_args__ = (UniqueConstraint("run_id", "seq", name="uq_optimizer_ops_run_seq"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id"))
+    seq: Mapped[int] = mapped_column(Integer)
+    # {"tell": [[number, fitness or null], ...]} or {"ask": n, "first": number or null, "count": k}
+    op: Mapped[dict[str, Any]] = mapped_column(JSON)
 
 
 class TrialEvent(Base):
