@@ -247,8 +247,10 @@ def main() -> None:
     parser.add_argument("--offspring", type=int, default=400, help="steady-state results measured after the first population")
     parser.add_argument("--generations", type=int, default=3, help="GA generations")
     parser.add_argument("--no-postgres", action="store_true")
+    parser.add_argument("--levels", default="steady-state:40,steady-state:400,bitstring-ga:10,bitstring-ga:1000", help="OPTIMIZER:POPULATION,...")
+    parser.add_argument("--no-slow-optimizer", action="store_true")
     args = parser.parse_args()
-    levels = [Level("steady-state", 40), Level("steady-state", 400), Level("bitstring-ga", 10), Level("bitstring-ga", 1000)]
+    levels = [Level(name, int(population)) for name, population in (level.split(":") for level in args.levels.split(","))]
     stores = ["sqlite"] + ([] if args.no_postgres else ["postgresql"])
     figures, slow = [], None
     with tempfile.TemporaryDirectory() as tmp:
@@ -270,8 +272,9 @@ def main() -> None:
                     print(f"{store:10} {name:6} {level.optimizer:12} {level.population:>5}: {figure['results_per_s']:>7} results/s, "
                           f"result p50 {figure['result_p50_ms']} p99 {figure['result_p99_ms']} ms, advance {figure['advance_ms_median']} ms",
                           file=sys.stderr)
-        slow = slow_optimizer(REPOSITORY, f"sqlite:///{tmp}/slow.db", 4)
-        print(f"slow optimizer: the other run's lease p99 {slow['other_run_lease_p99_ms']} ms", file=sys.stderr)
+        if not args.no_slow_optimizer:
+            slow = slow_optimizer(REPOSITORY, f"sqlite:///{tmp}/slow.db", 4)
+            print(f"slow optimizer: the other run's lease p99 {slow['other_run_lease_p99_ms']} ms", file=sys.stderr)
     after = [f for f in figures if f["server"] == "after"]
     comparisons = []
     for f in after:

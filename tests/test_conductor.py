@@ -47,6 +47,13 @@ def _measure_one(db: Database, robot_id: int, fitness: float = 10.0) -> int:
     return leased.run_id
 
 
+def _robot_and_run(db: Database, robot_name: str, kind: str, config: dict) -> tuple[int, int]:
+    """A robot of the kind and a run of the config: their ids."""
+    with db.write() as session:
+        robot_id = register_robot(session, robot_name, kind)[0].id
+        return robot_id, run_service.create_run(session, parse_run_config(config), default_max_attempts=3).id
+
+
 def _generation_of(db: Database, run_id: int) -> tuple[int, str | None, list[str]]:
     with db.read() as session:
         run = session.get(Run, run_id)
@@ -63,9 +70,7 @@ def select_genomes(run_id: int):
 def test_a_result_records_and_marks_the_run_due_and_the_conductor_tells_and_breeds(database_url):
     db = _database(database_url)
     try:
-        with db.write() as session:
-            robot_id = register_robot(session, "r1", "rcx-wallfollower")[0].id
-            run_id = run_service.create_run(session, parse_run_config(GA_RUN), default_max_attempts=3).id
+        robot_id, run_id = _robot_and_run(db, "r1", "rcx-wallfollower", GA_RUN)
         before = _generation_of(db, run_id)
         for _ in range(4):  # the whole first generation
             _measure_one(db, robot_id)
@@ -220,10 +225,8 @@ def test_the_optimizers_state_grows_by_rows_and_a_rebuild_from_the_last_snapshot
 
     db = _database(database_url)
     try:
-        with db.write() as session:
-            robot_id = register_robot(session, "b1", "biped-walk")[0].id
-            config = {"optimizer": "steady-state", "robot_kind": "biped-walk", "seed": 3, "steady_state": {"population_size": 6, "max_evaluations": 200}}
-            run_id = run_service.create_run(session, parse_run_config(config), default_max_attempts=3).id
+        config = {"optimizer": "steady-state", "robot_kind": "biped-walk", "seed": 3, "steady_state": {"population_size": 6, "max_evaluations": 200}}
+        robot_id, run_id = _robot_and_run(db, "b1", "biped-walk", config)
         snapshots = set()
         for k in range(60):
             _measure_one(db, robot_id, fitness=float(k % 7))
@@ -250,9 +253,7 @@ def test_a_replayed_ask_that_does_not_match_the_journal_is_refused_with_the_reas
 
     db = _database(database_url)
     try:
-        with db.write() as session:
-            robot_id = register_robot(session, "r1", "rcx-wallfollower")[0].id
-            run_id = run_service.create_run(session, parse_run_config(GA_RUN), default_max_attempts=3).id
+        robot_id, run_id = _robot_and_run(db, "r1", "rcx-wallfollower", GA_RUN)
         for _ in range(4):
             _measure_one(db, robot_id)
         conductor.conduct_due_runs(db)

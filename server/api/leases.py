@@ -52,7 +52,7 @@ def lease_trial(
     the declared backend is a simulator and the robot hardware, or the other way round; 409 when another daemon session holds the robot.
     """
     conductor = request.app.state.conductor
-    leased, coming = _lease_once(declared, token, db, policy, clock)
+    leased, coming, kind = _lease_once(declared, token, db, policy, clock)
     # A run of this kind is being bred: its next trials come within moments, so the
     # request waits for them (a long poll, up to LEASE_WAIT_SECONDS) rather than
     # sending the robot away for a whole idle poll.  Robots with a trial queued
@@ -60,7 +60,12 @@ def lease_trial(
     waited_until = time.monotonic() + LEASE_WAIT_SECONDS
     while leased is None and coming and (left := waited_until - time.monotonic()) > 0:
         conductor.wait_for_conducting(min(left, CROSS_SERVER_POLL_SECONDS))  # another server's conductor notifies no one here
-        leased, coming = _lease_once(declared, token, db, policy, clock)
+        # Asked on a read first: eight waiting robots each taking the write lock after every
+        # conducting would queue the result requests (and the conductor) behind them.
+        with db.read() as session:
+            queued, coming = queue.trial_queued(session, kind), queue.trial_coming(session, kind)
+        if queued:
+            leased, coming, kind = _lease_once(declared, token, db, policy, clock)
     if leased is None:
         # Retry-After: still being bred, so ask again in a second rather than at an idle poll's pace.
         return Response(status_code=status.HTTP_204_NO_CONTENT, headers={"Retry-After": "1"} if coming else None)
@@ -83,8 +88,10 @@ def lease_trial(
     )
 
 
-def _lease_once(declared: schemas.LeaseRequest | None, token: str, db: Database, policy: QueuePolicy, clock) -> tuple[queue.LeasedTrial | None, bool]:
-    """One try at a lease, in its own transaction: the trial, or None and whether one is coming."""
+def _lease_once(
+    declared: schemas.LeaseRequest | None, token: str, db: Database, policy: QueuePolicy, clock
+) -> tuple[queue.LeasedTrial | None, bool, str]:
+    """One try at a lease, in its own transaction: the trial, or None and whether one is coming; and the robot's kind."""
     with db.write() as session:
         now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
         robot = authenticated_robot(session, token, now)
@@ -92,7 +99,7 @@ def _lease_once(declared: schemas.LeaseRequest | None, token: str, db: Database,
             check_backend_class(robot, declared)
         hold_daemon_session(session, robot, declared.session if declared else None, declared.host if declared else None, now, policy.lease_seconds)
         leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name, declared=declared)
-        return leased, leased is None and queue.trial_coming(session, robot)
+        return leased, leased is None and queue.trial_coming(session, robot.kind), robot.kind
 
 
 # How long a lease request waits for a run being bred (see lease_trial), and how often it looks meanwhile.

@@ -245,12 +245,25 @@ _BEING_BRED = (
 )
 
 
-def trial_coming(session: Session, robot: RobotIdentity) -> bool:
-    """Nothing to lease now, but a running run of the robot's kind waits for the conductor: its next trials are coming.
+def trial_coming(session: Session, robot_kind: str) -> bool:
+    """Nothing to lease now, but a running run of the kind waits for the conductor: its next trials are coming.
 
     (Its class or robot restrictions may still leave this robot out: the hint only says when to ask again.)
     """
-    return session.execute(_BEING_BRED, {"p_robot_kind": robot.kind}).first() is not None
+    return session.execute(_BEING_BRED, {"p_robot_kind": robot_kind}).first() is not None
+
+
+_QUEUED_FOR_KIND = (
+    select(_TRIALS.c.id)
+    .join(_RUNS, _RUNS.c.id == _TRIALS.c.run_id)
+    .where(_TRIALS.c.state == TrialState.QUEUED, _RUNS.c.state == RunState.RUNNING, _RUNS.c.robot_kind == _param("p_robot_kind", _RUNS.c.robot_kind))
+    .limit(1)
+)
+
+
+def trial_queued(session: Session, robot_kind: str) -> bool:
+    """Some trial of a running run of the kind is queued (a read: whether a lease is worth its write transaction)."""
+    return session.execute(_QUEUED_FOR_KIND, {"p_robot_kind": robot_kind}).first() is not None
 
 
 def confirm_placed(session: Session, robot_name: str, now: dt.datetime, lease_id: int | None = None) -> tuple[Lease, int]:
