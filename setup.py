@@ -18,7 +18,7 @@ from setuptools import Extension, find_packages, setup
 
 setup(
     packages=[
-        *find_packages(include=["evohil", "evohil.*", "robot_kinds", "robot_kinds.*", "protocols", "protocols.*", "server", "server.*", "robot_clients", "robot_clients.*", "sim_fallback", "sim_fallback.*"]),
+        *find_packages(include=["evohil", "evohil.*", "robot_kinds", "robot_kinds.*", "evolution", "evolution.*", "protocols", "protocols.*", "server", "server.*", "robot_clients", "robot_clients.*", "sim_fallback", "sim_fallback.*"]),
         "evohil_migrations",
         "evohil_firmware",
         "evohil_firmware.rcx",

@@ -12,8 +12,8 @@ from __future__ import annotations
 import sys
 import time
 
-from server.evolution.bitstring_ga import BitStringGA
-from server.evolution.registry import OPTIMIZERS
+from evolution.bitstring_ga import BitStringGA
+from evolution.registry import OPTIMIZERS
 
 
 def main() -> int:

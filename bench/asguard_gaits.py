@@ -5,7 +5,7 @@ omega/phi fixed at mode_c or mode_n (Table 2.1), omega_max from a target
 Froude number (eq. 2.8), fitness the vertical COM deviation of eq. 2.5,
 minimised.  Here: both modes, ``--froude`` numbers (default four of Table
 2.2's eight), ``--evolutions`` per scenario (default 5; the seed ran 50),
-each evolution our ``cmaes`` optimizer (server/evolution/cmaes.py, the
+each evolution our ``cmaes`` optimizer (evolution/cmaes.py, the
 seed's sigma0 0.5 and tolerances 5e-3) on the ``asguard-gait`` kind's
 vertical experiment, capped at ``--max-generations`` (the seed's cap was
 500; its evolutions stopped after 50-250).  The fitness an evolution
@@ -40,8 +40,8 @@ from _common import machine, write_json  # noqa: E402
 
 from robot_kinds.asguard_gait import GRAVITY, KIND, LEG_LENGTH_M, PRONK, SEED_FROUDE_NUMBERS, TROT  # noqa: E402
 from robot_kinds.asguard_imu import SETTLE_SECONDS  # noqa: E402
-from server.evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
-from server.evolution.optimizer import Evaluation  # noqa: E402
+from evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
+from evolution.optimizer import Evaluation  # noqa: E402
 
 TRIAL_SECONDS = 10.0
 # Seed Table 3.1 (mode, Fr_set) -> (Fr_res, u, fit_best, fit_mean, s_fit), for the comparison columns.

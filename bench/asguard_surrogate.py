@@ -9,7 +9,7 @@ CMA-ES wrapper draws it), sigma0 0.5 and the seed's tolerances:
   SQLite file, one simulated robot (what an operator gets with no surrogate);
 * ``lwr`` (and the variants ``lwr_k2``, ``lwr_k3``, ``lwr_adaptive``) — the
   same run with the LWR sampling strategy of seed 003
-  (server/evolution/sampling.py): after a warm-up, only the candidates with
+  (evolution/sampling.py): after a warm-up, only the candidates with
   the best f̂ + ê get real trials (1, 2 or 3 a generation), the rest are told
   their prediction; ``lwr_adaptive`` grows that number until Kendall's tau
   between model and truth reaches the target;
@@ -46,7 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, write_json  # noqa: E402
 
 from robot_kinds.asguard_gait import KIND  # noqa: E402
-from server.evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
+from evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
 from server.service import runs as run_service  # noqa: E402
 from server.service import views  # noqa: E402

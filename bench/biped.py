@@ -17,7 +17,7 @@
   FSM at the start and the end, and fitness before and after.
 
 Evaluations run in this process, one after another, through the same
-optimizer object the server uses (server/evolution/steady_state.py) and the
+optimizer object the server uses (evolution/steady_state.py) and the
 same simulated trial as the sim-biped backend; the server, queue and
 daemons add nothing to the figures but wall time.  Asking one offspring per
 tell is how a single robot drives the run service.  Populations and budgets
@@ -41,9 +41,9 @@ import numpy as np  # noqa: E402
 
 from bench._common import machine, write_json  # noqa: E402
 from robot_kinds import biped  # noqa: E402
-from server.evolution.direction import Direction  # noqa: E402
-from server.evolution.optimizer import Evaluation  # noqa: E402
-from server.evolution.steady_state import SteadyStateConfig, SteadyStateFsm  # noqa: E402
+from evolution.direction import Direction  # noqa: E402
+from evolution.optimizer import Evaluation  # noqa: E402
+from evolution.steady_state import SteadyStateConfig, SteadyStateFsm  # noqa: E402
 from sim_fallback.biped.trial import WALK_START_ANGLES, simulate_trial  # noqa: E402
 
 GOAL_TRIAL_SECONDS = 0.3

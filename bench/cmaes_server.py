@@ -43,9 +43,9 @@ from _common import OPERATOR_TOKEN, machine, server_process, write_json  # noqa:
 
 from evohil.operator_client import OperatorClient  # noqa: E402
 from robot_kinds.function_nd import to_point  # noqa: E402
-from server.evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
-from server.evolution.direction import Direction  # noqa: E402
-from server.evolution.genomes import RealVectors  # noqa: E402
+from evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
+from evolution.direction import Direction  # noqa: E402
+from evolution.genomes import RealVectors  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
 from server.service import views  # noqa: E402
 from server.service import runs as run_service  # noqa: E402

@@ -42,12 +42,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402
 from surrogate import SCORE_POSES, SCORE_SEED_BASE, quartiles, score  # noqa: E402
 
-from server.evolution.surrogate import kendall_tau  # noqa: E402
+from evolution.surrogate import kendall_tau  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
 from server.service import estimates as estimate_service  # noqa: E402
 from server.service import runs as run_service  # noqa: E402
 from server.service import views  # noqa: E402
-from server.evolution.noise import NOISE_PRESETS  # noqa: E402
+from evolution.noise import NOISE_PRESETS  # noqa: E402
 from server.service.local_robot import measure_queued_trials, measure_round_robin  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
@@ -162,7 +162,7 @@ def calibration_spread(every: int, trials_per_robot: int = 100, repeats: int = 3
     """
     import random
 
-    from server.evolution.noise import RobotTrial, calibrate
+    from evolution.noise import RobotTrial, calibrate
 
     rng = random.Random(1)
     raw_cv, calibrated_cv = [], []

@@ -21,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine, summary_ms, write_json  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from server.evolution.surrogate import HammingDistance, LWRSurrogate  # noqa: E402
+from evolution.surrogate import HammingDistance, LWRSurrogate  # noqa: E402
 
 GENOME_BITS = 64
 SAMPLES = 10_000

@@ -5,7 +5,7 @@ from __future__ import annotations
 from robot_kinds import asguard_gait, biped, function_nd, rcx_wallfollower
 from robot_kinds.base import RobotKind
 # What a kind's validate_genome raises, named here for the kinds' users beneath the server (the daemon, the simulators).
-from server.evolution.genomes import GenomeError as GenomeError
+from evolution.genomes import GenomeError as GenomeError
 
 KINDS: dict[str, RobotKind] = {kind.name: kind for kind in (rcx_wallfollower.KIND, asguard_gait.KIND, biped.WALK, biped.BALANCE, function_nd.KIND)}
 

@@ -52,9 +52,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from robot_kinds.base import Options, RobotKind
-from server.evolution.direction import Direction
-from server.evolution.genomes import GenomeError, RealVectors
-from server.evolution.surrogate import Distance, ScaledEuclideanDistance
+from evolution.direction import Direction
+from evolution.genomes import GenomeError, RealVectors
+from evolution.surrogate import Distance, ScaledEuclideanDistance
 
 KIND_NAME = "asguard-gait"
 TRIAL_SECONDS_DEFAULT = 10.0  # seed 2.2.2: "a time frame of 10000 ms was chosen for all experiments"

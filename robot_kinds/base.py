@@ -15,7 +15,7 @@ Rules for a kind:
   ``ValueError`` naming it.  A kind without options accepts only ``{}``.
 * ``genome_space(options)`` is the genome's space; its canonical JSON form is
   what the API shows and what a robot receives.  ``validate_genome`` raises
-  :class:`~server.evolution.genomes.GenomeError` naming the bad field.
+  :class:`~evolution.genomes.GenomeError` naming the bad field.
 * ``direction(options)`` says whether the fitness is maximised or
   minimised, and ``fitness_range(options)`` the finite range a real
   measurement can have; a report outside it is corrupt and refused.
@@ -38,9 +38,9 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
 
-from server.evolution.direction import Direction
-from server.evolution.genomes import GenomeSpace
-from server.evolution.surrogate import Distance
+from evolution.direction import Direction
+from evolution.genomes import GenomeSpace
+from evolution.surrogate import Distance
 
 Options = Mapping[str, Any]
 
@@ -76,7 +76,7 @@ class RobotKind(ABC):
     program_formats: ClassVar[tuple[str, ...]] = ()
 
     def default_noise(self, options: Options) -> str:
-        """The noise preset (server/evolution/noise.py) of a run that names none.
+        """The noise preset (evolution/noise.py) of a run that names none.
 
         "off" suits a noise-free kind (a test function): shrinking its exact
         values toward the run's mean would only blur them.  A kind whose

@@ -37,9 +37,9 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 from robot_kinds.base import Options, RobotKind
-from server.evolution.direction import Direction
-from server.evolution.fsm import ConditionVariable, Fsm, FsmInterpreter, FsmSpace, Variable
-from server.evolution.surrogate import Distance
+from evolution.direction import Direction
+from evolution.fsm import ConditionVariable, Fsm, FsmInterpreter, FsmSpace, Variable
+from evolution.surrogate import Distance
 
 WALK_KIND = "biped-walk"
 BALANCE_KIND = "biped-balance"

@@ -22,9 +22,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from robot_kinds.base import Options, RobotKind
-from server.evolution.direction import Direction
-from server.evolution.genomes import RealVectors
-from server.evolution.surrogate import Distance, ScaledEuclideanDistance
+from evolution.direction import Direction
+from evolution.genomes import RealVectors
+from evolution.surrogate import Distance, ScaledEuclideanDistance
 
 KIND_NAME = "function-nd"
 TRIAL_SECONDS_DEFAULT = 1.0  # a simulated trial; the backend's realtime_factor decides how long it takes

@@ -50,9 +50,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from robot_kinds.base import START_POSE_POLICIES, START_POSE_RANDOM_WALK, Options, ProgramExport, RobotKind
-from server.evolution.direction import Direction
-from server.evolution.genomes import BitStrings, GenomeError
-from server.evolution.surrogate import Distance, HammingDistance
+from evolution.direction import Direction
+from evolution.genomes import BitStrings, GenomeError
+from evolution.surrogate import Distance, HammingDistance
 
 KIND_NAME = "rcx-wallfollower"
 

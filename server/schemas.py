@@ -11,10 +11,10 @@ from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field
 
 from robot_kinds import KINDS, get_kind
 from robot_kinds.base import START_POSE_NONE, START_POSE_POLICIES
-from server.evolution.fields import Count, Number
-from server.evolution.noise import NOISE_PRESETS, NoiseSettings
-from server.evolution.registry import OPTIMIZERS
-from server.evolution.sampling import SamplingSettings
+from evolution.fields import Count, Number
+from evolution.noise import NOISE_PRESETS, NoiseSettings
+from evolution.registry import OPTIMIZERS
+from evolution.sampling import SamplingSettings
 
 
 def _known_kind(value: str) -> str:
@@ -101,7 +101,7 @@ class StartPose(_Strict):
 #
 # A run config is one model per optimizer, keyed on "optimizer" (a pydantic
 # discriminated union, built from the optimizer registry).  Each optimizer's
-# settings are its own frozen dataclass in server/evolution/, validated here
+# settings are its own frozen dataclass in evolution/, validated here
 # as they are: defined once.
 
 DEFAULT_OPTIMIZER = "bitstring-ga"

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from server.evolution.fsm import ConditionVariable, FsmSpace, Variable
+from evolution.fsm import ConditionVariable, FsmSpace, Variable
 
 
 def toy_fsm_space(max_states: int = 8, max_transitions: int = 3) -> FsmSpace:

@@ -9,8 +9,8 @@ import pytest
 from robot_kinds import get_kind
 from robot_kinds import asguard_gait as ag
 from robot_kinds.asguard_imu import VerticalDeviationFilter, chain_gain, contact_frequency_hz, mean_absolute_deviation_mm
-from server.evolution.direction import Direction
-from server.evolution.genomes import GenomeError
+from evolution.direction import Direction
+from evolution.genomes import GenomeError
 
 # Seed Table 2.2: Fr, nu, omega_max,c, omega_max,n, as printed.
 TABLE_2_2 = [

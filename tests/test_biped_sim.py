@@ -16,8 +16,8 @@ import pytest
 
 from robot_kinds import biped as kinds
 from robot_kinds.biped import ACTUATORS, ENERGY_BUDGET_J, TIME_STEP_S, TORQUE_LIMIT_NM, TORQUE_RATE_LIMIT_NM_S, BipedController
-from server.evolution.fsm import Fsm, State, linear_fsm
-from server.evolution.genomes import GenomeError
+from evolution.fsm import Fsm, State, linear_fsm
+from evolution.genomes import GenomeError
 from sim_fallback.biped import BipedBody, TrialInterrupted, biped_model, simulate_trial
 from sim_fallback.biped import model as biped
 from sim_fallback.biped.trial import BALANCE_START_ANGLES, WALK_START_ANGLES

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from server.evolution.bitstring_ga import (
+from evolution.bitstring_ga import (
     OPERATOR_COPY,
     OPERATOR_CROSSOVER,
     OPERATOR_ELITE,
@@ -21,9 +21,9 @@ from server.evolution.bitstring_ga import (
     to_genome,
     two_point_crossover,
 )
-from server.evolution.direction import Direction
-from server.evolution.genomes import BitStrings
-from server.evolution.optimizer import Evaluation
+from evolution.direction import Direction
+from evolution.genomes import BitStrings
+from evolution.optimizer import Evaluation
 
 
 def test_seed_defaults():

@@ -9,8 +9,8 @@ import pytest
 
 from conftest import STORES
 from robot_kinds.function_nd import to_point
-from server.evolution.cmaes import CMAES
-from server.evolution.genomes import RealVectors
+from evolution.cmaes import CMAES
+from evolution.genomes import RealVectors
 from sim_fallback.functions import evaluate
 
 pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)

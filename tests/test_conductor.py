@@ -16,7 +16,7 @@ import pytest
 from sqlalchemy import text
 
 from conftest import OPERATOR_TOKEN, STORES, LiveServer
-from server.evolution.bitstring_ga import BitStringGA
+from evolution.bitstring_ga import BitStringGA
 from server.schemas import TrialResult, parse_run_config
 from server.service import conductor, queue
 from server.service import runs as run_service

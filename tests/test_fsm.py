@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from fsm_cases import toy_fsm_space
-from server.evolution.fsm import (
+from evolution.fsm import (
     STRUCTURAL_MUTATIONS,
     Fsm,
     FsmInterpreter,
@@ -26,7 +26,7 @@ from server.evolution.fsm import (
     mutate_structure,
     random_fsm,
 )
-from server.evolution.genomes import GenomeError
+from evolution.genomes import GenomeError
 
 SPACE = toy_fsm_space()
 

@@ -14,7 +14,7 @@ import pytest
 
 from conftest import STORES, from_json
 from robot_kinds import get_kind
-from server.evolution.fsm import linear_fsm
+from evolution.fsm import linear_fsm
 
 pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 

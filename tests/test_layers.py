@@ -32,7 +32,7 @@ def modules_loaded_by(module: str) -> set[str]:
 @pytest.mark.parametrize(
     "module, forbidden",
     [
-        ("server.evolution.registry", HIGHER + ("robot_kinds",)),
+        ("evolution.registry", HIGHER + ("robot_kinds", "server", "pydantic")),
         # A kind is imported by everything, the server included: no CAN stack, no physics engine.
         ("robot_kinds", HIGHER + ("can", "cantools", "mujoco")),
         # A lab PC's daemon talks CAN; it needs no simulator and no server.
@@ -62,18 +62,17 @@ def test_a_layer_imports_nothing_above_it(module, forbidden):
 
 
 def test_the_evolution_core_does_not_import_pycma_until_a_cmaes_run_needs_it():
-    assert "cma" not in modules_loaded_by("server.evolution.registry")
+    assert "cma" not in modules_loaded_by("evolution.registry")
 
 
 # -- static: every import statement of every module ------------------------------------
 
-# The pure evolution core still lives in server/ (issue #25 moves it to the top
-# level later); until then it is the one part of server the kinds may import.
-CORE = ("server.evolution",)
+# The pure evolution core, beneath everything: numpy, pycma and annotated-types, no I/O, no web framework, no pydantic.
+CORE = ("evolution",)
 WEB_AND_DB = ("fastapi", "starlette", "sqlalchemy")
 # (a package's folder, what none of its modules may import, what they may all the same)
 LAYERS = [
-    ("server/evolution", ("server", "robot_kinds", "protocols", "robot_clients", "sim_fallback", "evohil", *WEB_AND_DB), CORE),
+    ("evolution", ("server", "robot_kinds", "protocols", "robot_clients", "sim_fallback", "evohil", "pydantic", *WEB_AND_DB), ()),
     ("robot_kinds", ("server", "protocols", "robot_clients", "sim_fallback", "evohil", *WEB_AND_DB), CORE),
     # The wire contracts, beneath the daemon and the simulators alike.
     ("protocols", ("server", "robot_clients", "sim_fallback", "evohil", *WEB_AND_DB), ()),
@@ -91,7 +90,7 @@ def _within(name: str, prefixes: tuple[str, ...]) -> bool:
 
 
 def _allowed(name: str, allowed: tuple[str, ...]) -> bool:
-    """In an allowed package, or a parent package that importing one runs anyway (``server`` for ``server.evolution``)."""
+    """In an allowed package, or a parent package that importing one runs anyway."""
     return _within(name, allowed) or any(p.startswith(name + ".") for p in allowed)
 
 
@@ -134,7 +133,7 @@ def test_the_check_finds_an_import_planted_in_a_function(tmp_path):
     )
     kinds = tmp_path / "robot_kinds"
     kinds.mkdir()
-    (kinds / "planted.py").write_text("from server.evolution.genomes import GenomeSpace\nimport server.service.runs\n")
+    (kinds / "planted.py").write_text("from evolution.genomes import GenomeSpace\nimport server.service.runs\n")
     assert layer_violations(clients, tmp_path, ("server",)) == ["robot_clients/backends/planted.py:5 imports server.api.errors"]
     assert layer_violations(clients, tmp_path, ("robot_clients.daemon",)) == ["robot_clients/backends/planted.py:6 imports robot_clients.daemon.main"]
     assert layer_violations(kinds, tmp_path, ("server",), CORE) == ["robot_kinds/planted.py:2 imports server.service.runs"]

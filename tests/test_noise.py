@@ -1,4 +1,4 @@
-"""The noise-aware core (server/evolution/noise.py): estimates, the reported order, the halving schedule."""
+"""The noise-aware core (evolution/noise.py): estimates, the reported order, the halving schedule."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from server.evolution.direction import Direction
-from server.evolution.genomes import BitStrings
-from server.evolution.noise import NOISE_PRESETS, NoiseSettings, estimate_genomes, halving_schedule, reported_order, trial_noise
-from server.evolution.surrogate import HammingDistance
+from evolution.direction import Direction
+from evolution.genomes import BitStrings
+from evolution.noise import NOISE_PRESETS, NoiseSettings, estimate_genomes, halving_schedule, reported_order, trial_noise
+from evolution.surrogate import HammingDistance
 
 SHRUNK = NoiseSettings(estimate="shrunk", shrink_weight=2.0)
 
@@ -108,7 +108,7 @@ def test_settings_are_checked_and_the_presets_say_what_they_do():
 
 def _drifting_fleet(reference_every: int = 5, trials_per_robot: int = 60):
     """Robot 0 runs 20 % fast; robot 1 runs 20 % slow and loses another 0.5 % a trial. Genome values 300..600."""
-    from server.evolution.noise import RobotTrial
+    from evolution.noise import RobotTrial
 
     rng = np.random.default_rng(3)
     speed = {0: lambda t: 1.2, 1: lambda t: 0.8 * (1 - 0.005 * t)}
@@ -126,7 +126,7 @@ def _drifting_fleet(reference_every: int = 5, trials_per_robot: int = 60):
 
 
 def test_ratio_calibration_puts_every_robot_on_the_fleets_scale():
-    from server.evolution.noise import calibrate
+    from evolution.noise import calibrate
 
     trials, truth = _drifting_fleet()
     calibrated = calibrate(trials, "ratio", bandwidth=5.0)
@@ -139,7 +139,7 @@ def test_ratio_calibration_puts_every_robot_on_the_fleets_scale():
 
 
 def test_a_stuck_reference_trial_does_not_throw_the_calibration():
-    from server.evolution.noise import RobotTrial, calibrate
+    from evolution.noise import RobotTrial, calibrate
 
     trials, truth = _drifting_fleet()
     stuck = next(i for i, t in enumerate(trials) if t.reference and t.robot == 0 and t.sequence == 30)
@@ -150,7 +150,7 @@ def test_a_stuck_reference_trial_does_not_throw_the_calibration():
 
 
 def test_offset_calibration_and_robots_without_reference_trials():
-    from server.evolution.noise import RobotTrial, calibrate
+    from evolution.noise import RobotTrial, calibrate
 
     trials = [RobotTrial(0, 0, 100.0, True), RobotTrial(1, 0, 60.0, True), RobotTrial(0, 1, 50.0, False), RobotTrial(1, 1, 10.0, False), RobotTrial(2, 0, 33.0, False)]
     # The fleet's level is the median of 100 and 60 = 80: robot 0 is +20, robot 1 is -20, robot 2 unknown.

@@ -173,7 +173,7 @@ def test_a_failed_race_trial_does_not_stall_the_finale(api):
 
 def test_a_run_that_names_no_noise_gets_its_kinds_choice(api):
     """rcx-wallfollower: the preset bench/noise.py measured best; without a budget, the same without a finale; function-nd: off."""
-    from server.evolution.noise import NOISE_PRESETS
+    from evolution.noise import NOISE_PRESETS
 
     chosen = {k: v for k, v in NOISE_PRESETS["smoothed-race"].__dict__.items()}
     for body, expected in (

@@ -8,13 +8,13 @@ import warnings
 import numpy as np
 import pytest
 
-from server.evolution.bitstring_ga import BitStringGA, GAConfig
-from server.evolution.cmaes import CMAES, CMAESConfig
-from server.evolution.direction import Direction
-from server.evolution.genomes import BitStrings, GenomeError, RealVectors
-from server.evolution.optimizer import Evaluation
-from server.evolution.registry import OPTIMIZERS, UnknownOptimizerError, optimizer_class
-from server.evolution.steady_state import SteadyStateConfig, SteadyStateFsm
+from evolution.bitstring_ga import BitStringGA, GAConfig
+from evolution.cmaes import CMAES, CMAESConfig
+from evolution.direction import Direction
+from evolution.genomes import BitStrings, GenomeError, RealVectors
+from evolution.optimizer import Evaluation
+from evolution.registry import OPTIMIZERS, UnknownOptimizerError, optimizer_class
+from evolution.steady_state import SteadyStateConfig, SteadyStateFsm
 from sim_fallback.functions import sphere
 from fsm_cases import fsm_score, toy_fsm_space
 

@@ -39,6 +39,6 @@ def test_the_wheel_holds_the_bridge_the_page_and_the_compiled_loop(wheel_files):
 
 
 def test_the_wheel_holds_every_python_package_of_the_tree(wheel_files):
-    for top in ("evohil", "robot_kinds", "protocols", "server", "robot_clients", "sim_fallback"):
+    for top in ("evohil", "robot_kinds", "evolution", "protocols", "server", "robot_clients", "sim_fallback"):
         for init in REPO.glob(f"{top}/**/__init__.py"):
             assert str(init.relative_to(REPO)) in wheel_files, init

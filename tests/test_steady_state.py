@@ -7,10 +7,10 @@ import json
 import pytest
 
 from fsm_cases import fsm_score, toy_fsm_space
-from server.evolution.direction import Direction
-from server.evolution.genomes import RealVectors
-from server.evolution.optimizer import Evaluation
-from server.evolution.steady_state import SteadyStateConfig, SteadyStateFsm
+from evolution.direction import Direction
+from evolution.genomes import RealVectors
+from evolution.optimizer import Evaluation
+from evolution.steady_state import SteadyStateConfig, SteadyStateFsm
 
 SPACE = toy_fsm_space()
 
@@ -127,7 +127,7 @@ def test_random_initial_fsms_and_settings_are_checked():
 @pytest.mark.parametrize("evaluations, population, generations", [(1500, 40, 38), (30, 6, 5), (31, 6, 6), (6, 6, 1)])
 def test_the_generation_limit_counts_the_initial_population_as_generation_1_of_it(evaluations, population, generations):
     """RunView.generation_label ends at "generation N of N": generations 0..N-1 exist, the last one's offspring maybe partial."""
-    from server.evolution.steady_state import SteadyStateConfig, SteadyStateFsm
+    from evolution.steady_state import SteadyStateConfig, SteadyStateFsm
 
     settings = SteadyStateConfig(population_size=population, max_evaluations=evaluations)
     assert SteadyStateFsm.generation_limit_of(settings) == generations

@@ -7,15 +7,15 @@ import math
 import numpy as np
 import pytest
 
-import server.evolution.surrogate as surrogate_module
-from server.evolution.surrogate import (
+import evolution.surrogate as surrogate_module
+from evolution.surrogate import (
     HammingDistance,
     LWRSurrogate,
     ScaledEuclideanDistance,
     kendall_tau,
 )
-from server.evolution.direction import Direction
-from server.evolution.sampling import acquisition_order
+from evolution.direction import Direction
+from evolution.sampling import acquisition_order
 
 # K(d) = 1/(1+d^2): K(0)=1, K(1)=1/2, K(2)=1/5, K(3)=1/10, K(4)=1/17.
 HAND_GENOMES = ["0000", "0001", "0011"]

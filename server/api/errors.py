@@ -20,8 +20,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from robot_kinds import UnknownKindError
 from server.api.field_errors import field_sentence
 from server.api.suggest import UNKNOWN_FIELD_ERRORS, unknown_field_message
-from server.evolution.genomes import GenomeError
-from server.evolution.registry import OPTIMIZERS, UnknownOptimizerError
+from evolution.genomes import GenomeError
+from evolution.registry import OPTIMIZERS, UnknownOptimizerError
 from server.schemas import ErrorResponse
 from server.service import errors
 from server.store.states import IllegalTransition

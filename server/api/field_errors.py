@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from server.evolution.registry import OPTIMIZERS
+from evolution.registry import OPTIMIZERS
 
 
 def field_sentence(error: dict[str, Any]) -> str:

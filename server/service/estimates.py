@@ -1,6 +1,6 @@
 """A run's real trials pooled per genome, its estimates, and its reported best (read side of noise-aware evolution).
 
-The arithmetic is in the pure core (``server/evolution/noise.py``); this
+The arithmetic is in the pure core (``evolution/noise.py``); this
 module only fetches a run's real trials and hands them over.  Both the run
 service (selection on the estimate, re-measurement, the racing finale) and
 the views (the reported best) ask here, so every place agrees on what a
@@ -15,10 +15,10 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from robot_kinds import get_kind
-from server.evolution.fields import restore
-from server.evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, RobotTrial, calibrate, estimate_genomes, reported_order
+from evolution.fields import restore
+from evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, RobotTrial, calibrate, estimate_genomes, reported_order
 from server.store.models import Individual, Run, Trial
-from server.evolution.direction import Direction
+from evolution.direction import Direction
 from server.store.states import FitnessSource, IndividualPurpose, TrialState
 
 # Runs written before noise-aware evolution have no "noise" key: they keep the seed's behaviour.

@@ -7,7 +7,7 @@ the state is written whole only every SNAPSHOT_EVERY_OPS operations.  The
 optimizer is rebuilt by loading the last snapshot and replaying the
 operations after it, which the seam's rules make exact: ``from_state_dict``
 gives an optimizer whose every future ask equals the original's, and
-randomness comes only from the seed (server/evolution/optimizer.py).  A
+randomness comes only from the seed (evolution/optimizer.py).  A
 replayed ask that does not give the candidates the journal recorded raises,
 and the run ends with the reason.
 
@@ -26,8 +26,8 @@ from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
 from robot_kinds import get_kind
-from server.evolution.optimizer import Candidate, Evaluation, Optimizer
-from server.evolution.registry import optimizer_class
+from evolution.optimizer import Candidate, Evaluation, Optimizer
+from evolution.registry import optimizer_class
 from server.store.models import OptimizerOp, Run
 
 OPTIMIZER_CACHE_KEY = "optimizer_cache"

@@ -1,6 +1,6 @@
 """Run lifecycle: create a run, ask the optimizer for batches, tell it the outcomes, end the run.
 
-Connects any optimizer (``server/evolution/registry.py``) and any robot kind
+Connects any optimizer (``evolution/registry.py``) and any robot kind
 (``robot_kinds``) to the store.  Every function takes an open write session;
 the caller owns the transaction, so "the last result of a batch arrives",
 "the optimizer is told and its state saved" and "the next batch is queued"
@@ -34,13 +34,13 @@ from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
 from server import events, schemas
-from server.evolution.direction import Direction
-from server.evolution.fields import restore
-from server.evolution.genomes import GenomeSpace
-from server.evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, halving_schedule, reported_order
-from server.evolution.optimizer import Candidate, Evaluation, Optimizer
-from server.evolution.registry import optimizer_class
-from server.evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
+from evolution.direction import Direction
+from evolution.fields import restore
+from evolution.genomes import GenomeSpace
+from evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, halving_schedule, reported_order
+from evolution.optimizer import Candidate, Evaluation, Optimizer
+from evolution.registry import optimizer_class
+from evolution.sampling import GenerationPlan, SamplingSettings, acquisition_order, next_adaptive_batch, plan_generation
 from server.service.errors import Conflict, InvalidInput, NotFound
 from server.service.optimizer_store import JournaledOptimizer, load_optimizer, save_optimizer, tell_op
 from server.service.estimates import noise_settings, real_measurements, reported_bests, run_estimates, trial_values

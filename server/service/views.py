@@ -12,11 +12,11 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from server import schemas
-from server.evolution.direction import Direction
-from server.evolution.fields import restore
-from server.evolution.fsm import FsmSpace
-from server.evolution.registry import optimizer_class
-from server.evolution.surrogate import kendall_tau
+from evolution.direction import Direction
+from evolution.fields import restore
+from evolution.fsm import FsmSpace
+from evolution.registry import optimizer_class
+from evolution.surrogate import kendall_tau
 from server.service.errors import Conflict, NotFound
 from server.service.queue import REPLAY_KEY
 from server.service.estimates import ReportedBest, reported_bests

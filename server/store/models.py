@@ -9,7 +9,7 @@ from sqlalchemy import JSON, Boolean, DateTime, Enum, Float, ForeignKey, Index, 
 from sqlalchemy import false as sa_false
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from server.evolution.direction import Direction
+from evolution.direction import Direction
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RobotClass, RunState, TrialState
 
 

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from server.evolution.bitstring_ga import BitStringGA
-from server.evolution.cmaes import CMAES
-from server.evolution.optimizer import Optimizer
-from server.evolution.steady_state import SteadyStateFsm
+from evolution.bitstring_ga import BitStringGA
+from evolution.cmaes import CMAES
+from evolution.optimizer import Optimizer
+from evolution.steady_state import SteadyStateFsm
 
 OPTIMIZERS: dict[str, type[Optimizer]] = {cls.name: cls for cls in (BitStringGA, CMAES, SteadyStateFsm)}
 

@@ -36,7 +36,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from server.evolution.genomes import GenomeError, GenomeSpace, finite_number
+from evolution.genomes import GenomeError, GenomeSpace, finite_number
 
 OPERATORS = ("<", ">")
 

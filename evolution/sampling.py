@@ -28,10 +28,10 @@ from typing import Annotated, Literal, Sequence
 import numpy as np
 from annotated_types import Interval
 
-from server.evolution.fields import Count, Flag, Number, check_bounds
-from server.evolution.direction import Direction
-from server.evolution.genomes import GenomeSpace
-from server.evolution.surrogate import Distance, LWRSurrogate, kendall_tau
+from evolution.fields import Count, Flag, Number, check_bounds
+from evolution.direction import Direction
+from evolution.genomes import GenomeSpace
+from evolution.surrogate import Distance, LWRSurrogate, kendall_tau
 
 MIN_PAIRS_FOR_TAU = 3
 

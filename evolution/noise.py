@@ -32,10 +32,10 @@ from typing import Annotated, Any, Literal, Sequence
 import numpy as np
 from annotated_types import Interval
 
-from server.evolution.fields import Count, Number, check_bounds
-from server.evolution.direction import Direction
-from server.evolution.genomes import GenomeSpace
-from server.evolution.surrogate import Distance, LWRSurrogate
+from evolution.fields import Count, Number, check_bounds
+from evolution.direction import Direction
+from evolution.genomes import GenomeSpace
+from evolution.surrogate import Distance, LWRSurrogate
 
 MIN_NOISE_DOF = 3  # repeat measurements before the within-genome spread is believed
 

@@ -1,7 +1,7 @@
 """Generational bit-string GA of the seed (rcx-tactile-wall-following-ga-lwr.txt, section 6).
 
 Pure code: numpy and the standard library only, no I/O.  :class:`BitStringGA`
-is an :class:`~server.evolution.optimizer.Optimizer`: its generation is one
+is an :class:`~evolution.optimizer.Optimizer`: its generation is one
 batch of ``population_size``; it breeds the next one once every member of
 the current one has been told.
 
@@ -18,10 +18,10 @@ from typing import Annotated, Any, Sequence
 import numpy as np
 from annotated_types import Interval
 
-from server.evolution.fields import Count, Number, check_bounds, restore
-from server.evolution.direction import Direction
-from server.evolution.genomes import BitStrings, GenomeSpace
-from server.evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
+from evolution.fields import Count, Number, check_bounds, restore
+from evolution.direction import Direction
+from evolution.genomes import BitStrings, GenomeSpace
+from evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
 
 OPERATOR_RANDOM = "random-init"
 OPERATOR_CROSSOVER = "two-point-crossover+mutation"

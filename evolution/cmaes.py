@@ -1,4 +1,4 @@
-"""CMA-ES through pycma (``cma``), as an :class:`~server.evolution.optimizer.Optimizer`.
+"""CMA-ES through pycma (``cma``), as an :class:`~evolution.optimizer.Optimizer`.
 
 Pure code: no I/O.  pycma does the evolution strategy; this module only fits
 it to the seam.  The defaults are the AsGuard seed's settings
@@ -39,10 +39,10 @@ from typing import Annotated, Any, Sequence
 import numpy as np
 from annotated_types import Interval
 
-from server.evolution.fields import Count, Number, check_bounds, restore
-from server.evolution.direction import Direction
-from server.evolution.genomes import GenomeSpace, RealVectors
-from server.evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
+from evolution.fields import Count, Number, check_bounds, restore
+from evolution.direction import Direction
+from evolution.genomes import GenomeSpace, RealVectors
+from evolution.optimizer import BatchOut, Candidate, Evaluation, Optimizer, StopReason
 
 OPERATOR_SAMPLE = "cmaes-sample"
 

@@ -32,8 +32,8 @@ from abc import ABC, abstractmethod
 from dataclasses import asdict, dataclass
 from typing import Any, ClassVar, Sequence
 
-from server.evolution.direction import Direction
-from server.evolution.genomes import GenomeSpace
+from evolution.direction import Direction
+from evolution.genomes import GenomeSpace
 
 
 @dataclass(frozen=True)

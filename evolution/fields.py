@@ -1,9 +1,11 @@
 """The settings dataclasses' field types: JSON types without coercion, and limits written once, on the field.
 
-* ``Count``, ``Number`` and ``Flag`` are int, float and bool that the API
-  does not coerce: ``"12"`` and ``true`` are not numbers, ``12.5`` is not a
-  count, ``1`` is not a flag.  (Pydantic's ``Strict``, per field: strict mode
-  for a whole dataclass would want an instance, not a JSON object.)
+* ``Count``, ``Number`` and ``Flag`` are int, float and bool that nothing
+  coerces: ``"12"`` and ``true`` are not numbers, ``12.5`` is not a count,
+  ``1`` is not a flag.  :func:`check_bounds` checks it plainly; the API's
+  schema reads the same marker (``Exact``) as pydantic's strict mode, per
+  field (strict mode for a whole dataclass would want an instance, not a
+  JSON object), without this module importing pydantic.
 * A field annotated ``Annotated[Count, Interval(ge=2, le=10_000)]``
   (annotated-types, the vocabulary pydantic reads) has that limit in the
   API's schema, where a client can read it, and in :func:`check_bounds`,
@@ -11,8 +13,8 @@
   is built directly.  Limits that relate two fields (elitism below the
   population) stay in ``__post_init__``.
 
-Metadata only, no I/O: pydantic reads it at the API edge, and nothing in the
-core validates through pydantic.
+Metadata only, no I/O and no pydantic: pydantic reads it at the API edge,
+and nothing in the core validates through pydantic.
 """
 
 from __future__ import annotations
@@ -25,16 +27,35 @@ from collections.abc import Mapping
 from typing import Any, TypeVar
 
 from annotated_types import Interval, MinLen
-from pydantic import Strict
-
-Count = typing.Annotated[int, Strict()]
-Number = typing.Annotated[float, Strict()]
-Flag = typing.Annotated[bool, Strict()]
 
 
-def _limits(hint: Any) -> list[Interval | MinLen]:
+class Exact:
+    """Field metadata: a value of exactly these JSON types, never coerced (a bool is not a number)."""
+
+    def __init__(self, *types: type, what: str) -> None:
+        self.types, self.what = types, what
+
+    def accepts(self, value: Any) -> bool:
+        return isinstance(value, self.types) and (bool in self.types or not isinstance(value, bool))
+
+    def __get_pydantic_core_schema__(self, source: Any, handler: Any) -> Any:
+        # pydantic's hook for metadata it does not know: the type's own schema in strict mode, as pydantic.Strict() gives.
+        schema = handler(source)
+        schema["strict"] = True
+        return schema
+
+    def __repr__(self) -> str:
+        return f"Exact({', '.join(t.__name__ for t in self.types)})"
+
+
+Count = typing.Annotated[int, Exact(int, what="a whole number")]
+Number = typing.Annotated[float, Exact(int, float, what="a number")]
+Flag = typing.Annotated[bool, Exact(bool, what="true or false")]
+
+
+def _limits(hint: Any) -> list[Interval | MinLen | Exact]:
     if typing.get_origin(hint) is typing.Annotated:
-        return [m for m in hint.__metadata__ if isinstance(m, (Interval, MinLen))]
+        return [m for m in hint.__metadata__ if isinstance(m, (Interval, MinLen, Exact))]
     if typing.get_origin(hint) in (typing.Union, types.UnionType):  # an optional limited field: int | None
         return [i for arg in typing.get_args(hint) for i in _limits(arg)]
     return []
@@ -64,7 +85,7 @@ def _inside(value: float, interval: Interval) -> bool:
 
 
 @functools.cache
-def _field_limits(cls: type) -> tuple[tuple[str, tuple[Interval | MinLen, ...]], ...]:
+def _field_limits(cls: type) -> tuple[tuple[str, tuple[Interval | MinLen | Exact, ...]], ...]:
     # Once per class: resolving the annotations costs about 0.3 ms, and settings are built per result.
     hints = typing.get_type_hints(cls, include_extras=True)
     return tuple((f.name, tuple(_limits(hints[f.name]))) for f in dataclasses.fields(cls) if _limits(hints[f.name]))
@@ -81,7 +102,10 @@ def check_bounds(settings: Any) -> None:
         if value is None:
             continue
         for limit in limits:
-            if isinstance(limit, MinLen):
+            if isinstance(limit, Exact):
+                if not limit.accepts(value):
+                    raise ValueError(f"{name} must be {limit.what}, not {value!r}")
+            elif isinstance(limit, MinLen):
                 if not isinstance(value, (list, tuple)) or len(value) < limit.min_length:
                     raise ValueError(f"{name}, when given, needs at least {limit.min_length}")
             elif isinstance(value, bool) or not isinstance(value, (int, float)) or not _inside(value, limit):

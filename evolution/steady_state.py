@@ -1,5 +1,5 @@
 """Steady-state tournament evolution of FSMs (biped-fsm-evolution.txt, section 3.2), as an
-:class:`~server.evolution.optimizer.Optimizer`.
+:class:`~evolution.optimizer.Optimizer`.
 
 Pure code: numpy and the standard library only, no I/O.
 
@@ -41,11 +41,11 @@ from typing import Annotated, Any, Literal, Sequence
 import numpy as np
 from annotated_types import Interval, MinLen
 
-from server.evolution.fields import Count, Number, check_bounds, restore
-from server.evolution.direction import Direction
-from server.evolution.fsm import Fsm, FsmSpace, crossover, linear_fsm, mutate_parameters, mutate_structure, random_fsm
-from server.evolution.genomes import GenomeSpace
-from server.evolution.optimizer import Candidate, Evaluation, Optimizer, StopReason, check_tells
+from evolution.fields import Count, Number, check_bounds, restore
+from evolution.direction import Direction
+from evolution.fsm import Fsm, FsmSpace, crossover, linear_fsm, mutate_parameters, mutate_structure, random_fsm
+from evolution.genomes import GenomeSpace
+from evolution.optimizer import Candidate, Evaluation, Optimizer, StopReason, check_tells
 
 OPERATOR_LINEAR = "linear-init"
 OPERATOR_RANDOM = "random-init"
