@@ -48,8 +48,7 @@ from _common import machine, write_json  # noqa: E402
 from robot_kinds.asguard_gait import KIND  # noqa: E402
 from evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
-from server.service import runs as run_service  # noqa: E402
-from server.service import views  # noqa: E402
+from server.service import run_rows, runs, views  # noqa: E402
 from server.service.local_robot import measure_queued_trials  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
@@ -112,11 +111,11 @@ def server_run(job: tuple[str, int, int]) -> dict:
         upgrade(url)
         db = Database(url)
         with db.write() as s:
-            run_id = run_service.create_run(s, parse_run_config(config), default_max_attempts=3).id
+            run_id = runs.create_run(s, parse_run_config(config), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-rover", KIND.name)[0].id
         measure_queued_trials(db, robot_id, measure)
         with db.read() as s:
-            shown = views.run_view(s, run_service.get_run(s, run_id))
+            shown = views.run_view(s, run_rows.get_run(s, run_id))
         db.dispose()
     return {"method": method, "seed": seed, "distances": measured, "end_reason": shown.end_reason,
             "generations": shown.generation, "wall_s": round(time.perf_counter() - started, 1)}

@@ -47,8 +47,7 @@ from evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
 from evolution.direction import Direction  # noqa: E402
 from evolution.genomes import RealVectors  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
-from server.service import views  # noqa: E402
-from server.service import runs as run_service  # noqa: E402
+from server.service import run_rows, runs, views  # noqa: E402
 from server.service.local_robot import measure_queued_trials  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
@@ -89,11 +88,11 @@ def server_evaluations(job: tuple[str, int]) -> dict:
         upgrade(url)
         db = Database(url)
         with db.write() as s:
-            run_id = run_service.create_run(s, parse_run_config(run_config(problem, seed)), default_max_attempts=3).id
+            run_id = runs.create_run(s, parse_run_config(run_config(problem, seed)), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-f", "function-nd")[0].id
         measure_queued_trials(db, robot_id, lambda genome, _seed, _seconds: fitness(problem, genome))
         with db.read() as s:
-            shown = views.run_view(s, run_service.get_run(s, run_id))
+            shown = views.run_view(s, run_rows.get_run(s, run_id))
         db.dispose()
     reached = shown.end_reason.startswith("target fitness")
     return {"problem": name, "seed": seed, "evaluations": shown.real_trials if reached else math.inf, "end_reason": shown.end_reason}

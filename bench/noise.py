@@ -45,8 +45,7 @@ from surrogate import SCORE_POSES, SCORE_SEED_BASE, quartiles, score  # noqa: E4
 from evolution.surrogate import kendall_tau  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
 from server.service import estimates as estimate_service  # noqa: E402
-from server.service import runs as run_service  # noqa: E402
-from server.service import views  # noqa: E402
+from server.service import run_rows, runs, views  # noqa: E402
 from evolution.noise import NOISE_PRESETS  # noqa: E402
 from server.service.local_robot import measure_queued_trials, measure_round_robin  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
@@ -83,7 +82,7 @@ def run_once(job: tuple[str, int, int]) -> dict:
         db = Database(url)
         config = {"seed": seed, "ga": GA, "max_real_trials": budget, **VARIANTS[variant]}
         with db.write() as s:
-            run_id = run_service.create_run(s, parse_run_config(config), default_max_attempts=3).id
+            run_id = runs.create_run(s, parse_run_config(config), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-sim", "rcx-wallfollower")[0].id
         curve: list[list] = []  # (real trials, honest score of the reported genome) whenever it changes
         measured = [0]
@@ -93,13 +92,13 @@ def run_once(job: tuple[str, int, int]) -> dict:
             if measured[0] % CURVE_EVERY:
                 return
             with db.read() as s:
-                shown = views.run_view(s, run_service.get_run(s, run_id))
+                shown = views.run_view(s, run_rows.get_run(s, run_id))
             if shown.best and (not curve or shown.best.genome != curve[-1][2]):
                 curve.append([shown.real_trials, score(shown.best.genome), shown.best.genome])
 
         measure_queued_trials(db, robot_id, lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed).rotation_count, track)
         with db.read() as s:
-            run = run_service.get_run(s, run_id)
+            run = run_rows.get_run(s, run_id)
             shown = views.run_view(s, run)
             if not curve or shown.best.genome != curve[-1][2]:
                 curve.append([shown.real_trials, score(shown.best.genome), shown.best.genome])
@@ -140,11 +139,11 @@ def drift_once(job: tuple[str, int, int, bool]) -> dict:
         db = Database(url)
         config = {"seed": seed, "ga": GA, "max_real_trials": budget, **{k: v for k, v in VARIANTS[variant].items() if k != "noise"}, "noise": noise}
         with db.write() as s:
-            run_id = run_service.create_run(s, parse_run_config(config), default_max_attempts=3).id
+            run_id = runs.create_run(s, parse_run_config(config), default_max_attempts=3).id
             robots = [(register_robot(s, f"drift-{i}", "rcx-wallfollower")[0].id, DriftingRobot(**params)) for i, params in enumerate(DRIFT_ROBOTS)]
         measure_round_robin(db, [(rid, lambda g, trial_seed, secs, r=robot: r.measure(g, trial_seed, secs)) for rid, robot in robots])
         with db.read() as s:
-            shown = views.run_view(s, run_service.get_run(s, run_id))
+            shown = views.run_view(s, run_rows.get_run(s, run_id))
         db.dispose()
     if shown.state != "completed":
         raise RuntimeError(f"drift {variant} seed {seed} ended {shown.state}: {shown.end_reason}")

@@ -40,8 +40,7 @@ from robot_clients.backends.sim_maze import walk_plan_of  # noqa: E402
 from protocols.rcx.bridge_map import load_bridge_map  # noqa: E402
 from robot_kinds.rcx_wallfollower import looks_wedged  # noqa: E402
 from server.schemas import parse_run_config  # noqa: E402
-from server.service import runs as run_service  # noqa: E402
-from server.service import views  # noqa: E402
+from server.service import run_rows, runs, views  # noqa: E402
 from server.service.local_robot import measure_queued_trials  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
@@ -94,11 +93,11 @@ def run_once(job: tuple[str, int]) -> dict:
         db = Database(url)
         config = {"seed": seed, "ga": {"population_size": 10, "generations": 100_000}, "max_real_trials": BUDGET}
         with db.write() as s:
-            run_id = run_service.create_run(s, parse_run_config(config), default_max_attempts=3).id
+            run_id = runs.create_run(s, parse_run_config(config), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-sim", "rcx-wallfollower")[0].id
         measure_queued_trials(db, robot_id, robot.measure)
         with db.read() as s:
-            shown = views.run_view(s, run_service.get_run(s, run_id))
+            shown = views.run_view(s, run_rows.get_run(s, run_id))
         db.dispose()
     return {
         "policy": policy,

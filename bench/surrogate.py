@@ -31,8 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import machine  # noqa: E402
 
 from server.schemas import parse_run_config  # noqa: E402
-from server.service import views  # noqa: E402
-from server.service import runs as run_service  # noqa: E402
+from server.service import run_rows, runs, views  # noqa: E402
 from server.service.local_robot import measure_queued_trials  # noqa: E402
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
@@ -65,20 +64,20 @@ def run_once(job: tuple[str, int]) -> dict:
         upgrade(url)
         db = Database(url)
         with db.write() as s:
-            run_id = run_service.create_run(s, parse_run_config({"seed": seed, "surrogate": VARIANTS[variant]}), default_max_attempts=3).id
+            run_id = runs.create_run(s, parse_run_config({"seed": seed, "surrogate": VARIANTS[variant]}), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-sim", "rcx-wallfollower")[0].id
         curve: list[tuple[int, float]] = []
 
         def track_reported_best() -> None:
             with db.read() as s:
-                shown = views.run_view(s, run_service.get_run(s, run_id))
+                shown = views.run_view(s, run_rows.get_run(s, run_id))
             if shown.best and (not curve or shown.best.genome != curve[-1][2]):
                 curve.append((shown.real_trials, score(shown.best.genome), shown.best.genome))
 
         measure_queued_trials(db, robot_id, lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed).rotation_count, track_reported_best)
         curve = [(trials, value) for trials, value, _ in curve]
         with db.read() as s:
-            shown = views.run_view(s, run_service.get_run(s, run_id))
+            shown = views.run_view(s, run_rows.get_run(s, run_id))
         db.dispose()
     if shown.state != "completed":  # a stalled run would fake a saving (review finding)
         raise RuntimeError(f"{variant} seed {seed} ended {shown.state} at generation {shown.generation} with the queue empty")

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from server.schemas import parse_run_config
 from server.service import views
-from server.service import runs as run_service
+from server.service import run_rows, runs
 from server.service.local_robot import measure_queued_trials
 from server.service.robots import register_robot
 from server.store.db import Database
@@ -47,7 +47,7 @@ def run_golden(config: dict) -> dict:
         upgrade(url)
         db = Database(url)
         with db.write() as s:
-            run_id = run_service.create_run(s, parse_run_config({"robot_kind": "rcx-wallfollower", **config}), default_max_attempts=3).id
+            run_id = runs.create_run(s, parse_run_config({"robot_kind": "rcx-wallfollower", **config}), default_max_attempts=3).id
             robot_id = register_robot(s, "golden-sim", "rcx-wallfollower")[0].id
         figures = finish_golden(db, run_id, robot_id)
         db.dispose()
@@ -58,7 +58,7 @@ def finish_golden(db: Database, run_id: int, robot_id: int) -> dict:
     """Measure every trial the run queues until it ends; the figures a golden file holds."""
     measure_queued_trials(db, robot_id, lambda genome, trial_seed, _seconds: simulate_trial(genome, seed=trial_seed).rotation_count)
     with db.read() as s:
-        run = views.run_view(s, run_service.get_run(s, run_id))
+        run = views.run_view(s, run_rows.get_run(s, run_id))
         generations = views.generation_stats(s, run_id)
         rows = [
             (i.generation, i.index_in_generation, i.genome, i.fitness, i.fitness_source.value if i.fitness_source else None, i.status.value)

@@ -19,7 +19,7 @@ from conftest import OPERATOR_TOKEN, STORES, LiveServer
 from evolution.bitstring_ga import BitStringGA
 from server.schemas import TrialResult, parse_run_config
 from server.service import conductor, queue
-from server.service import runs as run_service
+from server.service import runs
 from server.service.robots import mark_robot_seen, register_robot
 from server.store.db import Database
 from server.store.migrate import upgrade
@@ -51,7 +51,7 @@ def _robot_and_run(db: Database, robot_name: str, kind: str, config: dict) -> tu
     """A robot of the kind and a run of the config: their ids."""
     with db.write() as session:
         robot_id = register_robot(session, robot_name, kind)[0].id
-        return robot_id, run_service.create_run(session, parse_run_config(config), default_max_attempts=3).id
+        return robot_id, runs.create_run(session, parse_run_config(config), default_max_attempts=3).id
 
 
 def _generation_of(db: Database, run_id: int) -> tuple[int, str | None, list[str]]:
@@ -98,7 +98,7 @@ def test_a_run_left_due_by_a_crash_is_bred_exactly_as_an_uninterrupted_one(datab
             # One robot each: a robot's next lease is then always its own run's.
             robots = [register_robot(session, name, "rcx-wallfollower")[0].id for name in ("r1", "r2")]
             steady, crashed = (
-                run_service.create_run(session, parse_run_config({**GA_RUN, "robots": {"names": [name]}}), default_max_attempts=3).id for name in ("r1", "r2")
+                runs.create_run(session, parse_run_config({**GA_RUN, "robots": {"names": [name]}}), default_max_attempts=3).id for name in ("r1", "r2")
             )
         for fitness in (3.0, 1.0, 4.0, 1.5):
             _measure_one(db, robots[0], fitness)
@@ -175,7 +175,7 @@ def test_one_conductor_at_a_time_a_run_claimed_elsewhere_is_left_to_its_claimant
     try:
         with db.write() as session:
             robot_id = register_robot(session, "r1", "rcx-wallfollower")[0].id
-            run_id = run_service.create_run(session, parse_run_config(GA_RUN), default_max_attempts=3).id
+            run_id = runs.create_run(session, parse_run_config(GA_RUN), default_max_attempts=3).id
         for _ in range(4):
             _measure_one(db, robot_id)
         here = conductor.Conductor(db)  # not started: the test calls it
@@ -205,7 +205,7 @@ def test_estimates_are_computed_once_per_set_of_trials(database_url, monkeypatch
         with db.write() as session:
             robot_id = register_robot(session, "r1", "rcx-wallfollower")[0].id
             config = {**GA_RUN, "noise": {"select_on": "estimate", "estimate": "shrunk", "remeasure_per_generation": 1}}
-            run_id = run_service.create_run(session, parse_run_config(config), default_max_attempts=3).id
+            run_id = runs.create_run(session, parse_run_config(config), default_max_attempts=3).id
         for _ in range(4):
             _measure_one(db, robot_id)
         calls.clear()

@@ -6,7 +6,7 @@ from sqlalchemy import select
 
 from server.schemas import parse_run_config
 from server.service import estimates
-from server.service import runs as run_service
+from server.service import run_rows, runs
 from server.service.local_robot import measure_round_robin
 from server.service.robots import register_robot
 from server.store.db import Database
@@ -26,7 +26,7 @@ def drifting_run(tmp_path, calibrate_every: int | None, budget: int = 72):
         noise.update(reference_genome=HAND_DESIGNED_GENOME, calibrate_every=calibrate_every)
     config = {"seed": 11, "ga": {"population_size": 6, "generations": 1000}, "max_real_trials": budget, "noise": noise}
     with db.write() as s:
-        run_id = run_service.create_run(s, parse_run_config(config), default_max_attempts=3).id
+        run_id = runs.create_run(s, parse_run_config(config), default_max_attempts=3).id
         fast = register_robot(s, "fast", "rcx-wallfollower")[0].id
         slow = register_robot(s, "slow", "rcx-wallfollower")[0].id
     robots = {fast: DriftingRobot(wheel_speed=1.2), slow: DriftingRobot(wheel_speed=0.8, battery_sag=0.3, battery_trials=40)}
@@ -43,7 +43,7 @@ def test_each_robot_measures_its_own_reference_trials_within_the_budget(tmp_path
             .where(Trial.run_id == run_id, Trial.state == TrialState.DONE)
             .order_by(Trial.finished_at, Trial.id)
         ).all()
-        run = run_service.get_run(s, run_id)
+        run = run_rows.get_run(s, run_id)
         measured = estimates.real_measurements(s, run)
     references = [r for r in rows if r.purpose == IndividualPurpose.REFERENCE]
     assert len(rows) <= 72 and run.state.value == "completed"
@@ -68,7 +68,7 @@ def test_each_robot_measures_its_own_reference_trials_within_the_budget(tmp_path
 def test_calibration_takes_each_robots_speed_out_of_its_trials(tmp_path):
     db, run_id, fast, slow = drifting_run(tmp_path, calibrate_every=5)
     with db.read() as s:
-        run = run_service.get_run(s, run_id)
+        run = run_rows.get_run(s, run_id)
         calibrated = {trial_id: value for trial_id, _genome, value in estimates.trial_values(s, run)}
         raw = dict(s.execute(select(Trial.id, Trial.robot_id)).all())
         fitness = dict(s.execute(select(Trial.id, Trial.fitness)).all())
@@ -85,7 +85,7 @@ def test_calibration_takes_each_robots_speed_out_of_its_trials(tmp_path):
 def test_without_calibration_no_reference_trial_is_queued_and_values_are_raw(tmp_path):
     db, run_id, _fast, _slow = drifting_run(tmp_path, calibrate_every=None)
     with db.read() as s:
-        run = run_service.get_run(s, run_id)
+        run = run_rows.get_run(s, run_id)
         assert s.scalar(select(Individual.id).where(Individual.run_id == run_id, Individual.purpose == IndividualPurpose.REFERENCE)) is None
         values = {t: v for t, _g, v in estimates.trial_values(s, run)}
         assert values == dict(s.execute(select(Trial.id, Trial.fitness).where(Trial.state == TrialState.DONE)).all())

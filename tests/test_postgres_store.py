@@ -285,7 +285,7 @@ def test_a_claim_does_not_wait_for_a_run_another_server_has_locked(postgres_data
     import threading
 
     from server.schemas import parse_run_config
-    from server.service import queue, runs as run_service
+    from server.service import queue, run_rows
     from server.service.robots import mark_robot_seen, register_robot
     from server.service.runs import create_run
     from server.store.models import Trial
@@ -305,12 +305,12 @@ def test_a_claim_does_not_wait_for_a_run_another_server_has_locked(postgres_data
                 claimed["trial_id"] = queue.lease_next_trial(s, mark_robot_seen(s, robot_id, t0), queue.QueuePolicy(lease_seconds=30), t0).trial_id
 
         with holder_server.write() as s:
-            run = run_service.get_run(s, run_id, for_update=True)  # as a result, an expiry or a cancel does first
+            run = run_rows.get_run(s, run_id, for_update=True)  # as a result, an expiry or a cancel does first
             claiming = threading.Thread(target=claim)
             claiming.start()
             claiming.join(timeout=10)
             assert not claiming.is_alive(), "the claim waited for the run's lock"
-            run_service._finish(s, run, RunState.CANCELLED, "cancelled by the operator")
+            run_rows.finish_run(s, run, RunState.CANCELLED, "cancelled by the operator")
         with holder_server.read() as s:
             states = dict(s.execute(select(Trial.id, Trial.state).where(Trial.run_id == run_id)).all())
         assert states.pop(claimed["trial_id"]).value == "leased"  # leased before the cancel: its robot is told to abort at its next heartbeat

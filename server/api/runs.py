@@ -12,7 +12,7 @@ from server.api.deps import NEXT_PAGE, STORE_ID_MAX, GenerationNumber, Individua
 from server.api.errors import error_responses
 from server.service import export
 from server.service.errors import Conflict, InvalidInput, NotFound
-from server.service import runs as run_service
+from server.service import remeasurements, run_rows, runs
 from server.service import views
 from server.settings import Settings
 from server.store.db import Database
@@ -47,7 +47,7 @@ def create_run(
     naming an unknown, revoked or other-kind robot, or a max_real_trials too small for the first batch.
     """
     with db.write() as session:
-        run = run_service.create_run(session, config, settings.max_trial_attempts)
+        run = runs.create_run(session, config, settings.max_trial_attempts)
         return views.run_view(session, run)
 
 
@@ -64,7 +64,7 @@ def show_run(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     config. 404 no such run.
     """
     with db.read() as session:
-        return views.run_view(session, run_service.get_run(session, run_id))
+        return views.run_view(session, run_rows.get_run(session, run_id))
 
 
 @router.get("/{run_id}/generations", response_model=list[schemas.GenerationStats], summary="Per-generation statistics", responses=ON_A_RUN)
@@ -198,7 +198,7 @@ def export_nqc_program(
     db: Database = Depends(get_db),
 ) -> Response:
     with db.read() as session:
-        run = views.run_view(session, run_service.get_run(session, run_id))
+        run = views.run_view(session, run_rows.get_run(session, run_id))
         kind = get_kind(run.robot_kind)
         if "nqc" not in kind.program_formats:
             raise _no_nqc_program(run_id, run.robot_kind)
@@ -333,7 +333,7 @@ def pause(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     """Operator token only. Trials already on a robot go on, and their results still count. Pausing a paused run answers the same; 404 no such
     run, 409 a finished run.
     """
-    return _transition(run_id, db, run_service.pause_run)
+    return _transition(run_id, db, runs.pause_run)
 
 
 @router.post("/{run_id}/resume", response_model=schemas.RunView, summary="Resume a paused run", responses=A_CHANGE)
@@ -341,7 +341,7 @@ def resume(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     """Operator token only. Its queued trials can be leased again. Resuming a running run answers the same; 404 no such run, 409 a finished
     run.
     """
-    return _transition(run_id, db, run_service.resume_run)
+    return _transition(run_id, db, runs.resume_run)
 
 
 @router.post("/{run_id}/cancel", response_model=schemas.RunView, summary="Cancel: queued trials are dropped, running ones told to abort", responses=A_CHANGE)
@@ -350,7 +350,7 @@ def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     re-measurement the operator asked for (POST …/remeasure), which finishes and counts; the queued ones are given up. 404 no such run, 409
     a run that is already finished (cancelled included).
     """
-    return _transition(run_id, db, run_service.cancel_run)
+    return _transition(run_id, db, runs.cancel_run)
 
 
 @router.post(
@@ -369,15 +369,15 @@ def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: Database = Dep
     a racing finale under way, or more than 200 re-measurements waiting at once, 422 a count outside 1-100.
     """
     with db.write() as session:
-        source, trials = run_service.order_remeasurements(session, run_id, order.trials, order.individual_id)
-        run = run_service.get_run(session, run_id)
+        source, trials = remeasurements.order_remeasurements(session, run_id, order.trials, order.individual_id)
+        run = run_rows.get_run(session, run_id)
         return schemas.RemeasureOrder(
             run_id=run_id,
             individual_id=source.id,
-            genome=run_service.run_kind(run).genome_value(source.genome),
+            genome=run_rows.run_kind(run).genome_value(source.genome),
             trial_ids=[t.id for t in trials],
             nominal_robot_seconds=sum(t.trial_seconds for t in trials),
-            remeasurements=run_service.remeasurement_counts(session, run_id),
+            remeasurements=remeasurements.remeasurement_counts(session, run_id),
         )
 
 
@@ -393,5 +393,5 @@ def withdraw_remeasurements(run_id: RunId, db: Database = Depends(get_db)) -> sc
     error. 404 no such run.
     """
     with db.write() as session:
-        withdrawn = run_service.withdraw_remeasurements(session, run_id)
-        return schemas.RemeasureWithdrawal(run_id=run_id, withdrawn=withdrawn, remeasurements=run_service.remeasurement_counts(session, run_id))
+        withdrawn = remeasurements.withdraw_remeasurements(session, run_id)
+        return schemas.RemeasureWithdrawal(run_id=run_id, withdrawn=withdrawn, remeasurements=remeasurements.remeasurement_counts(session, run_id))

@@ -41,7 +41,7 @@ from contextvars import ContextVar
 import anyio
 from sqlalchemy import select, text
 
-from server.service import runs as run_service
+from server.service import run_rows, telling
 from server.store.db import Database
 from server.store.models import Run
 
@@ -92,20 +92,20 @@ def conduct_run(db: Database, run_id: int) -> bool:
             run = session.get(Run, run_id)
             if run is None or run.due_at is None:
                 return False
-            plan = run_service.rehearse_tell(session, run, db.optimizer_cache, keep_original=_tell_seconds.get(run_id, 0.0) > SLOW_TELL_SECONDS)
+            plan = telling.rehearse_tell(session, run, db.optimizer_cache, keep_original=_tell_seconds.get(run_id, 0.0) > SLOW_TELL_SECONDS)
         if plan is not None and plan.failure is None:
             _tell_seconds[run_id] = plan.tell_seconds
         strict = attempt < REHEARSALS and (plan is None or plan.tell_seconds > SLOW_TELL_SECONDS)
         try:
             with db.write() as session:
-                run = run_service.get_run(session, run_id, for_update=True)
+                run = run_rows.get_run(session, run_id, for_update=True)
                 if run.due_at is None:  # conducted meanwhile (by a conductor that did not need the claim: a tool)
                     return False
                 run.due_at = None
-                run_service.apply_landed_results(session, run)
-                run_service.advance_step(session, run, plan, strict)
+                telling.apply_landed_results(session, run)
+                telling.advance_step(session, run, plan, strict)
             return True
-        except run_service.TellNotRehearsed:
+        except telling.TellNotRehearsed:
             log.debug("run %d: results landed after the rehearsal; rehearsing again", run_id)
     raise AssertionError("unreachable: the last attempt is not strict")
 
@@ -141,7 +141,7 @@ class Conductor:
         self._thread.join(timeout=30)
 
     def _after_commit(self, session) -> None:
-        due = session.info.pop(run_service.DUE_RUN_IDS, None)
+        due = session.info.pop(run_rows.DUE_RUN_IDS, None)
         if not due:
             return
         in_request = _DUE_IN_THIS_REQUEST.get()

@@ -35,7 +35,7 @@ from sqlalchemy.orm import Session
 
 from server.schemas import LeaseRequest, TrialResult
 from server.store.db import SERVER_NAME_PREFIX
-from server.service import runs as run_service
+from server.service import run_rows, telling
 from server.service.errors import Conflict, Forbidden, InvalidInput, NotFound
 from server.service.robots import RobotIdentity, robot_named
 from robot_kinds.base import START_POSE_OPERATOR
@@ -68,7 +68,7 @@ class LeasedTrial:
     trial_seconds: float
     trial_seed: int
     genome: str  # the stored genome text (run_kind.genome_value gives its JSON form)
-    run_kind: run_service.RunKind
+    run_kind: run_rows.RunKind
     start_pose: dict  # the run config's start_pose, as stored ({} for runs from before it existed)
 
 
@@ -122,7 +122,7 @@ _NEXT_QUEUED = (
     .where(
         _TRIALS.c.state == TrialState.QUEUED,
         _TRIALS.c.robot_kind == _param("p_robot_kind", _TRIALS.c.robot_kind),
-        # A paused run's trials wait.  A finished run's queue is empty (_finish
+        # A paused run's trials wait.  A finished run's queue is empty (finish_run
         # cancels it) but for the re-measurements its operator asked since.
         _RUNS.c.state != RunState.PAUSED,
         or_(_TRIALS.c.pinned_robot_id.is_(None), _TRIALS.c.pinned_robot_id == _ROBOT_ID),
@@ -233,7 +233,7 @@ def lease_next_trial(
         trial_seconds=claimed.trial_seconds,
         trial_seed=claimed.trial_seed,
         genome=genome,
-        run_kind=run_service.run_kind_of(robot_kind, config),
+        run_kind=run_rows.run_kind_of(robot_kind, config),
         start_pose=config.get("start_pose") or {},
     )
 
@@ -281,14 +281,14 @@ def confirm_placed(session: Session, robot_name: str, now: dt.datetime, lease_id
         raise Conflict(f"robot {robot_name!r} holds no trial right now: there is nothing to place it for")
     if lease_id is not None and waiting.id != lease_id:
         raise Conflict(f"robot {robot_name!r} no longer holds lease {lease_id} (it holds lease {waiting.id} now); confirm the placement for that one")
-    run = run_service.get_run(session, session.get(Trial, waiting.trial_id).run_id)
+    run = run_rows.get_run(session, session.get(Trial, waiting.trial_id).run_id)
     if (run.config.get("start_pose") or {}).get("policy") != START_POSE_OPERATOR:
         raise Conflict(f"run {run.id}, whose trial robot {robot_name!r} holds, does not wait for the robot to be placed (its start_pose policy is not operator)")
     if waiting.placed_at is None:
         if (waiting.progress or {}).get("awaiting_placement") is not True:
             raise Conflict(f"robot {robot_name!r}'s daemon has not said yet that it waits to be placed for lease {waiting.id}; confirm once the page shows it waiting")
         waiting.placed_at = now
-        run_service.record_event(session, run, "placed", {"robot_id": robot.id}, trial=session.get(Trial, waiting.trial_id), lease_id=waiting.id)
+        run_rows.record_event(session, run, "placed", {"robot_id": robot.id}, trial=session.get(Trial, waiting.trial_id), lease_id=waiting.id)
     return waiting, run.id
 
 
@@ -309,7 +309,7 @@ def _lock_own_lease(session: Session, robot: RobotIdentity, lease_id: int) -> tu
     """
     owner = session.execute(_LEASE_OWNER, {"p_lease_id": lease_id}).one_or_none()
     _check_owner(lease_id, owner.robot_id if owner else None, robot)
-    run = run_service.get_run(session, owner.run_id, for_update=True)
+    run = run_rows.get_run(session, owner.run_id, for_update=True)
     lease, trial, individual = session.execute(_LEASE_TRIAL_INDIVIDUAL, {"p_lease_id": lease_id}).one()
     return run, lease, trial, individual
 
@@ -357,7 +357,7 @@ REPLAY_KEY = "replay"
 def _raw_to_keep(session: Session, run: Run, individual: Individual, result: TrialResult) -> dict:
     if REPLAY_KEY not in result.raw:
         return result.raw
-    best = run_service.best_real_fitness(session, run)  # reference trials only calibrate: never the best
+    best = run_rows.best_real_fitness(session, run)  # reference trials only calibrate: never the best
     reference = individual.purpose == IndividualPurpose.REFERENCE
     if not reference and (best is None or run.direction.reaches(result.fitness, best)):
         return result.raw
@@ -366,7 +366,7 @@ def _raw_to_keep(session: Session, run: Run, individual: Individual, result: Tri
 
 def record_result(session: Session, robot: RobotIdentity, lease_id: int, result: TrialResult, now: dt.datetime) -> RecordedResult:
     run, lease, trial, individual = _lock_own_lease(session, robot, lease_id)
-    rk = run_service.run_kind(run)
+    rk = run_rows.run_kind(run)
     low, high = rk.kind.fitness_range(rk.options)
     if not low <= result.fitness <= high:
         raise InvalidInput(f"fitness {result.fitness:g} is outside the range [{low:g}, {high:g}] declared by robot kind {rk.kind.name}")
@@ -404,14 +404,14 @@ def record_result(session: Session, robot: RobotIdentity, lease_id: int, result:
     individual.predicted_error = None  # no longer a prediction; predicted_fitness stays for accuracy
     individual.status = IndividualStatus.EVALUATED
     late = _was_late(lease)
-    run_service.record_event(session, run, "result", {"fitness": result.fitness, "late": late}, trial=trial, lease_id=lease.id)
+    run_rows.record_event(session, run, "result", {"fitness": result.fitness, "late": late}, trial=trial, lease_id=lease.id)
     if individual.told:
         # The optimizer was told "given up" already; the measurement is kept and
         # shown (and counts for the run's best), but never told a second time.
-        run_service.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
+        run_rows.record_event(session, run, "late-result-after-tell", {"individual_id": individual.id}, trial=trial, lease_id=lease.id)
         return RecordedResult(lease, trial, late)
     # Twins, calibration, telling and breeding are the conductor's, beside this request.
-    run_service.result_landed(session, run, trial, individual, now)
+    telling.result_landed(session, run, trial, individual, now)
     return RecordedResult(lease, trial, late)
 
 
@@ -445,7 +445,7 @@ def _budget_has_room(session: Session, run: Run, lease: Lease) -> None:
     (When a queued fresh copy is cancelled for it, the result takes that copy's place.)
     """
     budget = run.config.get("max_real_trials")
-    if budget is not None and run_service.committed_trials(session, run) >= budget:
+    if budget is not None and run_rows.committed_trials(session, run) >= budget:
         raise Conflict(
             f"lease {lease.id} expired and its trial was failed; the run's real-trial budget of {budget} is spent since, so this late result cannot count"
         )
@@ -480,7 +480,7 @@ def record_failure(session: Session, robot: RobotIdentity, lease_id: int, reason
     lease.ended_at = now
     lease.failure_reason = reason
     trial.failure_reason = reason
-    run_service.record_event(session, run, "robot-failure", {"reason": reason, "attempt": lease.attempt}, trial=trial, lease_id=lease.id)
+    run_rows.record_event(session, run, "robot-failure", {"reason": reason, "attempt": lease.attempt}, trial=trial, lease_id=lease.id)
     _release(session, run, trial, now)
     return lease, trial
 
@@ -582,7 +582,7 @@ def _server_connections(session: Session, which: str, server_name: str) -> int:
 def _expire(session: Session, lease: Lease, now: dt.datetime) -> bool:
     """Expire one lease the reaper found silent; False if it is no longer silent once its run is locked."""
     trial = session.get(Trial, lease.trial_id)
-    run = run_service.get_run(session, trial.run_id, for_update=True)  # an expiry can breed or end the run
+    run = run_rows.get_run(session, trial.run_id, for_update=True)  # an expiry can breed or end the run
     # Read again under the locks: on PostgreSQL a result (which locks the run
     # too) or a heartbeat (which updates the lease row) through another server
     # may have come in since the reaper's query.
@@ -592,7 +592,7 @@ def _expire(session: Session, lease: Lease, now: dt.datetime) -> bool:
     session.refresh(trial, with_for_update=True)
     lease.state = lease.state.check_transition(LeaseState.EXPIRED)
     lease.ended_at = now
-    run_service.record_event(session, run, "lease-expired", {"attempt": lease.attempt, "robot_id": lease.robot_id}, trial=trial, lease_id=lease.id)
+    run_rows.record_event(session, run, "lease-expired", {"attempt": lease.attempt, "robot_id": lease.robot_id}, trial=trial, lease_id=lease.id)
     _release(session, run, trial, now)
     return True
 
@@ -608,8 +608,8 @@ def _release(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None
     if trial.attempt >= trial.max_attempts:
         trial.state = trial.state.check_transition(TrialState.FAILED)
         trial.finished_at = now
-        run_service.record_event(session, run, "trial-failed", {"attempts": trial.attempt}, trial=trial)
-        run_service.handle_failed_trial(session, run, trial)
+        run_rows.record_event(session, run, "trial-failed", {"attempts": trial.attempt}, trial=trial)
+        telling.handle_failed_trial(session, run, trial)
     elif run.state.is_finished() and not _outlives_its_run(session, run, trial):
         trial.state = trial.state.check_transition(TrialState.CANCELLED)
         trial.finished_at = now
@@ -618,4 +618,4 @@ def _release(session: Session, run: Run, trial: Trial, now: dt.datetime) -> None
             individual.status = IndividualStatus.GIVEN_UP
     else:
         trial.state = trial.state.check_transition(TrialState.QUEUED)
-        run_service.record_event(session, run, "requeued", {"next_attempt": trial.attempt + 1}, trial=trial)
+        run_rows.record_event(session, run, "requeued", {"next_attempt": trial.attempt + 1}, trial=trial)

@@ -20,7 +20,8 @@ from evolution.surrogate import kendall_tau
 from server.service.errors import Conflict, NotFound
 from server.service.queue import REPLAY_KEY
 from server.service.estimates import ReportedBest, reported_bests
-from server.service.runs import RunKind, get_run, remeasurement_counts, run_kind
+from server.service.run_rows import RunKind, get_run, run_kind
+from server.service.remeasurements import remeasurement_counts
 from server.store.models import Individual, Lease, Robot, Run, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, TrialState
 

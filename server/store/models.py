@@ -84,7 +84,7 @@ class Run(Base):
     # Deferred: it grows with the run (CMA-ES keeps every tell), and only telling needs it.
     optimizer_state: Mapped[dict[str, Any]] = mapped_column(JSON, deferred=True)
     # A fresh random id with every save of optimizer_state: the key of the live
-    # optimizer kept in memory (server/service/runs.py), read without the state.
+    # optimizer kept in memory (server/service/optimizer_store.py), read without the state.
     optimizer_state_id: Mapped[str | None] = mapped_column(String(32), nullable=True)
     # optimizer_state is a snapshot as of operation optimizer_snapshot_seq; the asks and
     # tells after it, up to optimizer_seq, are rows of optimizer_ops (server/service/optimizer_store.py).
