@@ -19,7 +19,7 @@ from evolution.fields import restore
 from evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, RobotTrial, calibrate, estimate_genomes, reported_order
 from server.store.models import Individual, Run, Trial
 from evolution.direction import Direction
-from server.store.states import FitnessSource, IndividualPurpose, TrialState
+from server.store.states import RaceState, FitnessSource, IndividualPurpose, TrialState
 
 # Runs written before noise-aware evolution have no "noise" key: they keep the seed's behaviour.
 LEGACY_NOISE = "off"
@@ -132,9 +132,9 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
     single_key = luckiest.genome
     estimate_key = reported_order(estimates, run.direction)[0].key
     settings = noise_settings(run)
-    race = (run.noise_state or {}).get("race", {})
-    winner = race.get("winner")
-    if winner is not None and winner in estimates and _remeasured_by_operator(session, run.id, after_trial_id=race.get("last_trial_id")):
+    race = RaceState.of(run.noise_state)
+    winner = race.winner if race is not None else None
+    if winner is not None and winner in estimates and _remeasured_by_operator(session, run.id, after_trial_id=race.last_trial_id):
         basis, reported_key = "estimate", estimate_key  # what the operator's re-measurements showed, pooled, overrules the verdict
     elif winner is not None and winner in estimates:
         basis, reported_key = "race", winner

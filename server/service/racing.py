@@ -13,9 +13,9 @@ from evolution.direction import Direction
 from evolution.noise import GenomeEstimate, halving_schedule, reported_order
 from server.service.estimates import noise_settings, run_estimates
 from server.store.models import Run, Trial
-from server.store.states import IndividualPurpose, RunState
+from server.store.states import IndividualPurpose, RacePhase, RaceState, RunState
 
-from server.service.run_rows import add_extra_trials, cancel_queued_trials, committed_trials, finish_run, give_up_queued_remeasurements, next_batch_bound, race_of, record_event, search_budget
+from server.service.run_rows import add_extra_trials, cancel_queued_trials, committed_trials, finish_run, give_up_queued_remeasurements, next_batch_bound, race_of, record_event, save_race, search_budget
 
 
 def start_race(session: Session, run: Run, why: str) -> None:
@@ -36,55 +36,42 @@ def start_race(session: Session, run: Run, why: str) -> None:
     # Re-measurements asked before the finale would be leased during it, ahead of its rounds, and tip them.
     if given_up := give_up_queued_remeasurements(session, run):
         record_event(session, run, "remeasure-given-up", {"trials": given_up, "why": "the racing finale measures its survivors alike"})
-    run.noise_state = {
-        **(run.noise_state or {}),
-        "race": {
-            "phase": "racing",
-            "round": 0,
-            "schedule": [[r.survivors, r.trials_each] for r in schedule],
-            "survivors": survivors,
-            "budget": available,
-            "started_after": why,
-        },
-    }
+    race = RaceState(RacePhase.RACING, 0, [[r.survivors, r.trials_each] for r in schedule], survivors, available, why)
+    save_race(run, race)
     record_event(session, run, "race-started", {"why": why, "budget": available, "rounds": len(schedule), "candidates": len(survivors)})
-    _enqueue_race_round(session, run)
+    _enqueue_race_round(session, run, race)
 
 
-def _enqueue_race_round(session: Session, run: Run) -> None:
-    race = race_of(run)
-    survivors, each = race["schedule"][race["round"]]
-    keys = [key for key in race["survivors"][:survivors] for _ in range(each)]
-    add_extra_trials(session, run, keys, IndividualPurpose.RACE, None, f"race-round-{race['round']}")
+def _enqueue_race_round(session: Session, run: Run, race: RaceState) -> None:
+    survivors, each = race.schedule[race.round]
+    keys = [key for key in race.survivors[:survivors] for _ in range(each)]
+    add_extra_trials(session, run, keys, IndividualPurpose.RACE, None, f"race-round-{race.round}")
 
 
 def race_step(session: Session, run: Run) -> None:
     """A round of the finale is in: keep the better half by estimate, and measure them, or name the winner."""
-    race = dict(race_of(run))
+    race = race_of(run)
     estimates = run_estimates(session, run)
-    ranked = _rank_keys(race["survivors"], estimates, run.direction)
-    race["round"] += 1
-    if race["round"] < len(race["schedule"]):
-        race["survivors"] = ranked[: race["schedule"][race["round"]][0]]
-        run.noise_state = {**run.noise_state, "race": race}
-        _enqueue_race_round(session, run)
+    ranked = _rank_keys(race.survivors, estimates, run.direction)
+    race.round += 1
+    if race.round < len(race.schedule):
+        race.survivors = ranked[: race.schedule[race.round][0]]
+        save_race(run, race)
+        _enqueue_race_round(session, run, race)
         return
     winner = estimates[ranked[0]]
-    race.update(
-        phase="decided",
-        round=len(race["schedule"]) - 1,
-        survivors=ranked[:1],
-        winner=winner.key,
-        # Re-measurements measured after this trial overrule the verdict (estimates.reported_bests).
-        last_trial_id=session.scalar(select(func.max(Trial.id)).where(Trial.run_id == run.id)),
-    )
-    run.noise_state = {**run.noise_state, "race": race}
+    race.phase = race.phase.check_transition(RacePhase.DECIDED)
+    race.round = len(race.schedule) - 1
+    race.survivors, race.winner = ranked[:1], winner.key
+    # Re-measurements measured after this trial overrule the verdict (estimates.reported_bests).
+    race.last_trial_id = session.scalar(select(func.max(Trial.id)).where(Trial.run_id == run.id))
+    save_race(run, race)
     record_event(session, run, "race-decided", {"estimate": winner.estimate, "trials": winner.trials, "mean": winner.mean})
     finish_run(
         session,
         run,
         RunState.COMPLETED,
-        f"{race['started_after']}; racing finale decided: estimate {winner.estimate:.6g} (mean {winner.mean:.6g} over {winner.trials} real trials)",
+        f"{race.started_after}; racing finale decided: estimate {winner.estimate:.6g} (mean {winner.mean:.6g} over {winner.trials} real trials)",
     )
 
 

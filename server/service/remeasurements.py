@@ -43,7 +43,7 @@ def order_remeasurements(session: Session, run_id: int, trials: int, individual_
         if source.purpose == IndividualPurpose.REFERENCE:
             raise Conflict(f"individual {individual_id} is a calibration trial of the run's reference genome: it measures a robot's drift, not a candidate")
     race = race_of(run)
-    if race is not None and race["phase"] == "racing" and not run.state.is_finished():
+    if race is not None and race.racing and not run.state.is_finished():
         # Successive halving measures every survivor alike; more trials of one would tip its rounds.
         raise Conflict(f"run {run.id} is in its racing finale, which measures its survivors alike; ask once the race is decided")
     waiting = remeasurement_counts(session, run.id)

@@ -30,7 +30,7 @@ from evolution.sampling import SamplingSettings
 from server.service.errors import NotFound
 from server.service.estimates import noise_settings
 from server.store.models import Individual, Lease, Run, Trial, TrialEvent, utcnow
-from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RunState, TrialState
+from server.store.states import RaceState, FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, RunState, TrialState
 
 
 
@@ -164,8 +164,13 @@ def give_up_queued_remeasurements(session: Session, run: Run, keep_awaiting_late
     return len(queued)
 
 
-def race_of(run: Run) -> dict[str, Any] | None:
-    return (run.noise_state or {}).get("race")
+def race_of(run: Run) -> RaceState | None:
+    """The run's racing finale, None before it (or without one)."""
+    return RaceState.of(run.noise_state)
+
+
+def save_race(run: Run, race: RaceState) -> None:
+    run.noise_state = {**(run.noise_state or {}), "race": race.stored()}
 
 
 def enqueue_trial(

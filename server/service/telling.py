@@ -259,7 +259,7 @@ def _advance_once(session: Session, run: Run, plan: TellPlan | None = None, stri
                 told.append((batch, search))
             if told:
                 optimizer = _told_optimizer(session, run, told, plan, strict)
-            if race_round_in and race_of(run) and race_of(run)["phase"] == "racing":
+            if race_round_in and (race := race_of(run)) is not None and race.racing:
                 race_step(session, run)
             if optimizer is None and _steady_state_waits_for_nothing(session, run):
                 # Only a service-added trial (a calibration reference) settled, while a

@@ -23,7 +23,7 @@ from server.service.estimates import ReportedBest, reported_bests
 from server.service.run_rows import RunKind, get_run, run_kind
 from server.service.remeasurements import remeasurement_counts
 from server.store.models import Individual, Lease, Robot, Run, Trial, TrialEvent
-from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, TrialState
+from server.store.states import RaceState, FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, TrialState
 
 
 def run_view(session: Session, run: Run) -> schemas.RunView:
@@ -120,17 +120,17 @@ def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.
 
 
 def race_view(rk: RunKind, run: Run) -> schemas.RaceStatus | None:
-    race = (run.noise_state or {}).get("race")
+    race = RaceState.of(run.noise_state)
     if race is None:
         return None
-    planned = sum(survivors * each for survivors, each in race["schedule"][: race["round"]])
+    planned = sum(survivors * each for survivors, each in race.schedule[: race.round])
     return schemas.RaceStatus(
-        phase=race["phase"],
-        round=race["round"],
-        rounds=len(race["schedule"]),
-        survivors=[rk.genome_value(k) for k in race["survivors"]],
-        trials=planned if race["phase"] == "racing" else sum(s * t for s, t in race["schedule"]),
-        budget=race["budget"],
+        phase=race.phase.value,
+        round=race.round,
+        rounds=len(race.schedule),
+        survivors=[rk.genome_value(k) for k in race.survivors],
+        trials=planned if race.racing else sum(s * t for s, t in race.schedule),
+        budget=race.budget,
     )
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import enum
+from typing import Any
 
 
 class IllegalTransition(RuntimeError):
@@ -65,7 +67,42 @@ class IndividualStatus(str, enum.Enum):
     GIVEN_UP = "given_up"  # every trial failed and the run chose not to retry
 
 
+class RacePhase(_StateMachine):
+    RACING = "racing"  # its rounds are measured
+    DECIDED = "decided"  # the winner is named; the run has ended
+
+
+@dataclasses.dataclass
+class RaceState:
+    """The racing finale's state (server/service/racing.py), kept as JSON in ``runs.noise_state["race"]``."""
+
+    phase: RacePhase
+    round: int  # the round being measured, from 0 (the last one once decided)
+    schedule: list[list[int]]  # per round: [survivors, trials each]
+    survivors: list[str]  # genome keys, best first as of the last round
+    budget: int  # real trials the finale may use
+    started_after: str  # why the search ended
+    winner: str | None = None
+    # The run's last trial when the race was decided: the operator's re-measurements after it overrule the verdict.
+    last_trial_id: int | None = None
+
+    @classmethod
+    def of(cls, noise_state: dict[str, Any] | None) -> "RaceState | None":
+        stored = (noise_state or {}).get("race")
+        if stored is None:
+            return None
+        return cls(**{**stored, "phase": RacePhase(stored["phase"])})
+
+    def stored(self) -> dict[str, Any]:
+        return {**dataclasses.asdict(self), "phase": self.phase.value}
+
+    @property
+    def racing(self) -> bool:
+        return self.phase == RacePhase.RACING
+
+
 _TRANSITIONS: dict[type, dict] = {
+    RacePhase: {RacePhase.RACING: {RacePhase.DECIDED}, RacePhase.DECIDED: set()},
     RunState: {
         RunState.RUNNING: {RunState.PAUSED, RunState.COMPLETED, RunState.CANCELLED, RunState.FAILED},
         # PAUSED -> COMPLETED/FAILED: results of trials already on a robot when
