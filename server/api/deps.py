@@ -29,6 +29,8 @@ IndividualId = Annotated[int, Path(ge=1, le=STORE_ID_MAX, description="an indivi
 GenerationNumber = Annotated[int, Path(ge=0, le=STORE_ID_MAX, description="a generation, from 0")]
 
 bearer = HTTPBearer(auto_error=False, description="operator token, or a robot's own token")
+# The Authorization header's bearer credentials, or None without one (the roles below refuse that).
+BearerCredentials = Annotated[HTTPAuthorizationCredentials | None, Depends(bearer)]
 
 
 # The dependencies below only read the app's state or the request's header, so
@@ -53,6 +55,18 @@ async def get_policy(request: Request) -> QueuePolicy:
     return request.app.state.queue_policy
 
 
+# Route parameters for the dependencies above, so a signature says ``db: DatabaseDep``
+# rather than repeating ``db: Database = Depends(get_db)``.
+DatabaseDep = Annotated[Database, Depends(get_db)]
+"""The app's database handle."""
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+"""The server's settings."""
+ClockDep = Annotated[Callable[[], dt.datetime], Depends(get_clock)]
+"""The server's clock, called for "now"."""
+PolicyDep = Annotated[QueuePolicy, Depends(get_policy)]
+"""The queue's lease and heartbeat policy."""
+
+
 MISSING_TOKEN = "missing bearer token (Authorization: Bearer <token>)"
 OPERATOR_AS_ROBOT = "the operator token cannot act as a robot; register a robot and use its token"
 
@@ -74,7 +88,7 @@ def _refuse_non_operator(request: Request, token: str) -> None:
     raise Unauthenticated("invalid token")
 
 
-async def require_operator(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> None:
+async def require_operator(request: Request, credentials: BearerCredentials) -> None:
     token = _token(credentials)
     if _is_operator(request, token):
         return
@@ -82,7 +96,7 @@ async def require_operator(request: Request, credentials: HTTPAuthorizationCrede
     await run_in_threadpool(_refuse_non_operator, request, token)
 
 
-async def robot_token(request: Request, credentials: HTTPAuthorizationCredentials | None = Depends(bearer)) -> str:
+async def robot_token(request: Request, credentials: BearerCredentials) -> str:
     """A bearer token that may be a robot's; the endpoint looks it up inside its own transaction.
 
     (server/service/robots.authenticate_robot: once per request, in the same
@@ -92,6 +106,10 @@ async def robot_token(request: Request, credentials: HTTPAuthorizationCredential
     if _is_operator(request, token):
         raise Forbidden(OPERATOR_AS_ROBOT)
     return token
+
+
+RobotTokenDep = Annotated[str, Depends(robot_token)]
+"""A robot's bearer token (the operator's is refused with 403), not yet looked up: see robot_token."""
 
 
 def robot_request_refusal(request: Request) -> Exception | None:

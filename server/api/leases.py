@@ -6,10 +6,10 @@ import datetime as dt
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Path, Request, Response, status
+from fastapi import APIRouter, Path, Request, Response, status
 
 from server import schemas
-from server.api.deps import LeaseId, authenticated_robot, get_clock, get_db, get_policy, robot_token
+from server.api.deps import ClockDep, DatabaseDep, LeaseId, PolicyDep, RobotTokenDep, authenticated_robot
 from server.api.errors import error_responses
 from server.service import queue
 from server.service.errors import Forbidden
@@ -40,11 +40,11 @@ ON_A_LEASE = error_responses(404, 409, 422)
 )
 def lease_trial(
     request: Request,
+    token: RobotTokenDep,
+    db: DatabaseDep,
+    policy: PolicyDep,
+    clock: ClockDep,
     declared: schemas.LeaseRequest | None = None,
-    token: str = Depends(robot_token),
-    db: Database = Depends(get_db),
-    policy: QueuePolicy = Depends(get_policy),
-    clock=Depends(get_clock),
 ) -> schemas.LeaseGranted | Response:
     """A robot's own token only (the operator's gets 403). The trial comes with its genome, length and seed, a lease deadline, and how often to
     heartbeat. While a run of the robot's kind is being bred, the request waits up to 2 s for its next trials. 204 when no trial of a running
@@ -124,10 +124,10 @@ def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) ->
 def heartbeat(
     lease_id: LeaseId,
     body: schemas.Heartbeat,
-    token: str = Depends(robot_token),
-    db: Database = Depends(get_db),
-    policy: QueuePolicy = Depends(get_policy),
-    clock=Depends(get_clock),
+    token: RobotTokenDep,
+    db: DatabaseDep,
+    policy: PolicyDep,
+    clock: ClockDep,
 ) -> schemas.HeartbeatAck:
     """A robot's own token, on its own lease only (403 for another robot's). Moves the deadline a lease period on and stores progress if sent;
     abort true means the run was cancelled (never for a re-measurement its operator asked for, POST /api/v1/runs/{run_id}/remeasure), placed true that the operator confirmed the start pose. 404 no such lease; 409 a lease that
@@ -146,10 +146,10 @@ def post_result(
     request: Request,
     lease_id: LeaseId,
     body: schemas.TrialResult,
-    token: str = Depends(robot_token),
-    db: Database = Depends(get_db),
-    policy: QueuePolicy = Depends(get_policy),
-    clock=Depends(get_clock),
+    token: RobotTokenDep,
+    db: DatabaseDep,
+    policy: PolicyDep,
+    clock: ClockDep,
 ) -> schemas.ResultAck:
     """A robot's own token, on its own lease only (403 for another robot's). Posting the same result again answers the same and stores it once.
     A result on an expired lease still counts (late true) while nobody has taken the trial over; 409 when someone has, when the lease
@@ -177,10 +177,10 @@ def post_result(
 def post_failure(
     lease_id: LeaseId,
     body: schemas.TrialFailure,
-    token: str = Depends(robot_token),
-    db: Database = Depends(get_db),
-    policy: QueuePolicy = Depends(get_policy),
-    clock=Depends(get_clock),
+    token: RobotTokenDep,
+    db: DatabaseDep,
+    policy: PolicyDep,
+    clock: ClockDep,
 ) -> schemas.FailureAck:
     """A robot's own token, on its own lease only (403 for another robot's). The trial goes back to the queue for another attempt, is failed
     once it has used up its attempts, or is cancelled if its run has ended (an operator's re-measurement goes back to the queue even then, unless the run was cancelled). Reporting the same reason again answers the same; 409 a lease
@@ -209,10 +209,10 @@ sessions = APIRouter(prefix="/api/v1/sessions", tags=["robots"], responses=error
 )
 def claim_session(
     claim: schemas.SessionClaim,
-    token: str = Depends(robot_token),
-    db: Database = Depends(get_db),
-    policy: QueuePolicy = Depends(get_policy),
-    clock=Depends(get_clock),
+    token: RobotTokenDep,
+    db: DatabaseDep,
+    policy: PolicyDep,
+    clock: ClockDep,
 ) -> schemas.SessionHeld:
     with db.write() as transaction:
         now = clock()
@@ -242,9 +242,9 @@ def claim_session(
 def end_session(
     # Not "{session_id}": ending a session that is not (or no longer) held is not a 404, it changes nothing.
     session: Annotated[str, Path(pattern=schemas.SESSION_ID_PATTERN, description="the daemon's session id, as its lease requests send it")],
-    token: str = Depends(robot_token),
-    db: Database = Depends(get_db),
-    clock=Depends(get_clock),
+    token: RobotTokenDep,
+    db: DatabaseDep,
+    clock: ClockDep,
 ) -> Response:
     with db.write() as transaction:
         end_daemon_session(transaction, authenticated_robot(transaction, token, clock()), session)

@@ -2,18 +2,16 @@
 
 from __future__ import annotations
 
-import datetime as dt
-from typing import Annotated, Callable
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
 
 from server import schemas
-from server.api.deps import STORE_ID_MAX, get_clock, get_db, link_next_page, require_operator
+from server.api.deps import STORE_ID_MAX, ClockDep, DatabaseDep, link_next_page, require_operator
 from server.api.errors import error_responses
 from server.service import queue
 from server.service import robots as robot_service
 from server.service import views
-from server.store.db import Database
 from server.store.states import RobotClass
 
 router = APIRouter(prefix="/api/v1/robots", tags=["robots"], dependencies=[Depends(require_operator)], responses=error_responses(401, 403))
@@ -23,7 +21,7 @@ ON_A_ROBOT = error_responses(404, 422)
 
 
 @router.post("", status_code=status.HTTP_201_CREATED, response_model=schemas.RobotCreated, summary="Register a robot; its token is returned once", responses=error_responses(409, 422))
-def register(body: schemas.RobotCreate, db: Database = Depends(get_db)) -> schemas.RobotCreated:
+def register(body: schemas.RobotCreate, db: DatabaseDep) -> schemas.RobotCreated:
     """Operator token only. The server keeps only the token's hash, so save the token now: it cannot be shown again (rotate-token makes a new
     one). 409 when a robot of that name exists already; 422 an invalid name, kind or class.
     """
@@ -33,7 +31,7 @@ def register(body: schemas.RobotCreate, db: Database = Depends(get_db)) -> schem
 
 
 @router.get("", response_model=list[schemas.RobotView], summary="The fleet: each robot's class, kind, last contact and how its leases ended")
-def list_robots(db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> list[schemas.RobotView]:
+def list_robots(db: DatabaseDep, clock: ClockDep) -> list[schemas.RobotView]:
     """Operator token only. Every registered robot, revoked ones included, with counts of its results, reported failures and expired leases; a
     daemon session shows only while it lasts.
     """
@@ -53,9 +51,9 @@ def robot_trials(
     request: Request,
     response: Response,
     name: RobotNameInPath,
+    db: DatabaseDep,
     limit: int = Query(50, ge=1, le=1000, description="attempts a page, at most 1000"),
     cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the lease id a page starts before (from the Link header)"),
-    db: Database = Depends(get_db),
 ) -> list[schemas.TrialRecord]:
     with db.read() as session:
         robot_service.robot_named(session, name)  # 404 for a robot that does not exist, not an empty list
@@ -66,7 +64,7 @@ def robot_trials(
 
 
 @router.post("/{name}/revoke", response_model=schemas.RobotView, summary="Revoke a robot: its token stops working at once", responses=ON_A_ROBOT)
-def revoke(name: RobotNameInPath, db: Database = Depends(get_db), clock: Callable[[], dt.datetime] = Depends(get_clock)) -> schemas.RobotView:
+def revoke(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.RobotView:
     """Operator token only. Its leases in flight expire as any silent robot's do, and calibration trials queued for it alone are cancelled.
     Revoking a revoked robot changes nothing; 404 no such robot.
     """
@@ -82,7 +80,7 @@ def revoke(name: RobotNameInPath, db: Database = Depends(get_db), clock: Callabl
     summary="A new token for a robot, returned once; the old one stops working at once",
     responses={**ON_A_ROBOT, **error_responses(409)},
 )
-def rotate_token(name: RobotNameInPath, db: Database = Depends(get_db)) -> schemas.RobotTokenRotated:
+def rotate_token(name: RobotNameInPath, db: DatabaseDep) -> schemas.RobotTokenRotated:
     """Operator token only. Only the token changes: the robot keeps its name, kind and history, and a daemon still using the old token gets 401
     from now on. 404 no such robot; 409 a revoked robot (it stays revoked: register a new one).
     """
@@ -102,9 +100,9 @@ def rotate_token(name: RobotNameInPath, db: Database = Depends(get_db)) -> schem
 )
 def placed(
     name: RobotNameInPath,
+    db: DatabaseDep,
+    clock: ClockDep,
     body: schemas.PlacementConfirmation | None = None,
-    db: Database = Depends(get_db),
-    clock: Callable[[], dt.datetime] = Depends(get_clock),
 ) -> schemas.RobotPlaced:
     with db.write() as session:
         lease, run_id = queue.confirm_placed(session, name, clock(), body.lease_id if body else None)

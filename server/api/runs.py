@@ -8,13 +8,12 @@ from fastapi import APIRouter, Depends, Query, Request, Response, status
 
 from robot_kinds import KINDS, get_kind
 from server import schemas
-from server.api.deps import NEXT_PAGE, STORE_ID_MAX, GenerationNumber, IndividualId, RunId, get_db, get_settings, link_next_page, require_operator
+from server.api.deps import NEXT_PAGE, STORE_ID_MAX, DatabaseDep, GenerationNumber, IndividualId, RunId, SettingsDep, link_next_page, require_operator
 from server.api.errors import error_responses
 from server.service import export
 from server.service.errors import Conflict, InvalidInput, NotFound
 from server.service import remeasurements, run_rows, runs
 from server.service import views
-from server.settings import Settings
 from server.store.db import Database
 
 router = APIRouter(prefix="/api/v1/runs", tags=["runs"], dependencies=[Depends(require_operator)], responses=error_responses(401, 403))
@@ -39,9 +38,7 @@ RUN_LINKS = {
     summary="Create and start a run",
     responses={**error_responses(422), 201: {"links": RUN_LINKS}},
 )
-def create_run(
-    config: schemas.RunConfig, db: Database = Depends(get_db), settings: Settings = Depends(get_settings)
-) -> schemas.RunView:
+def create_run(config: schemas.RunConfig, db: DatabaseDep, settings: SettingsDep) -> schemas.RunView:
     """Operator token only. The run starts in the running state and its first batch of trials is queued at once, for robots of its kind to
     lease. 422 for a config that is malformed or that cannot run as given: an optimizer or surrogate the kind does not support, robots.names
     naming an unknown, revoked or other-kind robot, or a max_real_trials too small for the first batch.
@@ -52,14 +49,14 @@ def create_run(
 
 
 @router.get("", response_model=list[schemas.RunView], summary="List runs")
-def list_runs(db: Database = Depends(get_db)) -> list[schemas.RunView]:
+def list_runs(db: DatabaseDep) -> list[schemas.RunView]:
     """Operator token only. Every run, oldest first, each as GET /api/v1/runs/{run_id} shows it; not paged."""
     with db.read() as session:
         return views.list_runs(session)
 
 
 @router.get("/{run_id}", response_model=schemas.RunView, summary="Show a run", responses=ON_A_RUN)
-def show_run(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
+def show_run(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
     """Operator token only. The run's state, current generation, trial counts by state, robot time used and best individual so far, with its
     config. 404 no such run.
     """
@@ -68,7 +65,7 @@ def show_run(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
 
 
 @router.get("/{run_id}/generations", response_model=list[schemas.GenerationStats], summary="Per-generation statistics", responses=ON_A_RUN)
-def generations(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.GenerationStats]:
+def generations(run_id: RunId, db: DatabaseDep) -> list[schemas.GenerationStats]:
     """Operator token only. One entry per generation of the optimizer's own candidates (re-measurements, race and calibration trials are left
     out): max, mean and min over measured fitness only, with counts of predicted individuals, real trials and attempts. 404 no such run.
     """
@@ -100,9 +97,9 @@ def individuals(
     response: Response,
     run_id: RunId,
     generation: GenerationNumber,
+    db: DatabaseDep,
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"individuals a page, at most {PAGE_MAX}"),
     cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the index in the generation a page starts after (from the Link header)"),
-    db: Database = Depends(get_db),
 ) -> list[schemas.IndividualView]:
     """Operator token only. In index order, each with who measured it; follow the Link header for the next page. A generation not bred yet
     gives an empty list; 404 only when the run does not exist.
@@ -124,12 +121,12 @@ def trials(
     request: Request,
     response: Response,
     run_id: RunId,
+    db: DatabaseDep,
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"attempts a page, at most {PAGE_MAX}"),
     cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the lease id a page starts after, in the page's order (from the Link header)"),
     raw: bool = Query(False, description="include each completed attempt's raw measurements (up to 64 KiB each)"),
     robot: str | None = Query(None, min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$", description="only this robot's attempts"),
     order: Order = Query("oldest", description="oldest first (an audit, page by page) or newest first (what happened lately)"),
-    db: Database = Depends(get_db),
 ) -> list[schemas.TrialRecord]:
     """Operator token only. One entry per lease, so an expired or failed attempt shows beside the one that gave the result; filter by robot,
     and follow the Link header for the next page. 404 no such run.
@@ -157,10 +154,10 @@ def events(
     request: Request,
     response: Response,
     run_id: RunId,
+    db: DatabaseDep,
     limit: int = Query(PAGE_DEFAULT, ge=1, le=PAGE_MAX, description=f"events a page, at most {PAGE_MAX}"),
     cursor: int | None = Query(None, ge=0, le=STORE_ID_MAX, description="the event id a page starts after, in the page's order (from the Link header)"),
     order: Order = Query("oldest", description="oldest first or newest first"),
-    db: Database = Depends(get_db),
 ) -> list[schemas.RunEventRecord]:
     with db.read() as session:
         page, more = views.run_events(session, run_id, limit=limit, after_id=cursor, newest_first=order == "newest")
@@ -191,11 +188,11 @@ def _no_nqc_program(run_id: int, robot_kind: str) -> Conflict:
 )
 def export_nqc_program(
     run_id: RunId,
+    db: DatabaseDep,
     individual: int | None = Query(None, ge=1, le=STORE_ID_MAX, description="an individual's id (default: the run's reported best)"),
     duration: float | None = Query(
         None, ge=0.05, le=3276.7, description="stop the motors after this many seconds, 0.05-3276.7 (the bridge's 100 ms units); default: run until stopped"
     ),
-    db: Database = Depends(get_db),
 ) -> Response:
     with db.read() as session:
         run = views.run_view(session, run_rows.get_run(session, run_id))
@@ -234,9 +231,9 @@ def export_nqc_program(
 def export_table(
     run_id: RunId,
     table: schemas.ExportTable,
+    db: DatabaseDep,
     format: Literal["csv", "json"] = Query("csv", description="csv for spreadsheets, json for scripts"),
     raw: bool = Query(False, description="trials, JSON only: each completed attempt's raw measurements too"),
-    db: Database = Depends(get_db),
 ) -> Response:
     if raw and (table != "trials" or format != "json"):
         raise InvalidInput("raw: only the trials table in JSON carries raw measurements (they are nested; they do not fit a CSV column)")
@@ -268,7 +265,7 @@ def _all_pages(page_after, cursor_field: str) -> list:
 
 
 @router.get("/{run_id}/individuals/{individual_id}", response_model=schemas.IndividualView, summary="One individual, genome decoded", responses=ON_A_RUN)
-def individual(run_id: RunId, individual_id: IndividualId, db: Database = Depends(get_db)) -> schemas.IndividualView:
+def individual(run_id: RunId, individual_id: IndividualId, db: DatabaseDep) -> schemas.IndividualView:
     """Operator token only. Its genome decoded, its parents and how it was bred, its fitness and whether that was measured or predicted, and
     each measurement of it with the robot that made it. 404 when the run does not exist or has no individual with that id.
     """
@@ -282,7 +279,7 @@ def individual(run_id: RunId, individual_id: IndividualId, db: Database = Depend
     summary="FSM runs: state and transition counts of every candidate, in the order asked",
     responses={**ON_A_RUN, **error_responses(409)},
 )
-def fsm_structure(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.FsmStructurePoint]:
+def fsm_structure(run_id: RunId, db: DatabaseDep) -> list[schemas.FsmStructurePoint]:
     """Operator token only. For each candidate the optimizer asked for, its size, its fitness once measured, and the size of the best so far.
     404 no such run; 409 when the run's kind does not evolve finite-state machines.
     """
@@ -296,7 +293,7 @@ def fsm_structure(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas
     summary="The recorded replay of the run's best trial (robots that record one, e.g. the simulated biped)",
     responses={**ON_A_RUN, 404: {**ON_A_RUN[404], "description": "no such run, or no trial of the run kept a replay"}},
 )
-def replay(run_id: RunId, db: Database = Depends(get_db)) -> schemas.TrialReplay:
+def replay(run_id: RunId, db: DatabaseDep) -> schemas.TrialReplay:
     """Operator token only. The server keeps a trial's replay only when its result was a new best (or a tie), so this is the best measured
     trial that kept one. 404 when the run does not exist or none of its trials kept a replay.
     """
@@ -310,7 +307,7 @@ def replay(run_id: RunId, db: Database = Depends(get_db)) -> schemas.TrialReplay
     summary="Trials on robots now, with their last heartbeated progress",
     responses=ON_A_RUN,
 )
-def in_flight(run_id: RunId, db: Database = Depends(get_db)) -> list[schemas.TrialInFlight]:
+def in_flight(run_id: RunId, db: DatabaseDep) -> list[schemas.TrialInFlight]:
     """Operator token only. The run's active leases, oldest first: which robot holds each trial, its attempt and lease deadline, and the
     progress its daemon last sent. 404 no such run.
     """
@@ -329,7 +326,7 @@ def _transition(run_id: int, db: Database, change) -> schemas.RunView:
 
 
 @router.post("/{run_id}/pause", response_model=schemas.RunView, summary="Pause: no new trials are leased", responses=A_CHANGE)
-def pause(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
+def pause(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
     """Operator token only. Trials already on a robot go on, and their results still count. Pausing a paused run answers the same; 404 no such
     run, 409 a finished run.
     """
@@ -337,7 +334,7 @@ def pause(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
 
 
 @router.post("/{run_id}/resume", response_model=schemas.RunView, summary="Resume a paused run", responses=A_CHANGE)
-def resume(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
+def resume(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
     """Operator token only. Its queued trials can be leased again. Resuming a running run answers the same; 404 no such run, 409 a finished
     run.
     """
@@ -345,7 +342,7 @@ def resume(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
 
 
 @router.post("/{run_id}/cancel", response_model=schemas.RunView, summary="Cancel: queued trials are dropped, running ones told to abort", responses=A_CHANGE)
-def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
+def cancel(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
     """Operator token only. The run ends as cancelled; a robot running one of its trials gets abort at its next heartbeat, except for a
     re-measurement the operator asked for (POST …/remeasure), which finishes and counts; the queued ones are given up. 404 no such run, 409
     a run that is already finished (cancelled included).
@@ -360,7 +357,7 @@ def cancel(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RunView:
     summary="Queue re-measurements of the reported best (or of one individual)",
     responses=A_CHANGE,
 )
-def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: Database = Depends(get_db)) -> schemas.RemeasureOrder:
+def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: DatabaseDep) -> schemas.RemeasureOrder:
     """Operator token only. Queues `trials` real trials of the reported best's genome, or of `individual_id`'s, each from a start pose of its
     own. They are on top of the run's max_real_trials (budget_used leaves them out), are leased in any state but paused (a completed, failed
     or cancelled run included, whose state and end reason stay), and pool into the genome's estimate like any real trial, so the reported
@@ -387,7 +384,7 @@ def remeasure(run_id: RunId, order: schemas.RemeasureRequest, db: Database = Dep
     summary="Withdraw the queued re-measurements",
     responses=ON_A_RUN,
 )
-def withdraw_remeasurements(run_id: RunId, db: Database = Depends(get_db)) -> schemas.RemeasureWithdrawal:
+def withdraw_remeasurements(run_id: RunId, db: DatabaseDep) -> schemas.RemeasureWithdrawal:
     """Operator token only. Cancels the re-measurements asked with POST …/remeasure that wait in the queue; one on a robot finishes and
     counts, and one whose last lease expired stays queued (its robot's late result may still come and count). Withdrawing none is not an
     error. 404 no such run.
