@@ -22,7 +22,8 @@ from server.api.errors import ANY_REQUEST, install_error_handlers, refusals_are_
 from server.api.limits import AllowedMethods, BodySizeLimit, SecurityHeaders
 from server.metrics import Metrics, RequestTimer
 from server.service.conductor import ConductAfterResponse, Conductor
-from server.service.queue import QueuePolicy, grant_restart_grace, reap_expired_leases, same_name_connected
+from server.service.queue import QueuePolicy
+from server.service.expiry import grant_restart_grace, reap_expired_leases, same_name_connected
 from server.service.tokens import hash_token
 from server.settings import Settings
 from server.store import migrate

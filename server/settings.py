@@ -33,7 +33,7 @@ class Settings(BaseSettings):
     port: int = 8000
     # This server's name among several on one database, the same across its
     # restarts (leases remember which server last heard from their robot, so
-    # a restart extends only those: queue.grant_restart_grace).  Empty: the
+    # a restart extends only those: expiry.grant_restart_grace).  Empty: the
     # host's name and the port.  ASCII letters, digits, ".", "_", "-", at most
     # 49: PostgreSQL keeps it in application_name (63 bytes, ASCII only).
     server_name: str = Field(default="", pattern=r"^[A-Za-z0-9._-]{0,49}$")

@@ -99,7 +99,7 @@ class Api:
 
     def reap(self) -> int:
         """What the server's background reaper does, at the fake clock's time."""
-        from server.service.queue import reap_expired_leases
+        from server.service.expiry import reap_expired_leases
 
         with self.client.app.state.db.write() as session:
             reaped = reap_expired_leases(session, self.clock())

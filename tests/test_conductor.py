@@ -19,6 +19,7 @@ from conftest import OPERATOR_TOKEN, STORES, LiveServer
 from evolution.bitstring_ga import BitStringGA
 from server.schemas import TrialResult, parse_run_config
 from server.service import conductor, queue
+from server.service import results
 from server.service import runs
 from server.service.robots import mark_robot_seen, register_robot
 from server.store.db import Database
@@ -43,7 +44,7 @@ def _measure_one(db: Database, robot_id: int, fitness: float = 10.0) -> int:
         leased = queue.lease_next_trial(session, mark_robot_seen(session, robot_id, now), POLICY, now)
     with db.write() as session:
         now = utcnow()
-        queue.record_result(session, mark_robot_seen(session, robot_id, now), leased.lease_id, TrialResult(fitness=fitness), now)
+        results.record_result(session, mark_robot_seen(session, robot_id, now), leased.lease_id, TrialResult(fitness=fitness), now)
     return leased.run_id
 
 

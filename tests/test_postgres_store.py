@@ -104,7 +104,7 @@ def test_a_server_restarting_beside_another_extends_only_its_own_leases_and_alon
 
     from conftest import _empty_postgres
     from server.schemas import parse_run_config
-    from server.service import queue
+    from server.service import expiry, queue
     from server.service.robots import mark_robot_seen, register_robot
     from server.service.runs import create_run
     from server.store.db import Database
@@ -133,8 +133,8 @@ def test_a_server_restarting_beside_another_extends_only_its_own_leases_and_alon
         restarting.dispose()  # killed; its connections are gone
         later = t0 + dt.timedelta(seconds=100)  # every lease is silent past its deadline now
         with restarting.write() as s:
-            assert queue.other_servers_connected(s, restarting.server_name) >= 1
-            assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 1
+            assert expiry.other_servers_connected(s, restarting.server_name) >= 1
+            assert expiry.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 1
         with restarting.read() as s:
             deadlines = {name: s.get(Lease, leased.lease_id).deadline for name, leased in (("own", own), ("other", other), ("moved", moved))}
         assert deadlines == {"own": later + dt.timedelta(seconds=30), "other": other.deadline, "moved": t0 + dt.timedelta(seconds=30)}
@@ -145,13 +145,13 @@ def test_a_server_restarting_beside_another_extends_only_its_own_leases_and_alon
         deadline = time.monotonic() + 10
         while True:
             with restarting.read() as s:
-                left = queue.other_servers_connected(s, restarting.server_name)
+                left = expiry.other_servers_connected(s, restarting.server_name)
             if left == 0 or time.monotonic() > deadline:
                 break
             time.sleep(0.05)
         assert left == 0
         with restarting.write() as s:
-            assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 2
+            assert expiry.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 2
         with restarting.read() as s:
             assert {s.get(Lease, leased.lease_id).deadline for leased in (own, other, moved)} == {later + dt.timedelta(seconds=30)}
     finally:
@@ -169,7 +169,7 @@ def test_an_expiry_that_lost_the_race_to_a_result_through_another_server_changes
 
     from conftest import _empty_postgres
     from server.schemas import TrialResult, parse_run_config
-    from server.service import queue
+    from server.service import expiry, queue, results
     from server.service.robots import mark_robot_seen, register_robot
     from server.service.runs import create_run
     from server.store.db import Database
@@ -190,8 +190,8 @@ def test_an_expiry_that_lost_the_race_to_a_result_through_another_server_changes
         with reaper_server.write() as reaping:
             (silent,) = reaping.scalars(select(Lease).where(Lease.state == "active", Lease.deadline < past_deadline)).all()
             with result_server.write() as s:  # committed while the reaper holds its stale row
-                queue.record_result(s, mark_robot_seen(s, robot_id, past_deadline), leased.lease_id, TrialResult(fitness=5.0), past_deadline)
-            assert queue._expire(reaping, silent, past_deadline) is False
+                results.record_result(s, mark_robot_seen(s, robot_id, past_deadline), leased.lease_id, TrialResult(fitness=5.0), past_deadline)
+            assert expiry._expire(reaping, silent, past_deadline) is False
         with reaper_server.read() as s:
             lease, trial = s.get(Lease, leased.lease_id), s.get(Trial, leased.trial_id)
             events = s.scalars(select(TrialEvent.event).where(TrialEvent.trial_id == leased.trial_id).order_by(TrialEvent.id)).all()
@@ -237,7 +237,7 @@ def test_a_late_result_waiting_for_an_expiry_on_another_server_sees_what_the_exp
     import threading
 
     from server.schemas import TrialResult, parse_run_config
-    from server.service import queue
+    from server.service import expiry, queue, results
     from server.service.robots import mark_robot_seen, register_robot
     from server.service.runs import create_run
     from server.store.models import Lease, Trial
@@ -255,10 +255,10 @@ def test_a_late_result_waiting_for_an_expiry_on_another_server_sees_what_the_exp
 
         def post_result() -> None:
             with result_server.write() as s:
-                outcome["late"] = queue.record_result(s, mark_robot_seen(s, robot_id, late), leased.lease_id, TrialResult(fitness=5.0), late).late
+                outcome["late"] = results.record_result(s, mark_robot_seen(s, robot_id, late), leased.lease_id, TrialResult(fitness=5.0), late).late
 
         with reaper_server.write() as reaping:
-            assert queue.reap_expired_leases(reaping, late) == 1  # last attempt: the trial fails, a fresh copy is queued
+            assert expiry.reap_expired_leases(reaping, late) == 1  # last attempt: the trial fails, a fresh copy is queued
             posting = threading.Thread(target=post_result)
             posting.start()
             _wait_until_a_lock_is_awaited(reaper_server)
@@ -324,7 +324,7 @@ def test_restart_grace_leaves_alone_a_lease_another_servers_reaper_is_expiring(p
     import datetime as dt
 
     from server.schemas import parse_run_config
-    from server.service import queue
+    from server.service import expiry, queue
     from server.service.robots import mark_robot_seen, register_robot
     from server.service.runs import create_run
     from server.store.models import Lease, Trial
@@ -338,9 +338,9 @@ def test_restart_grace_leaves_alone_a_lease_another_servers_reaper_is_expiring(p
             leased = queue.lease_next_trial(s, mark_robot_seen(s, robot_id, t0), queue.QueuePolicy(lease_seconds=30), t0, served_by=restarting.server_name)
         later = t0 + dt.timedelta(seconds=100)
         with reaper_server.write() as reaping:
-            assert queue.reap_expired_leases(reaping, later) == 1  # not committed yet: the lease's row is locked
+            assert expiry.reap_expired_leases(reaping, later) == 1  # not committed yet: the lease's row is locked
             with restarting.write() as s:  # does not wait for the reaper, and extends nothing under it
-                assert queue.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 0
+                assert expiry.grant_restart_grace(s, later, 30, server_name=restarting.server_name) == 0
         with restarting.read() as s:
             lease, trial = s.get(Lease, leased.lease_id), s.get(Trial, leased.trial_id)
         assert (lease.state.value, lease.deadline, lease.ended_at) == ("expired", leased.deadline, later)

@@ -12,6 +12,7 @@ from server import schemas
 from server.api.deps import ClockDep, DatabaseDep, LeaseId, PolicyDep, RobotTokenDep, authenticated_robot
 from server.api.errors import error_responses
 from server.service import queue
+from server.service import results
 from server.service.errors import Forbidden
 from server.service.queue import QueuePolicy
 from server.service.robots import RobotIdentity, end_daemon_session, hold_daemon_session, robot_name, touch_daemon_session
@@ -159,7 +160,7 @@ def post_result(
     with db.write() as session:
         now = clock()
         robot = authenticated_robot(session, token, now)
-        recorded = queue.record_result(session, robot, lease_id, body, now)
+        recorded = results.record_result(session, robot, lease_id, body, now)
         touch_daemon_session(session, robot.id, now + dt.timedelta(seconds=policy.lease_seconds))
         if not recorded.repeated:  # a re-post of the same result is not a second trial
             request.app.state.metrics.trial_seconds.observe(max(0.0, (now - recorded.lease.granted_at).total_seconds()))
@@ -189,7 +190,7 @@ def post_failure(
     with db.write() as session:
         now = clock()
         robot = authenticated_robot(session, token, now)
-        lease, trial = queue.record_failure(session, robot, lease_id, body.reason, now)
+        lease, trial = results.record_failure(session, robot, lease_id, body.reason, now)
         touch_daemon_session(session, robot.id, now + dt.timedelta(seconds=policy.lease_seconds))
         return schemas.FailureAck(lease_id=lease.id, trial_id=trial.id, trial_state=trial.state.value, recorded_at=lease.ended_at)
 
@@ -219,7 +220,7 @@ def claim_session(
         robot = authenticated_robot(transaction, token, now)
         check_backend_class(robot, claim)
         hold_daemon_session(transaction, robot, claim.session, claim.host, now, policy.lease_seconds)
-        given_back = queue.give_back_abandoned_leases(transaction, robot, now) if claim.starting else []
+        given_back = results.give_back_abandoned_leases(transaction, robot, now) if claim.starting else []
         name = robot_name(transaction, robot.id)
     return schemas.SessionHeld(
         session=claim.session,

@@ -12,6 +12,7 @@ from typing import Any, Callable
 
 from server.schemas import TrialResult
 from server.service import queue
+from server.service import results
 from server.service.conductor import conduct_due_runs
 from server.service.robots import mark_robot_seen
 from server.store.db import Database
@@ -48,7 +49,7 @@ def measure_round_robin(db: Database, robots: list[tuple[int, Measure]], after_e
             fitness = measure(*trial)
             with db.write() as session:
                 now = utcnow()
-                queue.record_result(session, mark_robot_seen(session, robot_id, now), lease_id, TrialResult(fitness=float(fitness)), now)
+                results.record_result(session, mark_robot_seen(session, robot_id, now), lease_id, TrialResult(fitness=float(fitness)), now)
             conduct_due_runs(db)  # as a server's conductor would, right after the result
             measured += 1
             if after_each is not None:

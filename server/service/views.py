@@ -18,7 +18,7 @@ from evolution.fsm import FsmSpace
 from evolution.registry import optimizer_class
 from evolution.surrogate import kendall_tau
 from server.service.errors import Conflict, NotFound
-from server.service.queue import REPLAY_KEY
+from server.service.results import REPLAY_KEY
 from server.service.estimates import ReportedBest, reported_bests
 from server.service.run_rows import RunKind, get_run, run_kind
 from server.service.remeasurements import remeasurement_counts

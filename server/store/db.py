@@ -74,7 +74,7 @@ def make_engine(url: str, *, immediate: bool = True, server_name: str | None = N
         engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": BUSY_TIMEOUT_MS / 1000})
         _configure_sqlite(engine, immediate)
         return engine
-    # The name lets a server starting up see which other servers are connected (queue.grant_restart_grace).
+    # The name lets a server starting up see which other servers are connected (expiry.grant_restart_grace).
     connect_args = {"application_name": SERVER_NAME_PREFIX + server_name} if server_name and parsed.get_backend_name() == "postgresql" else {}
     # Kept open: POOL_SIZE connections, and as many more in a burst.  A request
     # beyond what the pool keeps opens a connection and closes it after, and a
