@@ -19,7 +19,9 @@ OPERATOR_TOKEN = "evo_e2e-operator"
 class ServerProcess:
     """``evohil server`` on a free port: on its own SQLite file, or on ``database_url`` (several may share a PostgreSQL one)."""
 
-    def __init__(self, tmp_path: Path, database_url: str | None = None, name: str = "server") -> None:
+    def __init__(self, tmp_path: Path, database_url: str | None = None, name: str = "server", command: list[str] | None = None) -> None:
+        """``command``: what starts the server, if not ``python -m evohil server`` (its --host, --port and --log-level follow)."""
+        self.command = command or [sys.executable, "-m", "evohil", "server"]
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.db_path = tmp_path / "e2e.db"
@@ -36,7 +38,7 @@ class ServerProcess:
 
     def start(self) -> None:
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
+            [*self.command, "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
             env=self.env, stdout=self.log, stderr=subprocess.STDOUT,
         )
         wait_until_healthy(self.url, self.process, timeout=60)
