@@ -13,7 +13,7 @@ import tempfile
 from pathlib import Path
 
 from server.schemas import parse_run_config
-from server.service import views
+from server.service import tables, views
 from server.service import run_rows, runs
 from server.service.local_robot import measure_queued_trials
 from server.service.robots import register_robot
@@ -59,7 +59,7 @@ def finish_golden(db: Database, run_id: int, robot_id: int) -> dict:
     measure_queued_trials(db, robot_id, lambda genome, trial_seed, _seconds: simulate_trial(genome, seed=trial_seed).rotation_count)
     with db.read() as s:
         run = views.run_view(s, run_rows.get_run(s, run_id))
-        generations = views.generation_stats(s, run_id)
+        generations = tables.generation_stats(s, run_id)
         rows = [
             (i.generation, i.index_in_generation, i.genome, i.fitness, i.fitness_source.value if i.fitness_source else None, i.status.value)
             for i in s.query(Individual).filter(Individual.run_id == run_id).order_by(Individual.generation, Individual.index_in_generation)

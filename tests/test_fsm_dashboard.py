@@ -188,7 +188,7 @@ def test_an_fsm_run_shows_its_best_fsm_as_a_graph_its_size_over_evaluations_and_
     assert len(structure) == 20 and replay["individual_id"] == best["id"]
 
     # Count what the page asks while Chromium lets it refresh (every 2 s, for 8 s of virtual time).
-    from server.service import views
+    from server.service import individual_views
 
     calls = {"individual": 0, "structure": 0, "replay": 0}
 
@@ -199,9 +199,9 @@ def test_an_fsm_run_shows_its_best_fsm_as_a_graph_its_size_over_evaluations_and_
 
         return wrapper
 
-    monkeypatch.setattr(views, "one_individual", counted("individual", views.one_individual))
-    monkeypatch.setattr(views, "fsm_structure", counted("structure", views.fsm_structure))
-    monkeypatch.setattr(views, "best_replay", counted("replay", views.best_replay))
+    monkeypatch.setattr(individual_views, "one_individual", counted("individual", individual_views.one_individual))
+    monkeypatch.setattr(individual_views, "fsm_structure", counted("structure", individual_views.fsm_structure))
+    monkeypatch.setattr(individual_views, "best_replay", counted("replay", individual_views.best_replay))
     page = render(live_server.url, run["id"], tmp_path / "profile")
     shown = page.by_id("detail")
     assert page.by_id("run-state").text() == "completed" and page.by_id("error").text() == ""

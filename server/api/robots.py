@@ -11,7 +11,7 @@ from server.api.deps import STORE_ID_MAX, ClockDep, DatabaseDep, link_next_page,
 from server.api.errors import error_responses
 from server.service import queue
 from server.service import robots as robot_service
-from server.service import views
+from server.service import tables
 from server.store.states import RobotClass
 
 router = APIRouter(prefix="/api/v1/robots", tags=["robots"], dependencies=[Depends(require_operator)], responses=error_responses(401, 403))
@@ -37,7 +37,7 @@ def list_robots(db: DatabaseDep, clock: ClockDep) -> list[schemas.RobotView]:
     """
     with db.read() as session:
         outcomes, now = robot_service.lease_outcomes(session), clock()
-        return [views.robot_view(r, outcomes.get(r.id, {}), now) for r in robot_service.list_robots(session)]
+        return [tables.robot_view(r, outcomes.get(r.id, {}), now) for r in robot_service.list_robots(session)]
 
 
 @router.get(
@@ -57,7 +57,7 @@ def robot_trials(
 ) -> list[schemas.TrialRecord]:
     with db.read() as session:
         robot_service.robot_named(session, name)  # 404 for a robot that does not exist, not an empty list
-        page, more = views.trial_records(session, None, limit=limit, after_lease_id=cursor, robot_name=name, newest_first=True)
+        page, more = tables.trial_records(session, None, limit=limit, after_lease_id=cursor, robot_name=name, newest_first=True)
     if more:
         link_next_page(request, response, limit, page[-1].lease_id)
     return page
@@ -71,7 +71,7 @@ def revoke(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.R
     with db.write() as session:
         now = clock()
         robot = robot_service.revoke_robot(session, name, now)
-        return views.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
+        return tables.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
 
 
 @router.post(

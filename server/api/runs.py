@@ -13,7 +13,7 @@ from server.api.errors import error_responses
 from server.service import export
 from server.service.errors import Conflict, InvalidInput, NotFound
 from server.service import remeasurements, run_rows, runs
-from server.service import views
+from server.service import individual_views, tables, views
 from server.store.db import Database
 
 router = APIRouter(prefix="/api/v1/runs", tags=["runs"], dependencies=[Depends(require_operator)], responses=error_responses(401, 403))
@@ -70,7 +70,7 @@ def generations(run_id: RunId, db: DatabaseDep) -> list[schemas.GenerationStats]
     out): max, mean and min over measured fitness only, with counts of predicted individuals, real trials and attempts. 404 no such run.
     """
     with db.read() as session:
-        return views.generation_stats(session, run_id)
+        return tables.generation_stats(session, run_id)
 
 
 # A page of a generation's individuals, GitHub's way: the body stays a list,
@@ -105,7 +105,7 @@ def individuals(
     gives an empty list; 404 only when the run does not exist.
     """
     with db.read() as session:
-        page, more = views.generation_individuals(session, run_id, generation, limit=limit, after_index=cursor)
+        page, more = individual_views.generation_individuals(session, run_id, generation, limit=limit, after_index=cursor)
     if more:
         link_next_page(request, response, limit, page[-1].index)
     return page
@@ -132,7 +132,7 @@ def trials(
     and follow the Link header for the next page. 404 no such run.
     """
     with db.read() as session:
-        page, more = views.trial_records(
+        page, more = tables.trial_records(
             session, run_id, limit=limit, after_lease_id=cursor, with_raw=raw, robot_name=robot, newest_first=order == "newest"
         )
     if more:
@@ -160,7 +160,7 @@ def events(
     order: Order = Query("oldest", description="oldest first or newest first"),
 ) -> list[schemas.RunEventRecord]:
     with db.read() as session:
-        page, more = views.run_events(session, run_id, limit=limit, after_id=cursor, newest_first=order == "newest")
+        page, more = tables.run_events(session, run_id, limit=limit, after_id=cursor, newest_first=order == "newest")
     if more:
         link_next_page(request, response, limit, page[-1].id)
     return page
@@ -200,7 +200,7 @@ def export_nqc_program(
         if "nqc" not in kind.program_formats:
             raise _no_nqc_program(run_id, run.robot_kind)
         if individual is not None:
-            chosen = views.one_individual(session, run_id, individual)
+            chosen = individual_views.one_individual(session, run_id, individual)
             genome, label, name = chosen.genome, f"individual {chosen.id} of run {run_id}", f"run-{run_id}-individual-{chosen.id}"
         elif run.best is None:
             raise NotFound(f"run {run_id} has no measured individual yet")
@@ -246,12 +246,12 @@ def export_table(
 
 def _whole_table(session, run_id: int, table: str, raw: bool):
     if table == "generations":
-        return views.generation_stats(session, run_id), schemas.GenerationStats
+        return tables.generation_stats(session, run_id), schemas.GenerationStats
     if table == "individuals":
-        return views.run_individuals(session, run_id), schemas.IndividualView
+        return individual_views.run_individuals(session, run_id), schemas.IndividualView
     if table == "trials":
-        return _all_pages(lambda after: views.trial_records(session, run_id, limit=PAGE_MAX, after_lease_id=after, with_raw=raw), "lease_id"), schemas.TrialRecord
-    return _all_pages(lambda after: views.run_events(session, run_id, limit=PAGE_MAX, after_id=after), "id"), schemas.RunEventRecord
+        return _all_pages(lambda after: tables.trial_records(session, run_id, limit=PAGE_MAX, after_lease_id=after, with_raw=raw), "lease_id"), schemas.TrialRecord
+    return _all_pages(lambda after: tables.run_events(session, run_id, limit=PAGE_MAX, after_id=after), "id"), schemas.RunEventRecord
 
 
 def _all_pages(page_after, cursor_field: str) -> list:
@@ -270,7 +270,7 @@ def individual(run_id: RunId, individual_id: IndividualId, db: DatabaseDep) -> s
     each measurement of it with the robot that made it. 404 when the run does not exist or has no individual with that id.
     """
     with db.read() as session:
-        return views.one_individual(session, run_id, individual_id)
+        return individual_views.one_individual(session, run_id, individual_id)
 
 
 @router.get(
@@ -284,7 +284,7 @@ def fsm_structure(run_id: RunId, db: DatabaseDep) -> list[schemas.FsmStructurePo
     404 no such run; 409 when the run's kind does not evolve finite-state machines.
     """
     with db.read() as session:
-        return views.fsm_structure(session, run_id)
+        return individual_views.fsm_structure(session, run_id)
 
 
 @router.get(
@@ -298,7 +298,7 @@ def replay(run_id: RunId, db: DatabaseDep) -> schemas.TrialReplay:
     trial that kept one. 404 when the run does not exist or none of its trials kept a replay.
     """
     with db.read() as session:
-        return views.best_replay(session, run_id)
+        return individual_views.best_replay(session, run_id)
 
 
 @router.get(
@@ -312,7 +312,7 @@ def in_flight(run_id: RunId, db: DatabaseDep) -> list[schemas.TrialInFlight]:
     progress its daemon last sent. 404 no such run.
     """
     with db.read() as session:
-        return views.trials_in_flight(session, run_id)
+        return tables.trials_in_flight(session, run_id)
 
 
 # A state change can also be refused by the run's state (a finished run cannot be paused).
