@@ -137,3 +137,30 @@ def test_the_check_finds_an_import_planted_in_a_function(tmp_path):
     assert layer_violations(clients, tmp_path, ("server",)) == ["robot_clients/backends/planted.py:5 imports server.api.errors"]
     assert layer_violations(clients, tmp_path, ("robot_clients.daemon",)) == ["robot_clients/backends/planted.py:6 imports robot_clients.daemon.main"]
     assert layer_violations(kinds, tmp_path, ("server",), CORE) == ["robot_kinds/planted.py:2 imports server.service.runs"]
+
+
+# -- the run service's shape (issue 25) ------------------------------------------------
+
+SERVICE = REPO / "server" / "service"
+QUEUE_MODULES = ("queue.py", "results.py", "expiry.py")
+# What the queue may use of the run service: its two hooks, and the shared vocabulary of run_rows (reading a run, the event log).
+QUEUE_HOOKS = {"telling.result_landed", "telling.handle_failed_trial"}
+RUN_SERVICE_POLICIES = ("runs", "batches", "sampling_plan", "remeasurements", "calibration", "racing", "telling")
+
+
+@pytest.mark.parametrize("path", sorted(SERVICE.glob("*.py")), ids=lambda p: p.name)
+def test_no_module_of_the_service_layer_exceeds_400_lines(path):
+    assert len(path.read_text().splitlines()) <= 400
+
+
+@pytest.mark.parametrize("name", QUEUE_MODULES)
+def test_the_queue_calls_the_run_service_through_its_two_hooks_only(name):
+    tree = ast.parse((SERVICE / name).read_text())
+    used = {
+        f"{node.value.id}.{node.attr}"
+        for node in ast.walk(tree)
+        if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in RUN_SERVICE_POLICIES
+    }
+    imported = {f"{node.module}.{alias.name}" for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.module
+                for alias in node.names if node.module.split(".")[-1] in RUN_SERVICE_POLICIES}
+    assert used <= QUEUE_HOOKS and not imported, f"{name} uses {sorted(used - QUEUE_HOOKS)} {sorted(imported)}"
