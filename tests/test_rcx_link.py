@@ -5,11 +5,13 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import termios
 import threading
 import time
 import tty
 
 import pytest
+import serial
 
 from robot_clients.rcx.commands import Rcx, Source
 from protocols.rcx.bridge_map import BRIDGE_SOURCE, load_bridge_map
@@ -20,6 +22,7 @@ from robot_clients.rcx.link import (
     Nak,
     NoReply,
     RcxLink,
+    TowerLost,
     decode_reply,
     encode_packet,
 )
@@ -197,6 +200,7 @@ class FakeBrick(threading.Thread):
         self.corrupt_echoes = 0
         self.drop_replies = 0
         self.reply_delay = 0.0  # seconds between echo and reply (a slow brick, or a loaded PC)
+        self.hang_up_on_packet = False  # the tower is unplugged as the next packet arrives: no echo, no reply, no device
         self.applied: list[bytes] = []  # payloads the brick acted on (not ignored as repeats)
         self.variables = [0] * 32
         self.packets: list[bytes] = []  # payloads received, opcode first
@@ -228,12 +232,18 @@ class FakeBrick(threading.Thread):
             # returns on its echo, and the test then reads ``received``.
             buffer += chunk
             self.received += chunk
+            if self.hang_up_on_packet and b"\x55\xff\x00" in buffer:
+                self.close()
+                return
             if self.echo:
                 echoed = bytearray(chunk)
                 if self.corrupt_echoes and echoed.startswith(b"\x55"):
                     self.corrupt_echoes -= 1
                     echoed[-1] ^= 0x01
-                os.write(self.master, bytes(echoed))
+                try:
+                    os.write(self.master, bytes(echoed))
+                except OSError:
+                    return  # closed by the test meanwhile (the tower is gone)
             while (payload := self._take_packet(buffer)) is not None:
                 self._answer(payload)
 
@@ -288,6 +298,8 @@ class FakeBrick(threading.Thread):
         os.write(self.master, encode_packet(bytes((~opcode & 0xFF,)) + data))
 
     def close(self) -> None:
+        if self._stop.is_set():
+            return  # hung up already
         self._stop.set()
         os.close(self._slave)
         os.close(self.master)
@@ -356,6 +368,42 @@ def test_a_loopback_line_echoes_but_nobody_answers():
         with pytest.raises(NoReply):
             Rcx(link).alive()
         assert link.stats.failures == 1
+
+
+# -- a tower whose device is gone (issue 29) ----------------------------------------
+
+
+def test_a_tower_whose_pty_is_gone_raises_tower_lost_naming_it_and_no_retry_is_wasted():
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    path = os.ttyname(slave)
+    # No wake-up first: as for a daemon mid-trial, whose tower was awake, each exchange starts by draining the input.
+    with RcxLink(path, reply_timeout=0.05, wake_tower=False) as link:
+        os.close(master)  # the emulator behind the pty is killed: both its ends close
+        os.close(slave)
+        with pytest.raises(TowerLost, match=path) as lost:
+            Rcx(link).get_variable(3)
+        # pyserial's reset_input_buffer on a hung-up pty: the error that crashed the daemon
+        assert isinstance(lost.value.__cause__, termios.error)
+        assert link.stats.retries == 0
+        with pytest.raises(TowerLost, match=path):
+            Rcx(link).set_message(7)  # SetMessage, which gets no reply, too
+
+
+def test_a_tower_unplugged_mid_exchange_raises_tower_lost(brick, rcx):
+    rcx.alive()
+    brick.hang_up_on_packet = True
+    with pytest.raises(TowerLost, match=brick.path) as lost:
+        rcx.set_variable(4, 5)
+    # Written, then the device is gone: pyserial's flush (tcdrain, termios.error) or the echo's read
+    # (SerialException, an OSError) fails, whichever comes first.
+    assert isinstance(lost.value.__cause__, (serial.SerialException, termios.error))
+
+
+def test_a_tower_whose_device_path_does_not_exist_cannot_be_opened_and_says_so(tmp_path):
+    missing = str(tmp_path / "tower")  # a udev name whose device is unplugged
+    with pytest.raises(TowerLost, match=f"cannot open the IR tower {missing}"):
+        RcxLink(missing)
 
 
 def test_a_command_retried_after_a_lost_reply_is_run_once(brick, rcx):

@@ -20,12 +20,20 @@ each checked against the stock nqc 3.1 talking to a fake brick (tests/test_rcx_l
 * The serial tower echoes every byte; the USB tower does not.  The serial
   tower sleeps a few seconds after its last transmission and loses the first
   bytes sent while waking.
+
+A tower whose device is gone (unplugged, or the emulator behind a pty killed)
+fails at the OS level, not in the protocol: pyserial raises SerialException
+(an OSError) from read and write, OSError from in_waiting and termios.error
+from reset_input_buffer and flush.  Every one of them becomes
+:class:`TowerLost`, naming the device, and is never retried.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
+import termios
 import time
 from dataclasses import dataclass
 from typing import Protocol
@@ -41,6 +49,8 @@ BYTE_SECONDS = BITS_PER_BYTE / BAUD  # about 4.6 ms
 USB_TOWER_PREFIX = "/dev/usb/legousbtower"
 TOWER_SLEEP_S = 3.0  # the serial tower powers down a few seconds after its last transmission
 _WAKE_PROBE = b"\x10\xfe\x10\xfe"
+# What a hung-up port raises (see the module doc): termios.error is no OSError.
+PORT_ERRORS = (OSError, termios.error)
 
 
 class RcxError(Exception):
@@ -65,6 +75,10 @@ class CorruptReply(LinkError):
 
 class BadChecksum(CorruptReply):
     """A reply whose bytes are well-formed but whose checksum does not add up."""
+
+
+class TowerLost(RcxError):
+    """The tower's device failed at the OS level (gone, hung up): no retry can reach the brick through it."""
 
 
 class Nak(RcxError):
@@ -249,8 +263,11 @@ class RcxLink:
         if tries < 1:
             raise ValueError("tries must be >= 1")
         is_usb = isinstance(port, str) and (port == "usb" or port.startswith(USB_TOWER_PREFIX))
+        # What TowerLost names: the path the caller gave (a stable udev or emulator link, not the pty it points to).
+        self.device = port if isinstance(port, str) else str(getattr(port, "port", None) or type(port).__name__)
         if isinstance(port, str):
-            self.port: Port = UsbTowerPort(USB_TOWER_PREFIX + "0" if port == "usb" else port) if is_usb else SerialPort.open(port)
+            with self._port_errors("cannot open the IR tower"):
+                self.port: Port = UsbTowerPort(USB_TOWER_PREFIX + "0" if port == "usb" else port) if is_usb else SerialPort.open(port)
         elif hasattr(port, "reset_input_buffer"):
             self.port = SerialPort(port)
         else:
@@ -276,7 +293,8 @@ class RcxLink:
             if attempt:
                 self.stats.retries += 1
             try:
-                data = self._exchange(packet, reply_len, timeout)
+                with self._port_errors():
+                    data = self._exchange(packet, reply_len, timeout)
             except LinkError as exc:
                 last_error = exc
                 continue
@@ -288,28 +306,33 @@ class RcxLink:
 
     def send(self, payload: bytes) -> None:
         """Send a packet that gets no reply (SetMessage): no toggle, no retries."""
-        self._maybe_wake()
         packet = encode_packet(payload)
-        self.port.drain()
-        self._write(packet)
-        if self.echo:
-            self._check_echo(packet)
+        with self._port_errors():
+            self._maybe_wake()
+            self.port.drain()
+            self._write(packet)
+            if self.echo:
+                self._check_echo(packet)
 
     def wake(self, attempts: int = 5) -> None:
         """Wake a sleeping serial tower: FF, a pause, then probe bytes until they echo back."""
-        for _ in range(attempts):
-            self._write(b"\xff")
-            time.sleep(0.02)
-            self.port.drain()
-            self._write(_WAKE_PROBE)
-            echoed = self.port.read(len(_WAKE_PROBE), time.monotonic() + self.reply_timeout + len(_WAKE_PROBE) * BYTE_SECONDS)
-            if echoed == _WAKE_PROBE:
-                self.stats.wakeups += 1
-                return
+        with self._port_errors():
+            for _ in range(attempts):
+                self._write(b"\xff")
+                time.sleep(0.02)
+                self.port.drain()
+                self._write(_WAKE_PROBE)
+                echoed = self.port.read(len(_WAKE_PROBE), time.monotonic() + self.reply_timeout + len(_WAKE_PROBE) * BYTE_SECONDS)
+                if echoed == _WAKE_PROBE:
+                    self.stats.wakeups += 1
+                    return
         raise NoReply(f"the IR tower did not wake up after {attempts} attempts (unplugged or no power?)")
 
     def close(self) -> None:
-        self.port.close()
+        try:
+            self.port.close()
+        except PORT_ERRORS:
+            pass  # a hung-up port cannot be closed politely; its descriptor is released all the same
 
     def __enter__(self) -> RcxLink:
         return self
@@ -318,6 +341,13 @@ class RcxLink:
         self.close()
 
     # -- internals ----------------------------------------------------------
+    @contextlib.contextmanager
+    def _port_errors(self, what: str = "lost the IR tower"):
+        try:
+            yield
+        except PORT_ERRORS as exc:
+            raise TowerLost(f"{what} {self.device} ({type(exc).__name__}: {exc})") from exc
+
     def _framed(self, payload: bytes) -> bytes:
         opcode = payload[0]
         if opcode == self._last_opcode:
