@@ -17,6 +17,7 @@ the link however the block ends.
 from __future__ import annotations
 
 import abc
+import termios
 import threading
 from dataclasses import dataclass, field
 from typing import Any, Callable, ClassVar
@@ -64,7 +65,15 @@ class TrialFailed(Exception):
 
     The daemon reports it to the server, which re-queues the trial.  A backend
     must raise this rather than return a fitness it does not trust.
+
+    ``started=False``: the robot never began the trial (the link failed while
+    its parameters went down, before the robot acknowledged the start).  The
+    server then does not count the attempt: no robot time was spent on it.
     """
+
+    def __init__(self, reason: str = "", *, started: bool = True) -> None:
+        super().__init__(reason)
+        self.started = started
 
 
 class RobotLost(TrialFailed):
@@ -74,6 +83,14 @@ class RobotLost(TrialFailed):
     it leases again: leasing on would only burn every queued trial's attempts
     on a robot that cannot answer.
     """
+
+
+# What a robot's link raises when its device is gone at the OS level: a serial
+# port or pseudo-terminal hung up (pyserial's SerialException is an OSError;
+# termios.error, from tcflush/tcdrain on such a port, is not), an adapter
+# unplugged.  A backend turns these into RobotLost; the daemon treats one that
+# escapes a backend the same way.
+LINK_ERRORS: tuple[type[BaseException], ...] = (OSError, termios.error)
 
 
 class TrialAborted(TrialFailed):

@@ -5,6 +5,13 @@ It never loses a measured result: every report goes through the on-disk
 the server answers it.  Transient server trouble (refused connections, 5xx)
 only makes the daemon wait; a server that refuses a report for good (409 on a
 stale lease) gets it filed under ``rejected/`` with the reason.
+
+It never leaves a lease in flight (issue 29).  A robot that is lost
+(RobotLost, or an OS-level link error a backend let out) fails its trial with
+the reason, and the daemon reconnects with back-off before it leases again.
+Anything else that breaks a trial fails it too, in the outbox, before the
+daemon stops; and a daemon that stops with a report undelivered keeps its
+session, so that its next start resumes it and delivers the report first.
 """
 
 from __future__ import annotations
@@ -20,7 +27,7 @@ from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any, Callable
 
-from robot_clients.backend import RobotBackend, RobotLost, StartPoseOrder, TrialAborted, TrialFailed, TrialSpec
+from robot_clients.backend import LINK_ERRORS, RobotBackend, RobotLost, StartPoseOrder, TrialAborted, TrialFailed, TrialSpec
 from robot_kinds.base import START_POSE_OPERATOR, START_POSE_POLICIES, START_POSE_RANDOM_WALK
 from robot_clients.outbox import Outbox, PendingReport
 from robot_clients.server_client import ServerClient, ServerRejected, ServerUnavailable
@@ -307,6 +314,12 @@ class RobotDaemon:
         """Free the robot for another daemon now, not a lease period from now (best effort: it lapses anyway)."""
         if not self._claimed:
             return
+        if undelivered := self.outbox.pending():
+            # One of them may be the failure of a lease still active on the server: ended, the session
+            # would leave that lease to lapse, and this daemon restarted with this outbox refused (409) till then.
+            log.warning("%d report(s) not yet delivered: keeping this daemon's session, so that its next start "
+                        "(with this outbox) resumes it and delivers them first", len(undelivered))
+            return
         try:
             self.client.end_session(self.session.session_id)
         except (ServerUnavailable, ServerRejected) as exc:
@@ -350,6 +363,31 @@ class RobotDaemon:
     # ---- one trial -------------------------------------------------------------------
 
     def run_leased_trial(self, lease: dict[str, Any]) -> None:
+        """Run one leased trial and report it.  Whatever breaks, the lease is not left in flight.
+
+        An exception no backend turned into TrialFailed, other than an OS-level
+        link error, is the attempt's failure too: written to the outbox (unless
+        the trial's report already is) and posted once, before the daemon stops
+        with FatalDaemonError.
+        """
+        try:
+            report = self._measure(lease)
+        except FatalDaemonError:
+            raise  # its failure is reported already
+        except BaseException as exc:
+            lease_id = lease["lease_id"]
+            if not any(pending.lease_id == lease_id for pending in self.outbox.pending()):
+                self._put_failure(lease_id, f"the robot daemon failed during this trial ({type(exc).__name__}: {exc})")
+            self.stop_requested.set()  # one try at posting; if the server does not answer, the next start posts it first
+            self._post_pending_once()
+            if isinstance(exc, Exception):
+                raise FatalDaemonError(f"lease {lease_id} failed unexpectedly ({type(exc).__name__}: {exc}); its failure is reported") from exc
+            raise
+        self.stats.trials_run += 1
+        self._report(report)
+
+    def _measure(self, lease: dict[str, Any]) -> PendingReport:
+        """The leased trial run on the robot; its report, on disk (not yet posted)."""
         trial = TrialSpec(
             trial_id=lease["trial_id"],
             lease_id=lease["lease_id"],
@@ -362,12 +400,12 @@ class RobotDaemon:
             start_pose=_start_pose_order(lease.get("start_pose") or {}),
         )
         if trial.robot_kind not in self.backend.kinds:
-            self._report(self.outbox.put(trial.lease_id, "failure", {"reason": f"backend {self.backend.name} cannot run kind {trial.robot_kind}"}))
+            self._report(self._put_failure(trial.lease_id, f"backend {self.backend.name} cannot run kind {trial.robot_kind}"))
             raise FatalDaemonError(f"backend {self.backend.name} cannot run robot kind {trial.robot_kind}")
         policy = trial.start_pose.policy
         if policy not in START_POSE_POLICIES or (policy == START_POSE_RANDOM_WALK and not self.backend.can_random_walk):
             why = f"backend {self.backend.name} cannot carry out the start-pose policy {policy}"
-            self._report(self.outbox.put(trial.lease_id, "failure", {"reason": why}))
+            self._report(self._put_failure(trial.lease_id, why))
             raise FatalDaemonError(why)
         log.info("leased trial %d (lease %d, attempt %d, %.0f s)", trial.trial_id, trial.lease_id, lease["attempt"], trial.trial_seconds)
         abort = self._trial_abort = threading.Event()
@@ -386,10 +424,15 @@ class RobotDaemon:
                 if waited is not None:
                     outcome.raw.update(start_pose_policy=policy, waited_for_placement_s=round(waited, 1))
             except TrialAborted as exc:
-                report = self.outbox.put(trial.lease_id, "failure", {"reason": f"aborted: {exc}"})
+                report = self._put_failure(trial.lease_id, f"aborted: {exc}")
             except TrialFailed as exc:
-                report = self.outbox.put(trial.lease_id, "failure", {"reason": str(exc)})
+                report = self._put_failure(trial.lease_id, str(exc), started=exc.started)
                 self._robot_lost = isinstance(exc, RobotLost)
+            except LINK_ERRORS as exc:
+                # A backend let its link's own error out (issue 29: termios.error from the pty of a killed
+                # emulator): the robot is lost, not the daemon.  Whether the trial began is not known: counted.
+                report = self._put_failure(trial.lease_id, f"the link to the robot failed ({type(exc).__name__}: {exc})")
+                self._robot_lost = True
             else:
                 # On disk before the first post: from here on the result cannot be lost.
                 body = {"fitness": outcome.fitness, "raw": outcome.raw}
@@ -397,8 +440,14 @@ class RobotDaemon:
                 report = self.outbox.put(trial.lease_id, "result", body)
             finally:
                 self.display.finish()
-        self.stats.trials_run += 1
-        self._report(report)
+        return report
+
+    def _put_failure(self, lease_id: int, reason: str, started: bool = True) -> PendingReport:
+        # The server takes 1 to 2000 characters: a reason it refused would leave the lease in flight.
+        body: dict[str, Any] = {"reason": (reason or "no reason given")[:2000]}
+        if not started:
+            body["started"] = False
+        return self.outbox.put(lease_id, "failure", body)
 
     def _await_placement(self, trial: TrialSpec, heart: Heartbeater, abort: threading.Event) -> float:
         """Start-pose policy operator: heartbeat until someone confirms the robot is placed; the seconds it took."""
@@ -435,6 +484,11 @@ class RobotDaemon:
                 return
             self._report(report)
 
+    def _post_pending_once(self) -> None:
+        """Post every pending report once, even when stopping (what the server does not answer stays for the next start)."""
+        for report in self.outbox.pending():
+            self._report(report)
+
     def _report(self, report: PendingReport) -> None:
         """Post until the server answers; leave it in the outbox if we are asked to stop."""
         while True:
@@ -444,9 +498,10 @@ class RobotDaemon:
                     self.stats.results_delivered += 1
                     log.info("lease %d: fitness %g recorded%s", report.lease_id, ack["fitness"], " (late)" if ack.get("late") else "")
                 else:
-                    self.client.post_failure(report.lease_id, report.body["reason"])
+                    started = report.body.get("started", True)
+                    self.client.post_failure(report.lease_id, report.body["reason"], started=started)
                     self.stats.failures_delivered += 1
-                    log.info("lease %d: failure reported: %s", report.lease_id, report.body["reason"])
+                    log.info("lease %d: failure reported%s: %s", report.lease_id, "" if started else " (the trial never started)", report.body["reason"])
             except ServerUnavailable as exc:
                 if self.stop_requested.is_set():
                     log.warning("stopping with the %s for lease %d still in the outbox (%s)", report.kind, report.lease_id, exc)

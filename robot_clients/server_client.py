@@ -98,8 +98,22 @@ class ServerClient:
         """``body``: fitness, raw, and where the backend read them, battery_start_v and battery_end_v."""
         return self._post(f"/api/v1/leases/{lease_id}/result", body).json()
 
-    def post_failure(self, lease_id: int, reason: str) -> dict[str, Any]:
-        return self._post(f"/api/v1/leases/{lease_id}/failure", {"reason": reason}).json()
+    def post_failure(self, lease_id: int, reason: str, started: bool = True) -> dict[str, Any]:
+        """``started=False``: the robot never began the trial, and the server does not count the attempt (issue 29).
+
+        The field goes out only when it is false, and a server from before it
+        (which refuses unknown fields, 422) is asked again without it: the
+        failure matters more than the attempt it would have given back.
+        """
+        path = f"/api/v1/leases/{lease_id}/failure"
+        if started:
+            return self._post(path, {"reason": reason}).json()
+        try:
+            return self._post(path, {"reason": reason, "started": False}).json()
+        except ServerRejected as exc:
+            if exc.status_code != 422 or "started" not in exc.detail:
+                raise
+            return self._post(path, {"reason": reason}).json()
 
     def claim_session(self, declaration: dict[str, Any]) -> dict[str, Any] | None:
         """Claim the robot for this daemon's session; None from a server that has no sessions (before issue 14)."""

@@ -20,10 +20,14 @@ import time
 import pytest
 
 
+from conftest import OPERATOR_TOKEN as LIVE_OPERATOR_TOKEN
 from robot_kinds.rcx_wallfollower import GENOME_BITS
 from evohil.operator_client import OperatorClient
-from robot_clients.backend import TrialFailed, TrialSpec
+from robot_clients.backend import RobotLost, TrialFailed, TrialSpec
 from robot_clients.backends.rcx import BridgeNotInstalled, RcxBackend, compile_bridge, flash_bridge
+from robot_clients.daemon import RobotDaemon, TrialProgressDisplay
+from robot_clients.outbox import Outbox
+from robot_clients.server_client import ServerClient
 from protocols.rcx.bridge_map import BRIDGE_SOURCE
 from sim_fallback.maze import HAND_DESIGNED_GENOME, simulate_trial
 from test_end_to_end import OPERATOR_TOKEN, ServerProcess, wait_for
@@ -44,6 +48,11 @@ class Emulator:
     def read_log(self) -> str:
         self.log.seek(0)
         return self.log.read()
+
+    def kill(self) -> None:
+        """SIGKILL: the tower's device vanishes at once, as a USB tower pulled out does."""
+        self.process.kill()
+        self.process.wait(timeout=10)
 
     def stop(self) -> str:
         self.process.send_signal(signal.SIGTERM)
@@ -237,3 +246,98 @@ def test_a_result_that_never_comes_fails_the_trial_at_its_deadline(emulator_fact
     wait_for(lambda: status() != backend.bridge.Status.RUNNING, 5, "the bridge to take the abort")
     assert status() == backend.bridge.Status.ABORTED
     backend.close()
+
+
+# -- the tower's link vanishes (issue 29) ------------------------------------------------
+
+
+def test_an_emulator_killed_mid_trial_is_a_lost_robot_and_one_started_again_on_the_same_path_is_reconnected(emulator_factory, bridge_rcx, tmp_path):
+    tower = str(tmp_path / "tower")  # a stable name for the pty, as udev gives a tower
+    options = ("--maze-seed", "2", "--speed", "10", "--preload", str(bridge_rcx), "--link", tower)
+    emulator = emulator_factory(*options)
+    backend = RcxBackend(port=tower, poll_seconds=0.02)
+    backend.connect()
+
+    def kill_once_running(elapsed: float, measured: dict) -> None:
+        if "rotation_count" in measured and emulator.process.poll() is None:
+            emulator.kill()
+
+    with pytest.raises(RobotLost, match=tower) as mid_trial:
+        backend.run_trial(TrialSpec(1, 1, "rcx-wallfollower", HAND_DESIGNED_GENOME, 20.0, 0), kill_once_running, threading.Event())
+    assert mid_trial.value.started, "the brick had acknowledged START: the attempt counts"
+
+    emulator = emulator_factory(*options)
+    backend.close()
+    backend.connect()
+    emulator.kill()  # between trials: the next trial finds the tower gone before anything reached the brick
+    with pytest.raises(RobotLost, match="before the trial started") as before_start:
+        run_one(backend, HAND_DESIGNED_GENOME, seconds=5)
+    assert not before_start.value.started
+
+    emulator_factory(*options)
+    backend.close()
+    backend.connect()
+    assert run_one(backend, HAND_DESIGNED_GENOME, seconds=5).raw["bridge_status"] == "OK"
+    backend.close()
+
+
+class DaemonThread(threading.Thread):
+    """A daemon run in a thread, watched as wait_for watches a process: poll() is None while it runs."""
+
+    def __init__(self, robot_daemon: RobotDaemon) -> None:
+        super().__init__(daemon=True)
+        self.robot_daemon = robot_daemon
+        self.error: BaseException | None = None
+        self.returncode: int | None = None
+
+    def run(self) -> None:
+        try:
+            self.robot_daemon.run()
+        except BaseException as exc:
+            self.error = exc
+            raise
+        finally:
+            self.returncode = 1 if self.error else 0
+
+    def poll(self) -> int | None:
+        return self.returncode
+
+
+def test_a_daemon_whose_emulator_is_killed_mid_trial_reports_the_loss_reconnects_and_the_run_completes(live_server, tmp_path, emulator_factory, bridge_rcx):
+    """Issue 29: the daemon died of termios.error from drain() with its lease in flight; the trial came back only by expiry."""
+    tower = str(tmp_path / "tower")
+    options = ("--maze-seed", "4", "--speed", "4", "--preload", str(bridge_rcx), "--link", tower)
+    emulator = emulator_factory(*options)
+    op = OperatorClient(live_server.url, LIVE_OPERATOR_TOKEN)
+    token = op.register_robot("rcx-1", "rcx-wallfollower")["token"]
+    run = op.create_run({"name": "tower pulled", "seed": 2, "trial_seconds": 10, "ga": {"population_size": 2, "generations": 2}, "noise": "off"})
+    robot_daemon = None
+
+    def short_wait(seconds: float) -> bool:  # back-off waits, shortened: what happens matters here, not when
+        return robot_daemon.stop_requested.wait(min(seconds, 0.1))
+
+    robot_daemon = RobotDaemon(ServerClient(live_server.url, token, timeout=5), RcxBackend(port=tower, poll_seconds=0.02), Outbox(tmp_path / "outbox"),
+                               idle_poll_seconds=0.05, display=TrialProgressDisplay(use_bar=False), sleep=short_wait)
+    worker = DaemonThread(robot_daemon)
+    db = tmp_path / "evohil.db"
+
+    def query(sql: str) -> list[tuple]:
+        with sqlite3.connect(db) as con:
+            return con.execute(sql).fetchall()
+
+    worker.start()
+    try:
+        # The first heartbeat goes out a second into the trial, 2.5 s long at --speed 4.
+        wait_for(lambda: query("select id from leases where state = 'active' and progress is not null"), 30, "a trial running on the brick", (worker,))
+        emulator.kill()
+        wait_for(lambda: query("select id from leases where state = 'failed'"), 10, "the lost trial's failure", (worker,))
+        emulator_factory(*options)  # the tower is plugged back in
+        wait_for(lambda: op.run(run["id"])["state"] == "completed", 60, "the run to complete", (worker,))
+    finally:
+        robot_daemon.abort_current_trial()
+        worker.join(timeout=30)
+    assert worker.error is None
+    (reason,) = [r for (r,) in query("select detail from trial_events where event = 'robot-failure'")]
+    assert tower in reason and "lost the IR tower" in reason
+    assert query("select count(*) from trial_events where event = 'lease-expired'") == [(0,)], "the trial came back by its report, not by expiry"
+    assert list((tmp_path / "outbox").glob("lease-*.json")) == []

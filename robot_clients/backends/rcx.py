@@ -21,6 +21,16 @@ whether the robot got nowhere in the trial (``wedged``).  A brick that reset rea
 version 0 / status NONE: the trial fails cleanly and the server re-queues it.
 No fitness is ever taken from a packet that failed its checks: the link
 layer raises instead of returning it.
+
+A lost link is :class:`~robot_clients.backend.RobotLost` (the daemon reports
+the trial and reconnects before it leases again): the tower's device failing
+at the OS level (TowerLost: unplugged, the emulator behind the pty killed), a
+command nobody answers after all its tries (NoReply), or LOST_CONTACT_POLLS
+polls in a row that fail.  A reply that arrives garbled after all its tries
+is a noisy line, not a lost brick: that trial fails, nothing more.  A link
+failure of either kind before the brick acknowledged START fails the trial
+with ``started=False``: the brick never ran it, so the server does not count
+the attempt (a low battery or a brick still busy is counted as before).
 """
 
 from __future__ import annotations
@@ -38,10 +48,10 @@ from typing import Any
 
 from robot_kinds import rcx_wallfollower
 from robot_kinds.base import START_POSE_RANDOM_WALK
-from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
+from robot_clients.backend import LINK_ERRORS, ProgressCallback, RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 from protocols.rcx.bridge_map import BRIDGE_SOURCE, BridgeMap, load_bridge_map
 from robot_clients.rcx.commands import Rcx
-from robot_clients.rcx.link import LinkError, RcxError, RcxLink
+from robot_clients.rcx.link import LinkError, NoReply, RcxError, RcxLink, TowerLost
 from protocols.rcx.rcxfile import parse_rcx
 
 # How many consecutive failed polls mean the brick is gone (not a noisy byte).
@@ -107,6 +117,7 @@ class RcxBackend(RobotBackend):
         self._link: RcxLink | None = None
         self._rcx: Rcx | None = None
         self._tag = int(time.time()) % 20000  # tags differ across daemon restarts too
+        self._started = False  # the brick acknowledged this trial's START (failures before it cost no attempt)
 
     # ---- connection --------------------------------------------------------------------
 
@@ -161,21 +172,31 @@ class RcxBackend(RobotBackend):
         return f"NQC bridge v{self.bridge.version}, bridge.nqc sha256:{self._bridge_digest}"
 
     def close(self) -> None:
-        if self._link is not None:
-            self._link.close()
-            self._link = self._rcx = None
+        link, self._link, self._rcx = self._link, None, None
+        if link is not None:
+            link.close()
 
     # ---- one trial ---------------------------------------------------------------------
 
     def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
         if self._rcx is None:
-            raise TrialFailed("backend is not connected")
+            raise RobotLost(f"the IR tower {self.port} is not open (not connected, or its link was lost)", started=False)
+        self._started = False
         try:
             return self._run(trial, progress, abort)
+        except TowerLost as exc:
+            raise RobotLost(f"{exc}{self._when()}", started=self._started) from exc
+        except NoReply as exc:
+            raise RobotLost(f"the brick on {self.port} stopped answering{self._when()}: {exc}", started=self._started) from exc
         except LinkError as exc:
-            raise TrialFailed(f"IR link failed: {exc}") from exc
+            raise TrialFailed(f"IR link failed{self._when()}: {exc}", started=self._started) from exc
         except (RcxError, BridgeNotInstalled) as exc:
             raise TrialFailed(f"brick refused a command: {exc}") from exc
+        except LINK_ERRORS as exc:  # an OS-level error the link layer did not see (a port handed in ready-made)
+            raise RobotLost(f"the IR tower {self.port} failed{self._when()} ({type(exc).__name__}: {exc})", started=self._started) from exc
+
+    def _when(self) -> str:
+        return "" if self._started else " before the trial started"
 
     def _run(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
         rcx, bridge = self._rcx, self.bridge
@@ -199,6 +220,7 @@ class RcxBackend(RobotBackend):
             except LinkError:
                 self._abort_quietly()  # the START may have arrived even though its reply did not
                 raise
+            self._started = True
         try:
             rotation, status, result_read, timing = self._await_result(trial, tag, progress, abort, walk_s)
         except BaseException:
@@ -289,10 +311,10 @@ class RcxBackend(RobotBackend):
                         farthest = max(farthest, abs(count))
                         progress(time.monotonic() - trial_started, {"rotation_count": count})
                     failed_polls = 0
-                except LinkError:
+                except LinkError as exc:
                     failed_polls += 1
                     if failed_polls >= LOST_CONTACT_POLLS:
-                        raise
+                        raise RobotLost(f"lost contact with the brick on {self.port}: {failed_polls} polls in a row failed (last: {exc})") from exc
             abort.wait(self.poll_seconds)
 
     def _stop_leftover_trial(self, timeout_s: float = 5.0) -> None:

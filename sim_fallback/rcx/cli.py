@@ -1,11 +1,16 @@
 """``evohil sim rcx`` / ``python -m sim_fallback.rcx``: an emulated RCX on a new
 pseudo-terminal.  The first line printed is the pty path; it serves until
-SIGTERM or SIGINT."""
+SIGTERM or SIGINT.
+
+``--link PATH`` also names the pty PATH (a symlink, as udev names a tower
+/dev/serial/by-id/...): an emulator killed and started again with the same
+PATH is the same device path to the daemon, as a tower plugged back in is."""
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -33,8 +38,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--battery-mv", type=int, default=bk.DEFAULT_BATTERY_MV)
     parser.add_argument("--preload", metavar="FILE.rcx",
                         help="start with this nqc-compiled program in slot 1, as a brick flashed earlier keeps it")
+    parser.add_argument("--link", metavar="PATH", help="also make PATH a symlink to the pty (kept across restarts with the same PATH)")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
+
+
+def point_link_at(link: str, pty: str) -> None:
+    """``link`` -> ``pty``, replacing a link an earlier emulator left (renamed over it: an opener never finds no link half-way)."""
+    staged = f"{link}.{os.getpid()}"
+    os.symlink(pty, staged)
+    os.replace(staged, link)
 
 
 def preload_program(brick: bk.Brick, rcx_image: bytes, slot: int = 0) -> None:
@@ -65,6 +78,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.preload:
         preload_program(emulator.brick, Path(args.preload).read_bytes())
     path = emulator.open_pty()
+    if args.link:
+        point_link_at(args.link, path)
     print(path, flush=True)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -73,4 +88,6 @@ def main(argv: list[str] | None = None) -> int:
         emulator.serve(stop)
     finally:
         emulator.close()
+        if args.link and os.path.islink(args.link) and os.readlink(args.link) == path:
+            os.unlink(args.link)  # unplugged: the name goes with the device (a killed emulator leaves it dangling)
     return 0
