@@ -26,7 +26,7 @@ setup(
     ],
     package_dir={"evohil_migrations": "migrations", "evohil_firmware": "firmware"},
     package_data={
-        "server": ["web/*.html"],
+        "server": ["web/*.html", "web/*.js", "web/*.css"],
         "evohil_migrations": ["script.py.mako", "versions/*.py"],
         "evohil_firmware": ["*.md"],
         "evohil_firmware.rcx": ["*.nqc", "*.md"],

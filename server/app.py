@@ -6,17 +6,14 @@ import contextlib
 import datetime as dt
 import logging
 import threading
-from importlib.resources import files
 from typing import Callable
 
 from fastapi import FastAPI, Request
-from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
-from fastapi.responses import HTMLResponse, JSONResponse, PlainTextResponse
-from fastapi.staticfiles import StaticFiles
+from fastapi.responses import JSONResponse, PlainTextResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 
 from server import schemas
-from server.api import kinds, leases, robots, runs
+from server.api import kinds, leases, pages, robots, runs
 from server.api.deps import robot_request_refusal
 from server.api.errors import ANY_REQUEST, install_error_handlers, refusals_are_json
 from server.api.limits import AllowedMethods, BodySizeLimit, SecurityHeaders
@@ -59,9 +56,6 @@ class LeaseReaper:
                 log.exception("lease reaper pass failed")
 
 
-DOCS_ASSETS = "/static/docs"
-
-
 def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime] = utcnow) -> FastAPI:
     settings = settings or Settings()
     if not settings.operator_token:
@@ -101,7 +95,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         responses=ANY_REQUEST,
         # operationIds are the handlers' names (show_run, lease_trial): the OpenAPI links below name them.
         generate_unique_id_function=lambda route: route.name,
-        docs_url=None,  # served below from the package, not from a CDN
+        docs_url=None,  # pages.py serves both from the package, not from a CDN, under the pages' CSP
         redoc_url=None,
     )
     documented = app.openapi
@@ -122,32 +116,9 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
 
     install_error_handlers(app, robot_refusal)
 
-    dashboard = files("server").joinpath("web", "index.html").read_text()  # package data in the wheel
-
-    @app.get("/", include_in_schema=False)
-    def dashboard_page() -> HTMLResponse:
-        # Static page; every figure on it is fetched from the API with the operator's token.
-        return HTMLResponse(dashboard)
-
-    # The API docs from files in the installed package (fastapi-offline's
-    # builds of Swagger UI and ReDoc), so they work with no internet access.
-    app.mount(DOCS_ASSETS, StaticFiles(directory=str(files("fastapi_offline").joinpath("static"))), name="docs-assets")
-
-    @app.get("/docs", include_in_schema=False)
-    def api_docs() -> HTMLResponse:
-        return get_swagger_ui_html(
-            openapi_url=app.openapi_url,
-            title="evohil API",
-            swagger_js_url=f"{DOCS_ASSETS}/swagger-ui-bundle.js",
-            swagger_css_url=f"{DOCS_ASSETS}/swagger-ui.css",
-            swagger_favicon_url=f"{DOCS_ASSETS}/favicon.png",
-        )
-
-    @app.get("/redoc", include_in_schema=False)
-    def api_redoc() -> HTMLResponse:
-        return get_redoc_html(
-            openapi_url=app.openapi_url, title="evohil API", redoc_js_url=f"{DOCS_ASSETS}/redoc.standalone.js", redoc_favicon_url=f"{DOCS_ASSETS}/favicon.png", with_google_fonts=False
-        )
+    # The dashboard, /docs and /redoc, and the files they load (pages.py).
+    app.include_router(pages.router)
+    app.mount(pages.DOCS_ASSETS, pages.docs_assets(), name="docs-assets")
 
     @app.get(
         "/healthz",

@@ -33,7 +33,8 @@ def test_the_wheel_holds_the_alembic_scripts(wheel_files):
 
 
 def test_the_wheel_holds_the_bridge_the_page_and_the_compiled_loop(wheel_files):
-    assert {"evohil_firmware/rcx/bridge.nqc", "evohil_firmware/rcx/README.md", "server/web/index.html",
+    assert {"evohil_firmware/rcx/bridge.nqc", "evohil_firmware/rcx/README.md", "server/web/index.html", "server/web/dashboard.js", "server/web/dashboard.css",
+            "server/web/swagger-init.js", "server/web/redoc-init.js",
             "evohil_firmware/asguard/asguard.dbc", "evohil_firmware/asguard/asguard_can.c", "evohil_firmware/asguard/README.md"} <= wheel_files
     assert any(n.startswith("sim_fallback/maze/_plainstep") and n.endswith(".so") for n in wheel_files)
 

@@ -8,8 +8,29 @@ from typing import Any, Callable
 
 from server.api.errors import error_body
 
-# The operators' page: its script and style are inline, everything it fetches is this server's own API.
-PAGE_CSP = "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; img-src 'self' data:; frame-ancestors 'none'; base-uri 'none'; form-action 'none'"
+# Every HTML page (the dashboard, /docs, /redoc): scripts, styles and fetches from this
+# server's own files and API only, nothing inline, so markup that got past the escaping
+# cannot run (issue 29).  data: images: Swagger UI's style sheet draws its icons with them.
+PAGE_POLICY = {
+    "default-src": "'self'",
+    "script-src": "'self'",
+    "style-src": "'self'",
+    "img-src": "'self' data:",
+    "connect-src": "'self'",
+    "frame-ancestors": "'none'",
+    "base-uri": "'none'",
+    "form-action": "'none'",
+    "object-src": "'none'",
+}
+
+
+def page_csp(**sources: str) -> str:
+    """The pages' policy as a header value; ``style_src="'self' 'nonce-…'"`` replaces or adds one directive's sources."""
+    policy = {**PAGE_POLICY, **{directive.replace("_", "-"): value for directive, value in sources.items()}}
+    return "; ".join(f"{directive} {value}" for directive, value in policy.items())
+
+
+PAGE_CSP = page_csp()
 SECURITY_HEADERS = [
     (b"x-content-type-options", b"nosniff"),
     (b"x-frame-options", b"DENY"),
@@ -66,7 +87,12 @@ class BodySizeLimit:
 
 
 class SecurityHeaders:
-    """ASGI middleware: no sniffing, no framing, no referrer on every response; a CSP on the page."""
+    """ASGI middleware: no sniffing, no framing, no referrer on every response; PAGE_CSP on every HTML one.
+
+    The policy goes by the response's content type, not its path, so a page
+    added later, or an HTML error page, cannot go out without it.  A page that
+    sends a policy of its own (/redoc's, with its nonce) keeps it.
+    """
 
     def __init__(self, app: Callable) -> None:
         self.app = app
@@ -75,12 +101,12 @@ class SecurityHeaders:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        is_page = scope.get("path") == "/"
 
         async def with_headers(message: dict) -> None:
             if message["type"] == "http.response.start":
                 headers = list(message.get("headers", [])) + SECURITY_HEADERS
-                if is_page:
+                names = {name.lower(): value for name, value in headers}
+                if names.get(b"content-type", b"").lower().startswith(b"text/html") and b"content-security-policy" not in names:
                     headers.append((b"content-security-policy", PAGE_CSP.encode()))
                 message = {**message, "headers": headers}
             await send(message)
