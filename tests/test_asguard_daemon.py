@@ -102,3 +102,39 @@ def test_a_board_killed_mid_trial_fails_that_trial_cleanly_and_the_daemon_waits_
     assert shown["state"] == "completed" and shown["real_trials"] == 8
     retried = [t for t in trials_of(tmp_path / "evohil.db", run["id"]) if t[2] == 2]
     assert retried and all(t[1] == "done" for t in retried)
+
+
+def test_a_board_gone_before_the_trial_is_sent_costs_no_attempt_and_the_daemon_waits_for_it(live_server, tmp_path):
+    """Issue 29: a trial the board never started is given back, not counted against its attempts."""
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("rover-1", KIND_NAME)["token"]
+    channel = f"daemon-{next(_channels)}"
+    first = board(channel)
+    daemon = daemon_for(live_server.url, token, channel, tmp_path / "outbox")
+    connected = threading.Event()
+    connect = daemon.backend.connect
+    daemon.backend.connect = lambda: (connect(), connected.set())[0]
+    worker = threading.Thread(target=daemon.run)
+    worker.start()
+    db = tmp_path / "evohil.db"
+    try:
+        assert connected.wait(20), "the daemon never connected to the board"
+        deadline = time.monotonic() + 20
+        time.sleep(0.2)  # polling an empty queue
+        first.close()  # unplugged between trials: the daemon does not know yet
+        run = op.create_run(RUN)
+        while not any(reason for *_, reason in trials_of(db, run["id"])):
+            assert time.monotonic() < deadline + 20, "the lost trial was never reported"
+            time.sleep(0.05)
+        with board(channel):
+            while op.run(run["id"])["state"] != "completed":
+                assert worker.is_alive() and time.monotonic() < deadline + 80, "the run did not complete"
+                time.sleep(0.1)
+    finally:
+        daemon.abort_current_trial()
+        worker.join(timeout=20)
+    with sqlite3.connect(db) as con:
+        failed = con.execute("select failure_reason, attempt_counted from leases where state = 'failed'").fetchall()
+        attempts = con.execute("select max(attempt) from trials").fetchone()[0]
+    assert len(failed) == 1 and "before the trial started" in failed[0][0] and not failed[0][1]
+    assert attempts == 1, "every trial was measured on what counts as its first attempt"

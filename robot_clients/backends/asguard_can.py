@@ -29,11 +29,16 @@ through the same filter chain (robot_kinds/asguard_imu.py) is reported
 beside it in ``raw``; so is an emulated board's ground truth (SIM_TRUTH), as
 ``sim_com_deviation_mm`` and ``sim_imu_point_deviation_mm``.  A board fault,
 a silent board, a lost result or a bus error fails the trial with the
-reason, and the server re-queues it.
+reason, and the server re-queues it.  A board or link that is gone (silence,
+a send or receive the bus refuses, an OS-level error of the adapter's port)
+is RobotLost: the daemon reconnects before it leases again.  One lost
+before TRIAL_START went out fails the trial with ``started=False``: the
+board never ran it, and the server does not count the attempt.
 """
 
 from __future__ import annotations
 
+import os
 import threading
 from typing import Any
 
@@ -41,11 +46,32 @@ import can
 
 from protocols.asguard import contract
 from robot_clients.asguard.board_client import BoardClient, BoardLost, BoardTrialAborted, BoardTrialError, TrialFrames
-from robot_clients.backend import ProgressCallback, RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
+from robot_clients.backend import LINK_ERRORS, ProgressCallback, RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 from robot_kinds import asguard_gait
 from robot_kinds.asguard_imu import VerticalDeviationFilter, contact_frequency_hz
 
 CONNECT_TIMEOUT_S = 3.0
+TRIAL_START_ID = contract.dbc_message("TRIAL_START").frame_id
+
+
+class _StartSeen:
+    """The bus as the board client uses it (send, recv), noting when TRIAL_START went out.
+
+    The board client says why a trial failed, not whether it got as far as
+    TRIAL_START; a trial lost before that never started on the board.
+    """
+
+    def __init__(self, bus: can.BusABC) -> None:
+        self.bus = bus
+        self.start_sent = False
+
+    def send(self, message: can.Message, timeout: float | None = None) -> None:
+        self.bus.send(message, timeout)
+        if message.arbitration_id == TRIAL_START_ID:
+            self.start_sent = True
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        return self.bus.recv(timeout)
 
 
 class AsguardCanBackend(RobotBackend):
@@ -73,11 +99,13 @@ class AsguardCanBackend(RobotBackend):
         self.heartbeat_timeout_s, self.result_margin_s = heartbeat_timeout_s, result_margin_s
         self.telemetry_gap_tolerance = telemetry_gap_tolerance
         self._bus: can.BusABC | None = None
+        self._sent: _StartSeen | None = None
         self._board: BoardClient | None = None
 
     def connect(self) -> dict[str, Any]:
         self._bus = open_bus(self.can_interface, self.can_channel, self.can_bitrate)
-        self._board = BoardClient(self._bus, self.heartbeat_timeout_s)
+        self._sent = _StartSeen(self._bus)
+        self._board = BoardClient(self._sent, self.heartbeat_timeout_s)
         try:
             status = self._board.wait_for_status(CONNECT_TIMEOUT_S)
         except BoardTrialError:
@@ -103,13 +131,16 @@ class AsguardCanBackend(RobotBackend):
         def on_status(status: contract.BoardStatus) -> None:
             progress(status.elapsed_s, {"battery_v": round(status.battery_v, 3), "board_state": status.state.name})
 
+        self._sent.start_sent = False
         try:
             frames = self._board.run_trial(wire_id, gait.params, trial.trial_seconds, mode, gait.omega_max,
                                            self.result_margin_s, abort, on_status)
         except BoardTrialAborted as error:
             raise TrialAborted(str(error)) from error
         except BoardLost as error:
-            raise RobotLost(str(error)) from error
+            raise RobotLost(f"{error}{self._when()}", started=self._sent.start_sent) from error
+        except LINK_ERRORS as error:  # python-can lets some of the port's own errors out (slcan sets write_timeout outside its checks)
+            raise RobotLost(f"the CAN adapter failed{self._when()} ({type(error).__name__}: {error})", started=self._sent.start_sent) from error
         except BoardTrialError as error:
             raise TrialFailed(str(error)) from error
         except contract.ContractError as error:  # a gait, length or id the contract cannot carry; nothing was sent
@@ -126,6 +157,9 @@ class AsguardCanBackend(RobotBackend):
             battery_start_v=round(first.battery_v, 3) if first else None,
             battery_end_v=round(last.battery_v, 3) if last else None,
         )
+
+    def _when(self) -> str:
+        return "" if self._sent.start_sent else ", before the trial started"
 
     def _raw_report(self, frames: TrialFrames, gait: asguard_gait.Gait, trial_seconds: float) -> dict[str, Any]:
         raw: dict[str, Any] = {
@@ -151,7 +185,7 @@ class AsguardCanBackend(RobotBackend):
         return raw
 
     def close(self) -> None:
-        bus, self._bus, self._board = self._bus, None, None
+        bus, self._bus, self._sent, self._board = self._bus, None, None, None
         if bus is not None:
             try:
                 bus.shutdown()
@@ -166,7 +200,8 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int) -> can.Bu
         kwargs["interface"] = interface
     if channel is not None:
         kwargs["channel"] = channel
-    if interface == "slcan" and channel is not None and (channel.startswith("socket://") or channel.startswith("/dev/pts/")):
+    # A symlink to a pty too (a udev name, or the emulator's --link).
+    if interface == "slcan" and channel is not None and (channel.startswith("socket://") or os.path.realpath(channel).startswith("/dev/pts/")):
         # python-can waits 2 s after opening for a USB adapter to boot; an emulator or TCP bridge is ready at once.
         kwargs["sleep_after_open"] = 0
     try:
