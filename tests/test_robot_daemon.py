@@ -319,3 +319,104 @@ def test_a_trial_whose_lease_was_lost_stops_when_another_daemon_takes_the_robot(
     with heart:  # lease 999999 does not exist: the first heartbeat loses it
         assert abort.wait(10), "the trial was not stopped"
     assert heart.lease_lost is not None and heart.session_taken
+
+
+# ---- a trial that breaks never leaves its lease in flight (issue 29) -----------------------------
+
+
+def break_first_trial(daemon: RobotDaemon, error: BaseException) -> list[int]:
+    """The backend raises ``error`` out of its first trial, as a backend with a bug or an unhandled link error does; the leases it was given."""
+    measure = daemon.backend.run_trial
+    leases: list[int] = []
+
+    def run_trial(trial, progress, abort):
+        leases.append(trial.lease_id)
+        if len(leases) == 1:
+            raise error
+        return measure(trial, progress, abort)
+
+    daemon.backend.run_trial = run_trial
+    return leases
+
+
+def lease_rows(server_db, *lease_ids: int) -> list[tuple]:
+    import sqlite3
+
+    with sqlite3.connect(server_db) as con:
+        marks = ",".join("?" * len(lease_ids))
+        return con.execute(f"select state, failure_reason, attempt_counted from leases where id in ({marks}) order by id", lease_ids).fetchall()
+
+
+def test_a_link_error_a_backend_let_out_fails_its_trial_and_the_daemon_reconnects_and_goes_on(live_server, tmp_path):
+    import termios
+
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox")
+    leases = break_first_trial(daemon, termios.error(5, "Input/output error"))  # the error that crashed the RCX daemon
+    connects = []
+    connect = daemon.backend.connect
+    daemon.backend.connect = lambda: connects.append(1) or connect()
+    stats = daemon.run(exit_when_idle=True)
+    assert (stats.failures_delivered, stats.results_delivered) == (1, 2)
+    assert len(connects) == 2, "the robot was connected again before the next lease"
+    ((state, reason, _),) = lease_rows(tmp_path / "evohil.db", leases[0])
+    assert state == "failed" and "the link to the robot failed (error: (5, 'Input/output error'))" in reason
+    assert op.run(run["id"])["state"] == "completed"
+
+
+def test_an_unexpected_error_in_a_trial_fails_its_lease_before_the_daemon_stops_and_its_restart_goes_on(live_server, tmp_path):
+    from robot_clients.daemon import FatalDaemonError
+
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox")
+    leases = break_first_trial(daemon, KeyError("rotation_count"))
+    with pytest.raises(FatalDaemonError, match="KeyError"):
+        daemon.run(exit_when_idle=True)
+    ((state, reason, counted),) = lease_rows(tmp_path / "evohil.db", leases[0])
+    assert state == "failed" and "the robot daemon failed during this trial (KeyError: 'rotation_count')" in reason and counted
+    assert op.list_robots()[0]["session_host"] is None, "nothing left undelivered: the session was ended"
+    stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)  # the same outbox, started again
+    assert stats.results_delivered == 2 and op.run(run["id"])["state"] == "completed"
+
+
+def test_a_trial_lost_before_it_started_is_reported_so_and_costs_no_attempt(live_server, tmp_path):
+    from robot_clients.backend import RobotLost
+
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    daemon = make_daemon(live_server.url, token, tmp_path / "outbox")
+    leases = break_first_trial(daemon, RobotLost("lost the IR tower /dev/ttyUSB0 (error: (5, 'Input/output error')) before the trial started", started=False))
+    stats = daemon.run(exit_when_idle=True)
+    assert (stats.failures_delivered, stats.results_delivered) == (1, 2)
+    assert lease_rows(tmp_path / "evohil.db", leases[0])[0][::2] == ("failed", False), "the attempt was given back"
+    import sqlite3
+
+    with sqlite3.connect(tmp_path / "evohil.db") as con:
+        trial = con.execute("select t.state, t.attempt from trials t join leases l on l.trial_id = t.id where l.id = ?", (leases[0],)).fetchone()
+    assert trial == ("done", 1), "measured on its second lease, as its first attempt"
+    assert op.run(run["id"])["state"] == "completed"
+
+
+def test_a_daemon_that_stops_with_a_report_undelivered_keeps_its_session_and_its_restart_delivers_it(live_server, tmp_path):
+    """Ended, the session would leave the report's lease in flight, and the restarted daemon would be refused (409) until it lapsed."""
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    first = make_daemon(live_server.url, token, tmp_path / "outbox")
+    first.session.claim()
+    assert first._claim_robot_on_server()
+    lease = first.client.lease(first._declaration())
+    # What a daemon leaves when it stops after its trial failed and before the server answered the report.
+    first.outbox.put(lease["lease_id"], "failure", {"reason": "lost the IR tower before the trial started", "started": False})
+    first._end_session()
+    first.session.release()
+    assert op.list_robots()[0]["session_host"] is not None, "the session was kept"
+    stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(exit_when_idle=True)
+    assert (stats.failures_delivered, stats.results_delivered, stats.reports_rejected) == (1, 2, 0)
+    assert lease_rows(tmp_path / "evohil.db", lease["lease_id"])[0][::2] == ("failed", False)
+    assert op.run(run["id"])["state"] == "completed" and op.list_robots()[0]["session_host"] is None
