@@ -138,9 +138,9 @@ class AsguardCanBackend(RobotBackend):
         except BoardTrialAborted as error:
             raise TrialAborted(str(error)) from error
         except BoardLost as error:
-            raise RobotLost(f"{error}{self._when()}", started=self._sent.start_sent) from error
+            raise RobotLost(f"{error} ({self._where()}){self._when()}", started=self._sent.start_sent) from error
         except LINK_ERRORS as error:  # python-can lets some of the port's own errors out (slcan sets write_timeout outside its checks)
-            raise RobotLost(f"the CAN adapter failed{self._when()} ({type(error).__name__}: {error})", started=self._sent.start_sent) from error
+            raise RobotLost(f"the CAN adapter failed ({self._where()}: {type(error).__name__}: {error}){self._when()}", started=self._sent.start_sent) from error
         except BoardTrialError as error:
             raise TrialFailed(str(error)) from error
         except contract.ContractError as error:  # a gait, length or id the contract cannot carry; nothing was sent
@@ -157,6 +157,9 @@ class AsguardCanBackend(RobotBackend):
             battery_start_v=round(first.battery_v, 3) if first else None,
             battery_end_v=round(last.battery_v, 3) if last else None,
         )
+
+    def _where(self) -> str:
+        return f"CAN interface {self.can_interface or '(python-can config)'}, channel {self.can_channel or '(python-can config)'}"
 
     def _when(self) -> str:
         return "" if self._sent.start_sent else ", before the trial started"

@@ -2,7 +2,9 @@
 
 It serves on a new pseudo-terminal (the default) or on TCP at 127.0.0.1; the
 first line printed is the channel for python-can's slcan interface, and it
-serves until SIGTERM or SIGINT (exit code 0).
+serves until SIGTERM or SIGINT (exit code 0).  ``--link PATH`` also names the
+pty PATH (a symlink, as udev names a USB-CAN adapter): an emulator killed and
+started again with the same PATH is the same channel to the daemon.
 
     python -m sim_fallback.asguard --tcp 0      # prints socket://127.0.0.1:PORT
     can.Bus(interface="slcan", channel="socket://127.0.0.1:PORT", bitrate=500000, sleep_after_open=0)
@@ -12,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import signal
 import sys
 import threading
@@ -41,8 +44,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--motor-fault-trial", type=int, default=1, metavar="N", help="which trial the motor fault hits (default 1)")
     parser.add_argument("--motor-fault-wheel", choices=sorted(MOTORS), default="fl")
     parser.add_argument("--seed", type=int, default=0, help="base seed; each trial's is derived from it and the trial id")
+    parser.add_argument("--link", metavar="PATH", help="with --pty: also make PATH a symlink to the pty (kept across restarts with the same PATH)")
     parser.add_argument("-v", "--verbose", action="store_true")
     return parser
+
+
+def point_link_at(link: str, pty: str) -> None:
+    """``link`` -> ``pty``, replacing a link an earlier emulator left (renamed over it: an opener never finds no link half-way)."""
+    staged = f"{link}.{os.getpid()}"
+    os.symlink(pty, staged)
+    os.replace(staged, link)
 
 
 def board_settings(args: argparse.Namespace) -> BoardSettings:
@@ -68,6 +79,8 @@ def main(argv: list[str] | None = None) -> int:
         settings = board_settings(args)
     except ValueError as error:
         parser.error(str(error))
+    if args.link and args.tcp is not None:
+        parser.error("--link names a pty; a TCP channel keeps its port")
     adapter = SlcanAdapter(bus_bitrate=BITRATE)
     device = SlcanDevice.open_tcp(args.tcp, adapter=adapter) if args.tcp is not None else SlcanDevice.open_pty(adapter=adapter)
     stop = threading.Event()
@@ -75,9 +88,13 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     try:
         with BoardEmulator(device, settings):
+            if args.link:
+                point_link_at(args.link, device.channel)
             print(device.channel, flush=True)
             while not stop.wait(0.5):
                 pass
     finally:
         device.close()
+        if args.link and os.path.islink(args.link) and os.readlink(args.link) == device.channel:
+            os.unlink(args.link)  # unplugged: the name goes with the device (a killed emulator leaves it dangling)
     return 0
