@@ -339,6 +339,13 @@ def break_first_trial(daemon: RobotDaemon, error: BaseException) -> list[int]:
     return leases
 
 
+def simulated_robot_and_a_run(url: str) -> tuple[OperatorClient, str, dict]:
+    """An operator's client, a simulated robot's token, and a run of two trials for it."""
+    op = operator(url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    return op, token, op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+
+
 def lease_rows(server_db, *lease_ids: int) -> list[tuple]:
     import sqlite3
 
@@ -350,9 +357,7 @@ def lease_rows(server_db, *lease_ids: int) -> list[tuple]:
 def test_a_link_error_a_backend_let_out_fails_its_trial_and_the_daemon_reconnects_and_goes_on(live_server, tmp_path):
     import termios
 
-    op = operator(live_server.url)
-    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
-    run = op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    op, token, run = simulated_robot_and_a_run(live_server.url)
     daemon = make_daemon(live_server.url, token, tmp_path / "outbox")
     leases = break_first_trial(daemon, termios.error(5, "Input/output error"))  # the error that crashed the RCX daemon
     connects = []
@@ -369,9 +374,7 @@ def test_a_link_error_a_backend_let_out_fails_its_trial_and_the_daemon_reconnect
 def test_an_unexpected_error_in_a_trial_fails_its_lease_before_the_daemon_stops_and_its_restart_goes_on(live_server, tmp_path):
     from robot_clients.daemon import FatalDaemonError
 
-    op = operator(live_server.url)
-    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
-    run = op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    op, token, run = simulated_robot_and_a_run(live_server.url)
     daemon = make_daemon(live_server.url, token, tmp_path / "outbox")
     leases = break_first_trial(daemon, KeyError("rotation_count"))
     with pytest.raises(FatalDaemonError, match="KeyError"):
@@ -386,9 +389,7 @@ def test_an_unexpected_error_in_a_trial_fails_its_lease_before_the_daemon_stops_
 def test_a_trial_lost_before_it_started_is_reported_so_and_costs_no_attempt(live_server, tmp_path):
     from robot_clients.backend import RobotLost
 
-    op = operator(live_server.url)
-    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
-    run = op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    op, token, run = simulated_robot_and_a_run(live_server.url)
     daemon = make_daemon(live_server.url, token, tmp_path / "outbox")
     leases = break_first_trial(daemon, RobotLost("lost the IR tower /dev/ttyUSB0 (error: (5, 'Input/output error')) before the trial started", started=False))
     stats = daemon.run(exit_when_idle=True)
@@ -404,9 +405,7 @@ def test_a_trial_lost_before_it_started_is_reported_so_and_costs_no_attempt(live
 
 def test_a_daemon_that_stops_with_a_report_undelivered_keeps_its_session_and_its_restart_delivers_it(live_server, tmp_path):
     """Ended, the session would leave the report's lease in flight, and the restarted daemon would be refused (409) until it lapsed."""
-    op = operator(live_server.url)
-    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
-    run = op.create_run({"ga": {"population_size": 2, "generations": 1}, "noise": "off"})
+    op, token, run = simulated_robot_and_a_run(live_server.url)
     first = make_daemon(live_server.url, token, tmp_path / "outbox")
     first.session.claim()
     assert first._claim_robot_on_server()
