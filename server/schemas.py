@@ -715,6 +715,11 @@ class ResultAck(BaseModel):
 
 class TrialFailure(_Strict):
     reason: Text = Field(min_length=1, max_length=2000)
+    started: Annotated[bool, Strict()] = Field(
+        True,
+        description="false: the robot never began the trial (say, its link was lost while the parameters were downloaded), "
+        "so the attempt is not counted against the trial's max_attempts",
+    )
 
 
 class FailureAck(BaseModel):

@@ -7,7 +7,8 @@ import threading
 
 import pytest
 
-from server.service import queue
+from server.service import queue, results
+from server.schemas import TrialResult
 from server.store.db import Database
 from server.service.robots import mark_robot_seen, register_robot
 from server.schemas import parse_run_config
@@ -73,10 +74,13 @@ def test_two_robots_never_hold_the_same_trial(database_url):
         while True:
             with handles[robot_id].write() as s:
                 now = utcnow()
-                leased = queue.lease_next_trial(s, mark_robot_seen(s, robot_id, now), policy, now)
+                robot = mark_robot_seen(s, robot_id, now)
+                leased = queue.lease_next_trial(s, robot, policy, now)
                 trial_id = leased.trial_id if leased else None
             if trial_id is None:
                 return
+            with handles[robot_id].write() as s:  # a robot holds one trial at a time: measured, then the next
+                results.record_result(s, robot, leased.lease_id, TrialResult(fitness=1.0), utcnow())
             with lock:
                 claimed.append(trial_id)
 
@@ -312,7 +316,7 @@ def test_cancelled_run_drops_queued_trials_and_tells_running_robots_to_abort(api
     response = api.client.post(f"/api/v1/runs/{run['id']}/cancel", headers=api.operator)
     assert response.json()["state"] == "cancelled"
     assert api.heartbeat(token, lease["lease_id"]).json()["abort"] is True
-    assert api.lease(token).status_code == 204
+    assert api.lease(api.register_robot("r2")).status_code == 204  # nothing left to lease
     assert api.client.post(f"/api/v1/runs/{run['id']}/resume", headers=api.operator).status_code == 409
     counts = api.run(run["id"])["trials"]
     assert counts["cancelled"] == 3 and counts["leased"] == 1
@@ -354,7 +358,8 @@ def test_a_late_result_after_the_last_attempt_expired_is_stale_once_its_fresh_co
     api.create_run(ga={"population_size": 2, "generations": 2}, max_trial_attempts=1)
     late = api.lease_ok(slow)
     api.clock.advance(31)
-    api.lease_ok(fast)  # leasing reaps (the trial fails, a fresh copy is queued behind the other individual's trial)
+    other = api.lease_ok(fast)  # leasing reaps (the trial fails, a fresh copy is queued behind the other individual's trial)
+    assert api.result(fast, other["lease_id"], 1.0).status_code == 200  # a robot holds one trial at a time
     copy = api.lease_ok(fast)
     assert api.sql("select replaces_trial_id from trials where id = ?", copy["trial_id"]) == [(late["trial_id"],)]
     before = api.snapshot()
@@ -369,7 +374,8 @@ def test_a_late_result_on_the_last_fresh_copy_counts_when_nobody_took_it_since(a
     first = api.lease_ok(token)
     api.clock.advance(31)
     api.reap()  # the first trial fails; a fresh copy is queued
-    api.lease_ok(token)  # the other individual's trial comes first
+    other = api.lease_ok(token)  # the other individual's trial comes first
+    assert api.result(token, other["lease_id"], 1.0).status_code == 200
     copy = api.lease_ok(token)
     assert api.sql("select replaces_trial_id from trials where id = ?", copy["trial_id"]) == [(first["trial_id"],)]
     api.clock.advance(31)

@@ -188,7 +188,7 @@ def test_withdrawing_cancels_the_queued_ones_and_lets_the_leased_one_finish(api)
     response = withdraw(api, run["id"])
     assert response.status_code == 200, response.text
     assert response.json()["withdrawn"] == 2 and response.json()["remeasurements"] == {"queued": 0, "leased": 1, "done": 0, "failed": 0, "cancelled": 2}
-    assert api.lease(token).status_code == 204
+    assert api.lease(api.register_robot("r2")).status_code == 204  # nothing queued for any robot
     assert api.result(token, on_robot["lease_id"], 2.0).status_code == 200
     again = withdraw(api, run["id"])
     assert again.status_code == 200 and again.json()["withdrawn"] == 0

@@ -297,9 +297,10 @@ def test_a_session_is_not_granted_while_a_trial_of_the_robot_is_in_flight(api):
     assert lease(api, token, FIRST).status_code == 409
     api.result(token, old["lease_id"], 1.0)
     running = lease(api, token, FIRST).json()
+    assert lease(api, token, SECOND).status_code == 409  # FIRST's trial runs on the robot
     assert api.client.delete("/api/v1/sessions/first-daemon-0001", headers=api.bearer(token)).status_code == 204
-    assert lease(api, token, SECOND).status_code == 409  # FIRST's trial still runs on the robot
-    api.failure(token, running["lease_id"], "stopped")
+    # Ending the session hands its trial in flight back (issue 29): the robot is free, and the trial queued again.
+    assert api.sql("select state from leases where id = ?", running["lease_id"]) == [("expired",)]
     assert lease(api, token, SECOND).status_code == 200
 
 

@@ -12,7 +12,7 @@ from server import schemas
 from server.api.deps import ClockDep, DatabaseDep, LeaseId, PolicyDep, RobotTokenDep, authenticated_robot
 from server.api.errors import error_responses
 from server.service import queue
-from server.service import results
+from server.service import expiry, results
 from server.service.errors import Forbidden
 from server.service.queue import QueuePolicy
 from server.service.robots import RobotIdentity, end_daemon_session, hold_daemon_session, robot_name, touch_daemon_session
@@ -190,7 +190,7 @@ def post_failure(
     with db.write() as session:
         now = clock()
         robot = authenticated_robot(session, token, now)
-        lease, trial = results.record_failure(session, robot, lease_id, body.reason, now)
+        lease, trial = results.record_failure(session, robot, lease_id, body.reason, now, started=body.started)
         touch_daemon_session(session, robot.id, now + dt.timedelta(seconds=policy.lease_seconds))
         return schemas.FailureAck(lease_id=lease.id, trial_id=trial.id, trial_state=trial.state.value, recorded_at=lease.ended_at)
 
@@ -248,5 +248,10 @@ def end_session(
     clock: ClockDep,
 ) -> Response:
     with db.write() as transaction:
-        end_daemon_session(transaction, authenticated_robot(transaction, token, clock()), session)
+        now = clock()
+        robot = authenticated_robot(transaction, token, now)
+        if end_daemon_session(transaction, robot, session):
+            # Its trials in flight go back to the queue now: a daemon restarted with this
+            # session is not refused on account of a lease nobody measures any more.
+            expiry.hand_back_leases(transaction, robot.id, now, "the robot's daemon ended its session with the trial in flight")
     return Response(status_code=status.HTTP_204_NO_CONTENT)

@@ -47,6 +47,10 @@ def reap_expired_leases(session: Session, now: dt.datetime) -> int:
     return reaped
 
 
+# Restart graces a lease gets in a row while its robot says nothing (grant_restart_grace).
+MAX_RESTART_GRACES = 2
+
+
 def grant_restart_grace(session: Session, now: dt.datetime, seconds: float, server_name: str | None = None) -> int:
     """After a server restart, robots get a full lease period to heartbeat again.
 
@@ -61,9 +65,16 @@ def grant_restart_grace(session: Session, now: dt.datetime, seconds: float, serv
     along; only those this server granted or last extended (``served_by``)
     get the grace.  Alone (and always on SQLite), every lease in flight
     does: nobody could heartbeat anywhere.
+
+    Bounded (issue 29): a lease gets at most ``MAX_RESTART_GRACES`` in a row
+    without a word from its robot (a heartbeat, or its grant again, resets the
+    count).  Without the bound a server restarting every few seconds kept a
+    lease whose daemon never got it alive indefinitely, and its run with it.
+    Two, not one: a second crash soon after the first still must not cost a
+    measuring robot its trial.
     """
     grace = now + dt.timedelta(seconds=seconds)
-    silent = [_LEASES.c.state == LeaseState.ACTIVE, _LEASES.c.deadline < grace]
+    silent = [_LEASES.c.state == LeaseState.ACTIVE, _LEASES.c.deadline < grace, _LEASES.c.restart_graces < MAX_RESTART_GRACES]
     if server_name is not None and other_servers_connected(session, server_name):
         silent.append(_LEASES.c.served_by == server_name)
     # Locked in id order, skipping a lease another server's reaper is expiring
@@ -71,7 +82,7 @@ def grant_restart_grace(session: Session, now: dt.datetime, seconds: float, serv
     locked = session.execute(select(_LEASES.c.id, _LEASES.c.trial_id).where(*silent).order_by(_LEASES.c.id).with_for_update(skip_locked=True)).all()
     if not locked:
         return 0
-    session.execute(update(_LEASES).where(_LEASES.c.id.in_([row.id for row in locked])).values(deadline=grace))
+    session.execute(update(_LEASES).where(_LEASES.c.id.in_([row.id for row in locked])).values(deadline=grace, restart_graces=_LEASES.c.restart_graces + 1))
     session.execute(
         update(_TRIALS).where(_TRIALS.c.id.in_([row.trial_id for row in locked]), _TRIALS.c.state == TrialState.LEASED).values(lease_deadline=grace)
     )
@@ -118,6 +129,29 @@ def _expire(session: Session, lease: Lease, now: dt.datetime) -> bool:
     run_rows.record_event(session, run, "lease-expired", {"attempt": lease.attempt, "robot_id": lease.robot_id}, trial=trial, lease_id=lease.id)
     release(session, run, trial, now)
     return True
+
+
+def hand_back_leases(session: Session, robot_id: int, now: dt.datetime, why: str) -> list[int]:
+    """The robot's daemon has stopped (it ended its session): its leases in flight end now instead of at their deadlines.
+
+    Ended as expired, not failed: a result the daemon still holds in its outbox
+    counts when it comes, if nobody has measured the trial since (the rule for
+    any late result), and the trial goes back to the queue at once.
+    """
+    handed_back = []
+    for lease in session.scalars(select(Lease).where(Lease.robot_id == robot_id, Lease.state == LeaseState.ACTIVE).order_by(Lease.id)).all():
+        trial = session.get(Trial, lease.trial_id)
+        run = run_rows.get_run(session, trial.run_id, for_update=True)
+        session.refresh(lease, with_for_update=True)
+        if lease.state != LeaseState.ACTIVE:
+            continue  # a result or the reaper came first, through another server
+        session.refresh(trial, with_for_update=True)
+        lease.state = lease.state.check_transition(LeaseState.EXPIRED)
+        lease.ended_at = now
+        run_rows.record_event(session, run, "lease-handed-back", {"attempt": lease.attempt, "robot_id": robot_id, "why": why}, trial=trial, lease_id=lease.id)
+        release(session, run, trial, now)
+        handed_back.append(lease.id)
+    return handed_back
 
 
 def _outlives_its_run(session: Session, run: Run, trial: Trial) -> bool:

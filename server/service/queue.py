@@ -34,7 +34,7 @@ from sqlalchemy import BindParameter, bindparam, exists, false, insert, or_, sel
 from sqlalchemy.orm import Session
 
 from server.schemas import LeaseRequest, TrialResult
-from server.service import run_rows
+from server.service import held_leases, run_rows
 from server.service.errors import Conflict, Forbidden, NotFound
 from server.service.robots import RobotIdentity, robot_named
 from robot_kinds.base import START_POSE_OPERATOR
@@ -168,7 +168,7 @@ _EXTENDABLE = (
     _LEASES.c.deadline >= _NOW,
 )
 _SERVED_BY = _param("p_served_by", _LEASES.c.served_by)
-_EXTEND = update(_LEASES).where(*_EXTENDABLE).values(deadline=_DEADLINE, last_heartbeat_at=_NOW, served_by=_SERVED_BY).returning(_LEASES.c.trial_id, _LEASES.c.placed_at)
+_EXTEND = update(_LEASES).where(*_EXTENDABLE).values(deadline=_DEADLINE, last_heartbeat_at=_NOW, served_by=_SERVED_BY, restart_graces=0).returning(_LEASES.c.trial_id, _LEASES.c.placed_at)
 _EXTEND_WITH_PROGRESS = _EXTEND.values(progress=_param("p_progress", _LEASES.c.progress))
 _TRIAL_DEADLINE = (
     update(_TRIALS).where(_TRIALS.c.id == _param("p_trial_id", _TRIALS.c.id)).values(lease_deadline=_DEADLINE).returning(_TRIALS.c.run_id, _TRIALS.c.individual_id)
@@ -196,12 +196,23 @@ def lease_next_trial(
     """The next trial for this robot, leased to it; ``served_by`` is this server's name (``Settings.server_name``).
 
     ``declared`` is what the daemon said measures: stored with the lease.
+
+    A robot holds one trial at a time (issue 29).  Asking again while it holds
+    a lease it never heartbeated means the grant's answer was lost on its way:
+    that same lease is granted again, with a fresh deadline.  A lease it did
+    heartbeat, and then left to ask for another, was abandoned: it is failed
+    with its own event, and the robot gets the next trial.
     """
     # Leasing also reaps, so a queue keeps moving between reaper passes; the
     # indexed probe keeps that to one cheap query when nothing has expired.
     if session.execute(_ANY_LEASE_EXPIRED, {"p_now": now}).first():
         reap_expired_leases(session, now)
     deadline = now + dt.timedelta(seconds=policy.lease_seconds)
+    if (held := held_leases.lease_held(session, robot.id)) is not None:
+        if held_leases.never_heard_from(held, now):
+            granted = held_leases.grant_again(session, held.id, deadline)
+            return _leased_trial(session, granted.lease_id, granted.trial, granted.attempt, deadline)
+        held_leases.end_abandoned_lease(session, held.id, now)
     claimed = session.execute(
         _CLAIM, {"p_robot_id": robot.id, "p_robot_kind": robot.kind, "p_robot_class": robot.robot_class, "p_deadline": deadline, "p_now": now}
     ).one_or_none()
@@ -224,15 +235,20 @@ def lease_next_trial(
         _NEW_EVENT,
         {"run_id": claimed.run_id, "trial_id": claimed.id, "lease_id": lease_id, "event": "leased", "detail": {"robot_id": robot.id, "attempt": claimed.attempt}},
     )
-    robot_kind, config, genome = session.execute(_WHAT_TO_RUN, {"p_individual_id": claimed.individual_id}).one()
+    return _leased_trial(session, lease_id, claimed, claimed.attempt, deadline)
+
+
+def _leased_trial(session: Session, lease_id: int, trial, attempt: int, deadline: dt.datetime) -> LeasedTrial:
+    """What the robot is sent for a lease; ``trial``: a row with the trial's id, run_id, individual_id, trial_seconds and trial_seed."""
+    robot_kind, config, genome = session.execute(_WHAT_TO_RUN, {"p_individual_id": trial.individual_id}).one()
     return LeasedTrial(
         lease_id=lease_id,
-        trial_id=claimed.id,
-        run_id=claimed.run_id,
-        attempt=claimed.attempt,
+        trial_id=trial.id,
+        run_id=trial.run_id,
+        attempt=attempt,
         deadline=deadline,
-        trial_seconds=claimed.trial_seconds,
-        trial_seed=claimed.trial_seed,
+        trial_seconds=trial.trial_seconds,
+        trial_seed=trial.trial_seed,
         genome=genome,
         run_kind=run_rows.run_kind_of(robot_kind, config),
         start_pose=config.get("start_pose") or {},

@@ -5,7 +5,7 @@ from __future__ import annotations
 import datetime as dt
 import logging
 
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from server.schemas import TrialResult
@@ -144,7 +144,15 @@ def _taken_over(trial: Trial) -> str:
     )
 
 
-def record_failure(session: Session, robot: RobotIdentity, lease_id: int, reason: str, now: dt.datetime) -> tuple[Lease, Trial]:
+# Attempts a trial may be given back (its robot never started it) before further failures count anyway:
+# a daemon whose robot fails before every start must not hold a trial in the queue forever.
+MAX_ATTEMPTS_GIVEN_BACK = 10
+
+
+def record_failure(
+    session: Session, robot: RobotIdentity, lease_id: int, reason: str, now: dt.datetime, started: bool = True
+) -> tuple[Lease, Trial]:
+    """The robot says the attempt failed; ``started=False``: before the trial began on it, so the attempt is given back (issue 29)."""
     run, lease, trial, _individual = lock_own_lease(session, robot, lease_id)
     if lease.state == LeaseState.FAILED:
         if lease.failure_reason == reason:
@@ -156,9 +164,19 @@ def record_failure(session: Session, robot: RobotIdentity, lease_id: int, reason
     lease.ended_at = now
     lease.failure_reason = reason
     trial.failure_reason = reason
-    run_rows.record_event(session, run, "robot-failure", {"reason": reason, "attempt": lease.attempt}, trial=trial, lease_id=lease.id)
+    detail = {"reason": reason, "attempt": lease.attempt}
+    if not started and _attempts_given_back(session, trial) < MAX_ATTEMPTS_GIVEN_BACK:
+        # The robot never ran it: no robot time was spent, so no attempt is used up.
+        lease.attempt_counted = False
+        trial.attempt -= 1
+        detail["attempt_counted"] = False
+    run_rows.record_event(session, run, "robot-failure", detail, trial=trial, lease_id=lease.id)
     release(session, run, trial, now)
     return lease, trial
+
+
+def _attempts_given_back(session: Session, trial: Trial) -> int:
+    return session.scalar(select(func.count()).where(Lease.trial_id == trial.id, Lease.attempt_counted.is_(False)))
 
 
 def give_back_abandoned_leases(session: Session, robot: RobotIdentity, now: dt.datetime) -> list[int]:

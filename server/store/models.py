@@ -7,6 +7,7 @@ from typing import Any
 
 from sqlalchemy import JSON, Boolean, DateTime, Enum, Float, ForeignKey, Index, Integer, String, Text, TypeDecorator, UniqueConstraint, text
 from sqlalchemy import false as sa_false
+from sqlalchemy import true as sa_true
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
 from evolution.direction import Direction
@@ -216,6 +217,8 @@ class Lease(Base):
     # (queue.lease_next_trial): the finished ones, all but a few of the table, are not in it.
     __table_args__ = (
         Index("ix_leases_active_deadline", "deadline", sqlite_where=text("state = 'active'"), postgresql_where=text("state = 'active'")),
+        # A robot holds one trial at a time (issue 29): a second grant while one is in flight is refused by the database itself.
+        Index("uq_leases_one_active_per_robot", "robot_id", unique=True, sqlite_where=text("state = 'active'"), postgresql_where=text("state = 'active'")),
     )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
@@ -244,6 +247,11 @@ class Lease(Base):
     # The server that granted the lease or took its last heartbeat (Settings.server_name):
     # a server's restart could only have interrupted the robots it was serving.
     served_by: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    # Restart graces since the robot last spoke to this lease (its grant, a heartbeat): bounded, so that
+    # a crash-looping server cannot keep a lease nobody measures alive (server/service/expiry.py).
+    restart_graces: Mapped[int] = mapped_column(Integer, default=0, server_default="0")
+    # False when the robot reported the trial failed before it started it: the attempt was given back.
+    attempt_counted: Mapped[bool] = mapped_column(Boolean, default=True, server_default=sa_true())
 
 
 class OptimizerOp(Base):
