@@ -129,8 +129,10 @@ def open_with_injection(browser: Browser, server_url: str, fragment: str, keep_p
     paused = next_event(browser, "Fetch.requestPaused")
     sent = browser.page("Fetch.getResponseBody", {"requestId": paused["requestId"]})
     html = base64.b64decode(sent["body"]).decode() if sent["base64Encoded"] else sent["body"]
-    assert '<span id="status" class="muted"></span>' in html
-    html = html.replace('<span id="status" class="muted"></span>', f'<span id="status" class="muted">{INJECTED}</span>')
+    # At the end of the body, where no script of the page writes: inside #status, the page's
+    # refresh replaced it, sometimes before the image's load had failed.
+    assert html.count("</body>") == 1
+    html = html.replace("</body>", f'<div id="injection">{INJECTED}</div></body>')
     dropped = {"content-length"} | (set() if keep_policy else {"content-security-policy"})
     headers = [h for h in paused["responseHeaders"] if h["name"].lower() not in dropped]
     assert keep_policy == any(h["name"].lower() == "content-security-policy" and h["value"] == PAGE_CSP for h in headers)
