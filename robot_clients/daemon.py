@@ -357,6 +357,11 @@ class RobotDaemon:
 
     def _wait_after_trouble(self, why: str) -> None:
         delay = self.backoff.next_delay()
+        if self._session_lease_seconds:
+            # Never silent for a third of a lease period: a result waiting to be posted must reach a
+            # restarted server before its lease's grace runs out, or another robot measures the trial
+            # again and this measurement is refused as stale (seen in bench/fault_soak.py, issue 29).
+            delay = min(delay, self._session_lease_seconds / 3)
         log.warning("%s; retrying in %.2f s", why, delay)
         self._sleep(delay)
 
