@@ -35,9 +35,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import datetime as dt
-import os
 import random
-import signal
 import subprocess
 import sys
 import tempfile
@@ -47,63 +45,26 @@ from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import OPERATOR_TOKEN, machine, write_json  # noqa: E402
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))  # the end-to-end tests' server and daemon processes
+from _common import machine, write_json  # noqa: E402
 from api_roundtrip import fresh_postgres  # noqa: E402
+from processes import OPERATOR_TOKEN, ServerProcess, start_daemon  # noqa: E402
 
-from evohil.demo import free_port, wait_until_healthy  # noqa: E402
 from evohil.operator_client import OperatorClient  # noqa: E402
 from sim_fallback.maze import simulate_trial  # noqa: E402
 from sim_fallback.network.fault_proxy import FaultProxy, FaultRates  # noqa: E402
 
-LEASE_SECONDS = 6.0
+LEASE_SECONDS = 6.0  # tests/processes.py's ServerProcess
 ROBOTS = 3
 # Per response or connection; about one request in ten goes wrong one way or another.
 RATES = FaultRates(drop_response=0.05, cut_response=0.03, reset=0.03, delay=0.2, delay_seconds=(0.0, 0.3))
 
 
-class RestartableServer:
-    """`evohil server` on one port, killed and started again on the same database."""
-
-    def __init__(self, database_url: str, log_path: Path) -> None:
-        self.port = free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.env = {
-            **os.environ, "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN, "EVOHIL_DATABASE_URL": database_url,
-            "EVOHIL_LEASE_SECONDS": str(LEASE_SECONDS), "EVOHIL_REAP_INTERVAL_SECONDS": "0.5",
-        }
-        self.log = open(log_path, "a")
-        self.process: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        self.process = subprocess.Popen(
-            [sys.executable, "-m", "evohil", "server", "--host", "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
-            env=self.env, stdout=self.log, stderr=subprocess.STDOUT,
-        )
-        wait_until_healthy(self.url, self.process, timeout=60)
-
-    def kill(self) -> None:
-        self.process.send_signal(signal.SIGKILL)
-        self.process.wait(timeout=10)
-
-    def stop(self) -> None:
-        if self.process is not None and self.process.poll() is None:
-            self.process.terminate()
-            self.process.wait(timeout=20)
-        self.log.close()
-
-
-def start_daemon(server_url: str, token: str, outbox: Path, log_path: Path, env: dict) -> subprocess.Popen:
-    return subprocess.Popen(
-        [sys.executable, "-m", "evohil", "robot", "run", "--server", server_url, "--token", token, "--backend", "sim-maze",
-         "-o", "realtime_factor=50", "-o", "placement=seeded", "--outbox", str(outbox), "--poll-seconds", "0.05", "--no-progress"],
-        env=env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT,
-    )
-
-
 def soak(database_url: str, workdir: Path, *, kills: int, seed: int, population: int = 8, generations: int = 3, timeout_s: float = 300) -> dict:
     """One run through the proxy with ``kills`` server SIGKILLs; the figures for it."""
     rng = random.Random(seed)
-    server = RestartableServer(database_url, workdir / "server.log")
+    server = ServerProcess(workdir, database_url)  # killed and started again on one port
+    assert float(server.env["EVOHIL_LEASE_SECONDS"]) == LEASE_SECONDS
     proxy = FaultProxy(server.port, RATES, seed=seed)
     daemons: list[subprocess.Popen] = []
     outboxes = [workdir / f"outbox-{i}" for i in range(ROBOTS)]
@@ -116,7 +77,7 @@ def soak(database_url: str, workdir: Path, *, kills: int, seed: int, population:
         run = client.create_run({"name": "fault soak", "seed": seed, "ga": {"population_size": population, "generations": generations}, "noise": "off"})
         client.close()
         for i, token in enumerate(tokens):
-            daemons.append(start_daemon(proxy.url, token, outboxes[i], workdir / f"robot-{i}.log", server.env))
+            daemons.append(start_daemon(server, token, outboxes[i], workdir / f"robot-{i}.log", realtime_factor=50, options=("placement=seeded",), url=proxy.url))
         started = time.monotonic()
         state = "running"
         while time.monotonic() - started < timeout_s:

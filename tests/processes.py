@@ -58,14 +58,15 @@ class ServerProcess:
 
 
 def start_daemon(
-    server: ServerProcess, token: str, outbox: Path, log_path: Path, realtime_factor: float | None = 100, backend: str = "sim-maze", options: tuple[str, ...] = ()
+    server: ServerProcess, token: str, outbox: Path, log_path: Path, realtime_factor: float | None = 100, backend: str = "sim-maze",
+    options: tuple[str, ...] = (), url: str | None = None,
 ) -> subprocess.Popen:
-    """The daemon as its own process; ``realtime_factor=None`` for a backend without that option (hardware)."""
+    """The daemon as its own process; ``realtime_factor=None`` for a backend without that option (hardware); ``url`` to reach the server another way (a proxy)."""
     options_args = [arg for option in options for arg in ("-o", option)]
     if realtime_factor is not None:
         options_args += ["-o", f"realtime_factor={realtime_factor}"]
     return subprocess.Popen(
-        [sys.executable, "-m", "evohil", "robot", "run", "--server", server.url, "--token", token, "--backend", backend,
+        [sys.executable, "-m", "evohil", "robot", "run", "--server", url or server.url, "--token", token, "--backend", backend,
          *options_args, "--outbox", str(outbox), "--poll-seconds", "0.05", "--no-progress"],
         env=server.env, stdout=open(log_path, "w"), stderr=subprocess.STDOUT,
     )
