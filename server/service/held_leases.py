@@ -38,7 +38,8 @@ _HELD = select(_LEASES.c.id, _LEASES.c.last_heartbeat_at, _LEASES.c.placed_at, _
 _DEADLINE = bindparam("p_deadline", type_=_LEASES.c.deadline.type)
 _GRANT_AGAIN = (
     update(_LEASES)
-    .where(_LEASES.c.id == bindparam("p_lease_id", type_=_LEASES.c.id.type))
+    # Still active: on PostgreSQL another server's reaper may have expired it since the probe.
+    .where(_LEASES.c.id == bindparam("p_lease_id", type_=_LEASES.c.id.type), _LEASES.c.state == LeaseState.ACTIVE)
     .values(deadline=_DEADLINE, restart_graces=0)
     .returning(_LEASES.c.trial_id, _LEASES.c.robot_id, _LEASES.c.attempt, _LEASES.c.granted_at)
 )
@@ -69,9 +70,11 @@ def never_heard_from(held, now: dt.datetime) -> bool:
     return held.last_heartbeat_at is None and held.placed_at is None and held.deadline >= now
 
 
-def grant_again(session: Session, lease_id: int, deadline: dt.datetime) -> GrantedAgain:
-    """The same lease, with a fresh deadline (and its restart graces counted from here)."""
-    lease = session.execute(_GRANT_AGAIN, {"p_lease_id": lease_id, "p_deadline": deadline}).one()
+def grant_again(session: Session, lease_id: int, deadline: dt.datetime) -> GrantedAgain | None:
+    """The same lease, with a fresh deadline (and its restart graces counted from here); None if it ended meanwhile."""
+    lease = session.execute(_GRANT_AGAIN, {"p_lease_id": lease_id, "p_deadline": deadline}).one_or_none()
+    if lease is None:
+        return None
     trial = session.execute(_TRIAL_DEADLINE, {"p_trial_id": lease.trial_id, "p_deadline": deadline}).one()
     session.execute(
         insert(_EVENTS),

@@ -210,9 +210,10 @@ def lease_next_trial(
     deadline = now + dt.timedelta(seconds=policy.lease_seconds)
     if (held := held_leases.lease_held(session, robot.id)) is not None:
         if held_leases.never_heard_from(held, now):
-            granted = held_leases.grant_again(session, held.id, deadline)
-            return _leased_trial(session, granted.lease_id, granted.trial, granted.attempt, deadline)
-        held_leases.end_abandoned_lease(session, held.id, now)
+            if (granted := held_leases.grant_again(session, held.id, deadline)) is not None:
+                return _leased_trial(session, granted.lease_id, granted.trial, granted.attempt, deadline)
+        else:
+            held_leases.end_abandoned_lease(session, held.id, now)
     claimed = session.execute(
         _CLAIM, {"p_robot_id": robot.id, "p_robot_kind": robot.kind, "p_robot_class": robot.robot_class, "p_deadline": deadline, "p_now": now}
     ).one_or_none()
