@@ -68,6 +68,7 @@ class DaemonStats:
     results_delivered: int = 0
     failures_delivered: int = 0
     reports_rejected: int = 0
+    stopped_because: str = ""  # why the daemon stopped, in words (its last log line)
 
 
 class TrialProgressDisplay:
@@ -283,6 +284,7 @@ class RobotDaemon:
             while not self.stop_requested.is_set():
                 self.flush_outbox()
                 if max_trials is not None and self.stats.trials_run >= max_trials:
+                    self.stats.stopped_because = f"ran the {max_trials} trial(s) asked for (--max-trials)"
                     break
                 if self._robot_lost and not self._reconnect():
                     continue
@@ -300,14 +302,21 @@ class RobotDaemon:
                     continue
                 self.backoff.reset()
                 if lease is None:
-                    coming = self.client.retry_after_seconds  # a run of this kind is being bred: not idle
+                    # A hint: a run of this kind is being bred, or waits at a generation barrier for other robots' trials: not idle.
+                    coming = self.client.retry_after_seconds
                     if exit_when_idle and coming is None:
+                        self.stats.stopped_because = ("nothing left for this robot: no running run it may serve has a trial queued, "
+                                                      "being bred or on another robot (--exit-when-idle)")
                         break
                     # Each poll keeps the session: never let a lease period pass without one.
                     wait = min(self.idle_poll_seconds, self._session_lease_seconds / 3) if self._session_lease_seconds else self.idle_poll_seconds
                     self._sleep(wait if coming is None else min(wait, coming))
                     continue
                 self.run_leased_trial(lease)
+        if self.stop_requested.is_set() and not self.stats.stopped_because:
+            self.stats.stopped_because = "asked to stop (a signal)"
+        if self.stats.stopped_because:
+            log.info("stopping: %s", self.stats.stopped_because)
         return self.stats
 
     def _end_session(self) -> None:

@@ -45,6 +45,7 @@ from typing import Any
 import can
 
 from protocols.asguard import contract
+from protocols.emulators import emulator_firmware
 from robot_clients.asguard.board_client import BoardClient, BoardLost, BoardTrialAborted, BoardTrialError, TrialFrames
 from robot_clients.backend import LINK_ERRORS, ProgressCallback, RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 from robot_kinds import asguard_gait
@@ -111,7 +112,8 @@ class AsguardCanBackend(RobotBackend):
         except BoardTrialError:
             self.close()
             raise
-        return {"backend": self.name, "can_interface": self._bus.channel_info, "board_state": status.state.name,
+        interface, channel = resolved_bus_config(self.can_interface, self.can_channel)
+        return {"backend": self.name, "can_interface": interface, "can_channel": channel, "board_state": status.state.name,
                 "battery_v": round(status.battery_v, 3), "faults": status.faults.value}
 
     def run_trial(self, trial: TrialSpec, progress: ProgressCallback, abort: threading.Event) -> TrialOutcome:
@@ -157,6 +159,14 @@ class AsguardCanBackend(RobotBackend):
             battery_start_v=round(first.battery_v, 3) if first else None,
             battery_end_v=round(last.battery_v, 3) if last else None,
         )
+
+    def firmware(self) -> str | None:
+        # What the heartbeats said, once the board was heard: None before (the daemon claims its robot before it connects).
+        if self._board is None or self._board.board_is_emulator is None:
+            return None
+        if self._board.board_is_emulator:
+            return emulator_firmware("evohil sim asguard (BOARD_STATUS emulator bit), AsGuard CAN contract (asguard.dbc)")
+        return "AsGuard board, CAN contract asguard.dbc"
 
     def _where(self) -> str:
         return f"CAN interface {self.can_interface or '(python-can config)'}, channel {self.can_channel or '(python-can config)'}"
@@ -212,6 +222,17 @@ def open_bus(interface: str | None, channel: str | None, bitrate: int) -> can.Bu
     except (can.CanError, OSError, ValueError) as error:
         where = f"interface {interface or '(python-can config)'}, channel {channel or '(python-can config)'}"
         raise ConnectionError(f"cannot open the CAN bus ({where}): {error}") from error
+
+
+def resolved_bus_config(interface: str | None, channel: str | None) -> tuple[str, str]:
+    """The interface and channel python-can opened, our options filled from its own configuration (a bus's channel_info
+    is often just 'unknown', as slcan's is)."""
+    given = {key: value for key, value in (("interface", interface), ("channel", channel)) if value is not None}
+    try:
+        config = can.util.load_config(config=given)
+    except (can.CanError, ValueError):  # the bus is open, so this is only for the log line
+        config = given
+    return str(config.get("interface", "unknown")), str(config.get("channel", "unknown"))
 
 
 def recompute_deviation(telemetry: list[contract.ImuTelemetry], gait: asguard_gait.Gait, trial_seconds: float, gap_tolerance: float) -> dict[str, Any]:

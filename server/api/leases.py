@@ -32,8 +32,8 @@ ON_A_LEASE = error_responses(404, 409, 422)
         200: {"links": {name: {"operationId": name, "parameters": {"lease_id": "$response.body#/lease_id"}} for name in ("heartbeat", "post_result", "post_failure")}},
         204: {
             "description": "no trial is waiting for a robot of this kind; with Retry-After (seconds), a run of its kind is being bred "
-            "and its next trials are coming: ask again then",
-            "headers": {"Retry-After": {"description": "seconds until a trial is likely (only while a run of the robot's kind is being bred)", "schema": {"type": "integer"}}},
+            "and its next trials are coming, or other robots' trials of a run it may serve are in flight (a generation barrier): ask again then",
+            "headers": {"Retry-After": {"description": "seconds until a trial is likely (only while a run of the robot's kind is being bred, or waits for other robots' trials)", "schema": {"type": "integer"}}},
         },
         **error_responses(409, 422),
     },
@@ -49,11 +49,11 @@ def lease_trial(
 ) -> schemas.LeaseGranted | Response:
     """A robot's own token only (the operator's gets 403). The trial comes with its genome, length and seed, a lease deadline, and how often to
     heartbeat. While a run of the robot's kind is being bred, the request waits up to 2 s for its next trials. 204 when no trial of a running
-    run is waiting for this robot (its kind, and the run's class and robot restrictions), with Retry-After while one is still being bred; 403 when
+    run is waiting for this robot (its kind, and the run's class and robot restrictions), with Retry-After while one is still being bred or waits for other robots' trials; 403 when
     the declared backend is a simulator and the robot hardware, or the other way round; 409 when another daemon session holds the robot.
     """
     conductor = request.app.state.conductor
-    leased, coming, kind = _lease_once(declared, token, db, policy, clock)
+    leased, coming, kind, in_flight = _lease_once(declared, token, db, policy, clock)
     # A run of this kind is being bred: its next trials come within moments, so the
     # request waits for them (a long poll, up to LEASE_WAIT_SECONDS) rather than
     # sending the robot away for a whole idle poll.  Robots with a trial queued
@@ -66,10 +66,12 @@ def lease_trial(
         with db.read() as session:
             queued, coming = queue.trial_queued(session, kind), queue.trial_coming(session, kind)
         if queued:
-            leased, coming, kind = _lease_once(declared, token, db, policy, clock)
+            leased, coming, kind, in_flight = _lease_once(declared, token, db, policy, clock)
     if leased is None:
-        # Retry-After: still being bred, so ask again in a second rather than at an idle poll's pace.
-        return Response(status_code=status.HTTP_204_NO_CONTENT, headers={"Retry-After": "1"} if coming else None)
+        # Retry-After: still being bred, so ask again in a second rather than at an idle poll's pace; or at a
+        # generation barrier, where other robots' trials breed the next batch (issue 28: a robot there is not idle).
+        hint = "1" if coming else str(IN_FLIGHT_RETRY_SECONDS) if in_flight else None
+        return Response(status_code=status.HTTP_204_NO_CONTENT, headers={"Retry-After": hint} if hint else None)
     rk = leased.run_kind  # decoding needs no transaction: the write lock is already free
     return schemas.LeaseGranted(
         lease_id=leased.lease_id,
@@ -91,8 +93,9 @@ def lease_trial(
 
 def _lease_once(
     declared: schemas.LeaseRequest | None, token: str, db: Database, policy: QueuePolicy, clock
-) -> tuple[queue.LeasedTrial | None, bool, str]:
-    """One try at a lease, in its own transaction: the trial, or None and whether one is coming; and the robot's kind."""
+) -> tuple[queue.LeasedTrial | None, bool, str, bool]:
+    """One try at a lease, in its own transaction: the trial, or None and whether one is coming; the robot's kind; and
+    (when none is coming) whether other robots' trials of a run it may serve are in flight."""
     with db.write() as session:
         now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
         robot = authenticated_robot(session, token, now)
@@ -100,25 +103,50 @@ def _lease_once(
             check_backend_class(robot, declared)
         hold_daemon_session(session, robot, declared.session if declared else None, declared.host if declared else None, now, policy.lease_seconds)
         leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name, declared=declared)
-        return leased, leased is None and queue.trial_coming(session, robot.kind), robot.kind
+        coming = leased is None and queue.trial_coming(session, robot.kind)
+        in_flight = leased is None and not coming and queue.trials_in_flight(session, robot, now)
+        return leased, coming, robot.kind, in_flight
 
 
 # How long a lease request waits for a run being bred (see lease_trial), and how often it looks meanwhile.
 LEASE_WAIT_SECONDS = 2.0
 CROSS_SERVER_POLL_SECONDS = 0.25
+# At a generation barrier the next batch waits for trials tens of seconds long: no need to ask every second.
+IN_FLIGHT_RETRY_SECONDS = 2
 
 
 def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) -> None:
-    """A simulator's daemon may not measure for a hardware robot, nor the other way round (issue 14)."""
-    if declared.simulated is None or declared.simulated == (robot.robot_class == RobotClass.SIMULATED):
+    """A daemon measures only for a robot of its own class (issue 14): a simulator's for a simulated robot, a hardware
+    backend's for a hardware robot, and one whose firmware answer came from evohil's emulator for an emulated robot (issue 28)."""
+    if declared.simulated is None:  # a daemon from before issue 14 declares nothing
         return
     backend = declared.backend or "this daemon's backend"
+    registered = robot.robot_class
     if declared.simulated:
+        if registered == RobotClass.SIMULATED:
+            return
+        stored_as = "real measurements" if registered == RobotClass.HARDWARE else "the emulator's"
         raise Forbidden(
-            f"this token's robot is registered as hardware, and {backend} is a simulator: its numbers would be stored as real measurements. "
+            f"this token's robot is registered as {registered.value}, and {backend} is a simulator: its numbers would be stored as {stored_as}. "
             "Start the daemon with the robot's own backend (e.g. --backend rcx), or register a simulated robot (evohil robot register --class simulated)"
         )
-    raise Forbidden(f"this token's robot is registered as simulated, and {backend} drives real hardware: register the hardware robot and use its token")
+    if registered == RobotClass.SIMULATED:
+        raise Forbidden(
+            f"this token's robot is registered as simulated, and {backend} drives real hardware or an emulator: register the robot "
+            "with --class hardware (a real one) or --class emulated (evohil sim rcx / sim asguard) and use its token"
+        )
+    if declared.firmware is None:  # not connected yet: what answers is not known, and is checked with the lease requests
+        return
+    if declared.emulated and registered == RobotClass.HARDWARE:
+        raise Forbidden(
+            f"this token's robot is registered as hardware, and {backend} is talking to evohil's emulator ({declared.firmware}): its trials "
+            "would be stored as hardware trials. Register an emulated robot (evohil robot register NAME --class emulated) and use its token"
+        )
+    if not declared.emulated and registered == RobotClass.EMULATED:
+        raise Forbidden(
+            f"this token's robot is registered as emulated, and {backend} is talking to a real robot ({declared.firmware}): "
+            "register the hardware robot (evohil robot register NAME) and use its token"
+        )
 
 
 @router.post("/{lease_id}/heartbeat", response_model=schemas.HeartbeatAck, summary="Extend my lease", responses=ON_A_LEASE)

@@ -271,6 +271,32 @@ def trial_coming(session: Session, robot_kind: str) -> bool:
     return session.execute(_BEING_BRED, {"p_robot_kind": robot_kind}).first() is not None
 
 
+# A generation barrier: a running run this robot may serve still has trials on other robots, whose results
+# breed the next batch.  Leases past their deadline do not count: their trials go back to the queue.
+_IN_FLIGHT_FOR_ROBOT = (
+    select(_TRIALS.c.id)
+    .join(_RUNS, _RUNS.c.id == _TRIALS.c.run_id)
+    .where(
+        _TRIALS.c.state == TrialState.LEASED,
+        _TRIALS.c.lease_deadline >= _NOW,
+        _RUNS.c.state == RunState.RUNNING,
+        _RUNS.c.robot_kind == _param("p_robot_kind", _RUNS.c.robot_kind),
+        or_(_RUNS.c.robot_class.is_(None), _RUNS.c.robot_class == _param("p_robot_class", _RUNS.c.robot_class)),
+        or_(
+            _RUNS.c.robots_restricted == false(),
+            exists().where(_RUN_ROBOTS.c.run_id == _RUNS.c.id, _RUN_ROBOTS.c.robot_id == _ROBOT_ID),
+        ),
+    )
+    .limit(1)
+)
+
+
+def trials_in_flight(session: Session, robot: RobotIdentity, now: dt.datetime) -> bool:
+    """Nothing to lease now, but a running run this robot may serve waits for other robots' trials (issue 28: not idle)."""
+    params = {"p_robot_kind": robot.kind, "p_robot_class": robot.robot_class, "p_robot_id": robot.id, "p_now": now}
+    return session.execute(_IN_FLIGHT_FOR_ROBOT, params).first() is not None
+
+
 _QUEUED_FOR_KIND = (
     select(_TRIALS.c.id)
     .join(_RUNS, _RUNS.c.id == _TRIALS.c.run_id)

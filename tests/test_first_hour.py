@@ -1,0 +1,125 @@
+"""Issue 28, the first hour's second pass: what a new user tripped on, pinned against the real server and daemon."""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+
+from conftest import LiveServer
+from robot_clients.daemon import RobotDaemon, TrialProgressDisplay
+from robot_clients.backends import create_backend
+from robot_clients.outbox import Outbox
+from robot_clients.server_client import ServerClient
+from test_robot_daemon import make_daemon, operator
+
+
+def paced_daemon(url: str, token: str, outbox_dir) -> RobotDaemon:
+    """A sim-maze daemon whose idle waits really wait (briefly): it polls a barrier as a real one does, not in a busy loop."""
+    daemon = RobotDaemon(
+        ServerClient(url, token, timeout=5),
+        create_backend("sim-maze", {}),
+        Outbox(outbox_dir),
+        idle_poll_seconds=0.05,
+        display=TrialProgressDisplay(use_bar=False),
+        sleep=lambda seconds: time.sleep(min(seconds, 0.05)) or False,
+    )
+    return daemon
+
+
+def test_exit_when_idle_waits_out_a_generation_barrier_and_says_why_it_stops(live_server, tmp_path, caplog):
+    op = operator(live_server.url)
+    held_token = op.register_robot("sim-held", "rcx-wallfollower", "simulated")["token"]
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"ga": {"population_size": 4, "generations": 2}, "seed": 1, "noise": "off"})
+    held_robot = ServerClient(live_server.url, held_token)
+    held = held_robot.lease()  # another robot's trial, in flight: the first generation cannot be told without it
+
+    daemon = paced_daemon(live_server.url, token, tmp_path / "outbox")
+    finished = threading.Event()
+    stats = []
+    caplog.set_level(logging.INFO, logger="evohil.robot")
+    worker = threading.Thread(target=lambda: (stats.append(daemon.run(exit_when_idle=True)), finished.set()), daemon=True)
+    worker.start()
+    deadline = time.monotonic() + 20
+    while daemon.stats.trials_run < 3 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert daemon.stats.trials_run == 3  # the rest of the first generation
+    assert not finished.wait(1.0), "the daemon quit at the generation barrier while the run was still running"
+
+    held_robot.post_result(held["lease_id"], {"fitness": 1.0, "raw": {}})
+    assert finished.wait(30), "the daemon did not stop once the run had ended"
+    worker.join(5)
+    assert stats[0].trials_run == 7  # the second generation was all its own
+    assert op.run(run["id"])["state"] == "completed"
+    assert "nothing left for this robot" in stats[0].stopped_because
+    assert caplog.records[-1].getMessage() == f"stopping: {stats[0].stopped_because}"
+
+
+def test_a_robot_at_a_generation_barrier_is_told_to_ask_again_and_an_idle_one_is_not(live_server):
+    op = operator(live_server.url)
+    held_token = op.register_robot("sim-held", "rcx-wallfollower", "simulated")["token"]
+    waiting_token = op.register_robot("sim-waiting", "rcx-wallfollower", "simulated")["token"]
+    other_kind = op.register_robot("fn-1", "function-nd", "simulated")["token"]
+    op.create_run({"ga": {"population_size": 2, "generations": 2}, "noise": "off"})
+    held_robot, waiting_robot = ServerClient(live_server.url, held_token), ServerClient(live_server.url, waiting_token)
+    held = held_robot.lease()
+    own = waiting_robot.lease()
+    waiting_robot.post_result(own["lease_id"], {"fitness": 2.0, "raw": {}})
+
+    assert waiting_robot.lease() is None
+    assert waiting_robot.retry_after_seconds == 2  # not idle: the held trial breeds the next generation
+    other = ServerClient(live_server.url, other_kind)
+    assert other.lease() is None and other.retry_after_seconds is None  # no run of its kind: idle
+
+    held_robot.post_result(held["lease_id"], {"fitness": 1.0, "raw": {}})
+    assert waiting_robot.lease() is not None  # the second generation
+
+
+def test_max_trials_is_named_as_the_reason_the_daemon_stopped(live_server, tmp_path):
+    op = operator(live_server.url)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    op.create_run({"ga": {"population_size": 4, "generations": 1}, "noise": "off"})
+    stats = make_daemon(live_server.url, token, tmp_path / "outbox").run(max_trials=2)
+    assert stats.trials_run == 2
+    assert stats.stopped_because == "ran the 2 trial(s) asked for (--max-trials)"
+
+
+def test_a_daemon_pointed_at_a_port_with_no_server_says_so_at_warning(tmp_path, caplog, settings):
+    with LiveServer(settings) as server:
+        url = server.url  # a port that was just free, and is closed again below
+    caplog.set_level(logging.WARNING, logger="evohil.robot")
+    daemon = make_daemon(url, "evr_" + "x" * 40, tmp_path / "outbox", stop_after_failed_posts=3)
+    daemon.run()
+    warnings = [r.getMessage() for r in caplog.records if r.levelno == logging.WARNING]
+    assert warnings and f"cannot reach the server at {url}" in warnings[0] and "is `evohil server` running there?" in warnings[0]
+
+
+def test_each_trials_progress_starts_from_nothing_not_from_the_previous_trials_end(capsys):
+    from robot_clients.backend import TrialSpec
+
+    display = TrialProgressDisplay(use_bar=True)
+    for trial_id in (1, 2):
+        show = display.start(TrialSpec(trial_id=trial_id, lease_id=trial_id, robot_kind="rcx-wallfollower", genome=[], trial_seconds=10, trial_seed=0))
+        for second in range(1, 11):
+            show(float(second), {})
+        display.finish()
+    frames = [frame.strip() for frame in capsys.readouterr().err.split("\r") if frame.strip()]
+    second_trial = [frame for frame in frames if frame.startswith("trial 2")]
+    assert second_trial[0].endswith("0/10 s"), second_trial[0]
+
+
+def test_the_can_backend_names_the_interface_and_channel_python_can_opened():
+    from sim_fallback.asguard.board import BoardEmulator, BoardSettings
+    from sim_fallback.asguard.slcan_device import SlcanDevice
+
+    device = SlcanDevice.open_pty()
+    emulator = BoardEmulator(device, BoardSettings()).start()
+    robot = create_backend("asguard-can", {"can_interface": "slcan", "can_channel": device.channel})
+    try:
+        info = robot.connect()
+    finally:
+        robot.close()
+        emulator.close()
+        device.close()
+    assert (info["can_interface"], info["can_channel"]) == ("slcan", device.channel)  # was 'unknown', slcan's channel_info
