@@ -26,15 +26,16 @@ def _operator_client(args: argparse.Namespace):
 
 
 def cmd_server(args: argparse.Namespace) -> int:
-    import uvicorn
-
-    from server.app import create_app
     from server.settings import Settings
 
     overrides = {k: v for k, v in {"database_url": args.database_url, "host": args.host, "port": args.port}.items() if v is not None}
     settings = Settings(**overrides)
     if not settings.operator_token:
+        # Before server.app is imported: importing it sets up Alembic, whose INFO lines would bury this one.
         raise SystemExit("error: set EVOHIL_OPERATOR_TOKEN to the operator's bearer token before starting the server")
+    import uvicorn
+
+    from server.app import create_app
     from server.events import configure_server_logging
 
     configure_server_logging(settings.log_format, settings.log_level)
@@ -69,6 +70,10 @@ def cmd_run_show(args: argparse.Namespace) -> int:
     from evohil.report import format_run
 
     client = _operator_client(args)
+    if args.watch:
+        if args.json:
+            raise SystemExit("error: --watch draws a progress line; it takes no --json")
+        return watch_run(client, args.run_id, args.interval, sys.stdout)
     run = client.run(args.run_id)
     generations = client.generations(args.run_id)
     in_flight = client.in_flight(args.run_id)
@@ -79,10 +84,57 @@ def cmd_run_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def watch_run(client, run_id: int, interval: float, out) -> int:
+    """Redraw the run's progress line until it is over (or Ctrl-C); not on a terminal, one line each time it changes."""
+    import time
+
+    from evohil.report import format_progress, run_is_over, run_progress
+
+    on_terminal = out.isatty()
+    started: tuple[float, int] | None = None  # (when, done) of the first look: the rate is what this watch has seen
+    last_shown = None
+    try:
+        while True:
+            run = client.run(run_id)
+            done, now = run_progress(run)[0], time.monotonic()
+            if started is None or done < started[1]:
+                started = (now, done)
+            rate = (done - started[1]) / (now - started[0]) if done > started[1] else _rate_since_created(run, done)
+            line = format_progress(run, rate)
+            if on_terminal:
+                out.write("\r\033[K" + line)
+                out.flush()
+            elif line.rpartition("; ")[0] != last_shown:  # the time left changes every look; the rest is news
+                print(line, file=out, flush=True)
+                last_shown = line.rpartition("; ")[0]
+            if run_is_over(run):
+                break
+            time.sleep(interval)
+    except KeyboardInterrupt:
+        if on_terminal:
+            out.write("\n")
+        print(f"stopped watching run {run_id}; the run goes on", file=sys.stderr)
+        return 0
+    if on_terminal:
+        out.write("\n")
+    return 0
+
+
+def _rate_since_created(run: dict, done: int) -> float | None:
+    """Counted per second since the run was created: the estimate before this watch has seen anything change."""
+    import datetime as dt
+
+    created = dt.datetime.fromisoformat(run["created_at"])
+    if created.tzinfo is None:
+        created = created.replace(tzinfo=dt.timezone.utc)  # the server writes UTC
+    seconds = (dt.datetime.now(dt.timezone.utc) - created).total_seconds()
+    return done / seconds if done and seconds > 0 else None
+
+
 def cmd_run_list(args: argparse.Namespace) -> int:
-    for run in _operator_client(args).list_runs():
-        best = run["best"]["fitness"] if run["best"] else None
-        print(f"{run['id']:>4}  {run['state']:<10} {run['optimizer']:<13} {run['generation_label']:<20} best {best}  {run['name']}")
+    from evohil.report import format_run_list
+
+    print(format_run_list(_operator_client(args).list_runs()))
     return 0
 
 
@@ -296,6 +348,69 @@ def cmd_export_table(args: argparse.Namespace) -> int:
 # ---- simulators ----------------------------------------------------------------------------
 
 
+# ---- what exists: kinds and backends ------------------------------------------------------
+# From the local registries, as GET /api/v1/kinds builds its answer: no server needed to learn what to ask it for.
+
+
+def cmd_kinds(args: argparse.Namespace) -> int:
+    from evohil.report import fitness_unit, format_fitness
+    from robot_kinds import KINDS, get_kind
+
+    try:
+        raw_options = json.loads(args.kind_options) if args.kind_options else {}
+        names = [get_kind(args.name).name] if args.name else sorted(KINDS)
+        if not isinstance(raw_options, dict):
+            raise ValueError("--kind-options must be a JSON object")
+        if raw_options and not args.name:
+            raise ValueError("--kind-options needs a kind's name: evohil kinds NAME --kind-options JSON")
+        described = [(KINDS[name], KINDS[name].parse_options(raw_options)) for name in names]
+    except (KeyError, ValueError) as exc:
+        raise SystemExit(f"error: {exc}") from exc
+    for kind, options in described:
+        low, high = kind.fitness_range(options)
+        unit = fitness_unit(kind.name, options)
+        fitting = [name for name, cls in _backend_classes() if cls is not None and kind.name in cls.kinds]
+        print(f"{kind.name}: {kind.description}")
+        print(f"  fitness: {kind.direction(options).value}d, in {unit or 'no unit'}, a real trial within [{format_fitness(low)}, {format_fitness(high)}]")
+        print(f"  trials: {kind.trial_seconds_default:g} s by default; start pose {kind.default_start_pose} (also: {', '.join(p for p in kind.start_pose_policies if p != kind.default_start_pose) or 'none'})")
+        print(f"  kind_options (defaults): {json.dumps(options) if options else 'none'}")
+        print(f"  backends: {', '.join(fitting) or 'none'}")
+    return 0
+
+
+def _backend_classes() -> list[tuple[str, type | None]]:
+    """Every registered backend with its class, or None where its module does not import here (python-can missing, say)."""
+    from robot_clients.backends import BACKENDS, backend_class
+
+    found = []
+    for name in sorted(BACKENDS):
+        try:
+            found.append((name, backend_class(name)))
+        except ImportError:
+            found.append((name, None))
+    return found
+
+
+def cmd_backends(args: argparse.Namespace) -> int:
+    import inspect
+    import typing
+
+    for name, cls in _backend_classes():
+        if cls is None:
+            print(f"{name}: cannot be loaded on this PC (a module it needs is missing)")
+            continue
+        provenance = "simulator" if cls.simulated else "hardware" if cls.simulated is False else "undeclared"
+        print(f"{name}: {provenance}; runs {', '.join(cls.kinds)}" + ("; drives the random-walk start pose" if cls.can_random_walk else ""))
+        hints = typing.get_type_hints(cls.__init__)
+        parameters = [p for p in inspect.signature(cls.__init__).parameters.values() if p.name != "self"]
+        for p in parameters:
+            kind = getattr(hints.get(p.name), "__name__", None) or str(hints.get(p.name, "str")).replace("typing.", "")
+            print(f"  -o {p.name}=... ({kind}, default {p.default!r})")
+        if not parameters:
+            print("  no options")
+    return 0
+
+
 # ---- demo -------------------------------------------------------------------------------
 
 
@@ -306,6 +421,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from robot_clients.backends import BACKENDS
+    from robot_kinds import KINDS
+
     parser = argparse.ArgumentParser(prog="evohil", description="Hardware-in-the-loop evolution server for real robots.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     from evohil import __version__
@@ -314,19 +432,31 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     def operator_args(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER), help="server URL (env EVOHIL_SERVER)")
+        p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER), help="server URL (env EVOHIL_SERVER; default %(default)s)")
         p.add_argument("--token", help="operator token (env EVOHIL_OPERATOR_TOKEN)")
 
-    p = sub.add_parser("server", help="run the evolution server (settings from EVOHIL_* environment variables)")
-    p.add_argument("--host")
-    p.add_argument("--port", type=int)
+    def run_id_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("run_id", type=int, help="the run's id, as `evohil run list` shows it")
+
+    def robot_name_arg(p: argparse.ArgumentParser) -> None:
+        p.add_argument("name", help="the robot's name, as `evohil robot list` shows it")
+
+    p = sub.add_parser(
+        "server", help="run the evolution server (needs EVOHIL_OPERATOR_TOKEN; settings from EVOHIL_* environment variables)",
+        description="Run the evolution server. It needs the operator's bearer token in EVOHIL_OPERATOR_TOKEN (any long random string; "
+        "the CLI and the page send it), and takes its other settings from EVOHIL_* environment variables; the flags below override them.",
+    )
+    p.add_argument("--host", help="address to listen on (env EVOHIL_HOST; default 127.0.0.1; 0.0.0.0 for every interface)")
+    p.add_argument("--port", type=int, help="TCP port to listen on (env EVOHIL_PORT; default 8000)")
     p.add_argument("--database-url", help="SQLAlchemy URL (env EVOHIL_DATABASE_URL; default sqlite:///./evohil.db)")
-    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument(
+        "--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"], help="uvicorn's log level: %(choices)s (default %(default)s)"
+    )
     p.set_defaults(func=cmd_server)
 
     db = sub.add_parser("db", help="database maintenance").add_subparsers(dest="db_command", required=True)
     p = db.add_parser("upgrade", help="apply the Alembic migrations")
-    p.add_argument("--database-url")
+    p.add_argument("--database-url", help="SQLAlchemy URL (env EVOHIL_DATABASE_URL; default sqlite:///./evohil.db)")
     p.set_defaults(func=cmd_db_upgrade)
 
     run = sub.add_parser("run", help="create and inspect runs").add_subparsers(dest="run_command", required=True)
@@ -335,16 +465,23 @@ def build_parser() -> argparse.ArgumentParser:
     operator_args(p)
     p.set_defaults(func=cmd_run_create)
     p = run.add_parser("show", help="state, best real fitness and per-generation statistics")
-    p.add_argument("run_id", type=int)
+    run_id_arg(p)
     p.add_argument("--json", action="store_true", help="print the raw JSON")
+    p.add_argument("--watch", action="store_true", help="redraw a progress line (done of planned, generation, best, time left) until the run ends or Ctrl-C")
+    p.add_argument("--interval", type=float, default=2.0, help="with --watch: seconds between looks (default %(default)s)")
     operator_args(p)
     p.set_defaults(func=cmd_run_show)
+    p = run.add_parser("watch", help="the same as run show --watch: a progress line until the run ends")
+    run_id_arg(p)
+    p.add_argument("--interval", type=float, default=2.0, help="seconds between looks (default %(default)s)")
+    operator_args(p)
+    p.set_defaults(func=cmd_run_show, watch=True, json=False)
     p = run.add_parser("list", help="list runs")
     operator_args(p)
     p.set_defaults(func=cmd_run_list)
     for action in ("pause", "resume", "cancel"):
         p = run.add_parser(action, help=f"{action} a run")
-        p.add_argument("run_id", type=int)
+        run_id_arg(p)
         operator_args(p)
         p.set_defaults(func=cmd_run_state, action=action)
 
@@ -352,7 +489,7 @@ def build_parser() -> argparse.ArgumentParser:
         "remeasure",
         help="queue real trials of the run's reported best (or of --individual), on top of its budget; a finished run is measured too",
     )
-    p.add_argument("run_id", type=int)
+    run_id_arg(p)
     p.add_argument("--trials", type=int, help="how many (1-100; default 5), each from a start pose of its own")
     p.add_argument("--individual", type=int, help="re-measure this individual's genome instead of the reported best's")
     p.add_argument("--withdraw", action="store_true", help="cancel the re-measurements no robot has leased yet")
@@ -361,11 +498,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     robot = sub.add_parser("robot", help="register robots and run the robot daemon").add_subparsers(dest="robot_command", required=True)
     p = robot.add_parser("register", help="register a robot; prints its token once")
-    p.add_argument("name")
-    p.add_argument("--kind", default="rcx-wallfollower")
+    robot_name_arg(p)
+    p.add_argument("--kind", default="rcx-wallfollower", choices=sorted(KINDS), help="its robot kind: %(choices)s (default %(default)s; see evohil kinds)")
     p.add_argument(
         "--class", dest="robot_class", choices=("hardware", "simulated"), default="hardware",
-        help="hardware (default): the robot itself measures; simulated: a simulator stands in, and only a simulated backend may use its token",
+        help="%(choices)s. hardware (default): the robot itself measures; simulated: a simulator stands in, and only a simulated backend may use its token",
     )
     p.add_argument("--token-file", help="write the new robot's token to this file (mode 600) instead of printing it; if it already holds one, do nothing")
     operator_args(p)
@@ -374,23 +511,23 @@ def build_parser() -> argparse.ArgumentParser:
     operator_args(p)
     p.set_defaults(func=cmd_robot_list)
     p = robot.add_parser("revoke", help="revoke a robot: its token stops working at once")
-    p.add_argument("name")
+    robot_name_arg(p)
     operator_args(p)
     p.set_defaults(func=cmd_robot_revoke)
     p = robot.add_parser("rotate-token", help="give a robot a new token (printed once); the old one stops working at once")
-    p.add_argument("name")
+    robot_name_arg(p)
     operator_args(p)
     p.set_defaults(func=cmd_robot_rotate_token)
     p = robot.add_parser("placed", help="start-pose policy operator: the robot is in its start pose, so its daemon may start the trial it holds")
-    p.add_argument("name")
+    robot_name_arg(p)
     p.add_argument("--lease", type=int, help="only if the robot still holds this lease (as `run show` lists it)")
     operator_args(p)
     p.set_defaults(func=cmd_robot_placed)
     p = robot.add_parser("run", help="the robot daemon: lease, run, post, repeat")
-    p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER))
+    p.add_argument("--server", default=os.environ.get("EVOHIL_SERVER", DEFAULT_SERVER), help="server URL (env EVOHIL_SERVER; default %(default)s)")
     p.add_argument("--token", help="this robot's token (env EVOHIL_ROBOT_TOKEN)")
     p.add_argument("--token-file", help="read this robot's token from a file (as `robot register --token-file` wrote it)")
-    p.add_argument("--backend", default="sim-maze", help="robot backend by name, e.g. sim-maze")
+    p.add_argument("--backend", default="sim-maze", choices=sorted(BACKENDS), help="robot backend: %(choices)s (default %(default)s; options: evohil backends)")
     p.add_argument("-o", "--option", action="append", default=[], metavar="KEY=VALUE", help="backend option, repeatable")
     p.add_argument("--port", help="robot link for hardware backends: /dev/ttyUSB0, usb (rcx), an emulator pty; same as -o port=...")
     p.add_argument("--can-interface", help="python-can interface for CAN backends (asguard-can): socketcan, slcan, virtual, ...")
@@ -405,12 +542,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = robot.add_parser("flash", help="compile the NQC bridge with nqc and download it to an RCX")
     p.add_argument("--port", required=True, help="tower device (/dev/ttyUSB0), usb, or an emulator pty")
-    p.add_argument("--target", default="RCX", choices=["RCX", "RCX2"], help="nqc -T target")
+    p.add_argument("--target", default="RCX", choices=["RCX", "RCX2"], help="nqc -T target: %(choices)s (default %(default)s)")
     p.set_defaults(func=cmd_robot_flash)
 
     export = sub.add_parser("export", help="export evolved behaviours").add_subparsers(dest="export_command", required=True)
     p = export.add_parser("nqc", help="a standalone NQC program with an evolved behaviour baked in")
-    p.add_argument("run_id", type=int)
+    run_id_arg(p)
     p.add_argument("--individual", type=int, help="individual id (default: the run's best real individual)")
     p.add_argument("--duration", type=float, help="stop after this many seconds (default: run until stopped)")
     p.add_argument("-o", "--output", help="write here instead of standard output")
@@ -423,8 +560,8 @@ def build_parser() -> argparse.ArgumentParser:
         ("events", "the run's event log: leases, results, failures, expiries, requeues, placements, batches, state changes"),
     ):
         p = export.add_parser(table, help=text)
-        p.add_argument("run_id", type=int)
-        p.add_argument("--format", choices=("csv", "json"), default="csv")
+        run_id_arg(p)
+        p.add_argument("--format", choices=("csv", "json"), default="csv", help="%(choices)s (default %(default)s)")
         if table == "trials":
             p.add_argument("--raw", action="store_true", help="JSON only: with each result's raw measurements")
         p.add_argument("-o", "--output", help="write here instead of to stdout")
@@ -436,18 +573,25 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_parser("rcx", help="RCX emulator on a new pseudo-terminal (its path is the first line printed); see evohil sim rcx --help")
     sim.add_parser("asguard", help="AsGuard CAN board emulator on MuJoCo, an SLCAN device on a pty or socket:// (first line printed); see evohil sim asguard --help")
 
+    p = sub.add_parser("kinds", help="the robot kinds: each one's fitness (direction, unit, range), trial length, kind_options and backends")
+    p.add_argument("name", nargs="?", help="only this kind")
+    p.add_argument("--kind-options", metavar="JSON", help='the kind as these kind_options make it, e.g. \'{"experiment": "vertical"}\'')
+    p.set_defaults(func=cmd_kinds)
+    p = sub.add_parser("backends", help="the robot backends `robot run --backend` takes: kinds each runs, and its -o KEY=VALUE options")
+    p.set_defaults(func=cmd_backends)
+
     p = sub.add_parser("demo", help="server + simulated robots on SQLite, running the seed's GA (10 x 20)")
-    p.add_argument("--generations", type=int, default=20)
-    p.add_argument("--population", type=int, default=10)
-    p.add_argument("--robots", type=int, default=2)
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--generations", type=int, default=20, help="GA generations (default %(default)s)")
+    p.add_argument("--population", type=int, default=10, help="GA population size (default %(default)s)")
+    p.add_argument("--robots", type=int, default=2, help="simulated robots, each a daemon of its own (default %(default)s)")
+    p.add_argument("--seed", type=int, default=1, help="the run's seed (default %(default)s)")
     p.add_argument("--noise", metavar="PRESET", help="noise handling preset (off = the seed's GA bit for bit; default: the kind's choice)")
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON")
     p.add_argument("--database", metavar="PATH", help="SQLite file to keep (default: a temporary one)")
     p.add_argument("--keep", action="store_true", help="keep the temporary folder (its database and the server's and robots' logs) and say how to serve it")
     p.add_argument(
         "--start-pose", choices=("random-walk", "none", "seeded"), default="random-walk",
-        help="between trials each simulated robot stays where it stopped, as a real one does, and drives a random walk (default), "
+        help="%(choices)s. Between trials each simulated robot stays where it stopped, as a real one does, and drives a random walk (default), "
         "or nothing (none); seeded: an ideal operator puts it at a fresh random pose before every trial (how the maze benchmarks measure)",
     )
     p.set_defaults(func=cmd_demo)

@@ -8,9 +8,52 @@ from robot_kinds import get_kind
 
 CHART_WIDTH = 40
 
+# A fitness's unit by kind, for the terminal.  The kinds declare none yet (robot_kinds/base.py has
+# fitness_range and direction only); a kind with a fitness_unit(options) method is asked instead.
+FITNESS_UNITS = {
+    "rcx-wallfollower": "counts",  # the tail wheel's rotation-sensor counts after the trial
+    "biped-walk": "m",  # distance walked
+    "biped-balance": "1/(rad s)",  # 1 / the integrated RMS posture deviation
+    "function-nd": "",  # a test function's value has none
+}
 
-def format_generation_table(generations: list[dict], direction: str = "maximize") -> str:
-    """Max / mean / min per generation with a bar chart, like the seed's Fig. 3.
+
+def fitness_unit(kind_name: str, options: dict | None = None) -> str:
+    """'counts', 'm', 'mm', '' (none): what a run's fitness is measured in."""
+    options = options or {}
+    try:
+        kind = get_kind(kind_name)
+    except KeyError:
+        return ""
+    if callable(getattr(kind, "fitness_unit", None)):
+        return kind.fitness_unit(kind.parse_options(options))
+    if callable(getattr(kind, "fitness_name", None)):  # asguard-gait: "distance_m" or "vertical_deviation_mm", by experiment
+        return kind.fitness_name(kind.parse_options(options)).rpartition("_")[2]
+    return FITNESS_UNITS.get(kind_name, "")
+
+
+def run_unit(run: dict) -> str:
+    return fitness_unit(run["robot_kind"], run.get("kind_options"))
+
+
+def format_fitness(value: float | None, unit: str = "") -> str:
+    """A fitness to about 4 significant digits, with its unit: '579.4 counts', '14.23 m', '-0.001535', '-' for none.
+
+    Whole numbers up to 7 digits stay whole (12345 counts, not 1.234e+04); '-0' is written 0.
+    """
+    if value is None:
+        return "-"
+    if value == 0:
+        text = "0"
+    elif 1e4 <= abs(value) < 1e7:
+        text = f"{value:.0f}"
+    else:
+        text = f"{value:.4g}"
+    return f"{text} {unit}" if unit else text
+
+
+def format_generation_table(generations: list[dict], direction: str = "maximize", unit: str = "") -> str:
+    """Max / mean / min per generation with a bar chart, like the seed's Fig. 3; ``unit`` heads the fitness columns.
 
     Generations are numbered from 1, as RunView.generation_label counts them
     (the API's ``generation`` is an index from 0).
@@ -20,37 +63,40 @@ def format_generation_table(generations: list[dict], direction: str = "maximize"
     the best value per generation on a log scale instead.
     """
     if direction == "minimize":
-        return _minimised_table(generations)
+        return _minimised_table(generations, unit)
     finished = [g for g in generations if g["max"] is not None]
     top = max((g["max"] for g in finished), default=0.0)
     scale = CHART_WIDTH / top if top > 0 else 0.0
-    lines = [f"{'gen':>4} {'max':>8} {'mean':>8} {'min':>8} {'trials':>7}  real fitness ('#' mean, '=' max)"]
+    in_unit = f" ({unit})" if unit else ""
+    lines = [f"{'gen':>4} {'max':>10} {'mean':>10} {'min':>10} {'trials':>7}  real fitness{in_unit} ('#' mean, '=' max)"]
     for g in generations:
         if g["max"] is None:
-            lines.append(f"{g['generation'] + 1:>4} {'-':>8} {'-':>8} {'-':>8} {g['real_trials']:>7}")
+            lines.append(f"{g['generation'] + 1:>4} {'-':>10} {'-':>10} {'-':>10} {g['real_trials']:>7}")
             continue
         mean_len = max(0, round(g["mean"] * scale))
         max_len = max(0, round(g["max"] * scale))
         bar = "#" * mean_len + "=" * max(0, max_len - mean_len)
-        lines.append(f"{g['generation'] + 1:>4} {g['max']:>8.0f} {g['mean']:>8.1f} {g['min']:>8.0f} {g['real_trials']:>7}  {bar}")
+        values = " ".join(f"{format_fitness(g[k]):>10}" for k in ("max", "mean", "min"))
+        lines.append(f"{g['generation'] + 1:>4} {values} {g['real_trials']:>7}  {bar}")
     return "\n".join(lines)
 
 
-def _minimised_table(generations: list[dict]) -> str:
+def _minimised_table(generations: list[dict], unit: str = "") -> str:
     import math
 
     best = [g["min"] for g in generations if g["min"] is not None]
     positive = [v for v in best if v > 0]
     low, high = (math.log10(min(positive)), math.log10(max(positive))) if positive else (0.0, 0.0)
     span = max(high - low, 1e-12)
-    lines = [f"{'gen':>4} {'best (min)':>12} {'mean':>12} {'trials':>7}  best on a log scale, 1e{math.floor(low)} .. 1e{math.ceil(high)} ('#')"]
+    in_unit = f" ({unit})" if unit else ""
+    lines = [f"{'gen':>4} {'best (min)':>12} {'mean':>12} {'trials':>7}  best{in_unit} on a log scale, 1e{math.floor(low)} .. 1e{math.ceil(high)} ('#')"]
     for g in generations:
         if g["min"] is None:
             lines.append(f"{g['generation'] + 1:>4} {'-':>12} {'-':>12} {g['real_trials']:>7}")
             continue
         value = g["min"]
         bar = "#" * (1 + round((math.log10(value) - low) / span * (CHART_WIDTH - 1))) if value > 0 else ""
-        lines.append(f"{g['generation'] + 1:>4} {value:>12.4g} {g['mean']:>12.4g} {g['real_trials']:>7}  {bar}")
+        lines.append(f"{g['generation'] + 1:>4} {format_fitness(value):>12} {format_fitness(g['mean']):>12} {g['real_trials']:>7}  {bar}")
     return "\n".join(lines)
 
 
@@ -61,11 +107,26 @@ BASIS_WORDS = {
 }
 
 
-def format_estimate(best: dict) -> str:
-    """'690 ± 25 over 6 trials (mean 702)': what a genome is believed to be worth, and how sure that is."""
+def format_estimate(best: dict, unit: str = "") -> str:
+    """'estimate 690 ± 25 counts over 6 trials (mean 702, ...)': what a genome is believed to be worth, and how sure that is."""
     spread = f" ± {best['stderr']:.3g}" if best.get("stderr") is not None else ""
     trials = f"{best['trials']} trial{'s' if best['trials'] != 1 else ''}"
-    return f"estimate {best['estimate']:.4g}{spread} over {trials} (mean {best['mean']:.4g}, best single trial {best['fitness']:g})"
+    in_unit = f" {unit}" if unit else ""
+    return (
+        f"estimate {format_fitness(best['estimate'])}{spread}{in_unit} over {trials} "
+        f"(mean {format_fitness(best['mean'])}, best single trial {format_fitness(best['fitness'], unit)})"
+    )
+
+
+def reported_best_value(run: dict) -> str:
+    """The reported best's worth as `run show` and the page name it: its single trial (noise off), else its estimate and trials."""
+    best = run.get("best")
+    if not best:
+        return "-"
+    unit = run_unit(run)
+    if (run.get("best_basis") or "single-trial") == "single-trial":
+        return format_fitness(best["fitness"], unit)
+    return f"{format_fitness(best['estimate'], unit)} ({best['trials']} trial{'s' if best['trials'] != 1 else ''})"
 
 
 def format_best(run: dict) -> str:
@@ -73,15 +134,16 @@ def format_best(run: dict) -> str:
     if not best:
         return "no individual has a measured fitness yet"
     kind = get_kind(run["robot_kind"])
+    unit = run_unit(run)
     genome = best["genome"] if isinstance(best["genome"], str) else json.dumps(best["genome"])
     basis = BASIS_WORDS.get(run.get("best_basis") or "single-trial", run.get("best_basis"))
     lines = [
         f"reported best, by {basis}: individual {best['individual_id']} (generation {best['generation'] + 1}), {run['direction']}d",
-        f"  {format_estimate(best)}",
+        f"  {format_estimate(best, unit)}",
     ]
     single = run.get("best_single_trial")
     if single and single["genome"] != best["genome"]:
-        lines.append(f"  (the luckiest single trial, {single['fitness']:g}, was another genome: {format_estimate(single)})")
+        lines.append(f"  (the luckiest single trial, {format_fitness(single['fitness'], unit)}, was another genome: {format_estimate(single, unit)})")
     if _is_fsm(best["genome"]):  # 20 numbers a state: the structure says more than the JSON
         return "\n".join(lines) + "\n" + format_fsm_structure(best["genome"]) + "\n" + kind.format_table(best["genome"], run.get("kind_options", {}))
     return "\n".join(lines) + f"\ngenome {genome}\n" + kind.format_table(best["genome"], run.get("kind_options", {}))
@@ -154,12 +216,110 @@ def format_robot_time(seconds: float) -> str:
     return f"{seconds / 3600:.1f} h"
 
 
+def progress_label(run: dict) -> str:
+    """'generation 5 of 20', or for a steady-state run (which breeds one or two at a time) 'evaluation 37 of 400'."""
+    from evolution.registry import UnknownOptimizerError, optimizer_class
+
+    try:
+        optimizer = optimizer_class(run["optimizer"])
+    except UnknownOptimizerError:
+        return run["generation_label"]
+    if not optimizer.steady_state:
+        return run["generation_label"]
+    limit = (run.get("config") or {}).get(optimizer.settings_field, {}).get("max_evaluations")
+    return f"evaluation {run['individuals_bred']}" + (f" of {limit}" if limit else "")
+
+
+def format_table(header: tuple[str, ...], rows: list[tuple[str, ...]], right: set[int] = frozenset()) -> str:
+    """Columns as wide as their widest cell, a header row and a rule; columns in ``right`` (numbers) align right."""
+    widths = [max(len(str(cell)) for cell in column) for column in zip(header, *rows)]
+
+    def line(cells) -> str:
+        return "  ".join(str(c).rjust(w) if i in right else str(c).ljust(w) for i, (c, w) in enumerate(zip(cells, widths))).rstrip()
+
+    return "\n".join([line(header), "  ".join("-" * w for w in widths), *(line(r) for r in rows)])
+
+
+def run_progress(run: dict) -> tuple[int, int | None, str]:
+    """(done, out of, what is counted) for a progress bar: real trials of the budget when the run has one, else what its optimizer plans.
+
+    Without a budget a run plans generations of a population (a steady-state
+    one, evaluations), so individuals bred are counted against that; a surrogate
+    run measures only some of them for real, which would leave a bar of real trials short.
+    """
+    if run.get("max_real_trials"):
+        return run.get("budget_used", run["real_trials"]), run["max_real_trials"], "real trials"
+    from evolution.registry import UnknownOptimizerError, optimizer_class
+
+    try:
+        optimizer = optimizer_class(run["optimizer"])
+    except UnknownOptimizerError:
+        return run["real_trials"], None, "real trials"
+    settings = (run.get("config") or {}).get(optimizer.settings_field) or {}
+    if optimizer.steady_state:
+        return run["individuals_bred"], settings.get("max_evaluations"), "evaluations"
+    per_generation = settings.get("population_size") or settings.get("popsize")
+    if per_generation is None and "sigma0" in settings:  # CMA-ES's default lambda, pycma's 4 + 3 ln N
+        import math
+
+        dimension = get_kind(run["robot_kind"]).genome_space(run.get("kind_options") or {}).describe().get("dimension", 1)
+        per_generation = 4 + int(3 * math.log(dimension))
+    limit = run.get("generations")
+    return run["individuals_bred"], (per_generation * limit if per_generation and limit else None), "individuals"
+
+
+FINISHED_STATES = ("completed", "cancelled", "failed")
+
+
+def run_is_over(run: dict) -> bool:
+    """Ended, and no re-measurement the operator asked for is still to come (they are leased after the run ends)."""
+    waiting = run.get("remeasurements") or {}
+    return run["state"] in FINISHED_STATES and not (waiting.get("queued") or waiting.get("leased"))
+
+
+def format_progress(run: dict, trials_per_second: float | None, width: int = 24) -> str:
+    """One line for `run show --watch`: state, bar, done of planned, generation, best so far, time left at the trial rate."""
+    done, total, counted = run_progress(run)
+    if total:
+        filled = round(width * min(1.0, done / total))
+        bar = f"[{'#' * filled}{'.' * (width - filled)}] {done}/{total} {counted}"
+    else:
+        bar = f"{done} {counted}"
+    if run["state"] in FINISHED_STATES:
+        left = run["end_reason"] or run["state"]
+    elif run["state"] == "paused":
+        left = "paused"
+    elif total and trials_per_second:
+        left = f"about {format_robot_time(max(0, total - done) / trials_per_second)} left"
+    else:
+        left = "time left: not known yet"
+    return f"run {run['id']} {run['state']}: {bar}, {progress_label(run)}, best {reported_best_value(run)}; {left}"
+
+
+def format_run_list(runs: list[dict]) -> str:
+    """`evohil run list`: one row a run, with the reported best as `run show` and the page name it."""
+    if not runs:
+        return "no runs yet (evohil run create CONFIG)"
+    rows = [
+        (str(r["id"]), r["state"], r["robot_kind"], r["optimizer"], progress_label(r), str(r["real_trials"]), reported_best_value(r),
+         _basis_short(r), r["name"])
+        for r in runs
+    ]
+    return format_table(("id", "state", "kind", "optimizer", "progress", "trials", "reported best", "by", "name"), rows, right={0, 5, 6})
+
+
+def _basis_short(run: dict) -> str:
+    if not run.get("best"):
+        return ""
+    return {"single-trial": "single trial", "estimate": "estimate", "race": "race"}.get(run.get("best_basis") or "single-trial", run.get("best_basis"))
+
+
 def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None = None) -> str:
     counts = ", ".join(f"{n} {state}" for state, n in run["trials"].items() if n)
     lines = [
         f"run {run['id']} {run['name']!r}: {run['state']}" + (f" ({run['end_reason']})" if run["end_reason"] else ""),
         f"kind {run['robot_kind']}{_options(run)}, optimizer {run['optimizer']} ({run['direction']}), seed {run['seed']}, {run['trial_seconds']:g} s trials",
-        f"at {run['generation_label']}; real trials {run['real_trials']} ({format_robot_time(run['robot_seconds'])} of robot time, measured); "
+        f"at {progress_label(run)}; real trials {run['real_trials']} ({format_robot_time(run['robot_seconds'])} of robot time, measured); "
         f"individuals bred {run['individuals_bred']}",
         f"trials: {counts or 'none'}",
         *([budget] if (budget := format_budget(run)) else []),
@@ -167,7 +327,7 @@ def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None 
         format_surrogate(run["surrogate"]),
         *([format_in_flight(in_flight)] if in_flight is not None else []),
         "",
-        format_generation_table(generations, run["direction"]),
+        format_generation_table(generations, run["direction"], run_unit(run)),
         "",
         format_best(run),
     ]

@@ -28,7 +28,7 @@ MOTORS = {"fl": Fault.MOTOR_FL, "fr": Fault.MOTOR_FR, "hl": Fault.MOTOR_HL, "hr"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="evohil sim asguard", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="evohil sim asguard", description=" ".join(__doc__.replace("``", "").split("\n\n")[0].split()))  # the whole first paragraph, not its first line
     where = parser.add_mutually_exclusive_group()
     where.add_argument("--pty", action="store_true", help="serve on a new pseudo-terminal (the default)")
     where.add_argument("--tcp", type=int, metavar="PORT", help="serve on 127.0.0.1:PORT (0: a free port; the real one is printed)")
@@ -42,10 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--motor-fault-after", type=float, metavar="SECONDS",
                         help="a motor fails this many simulated seconds into the trial of --motor-fault-trial")
     parser.add_argument("--motor-fault-trial", type=int, default=1, metavar="N", help="which trial the motor fault hits (default 1)")
-    parser.add_argument("--motor-fault-wheel", choices=sorted(MOTORS), default="fl")
+    parser.add_argument("--motor-fault-wheel", choices=sorted(MOTORS), default="fl", help="which wheel's motor fails: %(choices)s (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; each trial's is derived from it and the trial id")
     parser.add_argument("--link", metavar="PATH", help="with --pty: also make PATH a symlink to the pty (kept across restarts with the same PATH)")
-    parser.add_argument("-v", "--verbose", action="store_true")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
 

@@ -22,7 +22,7 @@ from .server import RcxEmulator
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="evohil sim rcx", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="evohil sim rcx", description=" ".join(__doc__.replace("``", "").split("\n\n")[0].split()))  # the whole first paragraph, not its first line
     parser.add_argument("--maze-seed", type=int, default=0, help="start pose / motor gains as simulate_trial(genome, SEED)")
     parser.add_argument("--no-echo", action="store_true", help="behave like the USB tower: no echo of sent bytes")
     parser.add_argument("--drop-rate", type=float, default=0.0, help="fraction of IR bytes lost")
@@ -35,11 +35,11 @@ def build_parser() -> argparse.ArgumentParser:
                         help="cap virtual time at this multiple of wall time while a task runs (default: CPU speed)")
     parser.add_argument("--instruction-us", type=int, default=bk.DEFAULT_INSTRUCTION_US,
                         help="virtual time charged per bytecode instruction")
-    parser.add_argument("--battery-mv", type=int, default=bk.DEFAULT_BATTERY_MV)
+    parser.add_argument("--battery-mv", type=int, default=bk.DEFAULT_BATTERY_MV, help="battery voltage the brick reports, in mV (default %(default)s)")
     parser.add_argument("--preload", metavar="FILE.rcx",
                         help="start with this nqc-compiled program in slot 1, as a brick flashed earlier keeps it")
     parser.add_argument("--link", metavar="PATH", help="also make PATH a symlink to the pty (kept across restarts with the same PATH)")
-    parser.add_argument("-v", "--verbose", action="store_true")
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
 
