@@ -182,6 +182,27 @@ def format_remeasurements(counts: dict | None) -> str | None:
     return "re-measurements asked: " + ", ".join(shown) if shown else None
 
 
+def format_remeasured(run: dict) -> list[str]:
+    """What the operator's re-measurements measured, genome by genome, and its estimate before and after; and where the reported best went."""
+    unit = run_unit(run)
+    lines = []
+    for measured in run.get("remeasured") or []:
+        values = ", ".join(format_fitness(v) for v in measured["values"]) + (f" {unit}" if unit else "")
+        before = _estimate_figures(measured["before"]) if measured["before"] else "none (only re-measured)"
+        lines.append(
+            f"re-measured individual {measured['individual_id']}: {values}; its estimate {before} before, {_estimate_figures(measured['after'])} after"
+        )
+        best = run.get("best")
+        if best and best["genome"] != measured["genome"]:
+            lines.append(f"  the reported best is now another genome: individual {best['individual_id']}, {reported_best_value(run)}")
+    return lines
+
+
+def _estimate_figures(figures: dict) -> str:
+    spread = f" ± {figures['stderr']:.3g}" if figures.get("stderr") is not None else ""
+    return f"{format_fitness(figures['estimate'])}{spread} over {figures['trials']} trial{'s' if figures['trials'] != 1 else ''}"
+
+
 def format_surrogate(status: dict) -> str:
     if not status["enabled"]:
         return "surrogate: off (every individual gets a real trial)"
@@ -324,6 +345,7 @@ def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None 
         f"trials: {counts or 'none'}",
         *([budget] if (budget := format_budget(run)) else []),
         *([asked] if (asked := format_remeasurements(run.get("remeasurements"))) else []),
+        *format_remeasured(run),
         format_surrogate(run["surrogate"]),
         *([format_in_flight(in_flight)] if in_flight is not None else []),
         "",

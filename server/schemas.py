@@ -252,6 +252,23 @@ class BestIndividual(BaseModel):
     )
 
 
+class EstimateFigures(BaseModel):
+    trials: int
+    mean: float
+    stderr: float | None = Field(None, description="as BestIndividual.stderr: null over a single trial")
+    estimate: float
+
+
+class RemeasuredGenome(BaseModel):
+    """What the operator's re-measurements of one genome measured (POST .../remeasure), and its estimate before and after them."""
+
+    individual_id: int = Field(description="the first of the optimizer's individuals that carried the genome (else the first re-measurement)")
+    genome: Any
+    values: list[float] = Field(description="the re-measurements' results, in trial order")
+    before: EstimateFigures | None = Field(description="the genome's estimate from the run's other trials; null if only re-measurements measured it")
+    after: EstimateFigures = Field(description="its estimate now, re-measurements pooled in")
+
+
 class RaceStatus(BaseModel):
     phase: Literal["racing", "decided"]
     round: int = Field(description="the successive-halving round now measured (0-based), or the last one when decided")
@@ -302,6 +319,9 @@ class RunView(BaseModel):
         default_factory=TrialCounts,
         description="the re-measurements the operator asked for (POST /api/v1/runs/{run_id}/remeasure), by trial state: on top of the budget, "
         "and leased even after the run ended; trials counts them too",
+    )
+    remeasured: list[RemeasuredGenome] = Field(
+        default_factory=list, description="each genome the operator's re-measurements measured: the values, and its estimate before and after"
     )
     race: RaceStatus | None = Field(None, description="the racing finale, once it has begun")
     trials: TrialCounts

@@ -11,12 +11,12 @@ from server import schemas
 from evolution.fields import restore
 from evolution.registry import optimizer_class
 from evolution.surrogate import kendall_tau
-from server.service.estimates import ReportedBest, reported_bests
+from server.service.estimates import ReportedBest, reported_bests, run_estimates, trial_values
 from server.service.individual_views import genome_measurements
 from server.service.run_rows import RunKind, run_kind
 from server.service.remeasurements import remeasurement_counts
 from server.store.models import Individual, Lease, Run, Trial
-from server.store.states import RaceState, FitnessSource, TrialState
+from server.store.states import RaceState, FitnessSource, IndividualPurpose, TrialState
 
 
 def run_view(session: Session, run: Run) -> schemas.RunView:
@@ -47,6 +47,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         best_estimate=best_view(rk, estimated),
         max_real_trials=run.config.get("max_real_trials"),
         remeasurements=remeasured,
+        remeasured=remeasured_genomes(session, run, rk) if remeasured.done else [],
         race=race_view(rk, run),
         trials=schemas.TrialCounts(**{state.value: n for state, n in counts.items()}),
         real_trials=done_trials,
@@ -75,6 +76,54 @@ def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.
         estimate=e.estimate,
         measured_by=measured_by,
     )
+
+
+def remeasured_genomes(session: Session, run: Run, rk: RunKind) -> list[schemas.RemeasuredGenome]:
+    """The operator's re-measurements, genome by genome: their values, and the estimate without them (before) and with them (after).
+
+    "Before" is estimated from the run's trials less the re-measurements, so
+    it is what the run believed of the genome had they never been measured.
+    """
+    rows = session.execute(
+        select(Trial.id, Individual.genome, Trial.fitness)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run.id, Trial.state == TrialState.DONE, Individual.purpose == IndividualPurpose.VERIFY)
+        .order_by(Trial.id)
+    ).all()
+    remeasured_ids = {trial_id for trial_id, _genome, _fitness in rows}
+    without: dict[str, list[float]] = {}
+    for trial_id, genome, value in trial_values(session, run):
+        if trial_id not in remeasured_ids:
+            without.setdefault(genome, []).append(value)
+    before = run_estimates(session, run, measurements=without) if without else {}
+    after = run_estimates(session, run)
+    values: dict[str, list[float]] = {}
+    for _trial_id, genome, fitness in rows:
+        values.setdefault(genome, []).append(fitness)
+    return [
+        schemas.RemeasuredGenome(
+            individual_id=_named_individual(session, run.id, key),
+            genome=rk.genome_value(key),
+            values=measured,
+            before=_figures(before.get(key)),
+            after=_figures(after[key]),
+        )
+        for key, measured in values.items()
+    ]
+
+
+def _figures(e) -> schemas.EstimateFigures | None:
+    if e is None:
+        return None
+    return schemas.EstimateFigures(trials=e.trials, mean=e.mean, stderr=e.stderr if e.trials >= 2 and math.isfinite(e.stderr) else None, estimate=e.estimate)
+
+
+def _named_individual(session: Session, run_id: int, key: str) -> int:
+    """The first search individual that carried the genome, else the first of any purpose (a re-measured one)."""
+    ids = session.execute(
+        select(Individual.id, Individual.purpose).where(Individual.run_id == run_id, Individual.genome == key).order_by(Individual.id)
+    ).all()
+    return next((i for i, purpose in ids if purpose == IndividualPurpose.SEARCH), ids[0][0])
 
 
 def race_view(rk: RunKind, run: Run) -> schemas.RaceStatus | None:
