@@ -255,7 +255,7 @@ class RobotDaemon:
             if held["leases_given_back"]:
                 log.warning("leases %s of this robot were left active by this daemon's previous run; the server queued their trials again", held["leases_given_back"])
             if held["kind"] not in self.backend.kinds:  # before the robot is touched, not at the first trial
-                raise FatalDaemonError(f"robot {held['robot']} is of kind {held['kind']}, which backend {self.backend.name} cannot run ({', '.join(self.backend.kinds)})")
+                raise FatalDaemonError(f"robot {held['robot']} is of kind {held['kind']}, which backend {self.backend.name} cannot run ({', '.join(self.backend.kinds)}); `evohil kinds {held['kind']}` names the backends that run it")
             return True
         return False
 
@@ -415,7 +415,7 @@ class RobotDaemon:
         )
         if trial.robot_kind not in self.backend.kinds:
             self._report(self._put_failure(trial.lease_id, f"backend {self.backend.name} cannot run kind {trial.robot_kind}"))
-            raise FatalDaemonError(f"backend {self.backend.name} cannot run robot kind {trial.robot_kind}")
+            raise FatalDaemonError(f"backend {self.backend.name} cannot run robot kind {trial.robot_kind} (it runs {', '.join(self.backend.kinds)}); `evohil kinds {trial.robot_kind}` names the backends that run it")
         policy = trial.start_pose.policy
         if policy not in START_POSE_POLICIES or (policy == START_POSE_RANDOM_WALK and not self.backend.can_random_walk):
             why = f"backend {self.backend.name} cannot carry out the start-pose policy {policy}"

@@ -31,7 +31,15 @@ def check_server_url(url: str) -> str:
         raise ValueError(f"the server URL {url!r} is not a URL ({exc}); expected e.g. http://127.0.0.1:8000") from exc
     if parsed.scheme not in ("http", "https") or not parsed.host:
         raise ValueError(f"the server URL {url!r} needs http:// or https:// and a host; did you mean http://{url.split('://')[-1]}?")
-    return url.rstrip("/")
+    root = url.rstrip("/")
+    # The clients add /api/v1 themselves: a URL copied from the API docs ends with it, and would double it.
+    root = root.removesuffix(API_PREFIX)
+    if API_PREFIX + "/" in httpx.URL(root).path:
+        raise ValueError(f"the server URL {url!r} names a page of the API; give the server's own address, e.g. {root.split(API_PREFIX)[0]}")
+    return root
+
+
+API_PREFIX = "/api/v1"
 
 
 def unreachable_message(url: str, exc: httpx.TransportError) -> str:

@@ -245,7 +245,7 @@ class BestIndividual(BaseModel):
     fitness: float = Field(description="its best single real trial")
     trials: int = Field(description="real trials of this genome, pooled over every individual that carried it")
     mean: float = Field(description="the mean of those trials")
-    stderr: float | None = Field(None, description="standard error of that mean (the run's trial noise / sqrt(trials)); null before the run has a noise figure")
+    stderr: float | None = Field(None, description="standard error of that mean (the run's trial noise / sqrt(trials)); null before the run has a noise figure, over a single trial, and when every trial's backend declared it noise-free")
     estimate: float = Field(description="what the run estimates the genome is worth (see the run's noise.estimate)")
     measured_by: list[Measurement] | None = Field(
         None, description="the reported best only: every real trial of the genome in the run, pooled over all its individuals as the estimate is"

@@ -142,3 +142,17 @@ def test_the_server_without_a_token_says_so_first_and_alone(tmp_path):
     assert not (tmp_path / "x.db").exists()
     helped = evohil("server", "--help").stdout
     assert "EVOHIL_OPERATOR_TOKEN" in helped and "address to listen on" in helped and "TCP port" in helped
+
+
+def test_a_server_url_ending_in_the_api_path_is_its_root_and_one_naming_an_api_page_is_refused(live_server):
+    listed = evohil("run", "list", "--server", f"{live_server.url}/api/v1/")
+    assert listed.returncode == 0 and listed.stdout.startswith("no runs yet"), listed.stderr
+    refused = evohil("run", "list", "--server", f"{live_server.url}/api/v1/runs")
+    assert refused.returncode == 1 and f"names a page of the API; give the server's own address, e.g. {live_server.url}" in refused.stderr
+
+
+def test_a_daemon_whose_backend_cannot_run_its_robots_kind_says_where_to_find_one_that_can(live_server, tmp_path):
+    token = OperatorClient(live_server.url, OPERATOR_TOKEN).register_robot("fn-1", "function-nd", "simulated")["token"]
+    ran = evohil("robot", "run", "--server", live_server.url, "--token", token, "--backend", "sim-maze", "--exit-when-idle", "--outbox", str(tmp_path / "o"))
+    assert ran.returncode == 2 and "which backend sim-maze cannot run (rcx-wallfollower); `evohil kinds function-nd` names the backends" in ran.stderr
+    assert "backends: sim-function" in evohil("kinds", "function-nd").stdout
