@@ -7,7 +7,9 @@ repeatable).  The trial takes the run's trial length divided by
 
 Options (``-o key=value``):
 
-* ``noise_sd`` — standard deviation of the additive Gaussian noise (default 0);
+* ``noise_sd`` — standard deviation of the additive Gaussian noise (default 0),
+  declared in every result's ``raw`` (a run with noise handling off does not
+  take a noisy single trial as reaching its target);
 * ``realtime_factor`` — 0 (default) answers at once; 1 takes the full trial length;
 * ``fail_probability`` — this fraction of trials fails half-way (fault injection);
 * ``fault_seed`` — seed of the fault draws.
@@ -60,4 +62,7 @@ class SimFunctionBackend(RobotBackend):
             progress(trial.trial_seconds * step / PROGRESS_STEPS, {})
         value = evaluate(options["function"], point)
         noise = float(np.random.default_rng(trial.trial_seed).normal(0.0, self.noise_sd)) if self.noise_sd else 0.0
-        return TrialOutcome(fitness=value + noise, raw={"backend": self.name, "function": options["function"], "noise_free": value, "noise": noise})
+        # noise_sd declares the noise this trial carries, 0 included: the server shows no interval on declared noise-free
+        # trials, and with noise handling off a noisy single trial does not reach a target (issue 28).
+        raw = {"backend": self.name, "function": options["function"], "noise_free": value, "noise": noise, "noise_sd": self.noise_sd}
+        return TrialOutcome(fitness=value + noise, raw=raw)

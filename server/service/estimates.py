@@ -9,6 +9,7 @@ genome is worth.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 
 from sqlalchemy import func, select
@@ -17,9 +18,11 @@ from sqlalchemy.orm import Session
 from robot_kinds import get_kind
 from evolution.fields import restore
 from evolution.noise import NOISE_PRESETS, GenomeEstimate, NoiseSettings, RobotTrial, calibrate, estimate_genomes, reported_order
-from server.store.models import Individual, Run, Trial
+from server.store.models import Individual, Run, Trial, TrialEvent
 from evolution.direction import Direction
 from server.store.states import RaceState, FitnessSource, IndividualPurpose, TrialState
+
+log = logging.getLogger("evohil.runs")
 
 # Runs written before noise-aware evolution have no "noise" key: they keep the seed's behaviour.
 LEGACY_NOISE = "off"
@@ -112,6 +115,57 @@ class ReportedBest:
     estimate: GenomeEstimate
     best_trial: float  # its best single trial
     individual: Individual  # the individual of its best trial (single-trial report), else the first that measured it
+    noise_free: bool = False  # every trial of it came from a backend that declared it added no noise: no interval to show
+
+
+def declared_noise_sd(raw: dict | None) -> float | None:
+    """The measurement noise a backend says it added to a trial (its raw's ``noise_sd``, issue 28); None when it says nothing.
+
+    A simulator knows the noise it adds and declares it; a real robot's noise is
+    not known per trial, and its raw says nothing.
+    """
+    value = (raw or {}).get("noise_sd")
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) and value >= 0 else None
+
+
+def confirmed_target_value(session: Session, run: Run) -> float | None:
+    """With noise off: the best single trial that reaches the run's target and that its backend declared noise-free.
+
+    A single trial that carries the noise its backend added cannot confirm a
+    target (issue 28: Rosenbrock "reached" 1e-6 at -0.0015, a value the
+    function cannot take), and noise off measures nothing twice; the first such
+    trial is recorded as a ``target-unconfirmed`` event that says what to do.
+    Trials that declare nothing (a real robot's) count, as the seed's did.
+    """
+    target = run.target_fitness
+    reaches = Trial.fitness >= target if run.direction is Direction.MAXIMIZE else Trial.fitness <= target
+    rows = session.execute(
+        select(Trial.id, Trial.fitness, Trial.raw_result)
+        .join(Individual, Individual.id == Trial.individual_id)
+        .where(Trial.run_id == run.id, Trial.state == TrialState.DONE, Individual.purpose != IndividualPurpose.REFERENCE, reaches)
+        .order_by(Trial.id)
+    ).all()
+    confirmed = [fitness for _id, fitness, raw in rows if not declared_noise_sd(raw)]
+    if confirmed:
+        return max(confirmed, key=lambda v: run.direction.sign * v)
+    if rows and not _recorded(session, run, TARGET_UNCONFIRMED):
+        from server.service.run_rows import record_event  # run_rows imports this module
+
+        trial_id, fitness, raw = rows[0]
+        sd = declared_noise_sd(raw)
+        why = (f"trial {trial_id} measured {fitness:g}, past the target {target:g}, but its backend adds noise (sd {sd:g}) and the run's noise "
+               f"handling is off, which never measures a genome twice: not counted as reaching the target. Measure without noise, "
+               f"or give the run noise handling (\"noise\": \"estimate\" or \"smoothed\") and a target the noise allows")
+        log.warning("run %d: %s", run.id, why)
+        record_event(session, run, TARGET_UNCONFIRMED, {"trial_id": trial_id, "fitness": fitness, "noise_sd": sd, "why": why})
+    return None
+
+
+TARGET_UNCONFIRMED = "target-unconfirmed"
+
+
+def _recorded(session: Session, run: Run, event: str) -> bool:
+    return session.scalar(select(TrialEvent.id).where(TrialEvent.run_id == run.id, TrialEvent.event == event).limit(1)) is not None
 
 
 def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest | None, ReportedBest | None, ReportedBest | None]:
@@ -149,7 +203,7 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
         # A genome is named by the first of the optimizer's individuals that measured it, else the first
         # that carried it (a predicted one), and only else by a trial the run service or the operator
         # added, whose generation is the one it was asked in, whatever the genome's age.
-        measured = [individual for individual, _fitness in carriers[key]]
+        measured = [individual for individual, _fitness, _raw in carriers[key]]
         searched = next((i for i in measured if i.purpose == IndividualPurpose.SEARCH), None)
         return searched or _first_search_individual(session, run.id, key) or measured[0]  # the query only in that rare case
 
@@ -159,9 +213,12 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
     def make(key: str) -> ReportedBest:
         best_trial = max(measurements[key], key=lambda v: sign * v)
         individual = luckiest_shown if key == single_key and basis == "single-trial" else shown(key)
-        return ReportedBest(estimates[key], best_trial, individual)
+        return ReportedBest(estimates[key], best_trial, individual, noise_free(key))
 
-    single = ReportedBest(estimates[single_key], max(measurements[single_key], key=lambda v: sign * v), luckiest_shown)
+    def noise_free(key: str) -> bool:
+        return all(declared_noise_sd(raw) == 0 for _individual, _fitness, raw in carriers[key])
+
+    single = ReportedBest(estimates[single_key], max(measurements[single_key], key=lambda v: sign * v), luckiest_shown, noise_free(single_key))
     return basis, make(reported_key), single, make(estimate_key)
 
 
@@ -189,15 +246,15 @@ def _first_search_individual(session: Session, run_id: int, key: str) -> Individ
     ).first()
 
 
-def _measured_by(session: Session, run_id: int, keys: set[str]) -> dict[str, list[tuple[Individual, float]]]:
-    """Genome key -> (individual, fitness) of each of its real trials, in trial order."""
+def _measured_by(session: Session, run_id: int, keys: set[str]) -> dict[str, list[tuple[Individual, float, dict | None]]]:
+    """Genome key -> (individual, fitness, raw result) of each of its real trials, in trial order."""
     rows = session.execute(
-        select(Individual, Trial.fitness)
+        select(Individual, Trial.fitness, Trial.raw_result)
         .join(Trial, Trial.individual_id == Individual.id)
         .where(Individual.run_id == run_id, Individual.genome.in_(keys), Individual.purpose != IndividualPurpose.REFERENCE, Trial.state == TrialState.DONE)
         .order_by(Trial.id)
     ).all()
-    carriers: dict[str, list[tuple[Individual, float]]] = {}
-    for individual, fitness in rows:
-        carriers.setdefault(individual.genome, []).append((individual, fitness))
+    carriers: dict[str, list[tuple[Individual, float, dict | None]]] = {}
+    for individual, fitness, raw in rows:
+        carriers.setdefault(individual.genome, []).append((individual, fitness, raw))
     return carriers

@@ -35,14 +35,14 @@ from evolution.noise import reported_order
 from evolution.optimizer import Evaluation, Optimizer
 from evolution.registry import optimizer_class
 from server.service.optimizer_store import JournaledOptimizer, load_optimizer, save_optimizer, tell_op
-from server.service.estimates import noise_settings, run_estimates, trial_values
+from server.service.estimates import confirmed_target_value, noise_settings, run_estimates, trial_values
 from server.store.models import Individual, Robot, Run, Trial
 from server.store.states import IndividualPurpose, IndividualStatus, RunState, TrialState
 
 from server.service.batches import ask_and_enqueue
 from server.service.calibration import calibrate_robot
 from server.service.racing import race_step, start_race
-from server.service.run_rows import best_real_fitness, committed_trials, enqueue_trial, finish_run, mark_due, next_batch_bound, race_of, record_event, sampling_settings, search_budget, told_fitness
+from server.service.run_rows import committed_trials, enqueue_trial, finish_run, mark_due, next_batch_bound, race_of, record_event, sampling_settings, search_budget, told_fitness
 from server.service.sampling_plan import more_real_trials_wanted, request_more_real_trials, settle_twins
 
 log = logging.getLogger("evohil.runs")
@@ -341,9 +341,9 @@ def _next_batch_over_budget(session: Session, run: Run) -> bool:
 
 
 def _target_value(session: Session, run: Run) -> float | None:
-    """What target_fitness is compared with: the best single trial (noise off), else the best estimate."""
+    """What target_fitness is compared with: the best single trial its backend did not declare noisy (noise off), else the best estimate."""
     if noise_settings(run).report == "single-trial":
-        return best_real_fitness(session, run)
+        return confirmed_target_value(session, run)
     ranked = reported_order(run_estimates(session, run), run.direction)
     return ranked[0].estimate if ranked else None
 

@@ -72,7 +72,8 @@ def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.
         fitness=best.best_trial,
         trials=e.trials,
         mean=e.mean,
-        stderr=e.stderr if math.isfinite(e.stderr) else None,
+        # An interval only where it means something (issue 28): not over one trial, nor on trials declared noise-free.
+        stderr=e.stderr if e.trials >= 2 and not best.noise_free and math.isfinite(e.stderr) else None,
         estimate=e.estimate,
         measured_by=measured_by,
     )
