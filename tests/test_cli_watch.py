@@ -51,3 +51,32 @@ def test_run_show_watch_of_a_finished_run_prints_one_line_and_ends(live_server, 
         f"run {run['id']} completed: [{'#' * 24}] 2/2 individuals, generation 1 of 1, best {op.run(run['id'])['best']['fitness']:.4g} counts; "
         f"{op.run(run['id'])['end_reason']}"
     ], (out, err)
+
+
+def test_on_a_terminal_the_watch_redraws_one_line_in_place(live_server, tmp_path):
+    import pty
+
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    token = op.register_robot("sim-1", "rcx-wallfollower", "simulated")["token"]
+    run = op.create_run({"ga": {"population_size": 2, "generations": 2}, "noise": "off"})
+    controller, terminal = pty.openpty()
+    env = {**os.environ, "EVOHIL_OPERATOR_TOKEN": OPERATOR_TOKEN}
+    watcher = subprocess.Popen([sys.executable, "-m", "evohil", "run", "watch", str(run["id"]), "--interval", "0.1", "--server", live_server.url],
+                               stdout=terminal, stderr=subprocess.PIPE, env=env)
+    os.close(terminal)
+    make_daemon(live_server.url, token, tmp_path / "outbox", realtime_factor=250).run(exit_when_idle=True)
+    assert watcher.wait(timeout=60) == 0, watcher.stderr.read()
+    shown = b""
+    while True:
+        try:
+            chunk = os.read(controller, 65536)
+        except OSError:  # the terminal's other end closed: everything was read
+            break
+        if not chunk:
+            break
+        shown += chunk
+    os.close(controller)
+    text = shown.decode()
+    draws = text.split("\r\x1b[K")
+    assert draws[0] == "" and len(draws) >= 3, text  # each look redraws the same line
+    assert text.count("\n") == 1 and text.endswith("\r\n") and f"run {run['id']} completed: " in draws[-1]
