@@ -153,12 +153,16 @@ def cmd_run_remeasure(args: argparse.Namespace) -> int:
         print(f"run {args.run_id}: {answer['withdrawn']} queued re-measurement(s) withdrawn; {_remeasure_counts(answer['remeasurements'])}")
         return 0
     order = client.remeasure(args.run_id, 5 if args.trials is None else args.trials, args.individual)
-    from evohil.report import format_robot_time
+    from evohil.report import format_robot_time, reported_best_value
 
     print(
         f"run {args.run_id}: {len(order['trial_ids'])} re-measurement(s) of individual {order['individual_id']} queued "
         f"(about {format_robot_time(order['nominal_robot_seconds'])} of robot time); {_remeasure_counts(order['remeasurements'])}"
     )
+    run = client.run(args.run_id)
+    if run["best"] and run["best"]["genome"] == order["genome"]:
+        # What they are measured against: `run show` gives the values and the estimate before and after, once they are in.
+        print(f"the reported best now: {reported_best_value(run)}; `evohil run show {args.run_id}` summarises the re-measurements once measured")
     return 0
 
 
@@ -371,7 +375,7 @@ def cmd_kinds(args: argparse.Namespace) -> int:
         unit = fitness_unit(kind.name, options)
         fitting = [name for name, cls in _backend_classes() if cls is not None and kind.name in cls.kinds]
         print(f"{kind.name}: {kind.description}")
-        print(f"  fitness: {kind.direction(options).value}d, in {unit or 'no unit'}, a real trial within [{format_fitness(low)}, {format_fitness(high)}]")
+        print(f"  fitness: {kind.direction(options).value}d, {f'in {unit}' if unit else 'no unit'}, a real trial within [{format_fitness(low)}, {format_fitness(high)}]")
         print(f"  trials: {kind.trial_seconds_default:g} s by default; start pose {kind.default_start_pose} (also: {', '.join(p for p in kind.start_pose_policies if p != kind.default_start_pose) or 'none'})")
         print(f"  kind_options (defaults): {json.dumps(options) if options else 'none'}")
         print(f"  backends: {', '.join(fitting) or 'none'}")

@@ -13,8 +13,10 @@ from test_robot_daemon import make_daemon
 
 def remeasure_and_measure(url: str, robot_token: str, run_id: int, values: list[float]) -> list[dict]:
     """`run remeasure RUN --trials N`, then the robot measures the trials queued as ``values``; returns their leases."""
+    best = OperatorClient(url, OPERATOR_TOKEN).run(run_id)["best"]
     asked = evohil("run", "remeasure", str(run_id), "--trials", str(len(values)), "--server", url)
     assert asked.returncode == 0, asked.stderr
+    assert f"the reported best now: {format_fitness(best['estimate'])} counts ({best['trials']} trial" in asked.stdout
     leases = []
     with httpx.Client(base_url=url, headers={"Authorization": f"Bearer {robot_token}"}) as robot:
         for value in values:

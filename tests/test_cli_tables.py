@@ -84,7 +84,7 @@ def test_kinds_and_backends_list_what_exists_without_a_server():
     kinds = subprocess.run([sys.executable, "-m", "evohil", "kinds"], capture_output=True, text=True, env=env, timeout=60)
     assert kinds.returncode == 0, kinds.stderr
     assert "rcx-wallfollower: LEGO RCX" in kinds.stdout and "fitness: maximized, in counts" in kinds.stdout
-    assert "fitness: minimized, in no unit" in kinds.stdout and '{"function": "sphere", "dimension": 10}' in kinds.stdout
+    assert "fitness: minimized, no unit" in kinds.stdout and '{"function": "sphere", "dimension": 10}' in kinds.stdout
     assert "backends: rcx, sim-maze" in kinds.stdout
     vertical = evohil("kinds", "asguard-gait", "--kind-options", '{"experiment": "vertical"}')
     assert "fitness: minimized, in mm" in vertical.stdout and vertical.stdout.count(": ") > 1 and "rcx" not in vertical.stdout
