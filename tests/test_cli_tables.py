@@ -140,6 +140,8 @@ def test_the_server_without_a_token_says_so_first_and_alone(tmp_path):
     assert started.returncode == 1 and started.stdout == ""
     assert started.stderr.strip() == "error: set EVOHIL_OPERATOR_TOKEN to the operator's bearer token before starting the server"
     assert not (tmp_path / "x.db").exists()
+    upgraded = evohil("db", "upgrade", "--database-url", f"sqlite:///{tmp_path}/x.db")
+    assert upgraded.returncode == 0 and "setup plugin" not in upgraded.stderr and "Running upgrade" in upgraded.stderr
     helped = evohil("server", "--help").stdout
     assert "EVOHIL_OPERATOR_TOKEN" in helped and "address to listen on" in helped and "TCP port" in helped
 
