@@ -22,7 +22,7 @@ from pathlib import Path
 import httpx
 
 from evohil.operator_client import OperatorClient
-from evohil.report import format_best, format_generation_table
+from evohil.report import format_best, format_generation_table, run_unit
 
 # Start poses used to re-measure controllers honestly (a lucky single trial is not a score).
 REMEASURE_SEEDS = range(10_000, 10_020)
@@ -33,6 +33,49 @@ START_POSE_TEXT = {
     "none": "each robot stays where its last trial left it, wedged or not",
     "seeded": "an ideal operator puts each robot at a fresh random pose before every trial",
 }
+
+def robot_seconds(trials: int, config: dict) -> float:
+    """What ``trials`` cost a real robot: each trial's length, plus the start pose's random walk before it, if any."""
+    start_pose = config.get("start_pose") or {}
+    walk = float(start_pose.get("walk_seconds", 0.0)) if start_pose.get("policy") == "random-walk" else 0.0
+    return trials * (float(config["trial_seconds"]) + walk)
+
+
+def robot_time_formula(config: dict) -> str:
+    start_pose = config.get("start_pose") or {}
+    walk = f" + {float(start_pose['walk_seconds']):g} s random walk" if start_pose.get("policy") == "random-walk" else ""
+    return f"{float(config['trial_seconds']):g} s trial{walk}"
+
+
+def robot_time_text(trials: int, config: dict) -> str:
+    minutes = round(robot_seconds(trials, config) / 60)
+    return f"{minutes // 60} h {minutes % 60:02d} min" if minutes >= 60 else f"{minutes} min"
+
+
+def budget_plan_text(config: dict, generations: int) -> str:
+    """What the budget buys, so that a run ending before its last generation is no surprise."""
+    noise = config.get("noise") or {}
+    budget = config["max_real_trials"]
+    extra = noise.get("remeasure_per_generation", 0)
+    race = round(noise.get("race_fraction", 0.0) * budget)
+    if not race and not extra:
+        return f"the search may use all {budget}: {generations} generations"
+    parts = [f"{extra} re-measurement(s) a generation"] if extra else []
+    if race:
+        parts.append(f"a racing finale of {race} trials over the {noise.get('race_candidates')} best genomes")
+    return (f"the noise handling spends part of the budget on {' and '.join(parts)}: the search gets {budget - race} trials, "
+            f"so it ends before generation {generations} (the budget, not the generation count, is the stop rule)")
+
+
+def verdict_text(best_mean: float, hand_mean: float, initial_mean: float, initial_single: float, poses: int) -> str:
+    """The demo's answer in plain words: is the evolved controller any good, against the two yardsticks the seed paper used."""
+    against_hand = "better than" if best_mean > hand_mean else "worse than" if best_mean < hand_mean else "level with"
+    against_initial = "better than" if best_mean > initial_mean else "worse than" if best_mean < initial_mean else "level with"
+    share = f" ({abs(best_mean - hand_mean) / hand_mean:.0%} {'more' if best_mean > hand_mean else 'less'})" if hand_mean and best_mean != hand_mean else ""
+    return (f"verdict: the evolved controller (the reported best) counts {best_mean:.0f} rotations on average over {poses} fresh start poses, "
+            f"{against_hand} the hand-designed wall-follower's {hand_mean:.0f}{share}, and {against_initial} the random initial population's "
+            f"best, {initial_mean:.0f} (its single lucky trial: {initial_single:.0f}).")
+
 
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -100,7 +143,10 @@ def run_demo(args: argparse.Namespace) -> int:
             config["noise"] = args.noise
         config["start_pose"] = {"policy": "none" if args.start_pose == "seeded" else args.start_pose}
         run = client.create_run(config)
-        print(f"run {run['id']}: population {args.population}, at most {args.generations} generations and {budget} real trials, seed {args.seed}")
+        print(f"run {run['id']}: population {args.population}, seed {args.seed}, a budget of {budget} real trials "
+              f"({args.population} x {args.generations}, the seed's robot time: {robot_time_text(budget, run['config'])} on a real RCX)")
+        print(f"fitness: rotation counts in {run['trial_seconds']:g} s (the RCX's rotation sensor on the wheel: more is better)")
+        print(budget_plan_text(run["config"], args.generations))
         print(f"noise handling: {args.noise or 'the robot kind default'} {json.dumps(run['config']['noise'])}")
         print(f"start pose: {START_POSE_TEXT[args.start_pose]} {json.dumps(run['config']['start_pose'])}\n")
 
@@ -112,7 +158,7 @@ def run_demo(args: argparse.Namespace) -> int:
             complete = [g for g in generations if g["evaluated"] + g["predicted"] == g["individuals"] or run["state"] != "running"]
             for g in complete[shown:]:
                 if g["max"] is not None:
-                    print(f"  generation {g['generation'] + 1:>3}: max {g['max']:>6.0f}  mean {g['mean']:>7.1f}  ({time.monotonic() - started:5.1f} s)", flush=True)
+                    print(f"  generation {g['generation'] + 1:>3}: max {g['max']:>6.0f}  mean {g['mean']:>7.1f} rotation counts  ({time.monotonic() - started:5.1f} s)", flush=True)
             shown = len(complete)
             if run["state"] not in ("running", "paused"):
                 break
@@ -122,25 +168,31 @@ def run_demo(args: argparse.Namespace) -> int:
             time.sleep(0.2)
 
         elapsed = time.monotonic() - started
-        print(f"\nrun {run['id']} {run['state']}: {run['end_reason']} after {elapsed:.1f} s, {run['real_trials']} real trials\n")
-        print(format_generation_table(generations))
+        print(f"\nrun {run['id']} {run['state']} after {elapsed:.1f} s, at generation {len(generations)}, {run['real_trials']} real trials; why: {run['end_reason']}\n")
+        print(format_generation_table(generations, unit=run_unit(run)))
         print()
         print(format_best(run))
 
         best, luckiest = run["best"], run["best_single_trial"]
         initial_best = generations[0]["max"]
+        initial = max((i for i in client.individuals(run["id"], 0) if i["fitness_source"] == "real"), key=lambda i: i["fitness"])
+        initial_mean = mean_rotation_count(initial["genome"], REMEASURE_SEEDS)
         hand_mean = mean_rotation_count(HAND_DESIGNED_GENOME, REMEASURE_SEEDS)
         best_mean = mean_rotation_count(best["genome"], REMEASURE_SEEDS)
         luckiest_mean = mean_rotation_count(luckiest["genome"], REMEASURE_SEEDS)
         print(
             f"\nrotation counts, {len(REMEASURE_SEEDS)} fresh start poses each (what the genome is really worth):\n"
             f"  best of the random initial population  {initial_best:7.0f}   (single trial; seed paper: 288)\n"
+            f"  random initial best, re-measured       {initial_mean:7.1f}   (mean)\n"
             f"  hand-designed wall-follower            {hand_mean:7.1f}   (mean; seed paper: ~470)\n"
             f"  luckiest single trial                  {luckiest['fitness']:7.0f}   (its single trial; the seed reports this one; seed paper: 589)\n"
             f"  luckiest single trial, re-measured     {luckiest_mean:7.1f}   (mean)\n"
             f"  {'reported best (' + run['best_basis'] + ')':<38} {best['estimate']:7.1f}   (the run's estimate, {best['trials']} real trial(s))\n"
             f"  reported best, re-measured             {best_mean:7.1f}   (mean)"
         )
+        print("\n" + verdict_text(best_mean, hand_mean, initial_mean, initial_best, len(REMEASURE_SEEDS)))
+        print(f"robot time: these {run['real_trials']} trials would take {robot_time_text(run['real_trials'], run['config'])} on a real RCX "
+              f"({robot_time_formula(run['config'])} each); the simulator took {elapsed:.0f} s")
         if args.json:
             figures = {
                 "run_id": run["id"],
@@ -158,7 +210,9 @@ def run_demo(args: argparse.Namespace) -> int:
                 "best_single_trial": {"genome": luckiest["genome"], "fitness": luckiest["fitness"], "remeasured_mean": luckiest_mean},
                 "noise": run["config"]["noise"],
                 "start_pose": args.start_pose,
-                "reference": {"hand_designed_mean": hand_mean, "remeasure_poses": len(REMEASURE_SEEDS), "initial_population_best": initial_best},
+                "reference": {"hand_designed_mean": hand_mean, "remeasure_poses": len(REMEASURE_SEEDS), "initial_population_best": initial_best,
+                              "initial_population_best_remeasured_mean": initial_mean},
+                "rcx_robot_seconds": robot_seconds(run["real_trials"], run["config"]),
             }
             Path(args.json).parent.mkdir(parents=True, exist_ok=True)  # `--json out/demo.json` in a fresh clone
             Path(args.json).write_text(json.dumps(figures, indent=2))

@@ -123,3 +123,35 @@ def test_the_can_backend_names_the_interface_and_channel_python_can_opened():
         emulator.close()
         device.close()
     assert (info["can_interface"], info["can_channel"]) == ("slcan", device.channel)  # was 'unknown', slcan's channel_info
+
+
+def test_the_demo_ends_with_a_verdict_in_rotation_counts_the_robot_time_and_one_reason(tmp_path):
+    import re
+    import subprocess
+    import sys
+
+    demo = subprocess.run(
+        [sys.executable, "-m", "evohil", "demo", "--generations", "3", "--population", "4", "--robots", "1"],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
+    )
+    assert demo.returncode == 0, demo.stderr[-2000:]
+    out = demo.stdout
+    assert "a budget of 12 real trials (4 x 3, the seed's robot time: 11 min on a real RCX)" in out  # 12 x (50 s + 5 s walk)
+    assert "fitness: rotation counts in 50 s" in out.splitlines()[3]  # the unit comes first, not in the last block
+    assert "the search gets 8 trials" in out and "the budget, not the generation count, is the stop rule" in out
+    # One reason, in one vocabulary: the search's share of the budget, then the finale that spent the rest.
+    assert re.search(r"why: search budget: \d+ of its 8 real trials used \(the 12-trial budget less the racing finale's share\)", out), out
+    verdict = re.search(r"verdict: the evolved controller \(the reported best\) counts \d+ rotations on average over 20 fresh start poses, "
+                        r"(better than|worse than|level with) the hand-designed wall-follower's 711", out)
+    assert verdict, out[-1500:]
+    assert re.search(r"robot time: these 12 trials would take 11 min on a real RCX \(50 s trial \+ 5 s random walk each\)", out)
+
+
+def test_the_verdict_says_plainly_when_the_evolved_controller_is_worse_than_the_hand_designed_one():
+    from evohil.demo import robot_time_text, verdict_text
+
+    verdict = verdict_text(best_mean=520.0, hand_mean=710.5, initial_mean=245.6, initial_single=795.0, poses=20)
+    assert "counts 520 rotations on average over 20 fresh start poses, worse than the hand-designed wall-follower's 710 (27% less)" in verdict
+    assert "better than the random initial population's best, 246 (its single lucky trial: 795)" in verdict
+    assert robot_time_text(200, {"trial_seconds": 50, "start_pose": {"policy": "random-walk", "walk_seconds": 5.0}}) == "3 h 03 min"
+    assert robot_time_text(200, {"trial_seconds": 50, "start_pose": {"policy": "none"}}) == "2 h 47 min"

@@ -313,8 +313,12 @@ def _decide(session: Session, run: Run, optimizer: Optimizer) -> bool:
     elif _next_batch_over_budget(session, run):
         if optimizer.steady_state and _search_trials_out(session, run):
             return False  # the budget has promised them: end once they are in, not by cancelling them
-        budget = run.config["max_real_trials"]
-        _end_search(session, run, f"real-trial budget: {committed_trials(session, run)} of {budget} used, the next batch would need more")
+        budget, used = run.config["max_real_trials"], committed_trials(session, run)
+        if noise_settings(run).races:  # "130 of 200 used" read as a contradiction beside a finale that went on to 200 (issue 28)
+            why = f"search budget: {used} of its {search_budget(run)} real trials used (the {budget}-trial budget less the racing finale's share), the next batch would need more"
+        else:
+            why = f"real-trial budget: {used} of {budget} used, the next batch would need more"
+        _end_search(session, run, why)
     else:
         return ask_and_enqueue(session, run, optimizer)
     return False
