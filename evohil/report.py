@@ -8,28 +8,13 @@ from robot_kinds import get_kind
 
 CHART_WIDTH = 40
 
-# A fitness's unit by kind, for the terminal.  The kinds declare none yet (robot_kinds/base.py has
-# fitness_range and direction only); a kind with a fitness_unit(options) method is asked instead.
-FITNESS_UNITS = {
-    "rcx-wallfollower": "counts",  # the tail wheel's rotation-sensor counts after the trial
-    "biped-walk": "m",  # distance walked
-    "biped-balance": "1/(rad s)",  # 1 / the integrated RMS posture deviation
-    "function-nd": "",  # a test function's value has none
-}
-
-
 def fitness_unit(kind_name: str, options: dict | None = None) -> str:
-    """'counts', 'm', 'mm', '' (none): what a run's fitness is measured in."""
-    options = options or {}
+    """'counts', 'm', 'mm', '' (none): what a run's fitness is measured in, as its kind declares."""
     try:
         kind = get_kind(kind_name)
     except KeyError:
         return ""
-    if callable(getattr(kind, "fitness_unit", None)):
-        return kind.fitness_unit(kind.parse_options(options))
-    if callable(getattr(kind, "fitness_name", None)):  # asguard-gait: "distance_m" or "vertical_deviation_mm", by experiment
-        return kind.fitness_name(kind.parse_options(options)).rpartition("_")[2]
-    return FITNESS_UNITS.get(kind_name, "")
+    return kind.fitness_unit(kind.parse_options(options or {}))
 
 
 def run_unit(run: dict) -> str:

@@ -241,6 +241,9 @@ class AsguardGait(RobotKind):
             return -DISTANCE_RANGE_M, DISTANCE_RANGE_M  # backwards is possible, if poor
         return 0.0, VERTICAL_RANGE_MM
 
+    def fitness_unit(self, options: Options) -> str:
+        return "m" if options["experiment"] == Experiment.DISTANCE else "mm"
+
     def trial_seconds_range(self, options: Options) -> tuple[float, float]:
         low = MIN_DISTANCE_TRIAL_SECONDS if options["experiment"] == Experiment.DISTANCE else MIN_VERTICAL_TRIAL_SECONDS
         return low, MAX_TRIAL_SECONDS

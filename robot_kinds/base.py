@@ -98,6 +98,10 @@ class RobotKind(ABC):
     @abstractmethod
     def fitness_range(self, options: Options) -> tuple[float, float]: ...
 
+    def fitness_unit(self, options: Options) -> str:
+        """What the fitness is measured in, for people: 'counts', 'm', '' for a pure number (the default)."""
+        return ""
+
     @abstractmethod
     def surrogate_distance(self, options: Options) -> Distance | None: ...
 

@@ -243,6 +243,9 @@ class BipedWalk(BipedKind):
     reference_angles = WALK_REFERENCE_ANGLES
     fitness_name = "distance_m"
 
+    def fitness_unit(self, options: Options) -> str:
+        return "m"  # distance walked
+
     def fitness_range(self, options: Options) -> tuple[float, float]:
         return -20.0, 100.0  # metres: a fall backwards to a sprint no 1.5 m biped makes in a minute
 
@@ -256,6 +259,9 @@ class BipedBalance(BipedKind):
     trial_seconds_default = BALANCE_SECONDS
     reference_angles = BALANCE_REFERENCE_ANGLES
     fitness_name = "inverse_deviation"
+
+    def fitness_unit(self, options: Options) -> str:
+        return "1/(rad s)"  # 1 / the integrated RMS posture deviation
 
     def fitness_range(self, options: Options) -> tuple[float, float]:
         return 0.0, 1.0 / BALANCE_DEVIATION_FLOOR

@@ -339,6 +339,9 @@ class RcxWallFollower(RobotKind):
     def fitness_range(self, options: Options) -> tuple[float, float]:
         return FITNESS_MIN, FITNESS_MAX
 
+    def fitness_unit(self, options: Options) -> str:
+        return "counts"  # the tail wheel's rotation-sensor counts over the trial
+
     def surrogate_distance(self, options: Options) -> Distance:
         return HammingDistance(GENOME_BITS)  # seed eq. 2
 
