@@ -51,12 +51,13 @@ from server.service.local_robot import measure_queued_trials, measure_round_robi
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
 from server.store.migrate import upgrade  # noqa: E402
-from sim_fallback.maze import HAND_DESIGNED_GENOME, simulate_trial  # noqa: E402
+from sim_fallback.maze import HAND_DESIGNED_GENOME, mean_rotation_count, simulate_trial  # noqa: E402
 from sim_fallback.maze.drift import DriftingRobot  # noqa: E402
 
 OFF_REFERENCE_BUDGET = 200  # the seed's 10 x 20
 GA = {"population_size": 10, "generations": 100_000}  # the budget ends every run
 GATE = {"enabled": True, "real_per_generation": 3, "full_real_every": 5, "warmup_samples": 20, "on_duplicate": "reuse"}
+SMOOTHED_RACE = {"estimate": "lwr", "select_on": "pooled", "remeasure_per_generation": 2, "race_fraction": 0.3}  # the preset "smoothed-race"
 VARIANTS: dict[str, dict] = {
     "off": {"noise": "off"},
     "estimate": {"noise": "estimate"},
@@ -68,6 +69,9 @@ VARIANTS: dict[str, dict] = {
     "pooled_lwr": {"noise": {"select_on": "pooled", "estimate": "lwr"}},
     "pooled_race_lwr": {"noise": {"select_on": "pooled", "estimate": "lwr", "race_fraction": 0.3}},
     "smoothed_race_lwr": {"noise": "smoothed-race"},
+    # issue 26: the finale's survivors of a round on common start poses (paired), ranked by estimate or by their finale trials alone
+    "smoothed_race_common": {"noise": {**SMOOTHED_RACE, "race_poses": "common"}},
+    "smoothed_race_common_ranked": {"noise": {**SMOOTHED_RACE, "race_poses": "common", "race_rank": "race-trials"}},
     "gate": {"noise": "estimate", "surrogate": GATE},
 }
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
@@ -103,6 +107,7 @@ def run_once(job: tuple[str, int, int]) -> dict:
             if not curve or shown.best.genome != curve[-1][2]:
                 curve.append([shown.real_trials, score(shown.best.genome), shown.best.genome])
             taus = estimator_taus(s, run) if variant == "off" and budget == OFF_REFERENCE_BUDGET else None
+            oracle = oracle_pick(s, run) if ORACLE else None
         db.dispose()
     if shown.state != "completed":
         raise RuntimeError(f"{variant} seed {seed} budget {budget} ended {shown.state}: {shown.end_reason}")
@@ -119,7 +124,34 @@ def run_once(job: tuple[str, int, int]) -> dict:
         "single_trial_genome_honest": score(shown.best_single_trial.genome),
         "curve": [[t, v] for t, v, _ in curve],
         "estimator_taus": taus,
+        "oracle": oracle,
     }
+
+
+ORACLE = False  # --oracle: each run's best measured genome by its true worth (costs 40 simulated trials a genome)
+ORACLE_PICK_SEED_BASE = 8_000_000  # the oracle picks on these poses, and is scored on SCORE_POSES like every run
+
+
+def oracle_pick(session, run) -> float:
+    """The honest score of the best genome the run measured, picked by its mean over 20 other fresh poses.
+
+    What a perfect judge would have reported from the same search: the gap
+    between it and the run's reported genome is the picking's, the rest is the
+    search's.  Picked on poses apart from the scoring ones, so that the max over
+    many genomes does not flatter it.
+    """
+    from sqlalchemy import select
+
+    from server.store.models import Individual, Trial
+    from server.store.states import IndividualPurpose, TrialState
+
+    genomes = set(session.scalars(
+        select(Individual.genome).join(Trial, Trial.individual_id == Individual.id)
+        .where(Individual.run_id == run.id, Trial.state == TrialState.DONE, Individual.purpose != IndividualPurpose.REFERENCE)
+    ))
+    picking = range(ORACLE_PICK_SEED_BASE, ORACLE_PICK_SEED_BASE + SCORE_POSES)
+    best = max(genomes, key=lambda g: mean_rotation_count(g, picking))
+    return score(best)
 
 
 DRIFT_ROBOTS = ({"wheel_speed": 1.1, "battery_sag": 0.3, "battery_trials": 60}, {"wheel_speed": 0.8, "battery_sag": 0.3, "battery_trials": 60})
@@ -271,6 +303,8 @@ def summarise(results: list[dict], budgets: list[int]) -> dict:
                 "reported_trials_median": statistics.median(r["reported_trials"] for r in runs),
                 "real_trials_median": statistics.median(r["real_trials"] for r in runs),
             }
+            if all(r.get("oracle") is not None for r in runs):  # --oracle: what a perfect judge would have picked
+                per_budget[str(budget)]["oracle"] = quartiles([r["oracle"] for r in runs])
         variants[variant] = per_budget
         ratio[variant] = None if math.isinf(best_hold) else round(best_hold / OFF_REFERENCE_BUDGET, 3)
     return {"off_200_median": threshold, "variants": variants, "ratio_to_off_median": ratio}
@@ -342,6 +376,7 @@ def main() -> None:
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--plot", help="PNG of the honest score against the budget")
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--oracle", action="store_true", help="also each run's best measured genome by its true worth (issue 26's oracle row)")
     parser.add_argument("--drift-seeds", type=int, default=0, help="also run the drift experiment on this many seeds")
     parser.add_argument("--drift-variant", default="race", choices=list(VARIANTS))
     parser.add_argument("--drift-budget", type=int, default=200)
@@ -363,6 +398,8 @@ def main() -> None:
     if args.drift_only:
         jobs = []
     DRIFT_CALIBRATION["calibrate_every"] = args.drift_every  # read by drift_once in the forked workers
+    global ORACLE
+    ORACLE = args.oracle  # read by run_once in the forked workers
     if args.drift_robots:
         global DRIFT_ROBOTS
         DRIFT_ROBOTS = tuple(args.drift_robots)

@@ -66,6 +66,11 @@ class NoiseSettings:
     """share of max_real_trials kept for a successive-halving finale over the best candidates (0 = none, below 1)"""
     race_candidates: Annotated[Count, Interval(ge=2, le=64)] = 8
     """genomes entering the finale, best estimates first"""
+    race_poses: Literal["own", "common"] = "own"
+    """the finale's start poses: each trial its own ('own'), or the same ones for every survivor of a round ('common': paired
+    comparisons; they pair only where the start pose follows the trial seed, as on the simulators' seeded placement)"""
+    race_rank: Literal["estimate", "race-trials"] = "estimate"
+    """how the finale ranks its survivors: by the run's estimate, or by the mean of their own finale trials alone"""
     reference_genome: Any = None
     """a known genome (e.g. the hand-designed controller) measured on each robot every calibrate_every of its trials, in the kind's JSON form"""
     calibrate_every: Annotated[Count, Interval(ge=0, le=10_000)] = 0
@@ -85,6 +90,10 @@ class NoiseSettings:
             raise ValueError("calibration needs both reference_genome and calibrate_every > 0")
         if self.calibration not in ("ratio", "offset"):
             raise ValueError("calibration must be 'ratio' or 'offset'")
+        if self.race_poses not in ("own", "common"):
+            raise ValueError("race_poses must be 'own' or 'common'")
+        if self.race_rank not in ("estimate", "race-trials"):
+            raise ValueError("race_rank must be 'estimate' or 'race-trials'")
 
     @property
     def calibrates(self) -> bool:

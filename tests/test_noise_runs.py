@@ -236,3 +236,53 @@ def test_a_reference_trial_never_reaches_the_target(api):
     shown = api.run(run["id"])
     assert api.sql("select count(*) from individuals where run_id = ? and purpose = 'reference'", run["id"])[0][0] > 0
     assert shown["state"] == "completed" and "target" not in shown["end_reason"] and shown["best"]["fitness"] < 900
+
+
+def race_seeds(api, run_id: int) -> dict[str, dict[str, list[int]]]:
+    """Per finale round, each survivor's trial seeds (its start poses)."""
+    rows = api.sql(
+        "select i.operator, i.genome, t.trial_seed from individuals i join trials t on t.individual_id = i.id "
+        "where i.run_id = ? and i.purpose = 'race' order by t.id", run_id,
+    )
+    rounds: dict[str, dict[str, list[int]]] = defaultdict(lambda: defaultdict(list))
+    for operator, genome, seed in rows:
+        rounds[operator][genome].append(seed)
+    return rounds
+
+
+def test_common_race_poses_give_every_survivor_of_a_round_the_same_start_poses(api):
+    """Issue 26: paired comparisons in the finale; each trial its own pose stays the default."""
+    token = api.register_robot("r1")
+    common = api.create_run(
+        ga={"population_size": 6, "generations": 100}, seed=5, max_real_trials=40,
+        noise={"race_fraction": 0.3, "race_candidates": 4, "race_poses": "common", "race_rank": "race-trials"},
+    )
+    drain_noisy(api, token)
+    shown = api.run(common["id"])
+    assert shown["race"]["phase"] == "decided" and shown["state"] == "completed"
+    rounds = race_seeds(api, common["id"])
+    assert sorted(rounds) == ["race-round-0", "race-round-1"]
+    for survivors in rounds.values():
+        poses = list(survivors.values())
+        assert len(poses) >= 2 and all(p == poses[0] for p in poses), "every survivor of a round starts from the same poses"
+        assert len(set(poses[0])) == len(poses[0]), "and each of its trials from a pose of its own"
+    assert set(rounds["race-round-0"][shown["best"]["genome"]]).isdisjoint(rounds["race-round-1"][shown["best"]["genome"]]), "new poses each round"
+    # Ranked by the finale's own trials: the winner has the best mean over the last round's common poses.
+    last = rounds["race-round-1"]
+    means = {genome: sum(f for f in trials_by_genome(api, common["id"])[genome][-len(seeds):]) / len(seeds) for genome, seeds in last.items()}
+    race_means = dict(api.sql(
+        "select i.genome, avg(t.fitness) from individuals i join trials t on t.individual_id = i.id "
+        "where i.run_id = ? and i.purpose = 'race' and t.state = 'done' group by i.genome", common["id"],
+    ))
+    assert shown["best"]["genome"] == max(last, key=lambda g: race_means[g]), (means, race_means)
+
+    own = api.create_run(ga={"population_size": 6, "generations": 100}, seed=5, max_real_trials=40, noise={"race_fraction": 0.3, "race_candidates": 4})
+    drain_noisy(api, token)
+    first_round = list(race_seeds(api, own["id"])["race-round-0"].values())
+    assert len({seed for seeds in first_round for seed in seeds}) == sum(len(seeds) for seeds in first_round), "by default each trial has a pose of its own"
+
+
+def test_race_poses_and_rank_take_only_their_values(api):
+    for noise in ({"race_fraction": 0.3, "race_poses": "paired"}, {"race_fraction": 0.3, "race_rank": "mean"}):
+        response = api.client.post("/api/v1/runs", json={"max_real_trials": 40, "noise": noise}, headers=api.operator)
+        assert response.status_code == 422, response.text

@@ -12,10 +12,10 @@ from sqlalchemy.orm import Session
 from evolution.direction import Direction
 from evolution.noise import GenomeEstimate, halving_schedule, reported_order
 from server.service.estimates import noise_settings, run_estimates
-from server.store.models import Run, Trial
-from server.store.states import IndividualPurpose, RacePhase, RaceState, RunState
+from server.store.models import Individual, Run, Trial
+from server.store.states import IndividualPurpose, RacePhase, RaceState, RunState, TrialState
 
-from server.service.run_rows import add_extra_trials, cancel_queued_trials, committed_trials, finish_run, give_up_queued_remeasurements, next_batch_bound, race_of, record_event, save_race, search_budget
+from server.service.run_rows import trial_seed, add_extra_trials, cancel_queued_trials, committed_trials, finish_run, give_up_queued_remeasurements, next_batch_bound, race_of, record_event, save_race, search_budget
 
 
 def start_race(session: Session, run: Run, why: str) -> None:
@@ -42,17 +42,29 @@ def start_race(session: Session, run: Run, why: str) -> None:
     _enqueue_race_round(session, run, race)
 
 
+# The "generation" of the finale's common start poses in trial_seed: far above any run's own.
+COMMON_POSE_GENERATION = 1_000_000_000
+
+
 def _enqueue_race_round(session: Session, run: Run, race: RaceState) -> None:
     survivors, each = race.schedule[race.round]
     keys = [key for key in race.survivors[:survivors] for _ in range(each)]
-    add_extra_trials(session, run, keys, IndividualPurpose.RACE, None, f"race-round-{race.round}")
+    seeds = None
+    if noise_settings(run).race_poses == "common":
+        # Every survivor of the round starts from the same poses: their comparison is paired, and the
+        # pose's share of the noise (a wedge from a bad start) falls on all of them alike.
+        seeds = [trial_seed(run.seed, COMMON_POSE_GENERATION, race.round, j) for _key in race.survivors[:survivors] for j in range(each)]
+    add_extra_trials(session, run, keys, IndividualPurpose.RACE, None, f"race-round-{race.round}", trial_seeds=seeds)
 
 
 def race_step(session: Session, run: Run) -> None:
     """A round of the finale is in: keep the better half by estimate, and measure them, or name the winner."""
     race = race_of(run)
     estimates = run_estimates(session, run)
-    ranked = _rank_keys(race.survivors, estimates, run.direction)
+    if noise_settings(run).race_rank == "race-trials":
+        ranked = _rank_by_race_trials(session, run, race.survivors, estimates)
+    else:
+        ranked = _rank_keys(race.survivors, estimates, run.direction)
     race.round += 1
     if race.round < len(race.schedule):
         race.survivors = ranked[: race.schedule[race.round][0]]
@@ -73,6 +85,23 @@ def race_step(session: Session, run: Run) -> None:
         RunState.COMPLETED,
         f"{race.started_after}; racing finale decided: estimate {winner.estimate:.6g} (mean {winner.mean:.6g} over {winner.trials} real trials)",
     )
+
+
+def _rank_by_race_trials(session: Session, run: Run, keys: list[str], estimates: dict[str, GenomeEstimate]) -> list[str]:
+    """By the mean of each survivor's own finale trials; with common poses, over the same poses for all of them.
+
+    A survivor none of whose finale trials came back ranks by its estimate, after those that have some.
+    """
+    rows = session.execute(
+        select(Individual.genome, func.avg(Trial.fitness))
+        .join(Trial, Trial.individual_id == Individual.id)
+        .where(Individual.run_id == run.id, Individual.purpose == IndividualPurpose.RACE, Trial.state == TrialState.DONE, Individual.genome.in_(keys))
+        .group_by(Individual.genome)
+    ).all()
+    race_mean = {genome: float(mean) for genome, mean in rows}
+    sign = 1.0 if run.direction is Direction.MAXIMIZE else -1.0
+    measured = sorted((k for k in keys if k in race_mean), key=lambda k: -sign * race_mean[k])
+    return measured + [k for k in _rank_keys(keys, estimates, run.direction) if k not in race_mean]
 
 
 def _rank_keys(keys: list[str], estimates: dict[str, GenomeEstimate], direction: Direction) -> list[str]:

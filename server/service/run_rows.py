@@ -114,13 +114,15 @@ def committed_trials(session: Session, run: Run) -> int:
 
 
 def add_extra_trials(
-    session: Session, run: Run, keys: list[str], purpose: IndividualPurpose, batch: int | None, operator: str, pinned_robot_id: int | None = None
+    session: Session, run: Run, keys: list[str], purpose: IndividualPurpose, batch: int | None, operator: str, pinned_robot_id: int | None = None,
+    trial_seeds: list[int] | None = None,
 ) -> list[Individual]:
     """Trials of known genomes that the run service adds (not the optimizer's): one individual and one trial each.
 
     Their numbers are negative, so they never meet the optimizer's; their
     index places them after the generation's own individuals, which also
-    gives their trials start poses of their own (trial_seed).
+    gives their trials start poses of their own (trial_seed), unless
+    ``trial_seeds`` (one per key) says which.
     """
     lowest = session.scalar(select(func.min(Individual.number)).where(Individual.run_id == run.id)) or 0
     number = min(lowest, 0) - 1
@@ -142,8 +144,8 @@ def add_extra_trials(
         added.append(individual)
         number -= 1
     session.flush()
-    for individual in added:
-        enqueue_trial(session, run, individual, copy=0, pinned_robot_id=pinned_robot_id)
+    for n, individual in enumerate(added):
+        enqueue_trial(session, run, individual, copy=0, pinned_robot_id=pinned_robot_id, seed=None if trial_seeds is None else trial_seeds[n])
     return added
 
 
@@ -174,10 +176,14 @@ def save_race(run: Run, race: RaceState) -> None:
 
 
 def enqueue_trial(
-    session: Session, run: Run, individual: Individual, copy: int, replaces: Trial | None = None, pinned_robot_id: int | None = None
+    session: Session, run: Run, individual: Individual, copy: int, replaces: Trial | None = None, pinned_robot_id: int | None = None,
+    seed: int | None = None,
 ) -> Trial:
     pinned = replaces.pinned_robot_id if replaces is not None else pinned_robot_id
-    trial = Trial(**_trial_row(run, individual, copy, pinned_robot_id=pinned), replaces_trial_id=replaces.id if replaces else None)
+    row = _trial_row(run, individual, copy, pinned_robot_id=pinned)
+    if seed is not None:
+        row["trial_seed"] = seed
+    trial = Trial(**row, replaces_trial_id=replaces.id if replaces else None)
     session.add(trial)
     session.flush()
     return trial
