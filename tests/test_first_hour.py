@@ -7,6 +7,7 @@ import threading
 import time
 
 from conftest import LiveServer
+from robot_clients.backend import TrialSpec
 from robot_clients.daemon import RobotDaemon, TrialProgressDisplay
 from robot_clients.backends import create_backend
 from robot_clients.outbox import Outbox
@@ -155,3 +156,31 @@ def test_the_verdict_says_plainly_when_the_evolved_controller_is_worse_than_the_
     assert "better than the random initial population's best, 246 (its single lucky trial: 795)" in verdict
     assert robot_time_text(200, {"trial_seconds": 50, "start_pose": {"policy": "random-walk", "walk_seconds": 5.0}}) == "3 h 03 min"
     assert robot_time_text(200, {"trial_seconds": 50, "start_pose": {"policy": "none"}}) == "2 h 47 min"
+
+
+def test_the_readmes_rosenbrock_example_reaches_its_target_for_real(api):
+    """The README's config and daemon line, as written: the sim-function backend with its options from the README's command.
+
+    Slow (about 2 minutes: 3312 trials through the API), and worth it: this example once "reached" its target on noise.
+    """
+    import json
+    import re
+    from pathlib import Path
+
+    readme = Path(__file__).resolve().parent.parent.joinpath("README.md").read_text()
+    section = readme[readme.index("A CMA-ES run on the `function-nd` kind"):]
+    config = json.loads(re.search(r"```json\n(.*?)```", section, re.S).group(1))
+    command = re.search(r"evohil robot run --token evr_\.\.\. --backend sim-function(.*)", section).group(1)
+    options = dict(option.split("=") for option in re.findall(r"-o (\S+)", command))
+    backend = create_backend("sim-function", {key: float(value) for key, value in options.items()})
+    token = api.register_robot("fn-1", "function-nd")
+    run = api.create_run(**config)
+    while (response := api.lease(token)).status_code == 200:
+        lease = response.json()
+        spec = TrialSpec(trial_id=lease["trial_id"], lease_id=lease["lease_id"], robot_kind=lease["robot_kind"], genome=lease["genome"],
+                         trial_seconds=lease["trial_seconds"], trial_seed=lease["trial_seed"], kind_options=lease["kind_options"])
+        outcome = backend.run_trial(spec, lambda *_: None, threading.Event())
+        api.result(token, lease["lease_id"], outcome.fitness, outcome.raw)
+    shown = api.run(run["id"])
+    assert shown["end_reason"].startswith("target fitness 1e-06 reached"), shown["end_reason"]
+    assert 0 <= shown["best"]["fitness"] <= 1e-6 and shown["best"]["stderr"] is None
