@@ -114,7 +114,8 @@ class RunConfigBase(_Strict):
     trial_seconds: Number | None = Field(None, ge=0.1, le=24 * 3600, description="default: the kind's trial length; each kind has its own range (GET /api/v1/kinds)")
     seed: Count = Field(0, ge=0, le=2**31 - 1)
     target_fitness: Number | None = Field(
-        None, allow_inf_nan=False, description="stop once a real trial reaches this (at or above when maximising, at or below when minimising)"
+        None, allow_inf_nan=False, description="stop once a real trial reaches this (at or above when maximising, at or below when minimising); "
+        "with noise off, a trial whose backend declared noise (raw noise_sd > 0) does not count, with noise handling the best estimate must reach it"
     )
     max_trial_attempts: Count | None = Field(None, ge=1, le=100, description="default: the server setting")
     on_trial_failed: Literal["requeue", "give_up"] = Field(
