@@ -75,7 +75,7 @@ class Health(BaseModel):
 
 
 RobotName = Annotated[str, Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9._-]+$")]
-RobotClassName = Literal["hardware", "simulated"]
+RobotClassName = Literal["hardware", "emulated", "simulated"]
 
 
 class RobotRestriction(_Strict):
@@ -455,7 +455,9 @@ class RobotCreate(_Strict):
     name: RobotName
     kind: KnownKind
     robot_class: RobotClassName = Field(
-        "hardware", description="hardware: the robot itself measures; simulated: a simulator stands in for it. A daemon whose backend is of the other class is refused."
+        "hardware",
+        description="hardware: the robot itself measures; emulated: a hardware backend talks to evohil's emulator (evohil sim rcx / sim asguard), "
+        "which says so on the wire; simulated: a simulator stands in for it. A daemon whose backend or robot is of another class is refused.",
     )
 
 
@@ -514,6 +516,11 @@ class RobotPlaced(BaseModel):
 SESSION_ID_PATTERN = r"^[A-Za-z0-9_-]{8,64}$"
 
 
+# How a daemon's declared firmware says that an emulator answered; the daemon's copy is
+# protocols/emulators.py (the server imports no wire protocol; tests/test_emulated_robots.py holds them equal).
+EMULATOR_FIRMWARE_PREFIX = "emulator: "
+
+
 class LeaseRequest(_Strict):
     """What the daemon asking runs its trials with (robot_clients sends it); every field optional for older daemons."""
 
@@ -521,13 +528,23 @@ class LeaseRequest(_Strict):
     simulated: Annotated[bool, Strict()] | None = Field(None, description="whether the backend is a simulator; refused (403) when the robot's class says otherwise")
     backend_version: Text | None = Field(None, max_length=64, description="the daemon's version (evohil's)")
     host: Text | None = Field(None, max_length=255, description="the lab PC the daemon runs on")
-    firmware: Text | None = Field(None, max_length=128, description="what runs on the robot, e.g. the RCX's NQC bridge and its source's digest")
+    firmware: Text | None = Field(
+        None,
+        max_length=128,
+        description="what runs on the robot, e.g. the RCX's NQC bridge and its source's digest; "
+        f"it starts with {EMULATOR_FIRMWARE_PREFIX!r} when one of evohil's emulators answered (the robot must be registered as emulated)",
+    )
     session: str | None = Field(
         None,
         pattern=SESSION_ID_PATTERN,
         description="the daemon's session id: a robot serves one session at a time, and another daemon's session gets 409 until this one ends "
         "(DELETE /api/v1/sessions/{session}) or goes a lease period without a request or a lease in flight",
     )
+
+    @property
+    def emulated(self) -> bool:
+        """The daemon's robot is one of evohil's emulators, as its firmware answer said."""
+        return self.firmware is not None and self.firmware.startswith(EMULATOR_FIRMWARE_PREFIX)
 
 
 class SessionClaim(LeaseRequest):

@@ -60,7 +60,7 @@ def trials_of(db_path, run_id: int) -> list[tuple]:
 
 def test_a_cmaes_run_completes_through_the_daemon_over_can(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("rover-1", KIND_NAME)["token"]
+    token = op.register_robot("rover-1", KIND_NAME, "emulated")["token"]
     run = op.create_run(RUN)
     channel = f"daemon-{next(_channels)}"
     with board(channel):
@@ -74,7 +74,7 @@ def test_a_cmaes_run_completes_through_the_daemon_over_can(live_server, tmp_path
 
 def test_a_board_killed_mid_trial_fails_that_trial_cleanly_and_the_daemon_waits_for_the_board(live_server, tmp_path):
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("rover-1", KIND_NAME)["token"]
+    token = op.register_robot("rover-1", KIND_NAME, "emulated")["token"]
     run = op.create_run(RUN)
     channel = f"daemon-{next(_channels)}"
     first = board(channel, realtime_factor=2.0)  # 1 s trials take 0.5 s: the kill lands inside the first
@@ -107,7 +107,7 @@ def test_a_board_killed_mid_trial_fails_that_trial_cleanly_and_the_daemon_waits_
 def test_a_board_gone_before_the_trial_is_sent_costs_no_attempt_and_the_daemon_waits_for_it(live_server, tmp_path):
     """Issue 29: a trial the board never started is given back, not counted against its attempts."""
     op = OperatorClient(live_server.url, OPERATOR_TOKEN)
-    token = op.register_robot("rover-1", KIND_NAME)["token"]
+    token = op.register_robot("rover-1", KIND_NAME, "emulated")["token"]
     channel = f"daemon-{next(_channels)}"
     first = board(channel)
     daemon = daemon_for(live_server.url, token, channel, tmp_path / "outbox")

@@ -53,7 +53,7 @@ def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_
     daemon = None
     try:
         client = OperatorClient(server.url, OPERATOR_TOKEN)
-        token = client.register_robot("rover-1", KIND_NAME)["token"]
+        token = client.register_robot("rover-1", KIND_NAME, "emulated")["token"]
         run = client.create_run(RUN)
         client.close()
         daemon = start_daemon(server, token, tmp_path / "outbox", tmp_path / "robot.log", realtime_factor=None, backend="asguard-can",

@@ -85,7 +85,7 @@ def soak(server: ServerProcess, tmp_path: Path, emulator: LinkedEmulator, kind: 
     emulator.start()
     daemon = None
     try:
-        token = client.register_robot("robot-1", kind)["token"]
+        token = client.register_robot("robot-1", kind, "emulated")["token"]
         log_path = tmp_path / "robot.log"
         daemon = start_daemon(server, token, tmp_path / "outbox", log_path, realtime_factor=None, backend=backend, options=options)
         wait_for(lambda: "backend connected" in log_path.read_text(), 30, "the daemon to connect", (daemon,))

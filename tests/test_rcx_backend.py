@@ -179,7 +179,7 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
     daemon = None
     try:
         client = OperatorClient(server.url, OPERATOR_TOKEN)
-        token = client.register_robot("rcx-1", "rcx-wallfollower")["token"]
+        token = client.register_robot("rcx-1", "rcx-wallfollower", "emulated")["token"]
         run = client.create_run({"name": "rcx e2e", "seed": 2, "trial_seconds": 10, "ga": {"population_size": 4, "generations": 2}, "noise": "off"})
         daemon = subprocess.Popen(
             [sys.executable, "-m", "evohil", "robot", "run", "--server", server.url, "--token", token, "--backend", "rcx",
@@ -203,7 +203,8 @@ def test_server_and_daemon_complete_a_run_on_a_faulty_emulated_brick(tmp_path, e
     # Issue 14: every measured attempt says it was the rcx backend, which bridge, and the brick's battery around it.
     assert len(provenance) == 8
     for backend, firmware, battery_start, battery_end in provenance:
-        assert backend == "rcx" and firmware.startswith("NQC bridge v") and "bridge.nqc sha256:" in firmware
+        # Issue 28: the emulator said so in its Get Versions answer, and the daemon declared it.
+        assert backend == "rcx" and firmware.startswith("emulator: evohil sim rcx (firmware 0003.e009), NQC bridge v") and "bridge.nqc sha256:" in firmware
         assert 5.0 < battery_end <= battery_start < 10.0
     assert any("reset" in f for f in failures), f"the injected reset failed a trial cleanly: {failures}"
     results = [json.loads(raw) for raw in raws]
@@ -309,7 +310,7 @@ def test_a_daemon_whose_emulator_is_killed_mid_trial_reports_the_loss_reconnects
     options = ("--maze-seed", "4", "--speed", "4", "--preload", str(bridge_rcx), "--link", tower)
     emulator = emulator_factory(*options)
     op = OperatorClient(live_server.url, LIVE_OPERATOR_TOKEN)
-    token = op.register_robot("rcx-1", "rcx-wallfollower")["token"]
+    token = op.register_robot("rcx-1", "rcx-wallfollower", "emulated")["token"]
     run = op.create_run({"name": "tower pulled", "seed": 2, "trial_seconds": 10, "ga": {"population_size": 2, "generations": 2}, "noise": "off"})
     robot_daemon = None
 

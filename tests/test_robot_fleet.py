@@ -15,6 +15,9 @@ pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
 SIMULATOR = {"backend": "sim-maze", "simulated": True}
 HARDWARE = {"backend": "rcx", "simulated": False}
+# Issue 28: what the rcx backend declares once connected, to the RCX emulator and to a brick.
+EMULATOR = {**HARDWARE, "firmware": "emulator: evohil sim rcx (firmware 0003.e009), NQC bridge v3, bridge.nqc sha256:0123456789abcdef"}
+BRICK = {**HARDWARE, "firmware": "RCX firmware 0003.0009, NQC bridge v3, bridge.nqc sha256:0123456789abcdef"}
 
 
 def register(api, name: str, robot_class: str = "hardware", kind: str = KIND) -> str:
@@ -47,6 +50,50 @@ def test_a_hardware_daemon_holding_a_simulated_robots_token_is_refused(api):
     refused = lease(api, simulated, HARDWARE)
     assert refused.status_code == 403 and "registered as simulated, and rcx drives real hardware" in refused.json()["detail"]
     assert lease(api, simulated, SIMULATOR).status_code == 200
+
+
+def test_a_daemon_talking_to_the_emulator_is_refused_for_a_hardware_robot_and_told_to_register_an_emulated_one(api):
+    hardware = register(api, "rcx-1")
+    api.create_run()
+    before = api.snapshot()
+    refused = lease(api, hardware, EMULATOR)
+    assert refused.status_code == 403, refused.text
+    assert "registered as hardware, and rcx is talking to evohil's emulator" in refused.json()["detail"]
+    assert "--class emulated" in refused.json()["detail"]
+    assert api.snapshot() == before  # nothing leased, nothing stored as a hardware trial
+    assert lease(api, hardware, BRICK).status_code == 200  # a real brick is welcome
+
+
+def test_an_emulated_robot_takes_the_emulators_daemon_only(api):
+    emulated = register(api, "rcx-emu", "emulated")
+    api.create_run()
+    assert lease(api, emulated, BRICK).status_code == 403 and "registered as emulated, and rcx is talking to a real robot" in lease(api, emulated, BRICK).text
+    refused = lease(api, emulated, SIMULATOR)
+    assert refused.status_code == 403 and "registered as emulated, and sim-maze is a simulator" in refused.json()["detail"]
+    # Before it connects the daemon cannot know what answers: its session claim is taken, its lease requests say.
+    claim = {**HARDWARE, "session": "a" * 32}
+    assert api.client.post("/api/v1/sessions", json=claim, headers=api.bearer(emulated)).status_code == 200
+    granted = lease(api, emulated, {**EMULATOR, "session": "a" * 32})
+    assert granted.status_code == 200, granted.text
+    assert api.result(emulated, granted.json()["lease_id"], 7.0).status_code == 200
+    (record,) = [r for r in api.client.get(f"/api/v1/runs/{granted.json()['run_id']}/trials", headers=api.operator).json() if r["outcome"] == "completed"]
+    assert (record["robot_class"], record["firmware"]) == ("emulated", EMULATOR["firmware"])
+
+
+def test_a_run_that_requires_hardware_is_never_measured_by_an_emulated_robot(api):
+    emulated, hardware = register(api, "rcx-emu", "emulated"), register(api, "rcx-1")
+    lab = api.create_run(name="lab only", robots={"robot_class": "hardware"})
+    assert lease(api, emulated, EMULATOR).status_code == 204  # trials are queued, none for an emulator
+    assert lease(api, hardware, BRICK).json()["run_id"] == lab["id"]
+    bench = api.create_run(name="emulators only", robots={"robot_class": "emulated"})
+    assert lease(api, emulated, EMULATOR).json()["run_id"] == bench["id"]
+    named = api.client.post("/api/v1/runs", json={"robots": {"names": ["rcx-emu"], "robot_class": "hardware"}}, headers=api.operator)
+    assert named.status_code == 422 and "rcx-emu is emulated, and the run accepts only hardware robots" in named.json()["detail"]
+    emulated_on_lab = api.sql(
+        "select count(*) from leases l join trials t on t.id = l.trial_id join robots r on r.id = l.robot_id where t.run_id = ? and r.robot_class = 'emulated'",
+        lab["id"],
+    )
+    assert emulated_on_lab == [(0,)]
 
 
 def test_a_run_restricted_to_two_robots_never_leases_to_a_third(api):

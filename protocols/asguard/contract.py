@@ -41,6 +41,7 @@ from cantools.database.can import Database
 from cantools.database.can import Message as DbcMessage
 from cantools.database.can import Signal
 
+from protocols.emulators import ASGUARD_EMULATOR_STATUS_BIT
 from robot_kinds.asguard_gait import GAIT_PARAMETERS, Gait, GenomeError, validate_gait_params
 
 # firmware/asguard/ in the repository, package evohil_firmware.asguard in the wheel (see setup.py).
@@ -459,6 +460,21 @@ def encode_status(state: BoardState | int, faults: Fault | int, battery_v: float
     return encode(BoardStatus(_as_enum(BoardState, state, "state"), Fault(faults), battery_v, trial_id_low(trial_id), elapsed_ms))
 
 
+def mark_emulator(status: can.Message) -> can.Message:
+    """A BOARD_STATUS frame with the emulator's mark set (protocols/emulators.py): what only ``evohil sim asguard`` sends."""
+    if status.arbitration_id != dbc_message("BOARD_STATUS").frame_id:
+        raise ContractError(f"only BOARD_STATUS carries the emulator's mark, not 0x{status.arbitration_id:03x}")
+    data = bytearray(status.data)
+    data[0] |= 1 << ASGUARD_EMULATOR_STATUS_BIT
+    return can.Message(arbitration_id=status.arbitration_id, is_extended_id=False, dlc=len(data), data=bytes(data))
+
+
+def is_from_emulator(message: can.Message) -> bool:
+    """A heartbeat (BOARD_STATUS) that carries the emulator's mark; a real board never sets the bit."""
+    return (message.arbitration_id == dbc_message("BOARD_STATUS").frame_id and len(message.data) > 0
+            and bool(message.data[0] & (1 << ASGUARD_EMULATOR_STATUS_BIT)))
+
+
 def encode_sim_truth(trial_id: int, com_deviation_mm: float, imu_point_deviation_mm: float) -> can.Message:
     """SIM_TRUTH (emulated boards only); both deviations in mm, clipped to their ranges."""
     return encode(SimTruth(trial_id, com_deviation_mm, imu_point_deviation_mm))
@@ -518,5 +534,7 @@ __all__ = [
     "encode_telemetry",
     "encode_trial_start",
     "frame_bits",
+    "is_from_emulator",
+    "mark_emulator",
     "trial_id_low",
 ]

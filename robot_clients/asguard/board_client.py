@@ -67,13 +67,17 @@ class BoardClient:
         self.bus = bus
         self.heartbeat_timeout_s = heartbeat_timeout_s
         self._clock = clock
+        # Whether the last heartbeat carried the emulator's mark (protocols/emulators.py); None before the first.
+        self.board_is_emulator: bool | None = None
 
     def wait_for_status(self, timeout_s: float, lost: bool = False) -> BoardStatus:
         """The board's next heartbeat; BoardTrialError (BoardLost if ``lost``) if it says nothing for timeout_s."""
         deadline = self._clock() + timeout_s
         while (left := deadline - self._clock()) > 0:
-            message = self._decoded(self._receive(min(left, RECEIVE_SLICE_S)))
+            frame = self._receive(min(left, RECEIVE_SLICE_S))
+            message = self._decoded(frame)
             if isinstance(message, BoardStatus):
+                self.board_is_emulator = contract.is_from_emulator(frame)
                 return message
         error = BoardLost if lost else BoardTrialError
         raise error(f"no BOARD_STATUS heartbeat from the board within {timeout_s:g} s (is it powered, on this bus, at {contract.BITRATE} bit/s?)")
@@ -156,6 +160,7 @@ class BoardClient:
                 undecodable += 1  # another node's traffic, or noise: not ours to act on
                 continue
             if isinstance(message, BoardStatus):
+                self.board_is_emulator = contract.is_from_emulator(frame)
                 last_heartbeat = self._clock()
                 statuses += 1
                 last_status = message

@@ -49,6 +49,7 @@ from typing import Any
 from robot_kinds import rcx_wallfollower
 from robot_kinds.base import START_POSE_RANDOM_WALK
 from robot_clients.backend import LINK_ERRORS, ProgressCallback, RobotBackend, RobotLost, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
+from protocols.emulators import emulator_firmware, firmware_text, is_rcx_emulator
 from protocols.rcx.bridge_map import BRIDGE_SOURCE, BridgeMap, load_bridge_map
 from robot_clients.rcx.commands import Rcx
 from robot_clients.rcx.link import LinkError, NoReply, RcxError, RcxLink, TowerLost
@@ -118,6 +119,7 @@ class RcxBackend(RobotBackend):
         self._rcx: Rcx | None = None
         self._tag = int(time.time()) % 20000  # tags differ across daemon restarts too
         self._started = False  # the brick acknowledged this trial's START (failures before it cost no attempt)
+        self._firmware_version: tuple[int, int] | None = None  # the brick's Get Versions answer, once connected
 
     # ---- connection --------------------------------------------------------------------
 
@@ -131,8 +133,10 @@ class RcxBackend(RobotBackend):
         for attempt in range(1, CONNECT_ATTEMPTS + 1):
             try:
                 self._rcx.alive()
+                self._firmware_version = self._rcx.versions().firmware  # the emulator says it is one here (protocols/emulators.py)
                 self._ensure_bridge_running()
-                return {"backend": self.name, "port": self.port, "bridge_version": self.bridge.version, "battery_mv": self._rcx.battery_mv()}
+                return {"backend": self.name, "port": self.port, "firmware": self._firmware_text(), "bridge_version": self.bridge.version,
+                        "battery_mv": self._rcx.battery_mv()}
             except LinkError:
                 if attempt == CONNECT_ATTEMPTS:
                     raise
@@ -169,7 +173,16 @@ class RcxBackend(RobotBackend):
 
     def firmware(self) -> str | None:
         # connect() checked that the brick runs this version; the digest names the source it was built from.
-        return f"NQC bridge v{self.bridge.version}, bridge.nqc sha256:{self._bridge_digest}"
+        # Before it, what answers on the port is not known (the daemon claims its robot first).
+        if self._firmware_version is None:
+            return None
+        bridge = f"NQC bridge v{self.bridge.version}, bridge.nqc sha256:{self._bridge_digest}"
+        if is_rcx_emulator(self._firmware_version):
+            return emulator_firmware(f"evohil sim rcx (firmware {self._firmware_text()}), {bridge}")
+        return f"RCX firmware {self._firmware_text()}, {bridge}"
+
+    def _firmware_text(self) -> str | None:
+        return None if self._firmware_version is None else firmware_text(self._firmware_version)
 
     def close(self) -> None:
         link, self._link, self._rcx = self._link, None, None

@@ -50,9 +50,16 @@ class LeaseState(_StateMachine):
 
 
 class RobotClass(str, enum.Enum):
-    """What measures for a robot: the robot itself, or a simulator standing in for it."""
+    """What measures for a robot: the robot itself, a hardware backend talking to one of evohil's emulators, or a simulator standing in for it.
+
+    EMULATED is the hardware backends' path (the IR link, the CAN bus) with
+    ``evohil sim rcx`` / ``evohil sim asguard`` at its far end: the emulator
+    says so on the wire (protocols/emulators.py) and the daemon declares it,
+    so its trials are never stored as the robot's own.
+    """
 
     HARDWARE = "hardware"
+    EMULATED = "emulated"
     SIMULATED = "simulated"
 
 

@@ -297,7 +297,8 @@ class BoardEmulator:
         battery = self.settings.battery
         voltage = battery.voltage(snapshot.trials_run, under_load=snapshot.state == BoardState.RUNNING)
         faults = snapshot.faults | (Fault.LOW_BATTERY if voltage < battery.low_v else Fault(0))
-        return contract.encode_status(snapshot.state, faults, voltage, snapshot.trial_id, round(snapshot.elapsed_s * 1000))
+        # Marked as the emulator's, so a daemon declares it and its trials are never stored as hardware's (issue 28).
+        return contract.mark_emulator(contract.encode_status(snapshot.state, faults, voltage, snapshot.trial_id, round(snapshot.elapsed_s * 1000)))
 
     # -- trial thread -----------------------------------------------------------------
     def _trial_loop(self) -> None:

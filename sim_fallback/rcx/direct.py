@@ -25,11 +25,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
+from protocols.emulators import RCX_EMULATOR_FIRMWARE
+
 from . import brick as bk
 from . import protocol as p
 
 ROM_VERSION = (0x0003, 0x0001)
-FIRMWARE_VERSION = (0x0003, 0x0009)  # RCX 1.0 firmware 3.09
+# It behaves as RCX 1.0 firmware 3.09 and says it is the emulator: a firmware number no LEGO brick answers (issue 28).
+FIRMWARE_VERSION = RCX_EMULATOR_FIRMWARE
 DATALOG_HEADER_TYPE = 0xFF
 
 
