@@ -324,7 +324,41 @@ def test_frames_for_the_host_are_lawicel_lines_and_only_pass_at_the_bus_bitrate(
     assert adapter.feed(b"F\r").reply == f"F{int(StatusFlag.BUS_ERROR):02X}\r".encode()
 
 
+def test_an_open_with_no_bit_rate_runs_at_a_canables_default_and_says_how_to_open_it(caplog):
+    """Issue 28: python-can's slcan without bitrate= sends O alone, and heard nothing, with no word why."""
+    adapter = SlcanAdapter(bus_bitrate=500_000)
+    with caplog.at_level("WARNING", logger="sim_fallback.asguard.slcan_device"):
+        assert adapter.feed(b"C\rO\r").reply == b"\r\r"  # opened, as a CANable 2.0 opens
+    assert adapter.mode is ChannelMode.NORMAL and adapter.bitrate == 125_000 and not adapter.on_bus
+    assert "its default, 125000 bit/s (a CANable 2.0's is 125000), and the bus at 500000 bit/s: no frame passes" in caplog.text
+    assert "only error frames" not in caplog.text  # one warning, not two
+    assert "open the channel with bitrate=500000 (python-can) or send S6" in caplog.text
+    assert adapter.feed(b"F\r").reply == f"F{int(StatusFlag.BUS_ERROR):02X}\r".encode()
+    lawicel = SlcanAdapter(bus_bitrate=500_000, unset_bitrate=None)
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="sim_fallback.asguard.slcan_device"):
+        assert lawicel.feed(b"O\r").reply == b"\a" and lawicel.mode is ChannelMode.CLOSED
+    assert "refused O: no bit rate was set" in caplog.text and "bitrate=500000" in caplog.text
+    remembering = SlcanAdapter(bus_bitrate=500_000, unset_bitrate=500_000)
+    assert remembering.feed(b"O\r").reply == b"\r" and remembering.on_bus
+    with pytest.raises(ValueError):
+        SlcanAdapter(unset_bitrate=123)
+
+
 # -- SLCAN on a pty, python-can's slcan driver on the host side ----------------------------------
+@pytest.mark.parametrize("unset_bitrate, heartbeats", [(125_000, False), (500_000, True)])
+def test_python_cans_slcan_without_a_bitrate_hears_what_a_real_adapter_would(caplog, unset_bitrate, heartbeats):
+    with SlcanDevice.open_pty(adapter=SlcanAdapter(unset_bitrate=unset_bitrate)) as device, BoardEmulator(device, BoardSettings()):
+        with caplog.at_level("WARNING", logger="sim_fallback.asguard.slcan_device"):
+            bus = can.Bus(interface="slcan", channel=device.channel, sleep_after_open=0)  # no bitrate=
+            try:
+                heard = listen(bus, None, 0.5)
+            finally:
+                bus.shutdown()
+    assert bool(heard.statuses) is heartbeats
+    assert "with no bit rate set (no S command)" in caplog.text and "bitrate=500000" in caplog.text
+
+
 def test_the_same_trial_runs_over_slcan_on_a_pty(expected_trial):
     with SlcanDevice.open_pty() as device, BoardEmulator(device, BoardSettings()):
         assert device.channel.startswith("/dev/")
@@ -392,6 +426,26 @@ def first_line(process: subprocess.Popen, timeout: float) -> str:
     ready, _, _ = select.select([process.stdout], [], [], timeout)
     assert ready, "the emulator printed nothing"
     return process.stdout.readline().decode().strip()
+
+
+def test_the_cli_says_why_python_cans_slcan_without_a_bitrate_hears_nothing():
+    process = subprocess.Popen([sys.executable, "-m", "sim_fallback.asguard", "--tcp", "0"], cwd=ROOT,  # no -v: a warning shows anyway
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        bus = can.Bus(interface="slcan", channel=first_line(process, timeout=20.0), sleep_after_open=0)
+        try:
+            assert listen(bus, None, 0.5).statuses == []  # as with a CANable at its default 125 kbit/s on a 500 kbit/s bus
+        finally:
+            bus.shutdown()
+        process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=10) == 0
+        assert "open the channel with bitrate=500000" in process.stderr.read().decode()
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait(timeout=5)
+        process.stdout.close()
+        process.stderr.close()
 
 
 def test_the_cli_serves_slcan_on_tcp_and_stops_cleanly_on_sigterm(expected_trial):

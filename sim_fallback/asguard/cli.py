@@ -22,7 +22,7 @@ import threading
 from protocols.asguard.contract import BITRATE, Fault
 
 from .board import BoardEmulator, BoardSettings, MotorFaultPlan
-from .slcan_device import SlcanAdapter, SlcanDevice
+from .slcan_device import CANABLE_DEFAULT_BITRATE, SlcanAdapter, SlcanDevice
 
 MOTORS = {"fl": Fault.MOTOR_FL, "fr": Fault.MOTOR_FR, "hl": Fault.MOTOR_HL, "hr": Fault.MOTOR_HR}
 
@@ -45,6 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--motor-fault-wheel", choices=sorted(MOTORS), default="fl", help="which wheel's motor fails: %(choices)s (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; each trial's is derived from it and the trial id")
     parser.add_argument("--link", metavar="PATH", help="with --pty: also make PATH a symlink to the pty (kept across restarts with the same PATH)")
+    parser.add_argument("--adapter-default-bitrate", type=int, default=CANABLE_DEFAULT_BITRATE, metavar="BIT/S",
+                        help=f"the adapter's bit rate when the host opens it without setting one (python-can's slcan without bitrate=): default %(default)s, "
+                        f"as a CANable 2.0; {BITRATE} lets such a host through; 0 refuses the open, as a LAWICEL CANUSB. Either way a warning is logged")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
 
@@ -81,7 +84,10 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(str(error))
     if args.link and args.tcp is not None:
         parser.error("--link names a pty; a TCP channel keeps its port")
-    adapter = SlcanAdapter(bus_bitrate=BITRATE)
+    try:
+        adapter = SlcanAdapter(bus_bitrate=BITRATE, unset_bitrate=args.adapter_default_bitrate or None)
+    except ValueError as error:
+        parser.error(f"--adapter-default-bitrate: {error}")
     device = SlcanDevice.open_tcp(args.tcp, adapter=adapter) if args.tcp is not None else SlcanDevice.open_pty(adapter=adapter)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):

@@ -28,7 +28,10 @@ to the host are ``tIIILDD..\\r`` (``T`` for 29-bit ids, ``r``/``R`` remote).
 
 As on a LAWICEL adapter: ``S``/``s``/``Z``/``M``/``m`` only while the channel
 is closed, ``O``/``L`` only from closed, frames and ``F`` only while open,
-BEL otherwise.  As on a CANable, ``C`` on a closed channel is OK (python-can
+BEL otherwise.  ``O``/``L`` with no ``S`` before it (python-can's slcan without
+``bitrate=``) opens at the adapter's default, 125 kbit/s as on a CANable 2.0
+(``unset_bitrate``; None refuses it with BEL, as a LAWICEL CANUSB does); either
+way a warning names the fix, ``bitrate=500000``.  As on a CANable, ``C`` on a closed channel is OK (python-can
 sends it first thing).  An empty line is OK (the LAWICEL manual's advice to
 send a few CRs to flush a half-typed command).  ``S7`` is 800 kbit/s
 (LAWICEL; python-can maps it to 750 kbit/s, both are rare).
@@ -63,6 +66,10 @@ ERROR = b"\a"  # BEL
 MAX_LINE = 64  # the longest valid command is a T frame: 1 + 8 + 1 + 16 = 26 characters
 OUTPUT_LIMIT_BYTES = 64 * 1024  # the adapter's FIFO towards the host
 DEFAULT_BUS_BITRATE = 500_000
+# The bit rate a CANable 2.0 runs at when the host opens it without an S command (its
+# firmware's README: "S4 - Set nominal bitrate to 125k (default)").  A LAWICEL CANUSB
+# refuses such an O instead (BEL): ``unset_bitrate=None``.
+CANABLE_DEFAULT_BITRATE = 125_000
 TIMESTAMP_WRAP_MS = 60_000  # LAWICEL time stamps count milliseconds modulo one minute
 
 # LAWICEL "Sn": the standard bit rates.
@@ -124,6 +131,11 @@ def parse_frame(line: str) -> can.Message:
     return can.Message(arbitration_id=arbitration_id, is_extended_id=extended, is_remote_frame=remote, dlc=dlc, data=data)
 
 
+def _code_of(bitrate: int) -> str:
+    """The ``S`` code of a standard bit rate ("6" for 500 kbit/s)."""
+    return next((code for code, rate in BITRATE_CODES.items() if rate == bitrate), "?")
+
+
 def _hex(digits: str) -> int:
     if not digits or any(c not in "0123456789abcdefABCDEF" for c in digits):
         raise SlcanError(f"not hexadecimal: {digits!r}")
@@ -155,8 +167,13 @@ class SlcanAdapter:
         bus_bitrate: int = DEFAULT_BUS_BITRATE,
         identity: AdapterIdentity = AdapterIdentity(),
         clock: Callable[[], float] = time.monotonic,
+        unset_bitrate: int | None = CANABLE_DEFAULT_BITRATE,
     ) -> None:
         self.bus_bitrate = bus_bitrate
+        # What an O with no S before it opens at; None: refused, as a LAWICEL adapter does.
+        if unset_bitrate is not None and unset_bitrate not in BITRATE_CODES.values():
+            raise ValueError(f"an adapter's default bit rate is one of {sorted(BITRATE_CODES.values())} bit/s, not {unset_bitrate}")
+        self.unset_bitrate = unset_bitrate
         self.identity = identity
         self._clock = clock
         self._partial = bytearray()
@@ -250,11 +267,23 @@ class SlcanAdapter:
 
     def _open(self, line: str, mode: ChannelMode) -> tuple[bytes, None]:
         self._require(ChannelMode.CLOSED)
-        if len(line) != 1 or self.bitrate is None:
-            raise SlcanError("open needs a bit rate first")
+        if len(line) != 1:
+            raise SlcanError(f"{line[0]} takes no argument: {line!r}")
+        defaulted = self.bitrate is None
+        if defaulted:
+            # python-can's slcan without bitrate= sends O alone.  Said at warning level: the host
+            # sees only silence, whichever way a real adapter takes it (issue 28).
+            fix = f"open the channel with bitrate={self.bus_bitrate} (python-can) or send S{_code_of(self.bus_bitrate)} before {line}"
+            if self.unset_bitrate is None:
+                log.warning("slcan: refused %s: no bit rate was set (no S command), as a LAWICEL adapter refuses it; %s", line, fix)
+                raise SlcanError("open needs a bit rate first")
+            log.warning("slcan: %s with no bit rate set (no S command): the adapter runs at its default, %d bit/s (a CANable 2.0's is 125000)%s; %s",
+                        line, self.unset_bitrate, "" if self.unset_bitrate == self.bus_bitrate else f", and the bus at {self.bus_bitrate} bit/s: no frame passes", fix)
+            self.bitrate = self.unset_bitrate
         self.mode = mode
         if self.bitrate != self.bus_bitrate:
-            log.warning("slcan: opened at %s bit/s on a %d bit/s bus: only error frames", self.bitrate, self.bus_bitrate)
+            if not defaulted:  # said above already
+                log.warning("slcan: opened at %s bit/s on a %d bit/s bus: only error frames", self.bitrate, self.bus_bitrate)
             self.flags |= StatusFlag.BUS_ERROR
         return OK, None
 
