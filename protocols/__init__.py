@@ -10,4 +10,7 @@ kinds they carry, nothing of leases, trials' lifetimes, the server or the CLI.
 * :mod:`protocols.rcx.bridge_map` — the NQC bridge's variable map and wiring,
   parsed from ``firmware/rcx/bridge.nqc``.
 * :mod:`protocols.rcx.rcxfile` — the ``.rcx`` program images ``nqc -O`` writes.
+* :mod:`protocols.emulators` — what evohil's emulators send that real robots
+  never do (the RCX emulator's firmware number, the CAN board emulator's
+  heartbeat bit), and how a daemon declares an emulator to the server.
 """
