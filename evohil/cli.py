@@ -506,7 +506,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kind", default="rcx-wallfollower", choices=sorted(KINDS), help="its robot kind: %(choices)s (default %(default)s; see evohil kinds)")
     p.add_argument(
         "--class", dest="robot_class", choices=("hardware", "emulated", "simulated"), default="hardware",
-        help="%(choices)s. hardware (default): the robot itself measures; simulated: a simulator stands in, and only a simulated backend may use its token",
+        help="%(choices)s. hardware (default): the robot itself measures; emulated: evohil's RCX or CAN board emulator behind a hardware backend; "
+        "simulated: a simulator stands in, and only a simulated backend may use its token",
     )
     p.add_argument("--token-file", help="write the new robot's token to this file (mode 600) instead of printing it; if it already holds one, do nothing")
     operator_args(p)
