@@ -23,6 +23,7 @@ from protocols.asguard.contract import BITRATE, Fault
 
 from .board import BoardEmulator, BoardSettings, MotorFaultPlan
 from .slcan_device import CANABLE_DEFAULT_BITRATE, SlcanAdapter, SlcanDevice
+from sim_fallback.device_link import point_link_at
 
 MOTORS = {"fl": Fault.MOTOR_FL, "fr": Fault.MOTOR_FR, "hl": Fault.MOTOR_HL, "hr": Fault.MOTOR_HR}
 
@@ -50,13 +51,6 @@ def build_parser() -> argparse.ArgumentParser:
                         f"as a CANable 2.0; {BITRATE} lets such a host through; 0 refuses the open, as a LAWICEL CANUSB. Either way a warning is logged")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
-
-
-def point_link_at(link: str, pty: str) -> None:
-    """``link`` -> ``pty``, replacing a link an earlier emulator left (renamed over it: an opener never finds no link half-way)."""
-    staged = f"{link}.{os.getpid()}"
-    os.symlink(pty, staged)
-    os.replace(staged, link)
 
 
 def board_settings(args: argparse.Namespace) -> BoardSettings:

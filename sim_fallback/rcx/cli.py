@@ -19,6 +19,7 @@ from pathlib import Path
 from . import brick as bk
 from .faults import ByteFaults, ResetPlan
 from .server import RcxEmulator
+from sim_fallback.device_link import point_link_at
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,13 +42,6 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--link", metavar="PATH", help="also make PATH a symlink to the pty (kept across restarts with the same PATH)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
-
-
-def point_link_at(link: str, pty: str) -> None:
-    """``link`` -> ``pty``, replacing a link an earlier emulator left (renamed over it: an opener never finds no link half-way)."""
-    staged = f"{link}.{os.getpid()}"
-    os.symlink(pty, staged)
-    os.replace(staged, link)
 
 
 def preload_program(brick: bk.Brick, rcx_image: bytes, slot: int = 0) -> None:
