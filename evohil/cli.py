@@ -284,8 +284,9 @@ def cmd_robot_run(args: argparse.Namespace) -> int:
     finally:
         client.close()
     logging.getLogger("evohil.robot").info(
-        "stopped: %d trial(s) run, %d result(s) and %d failure(s) delivered, %d report(s) refused by the server",
+        "stopped: %d trial(s) run, %d result(s) and %d failure(s) delivered, %d report(s) refused by the server%s",
         stats.trials_run, stats.results_delivered, stats.failures_delivered, stats.reports_rejected,
+        f"; {stats.stopped_because}" if stats.stopped_because else "",  # the last line says why (issue 28)
     )
     return 0
 

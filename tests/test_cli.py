@@ -271,3 +271,13 @@ def test_a_finished_runs_best_is_re_measured_through_the_cli_and_the_daemon(live
     withdrawn = evohil("run", "remeasure", str(run["id"]), "--withdraw", "--server", live_server.url)
     assert withdrawn.returncode == 0, withdrawn.stderr
     assert "2 queued re-measurement(s) withdrawn; re-measurements asked: 3 done, 2 cancelled" in withdrawn.stdout
+
+
+def test_an_idle_daemons_last_line_says_why_it_stopped(live_server, tmp_path):
+    """Issue 28: --exit-when-idle ended with a line that gave no reason."""
+    registered = evohil("robot", "register", "idle-robot", "--class", "simulated", "--server", live_server.url)
+    token = next(line.split()[-1] for line in registered.stdout.splitlines() if "evr_" in line)
+    idle = evohil("robot", "run", "--server", live_server.url, "--token", token, "--backend", "sim-maze", "--outbox", str(tmp_path / "o"),
+                  "--exit-when-idle", "--no-progress", "--poll-seconds", "0.05")
+    last = idle.stderr.strip().splitlines()[-1]
+    assert idle.returncode == 0 and "stopped: 0 trial(s) run" in last and "nothing left for this robot" in last, idle.stderr
