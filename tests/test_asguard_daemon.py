@@ -97,11 +97,15 @@ def test_a_board_killed_mid_trial_fails_that_trial_cleanly_and_the_daemon_waits_
         daemon.stop_requested.set()
         daemon.abort_current_trial()
         worker.join(timeout=20)
-    assert len(burnt) == 1 and "fell silent" in burnt[0][4]
+    assert len(burnt) == 1
+    trial_id, _state, attempt, _fitness, reason = burnt[0]
+    # The kill lands inside the first trial; on a loaded machine it can land just before its TRIAL_START
+    # went out, and then (issue 29) the attempt is given back instead of counted.
+    assert "fell silent" in reason or ("before the trial started" in reason and attempt == 0), burnt
     shown = op.run(run["id"])
     assert shown["state"] == "completed" and shown["real_trials"] == 8
-    retried = [t for t in trials_of(tmp_path / "evohil.db", run["id"]) if t[2] == 2]
-    assert retried and all(t[1] == "done" for t in retried)
+    retried = {t[0]: t for t in trials_of(tmp_path / "evohil.db", run["id"])}[trial_id]
+    assert retried[1] == "done" and retried[2] == (2 if "fell silent" in reason else 1), retried
 
 
 def test_a_board_gone_before_the_trial_is_sent_costs_no_attempt_and_the_daemon_waits_for_it(live_server, tmp_path):
