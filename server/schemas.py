@@ -592,8 +592,11 @@ class TrialRecord(BaseModel):
     run_id: int
     trial_id: int
     individual_id: int
-    generation: int
-    index: int
+    generation: int = Field(description="the individual's generation, from 0 as the API numbers them (the page and the CLI show it from 1)")
+    index: int | None = Field(
+        description="the individual's place in its generation; null for the trials the run service adds (re-measurements, the racing finale, calibration)"
+    )
+    genome: Any = Field(description="the measured genome, in the kind's JSON form (as IndividualView.genome)")
     purpose: PurposeName = Field(
         "search", description="why the trial exists, as IndividualView.purpose says: verify is a re-measurement the operator asked for"
     )

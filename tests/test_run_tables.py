@@ -147,3 +147,23 @@ def test_a_generation_with_a_given_up_individual_is_settled(api):
     stats = api.client.get(f"/api/v1/runs/{run['id']}/generations", headers=api.operator).json()
     assert (stats[0]["evaluated"], stats[0]["pending"], stats[0]["individuals"]) == (1, 0, 2)
     assert len(stats) == 2 and stats[1]["pending"] == 2  # the run went on: generation 2 waits for its trials
+
+
+def test_the_trials_table_names_each_trial_s_genome_and_gives_the_service_s_own_trials_no_place_in_a_generation(api):
+    """Issue 28: the trials CSV had no genome column and showed a re-measurement's index as 1000001."""
+    from test_run_lifecycle import drain
+
+    token = api.register_robot("rcx-1")
+    run = api.create_run(ga={"population_size": 4, "generations": 1}, seed=2)
+    drain(api, token)
+    assert api.client.post(f"/api/v1/runs/{run['id']}/remeasure", json={"trials": 2}, headers=api.operator).status_code == 201
+    drain(api, token)
+    rows = list(csv.DictReader(io.StringIO(api.client.get(f"/api/v1/runs/{run['id']}/export/trials", headers=api.operator).text)))
+    searched = [r for r in rows if r["purpose"] == "search"]
+    verified = [r for r in rows if r["purpose"] == "verify"]
+    assert len(searched) == 4 and len(verified) == 2
+    assert sorted(int(r["index"]) for r in searched) == [0, 1, 2, 3] and all(r["index"] == "" for r in verified)
+    genomes = dict(api.sql("select id, genome from individuals where run_id = ?", run["id"]))
+    assert all(r["genome"] == genomes[int(r["individual_id"])] for r in rows)
+    records = api.client.get(f"/api/v1/runs/{run['id']}/trials", headers=api.operator).json()
+    assert {r["index"] for r in records if r["purpose"] == "verify"} == {None}

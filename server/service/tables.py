@@ -11,8 +11,8 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from server import schemas
-from server.service.run_rows import get_run
-from server.store.models import Individual, Lease, Robot, Trial, TrialEvent
+from server.service.run_rows import EXTRA_INDEX_BASE, RunKind, get_run, run_kind_of
+from server.store.models import Individual, Lease, Robot, Run, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, TrialState
 
 
@@ -106,6 +106,14 @@ def _keyset_page(query: Select, key, limit: int, after: int | None, newest_first
     return query.order_by(key.desc() if newest_first else key).limit(limit + 1)
 
 
+def _run_kinds(session: Session, run_ids: set[int]) -> dict[int, RunKind]:
+    """Each run's kind with its options, read once for a page of trials (a robot's page spans runs)."""
+    if not run_ids:
+        return {}
+    rows = session.execute(select(Run.id, Run.robot_kind, Run.config).where(Run.id.in_(run_ids))).all()
+    return {run_id: run_kind_of(robot_kind, config) for run_id, robot_kind, config in rows}
+
+
 def trial_records(
     session: Session,
     run_id: int | None,
@@ -133,6 +141,7 @@ def trial_records(
     if robot_name is not None:
         query = query.where(Robot.name == robot_name)
     rows = session.execute(_keyset_page(query, Lease.id, limit, after_lease_id, newest_first)).all()
+    kinds = _run_kinds(session, {trial.run_id for _lease, trial, _individual, _robot in rows})
     records = [
         schemas.TrialRecord(
             lease_id=lease.id,
@@ -140,7 +149,9 @@ def trial_records(
             trial_id=trial.id,
             individual_id=individual.id,
             generation=individual.generation,
-            index=individual.index_in_generation,
+            # The run service's own trials (re-measurements, the finale, calibration) have no place in the generation.
+            index=individual.index_in_generation if individual.index_in_generation < EXTRA_INDEX_BASE else None,
+            genome=kinds[trial.run_id].genome_value(individual.genome),
             purpose=individual.purpose.value,
             attempt=lease.attempt,
             outcome=lease.state.value,
