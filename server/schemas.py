@@ -295,6 +295,7 @@ class RunView(BaseModel):
     kind_options: dict[str, Any]
     optimizer: str
     direction: Literal["maximize", "minimize"] = Field(description="whether larger or smaller fitness is better; best, curves and target follow it")
+    fitness_unit: str = Field("", description="what the fitness is measured in, as the kind declares it ('counts', 'm', 'mm'); empty for a pure number")
     state: str
     generation: int = Field(description="the generation being bred or measured, as an index from 0 (the initial population)")
     generations: int | None = Field(description="the optimizer's generation limit, where it has one")

@@ -70,6 +70,7 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
     for series in ("max", "mean", "min"):
         assert len(series_points(dom, series)) == len(generations)
     assert 'data-scale="linear"' in dom and "max real fitness (best)" in dom and "min real fitness (best)" not in dom
+    assert re.search(r'<text[^>]*id="fitness-axis"[^>]*>fitness \(counts\)</text>', dom), "the axis names the kind's unit"
     assert "rcx-wallfollower, bitstring-ga, maximize, seed 2" in dom and f"generation {run['generation'] + 1} of 5" in dom and run["generation_label"] == "generation 5 of 5"
     # The seed's Table 1 of the best, in the kind's display columns: S1..S9, one row each.
     table = re.search(r'<table id="best-table">(.*?)</table>', dom).group(1)

@@ -33,6 +33,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         kind_options=rk.options,
         optimizer=run.optimizer,
         direction=run.direction.value,
+        fitness_unit=rk.kind.fitness_unit(rk.options),
         state=run.state.value,
         generation=run.generation,
         generations=(limit := generation_limit(run)),

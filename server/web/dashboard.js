@@ -166,7 +166,9 @@ function fitnessChart(generations, run) {
   const x = (g) => L + (W - L - R) * (gens ? g / gens : 0), y = (v) => T + (H - T - B) * (1 - (scale(v) - lo) / (hi - lo));
   const yt = (t) => T + (H - T - B) * (1 - (t - lo) / (hi - lo));
   yGrid(add, { W, L, R }, ticks, yt, label, "tick");
-  if (log) add("text", { x: W - R, y: T - 2, "text-anchor": "end", class: "axis-label" }, "fitness, log scale");
+  // The axis says what is measured, in the kind's unit (issue 28: "14" for metres, with no unit anywhere).
+  const unit = run.fitness_unit ? ` (${run.fitness_unit})` : "";
+  add("text", { x: L + 4, y: T - 2, "text-anchor": "start", class: "axis-label", id: "fitness-axis" }, `fitness${unit}${log ? ", log scale" : ""}`);
   const every = generations.length <= 25 ? 1 : niceStep(generations.length, 10);
   for (const g of generations) if ((g.generation + 1) % every === 0 || g.generation === 0) add("text", { x: x(g.generation), y: H - 10, "text-anchor": "middle" }, g.generation + 1);
   add("text", { x: L - 14, y: H - 10, "text-anchor": "end" }, "gen");
