@@ -139,7 +139,7 @@ const generationComplete = (g, run) => (g.pending === undefined ? g.evaluated + 
 // whose individuals the surrogate predicted gets a mark above the axis.
 function fitnessChart(generations, run) {
   const direction = run.direction;
-  const W = 640, H = 260, L = 48, R = 12, T = 12, B = 30;
+  const W = 640, H = 272, L = 48, R = 12, T = 24, B = 30;  // T: a row above the plot for the axis's name
   const svg = svgNode("svg", { viewBox: `0 0 ${W} ${H}`, width: "100%", id: "fitness-chart" });
   const add = svgAdder(svg);
   const done = generations.filter((g) => g.max !== null);
@@ -168,7 +168,7 @@ function fitnessChart(generations, run) {
   yGrid(add, { W, L, R }, ticks, yt, label, "tick");
   // The axis says what is measured, in the kind's unit (issue 28: "14" for metres, with no unit anywhere).
   const unit = run.fitness_unit ? ` (${run.fitness_unit})` : "";
-  add("text", { x: L + 4, y: T - 2, "text-anchor": "start", class: "axis-label", id: "fitness-axis" }, `fitness${unit}${log ? ", log scale" : ""}`);
+  add("text", { x: L + 4, y: T - 10, "text-anchor": "start", class: "axis-label", id: "fitness-axis" }, `fitness${unit}${log ? ", log scale" : ""}`);
   const every = generations.length <= 25 ? 1 : niceStep(generations.length, 10);
   for (const g of generations) if ((g.generation + 1) % every === 0 || g.generation === 0) add("text", { x: x(g.generation), y: H - 10, "text-anchor": "middle" }, g.generation + 1);
   add("text", { x: L - 14, y: H - 10, "text-anchor": "end" }, "gen");
