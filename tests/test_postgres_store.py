@@ -191,7 +191,7 @@ def test_an_expiry_that_lost_the_race_to_a_result_through_another_server_changes
             (silent,) = reaping.scalars(select(Lease).where(Lease.state == "active", Lease.deadline < past_deadline)).all()
             with result_server.write() as s:  # committed while the reaper holds its stale row
                 results.record_result(s, mark_robot_seen(s, robot_id, past_deadline), leased.lease_id, TrialResult(fitness=5.0), past_deadline)
-            assert expiry._expire(reaping, silent, past_deadline) is False
+            assert expiry.expire_lease(reaping, silent, past_deadline) is False
         with reaper_server.read() as s:
             lease, trial = s.get(Lease, leased.lease_id), s.get(Trial, leased.trial_id)
             events = s.scalars(select(TrialEvent.event).where(TrialEvent.trial_id == leased.trial_id).order_by(TrialEvent.id)).all()

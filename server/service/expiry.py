@@ -41,7 +41,7 @@ def reap_expired_leases(session: Session, now: dt.datetime) -> int:
     for lease in expired:
         try:
             with session.begin_nested():
-                reaped += _expire(session, lease, now)
+                reaped += expire_lease(session, lease, now)
         except Exception:  # logged and retried next pass; every other run's queue keeps moving
             log.exception("could not expire lease %d", lease.id)
     return reaped
@@ -113,8 +113,8 @@ def _server_connections(session: Session, which: str, server_name: str) -> int:
     ).scalar()
 
 
-def _expire(session: Session, lease: Lease, now: dt.datetime) -> bool:
-    """Expire one lease the reaper found silent; False if it is no longer silent once its run is locked."""
+def expire_lease(session: Session, lease: Lease, now: dt.datetime) -> bool:
+    """Expire one lease found silent (by the reaper, or a lease request of its robot); False if it is no longer silent once its run is locked."""
     trial = session.get(Trial, lease.trial_id)
     run = run_rows.get_run(session, trial.run_id, for_update=True)  # an expiry can breed or end the run
     # Read again under the locks: on PostgreSQL a result (which locks the run

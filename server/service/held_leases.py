@@ -25,7 +25,7 @@ from sqlalchemy.orm import Session
 
 from server import events
 from server.service import run_rows
-from server.service.expiry import release
+from server.service.expiry import expire_lease, release
 from server.store.models import Lease, Trial, TrialEvent
 from server.store.states import LeaseState
 
@@ -90,23 +90,19 @@ def end_abandoned_lease(session: Session, lease_id: int, now: dt.datetime) -> No
 
     (On PostgreSQL the reaper pass may be another server's, so a lapsed lease can still be active here.)
     """
-    trial_id = session.execute(select(_LEASES.c.trial_id).where(_LEASES.c.id == lease_id)).scalar_one()
-    run_id = session.execute(select(_TRIALS.c.run_id).where(_TRIALS.c.id == trial_id)).scalar_one()
-    run = run_rows.get_run(session, run_id, for_update=True)  # first, as every path that ends a lease locks it
-    lease = session.get(Lease, lease_id, with_for_update=True, populate_existing=True)
-    trial = session.get(Trial, trial_id, with_for_update=True, populate_existing=True)
-    if lease.state != LeaseState.ACTIVE:
-        return
-    detail = {"attempt": lease.attempt, "robot_id": lease.robot_id}
+    lease = session.get(Lease, lease_id)
     if lease.deadline < now:
-        lease.state = lease.state.check_transition(LeaseState.EXPIRED)
-        event = "lease-expired"
+        expire_lease(session, lease, now)
     else:
-        lease.state = lease.state.check_transition(LeaseState.FAILED)
-        lease.failure_reason = trial.failure_reason = ABANDONED
-        event = "lease-abandoned"
-        detail["last_heartbeat_at"] = lease.last_heartbeat_at.isoformat() if lease.last_heartbeat_at else None
-    lease.ended_at = now
-    run_rows.record_event(session, run, event, detail, trial=trial, lease_id=lease.id)
-    release(session, run, trial, now)
+        trial = session.get(Trial, lease.trial_id)
+        run = run_rows.get_run(session, trial.run_id, for_update=True)  # first, as every path that ends a lease locks it
+        session.refresh(lease, with_for_update=True)
+        session.refresh(trial, with_for_update=True)
+        if lease.state == LeaseState.ACTIVE:
+            lease.state = lease.state.check_transition(LeaseState.FAILED)
+            lease.failure_reason = trial.failure_reason = ABANDONED
+            lease.ended_at = now
+            detail = {"attempt": lease.attempt, "robot_id": lease.robot_id, "last_heartbeat_at": lease.last_heartbeat_at.isoformat() if lease.last_heartbeat_at else None}
+            run_rows.record_event(session, run, "lease-abandoned", detail, trial=trial, lease_id=lease.id)
+            release(session, run, trial, now)
     session.flush()  # before the next grant's insert: the database allows one active lease per robot

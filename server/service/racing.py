@@ -99,8 +99,7 @@ def _rank_by_race_trials(session: Session, run: Run, keys: list[str], estimates:
         .group_by(Individual.genome)
     ).all()
     race_mean = {genome: float(mean) for genome, mean in rows}
-    sign = 1.0 if run.direction is Direction.MAXIMIZE else -1.0
-    measured = sorted((k for k in keys if k in race_mean), key=lambda k: -sign * race_mean[k])
+    measured = sorted((k for k in keys if k in race_mean), key=lambda k: -run.direction.sign * race_mean[k])
     return measured + [k for k in _rank_keys(keys, estimates, run.direction) if k not in race_mean]
 
 
