@@ -107,6 +107,12 @@ class Experiment:
 
 DEFAULT_OPTIONS = {"experiment": Experiment.DISTANCE}
 
+# kind_options.trial_variation: how much a simulated rover's trials of one gait differ (issue 27).
+# "none": only the IMU's noise (a gait's distance is the same every trial); "lab": start heading,
+# ground friction, motor gains and encoder zeros drawn per trial, sized in sim_fallback/asguard/rover.py.
+# A real rover varies by itself: the option tells the simulators, and says what the run's trials are like.
+TRIAL_VARIATIONS = ("none", "lab")
+
 
 def revolution_frequency(froude: float) -> float:
     """nu, wheel revolutions per second for a target Froude number (seed eq. 2.7)."""
@@ -206,26 +212,29 @@ class AsguardGait(RobotKind):
         raw = dict(raw or {})
         experiment = raw.get("experiment", Experiment.DISTANCE)
         if experiment == Experiment.DISTANCE:
-            allowed = {"experiment", "omega_max"}
+            allowed = {"experiment", "omega_max", "trial_variation"}
         elif experiment == Experiment.VERTICAL:
-            allowed = {"experiment", "mode", "froude"}
+            allowed = {"experiment", "mode", "froude", "trial_variation"}
         else:
             raise ValueError(f"kind_options.experiment must be 'distance' or 'vertical', got {experiment!r}")
         unknown = sorted(set(raw) - allowed)
         if unknown:
             raise ValueError(f"unknown kind_options {unknown} for {KIND_NAME} experiment {experiment}; known: {sorted(allowed)}")
+        variation = raw.get("trial_variation", "none")
+        if variation not in TRIAL_VARIATIONS:
+            raise ValueError(f"kind_options.trial_variation must be one of {list(TRIAL_VARIATIONS)}, got {variation!r}")
         if experiment == Experiment.DISTANCE:
             omega_max = _number(raw.get("omega_max", DISTANCE_OMEGA_MAX), "omega_max")
             if not 0.1 <= omega_max <= 30.0:
                 raise ValueError(f"kind_options.omega_max must be in [0.1, 30] rad/s, got {omega_max}")
-            return {"experiment": experiment, "omega_max": omega_max}
+            return {"experiment": experiment, "omega_max": omega_max, "trial_variation": variation}
         mode = raw.get("mode", "c")
         if not isinstance(mode, str) or mode not in MODES:
             raise ValueError(f"kind_options.mode must be 'c' (continuous) or 'n' (non-continuous), got {mode!r}")
         froude = _number(raw.get("froude", SEED_FROUDE_NUMBERS[0]), "froude")
         if not 0.01 <= froude <= MAX_FROUDE:
             raise ValueError(f"kind_options.froude must be in [0.01, {MAX_FROUDE}], got {froude}")
-        return {"experiment": experiment, "mode": mode, "froude": froude}
+        return {"experiment": experiment, "mode": mode, "froude": froude, "trial_variation": variation}
 
     def genome_space(self, options: Options) -> RealVectors:
         return RealVectors(len(self.evolved_parameters(options)), 0.0, 1.0)
@@ -299,4 +308,4 @@ def validate_gait_params(params: Any) -> tuple[float, ...]:
 
 KIND = AsguardGait()
 
-__all__ = ["KIND", "KIND_NAME", "Gait", "GaitProfile", "GenomeError", "ReferenceAngles", "omega_max_for_froude"]
+__all__ = ["KIND", "KIND_NAME", "TRIAL_VARIATIONS", "Gait", "GaitProfile", "GenomeError", "ReferenceAngles", "omega_max_for_froude"]

@@ -23,7 +23,7 @@ import pytest
 from protocols.asguard import contract
 from protocols.asguard.contract import BoardState, BoardStatus, Fault, FitnessMode, ImuTelemetry, SimTruth, TrialResult, TrialStatus
 from robot_kinds.asguard_gait import DISTANCE_OMEGA_MAX, MODES, TROT, Gait
-from sim_fallback.asguard import simulate_trial
+from sim_fallback.asguard import RoverSettings, simulate_trial
 from sim_fallback.asguard.board import BoardEmulator, BoardSettings, MotorFaultPlan, trial_seed
 from sim_fallback.asguard.cli import board_settings, build_parser
 from sim_fallback.asguard.slcan_device import ChannelMode, SlcanAdapter, SlcanDevice, SlcanError, StatusFlag, format_frame, parse_frame
@@ -167,6 +167,21 @@ def test_the_simulators_ground_truth_arrives_just_before_the_result_as_simulate_
     assert truth.imu_point_deviation_mm == pytest.approx(expected_trial.imu_point_deviation_mm, abs=0.005 + 1e-9)
     assert expected_trial.com_deviation_mm > 0 and expected_trial.imu_point_deviation_mm > 0
     assert listen(pc, None, 0.15).sim_truths == []  # one per trial
+
+
+def test_a_board_with_lab_variation_runs_each_trial_of_one_gait_differently_as_simulate_trial_predicts(virtual_board):
+    pc, _ = virtual_board(rover=RoverSettings.for_variation("lab"))
+    lab = RoverSettings.for_variation("lab")
+    distances = []
+    for trial_id in (21, 22):
+        start_trial(pc, trial_id)
+        heard = listen(pc, trial_id, timeout=10.0)
+        expected = simulate_trial(board_side_gait(TROT_C), DURATION_S, settings=lab, seed=trial_seed(0, trial_id))
+        assert heard.result is not None and heard.result.distance_m == pytest.approx(expected.distance_m, abs=0.001 + 1e-9)
+        distances.append(heard.result.distance_m)
+    assert distances[0] != distances[1]
+    assert board_settings(build_parser().parse_args(["--trial-variation", "lab"])).rover == lab
+    assert board_settings(build_parser().parse_args([])).rover == RoverSettings()
 
 
 def test_with_sim_truth_off_the_board_sends_none_as_a_real_board_would(virtual_board):

@@ -88,7 +88,7 @@ def test_reference_angles_keep_the_relative_phases_as_time_shifts():
 def test_the_distance_experiment_evolves_seven_parameters_and_maximises():
     kind = get_kind("asguard-gait")
     options = kind.parse_options({})
-    assert options == {"experiment": "distance", "omega_max": pytest.approx(4 * math.pi)}
+    assert options == {"experiment": "distance", "omega_max": pytest.approx(4 * math.pi), "trial_variation": "none"}
     assert kind.genome_space(options).dimension == 7
     assert kind.direction(options) is Direction.MAXIMIZE
     assert kind.fitness_name(options) == "distance_m"
@@ -117,6 +117,8 @@ def test_the_vertical_experiment_evolves_three_phases_with_table_2_1_fixed_and_m
         ({"experiment": "vertical", "froude": 40}, "froude"),
         ({"experiment": "distance", "mode": "c"}, "unknown kind_options"),
         ({"experiment": "distance", "omega_max": True}, "omega_max"),
+        ({"trial_variation": "field"}, "trial_variation must be one of"),
+        ({"experiment": "vertical", "trial_variation": 1}, "trial_variation"),
     ],
 )
 def test_bad_kind_options_are_refused_naming_the_option(raw, message):

@@ -113,6 +113,19 @@ def test_the_seed_moves_only_the_imu_noise(slow_trials):
     assert [a for _, a, _ in other_seed] != [a for _, a, _ in same_seed]
 
 
+def test_lab_variation_makes_each_trial_of_a_gait_its_own_and_the_seed_alone_decides_it():
+    gait = Gait((1.0,) * 7, DISTANCE_OMEGA_MAX)
+    lab = RoverSettings.for_variation("lab")
+    varied = [simulate_trial(gait, SHORT_TRIAL_S, settings=lab, seed=seed).distance_m for seed in range(4)]
+    assert len(set(varied)) == 4  # start heading, friction, motor gains and encoder zeros differ per trial
+    assert simulate_trial(gait, SHORT_TRIAL_S, settings=lab, seed=2).distance_m == varied[2]
+    plain = simulate_trial(gait, SHORT_TRIAL_S)
+    assert RoverSettings.for_variation("none") == RoverSettings()
+    assert simulate_trial(gait, SHORT_TRIAL_S, seed=3).distance_m == plain.distance_m  # without it the seed moves only the IMU
+    assert all(0.5 * plain.distance_m < d < 1.5 * plain.distance_m for d in varied)  # a lab's spread, not another robot
+    assert rover_model().geom_friction[0, 0] == 0.3  # the cached model every other trial uses is untouched
+
+
 def test_a_gait_that_tips_the_robot_over_reports_fallen_and_stops_early():
     trial = simulate_trial(FALLING_GAIT, SHORT_TRIAL_S)
     assert trial.fallen

@@ -21,7 +21,10 @@ import threading
 
 from protocols.asguard.contract import BITRATE, Fault
 
+from robot_kinds.asguard_gait import TRIAL_VARIATIONS
+
 from .board import BoardEmulator, BoardSettings, MotorFaultPlan
+from .rover import RoverSettings
 from .slcan_device import CANABLE_DEFAULT_BITRATE, SlcanAdapter, SlcanDevice
 from sim_fallback.device_link import point_link_at
 
@@ -45,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--motor-fault-trial", type=int, default=1, metavar="N", help="which trial the motor fault hits (default 1)")
     parser.add_argument("--motor-fault-wheel", choices=sorted(MOTORS), default="fl", help="which wheel's motor fails: %(choices)s (default %(default)s)")
     parser.add_argument("--seed", type=int, default=0, help="base seed; each trial's is derived from it and the trial id")
+    parser.add_argument("--trial-variation", choices=TRIAL_VARIATIONS, default="none",
+                        help="how trials of one gait differ: none (only the IMU's noise) or lab (start heading, ground friction, motor gains "
+                        "and encoder zeros drawn per trial, as the kind option trial_variation of asguard-gait): default %(default)s")
     parser.add_argument("--link", metavar="PATH", help="with --pty: also make PATH a symlink to the pty (kept across restarts with the same PATH)")
     parser.add_argument("--adapter-default-bitrate", type=int, default=CANABLE_DEFAULT_BITRATE, metavar="BIT/S",
                         help=f"the adapter's bit rate when the host opens it without setting one (python-can's slcan without bitrate=): default %(default)s, "
@@ -62,6 +68,7 @@ def board_settings(args: argparse.Namespace) -> BoardSettings:
         telemetry=not args.no_telemetry,
         sim_truth=not args.no_sim_truth,
         seed=args.seed,
+        rover=RoverSettings.for_variation(args.trial_variation),
         drop_result_of=frozenset(args.drop_result_of),
         motor_fault=fault,
     )

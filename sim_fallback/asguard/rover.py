@@ -35,19 +35,54 @@ What is measured:
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-from robot_kinds.asguard_gait import TRIAL_SECONDS_DEFAULT, WHEELS, Gait, ReferenceAngles
+from robot_kinds.asguard_gait import TRIAL_SECONDS_DEFAULT, TRIAL_VARIATIONS, WHEELS, Gait, ReferenceAngles
 from robot_kinds.asguard_imu import RECORD_PERIOD_S, SETTLE_SECONDS, VerticalDeviationFilter, mean_absolute_deviation_mm
 
 from . import model as rover
 
 DROP_SETTLE_SECONDS = 0.5  # landing and holding the initial angles; not part of the timed trial
 DROP_CLEARANCE_M = 0.003  # the lowest foot starts this far above the ground
+
+
+@dataclass(frozen=True)
+class TrialVariation:
+    """What differs from one trial to the next on a real rover, drawn from the trial's seed (issue 27).
+
+    The simulator is otherwise deterministic per gait, which flatters every
+    model-based optimizer.  Each source is one draw per trial, from a stream
+    of its own (the IMU's noise keeps its stream), so ``seed`` alone decides
+    a trial:
+
+    * ``heading_sd_deg``: the operator sets the rover down by eye; distance is
+      measured along the course (+x), so a heading error both shortens it and
+      lets a curving gait drift;
+    * ``friction_range``: the ground's Coulomb friction, uniform in the range
+      (a lab floor, dust, a worn foot: the seed's 0.3 give or take a fifth);
+    * ``motor_gain_sd``: each wheel servo's stiffness and damping (KP, KV),
+      scaled by one normal factor per wheel: motors and their drivers differ;
+    * ``start_angle_sd_rad``: each wheel's starting angle off its reference,
+      as an encoder zeroed by hand is.
+    """
+
+    heading_sd_deg: float = 0.0
+    friction_range: tuple[float, float] = (rover.FOOT_FRICTION, rover.FOOT_FRICTION)
+    motor_gain_sd: float = 0.0
+    start_angle_sd_rad: float = 0.0
+
+
+# kind_options.trial_variation -> the magnitudes (robot_kinds/asguard_gait.py names them; the sizes are the simulator's)
+VARIATIONS: dict[str, TrialVariation | None] = {
+    "none": None,
+    "lab": TrialVariation(heading_sd_deg=3.0, friction_range=(0.24, 0.36), motor_gain_sd=0.10, start_angle_sd_rad=0.05),
+}
+assert set(VARIATIONS) == set(TRIAL_VARIATIONS)
 
 
 @dataclass(frozen=True)
@@ -59,6 +94,12 @@ class RoverSettings:
     imu_mount: str = "com"  # where the IMU sits (model.IMU_MOUNTS): at the robot's COM, or mid main body
     telemetry_rate_hz: float = 250.0  # IMU_TELEMETRY frames
     fall_roll_rad: float = 1.2  # the main body tilted beyond this: FALLEN
+    variation: TrialVariation | None = None  # None: every trial of a gait the same but for the IMU's noise
+
+    @classmethod
+    def for_variation(cls, name: str) -> "RoverSettings":
+        """The settings for a kind_options.trial_variation name ("none", "lab")."""
+        return cls(variation=VARIATIONS[name])
 
 
 @dataclass
@@ -153,6 +194,9 @@ class RoverSimulation:
         self.schedule = StepSchedule.from_settings(settings)
         self.record = record
         self._model = rover.rover_model(settings.timestep, settings.imu_mount)
+        self._start_heading, self._start_offsets = 0.0, dict.fromkeys(WHEELS, 0.0)
+        if settings.variation is not None:
+            self._model = self._varied_model(settings.variation, seed)
         self._data = mujoco.MjData(self._model)
         self._at = _Indices.of(self._model)
         self._dt = settings.timestep
@@ -176,6 +220,19 @@ class RoverSimulation:
         self._start_x = float(self._data.qpos[0])
         self._imu_previous_velocity = float(self._data.sensordata[self._at.imu_vertical_velocity])
 
+    def _varied_model(self, variation: TrialVariation, seed: int) -> mujoco.MjModel:
+        """A copy of the cached model with this trial's ground and motors; also draws its start heading and wheel angles."""
+        rng = np.random.default_rng(np.random.SeedSequence([seed & 0xFFFFFFFF, 0xA56]))
+        model = copy.deepcopy(self._model)  # 0.5 ms; the cached one is every other trial's
+        model.geom_friction[:, 0] = rng.uniform(*variation.friction_range)  # MuJoCo takes the larger of a pair: all alike
+        for actuator in _Indices.of(model).wheel_actuators:
+            gain = max(0.5, 1.0 + variation.motor_gain_sd * rng.standard_normal())
+            model.actuator_gainprm[actuator, 0] *= gain
+            model.actuator_biasprm[actuator, 1:3] *= gain
+        self._start_heading = math.radians(variation.heading_sd_deg) * rng.standard_normal()
+        self._start_offsets = {wheel: variation.start_angle_sd_rad * rng.standard_normal() for wheel in WHEELS}
+        return model
+
     @property
     def elapsed(self) -> float:
         """Timed seconds simulated so far."""
@@ -190,9 +247,11 @@ class RoverSimulation:
         """Place the wheels at their initial angles just above the ground and hold them while the robot lands."""
         data, angles = self._data, self.gait.initial_angles()
         for wheel, qpos, actuator in zip(WHEELS, self._at.wheel_qpos, self._at.wheel_actuators):
-            data.qpos[qpos] = angles[wheel]
-            data.ctrl[actuator] = angles[wheel]  # zero commanded speed: hold
-        data.qpos[2] = max(rover.lowest_foot_depth(a) for a in angles.values()) + DROP_CLEARANCE_M
+            # An encoder zeroed off true: the wheel holds (and later tracks) its reference plus that offset.
+            data.qpos[qpos] = data.ctrl[actuator] = angles[wheel] + self._start_offsets[wheel]  # zero commanded speed: hold
+        data.qpos[2] = max(rover.lowest_foot_depth(data.qpos[q]) for q in self._at.wheel_qpos) + DROP_CLEARANCE_M
+        if self._start_heading:
+            data.qpos[3:7] = (math.cos(self._start_heading / 2), 0.0, 0.0, math.sin(self._start_heading / 2))  # a yaw about z
         mujoco.mj_forward(self._model, data)
         for _ in range(self.schedule.settle_steps):
             mujoco.mj_step(self._model, data)
@@ -214,6 +273,8 @@ class RoverSimulation:
         ctrl, sensordata, subtree_com, site_xpos, xmat = data.ctrl, data.sensordata, data.subtree_com, data.site_xpos, data.xmat
         angles, step_reference, dt = self._reference.angles, self._reference.step, self._dt
         feedforward = rover.feedforward_ratio()
+        offsets = self._start_offsets
+        off_fl, off_fr, off_hl, off_hr = offsets["fl"], offsets["fr"], offsets["hl"], offsets["hr"]  # 0.0 unless varied: x + 0.0 is x
         actuator_fl, actuator_fr, actuator_hl, actuator_hr = at.wheel_actuators
         imu_every, telemetry_every, record_every = schedule.steps_per_imu_sample, schedule.imu_samples_per_telemetry, schedule.steps_per_record
         add_sample, imu_error, imu_velocity, roll_index = self._filter.add, self._imu_error, at.imu_vertical_velocity, at.roll_angle
@@ -225,10 +286,10 @@ class RoverSimulation:
             fl, fr, hl, hr = angles["fl"], angles["fr"], angles["hl"], angles["hr"]
             speeds = step_reference(dt)
             # The servo targets the reference at the step's start plus the speed feed-forward.
-            ctrl[actuator_fl] = fl + feedforward * speeds["fl"]
-            ctrl[actuator_fr] = fr + feedforward * speeds["fr"]
-            ctrl[actuator_hl] = hl + feedforward * speeds["hl"]
-            ctrl[actuator_hr] = hr + feedforward * speeds["hr"]
+            ctrl[actuator_fl] = fl + off_fl + feedforward * speeds["fl"]
+            ctrl[actuator_fr] = fr + off_fr + feedforward * speeds["fr"]
+            ctrl[actuator_hl] = hl + off_hl + feedforward * speeds["hl"]
+            ctrl[actuator_hr] = hr + off_hr + feedforward * speeds["hr"]
             mujoco.mj_step(model, data)
             if step % imu_every == 0:
                 index = self._imu_samples
@@ -288,4 +349,4 @@ def simulate_trial(
     return simulation.result()
 
 
-__all__ = ["RoverSettings", "RoverSimulation", "RoverTrial", "StepSchedule", "simulate_trial"]
+__all__ = ["VARIATIONS", "RoverSettings", "RoverSimulation", "RoverTrial", "StepSchedule", "TrialVariation", "simulate_trial"]
