@@ -83,6 +83,9 @@ class Optimizer(ABC):
     #: asks at most n at a time, each candidate its own batch (no generation barrier); the run
     #: service then refuses what works per generation (the surrogate's sampling plan, re-measurements)
     steady_state: ClassVar[bool] = False
+    #: its tell or the work before its next ask (a model's fit) may take seconds: the conductor always
+    #: rehearses it outside the write lock and leaves results that land meanwhile for its next round
+    slow_tell: ClassVar[bool] = False
 
     def __init__(self, settings: Any, space: GenomeSpace, direction: Direction, seed: int) -> None:
         if not isinstance(space, self.spaces):
@@ -99,6 +102,15 @@ class Optimizer(ABC):
 
     @abstractmethod
     def stop(self) -> StopReason | None: ...
+
+    def prepare(self) -> None:
+        """Do now the work the next ``ask`` needs (a model's fit), so that the ask itself is quick.
+
+        The conductor calls it after a tell, outside the write transaction.
+        It changes no future ask: an optimizer that is not prepared does the
+        same work in ``ask``.  The default has nothing to do.
+        """
+        return None
 
     @property
     @abstractmethod

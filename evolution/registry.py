@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from evolution.bitstring_ga import BitStringGA
 from evolution.cmaes import CMAES
+from evolution.gp_bo import GaussianProcessBO
 from evolution.optimizer import Optimizer
 from evolution.steady_state import SteadyStateFsm
 
-OPTIMIZERS: dict[str, type[Optimizer]] = {cls.name: cls for cls in (BitStringGA, CMAES, SteadyStateFsm)}
+OPTIMIZERS: dict[str, type[Optimizer]] = {cls.name: cls for cls in (BitStringGA, CMAES, GaussianProcessBO, SteadyStateFsm)}
 
 
 class UnknownOptimizerError(LookupError):

@@ -10,6 +10,7 @@ import pytest
 
 from evolution.bitstring_ga import BitStringGA, GAConfig
 from evolution.cmaes import CMAES, CMAESConfig
+from evolution.gp_bo import GaussianProcessBO, GPBOConfig
 from evolution.direction import Direction
 from evolution.genomes import BitStrings, GenomeError, RealVectors
 from evolution.optimizer import Evaluation
@@ -31,6 +32,7 @@ def shifted_sphere(genome) -> float:
 CASES = {
     "bitstring-ga": (lambda seed: BitStringGA(GAConfig(population_size=6, generations=5), BitStrings(16), Direction.MAXIMIZE, seed), ones),
     "cmaes": (lambda seed: CMAES(CMAESConfig(popsize=6), RealVectors(4), Direction.MINIMIZE, seed), shifted_sphere),
+    "gp-bo": (lambda seed: GaussianProcessBO(GPBOConfig(max_evaluations=40, random_candidates=256, local_candidates=64), RealVectors(4), Direction.MINIMIZE, seed), shifted_sphere),
     "steady-state": (lambda seed: SteadyStateFsm(SteadyStateConfig(population_size=6, max_evaluations=60), toy_fsm_space(), Direction.MAXIMIZE, seed), fsm_score),
 }
 BATCH_OPTIMIZERS = ("bitstring-ga", "cmaes")  # a whole generation per ask; the steady-state one breeds per result
@@ -113,7 +115,7 @@ def test_an_optimizer_refuses_a_genome_space_it_cannot_search():
         BitStringGA(GAConfig(), RealVectors(3), Direction.MAXIMIZE, 0)
     with pytest.raises(ValueError, match="searches real-vector genomes, not bits"):
         CMAES(CMAESConfig(), BitStrings(8), Direction.MINIMIZE, 0)
-    with pytest.raises(UnknownOptimizerError, match="known: bitstring-ga, cmaes"):
+    with pytest.raises(UnknownOptimizerError, match="known: bitstring-ga, cmaes, gp-bo"):
         optimizer_class("simulated-annealing")
 
 
