@@ -18,6 +18,7 @@ from server.api.deps import robot_request_refusal
 from server.api.errors import ANY_REQUEST, install_error_handlers, refusals_are_json
 from server.api.limits import AllowedMethods, BodySizeLimit, SecurityHeaders
 from server.metrics import Metrics, RequestTimer
+from server.service import optimizer_worker
 from server.service.conductor import ConductAfterResponse, Conductor
 from server.service.queue import QueuePolicy
 from server.service.expiry import grant_restart_grace, reap_expired_leases, same_name_connected
@@ -85,6 +86,7 @@ def create_app(settings: Settings | None = None, clock: Callable[[], dt.datetime
         finally:
             reaper.stop()
             conductor.stop()
+            optimizer_worker.shutdown()
             db.dispose()
 
     app = FastAPI(

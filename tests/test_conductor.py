@@ -267,3 +267,42 @@ def test_a_replayed_ask_that_does_not_match_the_journal_is_refused_with_the_reas
                 rebuild_optimizer(session, session.get(Run, run_id))
     finally:
         db.dispose()
+
+
+GP_RUN = {"optimizer": "gp-bo", "robot_kind": "function-nd", "kind_options": {"function": "sphere", "dimension": 2},
+          "gp_bo": {"max_evaluations": 12, "initial_samples": 4, "random_candidates": 64, "local_candidates": 16}, "seed": 5}
+
+
+def test_a_slow_tell_optimizer_is_told_what_was_rehearsed_and_results_landing_meanwhile_wait_for_the_next_round(database_url):
+    """gp-bo declares slow_tell: a result that lands between the rehearsal and the write is not told under the write lock."""
+    db = _database(database_url)
+    try:
+        robot_ids = []
+        with db.write() as session:
+            robot_ids = [register_robot(session, name, "function-nd")[0].id for name in ("r1", "r2")]
+            run_id = runs.create_run(session, parse_run_config(GP_RUN), default_max_attempts=3).id
+        _measure_one(db, robot_ids[0], 0.5)
+        with db.read() as session:  # the conductor's rehearsal, on a snapshot: one result to tell
+            plan = conductor.telling.rehearse_tell(session, session.get(Run, run_id), db.optimizer_cache, keep_original=True)
+        assert plan is not None and len(plan.batches) == 1
+        _measure_one(db, robot_ids[1], 0.25)  # lands meanwhile
+        with db.write() as session:
+            run = session.get(Run, run_id)
+            run.due_at = None
+            conductor.telling.apply_landed_results(session, run)
+            conductor.telling.advance_step(session, run, plan, strict=True)  # no TellNotRehearsed: the rest waits
+        with db.read() as session:
+            told = session.scalars(select_told(run_id)).all()
+            assert told == [True, False, False, False], "only the rehearsed result was told"
+            assert session.get(Run, run_id).due_at is not None, "the run stays due for the result that landed meanwhile"
+        assert conductor.conduct_due_runs(db) >= 1
+        with db.read() as session:
+            assert session.scalars(select_told(run_id)).all()[:2] == [True, True]
+    finally:
+        db.dispose()
+
+
+def select_told(run_id: int):
+    from sqlalchemy import select
+
+    return select(Individual.told).where(Individual.run_id == run_id).order_by(Individual.number)

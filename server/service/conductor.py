@@ -41,6 +41,7 @@ from contextvars import ContextVar
 import anyio
 from sqlalchemy import select, text
 
+from evolution.registry import optimizer_class
 from server.service import run_rows, telling
 from server.store.db import Database
 from server.store.models import Run
@@ -80,9 +81,11 @@ def conduct_run(db: Database, run_id: int) -> bool:
     True if it did the work, False if the run was not (or no longer) due.
     If results landed between the rehearsal and the write transaction, the
     transaction tells them itself when the rehearsal's tell was quick; when
-    it was slow (over SLOW_TELL_SECONDS), or there was nothing to rehearse,
-    it rolls back and the rehearsal starts again, so that no slow tell runs
-    under the write lock.  After REHEARSALS tries it tells there anyway, so
+    it was slow (over SLOW_TELL_SECONDS, or the optimizer declares
+    ``slow_tell``), it tells what was rehearsed and leaves the rest due for
+    the next round, and when there was nothing to rehearse it rolls back and
+    the rehearsal starts again, so that no slow tell runs under the write
+    lock.  After REHEARSALS tries it tells there anyway, so
     that a run whose results never stop landing still moves.  The caller
     holds the run's claim (``Conductor``), or is the only writer
     (``conduct_due_runs``).
@@ -92,10 +95,12 @@ def conduct_run(db: Database, run_id: int) -> bool:
             run = session.get(Run, run_id)
             if run is None or run.due_at is None:
                 return False
-            plan = telling.rehearse_tell(session, run, db.optimizer_cache, keep_original=_tell_seconds.get(run_id, 0.0) > SLOW_TELL_SECONDS)
+            declared_slow = optimizer_class(run.optimizer).slow_tell  # a model-based optimizer: slow even when this tell was not
+            slow = declared_slow or _tell_seconds.get(run_id, 0.0) > SLOW_TELL_SECONDS
+            plan = telling.rehearse_tell(session, run, db.optimizer_cache, keep_original=slow)
         if plan is not None and plan.failure is None:
             _tell_seconds[run_id] = plan.tell_seconds
-        strict = attempt < REHEARSALS and (plan is None or plan.tell_seconds > SLOW_TELL_SECONDS)
+        strict = attempt < REHEARSALS and (plan is None or declared_slow or plan.tell_seconds > SLOW_TELL_SECONDS)
         try:
             with db.write() as session:
                 run = run_rows.get_run(session, run_id, for_update=True)

@@ -34,6 +34,7 @@ from sqlalchemy.orm import Session
 from evolution.noise import reported_order
 from evolution.optimizer import Evaluation, Optimizer
 from evolution.registry import optimizer_class
+from server.service import optimizer_worker
 from server.service.optimizer_store import JournaledOptimizer, load_optimizer, save_optimizer, tell_op
 from server.service.estimates import confirmed_target_value, noise_settings, run_estimates, trial_values
 from server.store.models import Individual, Robot, Run, Trial
@@ -196,8 +197,12 @@ def rehearse_tell(session: Session, run: Run, live_optimizers: Any, keep_origina
     tells = [[Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))] for _batch, search in told]
     started = time.perf_counter()
     try:
-        for evaluations in tells:
-            optimizer.tell(evaluations)
+        if optimizer.slow_tell:  # a model's fit: in the worker process, away from the robots' requests
+            optimizer = optimizer_worker.tell_and_prepare(optimizer, tells)
+        else:
+            for evaluations in tells:
+                optimizer.tell(evaluations)
+            optimizer.prepare()
     except OPTIMIZER_FAILURES as exc:  # the write transaction ends the run with it, as if it had told
         return TellPlan(run.id, run.optimizer_state_id, batches, [], None, failure=exc)
     return TellPlan(run.id, run.optimizer_state_id, batches, [tell_op(e) for e in tells], optimizer, time.perf_counter() - started)
@@ -240,6 +245,13 @@ def _advance_once(session: Session, run: Run, plan: TellPlan | None = None, stri
     if run.state.is_finished():
         return False
     batches = _settled_batches(session, run)
+    if strict and plan is not None and plan.run_id == run.id and plan.state_id == run.optimizer_state_id:
+        # Batches settled after the rehearsal wait for the next conducting (the run stays due), so
+        # that a slow tell is never made under the write lock however fast the results come in.
+        rehearsed = {batch for batch, _ in plan.batches}
+        if rehearsed <= set(batches) and any(b not in rehearsed for b in batches):
+            batches = [b for b in batches if b in rehearsed]
+            mark_due(session, run)
     if not batches:
         return False
     optimizer, race_round_in = None, False
