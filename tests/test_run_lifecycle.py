@@ -180,11 +180,12 @@ def test_openapi_documents_every_endpoint(api):
     # The run config is one schema per optimizer, keyed on "optimizer", each with its settings documented.
     body = spec["paths"]["/api/v1/runs"]["post"]["requestBody"]["content"]["application/json"]["schema"]
     variants = {ref["$ref"].rsplit("/", 1)[-1] for ref in body.get("oneOf", body.get("anyOf", []))}
-    assert variants == {"BitstringGaRunConfig", "CmaesRunConfig", "SteadyStateRunConfig"}, body
+    assert variants == {"BitstringGaRunConfig", "CmaesRunConfig", "GpBoRunConfig", "SteadyStateRunConfig"}, body
     schemas = spec["components"]["schemas"]
     assert schemas["GAConfig"]["properties"]["mutation_probability"]["description"] == "chance that a bit flips, per bit"
     assert "sigma0" in schemas["CMAESConfig"]["properties"] and schemas["CmaesRunConfig"]["properties"]["optimizer"]["const"] == "cmaes"
     assert schemas["SteadyStateConfig"]["properties"]["crossover_probability"]["default"] == 0.1
+    assert "expected improvement" in schemas["GPBOConfig"]["properties"]["exploration"]["description"]
     assert set(schemas["FsmStateView"]["properties"]) == {"number", "variables", "transitions"}
     assert api.client.get("/docs").status_code == 200
 
