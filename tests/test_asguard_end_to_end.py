@@ -46,20 +46,27 @@ def start_emulator(log_path, *options: str) -> tuple[subprocess.Popen, str]:
     return process, channel
 
 
-def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_sigkill(tmp_path, database_url):
+def run_over_slcan_through_a_kill(tmp_path, database_url, config: dict, kill_after: int, emulator_options: tuple[str, ...] = ()):
+    """A run of ``config`` on one emulated rover over slcan; the server SIGKILLed after ``kill_after`` results and restarted.
+
+    Returns (the server, the ids of the trials done at the kill, the run as shown at its end, its individuals).
+    """
     server = ServerProcess(tmp_path, database_url)
     server.start()
-    emulator, channel = start_emulator(tmp_path / "emulator.log")
+    emulator, channel = start_emulator(tmp_path / "emulator.log", *emulator_options)
     daemon = None
     try:
         client = OperatorClient(server.url, OPERATOR_TOKEN)
         token = client.register_robot("rover-1", KIND_NAME, "emulated")["token"]
-        run = client.create_run(RUN)
+        run = client.create_run(config)
         client.close()
         daemon = start_daemon(server, token, tmp_path / "outbox", tmp_path / "robot.log", realtime_factor=None, backend="asguard-can",
                               options=("can_interface=slcan", f"can_channel={channel}"))
-        wait_for(lambda: len(done_results(server.database_url)) >= 5, 120, "half of the second batch", processes=(daemon, emulator))
+        wait_for(lambda: len(done_results(server.database_url)) >= kill_after, 120, f"{kill_after} results", processes=(daemon, emulator))
         at_kill, shown = restart_server_mid_run(server, run["id"], processes=(daemon, emulator))
+        client = OperatorClient(server.url, OPERATOR_TOKEN)
+        individuals = [i for g in client.generations(run["id"]) for i in client.individuals(run["id"], g["generation"])]
+        client.close()
     finally:
         if daemon is not None:
             daemon.terminate()
@@ -67,6 +74,11 @@ def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_
         emulator.terminate()
         assert emulator.wait(timeout=20) == 0, "the emulator did not stop cleanly on SIGTERM"
         server.stop()
+    return server, at_kill, shown, individuals
+
+
+def test_a_cmaes_gait_run_goes_over_slcan_to_the_emulator_and_survives_a_server_sigkill(tmp_path, database_url):
+    server, at_kill, shown, _ = run_over_slcan_through_a_kill(tmp_path, database_url, RUN, kill_after=5)  # half of the second batch
 
     assert 4 <= len(at_kill) < 12, "the kill did not land mid-run"
     assert shown["state"] == "completed" and shown["real_trials"] == 12 and shown["direction"] == "maximize"
@@ -100,29 +112,9 @@ GP_RUN = {
 
 
 def test_a_gp_bo_run_on_the_noisy_rover_goes_over_slcan_and_survives_a_server_sigkill(tmp_path, database_url):
-    server = ServerProcess(tmp_path, database_url)
-    server.start()
-    emulator, channel = start_emulator(tmp_path / "emulator.log", "--trial-variation", "lab")
-    daemon = None
-    try:
-        client = OperatorClient(server.url, OPERATOR_TOKEN)
-        token = client.register_robot("rover-1", KIND_NAME, "emulated")["token"]
-        run = client.create_run(GP_RUN)
-        client.close()
-        daemon = start_daemon(server, token, tmp_path / "outbox", tmp_path / "robot.log", realtime_factor=None, backend="asguard-can",
-                              options=("can_interface=slcan", f"can_channel={channel}"))
-        wait_for(lambda: len(done_results(server.database_url)) >= 6, 120, "two of the model's candidates", processes=(daemon, emulator))
-        at_kill, shown = restart_server_mid_run(server, run["id"], processes=(daemon, emulator))
-        client = OperatorClient(server.url, OPERATOR_TOKEN)
-        individuals = [i for g in client.generations(run["id"]) for i in client.individuals(run["id"], g["generation"])]
-        client.close()
-    finally:
-        if daemon is not None:
-            daemon.terminate()
-            daemon.wait(timeout=20)
-        emulator.terminate()
-        assert emulator.wait(timeout=20) == 0, "the emulator did not stop cleanly on SIGTERM"
-        server.stop()
+    # Killed once two of the model's candidates are in.
+    server, at_kill, shown, individuals = run_over_slcan_through_a_kill(tmp_path, database_url, GP_RUN, kill_after=6,
+                                                                        emulator_options=("--trial-variation", "lab"))
 
     assert 6 <= len(at_kill) < 12, "the kill did not land while the model was choosing"
     assert shown["state"] == "completed" and shown["real_trials"] == 12, shown
