@@ -139,3 +139,28 @@ def test_prepare_fits_and_chooses_ahead_and_changes_no_ask():
     assert prepared._model is not None and prepared._chosen is not None, "the fit and the next point are done ahead"
     assert plain._model is None, "a tell alone fits nothing: a replayed journal stays cheap"
     assert prepared.ask(2) == plain.ask(2)
+
+
+def _asks_after_a_tell_through_the_worker() -> list:
+    """A design told through the conductor's optimizer worker, then the next two asks (run here or in a daemonic pool worker)."""
+    from server.service import optimizer_worker
+
+    optimizer = GaussianProcessBO(SMALL, RealVectors(3), Direction.MINIMIZE, seed=8)
+    design = optimizer.ask(1)
+    told = optimizer_worker.tell_and_prepare(optimizer, [[Evaluation(c.number, sphere(c.genome))] for c in design])
+    asks = [c.genome for c in told.ask(2)]
+    optimizer_worker.shutdown()
+    return asks
+
+
+def test_the_optimizer_worker_gives_what_telling_here_gives_and_falls_back_where_it_cannot_start():
+    import multiprocessing
+
+    here = GaussianProcessBO(SMALL, RealVectors(3), Direction.MINIMIZE, seed=8)
+    for candidate in here.ask(1):
+        here.tell([Evaluation(candidate.number, sphere(candidate.genome))])
+    expected = [c.genome for c in here.ask(2)]
+    assert _asks_after_a_tell_through_the_worker() == expected, "through the worker process: the same object comes back"
+    # A multiprocessing pool's worker is daemonic and may not start children: the tell runs in it instead.
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        assert pool.apply(_asks_after_a_tell_through_the_worker) == expected

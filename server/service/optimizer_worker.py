@@ -11,14 +11,18 @@ sends it back.  It is the same object either way (pickled between our own
 processes in memory, never stored), so nothing a run asks changes.
 
 One worker per server process, started on first use and kept: it imports
-scikit-learn once.  If it dies, the rehearsal runs in this process, as
-before, and a new worker is started for the next one.
+scikit-learn once.  It runs at a lower priority (nice 10): the robots'
+requests come first.  If it dies, the rehearsal runs in this process, as
+before, and a new worker is started for the next one; a process that cannot
+start one (a daemonic multiprocessing worker) tells in itself.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
+import os
 import threading
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
@@ -29,16 +33,33 @@ from evolution.optimizer import Evaluation, Optimizer
 log = logging.getLogger("evohil.optimizer_worker")
 
 _pool: ProcessPoolExecutor | None = None
+_unavailable = False  # this process cannot start one (a daemonic multiprocessing worker, as the benchmarks' pools)
+# The worker's niceness: on a 2-core lab PC its fits would otherwise take CPU from the robots' requests
+# (the other run's lease p99 was 221 ms beside a gp-bo run at nice 0, docs/benchmarks.md).
+WORKER_NICENESS = 10
 _pool_guard = threading.Lock()
 
 
 def tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]]) -> Optimizer:
-    """``optimizer`` told each of ``tells`` in order and prepared: done in the worker, or here if it cannot be."""
-    try:
-        return _worker().submit(_tell_and_prepare, optimizer, list(tells)).result()
-    except BrokenProcessPool:
-        log.warning("the optimizer worker died; telling in the server process, and starting a new worker next time")
-        _discard_worker()
+    """``optimizer`` told each of ``tells`` in order and prepared: done in the worker, or here if it cannot be.
+
+    What the optimizer itself raises comes back from the worker and is raised
+    here, as if it had run here.
+    """
+    global _unavailable
+    if not _unavailable:
+        try:
+            future = _worker().submit(_tell_and_prepare, optimizer, list(tells))
+        except Exception as exc:  # noqa: BLE001 - no worker in this process (a daemonic one may not have children): tell here
+            log.warning("no optimizer worker process (%s: %s); model fits run in this process", type(exc).__name__, exc)
+            _unavailable = True
+            _discard_worker()
+        else:
+            try:
+                return future.result()
+            except BrokenProcessPool:
+                log.warning("the optimizer worker died; telling in this process, and starting a new worker next time")
+                _discard_worker()
     return _tell_and_prepare(optimizer, tells)
 
 
@@ -54,8 +75,14 @@ def _worker() -> ProcessPoolExecutor:
     with _pool_guard:
         if _pool is None:
             # spawn, not fork: the server has threads (the conductor, the reaper, the event loop)
-            _pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+            _pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
+                                        initializer=_lower_priority)
         return _pool
+
+
+def _lower_priority() -> None:
+    with contextlib.suppress(OSError, AttributeError):  # AttributeError: no os.nice (Windows)
+        os.nice(WORKER_NICENESS)
 
 
 def _discard_worker() -> None:
