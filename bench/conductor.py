@@ -62,12 +62,15 @@ class Level:
 
     @property
     def kind(self) -> str:
-        return "biped-walk" if self.optimizer == "steady-state" else "rcx-wallfollower"
+        return {"steady-state": "biped-walk", "gp-bo": "function-nd"}.get(self.optimizer, "rcx-wallfollower")
 
     def run_config(self, name: str, offspring: int, generations: int) -> dict:
         if self.optimizer == "steady-state":
             return {"name": name, "optimizer": "steady-state", "robot_kind": self.kind,
                     "steady_state": {"population_size": self.population, "max_evaluations": self.population + offspring}}
+        if self.optimizer == "gp-bo":  # population: the evaluations; a GP's fit grows as their cube
+            return {"name": name, "optimizer": "gp-bo", "robot_kind": self.kind, "kind_options": {"function": "sphere", "dimension": 7},
+                    "gp_bo": {"max_evaluations": self.population}}
         return {"name": name, "robot_kind": self.kind, "ga": {"population_size": self.population, "generations": generations}, "noise": "off"}
 
     def fitness(self, genome) -> float:
@@ -239,6 +242,44 @@ def slow_optimizer(tree: Path, database_url: str, robots_per_run: int) -> dict:
     }
 
 
+def gp_bo_beside(tree: Path, database_url: str, robots_per_run: int, evaluations: int) -> dict:
+    """The ordinary run's lease latencies while a gp-bo run (issue 27) fits its GP after every result, robots on both."""
+    with served(tree, database_url) as url:
+        client = OperatorClient(url, OPERATOR_TOKEN)
+        gp = Level("gp-bo", evaluations)
+        gp_tokens = [client.register_robot(f"gp-{i}", gp.kind)["token"] for i in range(robots_per_run)]
+        other_tokens = [client.register_robot(f"other-{i}", "rcx-wallfollower")["token"] for i in range(robots_per_run)]
+        gp_run = client.create_run({**gp.run_config("gp-bo", 0, 0), "robots": {"names": [f"gp-{i}" for i in range(robots_per_run)]}})
+        client.create_run({"name": "ordinary", "ga": {"population_size": 5000, "generations": 1}, "noise": "off",
+                           "robots": {"names": [f"other-{i}" for i in range(robots_per_run)]}})
+        stop, gp_tally, other_tally = threading.Event(), Tally(), Tally()
+        threads = [threading.Thread(target=robot, args=(url, t, gp, stop, gp_tally)) for t in gp_tokens]
+        others = [threading.Thread(target=robot, args=(url, t, Level("bitstring-ga", 4), stop, other_tally)) for t in other_tokens]
+        started = time.perf_counter()
+        for thread in threads + others:
+            thread.start()
+        for thread in threads:  # the gp-bo robots stop by themselves once its run is over
+            thread.join(timeout=600)
+        took = time.perf_counter() - started
+        stop.set()
+        for thread in others:
+            thread.join()
+        shown = client.run(gp_run["id"])
+        client.close()
+    leases = [seconds for _, seconds in other_tally.leases]
+    return {
+        "gp_bo_evaluations": evaluations,
+        "robots_per_run": robots_per_run,
+        "gp_bo_state": shown["state"],
+        "gp_bo_real_trials": shown["real_trials"],
+        "gp_bo_seconds_per_result": round(took / max(len(gp_tally.results), 1), 3),
+        "other_run_leases": len(leases),
+        "other_run_lease_p99_ms": round(percentile(leases, 0.99) * 1000, 2),
+        "other_run_lease": summary_ms(leases),
+        "gp_bo_run_lease": summary_ms([seconds for _, seconds in gp_tally.leases]),
+    }
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", help="write the figures here")
@@ -249,6 +290,7 @@ def main() -> None:
     parser.add_argument("--no-postgres", action="store_true")
     parser.add_argument("--levels", default="steady-state:40,steady-state:400,bitstring-ga:10,bitstring-ga:1000", help="OPTIMIZER:POPULATION,...")
     parser.add_argument("--no-slow-optimizer", action="store_true")
+    parser.add_argument("--gp-bo-evaluations", type=int, default=200, help="the gp-bo run beside an ordinary one (0: leave it out)")
     args = parser.parse_args()
     levels = [Level(name, int(population)) for name, population in (level.split(":") for level in args.levels.split(","))]
     stores = ["sqlite"] + ([] if args.no_postgres else ["postgresql"])
@@ -275,6 +317,11 @@ def main() -> None:
         if not args.no_slow_optimizer:
             slow = slow_optimizer(REPOSITORY, f"sqlite:///{tmp}/slow.db", 4)
             print(f"slow optimizer: the other run's lease p99 {slow['other_run_lease_p99_ms']} ms", file=sys.stderr)
+        gp_bo = None
+        if args.gp_bo_evaluations:
+            gp_bo = gp_bo_beside(REPOSITORY, f"sqlite:///{tmp}/gp.db", 4, args.gp_bo_evaluations)
+            print(f"gp-bo beside: the other run's lease p99 {gp_bo['other_run_lease_p99_ms']} ms, "
+                  f"{gp_bo['gp_bo_seconds_per_result']} s a gp-bo result", file=sys.stderr)
     after = [f for f in figures if f["server"] == "after"]
     comparisons = []
     for f in after:
@@ -288,11 +335,13 @@ def main() -> None:
         "command": " ".join(["python", "bench/conductor.py", *sys.argv[1:]]),
         "revision": subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip(),
         "before": args.before,
-        "goals": {"results_per_s_at_400_sqlite": ">= 100", "result_p99_ms": "< 20 at every population", "slow_optimizer_other_run_lease_p99_ms": "< 100"},
+        "goals": {"results_per_s_at_400_sqlite": ">= 100", "result_p99_ms": "< 20 at every population", "slow_optimizer_other_run_lease_p99_ms": "< 100",
+                  "gp_bo_other_run_lease_p99_ms": "< 100 (issue 27)"},
         "levels": after,
         "levels_before": [f for f in figures if f["server"] == "before"],
         "after_against_before": comparisons,
         "slow_optimizer": slow,
+        "gp_bo_beside": gp_bo,
         "machine": machine(),
     })
 
