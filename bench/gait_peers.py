@@ -92,8 +92,10 @@ PEERS = {"lq_cma": "cma", "tpe": "optuna", "bo_gp": "bayesian-optimization"}
 # evohil's gp-bo asked and told directly (no server), reporting its own posterior-mean recommendation
 DIRECT = {"gp_bo_model": "evohil"}
 METHODS = [*EVOHIL_METHODS, *DIRECT, *PEERS]
-# The kind's recommended method (README, "An AsGuard-like rover on CAN"): CMA-ES with the LWR surrogate.
-EVOHIL_DEFAULT = "cmaes_lwr"
+# The kind's recommended method by experiment (README, "An AsGuard-like rover on CAN"): CMA-ES with the
+# LWR surrogate for distance (a fifth of plain's robot time, bench/asguard_surrogate.py), the seed's CMA-ES for vertical.
+EVOHIL_DEFAULTS = {"distance": "cmaes_lwr", "vertical": "cmaes"}
+EVOHIL_DEFAULT = EVOHIL_DEFAULTS["distance"]
 HONEST_TRIALS = 10
 FAST_TMP = "/dev/shm" if os.path.isdir("/dev/shm") else None
 
@@ -358,7 +360,7 @@ def summarise(results: list[dict], budgets: list[int]) -> list[dict]:
             rows.append({"name": method, "library": library, "version": version, "experiment": experiment, "noisy": noisy, "budget": budget,
                          "honest_median": round(median, 3), "honest_q1": round(q1, 3), "honest_q3": round(q3, 3), "seeds": len(values),
                          "cpu_s_per_trial": round(statistics.median(r["choosing_cpu_s_per_trial"] for r in runs), 4),
-                         "evohil_default": method == EVOHIL_DEFAULT, "unit": KIND.fitness_unit(options_for(experiment, noisy))})
+                         "evohil_default": method == EVOHIL_DEFAULTS[experiment], "unit": KIND.fitness_unit(options_for(experiment, noisy))})
     return rows
 
 
@@ -385,26 +387,33 @@ def plot(rows: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    colours = {method: plt.get_cmap("tab20")(i % 20) for i, method in enumerate(METHODS)}  # one colour per method in every panel
     panels = sorted({(r["experiment"], r["noisy"]) for r in rows})
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4), squeeze=False)
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 4.6), squeeze=False)
     for ax, (experiment, noisy) in zip(axes[0], panels):
+        shown = [r for r in rows if (r["experiment"], r["noisy"]) == (experiment, noisy)]
         for method in METHODS:
-            mine = sorted((r for r in rows if (r["name"], r["experiment"], r["noisy"]) == (method, experiment, noisy)), key=lambda r: r["budget"])
+            mine = sorted((r for r in shown if r["name"] == method), key=lambda r: r["budget"])
             if not mine:
                 continue
             budgets = [r["budget"] for r in mine]
-            style = {"linewidth": 2.5} if method == EVOHIL_DEFAULT else {"linestyle": "--" if method in PEERS else "-"}
-            ax.plot(budgets, [r["honest_median"] for r in mine], marker="o", label=method, **style)
-            ax.fill_between(budgets, [r["honest_q1"] for r in mine], [r["honest_q3"] for r in mine], alpha=0.05)
-        unit = mine[0]["unit"] if mine else ""
+            style = {"linewidth": 3.0} if method == EVOHIL_DEFAULTS[experiment] else {"linestyle": "--" if method in PEERS else "-", "linewidth": 1.3}
+            ax.plot(budgets, [r["honest_median"] for r in mine], marker="o", markersize=3.5, label=method, color=colours[method], **style)
         ax.set_xscale("log")
         ax.minorticks_off()
-        ax.set_xticks(sorted({r["budget"] for r in rows}), labels=[str(b) for b in sorted({r["budget"] for r in rows})])
+        ticks = sorted({r["budget"] for r in shown})
+        ax.set_xticks(ticks, labels=[str(b) for b in ticks])
         ax.set_xlabel("real trials")
-        ax.set_ylabel(f"honest value, median over seeds ({unit})")
-        ax.set_title(f"{experiment}, {'noisy (lab)' if noisy else 'deterministic'}" + (" (lower is better)" if experiment == "vertical" else ""))
-    axes[0][0].legend(fontsize=7)
-    fig.tight_layout()
+        ax.set_ylabel(f"honest value, median of seeds ({shown[0]['unit']})")
+        ax.set_title(f"{experiment}, {'noisy (lab)' if noisy else 'deterministic'}" + (", lower is better" if experiment == "vertical" else ""), fontsize=10)
+    handles = {}
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(label, handle)
+    order = [m for m in METHODS if m in handles]
+    fig.legend([handles[m] for m in order], [f"{m} (distance's default)" if m == EVOHIL_DEFAULT else m for m in order],
+               loc="lower center", ncol=min(len(order), 7), fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.1, 1, 1))
     fig.savefig(path, dpi=110)
 
 
@@ -420,16 +429,18 @@ def main() -> None:
     parser.add_argument("--noise", default="noisy,deterministic", help="noisy, deterministic or both")
     parser.add_argument("--methods", default=",".join(METHODS), help=f"of {METHODS}")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
-    parser.add_argument("--merge", nargs="+", metavar="JSON", help="summarise the runs of these earlier outputs together instead of running")
+    parser.add_argument("--merge", nargs="+", metavar="JSON", help="summarise the runs of these earlier outputs together instead of running (a later file's run replaces an earlier one's)")
     args = parser.parse_args()
     if args.merge:
         merged = [json.loads(Path(path).read_text()) for path in args.merge]
-        results = [r for m in merged for r in m["runs"]]
+        # A run of a later file replaces the same (method, experiment, noise, seed) of an earlier one: a re-run after a fix.
+        results = list({(r["method"], r["experiment"], r["noisy"], r["seed"]): r for m in merged for r in m["runs"]}.values())
         budgets = sorted({b for m in merged for b in m["budgets"]})
         rows = summarise(results, budgets)
         write_json(args.json, {**merged[0], "command": " ".join(m["command"] for m in merged) + " (merged by: python bench/gait_peers.py "
                                + " ".join(sys.argv[1:]) + ")", "seeds": sorted({r["seed"] for r in results}), "budgets": budgets,
-                               "wall_s": sum(m["wall_s"] for m in merged), "goals": goals(rows, budgets), "methods": rows, "runs": results})
+                               "wall_s": sum(m["wall_s"] for m in merged), "evohil_default": EVOHIL_DEFAULTS, "goals": goals(rows, budgets),
+                               "methods": rows, "runs": results})
         if args.plot:
             plot(rows, args.plot)
         print_rows(rows)
@@ -460,7 +471,7 @@ def main() -> None:
         "seeds": seeds,
         "budgets": budgets,
         "honest_trials": HONEST_TRIALS,
-        "evohil_default": EVOHIL_DEFAULT,
+        "evohil_default": EVOHIL_DEFAULTS,
         "settings": {"cmaes": CMAES_SETTINGS, "lwr_surrogate": LWR_SURROGATE, "lwr_estimate": LWR_ESTIMATE},
         "install_mb": {"gp-bo (scikit-learn, scipy, joblib, threadpoolctl)": installed_mb("scikit-learn", "scipy", "joblib", "threadpoolctl"),
                        "optuna (without its own deps)": installed_mb("optuna"),
