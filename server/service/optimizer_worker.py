@@ -1,14 +1,15 @@
 """A model-based optimizer's tell and fit, in a worker process of its own (issue 27).
 
-A Gaussian process's fit is 0.05-1 s of NumPy, SciPy and scikit-learn, most
-of it Python that holds the interpreter lock.  In the server's process it
-took CPU time and the lock from the robots' requests: beside a gp-bo run
-fitting after every result, the other run's lease p99 was 200 ms on the
-2-core lab machine (docs/benchmarks.md).  The conductor's rehearsal of an
-optimizer that declares ``slow_tell`` therefore sends it here: the worker
-tells it the batches, prepares its next ask (``Optimizer.prepare``), and
-sends it back.  It is the same object either way (pickled between our own
-processes in memory, never stored), so nothing a run asks changes.
+A Gaussian process's fit and the choice of its next candidate are 0.05-1 s
+of NumPy, SciPy and scikit-learn after each result.  In the server's
+process they competed with the robots' requests for CPU and for the
+interpreter lock.  The conductor's rehearsal of an optimizer that declares
+``slow_tell`` therefore sends it here: the worker tells it the batches,
+prepares its next ask (``Optimizer.prepare``), and sends it back.  It is the
+same object either way (pickled between our own processes in memory, never
+stored), so nothing a run asks changes.  Beside a gp-bo run on the 2-core
+lab machine, the other run's lease median went from 20 to 13 ms, and its
+p99 from 200 to 169 ms (docs/benchmarks.md).
 
 One worker per server process, started on first use and kept: it imports
 scikit-learn once.  It runs at a lower priority (nice 10): the robots'
