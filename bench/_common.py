@@ -164,3 +164,28 @@ def server_process(lease_seconds: float = 120) -> Iterator[str]:
         finally:
             server.terminate()
             server.wait(timeout=20)
+
+
+@contextlib.contextmanager
+def local_run(config: dict, robot_kind: str) -> Iterator[tuple]:
+    """A run of ``config`` on a fresh SQLite file in tmpfs with one robot of the kind, in this process: (database, run id, robot id).
+
+    For benchmarks that measure through the run service and queue with ``measure_queued_trials``, no server.
+    """
+    from server.schemas import parse_run_config
+    from server.service import runs
+    from server.service.robots import register_robot
+    from server.store.db import Database
+    from server.store.migrate import upgrade
+
+    with tempfile.TemporaryDirectory(dir="/dev/shm" if os.path.isdir("/dev/shm") else None) as tmp:
+        url = f"sqlite:///{tmp}/bench.db"
+        upgrade(url)
+        db = Database(url)
+        try:
+            with db.write() as session:
+                run_id = runs.create_run(session, parse_run_config(config), default_max_attempts=3).id
+                robot_id = register_robot(session, "bench-rover", robot_kind)[0].id
+            yield db, run_id, robot_id
+        finally:
+            db.dispose()

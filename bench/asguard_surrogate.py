@@ -35,7 +35,6 @@ import multiprocessing
 import os
 import statistics
 import sys
-import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -43,16 +42,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, write_json  # noqa: E402
+from _common import local_run, machine, write_json  # noqa: E402
 
 from robot_kinds.asguard_gait import KIND  # noqa: E402
 from evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
-from server.schemas import parse_run_config  # noqa: E402
-from server.service import run_rows, runs, views  # noqa: E402
+from server.service import run_rows, views  # noqa: E402
 from server.service.local_robot import measure_queued_trials  # noqa: E402
-from server.service.robots import register_robot  # noqa: E402
-from server.store.db import Database  # noqa: E402
-from server.store.migrate import upgrade  # noqa: E402
 
 OPTIONS = KIND.parse_options({"experiment": "distance"})
 CMAES_SETTINGS = {"sigma0": 0.5, "tolfun": 5e-3, "tolx": 5e-3, "max_generations": 500}  # seed 2.2.3
@@ -67,7 +62,6 @@ SURROGATES = {
     "lwr_adaptive": {"enabled": True, "adaptive": True, "adaptive_initial": 2, "adaptive_batch": 1, "tau_target": 0.6,
                      "full_real_every": 10, "warmup_samples": 18},
 }
-FAST_TMP = "/dev/shm" if os.path.isdir("/dev/shm") else None
 
 
 def distance(genome) -> float:
@@ -106,17 +100,10 @@ def server_run(job: tuple[str, int, int]) -> dict:
         return measured[-1]
 
     started = time.perf_counter()
-    with tempfile.TemporaryDirectory(dir=FAST_TMP) as tmp:
-        url = f"sqlite:///{tmp}/bench.db"
-        upgrade(url)
-        db = Database(url)
-        with db.write() as s:
-            run_id = runs.create_run(s, parse_run_config(config), default_max_attempts=3).id
-            robot_id = register_robot(s, "bench-rover", KIND.name)[0].id
+    with local_run(config, KIND.name) as (db, run_id, robot_id):
         measure_queued_trials(db, robot_id, measure)
         with db.read() as s:
             shown = views.run_view(s, run_rows.get_run(s, run_id))
-        db.dispose()
     return {"method": method, "seed": seed, "distances": measured, "end_reason": shown.end_reason,
             "generations": shown.generation, "wall_s": round(time.perf_counter() - started, 1)}
 

@@ -54,7 +54,6 @@ import multiprocessing
 import os
 import statistics
 import sys
-import tempfile
 import time
 import warnings
 from importlib import metadata
@@ -63,7 +62,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import machine, write_json  # noqa: E402
+from _common import local_run, machine, write_json  # noqa: E402
 
 from evolution.cmaes import CMAES, CMAESConfig  # noqa: E402
 from robot_kinds.asguard_gait import KIND  # noqa: E402
@@ -97,7 +96,6 @@ METHODS = [*EVOHIL_METHODS, *DIRECT, *PEERS]
 EVOHIL_DEFAULTS = {"distance": "cmaes_lwr", "vertical": "cmaes"}
 EVOHIL_DEFAULT = EVOHIL_DEFAULTS["distance"]
 HONEST_TRIALS = 10
-FAST_TMP = "/dev/shm" if os.path.isdir("/dev/shm") else None
 
 
 # -- the rover -----------------------------------------------------------------------------
@@ -134,12 +132,8 @@ class Rover:
 
 # -- the methods: each returns the genome it reports after each budget ------------------------
 def evohil_run(method: str, rover: Rover, seed: int, budgets: list[int]) -> dict[int, list[float]]:
-    from server.schemas import parse_run_config
-    from server.service import run_rows, runs, views
+    from server.service import run_rows, views
     from server.service.local_robot import measure_queued_trials
-    from server.service.robots import register_robot
-    from server.store.db import Database
-    from server.store.migrate import upgrade
 
     _, optimizer, settings, surrogate, noise = EVOHIL_METHODS[method]
     config = {"name": f"bench {method} seed {seed}", "optimizer": optimizer, "robot_kind": KIND.name, "kind_options": rover.options,
@@ -154,13 +148,7 @@ def evohil_run(method: str, rover: Rover, seed: int, budgets: list[int]) -> dict
         config["noise"] = noise
     reported: dict[int, list[float]] = {}
     measured = 0
-    with tempfile.TemporaryDirectory(dir=FAST_TMP) as tmp:
-        url = f"sqlite:///{tmp}/bench.db"
-        upgrade(url)
-        db = Database(url)
-        with db.write() as s:
-            run_id = runs.create_run(s, parse_run_config(config), default_max_attempts=3).id
-            robot_id = register_robot(s, "bench-rover", KIND.name)[0].id
+    with local_run(config, KIND.name) as (db, run_id, robot_id):
 
         def measure(genome, _server_seed, _seconds):
             nonlocal measured
@@ -178,7 +166,6 @@ def evohil_run(method: str, rover: Rover, seed: int, budgets: list[int]) -> dict
             with db.read() as s:
                 final = list(views.run_view(s, run_rows.get_run(s, run_id)).best.genome)
             reported.update({b: final for b in budgets if b > measured})
-        db.dispose()
     return reported
 
 
