@@ -148,6 +148,7 @@ def _asks_after_a_tell_through_the_worker() -> list:
     optimizer = GaussianProcessBO(SMALL, RealVectors(3), Direction.MINIMIZE, seed=8)
     design = optimizer.ask(1)
     told = optimizer_worker.tell_and_prepare(optimizer, [[Evaluation(c.number, sphere(c.genome))] for c in design])
+    assert optimizer.state_dict()["told"] == [], "the optimizer given is left as it was: the conductor's cache keeps it"
     asks = [c.genome for c in told.ask(2)]
     optimizer_worker.shutdown()
     return asks

@@ -21,6 +21,7 @@ start one (a daemonic multiprocessing worker) tells in itself.
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import multiprocessing
 import os
@@ -42,10 +43,10 @@ _pool_guard = threading.Lock()
 
 
 def tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]]) -> Optimizer:
-    """``optimizer`` told each of ``tells`` in order and prepared: done in the worker, or here if it cannot be.
+    """A copy of ``optimizer`` told each of ``tells`` in order and prepared: done in the worker, or here if it cannot be.
 
-    What the optimizer itself raises comes back from the worker and is raised
-    here, as if it had run here.
+    ``optimizer`` itself is left as it was, either way.  What the optimizer
+    raises comes back from the worker and is raised here, as if it had run here.
     """
     global _unavailable
     if not _unavailable:
@@ -61,7 +62,7 @@ def tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]]
             except BrokenProcessPool:
                 log.warning("the optimizer worker died; telling in this process, and starting a new worker next time")
                 _discard_worker()
-    return _tell_and_prepare(optimizer, tells)
+    return _tell_and_prepare(copy.deepcopy(optimizer), tells)  # a copy, as the worker's pickling makes one
 
 
 def _tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]]) -> Optimizer:

@@ -164,6 +164,10 @@ class TellPlan:
     tell_seconds: float = 0.0
     failure: Exception | None = None  # what the optimizer raised in the rehearsal (its state is then unusable)
 
+    def started_from(self, run: Run) -> bool:
+        """The run's optimizer is still in the state this rehearsal told."""
+        return self.run_id == run.id and self.state_id == run.optimizer_state_id
+
 
 def _fingerprint(search: list[Individual]) -> tuple:
     return tuple((i.id, i.status.value, i.fitness, i.fitness_source.value if i.fitness_source else None) for i in search)
@@ -192,7 +196,8 @@ def rehearse_tell(session: Session, run: Run, live_optimizers: Any, keep_origina
     optimizer = load_optimizer(session, run, live_optimizers)
     if keep_original:
         live_optimizers.put((run.id, run.optimizer_state_id), optimizer)
-        optimizer = copy.deepcopy(optimizer)
+        if not optimizer.slow_tell:  # the worker tells a copy of its own (tell_and_prepare)
+            optimizer = copy.deepcopy(optimizer)
     batches = [(batch, _fingerprint(search)) for batch, search in told]
     tells = [[Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))] for _batch, search in told]
     started = time.perf_counter()
@@ -220,12 +225,7 @@ def _told_optimizer(
 ) -> JournaledOptimizer:
     """The run's optimizer told these batches: the rehearsal's where it still holds, the rest told here (``strict``: raise instead)."""
     planned = len(plan.batches) if plan is not None else 0
-    if (
-        plan is not None
-        and plan.run_id == run.id
-        and plan.state_id == run.optimizer_state_id
-        and [(batch, _fingerprint(search)) for batch, search in told[:planned]] == plan.batches
-    ):
+    if plan is not None and plan.started_from(run) and [(batch, _fingerprint(search)) for batch, search in told[:planned]] == plan.batches:
         if plan.failure is not None:
             raise plan.failure
         optimizer, rest = JournaledOptimizer(plan.optimizer, plan.tells), told[planned:]
@@ -245,7 +245,7 @@ def _advance_once(session: Session, run: Run, plan: TellPlan | None = None, stri
     if run.state.is_finished():
         return False
     batches = _settled_batches(session, run)
-    if strict and plan is not None and plan.run_id == run.id and plan.state_id == run.optimizer_state_id:
+    if strict and plan is not None and plan.started_from(run):
         # Batches settled after the rehearsal wait for the next conducting (the run stays due), so
         # that a slow tell is never made under the write lock however fast the results come in.
         rehearsed = {batch for batch, _ in plan.batches}
