@@ -408,6 +408,35 @@ def delete_state(fsm: Fsm, space: FsmSpace, rng: np.random.Generator) -> Fsm:
     )
 
 
+def without_state(fsm: Fsm, k: int) -> Fsm:
+    """State k (0-based) removed with every transition into it; later targets shift down.
+
+    Unlike Fig. 3 II's mutation, nothing is led on elsewhere: a state that
+    would have jumped to k stays where it is.  That is the counterfactual of
+    an ablation, "the same controller without this state".
+    """
+    if not 0 <= k < len(fsm.states) or len(fsm.states) <= 1:
+        raise ValueError(f"state {k + 1} cannot be removed from an FSM of {len(fsm.states)} state(s)")
+    return Fsm(
+        tuple(
+            replace(s, transitions=tuple(replace(t, target=t.target - 1 if t.target > k else t.target) for t in s.transitions if t.target != k))
+            for index, s in enumerate(fsm.states)
+            if index != k
+        )
+    )
+
+
+def reachable_states(fsm: Fsm) -> list[int]:
+    """The 0-based states some chain of transitions leads to from state 1, in order; the rest can never be entered."""
+    seen, frontier = {0}, [0]
+    while frontier:
+        for t in fsm.states[frontier.pop()].transitions:
+            if t.target not in seen:
+                seen.add(t.target)
+                frontier.append(t.target)
+    return sorted(seen)
+
+
 def add_prioritized_state(fsm: Fsm, space: FsmSpace, rng: np.random.Generator, creep: float) -> Fsm:
     """Fig. 3 III: a new state, a slight mutation of state k (its transitions copied), reached from k by a new top-priority transition."""
     n = len(fsm.states)

@@ -38,7 +38,7 @@ from typing import Any, Sequence
 
 from robot_kinds.base import Options, RobotKind
 from evolution.direction import Direction
-from evolution.fsm import ConditionVariable, Fsm, FsmInterpreter, FsmSpace, Variable
+from evolution.fsm import ConditionVariable, Fsm, FsmInterpreter, FsmSpace, Variable, reachable_states
 from evolution.surrogate import Distance
 
 WALK_KIND = "biped-walk"
@@ -184,7 +184,13 @@ def posture_deviation(angles: Sequence[float], desired: Sequence[float]) -> floa
 
 
 class BipedKind(RobotKind):
-    display_columns = (("state", "state"), ("angles", "phi_ref (rad)"), ("gains", "Kp / Kd mean"), ("transitions", "transitions, by priority"))
+    display_columns = (
+        ("state", "state"),
+        ("reachable", "reachable from state 1"),
+        ("angles", "phi_ref (rad)"),
+        ("gains", "Kp / Kd mean"),
+        ("transitions", "transitions, by priority"),
+    )
     reference_angles: tuple[tuple[float, ...], ...]
     fitness_name: str
 
@@ -205,16 +211,20 @@ class BipedKind(RobotKind):
     def decode(self, genome: Any, options: Options) -> list[dict[str, Any]]:
         space = self.genome_space(options)
         fsm = space.parse(genome)
+        reachable = reachable_states(fsm)
+        # The states a trial can enter come first; the unreachable ones (dead code that a mutated transition may revive) after them.
+        order = reachable + [k for k in range(len(fsm.states)) if k not in reachable]
         rows = []
-        for number, state in enumerate(fsm.states, start=1):
-            v = state.variables
+        for k in order:
+            v = fsm.states[k].variables
             rows.append(
                 {
-                    "state": number,
+                    "state": k + 1,
+                    "reachable": "yes" if k in reachable else "no",
                     "angles": " ".join(f"{v[4 * i + 1]:+.2f}" for i in range(len(LINKS))),
                     "gains": f"{sum(v[0::4]) / len(LINKS):.0f} / {sum(v[2::4]) / len(LINKS):.1f}",
                     "transitions": "; ".join(
-                        f"{space.conditions[t.variable].name} {t.op} {t.constant:.3f} -> {t.target + 1}" for t in state.transitions
+                        f"{space.conditions[t.variable].name} {t.op} {t.constant:.3f} -> {t.target + 1}" for t in fsm.states[k].transitions
                     )
                     or "(stays)",
                 }

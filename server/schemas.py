@@ -363,6 +363,7 @@ class FsmTransitionView(BaseModel):
 
 class FsmStateView(BaseModel):
     number: int = Field(description="states are numbered from 1; the FSM starts in state 1")
+    reachable: bool = Field(description="some chain of transitions leads here from state 1; an unreachable state can never be entered (dead code)")
     variables: dict[str, float] = Field(description="the state's variables by name, in the kind's order")
     transitions: list[FsmTransitionView] = Field(description="in priority order; if none holds, the FSM stays in this state")
 
@@ -372,6 +373,7 @@ class FsmView(BaseModel):
 
     states: list[FsmStateView]
     transitions: int = Field(description="transition conditions in all")
+    reachable_states: int = Field(description="states some chain of transitions leads to from state 1, state 1 included")
 
 
 class IndividualView(BaseModel):

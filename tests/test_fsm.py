@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from fsm_cases import toy_fsm_space
+from robot_kinds import biped
+from server.service.individual_views import fsm_view
 from evolution.fsm import (
     STRUCTURAL_MUTATIONS,
     Fsm,
@@ -25,6 +27,8 @@ from evolution.fsm import (
     mutate_parameters,
     mutate_structure,
     random_fsm,
+    reachable_states,
+    without_state,
 )
 from evolution.genomes import GenomeError
 
@@ -138,6 +142,44 @@ def test_delete_state_leads_transitions_on_to_the_following_state():
     assert delete_state(chain(1), SPACE, np.random.default_rng(0)) == chain(1)
 
 
+def test_without_state_drops_the_transitions_into_it_so_the_fsm_stays_where_it_would_have_jumped_from():
+    # 1 -(y<0.5)-> 2, 1 -(x>0.1)-> 3; 2 -> 3; 3 -> 1
+    fsm = Fsm(
+        (
+            State((0.0, 0.0), (Transition(1, "<", 0.5, 1), Transition(0, ">", 0.1, 2))),
+            State((0.1, 0.1), (Transition(1, "<", 0.5, 2),)),
+            State((0.2, 0.2), (Transition(1, "<", 0.5, 0),)),
+        )
+    )
+    ablated = without_state(fsm, 1)
+    assert_valid(ablated)
+    assert ablated.states == (
+        State((0.0, 0.0), (Transition(0, ">", 0.1, 1),)),  # the jump to the removed state is gone, the other renumbered
+        State((0.2, 0.2), (Transition(1, "<", 0.5, 0),)),
+    )
+    assert without_state(fsm, 2).states[1].transitions == ()  # state 2 led only to the removed state 3: it now stays
+    for k in (-1, 3):
+        with pytest.raises(ValueError, match="cannot be removed"):
+            without_state(fsm, k)
+    with pytest.raises(ValueError, match="cannot be removed"):
+        without_state(chain(1), 0)
+
+
+def test_reachable_states_follow_transitions_from_state_one():
+    assert reachable_states(chain(4)) == [0, 1, 2, 3]
+    # 1 -> 3, 3 -> 3; state 2 leads to 4, but nothing leads to 2: both are dead code
+    fsm = Fsm(
+        (
+            State((0.0, 0.0), (Transition(1, "<", 0.5, 2),)),
+            State((0.1, 0.1), (Transition(1, "<", 0.5, 3),)),
+            State((0.2, 0.2), (Transition(1, "<", 0.5, 2),)),
+            State((0.3, 0.3)),
+        )
+    )
+    assert reachable_states(fsm) == [0, 2]
+    assert reachable_states(Fsm((State((0.0, 0.0)),))) == [0]
+
+
 def test_add_prioritized_state_puts_a_top_priority_jump_to_a_mutated_copy():
     base = chain(3)
     fsm = add_prioritized_state(base, SPACE, np.random.default_rng(1), creep=0.05)
@@ -199,3 +241,23 @@ def test_linear_fsms_follow_the_reference_states():
     assert all(t.variable == 1 and t.op == "<" for s in fsm.states for t in s.transitions)
     for state, reference in zip(fsm.states, SPACE.reference_states):
         assert abs(state.variables[0] - reference[0]) <= 0.2 and abs(state.variables[1] - reference[1]) <= 1.0
+
+
+def test_the_fsm_view_and_the_decoded_table_set_unreachable_states_apart():
+    reference = list(biped.reference_state(biped.BALANCE_DESIRED_ANGLES))
+    stays = {"variables": reference, "transitions": []}
+    # state 1 -> 3 when z6 > 0.5; state 2 (jumping to 3) is never entered: no transition leads to it
+    genome = {
+        "states": [
+            {"variables": reference, "transitions": [{"variable": "z6", "op": ">", "constant": 0.5, "target": 3}]},
+            {"variables": reference, "transitions": [{"variable": "z6", "op": "<", "constant": 0.1, "target": 3}]},
+            stays,
+        ]
+    }
+    view = fsm_view(biped.BALANCE.genome_space({}), genome)
+    assert [s.reachable for s in view.states] == [True, False, True] and view.reachable_states == 2
+    rows = biped.BALANCE.decode(genome, {})
+    assert [(row["state"], row["reachable"]) for row in rows] == [(1, "yes"), (3, "yes"), (2, "no")]  # the reachable first
+    table = biped.BALANCE.format_table(genome, {}).splitlines()
+    assert "reachable from state 1" in table[0] and table[-1].split()[:2] == ["2", "no"]
+

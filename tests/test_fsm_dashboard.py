@@ -229,7 +229,12 @@ def test_an_fsm_run_shows_its_best_fsm_as_a_graph_its_size_over_evaluations_and_
         loop = e.attrs["data-from"] == e.attrs["data-to"]
         assert ("fsm-loop" in e.classes) == loop and (" C" in " " + path.attrs["d"]) == loop and ("Q" in path.attrs["d"]) != loop
     assert len({e.find_all("fsm-edge-path")[0].attrs["d"] for e in edges}) == len(edges), "two edges drawn on top of each other"
-    assert f"Best FSM: {len(fsm['states'])} states, {fsm['transitions']} transitions" in shown.text()
+    # Unreachable states (no chain of transitions from state 1) are drawn apart, and the heading counts them.
+    dead = [str(st["number"]) for st in fsm["states"] if not st["reachable"]]
+    assert [n.attrs["data-state"] for n in nodes if "fsm-unreachable" in n.classes] == dead
+    count = len(fsm["states"])
+    apart = f" ({count - len(dead)} reachable from state 1, {len(dead)} unreachable)" if dead else ""
+    assert f"Best FSM: {count} states{apart}, {fsm['transitions']} transitions" in shown.text()
 
     # 2. The state count over evaluations: a dot per candidate at its state count, the best-so-far as a step line.
     chart = page.by_id("fsm-structure-chart")

@@ -92,6 +92,9 @@ def test_an_fsm_individual_is_shown_with_its_states_variables_and_ordered_transi
     assert list(fsm["states"][0]["variables"])[:4] == ["Kp_shank_1", "phi_ref_shank_1", "Kd_shank_1", "tau0_shank_1"]
     assert fsm["states"][7]["transitions"] == [{"priority": 1, "variable": "z6", "op": "<", "constant": states[7]["transitions"][0]["constant"], "target": 1}]
     assert shown["decoded"][0]["transitions"].startswith("z6 < ")
+    # A linear FSM is one cycle: every state is reachable from state 1.
+    assert fsm["reachable_states"] == 8 and all(s["reachable"] for s in fsm["states"])
+    assert [row["reachable"] for row in shown["decoded"]] == ["yes"] * 8
 
 
 def test_the_structure_curve_counts_states_per_candidate(api):

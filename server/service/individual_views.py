@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from server import schemas
 from evolution.direction import Direction
-from evolution.fsm import FsmSpace
+from evolution.fsm import FsmSpace, reachable_states
 from server.service.errors import Conflict, NotFound
 from server.service.results import REPLAY_KEY
 from server.service.estimates import ReportedBest
@@ -130,10 +130,12 @@ def individual_view(
 
 def fsm_view(space: FsmSpace, genome: dict) -> schemas.FsmView:
     fsm = space.parse(genome)
+    reachable = set(reachable_states(fsm))
     return schemas.FsmView(
         states=[
             schemas.FsmStateView(
                 number=number,
+                reachable=number - 1 in reachable,
                 variables={v.name: x for v, x in zip(space.variables, state.variables)},
                 transitions=[
                     schemas.FsmTransitionView(priority=p, variable=space.conditions[t.variable].name, op=t.op, constant=t.constant, target=t.target + 1)
@@ -143,6 +145,7 @@ def fsm_view(space: FsmSpace, genome: dict) -> schemas.FsmView:
             for number, state in enumerate(fsm.states, start=1)
         ],
         transitions=fsm.transition_count,
+        reachable_states=len(reachable),
     )
 
 

@@ -337,9 +337,10 @@ function fsmGraph(fsm, individualId) {
     cover(tail); coverText({ x: tail.x, y: tail.y - 4 }, "start", "end");
   }
   states.forEach((s, k) => {
-    const g = add("g", { class: "fsm-state" + (k === 0 ? " fsm-start" : ""), "data-state": s.number, id: `fsm-state-${s.number}` });
+    const unreachable = s.reachable === false;  // dead code: drawn dashed and grey (an older server sends no flag)
+    const g = add("g", { class: "fsm-state" + (k === 0 ? " fsm-start" : "") + (unreachable ? " fsm-unreachable" : ""), "data-state": s.number, id: `fsm-state-${s.number}` });
     const refs = Object.entries(s.variables || {}).filter(([name]) => name.startsWith("phi_ref_")).map(([name, v]) => `${name.slice(8)} ${v >= 0 ? "+" : ""}${Number(v).toFixed(2)}`);
-    g.appendChild(svgNode("title", {}, `state ${s.number}${k === 0 ? " (start)" : ""}` + (refs.length ? ` — phi_ref: ${refs.join(", ")}` : "")));
+    g.appendChild(svgNode("title", {}, `state ${s.number}${k === 0 ? " (start)" : ""}${unreachable ? " (unreachable from state 1: never entered)" : ""}` + (refs.length ? ` — phi_ref: ${refs.join(", ")}` : "")));
     g.appendChild(svgNode("circle", { cx: pos[k].x.toFixed(1), cy: pos[k].y.toFixed(1), r: node }));
     cover(pos[k], node + 2);
     g.appendChild(svgNode("text", { x: pos[k].x.toFixed(1), y: (pos[k].y + 4.5).toFixed(1), "text-anchor": "middle" }, s.number));
@@ -575,8 +576,10 @@ async function fsmSections(run, best) {
   }
   if (fsmCache.graphOf !== best.id) {
     const fsm = best.fsm;
-    fsmCache.graph = fsmBlock("fsm-graph-section", `Best FSM: ${(fsm.states || []).length} states, ${fsm.transitions} transitions`,
-      el("p", { class: "muted" }, "edges: priority: condition; a state checks priority 1 first and stays if none holds"),
+    const count = (fsm.states || []).length, dead = (fsm.states || []).filter((s) => s.reachable === false).length;
+    fsmCache.graph = fsmBlock("fsm-graph-section", `Best FSM: ${count} states` + (dead ? ` (${count - dead} reachable from state 1, ${dead} unreachable)` : "") + `, ${fsm.transitions} transitions`,
+      el("p", { class: "muted", id: "fsm-graph-note" }, "edges: priority: condition; a state checks priority 1 first and stays if none holds"
+        + (dead ? "; dashed grey states can never be entered: no chain of transitions leads to them from state 1" : "")),
       fsmGraph(fsm, best.id));
     fsmCache.graphOf = best.id;
   }
