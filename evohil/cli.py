@@ -589,7 +589,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="server + simulated robots on SQLite, running the seed's GA (10 x 20)")
     p.add_argument("--generations", type=int, default=20, help="GA generations (default %(default)s)")
     p.add_argument("--population", type=int, default=10, help="GA population size (default %(default)s)")
-    p.add_argument("--robots", type=int, default=2, help="simulated robots, each a daemon of its own (default %(default)s)")
+    p.add_argument(
+        "--robots", type=int, default=1,
+        help="simulated robots, each a daemon of its own (default %(default)s: the same seed gives the same figures; with more, which robot runs "
+        "which trial varies, and each starts where its own last trial left it, so the figures vary from run to run)",
+    )
     p.add_argument("--seed", type=int, default=1, help="the run's seed (default %(default)s)")
     p.add_argument("--noise", metavar="PRESET", help="noise handling preset (off = the seed's GA bit for bit; default: the kind's choice)")
     p.add_argument("--json", metavar="PATH", help="write the figures as JSON")

@@ -184,3 +184,22 @@ def test_the_readmes_rosenbrock_example_reaches_its_target_for_real(api):
     shown = api.run(run["id"])
     assert shown["end_reason"].startswith("target fitness 1e-06 reached"), shown["end_reason"]
     assert 0 <= shown["best"]["fitness"] <= 1e-6 and shown["best"]["stderr"] is None
+
+
+def test_the_demo_gives_the_same_figures_for_the_same_seed(tmp_path):
+    """One simulated robot (the default): the same seed gives the same figures, random-walk start poses and the default noise handling included."""
+    import json
+    import subprocess
+    import sys
+
+    figures = []
+    for k in range(2):
+        out = tmp_path / f"demo-{k}.json"
+        demo = subprocess.run(
+            [sys.executable, "-m", "evohil", "demo", "--generations", "3", "--population", "4", "--seed", "5", "--json", str(out)],
+            capture_output=True, text=True, timeout=300, cwd=tmp_path,
+        )
+        assert demo.returncode == 0, demo.stderr[-2000:]
+        figures.append({key: value for key, value in json.loads(out.read_text()).items() if key != "wall_seconds"})
+    assert figures[0]["robots"] == 1 and figures[0]["start_pose"] == "random-walk" and figures[0]["real_trials"] == 12
+    assert figures[0] == figures[1]
