@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import datetime as dt
 import json
 import logging
 import os
@@ -12,6 +13,9 @@ from pathlib import Path
 
 DEFAULT_SERVER = "http://127.0.0.1:8000"
 
+
+# GET /api/v1/runs and /robots ?archived=: leave the archived out (the default), list them too, or only them.
+ARCHIVED_CHOICES = ("exclude", "include", "only")
 
 def _operator_client(args: argparse.Namespace):
     from evohil.operator_client import OperatorClient
@@ -134,7 +138,13 @@ def _rate_since_created(run: dict, done: int) -> float | None:
 def cmd_run_list(args: argparse.Namespace) -> int:
     from evohil.report import format_run_list
 
-    print(format_run_list(_operator_client(args).list_runs()))
+    print(format_run_list(_operator_client(args).list_runs(args.archived)))
+    return 0
+
+
+def cmd_run_archive(args: argparse.Namespace) -> int:
+    run = _operator_client(args).archive_run(args.run_id, args.archived)
+    print(f"run {run['id']} " + ("archived: `run list` no longer shows it (`run list --archived include` does)" if args.archived else "is listed again"))
     return 0
 
 
@@ -194,12 +204,23 @@ def cmd_robot_register(args: argparse.Namespace) -> int:
 
 
 def cmd_robot_list(args: argparse.Namespace) -> int:
-    robots = _operator_client(args).list_robots()
+    robots = _operator_client(args).list_robots(args.archived)
     print(f"{'name':<20} {'class':<10} {'kind':<18} {'last seen (UTC)':<20} {'done':>5} {'failed':>6} {'expired':>7}")
     for robot in robots:
         seen = (robot["last_seen_at"] or "never")[:19].replace("T", " ")
         state = "  revoked" if robot["revoked_at"] else f"  driven from {robot['session_host']}" if robot.get("session_host") else ""
+        if robot.get("archived_at"):
+            state += "  archived"
+        refused = robot.get("last_refused_at")
+        if refused and (robot["last_seen_at"] is None or dt.datetime.fromisoformat(refused) > dt.datetime.fromisoformat(robot["last_seen_at"])):
+            state += f"  refused {refused[:19].replace('T', ' ')}: {robot['last_refusal']}"
         print(f"{robot['name']:<20} {robot['robot_class']:<10} {robot['kind']:<18} {seen:<20} {robot['trials_done']:>5} {robot['trials_failed']:>6} {robot['leases_expired']:>7}{state}")
+    return 0
+
+
+def cmd_robot_archive(args: argparse.Namespace) -> int:
+    _operator_client(args).archive_robot(args.name, args.archived)
+    print(f"robot {args.name} " + ("archived: revoked, and `robot list` no longer shows it (`robot list --archived include` does)" if args.archived else "is listed again; it stays revoked"))
     return 0
 
 
@@ -481,9 +502,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--interval", type=float, default=2.0, help="seconds between looks (default %(default)s)")
     operator_args(p)
     p.set_defaults(func=cmd_run_show, watch=True, json=False)
-    p = run.add_parser("list", help="list runs")
+    p = run.add_parser("list", help="list runs (not the archived ones)")
+    p.add_argument("--archived", choices=ARCHIVED_CHOICES, default="exclude", help="%(choices)s: leave the archived runs out (default), list them too, or list only them")
     operator_args(p)
     p.set_defaults(func=cmd_run_list)
+    for action, archived, text in (("archive", True, "archive an ended run: `run list` no longer shows it; nothing is deleted"), ("unarchive", False, "list an archived run again")):
+        p = run.add_parser(action, help=text)
+        run_id_arg(p)
+        operator_args(p)
+        p.set_defaults(func=cmd_run_archive, archived=archived)
     for action in ("pause", "resume", "cancel"):
         p = run.add_parser(action, help=f"{action} a run")
         run_id_arg(p)
@@ -513,9 +540,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--token-file", help="write the new robot's token to this file (mode 600) instead of printing it; if it already holds one, do nothing")
     operator_args(p)
     p.set_defaults(func=cmd_robot_register)
-    p = robot.add_parser("list", help="the fleet: class, kind, last seen, trials done and failed")
+    p = robot.add_parser("list", help="the fleet: class, kind, last seen, trials done and failed (not the archived robots)")
+    p.add_argument("--archived", choices=ARCHIVED_CHOICES, default="exclude", help="%(choices)s: leave the archived robots out (default), list them too, or list only them")
     operator_args(p)
     p.set_defaults(func=cmd_robot_list)
+    for action, archived, text in (("archive", True, "archive a robot: revoked, and `robot list` no longer shows it; its trials stay"), ("unarchive", False, "list an archived robot again (it stays revoked)")):
+        p = robot.add_parser(action, help=text)
+        robot_name_arg(p)
+        operator_args(p)
+        p.set_defaults(func=cmd_robot_archive, archived=archived)
     p = robot.add_parser("revoke", help="revoke a robot: its token stops working at once")
     robot_name_arg(p)
     operator_args(p)

@@ -45,8 +45,12 @@ class OperatorClient:
             body["robot_class"] = robot_class
         return self._call("POST", "/api/v1/robots", body)
 
-    def list_robots(self) -> list[dict]:
-        return self._call("GET", "/api/v1/robots")
+    def list_robots(self, archived: str = "exclude") -> list[dict]:
+        """archived: exclude (the default list), include or only the archived robots."""
+        return self._call("GET", f"/api/v1/robots?archived={archived}")
+
+    def archive_robot(self, name: str, archived: bool = True) -> dict:
+        return self._call("POST", f"/api/v1/robots/{name}/{'archive' if archived else 'unarchive'}")
 
     def revoke_robot(self, name: str) -> dict:
         return self._call("POST", f"/api/v1/robots/{name}/revoke")
@@ -61,8 +65,12 @@ class OperatorClient:
     def create_run(self, config: dict) -> dict:
         return self._call("POST", "/api/v1/runs", config)
 
-    def list_runs(self) -> list[dict]:
-        return self._call("GET", "/api/v1/runs")
+    def list_runs(self, archived: str = "exclude") -> list[dict]:
+        """archived: exclude (the default list), include or only the archived runs."""
+        return self._call("GET", f"/api/v1/runs?archived={archived}")
+
+    def archive_run(self, run_id: int, archived: bool = True) -> dict:
+        return self._call("POST", f"/api/v1/runs/{run_id}/{'archive' if archived else 'unarchive'}")
 
     def run(self, run_id: int) -> dict:
         return self._call("GET", f"/api/v1/runs/{run_id}")

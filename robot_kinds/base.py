@@ -28,6 +28,9 @@ Rules for a kind:
   standalone program for the robot's own toolchain (rcx-wallfollower: NQC),
   in one of ``program_formats``, or returns None; a kind without one keeps
   the defaults (no formats, None), and the server's export route answers 409.
+* ``fsm_legend(options)``: a kind whose genome is an FSM says what its
+  numbers are (each condition variable's meaning and unit, the state
+  variables' units) for the FSM view and the page; None names nothing.
 * Methods are pure: no I/O, no global state (``export_program`` alone reads
   the kind's firmware source, which ships with it).
 """
@@ -59,6 +62,18 @@ class ProgramExport:
     media_type: str
     extension: str  # the file name's ending, without the dot ("nqc")
     text: str
+
+
+@dataclass(frozen=True)
+class FsmLegend:
+    """What an FSM kind's numbers are, for people (the FSM view, the page's graph); the core's FSM space knows only names and ranges."""
+
+    #: condition variable name -> (what it is, its unit; "" for a pure number)
+    conditions: Mapping[str, tuple[str, str]]
+    #: one line saying what all the condition variables are, e.g. under a graph of the FSM
+    line: str
+    #: state variable name -> its unit
+    variable_units: Mapping[str, str]
 
 
 class RobotKind(ABC):
@@ -157,6 +172,10 @@ class RobotKind(ABC):
     def details(self, options: Options) -> dict[str, Any]:
         """Facts the kind derives from its options, for operators (JSON values)."""
         return {}
+
+    def fsm_legend(self, options: Options) -> FsmLegend | None:
+        """FSM kinds: what the condition and state variables are and their units; None for a kind that names none."""
+        return None
 
 
 def _cell(value: Any) -> str:

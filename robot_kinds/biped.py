@@ -36,7 +36,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
-from robot_kinds.base import Options, RobotKind
+from robot_kinds.base import FsmLegend, Options, RobotKind
 from evolution.direction import Direction
 from evolution.fsm import ConditionVariable, Fsm, FsmInterpreter, FsmSpace, Variable, reachable_states
 from evolution.surrogate import Distance
@@ -96,6 +96,20 @@ def state_variables() -> tuple[Variable, ...]:
 CONDITIONS = tuple(ConditionVariable(f"z{i + 1}", *JOINT_DEVIATION_RANGE) for i in range(len(LINKS))) + (
     ConditionVariable("z6", *TOTAL_DEVIATION_RANGE),
 )
+
+# What the numbers are, for people (the FSM view, the decoded table, the page's graph): the core's
+# ConditionVariable and Variable carry a name and a range only.  Condition name -> (meaning, unit).
+CONDITION_MEANINGS: dict[str, tuple[str, str]] = {
+    **{f"z{i + 1}": (f"{link}'s angle minus the state's phi_ref_{link} (phi_{i + 1} - phi_ref_{i + 1})", "rad") for i, link in enumerate(LINKS)},
+    "z6": ("the total posture deviation, sqrt(z1^2 + ... + z5^2)", "rad"),
+}
+CONDITION_LEGEND = (
+    "z1–z5: each link's angle minus the state's reference (" + ", ".join(link.replace("_", " ") for link in LINKS) + "), "
+    "z6: the total posture deviation, all in rad"
+)
+# Seed eq. 6, tau = Kp (phi - phi_ref) + Kd dphi/dt + tau0: Kp and Kd are negative, restoring gains.
+STATE_VARIABLE_UNITS = {"Kp": "Nm/rad", "phi_ref": "rad", "Kd": "Nm s/rad", "tau0": "Nm"}
+STATE_VARIABLE_UNITS_BY_NAME = {f"{v}_{link}": STATE_VARIABLE_UNITS[v] for link in LINKS for v in STATE_VARIABLES_PER_ACTUATOR}
 
 
 def reference_state(phi_ref: Sequence[float], kp: float = KP_REFERENCE, kd: float = KD_REFERENCE, tau0: float = 0.0) -> tuple[float, ...]:
@@ -175,6 +189,12 @@ class BipedController:
         return Torques(requested, state)
 
 
+def condition_text(variable: str, op: str, constant: float) -> str:
+    """A transition's condition with its unit, as the decoded table writes it: 'z6 < 0.120 rad'."""
+    unit = CONDITION_MEANINGS.get(variable, ("", ""))[1]
+    return f"{variable} {op} {constant:.3f}" + (f" {unit}" if unit else "")
+
+
 def posture_deviation(angles: Sequence[float], desired: Sequence[float]) -> float:
     """Test case 2's total deviation: the root mean square of the link angles' deviations (rad)."""
     return math.sqrt(sum((a - d) ** 2 for a, d in zip(angles, desired)) / len(desired))
@@ -188,8 +208,8 @@ class BipedKind(RobotKind):
         ("state", "state"),
         ("reachable", "reachable from state 1"),
         ("angles", "phi_ref (rad)"),
-        ("gains", "Kp / Kd mean"),
-        ("transitions", "transitions, by priority"),
+        ("gains", "Kp / Kd mean (Nm/rad, Nm s/rad; negative restores)"),
+        ("transitions", "transitions by priority (z1-z5: link angle - phi_ref, z6: total deviation)"),
     )
     reference_angles: tuple[tuple[float, ...], ...]
     fitness_name: str
@@ -223,9 +243,7 @@ class BipedKind(RobotKind):
                     "reachable": "yes" if k in reachable else "no",
                     "angles": " ".join(f"{v[4 * i + 1]:+.2f}" for i in range(len(LINKS))),
                     "gains": f"{sum(v[0::4]) / len(LINKS):.0f} / {sum(v[2::4]) / len(LINKS):.1f}",
-                    "transitions": "; ".join(
-                        f"{space.conditions[t.variable].name} {t.op} {t.constant:.3f} -> {t.target + 1}" for t in fsm.states[k].transitions
-                    )
+                    "transitions": "; ".join(f"{condition_text(space.conditions[t.variable].name, t.op, t.constant)} -> {t.target + 1}" for t in fsm.states[k].transitions)
                     or "(stays)",
                 }
             )
@@ -237,6 +255,9 @@ class BipedKind(RobotKind):
             "links": list(LINKS),
             "state_variables": [v.name for v in state_variables()],
             "condition_variables": [c.name for c in CONDITIONS],
+            "condition_meanings": {name: {"meaning": meaning, "unit": unit} for name, (meaning, unit) in CONDITION_MEANINGS.items()},
+            "condition_legend": CONDITION_LEGEND,
+            "state_variable_units": dict(STATE_VARIABLE_UNITS),
             "reference_states": [list(a) for a in self.reference_angles],
             "torque_limit_nm": TORQUE_LIMIT_NM,
             "torque_rate_limit_nm_s": TORQUE_RATE_LIMIT_NM_S,
@@ -244,6 +265,9 @@ class BipedKind(RobotKind):
             "energy_budget_j": ENERGY_BUDGET_J,
             "fitness_name": self.fitness_name,
         }
+
+    def fsm_legend(self, options: Options) -> FsmLegend:
+        return FsmLegend(CONDITION_MEANINGS, CONDITION_LEGEND, STATE_VARIABLE_UNITS_BY_NAME)
 
 
 class BipedWalk(BipedKind):

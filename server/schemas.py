@@ -336,6 +336,7 @@ class RunView(BaseModel):
     surrogate: SurrogateStatus
     created_at: dt.datetime
     finished_at: dt.datetime | None
+    archived_at: dt.datetime | None = Field(None, description="when it was taken off the default run list (GET /api/v1/runs?archived=include shows it)")
     config: dict[str, Any]
 
 
@@ -357,14 +358,16 @@ class FsmTransitionView(BaseModel):
     priority: int = Field(description="1 is checked first (the seed's leftmost condition)")
     variable: str = Field(description="the condition variable compared, e.g. z6 (the biped's total posture deviation)")
     op: Literal["<", ">"]
-    constant: float
+    constant: float = Field(description="in the variable's unit")
     target: int = Field(description="the state it leads to, numbered from 1")
+    variable_meaning: str = Field("", description="what the variable is, as the kind says (z6: the total posture deviation, sqrt(z1^2 + ... + z5^2)); empty when it says nothing")
+    unit: str = Field("", description="the variable's and so the constant's unit, e.g. rad; empty for a pure number or a kind that names none")
 
 
 class FsmStateView(BaseModel):
     number: int = Field(description="states are numbered from 1; the FSM starts in state 1")
     reachable: bool = Field(description="some chain of transitions leads here from state 1; an unreachable state can never be entered (dead code)")
-    variables: dict[str, float] = Field(description="the state's variables by name, in the kind's order")
+    variables: dict[str, float] = Field(description="the state's variables by name, in the kind's order; their units are the FSM's variable_units")
     transitions: list[FsmTransitionView] = Field(description="in priority order; if none holds, the FSM stays in this state")
 
 
@@ -374,6 +377,10 @@ class FsmView(BaseModel):
     states: list[FsmStateView]
     transitions: int = Field(description="transition conditions in all")
     reachable_states: int = Field(description="states some chain of transitions leads to from state 1, state 1 included")
+    variable_units: dict[str, str] = Field(
+        default_factory=dict, description="each state variable's unit, as the kind names it (biped: Kp_* Nm/rad and Kd_* Nm s/rad, both negative: restoring gains; phi_ref_* rad; tau0_* Nm)"
+    )
+    condition_legend: str = Field("", description="one line saying what the condition variables are, as the kind words it (the page shows it under the graph)")
 
 
 class IndividualView(BaseModel):
@@ -632,6 +639,9 @@ class RobotView(BaseModel):
     last_seen_at: dt.datetime | None
     first_seen_at: dt.datetime | None = Field(None, description="its first contact with the server (for robots from before 0011: its last one then)")
     revoked_at: dt.datetime | None = Field(None, description="when its token was revoked; it leases nothing since")
+    archived_at: dt.datetime | None = Field(None, description="when it was taken off the default fleet list (GET /api/v1/robots?archived=include shows it)")
+    last_refused_at: dt.datetime | None = Field(None, description="the last time the server refused its daemon (a refused request does not count as contact)")
+    last_refusal: str | None = Field(None, description="why, as the daemon was told")
     trials_done: int = Field(0, description="leases it ended with a result")
     trials_failed: int = Field(0, description="leases it ended with a failure it reported")
     leases_expired: int = Field(0, description="leases it let expire (went silent)")

@@ -178,6 +178,28 @@ def test_robot_list_revoke_and_rotate_token_through_the_cli(live_server):
     assert evohil("robot", "list", *server).stdout.splitlines()[1].endswith("revoked")
     again = evohil("robot", "rotate-token", "rcx-1", *server)
     assert again.returncode != 0 and "revoked" in again.stderr and "Traceback" not in again.stderr
+    # A refused daemon's robot says so, with the reason, instead of "never" alone.
+    sim_token = httpx.post(f"{live_server.url}/api/v1/robots", json={"name": "sim-2", "kind": "rcx-wallfollower"}, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"}).json()["token"]
+    with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {sim_token}"}) as robot:
+        assert robot.post("/api/v1/leases", json={"backend": "sim-maze", "simulated": True}).status_code == 403
+    rows = {line.split()[0]: line for line in evohil("robot", "list", *server).stdout.splitlines()[1:]}
+    assert "refused " in rows["sim-2"] and "sim-maze is a simulator" in rows["sim-2"]
+    archived = evohil("robot", "archive", "sim-1", *server)
+    assert archived.returncode == 0 and archived.stdout.startswith("robot sim-1 archived")
+    assert "sim-1" not in evohil("robot", "list", *server).stdout
+    assert "archived" in [line for line in evohil("robot", "list", "--archived", "only", *server).stdout.splitlines() if line.startswith("sim-1")][0]
+
+
+def test_run_archive_and_list_archived_through_the_cli(live_server):
+    server = ("--server", live_server.url)
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    run = op.create_run({"ga": {"population_size": 3, "generations": 1}})
+    running = evohil("run", "archive", str(run["id"]), *server)
+    assert running.returncode != 0 and "only an ended run is archived" in running.stderr and "Traceback" not in running.stderr
+    op.change_state(run["id"], "cancel")
+    assert evohil("run", "archive", str(run["id"]), *server).stdout.startswith(f"run {run['id']} archived")
+    assert len(evohil("run", "list", *server).stdout.splitlines()) < len(evohil("run", "list", "--archived", "include", *server).stdout.splitlines())
+    assert evohil("run", "unarchive", str(run["id"]), *server).stdout.strip() == f"run {run['id']} is listed again"
 
 
 def test_a_runs_trials_export_with_their_provenance_as_csv_and_json(live_server, tmp_path):
@@ -194,7 +216,7 @@ def test_a_runs_trials_export_with_their_provenance_as_csv_and_json(live_server,
     rows = list(csv.DictReader(out.open()))
     assert len(rows) == 3 and {r["outcome"] for r in rows} == {"completed"}
     assert {(r["robot"], r["robot_class"], r["backend"]) for r in rows} == {("sim-1", "simulated", "sim-maze")}
-    assert all(r["daemon_host"] and r["granted_at"] and r["fitness"] for r in rows)
+    assert all(r["daemon_host"] and r["granted_at"] and r["fitness (counts)"] for r in rows)  # the header names the kind's unit
     as_json = json.loads(evohil("export", "trials", str(run["id"]), "--format", "json", "--raw", "--server", live_server.url).stdout)
     assert [r["lease_id"] for r in as_json] == [int(r["lease_id"]) for r in rows]
     assert all(r["raw"]["backend"] == "sim-maze" and "wedged" in r["raw"] for r in as_json)

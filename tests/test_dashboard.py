@@ -71,6 +71,10 @@ def test_the_page_shows_the_run_its_fitness_curve_and_best_table(live_server, fi
         assert len(series_points(dom, series)) == len(generations)
     assert 'data-scale="linear"' in dom and "max real fitness (best)" in dom and "min real fitness (best)" not in dom
     assert re.search(r'<text[^>]*id="fitness-axis"[^>]*>fitness \(counts\)</text>', dom), "the axis names the kind's unit"
+    # The runs table: one run, so its unit heads the column and the value stands alone.
+    assert '<th id="runs-best">reported best (counts)</th>' in dom
+    row = re.search(rf'<tr class="run selected" data-run="{run["id"]}">(.*?)</tr>', dom).group(1)
+    assert f"<td>{four_digits(run['best']['fitness'])}</td>" in row
     assert "rcx-wallfollower, bitstring-ga, maximize, seed 2" in dom and f"generation {run['generation'] + 1} of 5" in dom and run["generation_label"] == "generation 5 of 5"
     # The seed's Table 1 of the best, in the kind's display columns: S1..S9, one row each.
     table = re.search(r'<table id="best-table">(.*?)</table>', dom).group(1)
@@ -210,10 +214,34 @@ def test_the_page_shows_a_minimised_cmaes_run_on_a_log_axis_with_the_kind_s_colu
     # The runs table: gen as generation/limit counted from 1, best fitness not rounded to an integer.
     row = re.search(rf'<tr class="run selected" data-run="{run["id"]}">(.*?)</tr>', dom).group(1)
     assert '<td title="generation 12 of 12">12/12</td>' in row and f"<td>{four_digits(best['fitness'])}</td>" in row
+    assert '<th id="runs-best">reported best</th>' in dom  # function-nd's fitness is a pure number: no unit anywhere
 
     shot = tmp_path / "page.png"
     chromium(f"--screenshot={shot}", "--window-size=1400,900", page, profile=tmp_path / "profile")
     assert shot.stat().st_size > 10_000
+
+
+def test_the_runs_table_puts_each_run_s_unit_beside_its_value_when_the_kinds_differ(live_server, tmp_path):
+    """Issue 28: counts and a pure number in one column; the header names a unit only when every run listed shares it."""
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    maze = op.create_run({"name": "maze", "ga": {"population_size": 2, "generations": 1}, "seed": 1, "noise": "off"})
+    sphere = op.create_run({
+        "name": "sphere", "optimizer": "cmaes", "robot_kind": "function-nd", "kind_options": {"function": "sphere", "dimension": 2},
+        "cmaes": {"popsize": 4, "max_generations": 3}, "seed": 1,
+    })
+    for name, kind, values in (("rcx-1", "rcx-wallfollower", (412.5, 37.0)), ("fn-1", "function-nd", (1.5, 2.25, 3.0, 4.0))):
+        token = op.register_robot(name, kind, "simulated")["token"]
+        with httpx.Client(base_url=live_server.url, headers={"Authorization": f"Bearer {token}"}) as robot:
+            for value in values:
+                lease = robot.post("/api/v1/leases")
+                assert lease.status_code == 200, lease.text
+                assert robot.post(f"/api/v1/leases/{lease.json()['lease_id']}/result", json={"fitness": value}).status_code == 200
+    assert (op.run(maze["id"])["best"]["fitness"], op.run(sphere["id"])["best"]["fitness"]) == (412.5, 1.5)
+    dom = chromium("--dump-dom", f"{live_server.url}/#token={OPERATOR_TOKEN}&run={maze['id']}", profile=tmp_path / "profile").stdout
+    assert '<th id="runs-best">reported best</th>' in dom
+    cells = {run["id"]: re.findall(r"<td[^>]*>(.*?)</td>", re.search(rf'<tr class="run[^"]*" data-run="{run["id"]}">(.*?)</tr>', dom).group(1)) for run in (maze, sphere)}
+    assert cells[maze["id"]][4] == "412.5 counts" and cells[sphere["id"]][4] == "1.5"
+    op.close()
 
 
 def test_the_api_docs_render_without_internet_access(live_server, tmp_path):

@@ -261,3 +261,46 @@ def test_the_fsm_view_and_the_decoded_table_set_unreachable_states_apart():
     table = biped.BALANCE.format_table(genome, {}).splitlines()
     assert "reachable from state 1" in table[0] and table[-1].split()[:2] == ["2", "no"]
 
+
+
+def test_the_biped_s_fsm_says_what_its_numbers_are_and_in_which_unit():
+    """Issue 28: "z6 < 0.120" and "Kp / Kd mean -230 / -17.7" named no variable, sign convention or unit."""
+    reference = list(biped.reference_state(biped.BALANCE_DESIRED_ANGLES))
+    conditions = [{"variable": "z3", "op": ">", "constant": -0.25, "target": 2}, {"variable": "z6", "op": "<", "constant": 0.12, "target": 2}]
+    genome = {"states": [{"variables": reference, "transitions": conditions}, {"variables": reference, "transitions": []}]}
+    space, legend = biped.BALANCE.genome_space({}), biped.BALANCE.fsm_legend({})
+    # Every condition and state variable of the space is named, with its unit.
+    assert set(legend.conditions) == {c.name for c in space.conditions} and all(unit == "rad" for _, unit in legend.conditions.values())
+    assert set(legend.variable_units) == {v.name for v in space.variables}
+    view = fsm_view(space, genome, legend)
+    z3, z6 = view.states[0].transitions
+    assert (z3.variable, z3.unit, z3.variable_meaning) == ("z3", "rad", "thigh_2's angle minus the state's phi_ref_thigh_2 (phi_3 - phi_ref_3)")
+    assert (z6.variable, z6.unit, z6.variable_meaning) == ("z6", "rad", "the total posture deviation, sqrt(z1^2 + ... + z5^2)")
+    units = view.variable_units
+    assert (units["Kp_shank_1"], units["phi_ref_thigh_1"], units["Kd_torso"], units["tau0_shank_2"]) == ("Nm/rad", "rad", "Nm s/rad", "Nm")
+    assert view.condition_legend == (
+        "z1–z5: each link's angle minus the state's reference (shank 1, thigh 1, thigh 2, shank 2, torso), z6: the total posture deviation, all in rad"
+    )
+    # Without a kind's legend the view names nothing rather than guessing.
+    bare = fsm_view(space, genome)
+    assert (bare.states[0].transitions[0].unit, bare.states[0].transitions[0].variable_meaning, bare.variable_units, bare.condition_legend) == ("", "", {}, "")
+    # The decoded table: the conditions in rad, the gains' units and sign convention in their column's label.
+    rows = biped.BALANCE.decode(genome, {})
+    assert rows[0]["transitions"] == "z3 > -0.250 rad -> 2; z6 < 0.120 rad -> 2"
+    assert rows[0]["gains"] == f"{biped.KP_REFERENCE:.0f} / {biped.KD_REFERENCE:.1f}"
+    labels = dict(biped.BipedKind.display_columns)
+    assert list(labels) == ["state", "reachable", "angles", "gains", "transitions"]
+    assert labels["gains"] == "Kp / Kd mean (Nm/rad, Nm s/rad; negative restores)" and labels["angles"] == "phi_ref (rad)"
+    assert labels["transitions"] == "transitions by priority (z1-z5: link angle - phi_ref, z6: total deviation)"
+    header = biped.BALANCE.format_table(genome, {}).splitlines()[0]
+    assert "Kp / Kd mean (Nm/rad, Nm s/rad; negative restores)" in header
+    # The kind's details say the same to an API client (GET /api/v1/kinds/biped-walk).
+    details = biped.WALK.details({})
+    assert details["condition_meanings"]["z6"] == {"meaning": "the total posture deviation, sqrt(z1^2 + ... + z5^2)", "unit": "rad"}
+    assert list(details["condition_meanings"]) == details["condition_variables"] and details["condition_legend"] == view.condition_legend
+    assert details["state_variable_units"] == {"Kp": "Nm/rad", "phi_ref": "rad", "Kd": "Nm s/rad", "tau0": "Nm"}
+    json.dumps(details)  # JSON values
+    # Kinds with no FSM name nothing.
+    from robot_kinds import get_kind
+
+    assert get_kind("rcx-wallfollower").fsm_legend({}) is None

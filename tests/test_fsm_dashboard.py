@@ -162,9 +162,10 @@ def render(url: str, run_id: int, profile: Path) -> Node:
 
 
 def condition_label(priority: int, t: dict) -> str:
-    """The page's label: the constant to 3 decimals, trailing zeros dropped (JavaScript's String(Number(c.toFixed(3))))."""
+    """The page's label: the constant to 3 decimals, trailing zeros dropped (JavaScript's String(Number(c.toFixed(3)))), and its unit."""
     constant = "{:g}".format(float(f"{t['constant']:.3f}"))
-    return f"{priority}: {t['variable']} {t['op']} {'0' if constant == '-0' else constant}"
+    unit = f" {t['unit']}" if t.get("unit") else ""
+    return f"{priority}: {t['variable']} {t['op']} {'0' if constant == '-0' else constant}{unit}"
 
 
 def segment(line: Node) -> tuple[float, float]:
@@ -229,6 +230,14 @@ def test_an_fsm_run_shows_its_best_fsm_as_a_graph_its_size_over_evaluations_and_
         loop = e.attrs["data-from"] == e.attrs["data-to"]
         assert ("fsm-loop" in e.classes) == loop and (" C" in " " + path.attrs["d"]) == loop and ("Q" in path.attrs["d"]) != loop
     assert len({e.find_all("fsm-edge-path")[0].attrs["d"] for e in edges}) == len(edges), "two edges drawn on top of each other"
+    # Issue 28: the biped's conditions are in rad (in the label), their meaning in the tooltip and in a legend under the graph.
+    assert all(label.endswith(" rad") for *_, label in drawn)
+    by_edge = {(s["number"], t["priority"]): t for s in fsm["states"] for t in s["transitions"]}
+    for e in edges:
+        t = by_edge[(int(e.attrs["data-from"]), int(e.attrs["data-priority"]))]
+        tip = e.find_all(tag="title")[0].text()
+        assert t["unit"] == "rad" and f"; {t['variable']}: {t['variable_meaning']}, in rad" in tip, tip
+    assert page.by_id("fsm-legend").text() == fsm["condition_legend"] and "z6: the total posture deviation, all in rad" in fsm["condition_legend"]
     # Unreachable states (no chain of transitions from state 1) are drawn apart, and the heading counts them.
     dead = [str(st["number"]) for st in fsm["states"] if not st["reachable"]]
     assert [n.attrs["data-state"] for n in nodes if "fsm-unreachable" in n.classes] == dead

@@ -90,8 +90,17 @@ def test_an_fsm_individual_is_shown_with_its_states_variables_and_ordered_transi
     fsm = shown["fsm"]
     assert fsm["transitions"] == 8 and fsm["states"][0]["number"] == 1
     assert list(fsm["states"][0]["variables"])[:4] == ["Kp_shank_1", "phi_ref_shank_1", "Kd_shank_1", "tau0_shank_1"]
-    assert fsm["states"][7]["transitions"] == [{"priority": 1, "variable": "z6", "op": "<", "constant": states[7]["transitions"][0]["constant"], "target": 1}]
-    assert shown["decoded"][0]["transitions"].startswith("z6 < ")
+    assert fsm["states"][7]["transitions"] == [
+        {
+            "priority": 1, "variable": "z6", "op": "<", "constant": states[7]["transitions"][0]["constant"], "target": 1,
+            "variable_meaning": "the total posture deviation, sqrt(z1^2 + ... + z5^2)", "unit": "rad",
+        }
+    ]
+    assert shown["decoded"][0]["transitions"].startswith("z6 < ") and " rad -> 2" in shown["decoded"][0]["transitions"]
+    # Issue 28: the numbers say what they are, in which unit.
+    assert fsm["variable_units"]["Kp_shank_1"] == "Nm/rad" and fsm["variable_units"]["Kd_torso"] == "Nm s/rad"
+    assert fsm["variable_units"]["phi_ref_thigh_2"] == "rad" and fsm["variable_units"]["tau0_shank_2"] == "Nm"
+    assert fsm["condition_legend"].startswith("z1–z5: each link's angle minus the state's reference") and fsm["condition_legend"].endswith("all in rad")
     # A linear FSM is one cycle: every state is reachable from state 1.
     assert fsm["reachable_states"] == 8 and all(s["reachable"] for s in fsm["states"])
     assert [row["reachable"] for row in shown["decoded"]] == ["yes"] * 8

@@ -60,7 +60,11 @@ def test_a_daemon_talking_to_the_emulator_is_refused_for_a_hardware_robot_and_to
     assert refused.status_code == 403, refused.text
     assert "registered as hardware, and rcx is talking to evohil's emulator" in refused.json()["detail"]
     assert "--class emulated" in refused.json()["detail"]
-    assert api.snapshot() == before  # nothing leased, nothing stored as a hardware trial
+    after = api.snapshot()
+    # Nothing leased, nothing stored as a hardware trial: only the robot's record of the refusal (issue 28) changed.
+    assert {t: rows for t, rows in after.items() if t != "robots"} == {t: rows for t, rows in before.items() if t != "robots"}
+    (robot,) = api.client.get("/api/v1/robots", headers=api.operator).json()
+    assert robot["last_seen_at"] is None and robot["last_refused_at"] is not None and robot["last_refusal"] == refused.json()["detail"]
     assert lease(api, hardware, BRICK).status_code == 200  # a real brick is welcome
 
 
@@ -395,3 +399,54 @@ def test_a_daemon_restarted_after_a_crash_gives_back_the_trial_its_previous_run_
     running = lease(api, token, FIRST).json()
     kept = api.client.post("/api/v1/sessions", json={**FIRST, "starting": False}, headers=api.bearer(token))
     assert kept.json()["leases_given_back"] == [] and api.sql("select state from leases where id = ?", running["lease_id"]) == [("active",)]
+
+
+def test_a_refused_daemon_s_robot_shows_when_and_why_it_was_refused_not_never_seen(api):
+    hardware = register(api, "rcx-1")
+    api.create_run()
+    claim = {**SIMULATOR, "session": "b" * 32}
+    refused = api.client.post("/api/v1/sessions", json=claim, headers=api.bearer(hardware))
+    assert refused.status_code == 403
+    (robot,) = api.client.get("/api/v1/robots", headers=api.operator).json()
+    assert robot["last_seen_at"] is None and robot["last_refusal"] == refused.json()["detail"] and robot["last_refused_at"] is not None
+    # Its own backend is welcome: seen after the refusal, which stays on record.
+    assert lease(api, hardware, HARDWARE).status_code == 200
+    (robot,) = api.client.get("/api/v1/robots", headers=api.operator).json()
+    assert robot["last_seen_at"] >= robot["last_refused_at"] and robot["last_refusal"] == refused.json()["detail"]
+
+
+def test_an_archived_robot_is_revoked_and_off_the_default_fleet_list(api):
+    token = register(api, "rcx-1")
+    register(api, "rcx-2")
+    api.create_run()
+    names = lambda archived=None: [r["name"] for r in api.client.get("/api/v1/robots" + (f"?archived={archived}" if archived else ""), headers=api.operator).json()]  # noqa: E731
+    archived = api.client.post("/api/v1/robots/rcx-1/archive", headers=api.operator)
+    assert archived.status_code == 200 and archived.json()["archived_at"] is not None and archived.json()["revoked_at"] is not None
+    assert api.lease(token).status_code == 401  # an archived robot measures nothing
+    assert names() == ["rcx-2"] and names("include") == ["rcx-1", "rcx-2"] and names("only") == ["rcx-1"]
+    again = api.client.post("/api/v1/robots/rcx-1/archive", headers=api.operator)
+    assert again.status_code == 200 and again.json()["archived_at"] == archived.json()["archived_at"]  # archiving twice changes nothing
+    back = api.client.post("/api/v1/robots/rcx-1/unarchive", headers=api.operator)
+    assert back.status_code == 200 and back.json()["archived_at"] is None and back.json()["revoked_at"] is not None  # listed again, still revoked
+    assert names() == ["rcx-1", "rcx-2"]
+    assert api.client.post("/api/v1/robots/nobody/archive", headers=api.operator).status_code == 404
+    assert api.client.get("/api/v1/robots?archived=all", headers=api.operator).status_code == 422
+    assert api.client.post("/api/v1/robots/rcx-2/archive", headers=api.bearer(token)).status_code in (401, 403)  # a robot token archives nothing
+
+
+def test_only_an_ended_run_is_archived_and_it_leaves_the_default_run_list_with_nothing_deleted(api):
+    first, second = api.create_run(), api.create_run()
+    ids = lambda archived=None: [r["id"] for r in api.client.get("/api/v1/runs" + (f"?archived={archived}" if archived else ""), headers=api.operator).json()]  # noqa: E731
+    before = api.snapshot()
+    running = api.client.post(f"/api/v1/runs/{first['id']}/archive", headers=api.operator)
+    assert running.status_code == 409 and "only an ended run is archived" in running.json()["detail"]
+    assert api.snapshot() == before
+    assert api.client.post(f"/api/v1/runs/{first['id']}/cancel", headers=api.operator).status_code == 200
+    archived = api.client.post(f"/api/v1/runs/{first['id']}/archive", headers=api.operator)
+    assert archived.status_code == 200 and archived.json()["archived_at"] is not None and archived.json()["state"] == "cancelled"
+    assert ids() == [second["id"]] and ids("include") == [first["id"], second["id"]] and ids("only") == [first["id"]]
+    shown = api.client.get(f"/api/v1/runs/{first['id']}", headers=api.operator)
+    assert shown.status_code == 200 and shown.json()["archived_at"] == archived.json()["archived_at"]  # still there by its id
+    assert api.client.post(f"/api/v1/runs/{first['id']}/unarchive", headers=api.operator).json()["archived_at"] is None
+    assert ids() == [first["id"], second["id"]]
+    assert api.client.post("/api/v1/runs/999/archive", headers=api.operator).status_code == 404

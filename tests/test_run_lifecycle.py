@@ -186,7 +186,9 @@ def test_openapi_documents_every_endpoint(api):
     assert "sigma0" in schemas["CMAESConfig"]["properties"] and schemas["CmaesRunConfig"]["properties"]["optimizer"]["const"] == "cmaes"
     assert schemas["SteadyStateConfig"]["properties"]["crossover_probability"]["default"] == 0.1
     assert "expected improvement" in schemas["GPBOConfig"]["properties"]["exploration"]["description"]
-    assert set(schemas["FsmStateView"]["properties"]) == {"number", "variables", "transitions"}
+    assert set(schemas["FsmStateView"]["properties"]) == {"number", "reachable", "variables", "transitions"}
+    assert {"variable_meaning", "unit"} <= set(schemas["FsmTransitionView"]["properties"])
+    assert {"variable_units", "condition_legend"} <= set(schemas["FsmView"]["properties"])
     assert api.client.get("/docs").status_code == 200
 
 

@@ -113,6 +113,40 @@ def test_each_table_downloads_whole_as_csv_and_json(api, measured_run):
     assert api.client.get(f"/api/v1/runs/{run_id}/export/trials", headers=api.bearer(api.register_robot("rcx-c"))).status_code == 403
 
 
+def test_a_fitness_column_s_csv_header_names_the_run_s_unit(api, measured_run):
+    """Issue 28: "fitness" in a spreadsheet said nothing of counts or metres.  The JSON keeps the plain names; a pure number keeps them in CSV too."""
+    run_id, _, _ = measured_run
+
+    def exported(run: int, table: str, fmt: str = "csv") -> str:
+        return api.client.get(f"/api/v1/runs/{run}/export/{table}?format={fmt}", headers=api.operator).text
+
+    headers = {table: next(csv.reader(io.StringIO(exported(run_id, table)))) for table in ("generations", "individuals", "trials", "events")}
+    assert headers["generations"][:8] == ["generation", "individuals", "evaluated", "predicted", "pending", "max (counts)", "mean (counts)", "min (counts)"]
+    assert headers["generations"][8:] == ["best (counts)", "real_trials", "attempts"]
+    assert {"fitness (counts)", "fitness_source", "predicted_fitness (counts)", "predicted_error (counts)", "real_trials"} <= set(headers["individuals"])
+    assert "fitness (counts)" in headers["trials"] and "fitness" not in headers["trials"] and "battery_start_v" in headers["trials"]
+    assert headers["events"] == ["id", "at", "event", "trial_id", "lease_id", "detail"]
+    # The values under a renamed header are the JSON's, whose names stay as they were.
+    rows = list(csv.DictReader(io.StringIO(exported(run_id, "trials"))))
+    records = json.loads(exported(run_id, "trials", "json"))
+    assert [r["fitness (counts)"] for r in rows] == ["" if r["fitness"] is None else str(r["fitness"]) for r in records]
+    assert "412.0" in [r["fitness (counts)"] for r in rows]
+    # function-nd's fitness is a pure number: the plain names.
+    plain = api.create_run(optimizer="cmaes", robot_kind="function-nd", kind_options={"dimension": 2})
+    assert plain["fitness_unit"] == ""
+    assert next(csv.reader(io.StringIO(exported(plain["id"], "generations"))))[5:9] == ["max", "mean", "min", "best"]
+    assert "fitness" in next(csv.reader(io.StringIO(exported(plain["id"], "trials"))))
+    # The same convention for every kind's unit.
+    from robot_kinds import KINDS
+    from server.service.export import FITNESS_COLUMNS, csv_header
+
+    units = {name: kind.fitness_unit(kind.parse_options({})) for name, kind in KINDS.items()}
+    assert (units["rcx-wallfollower"], units["biped-walk"], units["biped-balance"], units["function-nd"]) == ("counts", "m", "1/(rad s)", "")
+    assert [csv_header("fitness", units[k]) for k in ("biped-walk", "biped-balance", "function-nd")] == ["fitness (m)", "fitness (1/(rad s))", "fitness"]
+    assert csv_header("fitness_source", "m") == "fitness_source" and csv_header("real_trials", "m") == "real_trials"
+    assert FITNESS_COLUMNS == {"fitness", "predicted_fitness", "predicted_error", "max", "mean", "min", "best"}
+
+
 @pytest.mark.parametrize("optimizer", ["bitstring-ga", "cmaes", "steady-state"])
 def test_a_run_s_config_as_the_server_filled_it_in_creates_the_same_run_again(api, optimizer):
     """The page's 'clone' puts a run's stored config in the new-run form; posted back, it must be accepted as it is."""

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated, Callable
+from typing import Annotated, Callable, Literal
 
-from fastapi import Depends, Path, Request, Response
+from fastapi import Depends, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from fastapi.security.utils import get_authorization_scheme_param
@@ -68,6 +68,11 @@ PolicyDep = Annotated[QueuePolicy, Depends(get_policy)]
 
 
 MISSING_TOKEN = "missing bearer token (Authorization: Bearer <token>)"
+# GET /api/v1/runs and /robots: leave the archived out (the default list), list them too, or only them.
+ArchivedFilter = Annotated[
+    Literal["exclude", "include", "only"], Query(description="exclude: those not archived (the default list); include: all; only: the archived")
+]
+
 OPERATOR_AS_ROBOT = "the operator token cannot act as a robot; register a robot and use its token"
 
 

@@ -13,6 +13,7 @@ from server.api.deps import ClockDep, DatabaseDep, LeaseId, PolicyDep, RobotToke
 from server.api.errors import error_responses
 from server.service import queue
 from server.service import expiry, results
+from server.service import robots as robot_service
 from server.service.errors import Forbidden
 from server.service.queue import QueuePolicy
 from server.service.robots import RobotIdentity, end_daemon_session, hold_daemon_session, robot_name, touch_daemon_session
@@ -96,16 +97,22 @@ def _lease_once(
 ) -> tuple[queue.LeasedTrial | None, bool, str, bool]:
     """One try at a lease, in its own transaction: the trial, or None and whether one is coming; the robot's kind; and
     (when none is coming) whether other robots' trials of a run it may serve are in flight."""
-    with db.write() as session:
-        now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
-        robot = authenticated_robot(session, token, now)
-        if declared is not None:
-            check_backend_class(robot, declared)
-        hold_daemon_session(session, robot, declared.session if declared else None, declared.host if declared else None, now, policy.lease_seconds)
-        leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name, declared=declared)
-        coming = leased is None and queue.trial_coming(session, robot.kind)
-        in_flight = leased is None and not coming and queue.trials_in_flight(session, robot, now)
-        return leased, coming, robot.kind, in_flight
+    robot_id = None
+    try:
+        with db.write() as session:
+            now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
+            robot = authenticated_robot(session, token, now)
+            robot_id = robot.id
+            if declared is not None:
+                check_backend_class(robot, declared)
+            hold_daemon_session(session, robot, declared.session if declared else None, declared.host if declared else None, now, policy.lease_seconds)
+            leased = queue.lease_next_trial(session, robot, policy, now, served_by=db.server_name, declared=declared)
+            coming = leased is None and queue.trial_coming(session, robot.kind)
+            in_flight = leased is None and not coming and queue.trials_in_flight(session, robot, now)
+            return leased, coming, robot.kind, in_flight
+    except BackendRefused as refusal:
+        record_refusal(db, robot_id, refusal, clock)
+        raise
 
 
 # How long a lease request waits for a run being bred (see lease_trial), and how often it looks meanwhile.
@@ -113,6 +120,17 @@ LEASE_WAIT_SECONDS = 2.0
 CROSS_SERVER_POLL_SECONDS = 0.25
 # At a generation barrier the next batch waits for trials tens of seconds long: no need to ask every second.
 IN_FLIGHT_RETRY_SECONDS = 2
+
+
+class BackendRefused(Forbidden):
+    """A daemon whose backend is of the other class than its robot: refused, and the refusal recorded on the robot."""
+
+
+def record_refusal(db: Database, robot_id: int | None, refusal: BackendRefused, clock) -> None:
+    """In a transaction of its own: the refused request's rolled back, and with it the robot's mark of contact."""
+    if robot_id is not None:
+        with db.write() as session:
+            robot_service.record_refusal(session, robot_id, str(refusal), clock())
 
 
 def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) -> None:
@@ -126,24 +144,24 @@ def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) ->
         if registered == RobotClass.SIMULATED:
             return
         stored_as = "real measurements" if registered == RobotClass.HARDWARE else "the emulator's"
-        raise Forbidden(
+        raise BackendRefused(
             f"this token's robot is registered as {registered.value}, and {backend} is a simulator: its numbers would be stored as {stored_as}. "
             "Start the daemon with the robot's own backend (e.g. --backend rcx), or register a simulated robot (evohil robot register --class simulated)"
         )
     if registered == RobotClass.SIMULATED:
-        raise Forbidden(
+        raise BackendRefused(
             f"this token's robot is registered as simulated, and {backend} drives real hardware or an emulator: register the robot "
             "with --class hardware (a real one) or --class emulated (evohil sim rcx / sim asguard) and use its token"
         )
     if declared.firmware is None:  # not connected yet: what answers is not known, and is checked with the lease requests
         return
     if declared.emulated and registered == RobotClass.HARDWARE:
-        raise Forbidden(
+        raise BackendRefused(
             f"this token's robot is registered as hardware, and {backend} is talking to evohil's emulator ({declared.firmware}): its trials "
             "would be stored as hardware trials. Register an emulated robot (evohil robot register NAME --class emulated) and use its token"
         )
     if not declared.emulated and registered == RobotClass.EMULATED:
-        raise Forbidden(
+        raise BackendRefused(
             f"this token's robot is registered as emulated, and {backend} is talking to a real robot ({declared.firmware}): "
             "register the hardware robot (evohil robot register NAME) and use its token"
         )
@@ -243,13 +261,19 @@ def claim_session(
     policy: PolicyDep,
     clock: ClockDep,
 ) -> schemas.SessionHeld:
-    with db.write() as transaction:
-        now = clock()
-        robot = authenticated_robot(transaction, token, now)
-        check_backend_class(robot, claim)
-        hold_daemon_session(transaction, robot, claim.session, claim.host, now, policy.lease_seconds)
-        given_back = results.give_back_abandoned_leases(transaction, robot, now) if claim.starting else []
-        name = robot_name(transaction, robot.id)
+    robot_id = None
+    try:
+        with db.write() as transaction:
+            now = clock()
+            robot = authenticated_robot(transaction, token, now)
+            robot_id = robot.id
+            check_backend_class(robot, claim)
+            hold_daemon_session(transaction, robot, claim.session, claim.host, now, policy.lease_seconds)
+            given_back = results.give_back_abandoned_leases(transaction, robot, now) if claim.starting else []
+            name = robot_name(transaction, robot.id)
+    except BackendRefused as refusal:
+        record_refusal(db, robot_id, refusal, clock)
+        raise
     return schemas.SessionHeld(
         session=claim.session,
         robot=name,

@@ -1,4 +1,4 @@
-"""Operator endpoints for robots: register, list the fleet, revoke, rotate a token."""
+"""Operator endpoints for robots: register, list the fleet, revoke, archive, rotate a token."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from typing import Annotated
 from fastapi import APIRouter, Depends, Path, Query, Request, Response, status
 
 from server import schemas
-from server.api.deps import STORE_ID_MAX, ClockDep, DatabaseDep, link_next_page, require_operator
+from server.api.deps import STORE_ID_MAX, ArchivedFilter, ClockDep, DatabaseDep, link_next_page, require_operator
 from server.api.errors import error_responses
 from server.service import queue
 from server.service import robots as robot_service
@@ -31,13 +31,17 @@ def register(body: schemas.RobotCreate, db: DatabaseDep) -> schemas.RobotCreated
 
 
 @router.get("", response_model=list[schemas.RobotView], summary="The fleet: each robot's class, kind, last contact and how its leases ended")
-def list_robots(db: DatabaseDep, clock: ClockDep) -> list[schemas.RobotView]:
-    """Operator token only. Every registered robot, revoked ones included, with counts of its results, reported failures and expired leases; a
-    daemon session shows only while it lasts.
+def list_robots(
+    db: DatabaseDep,
+    clock: ClockDep,
+    archived: ArchivedFilter = "exclude",
+) -> list[schemas.RobotView]:
+    """Operator token only. Every registered robot not archived, revoked ones included, with counts of its results, reported failures and
+    expired leases, and its last refusal; a daemon session shows only while it lasts.
     """
     with db.read() as session:
         outcomes, now = robot_service.lease_outcomes(session), clock()
-        return [tables.robot_view(r, outcomes.get(r.id, {}), now) for r in robot_service.list_robots(session)]
+        return [tables.robot_view(r, outcomes.get(r.id, {}), now) for r in robot_service.list_robots(session, archived)]
 
 
 @router.get(
@@ -71,6 +75,26 @@ def revoke(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.R
     with db.write() as session:
         now = clock()
         robot = robot_service.revoke_robot(session, name, now)
+        return tables.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
+
+
+@router.post("/{name}/archive", response_model=schemas.RobotView, summary="Archive a robot: revoked, and off the default fleet list", responses=ON_A_ROBOT)
+def archive(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.RobotView:
+    """Operator token only. The robot is revoked (as POST …/revoke does) and GET /api/v1/robots no longer lists it (``?archived=include``
+    does); its trials and their provenance stay. Archiving an archived robot answers the same; 404 no such robot.
+    """
+    with db.write() as session:
+        now = clock()
+        robot = robot_service.archive_robot(session, name, True, now)
+        return tables.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
+
+
+@router.post("/{name}/unarchive", response_model=schemas.RobotView, summary="Put an archived robot back on the fleet list (it stays revoked)", responses=ON_A_ROBOT)
+def unarchive(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.RobotView:
+    """Operator token only. It stays revoked: register a new robot to measure with it again. 404 no such robot."""
+    with db.write() as session:
+        now = clock()
+        robot = robot_service.archive_robot(session, name, False, now)
         return tables.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
 
 

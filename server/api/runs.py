@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response, status
 
 from robot_kinds import KINDS, get_kind
 from server import schemas
-from server.api.deps import NEXT_PAGE, STORE_ID_MAX, DatabaseDep, GenerationNumber, IndividualId, RunId, SettingsDep, link_next_page, require_operator
+from server.api.deps import NEXT_PAGE, STORE_ID_MAX, ArchivedFilter, DatabaseDep, GenerationNumber, IndividualId, RunId, SettingsDep, link_next_page, require_operator
 from server.api.errors import error_responses
 from server.service import export
 from server.service.errors import Conflict, InvalidInput, NotFound
@@ -49,10 +49,10 @@ def create_run(config: schemas.RunConfig, db: DatabaseDep, settings: SettingsDep
 
 
 @router.get("", response_model=list[schemas.RunView], summary="List runs")
-def list_runs(db: DatabaseDep) -> list[schemas.RunView]:
-    """Operator token only. Every run, oldest first, each as GET /api/v1/runs/{run_id} shows it; not paged."""
+def list_runs(db: DatabaseDep, archived: ArchivedFilter = "exclude") -> list[schemas.RunView]:
+    """Operator token only. Every run not archived, oldest first, each as GET /api/v1/runs/{run_id} shows it; not paged."""
     with db.read() as session:
-        return views.list_runs(session)
+        return views.list_runs(session, archived)
 
 
 @router.get("/{run_id}", response_model=schemas.RunView, summary="Show a run", responses=ON_A_RUN)
@@ -222,7 +222,8 @@ def export_nqc_program(
     summary="Download a table of the run whole, as CSV or JSON: generations, individuals, trials (with provenance) or events",
     description=(
         "One file, not pages: what the page's download buttons and `evohil export` save. "
-        "In CSV, nested values (a genome, parent ids, who measured an individual, an event's detail) are compact JSON in their cell; "
+        "In CSV, nested values (a genome, parent ids, who measured an individual, an event's detail) are compact JSON in their cell, "
+        "and a fitness column's header names the run's unit where its kind declares one (fitness (m), max (counts); RunView.fitness_unit); "
         "the decoded genome table and raw measurements are in the JSON only."
     ),
     response_class=Response,
@@ -238,8 +239,9 @@ def export_table(
     if raw and (table != "trials" or format != "json"):
         raise InvalidInput("raw: only the trials table in JSON carries raw measurements (they are nested; they do not fit a CSV column)")
     with db.read() as session:
+        rk = run_rows.run_kind(run_rows.get_run(session, run_id))
         records, model = _whole_table(session, run_id, table, raw)
-    text = export.as_csv(records, model) if format == "csv" else export.as_json(records)
+    text = export.as_csv(records, model, rk.kind.fitness_unit(rk.options)) if format == "csv" else export.as_json(records)
     filename = f"run-{run_id}-{table}.{format}"
     return Response(text, media_type=EXPORT_MEDIA[format], headers={"Content-Disposition": f'attachment; filename="{filename}"'})
 
@@ -313,6 +315,20 @@ def in_flight(run_id: RunId, db: DatabaseDep) -> list[schemas.TrialInFlight]:
     """
     with db.read() as session:
         return tables.trials_in_flight(session, run_id)
+
+
+@router.post("/{run_id}/archive", response_model=schemas.RunView, summary="Archive an ended run: off the default run list, nothing deleted", responses={**ON_A_RUN, **error_responses(409)})
+def archive(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
+    """Operator token only. GET /api/v1/runs no longer lists it (``?archived=include`` does); the run itself, its individuals, trials and
+    exports stay as they were. Archiving an archived run answers the same; 404 no such run, 409 a running or paused run (cancel it first).
+    """
+    return _transition(run_id, db, lambda session, number: runs.archive_run(session, number, True))
+
+
+@router.post("/{run_id}/unarchive", response_model=schemas.RunView, summary="Put an archived run back on the run list", responses=ON_A_RUN)
+def unarchive(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
+    """Operator token only. Unarchiving a run not archived answers the same; 404 no such run."""
+    return _transition(run_id, db, lambda session, number: runs.archive_run(session, number, False))
 
 
 # A state change can also be refused by the run's state (a finished run cannot be paused).

@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 from server import schemas
 from evolution.direction import Direction
 from evolution.fsm import FsmSpace, reachable_states
+from robot_kinds.base import FsmLegend
 from server.service.errors import Conflict, NotFound
 from server.service.results import REPLAY_KEY
 from server.service.estimates import ReportedBest
@@ -111,7 +112,7 @@ def individual_view(
         index=ind.index_in_generation,
         number=ind.number,
         genome=genome,
-        fsm=fsm_view(rk.space, genome) if isinstance(rk.space, FsmSpace) else None,
+        fsm=fsm_view(rk.space, genome, rk.kind.fsm_legend(rk.options)) if isinstance(rk.space, FsmSpace) else None,
         decoded=rk.decode(ind.genome),
         operator=ind.operator,
         parent_ids=parents,
@@ -128,24 +129,33 @@ def individual_view(
     )
 
 
-def fsm_view(space: FsmSpace, genome: dict) -> schemas.FsmView:
+def fsm_view(space: FsmSpace, genome: dict, legend: FsmLegend | None = None) -> schemas.FsmView:
+    """The FSM laid out for drawing; ``legend`` (the kind's fsm_legend) names what its numbers are and their units."""
     fsm = space.parse(genome)
     reachable = set(reachable_states(fsm))
+    conditions = legend.conditions if legend else {}
+
+    def transition(priority: int, t) -> schemas.FsmTransitionView:
+        name = space.conditions[t.variable].name
+        meaning, unit = conditions.get(name, ("", ""))
+        return schemas.FsmTransitionView(
+            priority=priority, variable=name, op=t.op, constant=t.constant, target=t.target + 1, variable_meaning=meaning, unit=unit
+        )
+
     return schemas.FsmView(
         states=[
             schemas.FsmStateView(
                 number=number,
                 reachable=number - 1 in reachable,
                 variables={v.name: x for v, x in zip(space.variables, state.variables)},
-                transitions=[
-                    schemas.FsmTransitionView(priority=p, variable=space.conditions[t.variable].name, op=t.op, constant=t.constant, target=t.target + 1)
-                    for p, t in enumerate(state.transitions, start=1)
-                ],
+                transitions=[transition(p, t) for p, t in enumerate(state.transitions, start=1)],
             )
             for number, state in enumerate(fsm.states, start=1)
         ],
         transitions=fsm.transition_count,
         reachable_states=len(reachable),
+        variable_units=dict(legend.variable_units) if legend else {},
+        condition_legend=legend.line if legend else "",
     )
 
 

@@ -50,6 +50,20 @@ def revoke_robot(session: Session, name: str, now: dt.datetime) -> Robot:
     return robot
 
 
+def archive_robot(session: Session, name: str, archived: bool, now: dt.datetime) -> Robot:
+    """Take a robot off the default fleet list, revoking it (archived=False lists it again; it stays revoked).  Idempotent."""
+    robot = revoke_robot(session, name, now) if archived else robot_named(session, name)
+    if archived != (robot.archived_at is not None):
+        robot.archived_at = now if archived else None
+        events.pending(session, "robot-archived" if archived else "robot-unarchived", robot_id=robot.id, robot=name)
+    return robot
+
+
+def record_refusal(session: Session, robot_id: int, reason: str, now: dt.datetime) -> None:
+    """A refused daemon's robot shows when and why it was refused, not "never seen" (its request's own transaction rolled back)."""
+    session.execute(update(Robot).where(Robot.id == robot_id).values(last_refused_at=now, last_refusal=reason[:1000]))
+
+
 def rotate_token(session: Session, name: str) -> tuple[Robot, str]:
     """A new token for the robot; the old one stops working at once.  A revoked robot stays revoked."""
     robot = robot_named(session, name)
@@ -122,8 +136,14 @@ def robot_for_token(session: Session, token: str) -> Robot | None:
     return session.scalar(select(Robot).where(Robot.token_hash == hash_token(token), Robot.revoked_at.is_(None)))
 
 
-def list_robots(session: Session) -> list[Robot]:
-    return list(session.scalars(select(Robot).order_by(Robot.id)).all())
+def list_robots(session: Session, archived: str = "exclude") -> list[Robot]:
+    """In registration order; ``archived``: exclude (the default list), include or only the archived robots."""
+    query = select(Robot).order_by(Robot.id)
+    if archived == "exclude":
+        query = query.where(Robot.archived_at.is_(None))
+    elif archived == "only":
+        query = query.where(Robot.archived_at.is_not(None))
+    return list(session.scalars(query).all())
 
 
 def lease_outcomes(session: Session) -> dict[int, dict[LeaseState, int]]:

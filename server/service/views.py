@@ -58,6 +58,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         surrogate=surrogate_status(session, run),
         created_at=run.created_at,
         finished_at=run.finished_at,
+        archived_at=run.archived_at,
         config=run.config,
     )
 
@@ -205,5 +206,11 @@ def surrogate_status(session: Session, run: Run) -> schemas.SurrogateStatus:
     )
 
 
-def list_runs(session: Session) -> list[schemas.RunView]:
-    return [run_view(session, run) for run in session.scalars(select(Run).order_by(Run.id)).all()]
+def list_runs(session: Session, archived: str = "exclude") -> list[schemas.RunView]:
+    """Oldest first; ``archived``: exclude (the default list), include or only the archived runs."""
+    query = select(Run).order_by(Run.id)
+    if archived == "exclude":
+        query = query.where(Run.archived_at.is_(None))
+    elif archived == "only":
+        query = query.where(Run.archived_at.is_not(None))
+    return [run_view(session, run) for run in session.scalars(query).all()]

@@ -69,6 +69,11 @@ class Robot(Base):
     session_host: Mapped[str | None] = mapped_column(String(255), nullable=True)
     session_started_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     session_expires_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # The last time its daemon was refused, and why: written after the refusal's own transaction rolled back.
+    last_refused_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    last_refusal: Mapped[str | None] = mapped_column(String(1000), nullable=True)
+    # Off the default fleet list; an archived robot is revoked.
+    archived_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
 
 
 class Run(Base):
@@ -102,6 +107,8 @@ class Run(Base):
     created_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow)
     updated_at: Mapped[dt.datetime] = mapped_column(UTCDateTime(), default=utcnow, onupdate=utcnow)
     finished_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # Off the default run list; only an ended run can be archived, and nothing of it is deleted.
+    archived_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
     # The noise-aware phases the run service keeps beside the optimizer
     # (the racing finale's rounds and survivors, its winner); None before any.
     noise_state: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)

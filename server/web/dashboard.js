@@ -72,12 +72,16 @@ async function kindOf(name) {
   return kinds[name];
 }
 
+// A refused daemon's request is no contact: the robot shows its refusal, with the reason, until it is seen after it.
+const refusedLast = (r) => Boolean(r.last_refused_at) && (!r.last_seen_at || Date.parse(r.last_refused_at) > Date.parse(r.last_seen_at));
+
 // The fleet (GET /api/v1/robots): hardware and simulated robots, who drives each now.
 function renderRobots(robots) {
   const seen = (t) => (t ? `${Math.max(0, Math.round((Date.now() - Date.parse(t)) / 1000))} s ago` : "never");
   $("#robots tbody").replaceChildren(...robots.map((r) => el("tr", { "data-robot": r.name, class: "robot" + (r.revoked_at ? " revoked" : "") + (r.name === view.robot ? " selected" : ""), onclick: () => go({ robot: r.name }) },
     el("td", {}, r.name), el("td", { class: "class-" + r.robot_class }, r.robot_class), el("td", {}, r.kind),
-    el("td", {}, r.revoked_at ? "revoked" : seen(r.last_seen_at)), el("td", {}, r.session_host || "–"),
+    el("td", refusedLast(r) ? { class: "refused", title: r.last_refusal } : {}, r.revoked_at ? "revoked" : refusedLast(r) ? `refused ${seen(r.last_refused_at)}` : seen(r.last_seen_at)),
+    el("td", {}, r.session_host || "–"),
     el("td", {}, `${r.trials_done} / ${r.trials_failed} / ${r.leases_expired}`))));
 }
 
@@ -92,11 +96,19 @@ function measuredByText(measured) {
   return "measured by: " + [...groups].map(([who, n]) => (n > 1 ? `${who} ×${n}` : who)).join("; ");
 }
 
+// The reported best in the run's unit (RunView.fitness_unit): in the header when every run listed shares one
+// ("reported best (m)"), else beside each value ("3.59 m", "412 counts"); a pure number has none.
 function renderRuns(runs) {
+  const units = new Set(runs.map((run) => run.fitness_unit || ""));
+  const shared = units.size === 1 ? [...units][0] : null;
+  $("#runs-best").textContent = shared ? `reported best (${shared})` : "reported best";
+  const value = (run, x) => (shared === null && run.fitness_unit ? `${num(x)} ${run.fitness_unit}` : num(x));
+  const best = (run) => (!run.best ? "–" : run.best_basis === "single-trial" ? value(run, run.best.fitness)
+    : `${value(run, run.best.estimate)} (${run.best.trials} trial${run.best.trials === 1 ? "" : "s"})`);
   const body = $("#runs tbody");
   body.replaceChildren(...runs.map((run) => el("tr", { class: "run" + (run.id === selected ? " selected" : ""), "data-run": run.id, onclick: () => go({ run: run.id, robot: null, gen: null, ind: null, compare: null }) },
     el("td", {}, run.id), el("td", {}, run.name || "–"), el("td", { class: "state " + run.state }, run.state),
-    el("td", { title: run.generation_label }, genLimit(run) === null ? run.generation + 1 : `${run.generation + 1}/${genLimit(run)}`), el("td", {}, !run.best ? "–" : run.best_basis === "single-trial" ? num(run.best.fitness) : `${num(run.best.estimate)} (${run.best.trials} trial${run.best.trials === 1 ? "" : "s"})`),
+    el("td", { title: run.generation_label }, genLimit(run) === null ? run.generation + 1 : `${run.generation + 1}/${genLimit(run)}`), el("td", {}, best(run)),
     el("td", {}, `${run.real_trials} / ${run.individuals_bred}`))));
 }
 
@@ -265,8 +277,13 @@ function budgetBar(run) {
 // ---- FSM runs (biped-walk, biped-balance): the best FSM as a graph like the seed's Fig. 5,
 // its size over evaluations, and the best trial's replay.  Nothing here runs for other kinds.
 
-// A transition's label is "priority: condition", e.g. "1: z6 < 0.12" (the constant to 3 decimals, trailing zeros dropped).
-const conditionText = (t) => `${t.variable} ${t.op} ${String(Number(Number(t.constant).toFixed(3)))}`;
+// A transition's label is "priority: condition", e.g. "1: z6 < 0.12 rad" (the constant to 3 decimals, trailing zeros dropped,
+// in the variable's unit when the kind names one).
+const withUnit = (text, unit) => (unit ? `${text} ${unit}` : text);
+const conditionText = (t) => withUnit(`${t.variable} ${t.op} ${String(Number(Number(t.constant).toFixed(3)))}`, t.unit);
+// The edge's tooltip: the condition to 4 significant digits, and what its variable is (FsmTransitionView.variable_meaning).
+const conditionTitle = (s, t, priority) => `state ${s.number} → ${t.target} when ${withUnit(`${t.variable} ${t.op} ${num(t.constant)}`, t.unit)} (priority ${priority})`
+  + (t.variable_meaning ? `; ${t.variable}: ${t.variable_meaning}${t.unit ? `, in ${t.unit}` : ""}` : "");
 const PRIORITY_COLOURS = ["#1f6feb", "#8250df", "#bf3989", "#9a6700", "#57606a"];
 
 // States on a circle (state 1 on top, then clockwise), transitions as curved arrows, self-loops as loops outward.
@@ -305,7 +322,7 @@ function fsmGraph(fsm, individualId) {
       parallel.set(pair, k + 1);
       const colour = Math.min(priority, PRIORITY_COLOURS.length) - 1;
       const g = edges.appendChild(svgNode("g", { class: "fsm-edge" + (a === b ? " fsm-loop" : ""), "data-from": s.number, "data-to": t.target, "data-priority": priority }));
-      g.appendChild(svgNode("title", {}, `state ${s.number} → ${t.target} when ${t.variable} ${t.op} ${t.constant} (priority ${priority})`));
+      g.appendChild(svgNode("title", {}, conditionTitle(s, t, priority)));
       let d, label, anchor = "middle";
       if (a === b) {
         const u = out[a], size = 46 + 18 * k;
@@ -339,8 +356,10 @@ function fsmGraph(fsm, individualId) {
   states.forEach((s, k) => {
     const unreachable = s.reachable === false;  // dead code: drawn dashed and grey (an older server sends no flag)
     const g = add("g", { class: "fsm-state" + (k === 0 ? " fsm-start" : "") + (unreachable ? " fsm-unreachable" : ""), "data-state": s.number, id: `fsm-state-${s.number}` });
-    const refs = Object.entries(s.variables || {}).filter(([name]) => name.startsWith("phi_ref_")).map(([name, v]) => `${name.slice(8)} ${v >= 0 ? "+" : ""}${Number(v).toFixed(2)}`);
-    g.appendChild(svgNode("title", {}, `state ${s.number}${k === 0 ? " (start)" : ""}${unreachable ? " (unreachable from state 1: never entered)" : ""}` + (refs.length ? ` — phi_ref: ${refs.join(", ")}` : "")));
+    const refNames = Object.keys(s.variables || {}).filter((name) => name.startsWith("phi_ref_"));
+    const refs = refNames.map((name) => `${name.slice(8)} ${s.variables[name] >= 0 ? "+" : ""}${Number(s.variables[name]).toFixed(2)}`);
+    const refUnit = refNames.length ? (fsm.variable_units || {})[refNames[0]] : "";
+    g.appendChild(svgNode("title", {}, `state ${s.number}${k === 0 ? " (start)" : ""}${unreachable ? " (unreachable from state 1: never entered)" : ""}` + (refs.length ? ` — phi_ref${refUnit ? ` (${refUnit})` : ""}: ${refs.join(", ")}` : "")));
     g.appendChild(svgNode("circle", { cx: pos[k].x.toFixed(1), cy: pos[k].y.toFixed(1), r: node }));
     cover(pos[k], node + 2);
     g.appendChild(svgNode("text", { x: pos[k].x.toFixed(1), y: (pos[k].y + 4.5).toFixed(1), "text-anchor": "middle" }, s.number));
@@ -580,7 +599,9 @@ async function fsmSections(run, best) {
     fsmCache.graph = fsmBlock("fsm-graph-section", `Best FSM: ${count} states` + (dead ? ` (${count - dead} reachable from state 1, ${dead} unreachable)` : "") + `, ${fsm.transitions} transitions`,
       el("p", { class: "muted", id: "fsm-graph-note" }, "edges: priority: condition; a state checks priority 1 first and stays if none holds"
         + (dead ? "; dashed grey states can never be entered: no chain of transitions leads to them from state 1" : "")),
-      fsmGraph(fsm, best.id));
+      fsmGraph(fsm, best.id),
+      // what the conditions compare, as the kind says it (FsmView.condition_legend; an older server sends none)
+      ...(fsm.condition_legend ? [el("p", { class: "muted", id: "fsm-legend" }, fsm.condition_legend)] : []));
     fsmCache.graphOf = best.id;
   }
   return { structure: fsmCache.structure, graph: fsmCache.graph, replay: fsmCache.replay && fsmCache.replay.node, after: () => fsmCache.replay && fsmCache.replay.highlight() };
@@ -993,6 +1014,7 @@ async function robotView(robots) {
     el("p", {}, el("button", { id: "robot-back", onclick: () => go({ robot: null }) }, "◀ back to the run")),
     el("p", { id: "robot-info" }, `${robot.revoked_at ? "revoked " + localTime(robot.revoked_at) : "last seen " + localTime(robot.last_seen_at)}${robot.first_seen_at ? ", first seen " + localTime(robot.first_seen_at) : ""}; driven from ${robot.session_host || "no daemon now"}; `
       + `${robot.trials_done} done, ${robot.trials_failed} failed, ${robot.leases_expired} expired` + (mean === null ? "" : `; ${num(mean, 3)} s of robot time a result lately`) + (volts.length ? `; battery ${num(volts[0], 3)} V at its last trial` : "")),
+    robot.last_refused_at ? el("p", { id: "robot-refusal", class: refusedLast(robot) ? "error" : "muted" }, `last refused ${localTime(robot.last_refused_at)}: ${robot.last_refusal}`) : el("span"),
     records.length ? trialsTable(records, true) : el("p", { class: "muted" }, "no attempt yet"),
   ];
 }
