@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 
+from evolution.fsm import reachable_states
 from robot_kinds import get_kind
+from robot_kinds.base import FsmLegend
 
 CHART_WIDTH = 40
 
@@ -130,7 +132,9 @@ def format_best(run: dict) -> str:
     if single and single["genome"] != best["genome"]:
         lines.append(f"  (the luckiest single trial, {format_fitness(single['fitness'], unit)}, was another genome: {format_estimate(single, unit)})")
     if _is_fsm(best["genome"]):  # 20 numbers a state: the structure says more than the JSON
-        return "\n".join(lines) + "\n" + format_fsm_structure(best["genome"]) + "\n" + kind.format_table(best["genome"], run.get("kind_options", {}))
+        options = run.get("kind_options", {})
+        structure = format_fsm_structure(best["genome"], kind.fsm_legend(options), reachable_states(kind.genome_space(options).parse(best["genome"])))
+        return "\n".join(lines) + "\n" + structure + "\n" + kind.format_table(best["genome"], options)
     return "\n".join(lines) + f"\ngenome {genome}\n" + kind.format_table(best["genome"], run.get("kind_options", {}))
 
 
@@ -138,14 +142,23 @@ def _is_fsm(genome) -> bool:
     return isinstance(genome, dict) and isinstance(genome.get("states"), list)
 
 
-def format_fsm_structure(genome: dict) -> str:
-    """'best FSM: 8 states, 9 transitions' and the transition list, state by state in priority order."""
+def format_fsm_structure(genome: dict, legend: FsmLegend | None = None, reachable: list[int] | None = None) -> str:
+    """'best FSM: 8 states, 9 transitions' and the transition list, state by state in priority order, conditions with their units;
+    with ``reachable`` (0-based, as the core's reachable_states gives them) the states no transition chain reaches are marked."""
     states = genome["states"]
     transitions = [(number, t) for number, s in enumerate(states, start=1) for t in s["transitions"]]
-    lines = [f"best FSM: {len(states)} state{'s' if len(states) != 1 else ''}, {len(transitions)} transition{'s' if len(transitions) != 1 else ''} (starts in state 1)"]
+    dead = [] if reachable is None else [k for k in range(len(states)) if k not in reachable]
+    lines = [
+        f"best FSM: {len(states)} state{'s' if len(states) != 1 else ''}, {len(transitions)} transition{'s' if len(transitions) != 1 else ''} (starts in state 1"
+        + (f"; {len(dead)} of them unreachable from state 1" if dead else "") + ")"
+    ]
+    units = {name: unit for name, (_, unit) in legend.conditions.items()} if legend else {}
     for number, s in enumerate(states, start=1):
-        rules = [f"if {t['variable']} {t['op']} {t['constant']:.4g} -> {t['target']}" for t in s["transitions"]]
-        lines.append(f"  state {number}: " + ("; else ".join(rules) if rules else "no transitions (stays)"))
+        rules = [f"if {t['variable']} {t['op']} {t['constant']:.4g}{' ' + units[t['variable']] if units.get(t['variable']) else ''} -> {t['target']}" for t in s["transitions"]]
+        mark = " (unreachable)" if number - 1 in dead else ""
+        lines.append(f"  state {number}{mark}: " + ("; else ".join(rules) if rules else "no transitions (stays)"))
+    if legend:
+        lines.append(f"  ({legend.line})")
     return "\n".join(lines)
 
 

@@ -304,3 +304,20 @@ def test_the_biped_s_fsm_says_what_its_numbers_are_and_in_which_unit():
     from robot_kinds import get_kind
 
     assert get_kind("rcx-wallfollower").fsm_legend({}) is None
+
+
+def test_the_cli_prints_the_best_fsm_s_conditions_with_units_and_marks_unreachable_states():
+    from evohil.report import format_fsm_structure
+
+    genome = {
+        "states": [
+            {"variables": [0.0] * 20, "transitions": [{"variable": "z6", "op": ">", "constant": 0.5, "target": 3}]},
+            {"variables": [0.0] * 20, "transitions": [{"variable": "z2", "op": "<", "constant": -0.25, "target": 1}]},
+            {"variables": [0.0] * 20, "transitions": []},
+        ]
+    }
+    text = format_fsm_structure(genome, biped.BALANCE.fsm_legend({}), [0, 2]).splitlines()
+    assert text[0] == "best FSM: 3 states, 2 transitions (starts in state 1; 1 of them unreachable from state 1)"
+    assert text[1:4] == ["  state 1: if z6 > 0.5 rad -> 3", "  state 2 (unreachable): if z2 < -0.25 rad -> 1", "  state 3: no transitions (stays)"]
+    assert text[4] == f"  ({biped.CONDITION_LEGEND})"
+    assert format_fsm_structure(genome).splitlines()[1] == "  state 1: if z6 > 0.5 -> 3"  # a kind that names nothing: as before
