@@ -215,6 +215,20 @@ def test_balance_pushes_come_at_0_8_1_4_and_2_0_s_and_holding_beats_no_torque():
     assert holding.fitness == pytest.approx(1.0 / (kinds.BALANCE_DEVIATION_FLOOR + holding.raw["integrated_deviation_rad_s"]))
 
 
+def test_push_scale_multiplies_the_balance_pushes_and_zero_leaves_them_out():
+    genome = holding_genome(kinds.BALANCE_DESIRED_ANGLES)
+    nominal = simulate_trial(kinds.BALANCE_KIND, genome, 3.6)
+    harder = simulate_trial(kinds.BALANCE_KIND, genome, 3.6, push_scale=1.5)
+    none = simulate_trial(kinds.BALANCE_KIND, genome, 3.6, push_scale=0.0)
+    assert [p["impulse_ns"] for p in harder.raw["pushes"]] == [[1.5 * x, 1.5 * z] for x, z in kinds.BALANCE_PUSH_IMPULSES_NS]
+    assert [p["impulse_ns"] for p in none.raw["pushes"]] == [[0.0, 0.0]] * 3
+    assert nominal.raw["integrated_deviation_rad_s"] < harder.raw["integrated_deviation_rad_s"]  # harder pushes, a larger deviation
+    assert simulate_trial(kinds.BALANCE_KIND, genome, 3.6, push_scale=1.0).raw == nominal.raw
+    for bad in (-0.1, math.nan, math.inf):
+        with pytest.raises(ValueError, match="push_scale"):
+            simulate_trial(kinds.BALANCE_KIND, genome, 3.6, push_scale=bad)
+
+
 def test_balance_starts_with_both_feet_on_the_floor():
     body = BipedBody()
     body.place(BALANCE_START_ANGLES)

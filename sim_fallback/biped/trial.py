@@ -246,8 +246,10 @@ MAX_START_JITTER_RAD = 0.2  # beyond ~11 degrees a start pose is a different exp
 class _Trial:
     """One trial in control steps: the loop of the module doc, and what it measured."""
 
-    def __init__(self, kind: str, fsm: Fsm, trial_seconds: float, record: bool, start_angles: Sequence[float] | None = None) -> None:
-        self.kind, self.fsm = kind, fsm
+    def __init__(
+        self, kind: str, fsm: Fsm, trial_seconds: float, record: bool, start_angles: Sequence[float] | None = None, push_scale: float = 1.0
+    ) -> None:
+        self.kind, self.fsm, self.push_scale = kind, fsm, push_scale
         self.balance = kind == BALANCE_KIND
         self.controller = BipedController(fsm)
         self.body = BipedBody()
@@ -294,8 +296,9 @@ class _Trial:
     def _push(self, step: int) -> None:
         """Test case 2's k-th impulse (eq. 5), at the start of its step: the controller sees its effect at once."""
         k = self.push_steps[step]
-        point = self.body.apply_impulse(BALANCE_PUSH_LINKS[k], BALANCE_PUSH_OFFSETS_M[k], BALANCE_PUSH_IMPULSES_NS[k])
-        self.pushes.append({"t_s": round(step * TIME_STEP_S, 6), "link": BALANCE_PUSH_LINKS[k], "point_xz_m": point, "impulse_ns": list(BALANCE_PUSH_IMPULSES_NS[k])})
+        impulse = (self.push_scale * BALANCE_PUSH_IMPULSES_NS[k][0], self.push_scale * BALANCE_PUSH_IMPULSES_NS[k][1])
+        point = self.body.apply_impulse(BALANCE_PUSH_LINKS[k], BALANCE_PUSH_OFFSETS_M[k], impulse)
+        self.pushes.append({"t_s": round(step * TIME_STEP_S, 6), "link": BALANCE_PUSH_LINKS[k], "point_xz_m": point, "impulse_ns": list(impulse)})
 
     def _ends(self, step: int, angles: Sequence[float], hip_z: float) -> bool:
         """Score this instant (test case 2) and say whether the trial ends here, setting ``end``."""
@@ -346,6 +349,7 @@ def simulate_trial(
     progress: Callable[[float], None] | None = None,
     abort: threading.Event | None = None,
     start_jitter_rad: float = 0.0,
+    push_scale: float = 1.0,
 ) -> BipedTrialResult:
     """One trial of an FSM genome (canonical JSON) on the biped; raises GenomeError for a bad genome, TrialInterrupted on ``abort``.
 
@@ -360,7 +364,9 @@ def simulate_trial(
     link angle is moved by a uniform draw from [-jitter, jitter], drawn from
     ``seed``: a fresh start pose per seed, to see whether a gait is robust
     or only fits the one start it was evolved from.  ``seed`` changes nothing
-    without it.
+    without it.  ``push_scale`` multiplies test case 2's impulses (the
+    benchmark's question of whether harder pushes make added states pay);
+    the kind's trials use 1.
     """
     if kind not in (WALK_KIND, BALANCE_KIND):
         raise ValueError(f"not a biped kind: {kind!r}")
@@ -368,13 +374,15 @@ def simulate_trial(
         raise ValueError(f"trial_seconds must be positive, got {trial_seconds!r}")
     if not (math.isfinite(start_jitter_rad) and 0.0 <= start_jitter_rad <= MAX_START_JITTER_RAD):
         raise ValueError(f"start_jitter_rad must be in [0, {MAX_START_JITTER_RAD}], got {start_jitter_rad!r}")
+    if not (math.isfinite(push_scale) and push_scale >= 0.0):
+        raise ValueError(f"push_scale must be a finite number >= 0, got {push_scale!r}")
     robot_kind = kinds.BALANCE if kind == BALANCE_KIND else kinds.WALK
     start = None
     if start_jitter_rad > 0:
         nominal = BALANCE_START_ANGLES if kind == BALANCE_KIND else WALK_START_ANGLES
         jitter = np.random.default_rng(np.random.SeedSequence([seed & 0xFFFFFFFF, 0xB1]))
         start = tuple(a + float(jitter.uniform(-start_jitter_rad, start_jitter_rad)) for a in nominal)
-    trial = _Trial(kind, robot_kind.genome_space({}).parse(genome), trial_seconds, record, start)
+    trial = _Trial(kind, robot_kind.genome_space({}).parse(genome), trial_seconds, record, start, push_scale)
     trial.run(progress, abort)
     return trial.result()
 
