@@ -62,6 +62,31 @@ def test_three_robots_stay_busy_with_no_generation_barrier_and_no_result_is_lost
     assert api.sql("select count(distinct batch) from individuals")[0][0] == 30
 
 
+def test_one_robot_through_the_server_gets_exactly_the_candidates_of_the_bare_optimizer(api):
+    """The biped benchmark evolves in-process with the optimizer alone (bench/biped.py); the server's steady-state path asks the same."""
+    from evolution.direction import Direction
+    from evolution.optimizer import Evaluation
+    from evolution.steady_state import SteadyStateConfig, SteadyStateFsm
+
+    settings = {"population_size": 6, "max_evaluations": 30, "structural_mutation_probability": 0.3}
+    token = api.register_robot("biped-0", KIND)
+    run = fsm_run(api, **settings)
+    served = []
+    while (response := api.lease(token)).status_code == 200:
+        lease = response.json()
+        served.append(lease["genome"])
+        assert api.result(token, lease["lease_id"], score(lease["genome"])).status_code == 200
+    assert api.run(run["id"])["state"] == "completed"
+    bare = SteadyStateFsm(SteadyStateConfig(**settings), get_kind(KIND).genome_space({}), Direction.MAXIMIZE, 4)
+    asked, pending = [], bare.ask(1)
+    while pending:
+        candidate = pending.pop(0)
+        asked.append(candidate.genome)
+        bare.tell([Evaluation(candidate.number, score(candidate.genome))])
+        pending = pending or bare.ask(1)
+    assert len(served) == 30 and served == asked
+
+
 def test_a_new_result_breeds_only_for_a_free_robot(api):
     tokens = [api.register_robot(f"biped-{i}", KIND) for i in range(2)]
     run = fsm_run(api)
