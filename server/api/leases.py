@@ -97,12 +97,10 @@ def _lease_once(
 ) -> tuple[queue.LeasedTrial | None, bool, str, bool]:
     """One try at a lease, in its own transaction: the trial, or None and whether one is coming; the robot's kind; and
     (when none is coming) whether other robots' trials of a run it may serve are in flight."""
-    robot_id = None
     try:
         with db.write() as session:
             now = clock()  # once this server's writers have let us in: a deadline does not shrink by the wait
             robot = authenticated_robot(session, token, now)
-            robot_id = robot.id
             if declared is not None:
                 check_backend_class(robot, declared)
             hold_daemon_session(session, robot, declared.session if declared else None, declared.host if declared else None, now, policy.lease_seconds)
@@ -111,7 +109,7 @@ def _lease_once(
             in_flight = leased is None and not coming and queue.trials_in_flight(session, robot, now)
             return leased, coming, robot.kind, in_flight
     except BackendRefused as refusal:
-        record_refusal(db, robot_id, refusal, clock)
+        record_refusal(db, refusal, clock)
         raise
 
 
@@ -123,14 +121,17 @@ IN_FLIGHT_RETRY_SECONDS = 2
 
 
 class BackendRefused(Forbidden):
-    """A daemon whose backend is of the other class than its robot: refused, and the refusal recorded on the robot."""
+    """A daemon whose backend is of the other class than its robot: refused, and the refusal recorded on the robot (record_refusal)."""
+
+    def __init__(self, message: str, robot_id: int) -> None:
+        super().__init__(message)
+        self.robot_id = robot_id
 
 
-def record_refusal(db: Database, robot_id: int | None, refusal: BackendRefused, clock) -> None:
+def record_refusal(db: Database, refusal: BackendRefused, clock) -> None:
     """In a transaction of its own: the refused request's rolled back, and with it the robot's mark of contact."""
-    if robot_id is not None:
-        with db.write() as session:
-            robot_service.record_refusal(session, robot_id, str(refusal), clock())
+    with db.write() as session:
+        robot_service.record_refusal(session, refusal.robot_id, str(refusal), clock())
 
 
 def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) -> None:
@@ -146,24 +147,28 @@ def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) ->
         stored_as = "real measurements" if registered == RobotClass.HARDWARE else "the emulator's"
         raise BackendRefused(
             f"this token's robot is registered as {registered.value}, and {backend} is a simulator: its numbers would be stored as {stored_as}. "
-            "Start the daemon with the robot's own backend (e.g. --backend rcx), or register a simulated robot (evohil robot register --class simulated)"
+            "Start the daemon with the robot's own backend (e.g. --backend rcx), or register a simulated robot (evohil robot register --class simulated)",
+            robot.id,
         )
     if registered == RobotClass.SIMULATED:
         raise BackendRefused(
             f"this token's robot is registered as simulated, and {backend} drives real hardware or an emulator: register the robot "
-            "with --class hardware (a real one) or --class emulated (evohil sim rcx / sim asguard) and use its token"
+            "with --class hardware (a real one) or --class emulated (evohil sim rcx / sim asguard) and use its token",
+            robot.id,
         )
     if declared.firmware is None:  # not connected yet: what answers is not known, and is checked with the lease requests
         return
     if declared.emulated and registered == RobotClass.HARDWARE:
         raise BackendRefused(
             f"this token's robot is registered as hardware, and {backend} is talking to evohil's emulator ({declared.firmware}): its trials "
-            "would be stored as hardware trials. Register an emulated robot (evohil robot register NAME --class emulated) and use its token"
+            "would be stored as hardware trials. Register an emulated robot (evohil robot register NAME --class emulated) and use its token",
+            robot.id,
         )
     if not declared.emulated and registered == RobotClass.EMULATED:
         raise BackendRefused(
             f"this token's robot is registered as emulated, and {backend} is talking to a real robot ({declared.firmware}): "
-            "register the hardware robot (evohil robot register NAME) and use its token"
+            "register the hardware robot (evohil robot register NAME) and use its token",
+            robot.id,
         )
 
 
@@ -261,18 +266,16 @@ def claim_session(
     policy: PolicyDep,
     clock: ClockDep,
 ) -> schemas.SessionHeld:
-    robot_id = None
     try:
         with db.write() as transaction:
             now = clock()
             robot = authenticated_robot(transaction, token, now)
-            robot_id = robot.id
             check_backend_class(robot, claim)
             hold_daemon_session(transaction, robot, claim.session, claim.host, now, policy.lease_seconds)
             given_back = results.give_back_abandoned_leases(transaction, robot, now) if claim.starting else []
             name = robot_name(transaction, robot.id)
     except BackendRefused as refusal:
-        record_refusal(db, robot_id, refusal, clock)
+        record_refusal(db, refusal, clock)
         raise
     return schemas.SessionHeld(
         session=claim.session,

@@ -72,10 +72,7 @@ def revoke(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.R
     """Operator token only. Its leases in flight expire as any silent robot's do, and calibration trials queued for it alone are cancelled.
     Revoking a revoked robot changes nothing; 404 no such robot.
     """
-    with db.write() as session:
-        now = clock()
-        robot = robot_service.revoke_robot(session, name, now)
-        return tables.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
+    return _changed(db, clock, lambda session, now: robot_service.revoke_robot(session, name, now))
 
 
 @router.post("/{name}/archive", response_model=schemas.RobotView, summary="Archive a robot: revoked, and off the default fleet list", responses=ON_A_ROBOT)
@@ -83,18 +80,20 @@ def archive(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.
     """Operator token only. The robot is revoked (as POST …/revoke does) and GET /api/v1/robots no longer lists it (``?archived=include``
     does); its trials and their provenance stay. Archiving an archived robot answers the same; 404 no such robot.
     """
-    with db.write() as session:
-        now = clock()
-        robot = robot_service.archive_robot(session, name, True, now)
-        return tables.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
+    return _changed(db, clock, lambda session, now: robot_service.archive_robot(session, name, True, now))
 
 
 @router.post("/{name}/unarchive", response_model=schemas.RobotView, summary="Put an archived robot back on the fleet list (it stays revoked)", responses=ON_A_ROBOT)
 def unarchive(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.RobotView:
     """Operator token only. It stays revoked: register a new robot to measure with it again. 404 no such robot."""
+    return _changed(db, clock, lambda session, now: robot_service.archive_robot(session, name, False, now))
+
+
+def _changed(db: DatabaseDep, clock: ClockDep, change) -> schemas.RobotView:
+    """A change to one robot in a write transaction, answered with the robot as GET /api/v1/robots shows it."""
     with db.write() as session:
         now = clock()
-        robot = robot_service.archive_robot(session, name, False, now)
+        robot = change(session, now)
         return tables.robot_view(robot, robot_service.lease_outcomes(session).get(robot.id, {}), now)
 
 
