@@ -76,7 +76,7 @@ def revoke(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.R
 
 
 @router.post("/{name}/archive", response_model=schemas.RobotView, summary="Archive a robot: revoked, and off the default fleet list", responses=ON_A_ROBOT)
-def archive(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.RobotView:
+def archive_robot(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.RobotView:
     """Operator token only. The robot is revoked (as POST …/revoke does) and GET /api/v1/robots no longer lists it (``?archived=include``
     does); its trials and their provenance stay. Archiving an archived robot answers the same; 404 no such robot.
     """
@@ -84,7 +84,7 @@ def archive(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.
 
 
 @router.post("/{name}/unarchive", response_model=schemas.RobotView, summary="Put an archived robot back on the fleet list (it stays revoked)", responses=ON_A_ROBOT)
-def unarchive(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.RobotView:
+def unarchive_robot(name: RobotNameInPath, db: DatabaseDep, clock: ClockDep) -> schemas.RobotView:
     """Operator token only. It stays revoked: register a new robot to measure with it again. 404 no such robot."""
     return _changed(db, clock, lambda session, now: robot_service.archive_robot(session, name, False, now))
 

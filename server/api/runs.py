@@ -318,7 +318,7 @@ def in_flight(run_id: RunId, db: DatabaseDep) -> list[schemas.TrialInFlight]:
 
 
 @router.post("/{run_id}/archive", response_model=schemas.RunView, summary="Archive an ended run: off the default run list, nothing deleted", responses={**ON_A_RUN, **error_responses(409)})
-def archive(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
+def archive_run(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
     """Operator token only. GET /api/v1/runs no longer lists it (``?archived=include`` does); the run itself, its individuals, trials and
     exports stay as they were. Archiving an archived run answers the same; 404 no such run, 409 a running or paused run (cancel it first).
     """
@@ -326,7 +326,7 @@ def archive(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
 
 
 @router.post("/{run_id}/unarchive", response_model=schemas.RunView, summary="Put an archived run back on the run list", responses=ON_A_RUN)
-def unarchive(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
+def unarchive_run(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
     """Operator token only. Unarchiving a run not archived answers the same; 404 no such run."""
     return _transition(run_id, db, lambda session, number: runs.archive_run(session, number, False))
 
