@@ -180,3 +180,43 @@ def test_the_optimizer_worker_gives_what_telling_here_gives_and_falls_back_where
     # A multiprocessing pool's worker is daemonic and may not start children: the tell runs in it instead.
     with multiprocessing.get_context("spawn").Pool(1) as pool:
         assert pool.apply(_asks_after_a_tell_through_the_worker) == expected
+
+
+def test_the_optimizer_worker_ends_when_its_server_is_killed(tmp_path):
+    """A SIGKILLed server cannot stop its worker: the worker sees it is gone and ends by itself, instead of waiting for work forever."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    script = (
+        "import os, sys, time\n"
+        "from server.service import optimizer_worker\n"
+        "pool = optimizer_worker._worker()\n"
+        "print(pool.submit(os.getpid).result(), flush=True)\n"
+        "time.sleep(600)\n"
+    )
+    server = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, text=True)
+    worker = int(server.stdout.readline())
+    os.kill(server.pid, signal.SIGKILL)
+    server.wait()
+
+    def alive(pid: int) -> bool:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+        except FileNotFoundError:
+            return False
+        return state != "Z"  # a zombie has ended; only its parent's wait is missing
+
+    deadline = time.monotonic() + 10 * optimizer_worker_check_seconds()
+    while alive(worker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not alive(worker), f"worker {worker} outlived its killed server"
+
+
+def optimizer_worker_check_seconds() -> float:
+    from server.service import optimizer_worker
+
+    return optimizer_worker.PARENT_CHECK_SECONDS

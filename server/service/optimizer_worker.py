@@ -26,6 +26,7 @@ import logging
 import multiprocessing
 import os
 import threading
+import time
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
 from typing import Sequence
@@ -39,6 +40,7 @@ _unavailable = False  # this process cannot start one (a daemonic multiprocessin
 # The worker's niceness: on a 2-core lab PC its fits would otherwise take CPU from the robots' requests
 # (the other run's lease p99 was 221 ms beside a gp-bo run at nice 0, docs/benchmarks.md).
 WORKER_NICENESS = 10
+PARENT_CHECK_SECONDS = 1.0  # how soon a worker whose server was killed ends
 _pool_guard = threading.Lock()
 
 
@@ -78,13 +80,26 @@ def _worker() -> ProcessPoolExecutor:
         if _pool is None:
             # spawn, not fork: the server has threads (the conductor, the reaper, the event loop)
             _pool = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"),
-                                        initializer=_lower_priority)
+                                        initializer=_start_worker, initargs=(os.getpid(),))
         return _pool
 
 
-def _lower_priority() -> None:
+def _start_worker(server_pid: int) -> None:
+    """In the worker: a lower priority, and an end of its own when the server is gone.
+
+    A server killed with SIGKILL cannot stop its worker, and the worker,
+    blocked on its call queue, would wait for work forever (found after the
+    kill tests: workers orphaned for good, 130 MB each).
+    """
     with contextlib.suppress(OSError, AttributeError):  # AttributeError: no os.nice (Windows)
         os.nice(WORKER_NICENESS)
+    threading.Thread(target=_exit_with_the_server, args=(server_pid,), name="server-watch", daemon=True).start()
+
+
+def _exit_with_the_server(server_pid: int) -> None:
+    while os.getppid() == server_pid:
+        time.sleep(PARENT_CHECK_SECONDS)
+    os._exit(0)
 
 
 def _discard_worker() -> None:
