@@ -17,7 +17,7 @@ from server.service.run_rows import committed_trials, enqueue_first_trials, reco
 from server.service.sampling_plan import apply_plan
 
 
-def robot_capacity(session: Session, run: Run) -> int:
+def _robot_capacity(session: Session, run: Run) -> int:
     """How many more trials the robots could take now: its kind's robots, less what is already out.
 
     0 while every robot has work (a steady-state optimizer then breeds
@@ -46,7 +46,7 @@ def robot_capacity(session: Session, run: Run) -> int:
 
 def ask_and_enqueue(session: Session, run: Run, optimizer: Optimizer) -> bool:
     """Ask for as much work as the robots can take; False if the optimizer had nothing to give."""
-    wanted = robot_capacity(session, run)
+    wanted = _robot_capacity(session, run)
     budget = search_budget(run)
     if budget is not None:  # an optimizer that asks as many as robots are free must not overrun the budget either
         wanted = min(wanted, max(0, budget - committed_trials(session, run) - noise_settings(run).remeasure_per_generation))
