@@ -1,38 +1,50 @@
 """The biped FSM seed's two test cases on our MuJoCo biped, and the simulated trial's speed.
 
-    python bench/biped.py --json OUT.json [--plot docs/biped.png] [--walk-population 100 --walk-evaluations 12000 --walk-seeds 2
-                                            --balance-population 40 --balance-evaluations 2000 --balance-seeds 4]
+    python bench/biped.py --json OUT.json [--plot docs/biped.png] [--sections walk,balance] [--merge EARLIER.json]
+        [--walk-population 400 --walk-evaluations 30000 --walk-seeds 3 --walk-polish-evaluations 1500 --walk-train-jitter 0]
+        [--balance-population 40 --balance-evaluations 2000 --balance-seeds 8 --balance-variants seed,structural-0.10,...]
 
 * ``trial_seconds_median``: wall time of one simulated 6 s walking trial
   (median of 20; goal <= 0.3 s).
 * ``walk`` (seed section 4.1, test case 1): steady-state evolution from
   linear FSMs on the kind's 8 rough reference states, fitness the distance
-  walked on 500 J within 6 s.  Reported: the distance of the first walker
-  (the first evaluated individual whose trial did not end in a fall and
-  went at least ``WALKER_MIN_DISTANCE_M``), the best distance at the end,
-  the gain, and how evolution changed the structure (state counts of the
-  best FSM over the evaluations; share of offspring structurally mutated).
+  walked on 500 J within 6 s, at the seed's population of 400.  Reported:
+  the first walker (the first evaluated individual whose trial did not end
+  in a fall and went at least ``WALKER_MIN_DISTANCE_M``), the best at the
+  end, the gain, how evolution changed the structure, and the best FSM
+  re-measured from 10 fresh start poses with its energy a metre.
+  ``walk.runs`` lists every seed ``{seed, fresh_poses_mean_m,
+  joules_per_m, ...}``, ``walk.goal`` the verdict on the median.
+  ``polish``: CMA-ES on the best FSM's values with its structure fixed.
+  ``--walk-train-jitter``: every trial from a start pose of its own; the
+  reported FSM is then picked on selection poses apart from the reporting ones.
 * ``balance`` (seed section 4.2, test case 2): steady-state evolution from
-  the single state that lifts the front leg; reported: states of the best
-  FSM at the start and the end, and fitness before and after.
+  the single state that lifts the front leg, in the set-ups of
+  ``BALANCE_VARIANTS`` (the seed's, and the levers that might make added
+  states pay).  Reported per run: states at the start and the end
+  (reachable, entered), fitness before and after, and the ablation of the
+  added states (``ablation_fitness_loss_percent``); per set-up
+  ``runs_whose_best_fsm_uses_more_states`` and the goal's verdict.
 
 Evaluations run in this process, one after another, through the same
-optimizer object the server uses (evolution/steady_state.py) and the
-same simulated trial as the sim-biped backend; the server, queue and
-daemons add nothing to the figures but wall time.  Asking one offspring per
-tell is how a single robot drives the run service.  Populations and budgets
-are far below the seed's 400 individuals and 28 CPU hours; both are
-arguments and are written to the JSON.
+optimizer object the server uses (evolution/steady_state.py; one robot on
+the server's steady-state path gets exactly these candidates, see
+tests/test_fsm_runs.py) and the same simulated trial as the sim-biped
+backend.  Asking one offspring per tell is how a single robot drives the
+run service.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
 import statistics
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -42,6 +54,7 @@ import numpy as np  # noqa: E402
 from bench._common import machine, write_json  # noqa: E402
 from robot_kinds import biped  # noqa: E402
 from evolution.direction import Direction  # noqa: E402
+from evolution.fsm import Fsm, State, reachable_states, without_state  # noqa: E402
 from evolution.optimizer import Evaluation  # noqa: E402
 from evolution.steady_state import SteadyStateConfig, SteadyStateFsm  # noqa: E402
 from sim_fallback.biped.trial import WALK_START_ANGLES, simulate_trial  # noqa: E402
@@ -68,10 +81,13 @@ def time_trials(rounds: int = 20) -> dict:
     return {"trial_seconds_median": round(statistics.median(walls), 4), "trial_cpu_seconds_median": round(statistics.median(cpus), 4), "rounds": rounds}
 
 
-def fresh_poses(kind: str, genome: dict, trial_seconds: float, poses: int = 10) -> dict:
-    """The reported FSM re-measured from start poses it never saw (each link moved by up to FRESH_POSE_JITTER_RAD)."""
-    results = [simulate_trial(kind, genome, trial_seconds, seed=1000 + k, start_jitter_rad=FRESH_POSE_JITTER_RAD) for k in range(poses)]
+def fresh_poses(kind: str, genome: dict, trial_seconds: float, poses: int = 10, push_scale: float = 1.0) -> dict:
+    """The reported FSM re-measured from start poses it never saw (each link moved by up to FRESH_POSE_JITTER_RAD); the same poses every call."""
+    results = [
+        simulate_trial(kind, genome, trial_seconds, seed=1000 + k, start_jitter_rad=FRESH_POSE_JITTER_RAD, push_scale=push_scale) for k in range(poses)
+    ]
     values = [r.fitness for r in results]
+    distance = sum(r.raw["distance_m"] for r in results)
     return {
         "poses": poses,
         "jitter_rad": FRESH_POSE_JITTER_RAD,
@@ -79,19 +95,81 @@ def fresh_poses(kind: str, genome: dict, trial_seconds: float, poses: int = 10) 
         "min": round(min(values), 4),
         "max": round(max(values), 4),
         "falls": sum(1 for r in results if r.raw["fallen"]),
+        "energy_j_mean": round(statistics.mean(r.raw["energy_j"] for r in results), 2),
+        # The seed's Table 1 basis (500 J over 4.15 m = 120 J/m): the energy the trials spent over the distance they walked.
+        "joules_per_m": round(sum(r.raw["energy_j"] for r in results) / distance, 1) if distance > 0 else None,
     }
 
 
-def evolve(kind: str, population: int, evaluations: int, seed: int, trial_seconds: float) -> dict:
-    """One steady-state run, evaluated in order; every evaluation's fitness, raw summary, operator and state count."""
+def polish_parameters(kind: str, genome: dict, trial_seconds: float, evaluations: int, seed: int) -> dict:
+    """CMA-ES (pycma) on the FSM's values with its structure fixed: how much further a parameter search gets from evolution's best.
+
+    It bounds from below what the best FSM of this structure reaches on our
+    model, the "ideal FSM" the issue asks about; it is not the ideal itself.
+    Every value is scaled to [0, 1] by its range so that one step size fits all.
+    """
+    import cma
+
     space = biped.WALK.genome_space({}) if kind == biped.WALK_KIND else biped.BALANCE.genome_space({})
-    optimizer = SteadyStateFsm(SteadyStateConfig(population_size=population, max_evaluations=evaluations), space, Direction.MAXIMIZE, seed)
+    fsm = space.parse(genome)
+    ranges = []
+    for state in fsm.states:
+        ranges += [(v.low, v.span) for v in space.variables]
+        ranges += [(space.conditions[t.variable].low, space.conditions[t.variable].high - space.conditions[t.variable].low) for t in state.transitions]
+    low, span = np.array([r[0] for r in ranges]), np.array([r[1] for r in ranges])
+
+    def values(f: Fsm) -> np.ndarray:
+        return np.array([x for s in f.states for x in (*s.variables, *(t.constant for t in s.transitions))])
+
+    def genome_of(x: np.ndarray) -> dict:
+        flat, states, k = low + np.clip(x, 0.0, 1.0) * span, [], 0
+        for state in fsm.states:
+            n = len(state.variables)
+            variables = tuple(float(v) for v in flat[k : k + n])
+            k += n
+            transitions = tuple(replace(t, constant=float(c)) for t, c in zip(state.transitions, flat[k : k + len(state.transitions)]))
+            k += len(state.transitions)
+            states.append(State(variables, transitions))
+        return space.to_json(Fsm(tuple(states)))
+
+    start = simulate_trial(kind, genome, trial_seconds).fitness
+    search = cma.CMAEvolutionStrategy((values(fsm) - low) / span, 0.02, {"bounds": [0.0, 1.0], "seed": seed, "maxfevals": evaluations, "verbose": -9})
+    best_x, best = (values(fsm) - low) / span, start
+    while not search.stop():
+        xs = search.ask()
+        scores = [simulate_trial(kind, genome_of(x), trial_seconds).fitness for x in xs]
+        search.tell(xs, [-f for f in scores])  # pycma minimises
+        for x, f in zip(xs, scores):
+            if f > best:
+                best_x, best = np.array(x), f
+    polished = genome_of(best_x)
+    return {
+        "evaluations": int(search.countevals),
+        "values": len(ranges),
+        "sigma0_of_range": 0.02,
+        "start_distance_m": round(start, 4),
+        "polished_distance_m": round(best, 4),
+        "polished_fresh_poses": fresh_poses(kind, polished, trial_seconds),
+        "polished_fsm": polished,
+    }
+
+
+def evolve(
+    kind: str, population: int, evaluations: int, seed: int, trial_seconds: float, structural_rate: float = 0.02, push_scale: float = 1.0, train_jitter_rad: float = 0.0
+) -> dict:
+    """One steady-state run, evaluated in order; every evaluation's fitness, raw summary, operator and state count.
+
+    ``train_jitter_rad`` > 0: each trial starts from a pose of its own (jittered by its candidate's number), as a real robot's does.
+    """
+    space = biped.WALK.genome_space({}) if kind == biped.WALK_KIND else biped.BALANCE.genome_space({})
+    settings = SteadyStateConfig(population_size=population, max_evaluations=evaluations, structural_mutation_probability=structural_rate)
+    optimizer = SteadyStateFsm(settings, space, Direction.MAXIMIZE, seed)
     log = []
     started = time.perf_counter()
     pending = optimizer.ask(1)
     while pending:
         candidate = pending.pop(0)
-        result = simulate_trial(kind, candidate.genome, trial_seconds, seed=candidate.number)
+        result = simulate_trial(kind, candidate.genome, trial_seconds, seed=candidate.number, push_scale=push_scale, start_jitter_rad=train_jitter_rad)
         optimizer.tell([Evaluation(candidate.number, result.fitness)])
         log.append(
             {
@@ -142,17 +220,41 @@ def structure_summary(log: list[dict], population: int) -> dict:
     }
 
 
-def walk_figures(population: int, evaluations: int, seed: int) -> dict:
-    run = evolve(biped.WALK_KIND, population, evaluations, seed, biped.WALK_TIME_LIMIT_S)
+SELECTION_CANDIDATES, SELECTION_POSES = 10, 10
+
+
+def pick_on_selection_poses(log: list[dict]) -> tuple[dict, list[dict]]:
+    """With noisy training trials the luckiest one is no pick: the best SELECTION_CANDIDATES by their trial, re-measured on poses
+    of their own (seeds 2000 and up, apart from the reporting poses, 1000 and up), and the best mean taken."""
+    top, seen = [], set()
+    for entry in sorted(log, key=lambda e: -e["fitness"]):
+        key = json.dumps(entry["genome"], sort_keys=True)
+        if key not in seen:
+            seen.add(key)
+            top.append(entry)
+        if len(top) == SELECTION_CANDIDATES:
+            break
+    scored = []
+    for entry in top:
+        trials = [simulate_trial(biped.WALK_KIND, entry["genome"], biped.WALK_TIME_LIMIT_S, seed=2000 + k, start_jitter_rad=FRESH_POSE_JITTER_RAD) for k in range(SELECTION_POSES)]
+        scored.append((statistics.mean(t.fitness for t in trials), entry))
+    best_mean, best = max(scored, key=lambda pair: pair[0])
+    return best, [{"evaluation": e["number"], "trial_m": round(e["fitness"], 4), "selection_poses_mean_m": round(m, 4)} for m, e in scored]
+
+
+def walk_figures(population: int, evaluations: int, seed: int, polish_evaluations: int, train_jitter_rad: float = 0.0) -> dict:
+    run = evolve(biped.WALK_KIND, population, evaluations, seed, biped.WALK_TIME_LIMIT_S, train_jitter_rad=train_jitter_rad)
     log = run["log"]
     walkers = [e for e in log if not e["fallen"] and e["fitness"] >= WALKER_MIN_DISTANCE_M]
     first = walkers[0] if walkers else None
-    final = max(log, key=lambda e: e["fitness"])
+    final, selection = (pick_on_selection_poses(log) if train_jitter_rad > 0 else (max(log, key=lambda e: e["fitness"]), None))
     initial_best = max(log[:population], key=lambda e: e["fitness"])
     figures = {
         "population": population,
         "evaluations": len(log),
         "seed": seed,
+        "train_jitter_rad": train_jitter_rad,
+        "selection": selection,
         "wall_seconds": run["wall_seconds"],
         "walker_definition": f"trial not ended by a fall, hip >= {WALKER_MIN_DISTANCE_M} m forward",
         "initial_population_best_distance_m": round(initial_best["fitness"], 4),
@@ -174,32 +276,67 @@ def walk_figures(population: int, evaluations: int, seed: int) -> dict:
     figures["final_states_used"] = len(again.raw["states_visited"])  # states the trial ever entered: the rest is dead code
     figures["final_fresh_poses"] = fresh_poses(biped.WALK_KIND, final["genome"], biped.WALK_TIME_LIMIT_S)
     figures["final_fsm"] = final["genome"]
+    if polish_evaluations:
+        figures["polish"] = polish_parameters(biped.WALK_KIND, final["genome"], biped.WALK_TIME_LIMIT_S, polish_evaluations, seed)
     return figures
 
 
-def balance_figures(population: int, evaluations: int, seed: int) -> dict:
-    run = evolve(biped.BALANCE_KIND, population, evaluations, seed, biped.BALANCE_SECONDS)
+def ablate_added_states(genome: dict, push_scale: float) -> dict:
+    """Each state but the start one removed in turn (and all at once), re-run from the same fresh poses: the fitness each costs.
+
+    The balancing FSMs start from one state, so every state but state 1 was
+    added by evolution.  Removing a state drops the transitions into it
+    (``without_state``): the FSM stays where it would have jumped from.
+    """
+    space = biped.BALANCE.genome_space({})
+    fsm = space.parse(genome)
+    full = fresh_poses(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, push_scale=push_scale)["mean"]
+    reachable = set(reachable_states(fsm))
+
+    def loss(ablated: Fsm) -> tuple[float, float]:
+        mean = fresh_poses(biped.BALANCE_KIND, space.to_json(ablated), biped.BALANCE_SECONDS, push_scale=push_scale)["mean"]
+        return mean, round(100.0 * (full - mean) / full, 1)
+
+    states = []
+    for k in range(1, len(fsm.states)):
+        mean, percent = loss(without_state(fsm, k))
+        states.append({"state": k + 1, "reachable": k in reachable, "fresh_poses_mean": mean, "fitness_loss_percent": percent})
+    everything = fsm
+    for k in range(len(fsm.states) - 1, 0, -1):
+        everything = without_state(everything, k)
+    mean, percent = loss(everything) if len(fsm.states) > 1 else (full, 0.0)
+    return {"fresh_poses_mean": full, "added_states": len(fsm.states) - 1, "states": states, "all_added_removed": {"fresh_poses_mean": mean, "fitness_loss_percent": percent}}
+
+
+def balance_figures(population: int, evaluations: int, seed: int, structural_rate: float = 0.02, push_scale: float = 1.0) -> dict:
+    run = evolve(biped.BALANCE_KIND, population, evaluations, seed, biped.BALANCE_SECONDS, structural_rate, push_scale)
     log = run["log"]
     initial_best = max(log[:population], key=lambda e: e["fitness"])
     final = max(log, key=lambda e: e["fitness"])
-    again = simulate_trial(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS)
+    again = simulate_trial(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, push_scale=push_scale)
+    ablation = ablate_added_states(final["genome"], push_scale)
     return {
         "population": population,
         "evaluations": len(log),
         "seed": seed,
+        "structural_mutation_probability": structural_rate,
+        "push_scale": push_scale,
         "wall_seconds": run["wall_seconds"],
         "states_initial": initial_best["states"],
         "states_final": final["states"],
         # An added state only copes with the pushes if the FSM ever enters it.
         "states_used_final": len(again.raw["states_visited"]),
+        "states_reachable_final": len(reachable_states(biped.BALANCE.genome_space({}).parse(final["genome"]))),
         "final_transitions_taken": again.raw["transitions_taken"],
         "fitness_initial": round(initial_best["fitness"], 4),
         "fitness_final": round(final["fitness"], 4),
         "initial_fallen": initial_best["fallen"],
         "final_fallen": final["fallen"],
         "final_operator": final["operator"],
-        "final_fresh_poses": fresh_poses(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS),
-        "initial_fresh_poses": fresh_poses(biped.BALANCE_KIND, initial_best["genome"], biped.BALANCE_SECONDS),
+        "final_fresh_poses": fresh_poses(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, push_scale=push_scale),
+        "initial_fresh_poses": fresh_poses(biped.BALANCE_KIND, initial_best["genome"], biped.BALANCE_SECONDS, push_scale=push_scale),
+        "ablation": ablation,
+        "ablation_fitness_loss_percent": ablation["all_added_removed"]["fitness_loss_percent"],
         "best_so_far": best_so_far(log),
         "structure": structure_summary(log, population),
         "final_fsm": final["genome"],
@@ -235,46 +372,130 @@ def plot(figures: dict, path: str) -> None:
     fig.savefig(path, dpi=110)
 
 
-def _walk(job: tuple[int, int, int]) -> dict:
+GOAL_WALK_M, GOAL_WALK_J_PER_M = SEED_FINAL_M, 120.0  # seed Table 1: 4.15 m on 500 J
+
+
+def _walk(job: tuple[int, int, int, int, float]) -> dict:
     return walk_figures(*job)
 
 
-def _balance(job: tuple[int, int, int]) -> dict:
+def walk_section(walks: list[dict]) -> dict:
+    """The first seed's evolution in full (what one run gives, not the best of several), every seed's line, and the goal's verdict."""
+    runs = [
+        {
+            **_run_line(w, ("first_walker_distance_m", "final_distance_m", "gain_percent", "final_states", "final_states_used", "final_fallen")),
+            "fresh_poses_mean_m": w["final_fresh_poses"]["mean"],
+            "joules_per_m": w["final_fresh_poses"]["joules_per_m"],
+            "polished_fresh_poses_mean_m": w["polish"]["polished_fresh_poses"]["mean"] if "polish" in w else None,
+        }
+        for w in walks
+    ]
+    median_m = statistics.median(r["fresh_poses_mean_m"] for r in runs)
+    median_j = statistics.median(r["joules_per_m"] if r["joules_per_m"] is not None else math.inf for r in runs)
+    return {
+        **walks[0],
+        "runs": runs,
+        "fresh_poses_mean_m_median": round(median_m, 4),
+        "joules_per_m_median": round(median_j, 1),
+        "goal": {"fresh_poses_mean_m": GOAL_WALK_M, "joules_per_m_at_most": GOAL_WALK_J_PER_M, "met": median_m >= GOAL_WALK_M and median_j <= GOAL_WALK_J_PER_M},
+    }
+
+
+def _balance(job: tuple[int, int, int, float, float]) -> dict:
     return balance_figures(*job)
+
+
+GOAL_BALANCE_LOSS_PERCENT = 20.0
+# Why evolution might rarely add a state that matters, each tried on its own: the seed's settings, structural
+# mutations five times as often, and pushes half as hard again (the energy budget then binds; see docs/benchmarks.md).
+BALANCE_VARIANTS: dict[str, tuple[float, float]] = {
+    "seed": (0.02, 1.0),
+    "structural-0.10": (0.10, 1.0),
+    "pushes-1.5x": (0.02, 1.5),
+    "structural-0.10+pushes-1.5x": (0.10, 1.5),
+}
+
+
+def balance_summary(balances: list[dict]) -> dict:
+    runs = [
+        {
+            **_run_line(b, ("states_initial", "states_final", "states_reachable_final", "states_used_final", "fitness_initial", "fitness_final", "final_fallen")),
+            "ablation_fitness_loss_percent": b["ablation_fitness_loss_percent"],
+        }
+        for b in balances
+    ]
+    uses_more = [r for r in runs if r["states_used_final"] > r["states_initial"]]
+    needed = [r for r in uses_more if r["ablation_fitness_loss_percent"] >= GOAL_BALANCE_LOSS_PERCENT]
+    return {
+        "structural_mutation_probability": balances[0]["structural_mutation_probability"],
+        "push_scale": balances[0]["push_scale"],
+        "runs": runs,
+        "runs_whose_best_fsm_has_more_states": sum(1 for b in balances if b["states_final"] > b["states_initial"]),
+        "runs_whose_best_fsm_uses_more_states": len(uses_more),
+        "runs_whose_added_states_cost_at_least_20_percent": len(needed),
+        "goal": {"runs_at_least": math.ceil(len(runs) / 2), "ablation_loss_percent_at_least": GOAL_BALANCE_LOSS_PERCENT, "met": 2 * len(needed) >= len(runs)},
+    }
+
+
+def balance_section(by_variant: dict[str, list[dict]]) -> dict:
+    """The seed's settings in full (first seed) with every seed's line at the top, as before; every variant's summary beside."""
+    seed = by_variant["seed"]
+    return {**seed[0], **balance_summary(seed), "variants": {name: balance_summary(runs) for name, runs in by_variant.items()}}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", help="write the figures here")
     parser.add_argument("--plot", help="draw best fitness and the best FSM's state count over evaluations here (PNG)")
-    parser.add_argument("--walk-population", type=int, default=100)
-    parser.add_argument("--walk-evaluations", type=int, default=12000)
-    parser.add_argument("--walk-seeds", type=int, default=2, help="independent walking evolutions (seeds 1..N); the first is reported, all are listed")
+    parser.add_argument("--sections", default="walk,balance", help="which test cases to run, comma-separated (walk, balance)")
+    parser.add_argument("--merge", help="a previous --json output: its sections not run now are kept (each section takes tens of minutes)")
+    parser.add_argument("--walk-population", type=int, default=400, help="the seed's 400")
+    parser.add_argument("--walk-evaluations", type=int, default=30000)
+    parser.add_argument("--walk-seeds", type=int, default=3, help="independent walking evolutions (seeds 1..N); the first is reported in full, all are listed")
+    parser.add_argument("--walk-polish-evaluations", type=int, default=1500, help="CMA-ES trials on the best FSM's values afterwards (0: none)")
+    parser.add_argument("--walk-train-jitter", type=float, default=0.0, help="rad: each walking trial from a jittered start pose of its own (0: the seed's one start pose)")
     parser.add_argument("--balance-population", type=int, default=40)
     parser.add_argument("--balance-evaluations", type=int, default=2000)
-    parser.add_argument("--balance-seeds", type=int, default=4)
+    parser.add_argument("--balance-seeds", type=int, default=8)
+    parser.add_argument("--balance-variants", default=",".join(BALANCE_VARIANTS), help=f"balancing set-ups to evolve, comma-separated: {', '.join(BALANCE_VARIANTS)} (seed must be one)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="evolutions run side by side in processes")
     args = parser.parse_args()
-    timing = time_trials()
+    sections = {name.strip() for name in args.sections.split(",") if name.strip()}
+    if not sections <= {"walk", "balance"}:
+        parser.error(f"--sections takes walk and balance, got {args.sections!r}")
+    chosen = {v.strip() for v in args.balance_variants.split(",") if v.strip()}
+    adding = "balance" in sections and "seed" not in chosen  # more variants beside a merged run's
+    if not chosen <= BALANCE_VARIANTS.keys() or (adding and not args.merge):
+        parser.error(f"--balance-variants takes {', '.join(BALANCE_VARIANTS)}, and without seed only with --merge, got {args.balance_variants!r}")
+    figures = json.loads(Path(args.merge).read_text()) if args.merge else {}
+    figures.update({"machine": machine(), "trial_goal_seconds": GOAL_TRIAL_SECONDS})
+    if "walk" in sections or "trial_seconds_median" not in figures:  # a merged run of more variants keeps the quiet machine's timing
+        figures.update(time_trials())
+    figures.setdefault("commands", {})
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        walks = list(pool.map(_walk, [(args.walk_population, args.walk_evaluations, seed) for seed in range(1, args.walk_seeds + 1)]))
-        balances = list(pool.map(_balance, [(args.balance_population, args.balance_evaluations, seed) for seed in range(1, args.balance_seeds + 1)]))
-    figures = {
-        "machine": machine(),
-        "command": " ".join(["python", "bench/biped.py", *sys.argv[1:]]),
-        **timing,
-        "trial_goal_seconds": GOAL_TRIAL_SECONDS,
-        # The first seed's evolution, not the best of several: what one run gives.
-        "walk": {**walks[0], "runs": [_run_line(w, ("first_walker_distance_m", "final_distance_m", "gain_percent", "final_states", "final_states_used", "final_fallen")) for w in walks]},
-        "balance": {
-            **balances[0],
-            "runs": [_run_line(b, ("states_initial", "states_final", "states_used_final", "fitness_initial", "fitness_final", "final_fallen")) for b in balances],
-            "runs_whose_best_fsm_has_more_states": sum(1 for b in balances if b["states_final"] > b["states_initial"]),
-            "runs_whose_best_fsm_uses_more_states": sum(1 for b in balances if b["states_used_final"] > b["states_initial"]),
-        },
-    }
+        # Every evolution is submitted at once, so that no core idles while the longest one finishes.
+        walk_jobs = [
+            pool.submit(_walk, (args.walk_population, args.walk_evaluations, seed, args.walk_polish_evaluations, args.walk_train_jitter))
+            for seed in range(1, args.walk_seeds + 1)
+        ] if "walk" in sections else []
+        variants = [v.strip() for v in args.balance_variants.split(",") if v.strip()] if "balance" in sections else []
+        balance_jobs = {
+            name: [pool.submit(_balance, (args.balance_population, args.balance_evaluations, seed, *BALANCE_VARIANTS[name])) for seed in range(1, args.balance_seeds + 1)]
+            for name in variants
+        }
+        if walk_jobs:
+            figures["walk"] = walk_section([job.result() for job in walk_jobs])
+        if balance_jobs:
+            results = {name: [job.result() for job in jobs] for name, jobs in balance_jobs.items()}
+            if "seed" in results:
+                figures["balance"] = balance_section(results)
+            else:
+                figures["balance"]["variants"].update({name: balance_summary(runs) for name, runs in results.items()})
+    command = " ".join(["python", "bench/biped.py", *sys.argv[1:]])
+    for name in sections:
+        figures["commands"][name] = command
     write_json(args.json, figures)
-    if args.plot:
+    if args.plot and {"walk", "balance"} <= figures.keys():
         plot(figures, args.plot)
 
 
