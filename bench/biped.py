@@ -63,6 +63,7 @@ GOAL_TRIAL_SECONDS = 0.3
 WALKER_MIN_DISTANCE_M = 1.0
 SEED_FIRST_WALKER_M, SEED_FINAL_M = 1.77, 4.15  # seed Table 1
 FRESH_POSE_JITTER_RAD = 0.03
+TRAINING_SEED_BASE = 1_000_000  # a jittered training trial's pose seed is this plus its candidate's number
 
 
 def time_trials(rounds: int = 20) -> dict:
@@ -169,7 +170,10 @@ def evolve(
     pending = optimizer.ask(1)
     while pending:
         candidate = pending.pop(0)
-        result = simulate_trial(kind, candidate.genome, trial_seconds, seed=candidate.number, push_scale=push_scale, start_jitter_rad=train_jitter_rad)
+        # Training poses from seeds 1,000,000 and up: apart from the reporting (1000+) and selection (2000+) poses.
+        result = simulate_trial(
+            kind, candidate.genome, trial_seconds, seed=TRAINING_SEED_BASE + candidate.number, push_scale=push_scale, start_jitter_rad=train_jitter_rad
+        )
         optimizer.tell([Evaluation(candidate.number, result.fitness)])
         log.append(
             {
@@ -463,11 +467,14 @@ def main() -> None:
     sections = {name.strip() for name in args.sections.split(",") if name.strip()}
     if not sections <= {"walk", "balance"}:
         parser.error(f"--sections takes walk and balance, got {args.sections!r}")
-    chosen = {v.strip() for v in args.balance_variants.split(",") if v.strip()}
+    variants = [v.strip() for v in args.balance_variants.split(",") if v.strip()] if "balance" in sections else []
+    chosen = set(variants)
     adding = "balance" in sections and "seed" not in chosen  # more variants beside a merged run's
     if not chosen <= BALANCE_VARIANTS.keys() or (adding and not args.merge):
         parser.error(f"--balance-variants takes {', '.join(BALANCE_VARIANTS)}, and without seed only with --merge, got {args.balance_variants!r}")
     figures = json.loads(Path(args.merge).read_text()) if args.merge else {}
+    if adding and "balance" not in figures:
+        parser.error(f"{args.merge} has no balance section to add variants to: run --balance-variants with seed first")
     figures.update({"machine": machine(), "trial_goal_seconds": GOAL_TRIAL_SECONDS})
     if "walk" in sections or "trial_seconds_median" not in figures:  # a merged run of more variants keeps the quiet machine's timing
         figures.update(time_trials())
@@ -478,7 +485,6 @@ def main() -> None:
             pool.submit(_walk, (args.walk_population, args.walk_evaluations, seed, args.walk_polish_evaluations, args.walk_train_jitter))
             for seed in range(1, args.walk_seeds + 1)
         ] if "walk" in sections else []
-        variants = [v.strip() for v in args.balance_variants.split(",") if v.strip()] if "balance" in sections else []
         balance_jobs = {
             name: [pool.submit(_balance, (args.balance_population, args.balance_evaluations, seed, *BALANCE_VARIANTS[name])) for seed in range(1, args.balance_seeds + 1)]
             for name in variants

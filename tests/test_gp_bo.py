@@ -184,9 +184,12 @@ def test_the_optimizer_worker_ends_when_its_server_is_killed(tmp_path):
         "time.sleep(600)\n"
     )
     server = subprocess.Popen([sys.executable, "-c", script], cwd=Path(__file__).resolve().parents[1], stdout=subprocess.PIPE, text=True)
-    worker = int(server.stdout.readline())
-    os.kill(server.pid, signal.SIGKILL)
-    server.wait()
+    try:
+        worker = int(server.stdout.readline())
+    finally:
+        server.kill()  # SIGKILL: what the test is about, and the clean-up if reading failed
+        server.wait()
+        server.stdout.close()
 
     def alive(pid: int) -> bool:
         try:
@@ -198,7 +201,9 @@ def test_the_optimizer_worker_ends_when_its_server_is_killed(tmp_path):
     deadline = time.monotonic() + 10 * optimizer_worker_check_seconds()
     while alive(worker) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not alive(worker), f"worker {worker} outlived its killed server"
+    if alive(worker):
+        os.kill(worker, signal.SIGKILL)  # leave no orphan behind a failure
+        raise AssertionError(f"worker {worker} outlived its killed server")
 
 
 def optimizer_worker_check_seconds() -> float:

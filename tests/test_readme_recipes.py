@@ -17,6 +17,7 @@ import re
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import httpx
@@ -85,10 +86,14 @@ class Recipe:
 
     def _start(self, command: str) -> None:
         line = re.sub(r"&\s*(#.*)?$", "", command).strip()
-        process = subprocess.Popen(["bash", "-c", f"exec {line}"], cwd=self.folder, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        log = self.folder / f"background-{len(self.started)}.log"  # a file, not a pipe: a chatty emulator never blocks on it
+        with log.open("w") as out:
+            process = subprocess.Popen(["bash", "-c", f"exec {line}"], cwd=self.folder, env=self.env, stdout=out, stderr=subprocess.STDOUT)
         self.started.append(process)
-        first = process.stdout.readline()  # an emulator prints where it listens first
-        assert first, f"{line} printed nothing and exited {process.poll()}"
+        deadline = time.monotonic() + 30
+        while not (first := log.read_text().partition("\n")[0] if "\n" in log.read_text() else ""):  # an emulator prints where it listens first
+            assert process.poll() is None and time.monotonic() < deadline, f"{line} printed no line in 30 s (exit {process.poll()}): {log.read_text()[-2000:]}"
+            time.sleep(0.05)
         port = re.search(r"socket://127\.0\.0\.1:(\d+)", first)
         if port:
             self.placeholders["PORT"] = port.group(1)

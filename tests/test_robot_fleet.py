@@ -431,7 +431,11 @@ def test_an_archived_robot_is_revoked_and_off_the_default_fleet_list(api):
     assert names() == ["rcx-1", "rcx-2"]
     assert api.client.post("/api/v1/robots/nobody/archive", headers=api.operator).status_code == 404
     assert api.client.get("/api/v1/robots?archived=all", headers=api.operator).status_code == 422
-    assert api.client.post("/api/v1/robots/rcx-2/archive", headers=api.bearer(token)).status_code in (401, 403)  # a robot token archives nothing
+    live = register(api, "rcx-3")
+    assert api.client.post("/api/v1/robots/rcx-2/archive", headers=api.bearer(live)).status_code == 403  # a robot token archives nothing
+    assert [r["archived_at"] for r in api.client.get("/api/v1/robots", headers=api.operator).json() if r["name"] == "rcx-2"] == [None]
+    taken = api.client.post("/api/v1/robots", json={"name": "rcx-1", "kind": KIND}, headers=api.operator)
+    assert taken.status_code == 409 and "already registered" in taken.json()["detail"]
 
 
 def test_only_an_ended_run_is_archived_and_it_leaves_the_default_run_list_with_nothing_deleted(api):
@@ -450,3 +454,7 @@ def test_only_an_ended_run_is_archived_and_it_leaves_the_default_run_list_with_n
     assert api.client.post(f"/api/v1/runs/{first['id']}/unarchive", headers=api.operator).json()["archived_at"] is None
     assert ids() == [first["id"], second["id"]]
     assert api.client.post("/api/v1/runs/999/archive", headers=api.operator).status_code == 404
+    # An archived run is not re-measured out of sight: unarchive it first.
+    api.client.post(f"/api/v1/runs/{first['id']}/archive", headers=api.operator)
+    refused = api.client.post(f"/api/v1/runs/{first['id']}/remeasure", json={"trials": 2, "individual_id": 1}, headers=api.operator)
+    assert refused.status_code == 409 and "is archived: unarchive it" in refused.json()["detail"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import time
 from typing import Annotated
 
@@ -20,6 +21,7 @@ from server.service.robots import RobotIdentity, end_daemon_session, hold_daemon
 from server.store.states import RobotClass
 from server.store.db import Database
 
+log = logging.getLogger(__name__)
 router = APIRouter(prefix="/api/v1/leases", tags=["robots"], responses=error_responses(401, 403))
 
 # A lease's own routes: no such lease, one that ended or was taken over, a bad id or body.
@@ -129,9 +131,15 @@ class BackendRefused(Forbidden):
 
 
 def record_refusal(db: Database, refusal: BackendRefused, clock) -> None:
-    """In a transaction of its own: the refused request's rolled back, and with it the robot's mark of contact."""
-    with db.write() as session:
-        robot_service.record_refusal(session, refusal.robot_id, str(refusal), clock())
+    """In a transaction of its own: the refused request's rolled back, and with it the robot's mark of contact.
+
+    Best effort: a store too busy to record it must not turn the daemon's 403, and its reason, into a 500.
+    """
+    try:
+        with db.write() as session:
+            robot_service.record_refusal(session, refusal.robot_id, str(refusal), clock())
+    except Exception:  # noqa: BLE001 - logged; the refusal itself still reaches the daemon
+        log.exception("could not record robot %d's refusal", refusal.robot_id)
 
 
 def check_backend_class(robot: RobotIdentity, declared: schemas.LeaseRequest) -> None:

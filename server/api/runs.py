@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Query, Request, Response, status
 
 from robot_kinds import KINDS, get_kind
 from server import schemas
-from server.api.deps import NEXT_PAGE, STORE_ID_MAX, ArchivedFilter, DatabaseDep, GenerationNumber, IndividualId, RunId, SettingsDep, link_next_page, require_operator
+from server.api.deps import NEXT_PAGE, STORE_ID_MAX, ArchivedFilter, ClockDep, DatabaseDep, GenerationNumber, IndividualId, RunId, SettingsDep, link_next_page, require_operator
 from server.api.errors import error_responses
 from server.service import export
 from server.service.errors import Conflict, InvalidInput, NotFound
@@ -318,17 +318,17 @@ def in_flight(run_id: RunId, db: DatabaseDep) -> list[schemas.TrialInFlight]:
 
 
 @router.post("/{run_id}/archive", response_model=schemas.RunView, summary="Archive an ended run: off the default run list, nothing deleted", responses={**ON_A_RUN, **error_responses(409)})
-def archive_run(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
+def archive_run(run_id: RunId, db: DatabaseDep, clock: ClockDep) -> schemas.RunView:
     """Operator token only. GET /api/v1/runs no longer lists it (``?archived=include`` does); the run itself, its individuals, trials and
     exports stay as they were. Archiving an archived run answers the same; 404 no such run, 409 a running or paused run (cancel it first).
     """
-    return _transition(run_id, db, lambda session, number: runs.archive_run(session, number, True))
+    return _transition(run_id, db, lambda session, number: runs.archive_run(session, number, True, clock()))
 
 
 @router.post("/{run_id}/unarchive", response_model=schemas.RunView, summary="Put an archived run back on the run list", responses=ON_A_RUN)
-def unarchive_run(run_id: RunId, db: DatabaseDep) -> schemas.RunView:
+def unarchive_run(run_id: RunId, db: DatabaseDep, clock: ClockDep) -> schemas.RunView:
     """Operator token only. Unarchiving a run not archived answers the same; 404 no such run."""
-    return _transition(run_id, db, lambda session, number: runs.archive_run(session, number, False))
+    return _transition(run_id, db, lambda session, number: runs.archive_run(session, number, False, clock()))
 
 
 # A state change can also be refused by the run's state (a finished run cannot be paused).

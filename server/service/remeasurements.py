@@ -31,6 +31,8 @@ def add_remeasurements(session: Session, run: Run, batch: int) -> None:
 def order_remeasurements(session: Session, run_id: int, trials: int, individual_id: int | None) -> tuple[Individual, list[Trial]]:
     """Queue ``trials`` re-measurements of the reported best's genome (or of one individual's), each with a start pose of its own."""
     run = get_run(session, run_id, for_update=True)
+    if run.archived_at is not None:  # its trials would run out of sight, off every list
+        raise Conflict(f"run {run.id} is archived: unarchive it (evohil run unarchive {run.id}) to re-measure it")
     if individual_id is None:
         _basis, reported, _single, _estimated = reported_bests(session, run)
         if reported is None:

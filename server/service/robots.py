@@ -18,8 +18,9 @@ from server.store.states import LeaseState, RobotClass
 
 def register_robot(session: Session, name: str, kind: str, robot_class: RobotClass = RobotClass.HARDWARE) -> tuple[Robot, str]:
     """Returns the robot and its token; only the token's hash is stored."""
-    if session.scalar(select(Robot.id).where(Robot.name == name)) is not None:
-        raise Conflict(f"a robot named {name!r} is already registered")
+    existing = session.execute(select(Robot.id, Robot.archived_at).where(Robot.name == name)).first()
+    if existing is not None:
+        raise Conflict(f"a robot named {name!r} is already registered" + (" (archived: `evohil robot list --archived only` shows it)" if existing.archived_at else ""))
     token = new_robot_token()
     robot = Robot(name=name, kind=kind, token_hash=hash_token(token), robot_class=robot_class)
     session.add(robot)
@@ -138,12 +139,16 @@ def robot_for_token(session: Session, token: str) -> Robot | None:
 
 def list_robots(session: Session, archived: str = "exclude") -> list[Robot]:
     """In registration order; ``archived``: exclude (the default list), include or only the archived robots."""
-    query = select(Robot).order_by(Robot.id)
+    return list(session.scalars(archived_filter(select(Robot).order_by(Robot.id), Robot.archived_at, archived)).all())
+
+
+def archived_filter(query, archived_at, archived: str):
+    """``archived``: exclude (the default lists), include, or only the rows whose ``archived_at`` is set."""
     if archived == "exclude":
-        query = query.where(Robot.archived_at.is_(None))
-    elif archived == "only":
-        query = query.where(Robot.archived_at.is_not(None))
-    return list(session.scalars(query).all())
+        return query.where(archived_at.is_(None))
+    if archived == "only":
+        return query.where(archived_at.is_not(None))
+    return query
 
 
 def lease_outcomes(session: Session) -> dict[int, dict[LeaseState, int]]:

@@ -8,6 +8,7 @@ their own modules (see ``run_rows``).
 from __future__ import annotations
 
 import dataclasses
+import datetime as dt
 import logging
 from typing import Any
 
@@ -158,13 +159,13 @@ def cancel_run(session: Session, run_id: int) -> Run:
     return run
 
 
-def archive_run(session: Session, run_id: int, archived: bool) -> Run:
+def archive_run(session: Session, run_id: int, archived: bool, now: dt.datetime) -> Run:
     """Take an ended run off the default run list (archived=False puts it back); nothing of it is deleted.  Idempotent."""
     run = get_run(session, run_id, for_update=True)
     if archived and run.state in (RunState.RUNNING, RunState.PAUSED):
         raise Conflict(f"run {run_id} is {run.state.value}: only an ended run is archived (cancel it first, or let it finish)")
     if archived != (run.archived_at is not None):
-        run.archived_at = utcnow() if archived else None
+        run.archived_at = now if archived else None
         record_event(session, run, "run-archived" if archived else "run-unarchived")
     return run
 

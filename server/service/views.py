@@ -15,6 +15,7 @@ from server.service.estimates import ReportedBest, reported_bests, run_estimates
 from server.service.individual_views import genome_measurements
 from server.service.run_rows import RunKind, run_kind
 from server.service.remeasurements import remeasurement_counts
+from server.service.robots import archived_filter
 from server.store.models import Individual, Lease, Run, Trial
 from server.store.states import RaceState, FitnessSource, IndividualPurpose, TrialState
 
@@ -208,9 +209,4 @@ def surrogate_status(session: Session, run: Run) -> schemas.SurrogateStatus:
 
 def list_runs(session: Session, archived: str = "exclude") -> list[schemas.RunView]:
     """Oldest first; ``archived``: exclude (the default list), include or only the archived runs."""
-    query = select(Run).order_by(Run.id)
-    if archived == "exclude":
-        query = query.where(Run.archived_at.is_(None))
-    elif archived == "only":
-        query = query.where(Run.archived_at.is_not(None))
-    return [run_view(session, run) for run in session.scalars(query).all()]
+    return [run_view(session, run) for run in session.scalars(archived_filter(select(Run).order_by(Run.id), Run.archived_at, archived)).all()]

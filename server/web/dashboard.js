@@ -1075,12 +1075,14 @@ async function refresh() {
 async function refreshOnce() {
   if (!$("#token").value.trim()) { $("#status").textContent = "enter the operator token"; $("#detail").replaceChildren(el("p", { class: "muted" }, "enter the operator token to see the runs")); return; }
   try {
-    const [runs, robots] = await Promise.all([api("GET", "/api/v1/runs"), api("GET", "/api/v1/robots")]);
+    // Archived runs and robots stay reachable by a link (and from a trial's "measured by"); only the tables leave them out.
+    const [allRuns, allRobots] = await Promise.all([api("GET", "/api/v1/runs?archived=include"), api("GET", "/api/v1/robots?archived=include")]);
+    const runs = allRuns.filter((r) => !r.archived_at), robots = allRobots.filter((r) => !r.archived_at);
     if (selected === null && runs.length) { selected = view.run = runs[runs.length - 1].id; writeHash(); }
     renderRuns(runs);
     renderRobots(robots);
-    const run = runs.find((r) => r.id === selected);
-    if (view.robot) $("#detail").replaceChildren(...await robotView(robots));
+    const run = allRuns.find((r) => r.id === selected);
+    if (view.robot) $("#detail").replaceChildren(...await robotView(allRobots));
     else if (run) await renderDetail(run, runs);
     else $("#detail").replaceChildren(el("p", { class: "muted", id: "no-run" }, runs.length ? `no run ${selected}: select one` : "no runs yet: start one below"));
     $("#error").textContent = "";
