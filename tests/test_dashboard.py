@@ -244,6 +244,21 @@ def test_the_runs_table_puts_each_run_s_unit_beside_its_value_when_the_kinds_dif
     op.close()
 
 
+def test_an_archived_run_and_robot_are_off_the_tables_but_a_link_still_opens_them(live_server, tmp_path):
+    op = OperatorClient(live_server.url, OPERATOR_TOKEN)
+    kept, archived = (op.create_run({"name": name, "ga": {"population_size": 2, "generations": 1}, "noise": "off"}) for name in ("kept", "archived"))
+    op.register_robot("rcx-old", "rcx-wallfollower", "simulated")
+    op.change_state(archived["id"], "cancel")
+    op.archive_run(archived["id"])
+    op.archive_robot("rcx-old")
+    dom = chromium("--dump-dom", f"{live_server.url}/#token={OPERATOR_TOKEN}&run={archived['id']}", profile=tmp_path / "run").stdout
+    assert f'data-run="{kept["id"]}"' in dom and f'data-run="{archived["id"]}"' not in dom  # off the runs table
+    assert re.search(r'id="run-state"[^>]*>cancelled<', dom), "the archived run opens by its link"
+    dom = chromium("--dump-dom", f"{live_server.url}/#token={OPERATOR_TOKEN}&robot=rcx-old", profile=tmp_path / "robot").stdout
+    assert 'data-robot="rcx-old"' not in dom and 'id="robot-info"' in dom and "no robot named" not in dom
+    op.close()
+
+
 def test_the_api_docs_render_without_internet_access(live_server, tmp_path):
     """Swagger UI and ReDoc come from the package: with every host but 127.0.0.1 unresolvable, both still render the API."""
     for path, script in (("/docs", "swagger-ui-bundle.js"), ("/redoc", "redoc.standalone.js")):

@@ -1075,14 +1075,14 @@ async function refresh() {
 async function refreshOnce() {
   if (!$("#token").value.trim()) { $("#status").textContent = "enter the operator token"; $("#detail").replaceChildren(el("p", { class: "muted" }, "enter the operator token to see the runs")); return; }
   try {
-    // Archived runs and robots stay reachable by a link (and from a trial's "measured by"); only the tables leave them out.
-    const [allRuns, allRobots] = await Promise.all([api("GET", "/api/v1/runs?archived=include"), api("GET", "/api/v1/robots?archived=include")]);
-    const runs = allRuns.filter((r) => !r.archived_at), robots = allRobots.filter((r) => !r.archived_at);
+    const [runs, robots] = await Promise.all([api("GET", "/api/v1/runs"), api("GET", "/api/v1/robots")]);
     if (selected === null && runs.length) { selected = view.run = runs[runs.length - 1].id; writeHash(); }
     renderRuns(runs);
     renderRobots(robots);
-    const run = allRuns.find((r) => r.id === selected);
-    if (view.robot) $("#detail").replaceChildren(...await robotView(allRobots));
+    // An archived run or robot is off the lists but still reachable by a link (or a trial's "measured by"): looked up only then.
+    const run = runs.find((r) => r.id === selected) || (selected === null || view.robot ? null : await api("GET", `/api/v1/runs/${selected}`).catch((e) => { if (e.status === 404) return null; throw e; }));
+    const archivedRobot = view.robot && !robots.some((r) => r.name === view.robot);
+    if (view.robot) $("#detail").replaceChildren(...await robotView(archivedRobot ? [...robots, ...await api("GET", "/api/v1/robots?archived=only")] : robots));
     else if (run) await renderDetail(run, runs);
     else $("#detail").replaceChildren(el("p", { class: "muted", id: "no-run" }, runs.length ? `no run ${selected}: select one` : "no runs yet: start one below"));
     $("#error").textContent = "";
