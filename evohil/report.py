@@ -339,7 +339,7 @@ def format_run(run: dict, generations: list[dict], in_flight: list[dict] | None 
         f"run {run['id']} {run['name']!r}: {run['state']}" + (f" ({run['end_reason']})" if run["end_reason"] else ""),
         f"kind {run['robot_kind']}{_options(run)}, optimizer {run['optimizer']} ({run['direction']}), seed {run['seed']}, {run['trial_seconds']:g} s trials",
         f"at {progress_label(run)}; real trials {run['real_trials']} ({format_robot_time(run['robot_seconds'])} of robot time, measured); "
-        f"individuals bred {run['individuals_bred']}",
+        f"individuals bred {run['individuals_bred']}" + (f" (storing a batch: {run['storing']['stored']} of {run['storing']['of']})" if run.get("storing") else ""),
         f"trials: {counts or 'none'}",
         *([budget] if (budget := format_budget(run)) else []),
         *([asked] if (asked := format_remeasurements(run.get("remeasurements"))) else []),

@@ -226,6 +226,13 @@ class TrialCounts(BaseModel):
     cancelled: int = 0
 
 
+class BatchStoring(BaseModel):
+    """A batch of more candidates than one write transaction stores, while the conductor stores it a chunk at a time."""
+
+    stored: int = Field(description="candidates stored so far; their trials are queued, and robots lease them meanwhile")
+    of: int = Field(description="candidates in the batch")
+
+
 class Measurement(BaseModel):
     """One real trial behind an individual's fitness: who measured it, with what (the rest is in GET .../trials)."""
 
@@ -333,6 +340,7 @@ class RunView(BaseModel):
         0.0, description="robot time measured, not nominal: the seconds from grant to end of every lease of the run that ended, failed ones too"
     )
     individuals_bred: int
+    storing: BatchStoring | None = Field(None, description="while a big batch is being stored, how far it is (GET the run again until this is null)")
     surrogate: SurrogateStatus
     created_at: dt.datetime
     finished_at: dt.datetime | None

@@ -35,7 +35,7 @@ def test_the_migrations_build_exactly_the_models_schema_on_postgresql(postgres_d
     try:
         with engine.connect() as connection:
             assert compare_metadata(MigrationContext.configure(connection), Base.metadata) == []
-            assert connection.exec_driver_sql("select version_num from alembic_version").scalar() == "0014"
+            assert connection.exec_driver_sql("select version_num from alembic_version").scalar() == "0015"
     finally:
         engine.dispose()
 

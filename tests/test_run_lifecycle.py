@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import pytest
 from fastapi.testclient import TestClient
 
@@ -249,8 +251,9 @@ def test_in_flight_shows_what_each_robot_holds_and_its_last_progress(api):
 def test_creating_a_big_run_stores_its_generation_in_a_bounded_number_of_statements(api):
     """Issue 12, finding 4: a 10,000-individual run held the write lock 4.3 s with one insert an individual and one a trial.
 
-    Its generation is now stored with bulk inserts: the statements do not grow
-    with the population (timings are in bench/big_run_lease_latency.py).
+    Its generation is now stored with bulk inserts, a chunk a transaction: the
+    statements grow with the chunks, not the individuals (timings are in
+    bench/big_run_lease_latency.py).
     """
     from sqlalchemy import event
 
@@ -270,8 +273,12 @@ def test_creating_a_big_run_stores_its_generation_in_a_bounded_number_of_stateme
         assert queued == population
         stored = api.sql("select count(*), min(number), max(number) from individuals where run_id = ?", run["id"])[0]
         assert tuple(stored) == (population, 0, population - 1)
-    # A hundred times the population: a few more insert pages at most, not 2 x 1980 more statements.
-    assert counts[2000] <= counts[20] + 10, counts
+    # A hundred times the population: a few statements more for each chunk's transaction
+    # (batches.STORED_PER_TRANSACTION), not 2 x 1980 more statements.
+    from server.service.batches import STORED_PER_TRANSACTION
+
+    chunks = -(-2000 // STORED_PER_TRANSACTION)
+    assert counts[2000] <= counts[20] + 20 * chunks, counts
 
 
 def test_a_generations_individuals_come_a_page_at_a_time_with_a_link_to_the_next(api):
@@ -299,6 +306,10 @@ def test_the_operator_client_follows_the_pages_of_a_big_generation(live_server):
     client = OperatorClient(live_server.url, OPERATOR_TOKEN)
     try:
         run = client.create_run({"ga": {"population_size": 1203, "generations": 2}, "noise": "off"})
+        deadline = time.monotonic() + 60
+        while (shown := client.run(run["id"]))["storing"] is not None:  # stored a chunk a transaction, after the answer
+            assert shown["storing"]["of"] == 1203 and time.monotonic() < deadline, shown["storing"]
+            time.sleep(0.05)
         individuals = client.individuals(run["id"], 0)  # three pages of the default 500
     finally:
         client.close()

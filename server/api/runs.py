@@ -43,9 +43,14 @@ def create_run(config: schemas.RunConfig, db: DatabaseDep, settings: SettingsDep
     lease. 422 for a config that is malformed or that cannot run as given: an optimizer or surrogate the kind does not support, robots.names
     naming an unknown, revoked or other-kind robot, or a max_real_trials too small for the first batch.
     """
+    draft = runs.draft_run(config, settings.max_trial_attempts)
+    with db.read() as session:  # breeding the first batch takes no write lock: robots lease meanwhile
+        runs.ask_first_batch(session, draft)
     with db.write() as session:
-        run = runs.create_run(session, config, settings.max_trial_attempts)
-        return views.run_view(session, run)
+        run = runs.store_run(session, draft)
+        run_id = run.id
+    with db.read() as session:
+        return views.run_view(session, run_rows.get_run(session, run_id))
 
 
 @router.get("", response_model=list[schemas.RunView], summary="List runs")

@@ -13,8 +13,17 @@ from server.store.models import Individual, Robot, Run, RunRobot, Trial
 from server.store.states import IndividualStatus, TrialState
 
 from server.service.remeasurements import add_remeasurements
-from server.service.run_rows import committed_trials, enqueue_first_trials, record_event, run_kind, sampling_settings, search_budget
+from server.service.optimizer_store import asked_candidates, forget_asked
+from server.service.run_rows import committed_trials, enqueue_first_trials, mark_due, record_event, run_kind, sampling_settings, search_budget
 from server.service.sampling_plan import apply_plan
+
+
+# The optimizer's candidates stored per write transaction (with their first trials).  Storing a
+# generation of 10,000 in one held SQLite's write lock for 1.5 s, and every robot's lease waited
+# behind it; a bigger batch is stored a chunk a transaction by the conductor (store_next_chunk).
+# 200 is about 20 ms of write lock here; 500 and 100 gave robots no better leases
+# (bench/big_run_lease_latency.py).
+STORED_PER_TRANSACTION = 200
 
 
 def _robot_capacity(session: Session, run: Run) -> int:
@@ -24,12 +33,7 @@ def _robot_capacity(session: Session, run: Run) -> int:
     nothing: it waits for the next result, and breeds from it); at least 1
     when nothing is out, so a run with no robot registered yet still starts.
     """
-    may_measure = [Robot.kind == run.robot_kind, Robot.revoked_at.is_(None)]  # as the lease query decides
-    if run.robot_class is not None:
-        may_measure.append(Robot.robot_class == run.robot_class)
-    if run.robots_restricted:
-        may_measure.append(Robot.id.in_(select(RunRobot.robot_id).where(RunRobot.run_id == run.id)))
-    robots = session.scalar(select(func.count()).select_from(Robot).where(*may_measure)) or 0
+    robots = _robots_that_may_measure(session, run)
     revoked = select(Robot.id).where(Robot.revoked_at.is_not(None))
     out = session.scalar(
         select(func.count())
@@ -44,24 +48,135 @@ def _robot_capacity(session: Session, run: Run) -> int:
     return max(robots - out, 0 if out else 1)
 
 
+def _robots_that_may_measure(session: Session, run: Run, names: list[str] | None = None) -> int:
+    """As the lease query decides; ``names``: a run being created, whose run_robots rows are not written yet."""
+    may_measure = [Robot.kind == run.robot_kind, Robot.revoked_at.is_(None)]
+    if run.robot_class is not None:
+        may_measure.append(Robot.robot_class == run.robot_class)
+    if names is not None:
+        may_measure.append(Robot.name.in_(names))
+    elif run.robots_restricted:
+        may_measure.append(Robot.id.in_(select(RunRobot.robot_id).where(RunRobot.run_id == run.id)))
+    return session.scalar(select(func.count()).select_from(Robot).where(*may_measure)) or 0
+
+
+def _within_budget(session: Session, run: Run, wanted: int) -> int:
+    # An optimizer that asks as many as robots are free must not overrun the budget either.
+    budget = search_budget(run)
+    if budget is None:
+        return wanted
+    committed = committed_trials(session, run) if run.id is not None else 0  # a run being created has none
+    return min(wanted, max(0, budget - committed - noise_settings(run).remeasure_per_generation))
+
+
+def ask_first_batch(session: Session, run: Run, optimizer: Optimizer, names: list[str] | None) -> list[Candidate]:
+    """A run's first ask, made before the write transaction that creates it (``run`` is not stored yet; a read session will do).
+
+    Breeding a first generation of 10,000 took 0.1 s, and on SQLite every
+    robot's lease would wait for it behind the write lock.
+    """
+    return optimizer.ask(_within_budget(session, run, max(_robots_that_may_measure(session, run, names), 1)))
+
+
 def ask_and_enqueue(session: Session, run: Run, optimizer: Optimizer) -> bool:
     """Ask for as much work as the robots can take; False if the optimizer had nothing to give."""
-    wanted = _robot_capacity(session, run)
-    budget = search_budget(run)
-    if budget is not None:  # an optimizer that asks as many as robots are free must not overrun the budget either
-        wanted = min(wanted, max(0, budget - committed_trials(session, run) - noise_settings(run).remeasure_per_generation))
-    candidates = optimizer.ask(wanted)
+    return enqueue_asked(session, run, optimizer.ask(_within_budget(session, run, _robot_capacity(session, run))))
+
+
+def enqueue_asked(session: Session, run: Run, candidates: list[Candidate]) -> bool:
+    """Store the optimizer's candidates as individuals and queue their trials; False if there were none."""
     if not candidates:
         return False
-    individuals = _store_candidates(session, run, candidates)
     run.generation = max(run.generation, max(c.generation for c in candidates))
+    record_event(session, run, "batch-asked", {"generation": candidates[0].generation, "candidates": len(candidates), "first_number": candidates[0].number})
+    if len(candidates) > STORED_PER_TRANSACTION and not sampling_settings(run).enabled:
+        run.storing_ask_first, run.storing_ask_count = candidates[0].number, len(candidates)
+        _store_chunk(session, run, candidates[:STORED_PER_TRANSACTION])
+        mark_due(session, run)  # the conductor stores the rest, a chunk a transaction (store_next_chunk)
+        return True
+    individuals = _store_candidates(session, run, candidates)
     _enqueue_batch(session, run, individuals)
     add_remeasurements(session, run, batch=individuals[0].batch)
-    record_event(session, run, "batch-asked", {"generation": candidates[0].generation, "candidates": len(candidates), "first_number": candidates[0].number})
     return True
 
 
+def store_next_chunk(session: Session, run: Run) -> None:
+    """The next chunk of the ask being stored (``runs.storing_ask_first``), with its first trials; the last one ends the storing.
+
+    The conductor's work, one chunk per write transaction: robots lease in
+    between.  A conductor that starts after a crash stores from where the
+    last committed chunk ended, with the candidates asked again.
+    """
+    if run.state.is_finished():  # cancelled meanwhile: the rest is never measured, so never stored
+        _end_storing(session, run)
+        return
+    candidates = asked_candidates(session, run)
+    stored = _stored_of_ask(session, run)
+    chunk = candidates[stored : stored + STORED_PER_TRANSACTION]
+    individuals = _store_chunk(session, run, chunk) if chunk else []
+    if stored + len(chunk) < len(candidates):
+        mark_due(session, run)
+        return
+    first_batch = individuals[0].batch if individuals else _batch_of_ask(session, run)
+    _end_storing(session, run)
+    add_remeasurements(session, run, batch=first_batch)
+    mark_due(session, run)  # anything settled meanwhile is told now, as after any ask
+
+
+def _store_chunk(session: Session, run: Run, candidates: list[Candidate]) -> list:
+    """Store candidates and queue a trial each (for a run without the sampling plan, which decides over the whole batch at once).
+
+    Their columns are read back, not individuals: loading them as ORM objects
+    was a quarter of a chunk's time under the write lock.
+    """
+    _insert_candidates(session, run, candidates)
+    columns = (Individual.id, Individual.number, Individual.batch, Individual.generation, Individual.index_in_generation)
+    by_number = {row.number: row for row in session.execute(select(*columns).where(*_of_candidates(run, candidates)))}
+    stored = [by_number[c.number] for c in candidates]
+    enqueue_first_trials(session, run, stored)
+    return stored
+
+
+def _batch_of_ask(session: Session, run: Run) -> int:
+    return session.scalar(select(Individual.batch).where(Individual.run_id == run.id, Individual.number == run.storing_ask_first))
+
+
+def _end_storing(session: Session, run: Run) -> None:
+    forget_asked(session, run)
+    run.storing_ask_first = run.storing_ask_count = None
+
+
+def unstored_candidates(session: Session, run: Run) -> int:
+    """Candidates of the ask being stored that are not stored yet (each will have one trial)."""
+    return 0 if run.storing_ask_first is None else run.storing_ask_count - _stored_of_ask(session, run)
+
+
+def storing_progress(session: Session, run: Run) -> tuple[int, int] | None:
+    """(stored, of) while the conductor stores a big batch, else None."""
+    return None if run.storing_ask_first is None else (_stored_of_ask(session, run), run.storing_ask_count)
+
+
+def _stored_of_ask(session: Session, run: Run) -> int:
+    # An ask's candidates are numbered one after the other (evolution/optimizer.py), and stored in that order.
+    last = run.storing_ask_first + run.storing_ask_count - 1
+    return session.scalar(
+        select(func.count()).select_from(Individual).where(Individual.run_id == run.id, Individual.number.between(run.storing_ask_first, last))
+    )
+
+
 def _store_candidates(session: Session, run: Run, candidates: list[Candidate]) -> list[Individual]:
+    _insert_candidates(session, run, candidates)
+    stored = session.scalars(select(Individual).where(*_of_candidates(run, candidates)))
+    by_number = {i.number: i for i in stored}
+    return [by_number[c.number] for c in candidates]
+
+
+def _of_candidates(run: Run, candidates: list[Candidate]) -> list:
+    # One ask's candidates are numbered one after the other (evolution/optimizer.py).
+    return [Individual.run_id == run.id, Individual.number.between(candidates[0].number, candidates[-1].number)]
+
+
+def _insert_candidates(session: Session, run: Run, candidates: list[Candidate]) -> None:
     space = run_kind(run).space
     wanted = {p for c in candidates for p in c.parents}
     parent_ids = dict(
@@ -89,12 +204,6 @@ def _store_candidates(session: Session, run: Run, candidates: list[Candidate]) -
     # of the write lock for a 10,000-individual generation (and an ordered
     # INSERT ... RETURNING runs row by row on SQLite).
     session.connection().execute(insert(Individual.__table__), rows)  # Core: the ORM's bulk path costs twice as much a row
-    numbers = [c.number for c in candidates]
-    stored = session.scalars(
-        select(Individual).where(Individual.run_id == run.id, Individual.number.between(min(numbers), max(numbers)))
-    ).all()
-    by_number = {i.number: i for i in stored}
-    return [by_number[n] for n in numbers]
 
 
 def _enqueue_batch(session: Session, run: Run, individuals: list[Individual]) -> None:

@@ -42,7 +42,7 @@ import anyio
 from sqlalchemy import select, text
 
 from evolution.registry import optimizer_class
-from server.service import run_rows, telling
+from server.service import batches, run_rows, telling
 from server.store.db import Database
 from server.store.models import Run
 
@@ -57,6 +57,8 @@ REHEARSALS = 3
 # A tell slower than this is never repeated under the write lock, and is rehearsed on a copy of the optimizer
 # (rebuilding it would replay slow tells).  A GA's or a steady-state FSM search's tell takes a few ms.
 SLOW_TELL_SECONDS = 0.05
+# After storing a chunk of a big batch, the conductor waits this many times as long as it took (batches.store_next_chunk).
+PAUSE_BETWEEN_CHUNKS = 1.0
 # The last rehearsed tell's seconds, by run (this process's; a new process learns it at the run's first tell).
 _tell_seconds: dict[int, float] = {}
 
@@ -68,6 +70,11 @@ def due_run_ids(db: Database) -> list[int]:
     """Every run with work for the conductor, the longest waiting first."""
     with db.read() as session:
         return list(session.scalars(select(Run.id).where(Run.due_at.is_not(None)).order_by(Run.due_at, Run.id)))
+
+
+def is_storing(db: Database, run_id: int) -> bool:
+    with db.read() as session:
+        return session.scalar(select(Run.storing_ask_first).where(Run.id == run_id)) is not None
 
 
 def is_due(db: Database, run_id: int) -> bool:
@@ -108,7 +115,10 @@ def conduct_run(db: Database, run_id: int) -> bool:
                     return False
                 run.due_at = None
                 telling.apply_landed_results(session, run)
-                telling.advance_step(session, run, plan, strict)
+                if run.storing_ask_first is not None:  # nothing is told until the batch asked last is stored whole
+                    batches.store_next_chunk(session, run)
+                else:
+                    telling.advance_step(session, run, plan, strict)
             return True
         except telling.TellNotRehearsed:
             log.debug("run %d: results landed after the rehearsal; rehearsing again", run_id)
@@ -173,10 +183,15 @@ class Conductor:
                     return  # another conductor has it, and looks again when it is done
                 started = time.perf_counter()
                 if conduct_run(self._db, run_id):
+                    took = time.perf_counter() - started
                     if self._on_conducted is not None:
-                        self._on_conducted(time.perf_counter() - started)
+                        self._on_conducted(took)
                     with self._conducted:
                         self._conducted.notify_all()
+                    if is_storing(self._db, run_id):
+                        # Between two chunks of a big batch the robots' requests go first: a
+                        # waiting writer would otherwise find the write lock taken again at once.
+                        time.sleep(took * PAUSE_BETWEEN_CHUNKS)
             # Marked again while it was conducted (a result landed): the request that
             # did may have found the claim taken, so it is this conductor's to do.
             if not is_due(self._db, run_id):

@@ -20,7 +20,7 @@ lost it.
 from __future__ import annotations
 
 import uuid
-from typing import Any, Sequence
+from typing import Any, Iterable, Sequence
 
 from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
@@ -45,10 +45,12 @@ class JournaledOptimizer:
     def __init__(self, optimizer: Optimizer, ops: list[dict[str, Any]] | None = None) -> None:
         self.optimizer = optimizer
         self.ops: list[dict[str, Any]] = list(ops or [])
+        self.last_asked: list[Candidate] = []
 
     def ask(self, n: int) -> list[Candidate]:
         asked = self.optimizer.ask(n)
         self.ops.append(ask_op(n, asked))
+        self.last_asked = asked
         return asked
 
     def tell(self, results: Sequence[Evaluation]) -> None:
@@ -89,26 +91,73 @@ def load_optimizer(session: Session, run: Run, cache: Any = None) -> Optimizer:
 
 def rebuild_optimizer(session: Session, run: Run) -> Optimizer:
     """From the last snapshot and the operations after it, ignoring every cache."""
-    optimizer = optimizer_class(run.optimizer).from_state_dict(run.optimizer_state, get_kind(run.robot_kind).genome_space(run.config.get("kind_options", {})))
-    ops = session.scalars(
-        select(OptimizerOp.op).where(OptimizerOp.run_id == run.id, OptimizerOp.seq > run.optimizer_snapshot_seq).order_by(OptimizerOp.seq)
-    )
-    for op in ops:
+    optimizer = _from_snapshot(run)
+    for op in _ops_since_snapshot(session, run):
         replay(optimizer, op)
     return optimizer
 
 
-def save_optimizer(session: Session, run: Run, optimizer: Optimizer | JournaledOptimizer) -> None:
-    """Append what it was asked and told in this transaction; a whole snapshot when none is there or enough has piled up."""
-    bare = optimizer.optimizer if isinstance(optimizer, JournaledOptimizer) else optimizer
-    ops = optimizer.ops if isinstance(optimizer, JournaledOptimizer) else []
-    if ops:
-        session.execute(insert(OptimizerOp), [{"run_id": run.id, "seq": run.optimizer_seq + 1 + k, "op": op} for k, op in enumerate(ops)])
-        run.optimizer_seq += len(ops)
-    if not isinstance(optimizer, JournaledOptimizer) or run.optimizer_seq - run.optimizer_snapshot_seq >= SNAPSHOT_EVERY_OPS:
-        run.optimizer_state = bare.state_dict()
+def _from_snapshot(run: Run) -> Optimizer:
+    return optimizer_class(run.optimizer).from_state_dict(run.optimizer_state, get_kind(run.robot_kind).genome_space(run.config.get("kind_options", {})))
+
+
+def _ops_since_snapshot(session: Session, run: Run) -> Iterable[dict[str, Any]]:
+    return session.scalars(
+        select(OptimizerOp.op).where(OptimizerOp.run_id == run.id, OptimizerOp.seq > run.optimizer_snapshot_seq).order_by(OptimizerOp.seq)
+    )
+
+
+def save_optimizer(session: Session, run: Run, optimizer: JournaledOptimizer) -> None:
+    """Append what it was asked and told in this transaction; a whole snapshot once enough has piled up.
+
+    Not while a batch is being stored in chunks (``runs.storing_ask_first``):
+    the rest of it is asked again from the journal after a crash, so the
+    snapshot must come from before that ask.
+    """
+    if optimizer.ops:
+        session.execute(insert(OptimizerOp), [{"run_id": run.id, "seq": run.optimizer_seq + 1 + k, "op": op} for k, op in enumerate(optimizer.ops)])
+        run.optimizer_seq += len(optimizer.ops)
+    storing = run.storing_ask_first is not None
+    if not storing and run.optimizer_seq - run.optimizer_snapshot_seq >= SNAPSHOT_EVERY_OPS:
+        run.optimizer_state = optimizer.optimizer.state_dict()
         run.optimizer_snapshot_seq = run.optimizer_seq
     run.optimizer_state_id = uuid.uuid4().hex
     cache = session.info.get(OPTIMIZER_CACHE_KEY)
     if cache is not None:
-        cache.put((run.id, run.optimizer_state_id), bare)
+        cache.put((run.id, run.optimizer_state_id), optimizer.optimizer)
+        if storing and optimizer.last_asked and optimizer.last_asked[0].number == run.storing_ask_first:
+            cache.put(_asked_key(run), optimizer.last_asked)
+
+
+def _asked_key(run: Run) -> tuple:
+    # The state id is new with every save, so an ask rolled back (a refused run whose id is reused) is never found.
+    return (run.id, run.optimizer_state_id, "asked")
+
+
+def asked_candidates(session: Session, run: Run) -> list[Candidate]:
+    """The candidates of the ask being stored in chunks: kept from the ask, else asked again of the rebuilt optimizer.
+
+    Asked again, they are the same candidates (the seam's replay rule); the
+    snapshot is from before the ask (``save_optimizer``).
+    """
+    cache = session.info.get(OPTIMIZER_CACHE_KEY)
+    asked = cache.peek(_asked_key(run)) if cache is not None else None
+    if asked is not None:
+        return asked
+    optimizer = _from_snapshot(run)
+    for op in _ops_since_snapshot(session, run):
+        if "ask" in op and op["first"] == run.storing_ask_first:
+            asked = optimizer.ask(op["ask"])
+            if len(asked) != run.storing_ask_count or asked[0].number != run.storing_ask_first:
+                raise RuntimeError(f"asking the optimizer again for the batch being stored: ask({op['ask']}) gave {len(asked)} from {asked[0].number if asked else None}, the journal recorded {op}")
+            if cache is not None:
+                cache.put(_asked_key(run), asked)
+            return asked
+        replay(optimizer, op)
+    raise RuntimeError(f"the optimizer's journal has no ask of candidate {run.storing_ask_first} after its snapshot")
+
+
+def forget_asked(session: Session, run: Run) -> None:
+    cache = session.info.get(OPTIMIZER_CACHE_KEY)
+    if cache is not None:
+        cache.take(_asked_key(run))

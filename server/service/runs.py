@@ -17,24 +17,31 @@ from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
 from evolution.noise import NOISE_PRESETS, NoiseSettings
-from evolution.optimizer import Optimizer
+from evolution.optimizer import Candidate, Optimizer
 from evolution.registry import optimizer_class
 from server.service.errors import Conflict, InvalidInput
-from server.service.optimizer_store import save_optimizer
+from server.service.optimizer_store import JournaledOptimizer, save_optimizer
 from server.store.models import Robot, Run, RunRobot, Trial, utcnow
 from server.store.states import RobotClass, RunState, TrialState
 
-from server.service.batches import ask_and_enqueue
+from server.service import batches
 from server.service.run_rows import committed_trials, finish_run, get_run, mark_due, record_event, search_budget
 
 log = logging.getLogger("evohil.runs")
 
 
-log = logging.getLogger("evohil.runs")
+@dataclasses.dataclass
+class RunDraft:
+    """A run checked and built, not stored yet: ``draft_run``, then ``ask_first_batch`` (reading only), then ``store_run`` (writing)."""
+
+    run: Run
+    optimizer: JournaledOptimizer
+    robot_names: list[str] | None  # the run's restriction to named robots, if any
+    first_batch: list[Candidate] = dataclasses.field(default_factory=list)
 
 
-def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
-    """``config`` is a validated run config (server.schemas.RunConfig)."""
+def draft_run(config: Any, default_max_attempts: int) -> RunDraft:
+    """``config`` is a validated run config (server.schemas.RunConfig); what needs no database is checked here (422)."""
     kind = get_kind(config.robot_kind)
     options = config.kind_options
     direction = kind.direction(options)
@@ -53,43 +60,63 @@ def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
     if filled.noise.calibrates:  # a malformed reference genome is the operator's error (422), not the first robot's
         kind.validate_genome(filled.noise.reference_genome, options, field="noise.reference_genome")
     _check_pairing(kind, options, optimizer_type, filled)
+    restriction = filled.robots
     run = Run(
         name=filled.name,
         robot_kind=kind.name,
         optimizer=filled.optimizer,
         config=filled.model_dump(mode="json"),
-        optimizer_state={},
+        optimizer_state=optimizer.state_dict(),  # the fresh optimizer's: a rebuild replays the first ask from it
+        optimizer_seq=0,
+        optimizer_snapshot_seq=0,
         direction=direction,
         state=RunState.RUNNING,
         generation=0,
         seed=filled.seed,
         trial_seconds=filled.trial_seconds,
         target_fitness=filled.target_fitness,
+        robot_class=RobotClass(restriction.robot_class) if restriction is not None and restriction.robot_class else None,
+        robots_restricted=False,
     )
+    return RunDraft(run, JournaledOptimizer(optimizer), restriction.names if restriction is not None else None)
+
+
+def ask_first_batch(session: Session, draft: RunDraft) -> None:
+    """The optimizer's first ask, before the write transaction (breeding 10,000 took 0.1 s of SQLite's write lock)."""
+    draft.first_batch = batches.ask_first_batch(session, draft.run, draft.optimizer, draft.robot_names)
+
+
+def create_run(session: Session, config: Any, default_max_attempts: int) -> Run:
+    """All in the caller's write transaction (tools, benchmarks, tests); the API asks before its write transaction instead."""
+    draft = draft_run(config, default_max_attempts)
+    ask_first_batch(session, draft)
+    return store_run(session, draft)
+
+
+def store_run(session: Session, draft: RunDraft) -> Run:
+    """Store the drafted run and queue its first batch; the rest of a big batch is the conductor's (batches.store_next_chunk)."""
+    run = draft.run
     session.add(run)
     session.flush()
-    if filled.robots is not None:
-        _restrict_robots(session, run, filled.robots)
+    if draft.robot_names is not None:
+        _restrict_robots(session, run, draft.robot_names)
     # Before the first batch, so the event log reads in the order things happened (a refused run rolls both back).
-    record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": direction.value})
-    ask_and_enqueue(session, run, optimizer)
+    record_event(session, run, "run-created", {"optimizer": run.optimizer, "direction": run.direction.value})
+    batches.enqueue_asked(session, run, draft.first_batch)
+    save_optimizer(session, run, draft.optimizer)
     budget = search_budget(run)
-    if budget is not None and (first_batch := committed_trials(session, run)) > budget:
+    if budget is not None and (first_batch := committed_trials(session, run) + batches.unstored_candidates(session, run)) > budget:
         raise InvalidInput(
             f"max_real_trials {run.config['max_real_trials']} leaves {budget} real trials for the search, "
             f"but its first batch alone needs {first_batch}"
         )
-    save_optimizer(session, run, optimizer)
     return run
 
 
-def _restrict_robots(session: Session, run: Run, restriction: Any) -> None:
-    """Which robots may measure the run (schemas.RobotRestriction): checked here, then by the lease query."""
-    run.robot_class = RobotClass(restriction.robot_class) if restriction.robot_class else None
-    if restriction.names is None:
-        return
-    robots = {r.name: r for r in session.scalars(select(Robot).where(Robot.name.in_(restriction.names)))}
-    for name in restriction.names:
+def _restrict_robots(session: Session, run: Run, names: list[str]) -> None:
+    """Only these robots may measure the run (schemas.RobotRestriction): checked here, then by the lease query."""
+    robots = {r.name: r for r in session.scalars(select(Robot).where(Robot.name.in_(names)))}
+    for name in names:
         robot = robots.get(name)
         if robot is None:
             raise InvalidInput(f"robots.names: no robot named {name!r} is registered")
@@ -100,7 +127,7 @@ def _restrict_robots(session: Session, run: Run, restriction: Any) -> None:
         if robot.revoked_at is not None:
             raise InvalidInput(f"robots.names: {name} is revoked")
     run.robots_restricted = True
-    session.add_all(RunRobot(run_id=run.id, robot_id=robots[name].id) for name in dict.fromkeys(restriction.names))
+    session.add_all(RunRobot(run_id=run.id, robot_id=robots[name].id) for name in dict.fromkeys(names))
 
 
 def _check_pairing(kind: RobotKind, options: dict[str, Any], optimizer_type: type[Optimizer], config: Any) -> None:

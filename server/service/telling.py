@@ -184,7 +184,7 @@ def rehearse_tell(session: Session, run: Run, live_optimizers: Any, keep_origina
     adaptive sampling answers with more real trials is not told, as
     ``_advance_once`` decides on the same rows.
     """
-    if run.state.is_finished() or run.optimizer_state_id is None:
+    if run.state.is_finished() or run.optimizer_state_id is None or run.storing_ask_first is not None:
         return None
     told = []
     for batch in _settled_batches(session, run):
@@ -242,7 +242,7 @@ def _told_optimizer(
 
 def _advance_once(session: Session, run: Run, plan: TellPlan | None = None, strict: bool = False) -> bool:
     """Tell, then end or ask (advance_step); True if it asked for a batch to look at again."""
-    if run.state.is_finished():
+    if run.state.is_finished() or run.storing_ask_first is not None:  # the conductor stores the rest of that ask first
         return False
     batches = _settled_batches(session, run)
     if strict and plan is not None and plan.started_from(run):

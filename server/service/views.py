@@ -11,6 +11,7 @@ from server import schemas
 from evolution.fields import restore
 from evolution.registry import optimizer_class
 from evolution.surrogate import kendall_tau
+from server.service.batches import storing_progress
 from server.service.estimates import ReportedBest, reported_bests, run_estimates, trial_values
 from server.service.individual_views import genome_measurements
 from server.service.run_rows import RunKind, run_kind
@@ -56,6 +57,7 @@ def run_view(session: Session, run: Run) -> schemas.RunView:
         budget_used=done_trials - remeasured.done,
         robot_seconds=robot_seconds(session, run),
         individuals_bred=bred,
+        storing=schemas.BatchStoring(stored=progress[0], of=progress[1]) if (progress := storing_progress(session, run)) else None,
         surrogate=surrogate_status(session, run),
         created_at=run.created_at,
         finished_at=run.finished_at,

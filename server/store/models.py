@@ -85,8 +85,8 @@ class Run(Base):
     optimizer: Mapped[str] = mapped_column(String(32))
     # The whole validated run config, as the operator sent it (with defaults filled in).
     config: Mapped[dict[str, Any]] = mapped_column(JSON)
-    # The optimizer's state_dict(), rewritten after every tell in the same
-    # transaction as the result that caused it (plain JSON, never pickle).
+    # A snapshot of the optimizer's state_dict() (plain JSON, never pickle), written
+    # by the conductor now and then (see optimizer_snapshot_seq).
     # Deferred: it grows with the run (CMA-ES keeps every tell), and only telling needs it.
     optimizer_state: Mapped[dict[str, Any]] = mapped_column(JSON, deferred=True)
     # A fresh random id with every save of optimizer_state: the key of the live
@@ -119,6 +119,10 @@ class Run(Base):
     # Since when the conductor has work here (server/service/conductor.py): a robot's
     # request sets it, the conductor's transaction clears it with the work done.
     due_at: Mapped[dt.datetime | None] = mapped_column(UTCDateTime(), nullable=True)
+    # An ask of more candidates than one transaction stores (server/service/batches.py): its
+    # first candidate number and its size, until its last chunk is stored; None otherwise.
+    storing_ask_first: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    storing_ask_count: Mapped[int | None] = mapped_column(Integer, nullable=True)
 
     individuals: Mapped[list["Individual"]] = relationship(back_populates="run", order_by="Individual.id")
 

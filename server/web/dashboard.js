@@ -814,7 +814,7 @@ function overview(run, generations, best, inFlight, kind, fsm, maze) {
   const legend = ["max", "mean", "min"].map((k) => el("span", {}, el("i", { class: "swatch-" + k }), k + " real fitness" + (k === bestKey ? " (best)" : "")));
   if (generations.some((g) => g.predicted > 0)) legend.push(el("span", {}, el("i", { class: "swatch-predicted" }), "generation with predicted individuals"));
   return [
-    el("p", {}, `trials: ${counts}; ${run.individuals_bred} individuals bred`),
+    el("p", {}, `trials: ${counts}; ${run.individuals_bred} individuals bred` + (run.storing ? ` (storing a batch: ${run.storing.stored} of ${run.storing.of} stored, their trials leased meanwhile)` : "")),
     el("p", { id: "robot-time" }, robotTimeText(run, generations)),
     el("p", {}, "surrogate: " + surrogate),
     el("p", { id: "run-robots" }, `measured by ${who}; between trials: ${between}`),
