@@ -57,7 +57,7 @@ REHEARSALS = 3
 # A tell slower than this is never repeated under the write lock, and is rehearsed on a copy of the optimizer
 # (rebuilding it would replay slow tells).  A GA's or a steady-state FSM search's tell takes a few ms.
 SLOW_TELL_SECONDS = 0.05
-# After storing a chunk of a big batch, the conductor waits this many times as long as it took (batches.store_next_chunk).
+# After storing a chunk of a big batch on SQLite, the conductor waits this many times as long as it took (batches.store_next_chunk).
 PAUSE_BETWEEN_CHUNKS = 1.0
 # The last rehearsed tell's seconds, by run (this process's; a new process learns it at the run's first tell).
 _tell_seconds: dict[int, float] = {}
@@ -188,9 +188,10 @@ class Conductor:
                         self._on_conducted(took)
                     with self._conducted:
                         self._conducted.notify_all()
-                    if is_storing(self._db, run_id):
-                        # Between two chunks of a big batch the robots' requests go first: a
-                        # waiting writer would otherwise find the write lock taken again at once.
+                    if self._db.is_sqlite and is_storing(self._db, run_id):
+                        # Between two chunks of a big batch the robots' requests go first: a waiting
+                        # writer would otherwise find SQLite's write lock taken again at once.  (On
+                        # PostgreSQL a lease locks only its own rows, and waits for no chunk.)
                         time.sleep(took * PAUSE_BETWEEN_CHUNKS)
             # Marked again while it was conducted (a result landed): the request that
             # did may have found the claim taken, so it is this conductor's to do.
