@@ -149,7 +149,10 @@ def add_extra_trials(
     return added
 
 
-EXTRA_INDEX_BASE = 1_000_000  # index_in_generation of service-added individuals: 1,000,001 and up
+# index_in_generation of service-added individuals: 1,000,001 and up.  Nothing reads it to tell them
+# apart (their purpose says what they are); it stays because their trials' start poses are seeded
+# from it (trial_seed), and a new rule would change every re-measurement's pose from the benchmarks'.
+EXTRA_INDEX_BASE = 1_000_000
 
 
 def give_up_queued_remeasurements(session: Session, run: Run, keep_awaiting_late_results: bool = False) -> int:

@@ -11,7 +11,7 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from server import schemas
-from server.service.run_rows import EXTRA_INDEX_BASE, RunKind, get_run, run_kind_of
+from server.service.run_rows import RunKind, get_run, run_kind_of
 from server.store.models import Individual, Lease, Robot, Run, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, TrialState
 
@@ -150,7 +150,7 @@ def trial_records(
             individual_id=individual.id,
             generation=individual.generation,
             # The run service's own trials (re-measurements, the finale, calibration) have no place in the generation.
-            index=individual.index_in_generation if individual.index_in_generation < EXTRA_INDEX_BASE else None,
+            index=individual.index_in_generation if individual.purpose == IndividualPurpose.SEARCH else None,
             genome=kinds[trial.run_id].genome_value(individual.genome),
             purpose=individual.purpose.value,
             attempt=lease.attempt,
