@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 
 import pytest
+from sqlalchemy import select
 
 from conftest import STORES
 from evolution.bitstring_ga import BitStringGA
@@ -23,7 +24,7 @@ from server.service import batches, conductor, optimizer_store, queue, results, 
 from server.service.robots import mark_robot_seen, register_robot
 from server.store.db import Database
 from server.store.migrate import upgrade
-from server.store.models import Individual, Run, Trial, utcnow
+from server.store.models import Individual, OptimizerOp, Run, Trial, utcnow
 
 pytestmark = pytest.mark.parametrize("store", STORES, indirect=True)
 
@@ -156,6 +157,26 @@ def test_a_run_cancelled_while_its_batch_is_stored_stores_no_more(database_url, 
         conductor.conduct_due_runs(db)
         assert len(_stored(db, run_id)) == CHUNK and _storing(db, run_id) == (None, None)
         assert not conductor.is_due(db, run_id)
+    finally:
+        db.dispose()
+
+
+def test_a_journal_that_does_not_give_the_same_candidates_again_ends_the_run_with_the_reason(database_url, monkeypatch):
+    monkeypatch.setattr(batches, "STORED_PER_TRANSACTION", CHUNK)
+    db = _database(database_url)
+    try:
+        _robot_id, run_id = _create(db)
+        with db.write() as session:  # the first ask's record no longer matches what the optimizer asks
+            op = session.scalar(select(OptimizerOp).where(OptimizerOp.run_id == run_id, OptimizerOp.seq == 1))
+            op.op = {**op.op, "first": 1000}
+        db.dispose()
+        db = _database(database_url)  # no candidates in memory: they are asked again
+        conductor.conduct_due_runs(db)
+        with db.read() as session:
+            run = session.get(Run, run_id)
+            assert run.state.value == "failed" and "failed while its batch was stored" in run.end_reason, run.end_reason
+            assert run.storing_ask_first is None
+        assert len(_stored(db, run_id)) == CHUNK
     finally:
         db.dispose()
 

@@ -10,11 +10,11 @@ from evolution.optimizer import Candidate, Optimizer
 from evolution.sampling import plan_generation
 from server.service.estimates import noise_settings, real_measurements
 from server.store.models import Individual, Robot, Run, RunRobot, Trial
-from server.store.states import IndividualStatus, TrialState
+from server.store.states import IndividualStatus, RunState, TrialState
 
 from server.service.remeasurements import add_remeasurements
 from server.service.optimizer_store import asked_candidates, forget_asked
-from server.service.run_rows import committed_trials, enqueue_first_trials, mark_due, record_event, run_kind, sampling_settings, search_budget
+from server.service.run_rows import committed_trials, enqueue_first_trials, finish_run, mark_due, record_event, run_kind, sampling_settings, search_budget
 from server.service.sampling_plan import apply_plan
 
 
@@ -110,20 +110,26 @@ def store_next_chunk(session: Session, run: Run) -> None:
     if run.state.is_finished():  # cancelled meanwhile: the rest is never measured, so never stored
         _end_storing(session, run)
         return
-    candidates = asked_candidates(session, run)
+    try:
+        candidates = asked_candidates(session, run)
+    except RuntimeError as exc:  # the journal does not give the same candidates again: the run cannot go on
+        _end_storing(session, run)
+        finish_run(session, run, RunState.FAILED, f"optimizer {run.optimizer} failed while its batch was stored: {exc}")
+        return
     stored = _stored_of_ask(session, run)
     chunk = candidates[stored : stored + STORED_PER_TRANSACTION]
-    individuals = _store_chunk(session, run, chunk) if chunk else []
+    if chunk:
+        _store_chunk(session, run, chunk)
     if stored + len(chunk) < len(candidates):
         mark_due(session, run)
         return
-    first_batch = individuals[0].batch if individuals else _batch_of_ask(session, run)
+    batch = _batch_of_ask(session, run)  # the first candidate's, as for a batch stored whole
     _end_storing(session, run)
-    add_remeasurements(session, run, batch=first_batch)
+    add_remeasurements(session, run, batch=batch)
     mark_due(session, run)  # anything settled meanwhile is told now, as after any ask
 
 
-def _store_chunk(session: Session, run: Run, candidates: list[Candidate]) -> list:
+def _store_chunk(session: Session, run: Run, candidates: list[Candidate]) -> None:
     """Store candidates and queue a trial each (for a run without the sampling plan, which decides over the whole batch at once).
 
     Their columns are read back, not individuals: loading them as ORM objects
@@ -132,9 +138,7 @@ def _store_chunk(session: Session, run: Run, candidates: list[Candidate]) -> lis
     _insert_candidates(session, run, candidates)
     columns = (Individual.id, Individual.number, Individual.batch, Individual.generation, Individual.index_in_generation)
     by_number = {row.number: row for row in session.execute(select(*columns).where(*_of_candidates(run, candidates)))}
-    stored = [by_number[c.number] for c in candidates]
-    enqueue_first_trials(session, run, stored)
-    return stored
+    enqueue_first_trials(session, run, [by_number[c.number] for c in candidates])
 
 
 def _batch_of_ask(session: Session, run: Run) -> int:
@@ -157,7 +161,7 @@ def storing_progress(session: Session, run: Run) -> tuple[int, int] | None:
 
 
 def _stored_of_ask(session: Session, run: Run) -> int:
-    # An ask's candidates are numbered one after the other (evolution/optimizer.py), and stored in that order.
+    # Stored in the ask's order, so the count says where the next chunk starts.
     last = run.storing_ask_first + run.storing_ask_count - 1
     return session.scalar(
         select(func.count()).select_from(Individual).where(Individual.run_id == run.id, Individual.number.between(run.storing_ask_first, last))
