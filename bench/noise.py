@@ -15,7 +15,9 @@ real-trial budget (``max_real_trials``).  The GA is the seed's (population
 * ``pooled_lwr``     — the GA selects on the pooled (shrunk) trials, the run reports by the LWR estimate;
 * ``pooled_race_lwr`` — as ``pooled_lwr`` for 70 % of the budget, then successive halving by LWR;
 * ``smoothed_race_lwr`` — as ``pooled_race_lwr``, plus 2 re-measurements a generation;
-* ``gate``           — the seed's LWR gate (k = 3 by f̂ + ê, every 5th generation real), reporting by estimate.
+* ``gate``           — the seed's LWR gate (k = 3 by f̂ + ê, every 5th generation real), reporting by estimate;
+* ``smoothed_race_lucb`` — as ``smoothed_race_lwr``, its re-measurements for the leader and its likeliest challengers (LUCB);
+* ``race_lwr_lucb``  — as ``race_lwr``, plus 2 LUCB re-measurements a generation (the GA is still told its own trials).
 
 The honest score of a run is its reported genome's mean count over 20 fresh
 start poses it never saw (bench/surrogate.py's poses).  The drift experiment
@@ -73,6 +75,10 @@ VARIANTS: dict[str, dict] = {
     "smoothed_race_common": {"noise": {**SMOOTHED_RACE, "race_poses": "common"}},
     "smoothed_race_common_ranked": {"noise": {**SMOOTHED_RACE, "race_poses": "common", "race_rank": "race-trials"}},
     "gate": {"noise": "estimate", "surrogate": GATE},
+    # issue 26: the re-measurements go to the leader and its likeliest challengers (LUCB), not to the two best estimates
+    "smoothed_race_lucb": {"noise": {**SMOOTHED_RACE, "remeasure_pick": "lucb"}},
+    # the seed's search (told its own trials), LUCB re-measurements for the estimates, and the LWR finale
+    "race_lwr_lucb": {"noise": {"race_fraction": 0.3, "estimate": "lwr", "remeasure_per_generation": 2, "remeasure_pick": "lucb"}},
 }
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
 TAU_GENOMES = 40  # measured genomes per run whose estimates are compared with the truth

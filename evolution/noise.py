@@ -62,6 +62,9 @@ class NoiseSettings:
     """what the optimizer is told: each candidate's own trial, its genome's pooled trials shrunk toward the run's mean (as 'shrunk'), or the run's estimate, at that moment"""
     remeasure_per_generation: Annotated[Count, Interval(ge=0, le=100)] = 0
     """re-measurements added to each batch, for the genomes with the best estimates"""
+    remeasure_pick: Literal["best", "lucb"] = "best"
+    """which genomes are re-measured: the best estimates ('best'), or the best estimate and then the other genomes whose
+    estimate plus one standard error is highest ('lucb': the leader and its likeliest challengers, as LUCB samples them)"""
     race_fraction: Annotated[Number, Interval(ge=0.0, lt=1.0)] = 0.0
     """share of max_real_trials kept for a successive-halving finale over the best candidates (0 = none, below 1)"""
     race_candidates: Annotated[Count, Interval(ge=2, le=64)] = 8
@@ -94,6 +97,8 @@ class NoiseSettings:
             raise ValueError("race_poses must be 'own' or 'common'")
         if self.race_rank not in ("estimate", "race-trials"):
             raise ValueError("race_rank must be 'estimate' or 'race-trials'")
+        if self.remeasure_pick not in ("best", "lucb"):
+            raise ValueError("remeasure_pick must be 'best' or 'lucb'")
 
     @property
     def calibrates(self) -> bool:
@@ -200,6 +205,24 @@ def estimate_genomes(
 def reported_order(estimates: dict[str, GenomeEstimate], direction: Direction) -> list[GenomeEstimate]:
     """Best first: by estimate; a tie goes to more trials, then to the genome measured first."""
     return sorted(estimates.values(), key=lambda e: (-direction.sign * e.estimate, -e.trials, e.first_seen))
+
+
+def remeasure_order(estimates: dict[str, GenomeEstimate], direction: Direction, count: int, pick: str = "best") -> list[GenomeEstimate]:
+    """The ``count`` genomes to measure again, by the rule ``NoiseSettings.remeasure_pick`` names.
+
+    'lucb' (Kalyanakrishnan et al. 2012, LUCB): the leader by estimate, then
+    the challengers with the most optimistic bound, estimate + one standard
+    error of their own trials.  A genome with one lucky trial has a wide
+    bound and is measured again, where 'best' keeps confirming genomes that
+    are already well measured.
+    """
+    ranked = reported_order(estimates, direction)
+    if pick == "best" or count < 2 or len(ranked) < 2:
+        return ranked[:count]
+    leader, others = ranked[0], ranked[1:]
+    bound = [direction.sign * e.estimate + (e.stderr if math.isfinite(e.stderr) else 0.0) for e in others]
+    challengers = sorted(range(len(others)), key=lambda k: (-bound[k], k))
+    return [leader, *(others[k] for k in challengers[: count - 1])]
 
 
 @dataclass(frozen=True)

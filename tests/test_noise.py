@@ -9,7 +9,7 @@ import pytest
 
 from evolution.direction import Direction
 from evolution.genomes import BitStrings
-from evolution.noise import NOISE_PRESETS, NoiseSettings, estimate_genomes, halving_schedule, reported_order, trial_noise
+from evolution.noise import NOISE_PRESETS, NoiseSettings, estimate_genomes, halving_schedule, remeasure_order, reported_order, trial_noise
 from evolution.surrogate import HammingDistance
 
 SHRUNK = NoiseSettings(estimate="shrunk", shrink_weight=2.0)
@@ -52,6 +52,20 @@ def test_minimising_reports_the_smallest_estimate():
 def test_ties_go_to_more_trials_then_to_the_genome_measured_first():
     found = estimate_genomes({"x": [5.0], "y": [5.0, 5.0], "z": [5.0, 5.0]}, NoiseSettings(estimate="mean"))
     assert [e.key for e in reported_order(found, Direction.MAXIMIZE)] == ["y", "z", "x"]
+
+
+def test_lucb_re_measures_the_leader_and_the_challenger_whose_one_trial_leaves_it_most_room():
+    # "steady" leads on 4 trials; "known" is next on 6 alike; "lucky" is third on one trial, whose spread leaves it the most room.
+    measurements = {"steady": [600.0, 700.0, 650.0, 750.0], "known": [650.0] * 6, "lucky": [700.0], "poor": [0.0, 400.0]}
+    found = estimate_genomes(measurements, SHRUNK)
+    assert [e.key for e in reported_order(found, Direction.MAXIMIZE)] == ["steady", "known", "lucky", "poor"]
+    assert [e.key for e in remeasure_order(found, Direction.MAXIMIZE, 2, "best")] == ["steady", "known"]
+    assert [e.key for e in remeasure_order(found, Direction.MAXIMIZE, 2, "lucb")] == ["steady", "lucky"]
+    # Minimising, the optimistic bound is the estimate less a standard error.
+    low = estimate_genomes({"a": [1.0, 1.4, 1.2], "b": [1.3, 1.5, 1.1, 1.3], "c": [1.4]}, SHRUNK)
+    assert [e.key for e in remeasure_order(low, Direction.MINIMIZE, 2, "best")] == ["a", "b"]
+    assert [e.key for e in remeasure_order(low, Direction.MINIMIZE, 2, "lucb")] == ["a", "c"]
+    assert remeasure_order(found, Direction.MAXIMIZE, 1, "lucb") == remeasure_order(found, Direction.MAXIMIZE, 1, "best")
 
 
 def test_the_lwr_estimate_borrows_from_close_neighbours():

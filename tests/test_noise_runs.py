@@ -90,6 +90,20 @@ def test_the_reported_best_is_the_best_shrunk_estimate_and_the_luckiest_trial_is
     assert api.sql("select count(*) from individuals where run_id = ? and purpose = 'remeasure'", run["id"]) == [(4 * 3,)]
 
 
+def test_lucb_re_measurements_go_to_the_leader_and_a_challenger_through_the_server(api):
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 8, "generations": 5}, seed=4, noise={"remeasure_per_generation": 2, "remeasure_pick": "lucb"})
+    assert run["config"]["noise"]["remeasure_pick"] == "lucb"
+    drain_noisy(api, token)
+    rows = api.sql("select batch, genome from individuals where run_id = ? and purpose = 'remeasure' order by number desc", run["id"])
+    by_batch: dict[int, list[str]] = {}
+    for batch, genome in rows:
+        by_batch.setdefault(batch, []).append(genome)
+    assert len(by_batch) == 4 and all(len(genomes) == 2 and len(set(genomes)) == 2 for genomes in by_batch.values())
+    bad = api.client.post("/api/v1/runs", json={"noise": {"remeasure_pick": "worst"}}, headers=api.operator)
+    assert bad.status_code == 422 and "remeasure_pick" in bad.text
+
+
 def test_noise_off_reports_the_luckiest_single_trial_as_the_seed_does(api):
     token = api.register_robot("r1")
     run = api.create_run(ga={"population_size": 8, "generations": 4}, seed=4, noise="off")

@@ -7,7 +7,7 @@ from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from server import schemas
-from evolution.noise import reported_order
+from evolution.noise import remeasure_order
 from server.service.errors import Conflict, NotFound
 from server.service.estimates import noise_settings, reported_bests, run_estimates
 from server.store.models import Individual, Run, Trial
@@ -18,11 +18,11 @@ from server.service.run_rows import add_extra_trials, get_run, give_up_queued_re
 
 def add_remeasurements(session: Session, run: Run, batch: int) -> None:
     """Re-measure the genomes with the best estimates, in the batch just asked (it is told once they are in too)."""
-    count = noise_settings(run).remeasure_per_generation
+    settings = noise_settings(run)
+    count = settings.remeasure_per_generation
     if not count:
         return
-    ranked = reported_order(run_estimates(session, run), run.direction)
-    keys = [e.key for e in ranked[:count]]
+    keys = [e.key for e in remeasure_order(run_estimates(session, run), run.direction, count, settings.remeasure_pick)]
     if keys:
         add_extra_trials(session, run, keys, IndividualPurpose.REMEASURE, batch, "remeasure")
         record_event(session, run, "remeasure-asked", {"generation": run.generation, "genomes": len(keys)})
