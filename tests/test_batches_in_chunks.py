@@ -63,19 +63,28 @@ def _storing(db: Database, run_id: int) -> tuple[int | None, int | None]:
         return run.storing_ask_first, run.storing_ask_count
 
 
+def _lease(db: Database, robot_id: int):
+    """The robot's next trial, as the lease request takes it (None: nothing queued)."""
+    with db.write() as session:
+        now = utcnow()
+        return queue.lease_next_trial(session, mark_robot_seen(session, robot_id, now), POLICY, now)
+
+
+def _post(db: Database, robot_id: int, leased) -> None:
+    """The trial's result, as the result request stores it, with no conductor behind it; fitness: the genome's ones."""
+    with db.write() as session:
+        now = utcnow()
+        fitness = float(leased.genome.count("1"))
+        results.record_result(session, mark_robot_seen(session, robot_id, now), leased.lease_id, TrialResult(fitness=fitness), now)
+
+
 def _run_to_the_end(db: Database, robot_id: int, run_id: int) -> None:
-    """Lease and post every trial, conducting after each result; fitness: the genome's ones."""
+    """Lease and post every trial, conducting after each result."""
     for _ in range(200):
         conductor.conduct_due_runs(db)
-        with db.write() as session:
-            now = utcnow()
-            leased = queue.lease_next_trial(session, mark_robot_seen(session, robot_id, now), POLICY, now)
-        if leased is None:
+        if (leased := _lease(db, robot_id)) is None:
             break
-        with db.write() as session:
-            now = utcnow()
-            fitness = float(leased.genome.count("1"))
-            results.record_result(session, mark_robot_seen(session, robot_id, now), leased.lease_id, TrialResult(fitness=fitness), now)
+        _post(db, robot_id, leased)
     with db.read() as session:
         assert session.get(Run, run_id).state.is_finished()
 
@@ -90,9 +99,7 @@ def test_robots_lease_between_the_chunks_and_the_run_is_the_one_stored_in_one_pi
         robot_id, run_id = _create(db)
         assert len(_stored(db, run_id)) == CHUNK and _storing(db, run_id) == (0, 8)
         assert conductor.is_due(db, run_id), "the conductor is to store the rest"
-        with db.write() as session:  # a robot leases before the rest is stored
-            now = utcnow()
-            leased = queue.lease_next_trial(session, mark_robot_seen(session, robot_id, now), POLICY, now)
+        leased = _lease(db, robot_id)  # before the rest is stored
         assert leased is not None and leased.run_id == run_id
         with db.read() as session:
             assert batches.storing_progress(session, session.get(Run, run_id)) == (CHUNK, 8)
@@ -103,10 +110,7 @@ def test_robots_lease_between_the_chunks_and_the_run_is_the_one_stored_in_one_pi
         assert conductor.conduct_run(db, run_id)
         assert len(_stored(db, run_id)) == 8 and _storing(db, run_id) == (None, None)
 
-        with db.write() as session:  # give the leased trial back, so that the rest runs as in the whole run
-            now = utcnow()
-            fitness = float(leased.genome.count("1"))
-            results.record_result(session, mark_robot_seen(session, robot_id, now), leased.lease_id, TrialResult(fitness=fitness), now)
+        _post(db, robot_id, leased)
         _run_to_the_end(db, robot_id, run_id)
         # Every generation after the first was stored in chunks too, and all of it is the same run.
         assert _stored(db, run_id) == _stored(db, whole)
@@ -134,13 +138,7 @@ def test_a_restart_mid_way_stores_the_same_candidates_from_where_it_stopped(data
             while conductor.is_due(db, run_id) and _storing(db, run_id)[0] is not None:
                 conductor.conduct_run(db, run_id)
             for _ in range(8):  # the generation's results, with no conductor behind them
-                with db.write() as session:
-                    now = utcnow()
-                    leased = queue.lease_next_trial(session, mark_robot_seen(session, robot_id, now), POLICY, now)
-                with db.write() as session:
-                    now = utcnow()
-                    fitness = float(leased.genome.count("1"))
-                    results.record_result(session, mark_robot_seen(session, robot_id, now), leased.lease_id, TrialResult(fitness=fitness), now)
+                _post(db, robot_id, _lease(db, robot_id))
             conductor.conduct_run(db, run_id)  # it tells and asks, and stores the next batch's first chunk only
         assert _stored(db, run_id) == _stored(db, steady)
     finally:
