@@ -17,7 +17,8 @@ real-trial budget (``max_real_trials``).  The GA is the seed's (population
 * ``smoothed_race_lwr`` — as ``pooled_race_lwr``, plus 2 re-measurements a generation;
 * ``gate``           — the seed's LWR gate (k = 3 by f̂ + ê, every 5th generation real), reporting by estimate;
 * ``smoothed_race_lucb`` — as ``smoothed_race_lwr``, its re-measurements for the leader and its likeliest challengers (LUCB);
-* ``race_lwr_lucb``  — as ``race_lwr``, plus 2 LUCB re-measurements a generation (the GA is still told its own trials).
+* ``race_lwr_lucb``  — as ``race_lwr``, plus 2 LUCB re-measurements a generation (the GA is still told its own trials);
+* ``smoothed_race_c4`` / ``_c16`` / ``_f20`` / ``_f40`` — the default with 4 or 16 finale candidates, or 20 % or 40 % of the budget for the finale.
 
 The honest score of a run is its reported genome's mean count over 20 fresh
 start poses it never saw (bench/surrogate.py's poses).  The drift experiment
@@ -79,6 +80,11 @@ VARIANTS: dict[str, dict] = {
     "smoothed_race_lucb": {"noise": {**SMOOTHED_RACE, "remeasure_pick": "lucb"}},
     # the seed's search (told its own trials), LUCB re-measurements for the estimates, and the LWR finale
     "race_lwr_lucb": {"noise": {"race_fraction": 0.3, "estimate": "lwr", "remeasure_per_generation": 2, "remeasure_pick": "lucb"}},
+    # issue 26: the default's finale with more or fewer candidates, and a larger or smaller share of the budget
+    "smoothed_race_c4": {"noise": {**SMOOTHED_RACE, "race_candidates": 4}},
+    "smoothed_race_c16": {"noise": {**SMOOTHED_RACE, "race_candidates": 16}},
+    "smoothed_race_f20": {"noise": {**SMOOTHED_RACE, "race_fraction": 0.2}},
+    "smoothed_race_f40": {"noise": {**SMOOTHED_RACE, "race_fraction": 0.4}},
 }
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
 TAU_GENOMES = 40  # measured genomes per run whose estimates are compared with the truth
@@ -378,6 +384,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--json", help="write the figures here")
     parser.add_argument("--seeds", type=int, default=20)
+    parser.add_argument("--first-seed", type=int, default=1, help="run seeds FIRST to FIRST+SEEDS-1 (choose settings on other seeds than those reported)")
     parser.add_argument("--budgets", type=int, nargs="+", default=[100, 200, 400])
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
     parser.add_argument("--plot", help="PNG of the honest score against the budget")
@@ -400,7 +407,8 @@ def main() -> None:
 
     started = time.perf_counter()
     # off also runs at 200, the reference budget, even when --budgets leaves it out
-    jobs = [(v, seed, b) for seed in range(1, args.seeds + 1) for b in budgets for v in variants if b in args.budgets or v == "off"]
+    run_seeds = range(args.first_seed, args.first_seed + args.seeds)
+    jobs = [(v, seed, b) for seed in run_seeds for b in budgets for v in variants if b in args.budgets or v == "off"]
     if args.drift_only:
         jobs = []
     DRIFT_CALIBRATION["calibrate_every"] = args.drift_every  # read by drift_once in the forked workers
@@ -435,6 +443,7 @@ def main() -> None:
     figures = {
         "benchmark": "noise",
         "seeds": args.seeds,
+        "first_seed": args.first_seed,
         "budgets": args.budgets,
         "score": f"mean rotation count of the reported genome over {SCORE_POSES} fresh start poses",
         "hand_designed": round(hand, 1),
