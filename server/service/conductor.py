@@ -72,9 +72,11 @@ def due_run_ids(db: Database) -> list[int]:
         return list(session.scalars(select(Run.id).where(Run.due_at.is_not(None)).order_by(Run.due_at, Run.id)))
 
 
-def is_storing(db: Database, run_id: int) -> bool:
+def _due_and_storing(db: Database, run_id: int) -> tuple[bool, bool]:
+    """Whether the run is due, and whether a big batch of it is being stored (one read for both)."""
     with db.read() as session:
-        return session.scalar(select(Run.storing_ask_first).where(Run.id == run_id)) is not None
+        row = session.execute(select(Run.due_at, Run.storing_ask_first).where(Run.id == run_id)).first()
+        return (False, False) if row is None else (row.due_at is not None, row.storing_ask_first is not None)
 
 
 def is_due(db: Database, run_id: int) -> bool:
@@ -178,6 +180,7 @@ class Conductor:
 
     def _conduct_until_quiet(self, run_id: int, wait: bool) -> None:
         for _round in range(MAX_ROUNDS_IN_A_ROW):
+            took = None
             with self._claim(run_id, wait) as claimed:
                 if not claimed:
                     return  # another conductor has it, and looks again when it is done
@@ -188,14 +191,15 @@ class Conductor:
                         self._on_conducted(took)
                     with self._conducted:
                         self._conducted.notify_all()
-                    if self._db.is_sqlite and is_storing(self._db, run_id):
-                        # Between two chunks of a big batch the robots' requests go first: a waiting
-                        # writer would otherwise find SQLite's write lock taken again at once.  (On
-                        # PostgreSQL a lease locks only its own rows, and waits for no chunk.)
-                        time.sleep(took * PAUSE_BETWEEN_CHUNKS)
+            due, storing = _due_and_storing(self._db, run_id)
+            if took is not None and storing and self._db.is_sqlite:
+                # Between two chunks of a big batch the robots' requests go first: a waiting
+                # writer would otherwise find SQLite's write lock taken again at once.  (On
+                # PostgreSQL a lease locks only its own rows, and waits for no chunk.)
+                time.sleep(took * PAUSE_BETWEEN_CHUNKS)
             # Marked again while it was conducted (a result landed): the request that
             # did may have found the claim taken, so it is this conductor's to do.
-            if not is_due(self._db, run_id):
+            if not due:
                 return
 
     def wait_for_conducting(self, timeout: float) -> None:
