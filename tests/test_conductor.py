@@ -195,6 +195,49 @@ def test_one_conductor_at_a_time_a_run_claimed_elsewhere_is_left_to_its_claimant
         db.dispose()
 
 
+def test_a_runs_claim_has_one_waiter_at_most_and_a_request_that_finds_one_leaves_it_the_run(database_url, monkeypatch):
+    """Beside a slow conducting, each result's after-response conducting used to park a request thread on the claim (39 of 40)."""
+    db = _database(database_url)
+    try:
+        robot_id, run_id = _robot_and_run(db, "r1", "rcx-wallfollower", GA_RUN)
+        for _ in range(4):
+            _measure_one(db, robot_id)
+        assert conductor.is_due(db, run_id)
+        in_conducting, let_go = threading.Event(), threading.Event()
+        real_conduct_run = conductor.conduct_run
+
+        def slow_conduct_run(db_, run_id_):
+            if not in_conducting.is_set():
+                in_conducting.set()
+                assert let_go.wait(60), "the test never let the conducting go"
+            return real_conduct_run(db_, run_id_)
+
+        monkeypatch.setattr(conductor, "conduct_run", slow_conduct_run)
+        here = conductor.Conductor(db)  # not started: the test calls it
+        holder = threading.Thread(target=here.conduct, args=([run_id],))
+        holder.start()
+        assert in_conducting.wait(30)
+        waiter = threading.Thread(target=here.conduct, args=([run_id],))
+        waiter.start()
+        for _ in range(300):  # until the waiter is blocked on the claim
+            if here._claim_waiters.get(run_id):
+                break
+            threading.Event().wait(0.01)
+        assert here._claim_waiters.get(run_id) == 1
+        third = threading.Thread(target=here.conduct, args=([run_id],))
+        third.start()
+        third.join(10)
+        assert not third.is_alive(), "a third request waited on the claim beside the waiter"
+        assert _generation_of(db, run_id)[0] == 0  # nothing was conducted yet: the holder is still in it
+        let_go.set()
+        holder.join(30)
+        waiter.join(30)
+        assert not conductor.is_due(db, run_id) and _generation_of(db, run_id)[0] == 1
+        assert here._claim_waiters == {}
+    finally:
+        db.dispose()
+
+
 def test_estimates_are_computed_once_per_set_of_trials(database_url, monkeypatch):
     from server.service import estimates
 

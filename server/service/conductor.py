@@ -143,6 +143,7 @@ class Conductor:
         """``on_conducted``: called with each conducting's seconds (the server's metrics)."""
         self._db, self._interval, self._on_conducted = db, interval_seconds, on_conducted
         self._run_locks: dict[int, threading.Lock] = {}
+        self._claim_waiters: dict[int, int] = {}  # threads blocked on a run's claim: at most one (see _claim)
         self._run_locks_guard = threading.Lock()
         self._wake, self._stop = threading.Event(), threading.Event()
         self._conducted = threading.Condition()  # notified after each conducting's commit (wait_for_conducting)
@@ -209,9 +210,28 @@ class Conductor:
 
     @contextlib.contextmanager
     def _claim(self, run_id: int, wait: bool) -> Iterator[bool]:
+        """This process's claim on the run (and, on PostgreSQL, the fleet's): True if held.
+
+        ``wait`` waits for it, unless another thread already does.  That
+        thread reads the run's due mark once it has the claim, so after this
+        caller's commit, and conducts what this caller would have.  Without
+        this, every result of a run with a slow conducting parked a worker
+        thread on the claim: beside a gp-bo run 39 of the 40 request threads
+        waited there, and another run's leases queued for a thread
+        (docs/benchmarks.md, "gp-bo beside another run").
+        """
         with self._run_locks_guard:
             run_lock = self._run_locks.setdefault(run_id, threading.Lock())
-        if not run_lock.acquire(blocking=wait):
+            wait = wait and not self._claim_waiters.get(run_id)
+            if wait:
+                self._claim_waiters[run_id] = 1
+        try:
+            acquired = run_lock.acquire(blocking=wait)
+        finally:
+            if wait:
+                with self._run_locks_guard:
+                    del self._claim_waiters[run_id]
+        if not acquired:
             yield False
             return
         try:
