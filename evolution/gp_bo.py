@@ -112,7 +112,7 @@ class GaussianProcessBO(Optimizer):
         self._model: _Model | None = None  # fitted on demand (_current_model): a replayed tell fits nothing
         self._model_told = 0  # how many tells self._model has seen
         self._kernel: tuple[int, Any] | None = None  # (values it was fitted on, the fitted kernel)
-        self._chosen: tuple[tuple, tuple[np.ndarray, str]] | None = None  # (what it depended on, the point): prepare's choice
+        self._chosen: dict[tuple, tuple[np.ndarray, str]] = {}  # what a point depended on -> the point: prepare's choices, until the next tell
         self._stop: StopReason | None = None
 
     # -- the seam ------------------------------------------------------------------------
@@ -133,7 +133,7 @@ class GaussianProcessBO(Optimizer):
         for _ in range(max(wanted, 0)):
             number = self._next_number
             unit, operator = self._next_point(number)
-            genome = self.space.validate([float(v) for v in np.clip(self._low + unit * self._span, self.space.low, self.space.high)])
+            genome = self._genome(unit)
             asked.append(Candidate(number, genome, operator, number // self.n_initial, number % self.n_initial, batch=number))
             self._out[number] = genome
             self._next_number += 1
@@ -143,13 +143,28 @@ class GaussianProcessBO(Optimizer):
         check_tells(results, set(self._out))
         for r in results:
             self._told.append((r.number, self._out.pop(r.number), None if r.fitness is None else float(r.fitness)))
+        self._chosen.clear()  # every point chosen ahead depended on the values told before this
         self._stop = self._stop_reason()
 
-    def prepare(self) -> None:
-        """Fit the model, and choose the candidate an ask of one would give now: the conductor's ask then only takes it."""
+    def prepare(self, ahead: int = 1) -> None:
+        """Fit the model, and choose the candidates an ask of ``ahead`` would give now: the conductor's ask then only takes them.
+
+        Each is chosen with the ones before it believed out, as ``ask``
+        chooses them, so they are the points ``ask`` gives.  They are taken
+        out of ``_out`` again before returning: nothing is asked.
+        """
         self._current_model()
-        if self._stop is None and self.n_initial <= self._next_number < self.settings.max_evaluations:
-            self._next_point(self._next_number)
+        if self._stop is not None or self._next_number < self.n_initial:  # the design's points are chosen already
+            return
+        pretended = []
+        try:
+            for number in range(self._next_number, min(self._next_number + max(ahead, 1), self.settings.max_evaluations)):
+                unit, _ = self._next_point(number)
+                self._out[number] = self._genome(unit)
+                pretended.append(number)
+        finally:
+            for number in pretended:
+                del self._out[number]
 
     def stop(self) -> StopReason | None:
         return self._stop
@@ -220,9 +235,12 @@ class GaussianProcessBO(Optimizer):
             return self._design[number], OPERATOR_DESIGN
         # A point is a function of its number, the values told and the candidates out: chosen once.
         depends_on = (number, len(self._told), tuple(self._out))
-        if self._chosen is None or self._chosen[0] != depends_on:
-            self._chosen = (depends_on, self._choose_point(number))
-        return self._chosen[1]
+        if depends_on not in self._chosen:
+            self._chosen[depends_on] = self._choose_point(number)
+        return self._chosen[depends_on]
+
+    def _genome(self, unit: np.ndarray) -> list[float]:
+        return self.space.validate([float(v) for v in np.clip(self._low + unit * self._span, self.space.low, self.space.high)])
 
     def _choose_point(self, number: int) -> tuple[np.ndarray, str]:
         rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, 0xB0, 2, number]))

@@ -103,12 +103,13 @@ class Optimizer(ABC):
     @abstractmethod
     def stop(self) -> StopReason | None: ...
 
-    def prepare(self) -> None:
-        """Do now the work the next ``ask`` needs (a model's fit), so that the ask itself is quick.
+    def prepare(self, ahead: int = 1) -> None:
+        """Do now the work an ``ask`` of up to ``ahead`` needs (a model's fit, its candidates), so that the ask itself is quick.
 
-        The conductor calls it after a tell, outside the write transaction.
-        It changes no future ask: an optimizer that is not prepared does the
-        same work in ``ask``.  The default has nothing to do.
+        The conductor calls it after a tell, outside the write transaction,
+        with as many as the run's robots could take.  It changes no future
+        ask: an optimizer that is not prepared does the same work in ``ask``.
+        The default has nothing to do.
         """
         return None
 

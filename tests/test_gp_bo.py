@@ -136,9 +136,32 @@ def test_prepare_fits_and_chooses_ahead_and_changes_no_ask():
         design = optimizer.ask(1)
         optimizer.tell([Evaluation(c.number, sphere(c.genome)) for c in design[:-1]])  # one design point still out
     prepared.prepare()
-    assert prepared._model is not None and prepared._chosen is not None, "the fit and the next point are done ahead"
+    assert prepared._model is not None and prepared._chosen, "the fit and the next point are done ahead"
     assert plain._model is None, "a tell alone fits nothing: a replayed journal stays cheap"
     assert prepared.ask(2) == plain.ask(2)
+
+
+def test_prepare_ahead_chooses_the_next_asks_points_so_that_the_ask_chooses_none(monkeypatch):
+    prepared, plain = (GaussianProcessBO(SMALL, RealVectors(3), Direction.MINIMIZE, seed=6) for _ in range(2))
+    for optimizer in (prepared, plain):
+        design = optimizer.ask(1)
+        optimizer.tell([Evaluation(c.number, sphere(c.genome)) for c in design])
+    prepared.prepare(ahead=3)
+    assert prepared._out == {} and prepared._next_number == plain._next_number  # nothing asked, nothing left out
+    chosen = []
+    monkeypatch.setattr(prepared, "_choose_point", lambda number: chosen.append(number))  # an ask that had to choose would call it
+    asked = prepared.ask(3)
+    assert chosen == [] and asked == plain.ask(3)  # the same three points, each believing the ones before it out
+    assert len({tuple(c.genome) for c in asked}) == 3
+    prepared.tell([Evaluation(asked[0].number, sphere(asked[0].genome))])
+    assert prepared._chosen == {}, "a tell makes every point chosen ahead stale"
+
+
+def test_prepare_ahead_during_the_design_chooses_nothing(monkeypatch):
+    optimizer = GaussianProcessBO(SMALL, RealVectors(3), Direction.MINIMIZE, seed=6)
+    monkeypatch.setattr(optimizer, "_choose_point", lambda number: pytest.fail("a design point needs no choosing"))
+    optimizer.prepare(ahead=4)
+    assert optimizer._chosen == {} and len(optimizer.ask(4)) == optimizer.n_initial
 
 
 def _asks_after_a_tell_through_the_worker() -> list:

@@ -33,7 +33,7 @@ def _robot_capacity(session: Session, run: Run) -> int:
     nothing: it waits for the next result, and breeds from it); at least 1
     when nothing is out, so a run with no robot registered yet still starts.
     """
-    robots = _robots_that_may_measure(session, run)
+    robots = robots_that_may_measure(session, run)
     revoked = select(Robot.id).where(Robot.revoked_at.is_not(None))
     out = session.scalar(
         select(func.count())
@@ -48,7 +48,7 @@ def _robot_capacity(session: Session, run: Run) -> int:
     return max(robots - out, 0 if out else 1)
 
 
-def _robots_that_may_measure(session: Session, run: Run, names: list[str] | None = None) -> int:
+def robots_that_may_measure(session: Session, run: Run, names: list[str] | None = None) -> int:
     """As the lease query decides; ``names``: a run being created, whose run_robots rows are not written yet."""
     may_measure = [Robot.kind == run.robot_kind, Robot.revoked_at.is_(None)]
     if run.robot_class is not None:
@@ -75,7 +75,7 @@ def ask_first_batch(session: Session, run: Run, optimizer: Optimizer, names: lis
     Breeding a first generation of 10,000 took 0.1 s, and on SQLite every
     robot's lease would wait for it behind the write lock.
     """
-    return optimizer.ask(_within_budget(session, run, max(_robots_that_may_measure(session, run, names), 1)))
+    return optimizer.ask(_within_budget(session, run, max(robots_that_may_measure(session, run, names), 1)))
 
 
 def ask_and_enqueue(session: Session, run: Run, optimizer: Optimizer) -> bool:

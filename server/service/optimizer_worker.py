@@ -44,8 +44,8 @@ PARENT_CHECK_SECONDS = 1.0  # how soon a worker whose server was killed ends
 _pool_guard = threading.Lock()
 
 
-def tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]]) -> Optimizer:
-    """A copy of ``optimizer`` told each of ``tells`` in order and prepared: done in the worker, or here if it cannot be.
+def tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]], ahead: int = 1) -> Optimizer:
+    """A copy of ``optimizer`` told each of ``tells`` in order and prepared for an ask of ``ahead``: in the worker, or here if it cannot be.
 
     ``optimizer`` itself is left as it was, either way.  What the optimizer
     raises comes back from the worker and is raised here, as if it had run here.
@@ -53,7 +53,7 @@ def tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]]
     global _unavailable
     if not _unavailable:
         try:
-            future = _worker().submit(_tell_and_prepare, optimizer, list(tells))
+            future = _worker().submit(_tell_and_prepare, optimizer, list(tells), ahead)
         except Exception as exc:  # noqa: BLE001 - no worker in this process (a daemonic one may not have children): tell here
             log.warning("no optimizer worker process (%s: %s); model fits run in this process", type(exc).__name__, exc)
             _unavailable = True
@@ -64,13 +64,13 @@ def tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]]
             except BrokenProcessPool:
                 log.warning("the optimizer worker died; telling in this process, and starting a new worker next time")
                 _discard_worker()
-    return _tell_and_prepare(copy.deepcopy(optimizer), tells)  # a copy, as the worker's pickling makes one
+    return _tell_and_prepare(copy.deepcopy(optimizer), tells, ahead)  # a copy, as the worker's pickling makes one
 
 
-def _tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]]) -> Optimizer:
+def _tell_and_prepare(optimizer: Optimizer, tells: Sequence[Sequence[Evaluation]], ahead: int) -> Optimizer:
     for evaluations in tells:
         optimizer.tell(evaluations)
-    optimizer.prepare()
+    optimizer.prepare(ahead)
     return optimizer
 
 

@@ -40,7 +40,7 @@ from server.service.estimates import confirmed_target_value, noise_settings, run
 from server.store.models import Individual, Robot, Run, Trial
 from server.store.states import IndividualPurpose, IndividualStatus, RunState, TrialState
 
-from server.service.batches import ask_and_enqueue
+from server.service.batches import ask_and_enqueue, robots_that_may_measure
 from server.service.calibration import calibrate_robot
 from server.service.racing import race_step, start_race
 from server.service.run_rows import committed_trials, enqueue_trial, finish_run, mark_due, next_batch_bound, race_of, record_event, sampling_settings, search_budget, told_fitness
@@ -200,14 +200,18 @@ def rehearse_tell(session: Session, run: Run, live_optimizers: Any, keep_origina
             optimizer = copy.deepcopy(optimizer)
     batches = [(batch, _fingerprint(search)) for batch, search in told]
     tells = [[Evaluation(i.number, value) for i, value in zip(search, _told_values(session, run, search))] for _batch, search in told]
+    # Prepared for as many as all the run's robots: results land while the rehearsal runs, so the
+    # robots free at the write transaction's ask are more than those free now (beside a gp-bo run,
+    # preparing for the free ones left three of four points to be chosen under the write lock).
+    ahead = robots_that_may_measure(session, run)
     started = time.perf_counter()
     try:
         if optimizer.slow_tell:  # a model's fit: in the worker process, away from the robots' requests
-            optimizer = optimizer_worker.tell_and_prepare(optimizer, tells)
+            optimizer = optimizer_worker.tell_and_prepare(optimizer, tells, ahead)
         else:
             for evaluations in tells:
                 optimizer.tell(evaluations)
-            optimizer.prepare()
+            optimizer.prepare(ahead)
     except OPTIMIZER_FAILURES as exc:  # the write transaction ends the run with it, as if it had told
         return TellPlan(run.id, run.optimizer_state_id, batches, [], None, failure=exc)
     return TellPlan(run.id, run.optimizer_state_id, batches, [tell_op(e) for e in tells], optimizer, time.perf_counter() - started)
