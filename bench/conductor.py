@@ -288,11 +288,11 @@ def main() -> None:
     parser.add_argument("--offspring", type=int, default=400, help="steady-state results measured after the first population")
     parser.add_argument("--generations", type=int, default=3, help="GA generations")
     parser.add_argument("--no-postgres", action="store_true")
-    parser.add_argument("--levels", default="steady-state:40,steady-state:400,bitstring-ga:10,bitstring-ga:1000", help="OPTIMIZER:POPULATION,...")
+    parser.add_argument("--levels", default="steady-state:40,steady-state:400,bitstring-ga:10,bitstring-ga:1000", help="OPTIMIZER:POPULATION,... ('' for none)")
     parser.add_argument("--no-slow-optimizer", action="store_true")
     parser.add_argument("--gp-bo-evaluations", type=int, default=200, help="the gp-bo run beside an ordinary one (0: leave it out)")
     args = parser.parse_args()
-    levels = [Level(name, int(population)) for name, population in (level.split(":") for level in args.levels.split(","))]
+    levels = [Level(name, int(population)) for name, population in (level.split(":") for level in args.levels.split(",") if level)]
     stores = ["sqlite"] + ([] if args.no_postgres else ["postgresql"])
     figures, slow = [], None
     with tempfile.TemporaryDirectory() as tmp:

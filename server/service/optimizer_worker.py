@@ -5,11 +5,12 @@ of NumPy, SciPy and scikit-learn after each result.  In the server's
 process they competed with the robots' requests for CPU and for the
 interpreter lock.  The conductor's rehearsal of an optimizer that declares
 ``slow_tell`` therefore sends it here: the worker tells it the batches,
-prepares its next ask (``Optimizer.prepare``), and sends it back.  It is the
-same object either way (pickled between our own processes in memory, never
-stored), so nothing a run asks changes.  Beside a gp-bo run on the 2-core
-lab machine, the other run's lease median went from 20 to 13 ms, and its
-p99 from 200 to 169 ms (docs/benchmarks.md).
+prepares its next ask (``Optimizer.prepare``: a point for each of the run's
+robots), and sends it back.  It is the same object either way (pickled
+between our own processes in memory, never stored), so nothing a run asks
+changes.  Beside a gp-bo run on the 2-core lab machine, the other run's
+lease median went from 20 to 13 ms with the worker, and its p99 from 200
+to 169 ms; with every point prepared here, to 47-83 ms (docs/benchmarks.md).
 
 One worker per server process, started on first use and kept: it imports
 scikit-learn once.  It runs at a lower priority (nice 10): the robots'
