@@ -6,6 +6,7 @@ wall time apiece), shared through module fixtures.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -14,7 +15,8 @@ import pytest
 from robot_kinds.asguard_gait import DISTANCE_OMEGA_MAX, LEG_LENGTH_M, LEGS_PER_WHEEL, MODES, PRONK, TROT, WHEELS, Gait, omega_max_for_froude
 from robot_kinds.asguard_imu import SETTLE_SECONDS
 from sim_fallback.asguard import RoverSettings, RoverSimulation, RoverTrial, StepSchedule, rover_model, simulate_trial
-from sim_fallback.asguard.model import TOTAL_MASS_KG, wheel_joint
+from sim_fallback.asguard.model import TOTAL_MASS_KG, wheel_actuator, wheel_joint
+from sim_fallback.asguard.rover import VARIATIONS
 
 SHORT_TRIAL_S = 3.0
 STAGGERED = (0.25, 0.5, 0.75)  # every wheel a quarter step after the last
@@ -124,6 +126,21 @@ def test_lab_variation_makes_each_trial_of_a_gait_its_own_and_the_seed_alone_dec
     assert simulate_trial(gait, SHORT_TRIAL_S, seed=3).distance_m == plain.distance_m  # without it the seed moves only the IMU
     assert all(0.5 * plain.distance_m < d < 1.5 * plain.distance_m for d in varied)  # a lab's spread, not another robot
     assert rover_model().geom_friction[0, 0] == 0.3  # the cached model every other trial uses is untouched
+
+
+def test_a_gap_in_motor_gains_weakens_every_wheel_servo_by_its_mean_and_a_mean_of_one_changes_nothing():
+    """bench/sim_informed.py's "real" rover: its servos are not the model's."""
+    gait = Gait((1.0,) * 7, DISTANCE_OMEGA_MAX)
+    lab = VARIATIONS["lab"]
+    assert dataclasses.replace(lab, motor_gain_mean=1.0) == lab  # the lab preset is unchanged by the new field
+    still = dataclasses.replace(lab, motor_gain_sd=0.0, heading_sd_deg=0.0, start_angle_sd_rad=0.0, friction_range=(0.3, 0.3))
+    weaker = dataclasses.replace(still, motor_gain_mean=0.8)
+    model, gapped = (RoverSimulation(gait, seed=4, seconds=SHORT_TRIAL_S, settings=RoverSettings(variation=v))._model for v in (still, weaker))
+    wheels = [model.actuator(wheel_actuator(w)).id for w in WHEELS]
+    assert gapped.actuator_gainprm[wheels, 0] == pytest.approx(0.8 * model.actuator_gainprm[wheels, 0])
+    assert gapped.actuator_biasprm[wheels, 1:3] == pytest.approx(0.8 * model.actuator_biasprm[wheels, 1:3])
+    assert simulate_trial(gait, SHORT_TRIAL_S, settings=RoverSettings(variation=weaker), seed=4).distance_m != \
+        simulate_trial(gait, SHORT_TRIAL_S, settings=RoverSettings(variation=still), seed=4).distance_m
 
 
 def test_a_gait_that_tips_the_robot_over_reports_fallen_and_stops_early():

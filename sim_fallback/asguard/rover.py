@@ -67,6 +67,8 @@ class TrialVariation:
       (a lab floor, dust, a worn foot: the seed's 0.3 give or take a fifth);
     * ``motor_gain_sd``: each wheel servo's stiffness and damping (KP, KV),
       scaled by one normal factor per wheel: motors and their drivers differ;
+    * ``motor_gain_mean``: that factor's mean, 1 but for a rover whose motors
+      are not the model's (bench/sim_informed.py's reality gap);
     * ``start_angle_sd_rad``: each wheel's starting angle off its reference,
       as an encoder zeroed by hand is.
     """
@@ -74,6 +76,7 @@ class TrialVariation:
     heading_sd_deg: float = 0.0
     friction_range: tuple[float, float] = (rover.FOOT_FRICTION, rover.FOOT_FRICTION)
     motor_gain_sd: float = 0.0
+    motor_gain_mean: float = 1.0
     start_angle_sd_rad: float = 0.0
 
 
@@ -226,7 +229,7 @@ class RoverSimulation:
         model = copy.deepcopy(self._model)  # 0.5 ms; the cached one is every other trial's
         model.geom_friction[:, 0] = rng.uniform(*variation.friction_range)  # MuJoCo takes the larger of a pair: all alike
         for actuator in _Indices.of(model).wheel_actuators:
-            gain = max(0.5, 1.0 + variation.motor_gain_sd * rng.standard_normal())
+            gain = max(0.5, variation.motor_gain_mean + variation.motor_gain_sd * rng.standard_normal())
             model.actuator_gainprm[actuator, 0] *= gain
             model.actuator_biasprm[actuator, 1:3] *= gain
         self._start_heading = math.radians(variation.heading_sd_deg) * rng.standard_normal()
