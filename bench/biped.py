@@ -312,8 +312,8 @@ def ablate_added_states(genome: dict, push_scale: float) -> dict:
     return {"fresh_poses_mean": full, "added_states": len(fsm.states) - 1, "states": states, "all_added_removed": {"fresh_poses_mean": mean, "fitness_loss_percent": percent}}
 
 
-def balance_figures(population: int, evaluations: int, seed: int, structural_rate: float = 0.02, push_scale: float = 1.0) -> dict:
-    run = evolve(biped.BALANCE_KIND, population, evaluations, seed, biped.BALANCE_SECONDS, structural_rate, push_scale)
+def balance_figures(population: int, evaluations: int, seed: int, structural_rate: float = 0.02, push_scale: float = 1.0, train_jitter_rad: float = 0.0) -> dict:
+    run = evolve(biped.BALANCE_KIND, population, evaluations, seed, biped.BALANCE_SECONDS, structural_rate, push_scale, train_jitter_rad)
     log = run["log"]
     initial_best = max(log[:population], key=lambda e: e["fitness"])
     final = max(log, key=lambda e: e["fitness"])
@@ -325,6 +325,7 @@ def balance_figures(population: int, evaluations: int, seed: int, structural_rat
         "seed": seed,
         "structural_mutation_probability": structural_rate,
         "push_scale": push_scale,
+        "train_jitter_rad": train_jitter_rad,
         "wall_seconds": run["wall_seconds"],
         "states_initial": initial_best["states"],
         "states_final": final["states"],
@@ -405,18 +406,23 @@ def walk_section(walks: list[dict]) -> dict:
     }
 
 
-def _balance(job: tuple[int, int, int, float, float]) -> dict:
+def _balance(job: tuple[int, int, int, float, float, float]) -> dict:
     return balance_figures(*job)
 
 
 GOAL_BALANCE_LOSS_PERCENT = 20.0
 # Why evolution might rarely add a state that matters, each tried on its own: the seed's settings, structural
 # mutations five times as often, and pushes half as hard again (the energy budget then binds; see docs/benchmarks.md).
-BALANCE_VARIANTS: dict[str, tuple[float, float]] = {
-    "seed": (0.02, 1.0),
-    "structural-0.10": (0.10, 1.0),
-    "pushes-1.5x": (0.02, 1.5),
-    "structural-0.10+pushes-1.5x": (0.10, 1.5),
+# Then with every training trial from a jittered pose of its own (as walking's best set-up): one tuned posture
+# then no longer fits every trial.  Name -> (structural mutation probability, push scale, training jitter in rad).
+BALANCE_VARIANTS: dict[str, tuple[float, float, float]] = {
+    "seed": (0.02, 1.0, 0.0),
+    "structural-0.10": (0.10, 1.0, 0.0),
+    "pushes-1.5x": (0.02, 1.5, 0.0),
+    "structural-0.10+pushes-1.5x": (0.10, 1.5, 0.0),
+    "jittered": (0.02, 1.0, 0.03),
+    "structural-0.10+jittered": (0.10, 1.0, 0.03),
+    "structural-0.20": (0.20, 1.0, 0.0),
 }
 
 
@@ -433,6 +439,7 @@ def balance_summary(balances: list[dict]) -> dict:
     return {
         "structural_mutation_probability": balances[0]["structural_mutation_probability"],
         "push_scale": balances[0]["push_scale"],
+        "train_jitter_rad": balances[0].get("train_jitter_rad", 0.0),
         "runs": runs,
         "runs_whose_best_fsm_has_more_states": sum(1 for b in balances if b["states_final"] > b["states_initial"]),
         "runs_whose_best_fsm_uses_more_states": len(uses_more),
@@ -498,8 +505,9 @@ def main() -> None:
             else:
                 figures["balance"]["variants"].update({name: balance_summary(runs) for name, runs in results.items()})
     command = " ".join(["python", "bench/biped.py", *sys.argv[1:]])
-    for name in sections:
-        figures["commands"][name] = command
+    for name in sections:  # variants added to a merged run's keep the commands that made the rest
+        earlier = figures["commands"].get(name) if adding and name == "balance" else None
+        figures["commands"][name] = f"{earlier}; then {command}" if earlier else command
     write_json(args.json, figures)
     if args.plot and {"walk", "balance"} <= figures.keys():
         plot(figures, args.plot)
