@@ -77,6 +77,14 @@ def verdict_text(best_mean: float, hand_mean: float, initial_mean: float, initia
             f"best, {initial_mean:.0f} (its single lucky trial: {initial_single:.0f}).")
 
 
+def _interval_words(best: dict) -> str:
+    """', 95 % interval 410 to 526' of the run's own trials, or '' where the run has none (one trial, or noise off)."""
+    if not best.get("interval_95"):
+        return ""
+    low, high = best["interval_95"]
+    return f", 95 % interval {low:.0f} to {high:.0f}"
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))
@@ -187,7 +195,7 @@ def run_demo(args: argparse.Namespace) -> int:
             f"  hand-designed wall-follower            {hand_mean:7.1f}   (mean; seed paper: ~470)\n"
             f"  luckiest single trial                  {luckiest['fitness']:7.0f}   (its single trial; the seed reports this one; seed paper: 589)\n"
             f"  luckiest single trial, re-measured     {luckiest_mean:7.1f}   (mean)\n"
-            f"  {'reported best (' + run['best_basis'] + ')':<38} {best['estimate']:7.1f}   (the run's estimate, {best['trials']} real trial(s))\n"
+            f"  {'reported best (' + run['best_basis'] + ')':<38} {best['estimate']:7.1f}   (the run's estimate, {best['trials']} real trial(s){_interval_words(best)})\n"
             f"  reported best, re-measured             {best_mean:7.1f}   (mean)"
         )
         print("\n" + verdict_text(best_mean, hand_mean, initial_mean, initial_best, len(REMEASURE_SEEDS)))
@@ -206,7 +214,7 @@ def run_demo(args: argparse.Namespace) -> int:
                 ],
                 "best": {"genome": best["genome"], "fitness": best["fitness"], "generation": best["generation"], "remeasured_mean": best_mean},
                 "best_basis": run["best_basis"],
-                "reported": {"estimate": best["estimate"], "trials": best["trials"], "stderr": best["stderr"]},
+                "reported": {"estimate": best["estimate"], "trials": best["trials"], "stderr": best["stderr"], "interval_95": best.get("interval_95")},
                 "best_single_trial": {"genome": luckiest["genome"], "fitness": luckiest["fitness"], "remeasured_mean": luckiest_mean},
                 "noise": run["config"]["noise"],
                 "start_pose": args.start_pose,

@@ -94,9 +94,17 @@ BASIS_WORDS = {
 }
 
 
+def format_interval(figures: dict) -> str:
+    """' (95 %: 641 to 739)', from the API's interval_95 (or ' ± stderr' from a server before it); '' where it has none."""
+    if figures.get("interval_95") is not None:
+        low, high = figures["interval_95"]
+        return f" (95 %: {format_fitness(low)} to {format_fitness(high)})"
+    return f" ± {figures['stderr']:.3g}" if figures.get("stderr") is not None else ""
+
+
 def format_estimate(best: dict, unit: str = "") -> str:
-    """'estimate 690 ± 25 counts over 6 trials (mean 702, ...)': what a genome is believed to be worth, and how sure that is."""
-    spread = f" ± {best['stderr']:.3g}" if best.get("stderr") is not None else ""
+    """'estimate 690 (95 %: 641 to 739) counts over 6 trials (mean 702, ...)': what a genome is believed to be worth, and how sure that is."""
+    spread = format_interval(best)
     trials = f"{best['trials']} trial{'s' if best['trials'] != 1 else ''}"
     in_unit = f" {unit}" if unit else ""
     return (
@@ -197,7 +205,7 @@ def format_remeasured(run: dict) -> list[str]:
 
 
 def _estimate_figures(figures: dict) -> str:
-    spread = f" ± {figures['stderr']:.3g}" if figures.get("stderr") is not None else ""
+    spread = format_interval(figures)
     return f"{format_fitness(figures['estimate'])}{spread} over {figures['trials']} trial{'s' if figures['trials'] != 1 else ''}"
 
 

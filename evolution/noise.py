@@ -145,10 +145,16 @@ class GenomeEstimate:
     stderr: float  # of that mean: sigma / sqrt(trials)
     estimate: float  # what the run believes it is worth
     first_seen: int  # order of its first real trial in the run (ties go to the earlier)
+    noise_dof: int = 0  # sigma's degrees of freedom (trial_noise_and_dof): Student's t for an interval
 
 
 def trial_noise(measurements: dict[str, Sequence[float]]) -> float:
     """The run's trial-to-trial standard deviation (see the module docstring)."""
+    return trial_noise_and_dof(measurements)[0]
+
+
+def trial_noise_and_dof(measurements: dict[str, Sequence[float]]) -> tuple[float, int]:
+    """That standard deviation and its degrees of freedom (0 with a single trial, whose sigma is infinite)."""
     squares, dof = 0.0, 0
     for values in measurements.values():
         if len(values) > 1:
@@ -156,9 +162,9 @@ def trial_noise(measurements: dict[str, Sequence[float]]) -> float:
             squares += float(((v - v.mean()) ** 2).sum())
             dof += len(v) - 1
     if dof >= MIN_NOISE_DOF:
-        return math.sqrt(squares / dof)
+        return math.sqrt(squares / dof), dof
     every = np.asarray([x for values in measurements.values() for x in values], dtype=float)
-    return float(every.std(ddof=1)) if every.size > 1 else math.inf
+    return (float(every.std(ddof=1)), every.size - 1) if every.size > 1 else (math.inf, 0)
 
 
 def estimate_genomes(
@@ -177,7 +183,7 @@ def estimate_genomes(
     for key, values in measured.items():
         if not all(math.isfinite(x) for x in values):
             raise ValueError(f"genome {key}: a real trial is not a finite number")
-    sigma = trial_noise(measured)
+    sigma, dof = trial_noise_and_dof(measured)
     every = [x for values in measured.values() for x in values]
     run_mean = sum(every) / len(every)
     values_of = {}
@@ -198,7 +204,7 @@ def estimate_genomes(
             value = values_of.get(key, mean)
         else:
             value = mean
-        estimates[key] = GenomeEstimate(key, n, mean, sigma / math.sqrt(n), value, order)
+        estimates[key] = GenomeEstimate(key, n, mean, sigma / math.sqrt(n), value, order, dof)
     return estimates
 
 

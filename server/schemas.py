@@ -255,6 +255,9 @@ class BestIndividual(BaseModel):
     mean: float = Field(description="the mean of those trials")
     stderr: float | None = Field(None, description="standard error of that mean (the run's trial noise / sqrt(trials)); null before the run has a noise figure, over a single trial, and when every trial's backend declared it noise-free")
     estimate: float = Field(description="what the run estimates the genome is worth (see the run's noise.estimate)")
+    interval_95: tuple[float, float] | None = Field(
+        None, description="a 95 % interval for that worth: the estimate ± 1.96 standard errors; null where stderr is (one trial, or noise-free)"
+    )
     measured_by: list[Measurement] | None = Field(
         None, description="the reported best only: every real trial of the genome in the run, pooled over all its individuals as the estimate is"
     )
@@ -265,6 +268,7 @@ class EstimateFigures(BaseModel):
     mean: float
     stderr: float | None = Field(None, description="as BestIndividual.stderr: null over a single trial")
     estimate: float
+    interval_95: tuple[float, float] | None = Field(None, description="as BestIndividual.interval_95")
 
 
 class RemeasuredGenome(BaseModel):

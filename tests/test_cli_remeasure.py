@@ -40,13 +40,15 @@ def test_run_show_summarises_re_measurements_and_says_when_the_reported_best_mov
     [measured] = after["remeasured"]
     assert measured["values"] == [44.0, 0.0, 744.0] and measured["genome"] == before["best"]["genome"]
     assert measured["individual_id"] == before["best"]["individual_id"]
-    assert measured["before"] == {"trials": 1, "mean": before["best"]["mean"], "stderr": None, "estimate": before["best"]["estimate"]}
+    assert measured["before"] == {"trials": 1, "mean": before["best"]["mean"], "stderr": None, "estimate": before["best"]["estimate"], "interval_95": None}
     assert measured["after"]["trials"] == 4 and measured["after"]["estimate"] == after["best"]["estimate"]
     shown = evohil("run", "show", str(run["id"]), "--server", live_server.url)
     assert shown.returncode == 0, shown.stderr
+    low, high = measured["after"]["interval_95"]
+    assert low < measured["after"]["estimate"] < high
     assert (
         f"re-measured individual {measured['individual_id']}: 44, 0, 744 counts; its estimate {format_fitness(before['best']['estimate'])} over 1 trial "
-        f"before, {format_fitness(measured['after']['estimate'])} ± {measured['after']['stderr']:.3g} over 4 trials after"
+        f"before, {format_fitness(measured['after']['estimate'])} (95 %: {format_fitness(low)} to {format_fitness(high)}) over 4 trials after"
     ) in shown.stdout
     assert "the reported best is now" not in shown.stdout  # it is still the genome re-measured
 

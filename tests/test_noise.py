@@ -9,7 +9,7 @@ import pytest
 
 from evolution.direction import Direction
 from evolution.genomes import BitStrings
-from evolution.noise import NOISE_PRESETS, NoiseSettings, estimate_genomes, halving_schedule, remeasure_order, reported_order, trial_noise
+from evolution.noise import NOISE_PRESETS, NoiseSettings, estimate_genomes, halving_schedule, remeasure_order, reported_order, trial_noise, trial_noise_and_dof
 from evolution.surrogate import HammingDistance
 
 SHRUNK = NoiseSettings(estimate="shrunk", shrink_weight=2.0)
@@ -25,12 +25,14 @@ def test_pooled_mean_count_and_standard_error_use_the_runs_within_genome_noise()
     assert found["b"].stderr == pytest.approx(sigma / math.sqrt(3))
     assert found["c"].stderr == pytest.approx(sigma)
     assert [found[k].first_seen for k in "abc"] == [0, 1, 2]
+    assert trial_noise_and_dof(measurements) == (pytest.approx(sigma), 3) and found["a"].noise_dof == 3
 
 
 def test_without_enough_repeats_the_noise_is_the_spread_of_all_trials():
     measurements = {"a": [0.0], "b": [10.0], "c": [20.0, 20.0]}  # one degree of freedom only
     assert trial_noise(measurements) == pytest.approx(float(np.std([0, 10, 20, 20], ddof=1)))
-    assert trial_noise({"a": [3.0]}) == math.inf
+    assert trial_noise_and_dof(measurements)[1] == 3  # the four trials' spread: n - 1
+    assert trial_noise({"a": [3.0]}) == math.inf and trial_noise_and_dof({"a": [3.0]}) == (math.inf, 0)
 
 
 def test_the_shrunk_estimate_is_sum_plus_w_times_the_run_mean_over_n_plus_w():

@@ -72,18 +72,19 @@ def test_no_interval_over_one_trial_nor_on_noise_free_trials_and_one_over_noisy_
     token = api.register_robot("fn-1", "function-nd")
     noisy = api.create_run(**{**SPHERE, "target_fitness": None, "noise": "estimate"})
     measure_all(api, token, 3.0, {"noise_sd": 0.5})
-    assert api.run(noisy["id"])["best"]["stderr"] is None  # every genome measured once
+    assert api.run(noisy["id"])["best"]["stderr"] is None and api.run(noisy["id"])["best"]["interval_95"] is None  # every genome measured once
     assert api.client.post(f"/api/v1/runs/{noisy['id']}/remeasure", json={"trials": 2}, headers=api.operator).status_code == 201
     measure_all(api, token, 2.0, {"noise_sd": 0.5})
     best = api.run(noisy["id"])["best"]
     assert best["trials"] == 3 and best["stderr"] is not None
+    assert best["interval_95"][0] < best["estimate"] < best["interval_95"][1]
 
     quiet = api.create_run(**{**SPHERE, "target_fitness": None, "noise": "estimate"})
     measure_all(api, token, 3.0, {"noise_sd": 0.0})
     api.client.post(f"/api/v1/runs/{quiet['id']}/remeasure", json={"trials": 2}, headers=api.operator)
     measure_all(api, token, 3.0, {"noise_sd": 0.0})
     best = api.run(quiet["id"])["best"]
-    assert best["trials"] == 3 and best["stderr"] is None  # repeats of a noise-free function: nothing to be unsure of
+    assert best["trials"] == 3 and best["stderr"] is None and best["interval_95"] is None  # repeats of a noise-free function: nothing to be unsure of
 
 
 def test_sim_function_declares_the_noise_it_adds():

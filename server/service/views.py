@@ -70,6 +70,7 @@ def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.
     if best is None:
         return None
     e = best.estimate
+    stderr = e.stderr if e.trials >= 2 and not best.noise_free and math.isfinite(e.stderr) else None
     return schemas.BestIndividual(
         individual_id=best.individual.id,
         generation=best.individual.generation,
@@ -78,8 +79,9 @@ def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.
         trials=e.trials,
         mean=e.mean,
         # An interval only where it means something (issue 28): not over one trial, nor on trials declared noise-free.
-        stderr=e.stderr if e.trials >= 2 and not best.noise_free and math.isfinite(e.stderr) else None,
+        stderr=stderr,
         estimate=e.estimate,
+        interval_95=interval_95(e.estimate, stderr, e.noise_dof),
         measured_by=measured_by,
     )
 
@@ -121,7 +123,23 @@ def remeasured_genomes(session: Session, run: Run, rk: RunKind) -> list[schemas.
 def _figures(e) -> schemas.EstimateFigures | None:
     if e is None:
         return None
-    return schemas.EstimateFigures(trials=e.trials, mean=e.mean, stderr=e.stderr if e.trials >= 2 and math.isfinite(e.stderr) else None, estimate=e.estimate)
+    stderr = e.stderr if e.trials >= 2 and math.isfinite(e.stderr) else None
+    return schemas.EstimateFigures(trials=e.trials, mean=e.mean, stderr=stderr, estimate=e.estimate, interval_95=interval_95(e.estimate, stderr, e.noise_dof))
+
+
+def interval_95(estimate: float, stderr: float | None, noise_dof: int) -> tuple[float, float] | None:
+    """The estimate ± Student's t (97.5 %, the run's noise's degrees of freedom) standard errors.
+
+    A bare "± stderr" was a 68 % band, which people read as a 95 % one
+    (issue 26).  t and not 1.96: the noise is pooled over as few as three
+    repeats early in a run (evolution/noise.py), where t is 3.18.
+    """
+    if stderr is None or noise_dof < 1:
+        return None
+    from scipy.special import stdtrit  # Student's t quantile; scipy.special, not scipy.stats: 0.3 s to import, not 0.8
+
+    half = float(stdtrit(noise_dof, 0.975)) * stderr
+    return estimate - half, estimate + half
 
 
 def _named_individual(session: Session, run_id: int, key: str) -> int:
