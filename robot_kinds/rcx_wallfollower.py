@@ -332,8 +332,9 @@ class RcxWallFollower(RobotKind):
         return DIRECTION
 
     def default_noise(self, options: Options) -> str:
-        # One 50 s trial is dominated by the start pose; bench/noise.py (docs/benchmarks.md)
-        # measured this preset best at 200 real trials: 1.69 x the seed's honest score, 75 % paired wins.
+        # One 50 s trial is dominated by the start pose; bench/noise.py (docs/benchmarks.md) chose this
+        # preset on run seeds 1-20 (1.69 x the seed's honest score at 200 real trials, 75 % paired wins).
+        # On 50 seeds it was not chosen on it is 1.02 x (49 % wins): no worse, and no preset is shown better.
         return "smoothed-race"
 
     def fitness_range(self, options: Options) -> tuple[float, float]:
