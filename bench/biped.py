@@ -414,7 +414,8 @@ GOAL_BALANCE_LOSS_PERCENT = 20.0
 # Why evolution might rarely add a state that matters, each tried on its own: the seed's settings, structural
 # mutations five times as often, and pushes half as hard again (the energy budget then binds; see docs/benchmarks.md).
 # Then with every training trial from a jittered pose of its own (as walking's best set-up): one tuned posture
-# then no longer fits every trial.  Name -> (structural mutation probability, push scale, training jitter in rad).
+# then no longer fits every trial; and structural mutations ten times the seed's.  Name -> (structural mutation
+# probability, push scale, training jitter in rad).
 BALANCE_VARIANTS: dict[str, tuple[float, float, float]] = {
     "seed": (0.02, 1.0, 0.0),
     "structural-0.10": (0.10, 1.0, 0.0),

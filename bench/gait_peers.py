@@ -131,14 +131,14 @@ class Rover:
 
 
 # -- the methods: each returns the genome it reports after each budget ------------------------
-def evohil_run(method: str, rover: Rover, seed: int, budgets: list[int], cmaes_overrides: dict | None = None) -> dict[int, list[float]]:
-    """``cmaes_overrides``: CMA-ES settings over the method's own (bench/sim_informed.py's start from a simulated run's best)."""
+def evohil_run(method: str, rover: Rover, seed: int, budgets: list[int], settings_overrides: dict | None = None) -> dict[int, list[float]]:
+    """``settings_overrides``: the optimizer's settings over the method's own (bench/sim_informed.py: CMA-ES from a simulated run's best)."""
     from server.service import run_rows, views
     from server.service.local_robot import measure_queued_trials
 
     _, optimizer, settings, surrogate, noise = EVOHIL_METHODS[method]
-    if cmaes_overrides:
-        settings = {**settings, **cmaes_overrides}
+    if settings_overrides:
+        settings = {**settings, **settings_overrides}
     config = {"name": f"bench {method} seed {seed}", "optimizer": optimizer, "robot_kind": KIND.name, "kind_options": rover.options,
               "max_real_trials": max(budgets), "seed": seed}
     if optimizer == "gp-bo":

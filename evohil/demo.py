@@ -78,11 +78,11 @@ def verdict_text(best_mean: float, hand_mean: float, initial_mean: float, initia
 
 
 def _interval_words(best: dict) -> str:
-    """', 95 % interval 410 to 526' of the run's own trials, or '' where the run has none (one trial, or noise off)."""
+    """'; their mean 472, 95 % interval 410 to 526', or '' where the run has none (one trial, or noise off)."""
     if not best.get("interval_95"):
         return ""
     low, high = best["interval_95"]
-    return f", 95 % interval {low:.0f} to {high:.0f}"
+    return f"; their mean {best['mean']:.0f}, 95 % interval {low:.0f} to {high:.0f}"
 
 
 def free_port() -> int:

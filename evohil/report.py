@@ -95,21 +95,25 @@ BASIS_WORDS = {
 
 
 def format_interval(figures: dict) -> str:
-    """' (95 %: 641 to 739)', from the API's interval_95 (or ' ± stderr' from a server before it); '' where it has none."""
+    """', 95 %: 641 to 763': the genome's mean's interval (the API's interval_95); '' where it has none.
+
+    A server from before the interval sent only stderr: then ', ± 25' as it was shown.
+    """
     if figures.get("interval_95") is not None:
         low, high = figures["interval_95"]
-        return f" (95 %: {format_fitness(low)} to {format_fitness(high)})"
-    return f" ± {figures['stderr']:.3g}" if figures.get("stderr") is not None else ""
+        return f", 95 %: {format_fitness(low)} to {format_fitness(high)}"
+    if "interval_95" not in figures and figures.get("stderr") is not None:
+        return f", ± {figures['stderr']:.3g}"
+    return ""
 
 
 def format_estimate(best: dict, unit: str = "") -> str:
-    """'estimate 690 (95 %: 641 to 739) counts over 6 trials (mean 702, ...)': what a genome is believed to be worth, and how sure that is."""
-    spread = format_interval(best)
+    """'estimate 690 counts over 6 trials (mean 702, 95 %: 641 to 763, best single trial 800 counts)': what a genome is believed worth, and how sure that is."""
     trials = f"{best['trials']} trial{'s' if best['trials'] != 1 else ''}"
     in_unit = f" {unit}" if unit else ""
     return (
-        f"estimate {format_fitness(best['estimate'])}{spread}{in_unit} over {trials} "
-        f"(mean {format_fitness(best['mean'])}, best single trial {format_fitness(best['fitness'], unit)})"
+        f"estimate {format_fitness(best['estimate'])}{in_unit} over {trials} "
+        f"(mean {format_fitness(best['mean'])}{format_interval(best)}, best single trial {format_fitness(best['fitness'], unit)})"
     )
 
 
@@ -205,8 +209,9 @@ def format_remeasured(run: dict) -> list[str]:
 
 
 def _estimate_figures(figures: dict) -> str:
+    trials = f"{figures['trials']} trial{'s' if figures['trials'] != 1 else ''}"
     spread = format_interval(figures)
-    return f"{format_fitness(figures['estimate'])}{spread} over {figures['trials']} trial{'s' if figures['trials'] != 1 else ''}"
+    return f"{format_fitness(figures['estimate'])} over {trials}" + (f" (mean {format_fitness(figures['mean'])}{spread})" if spread else "")
 
 
 def format_surrogate(status: dict) -> str:

@@ -256,7 +256,10 @@ class BestIndividual(BaseModel):
     stderr: float | None = Field(None, description="standard error of that mean (the run's trial noise / sqrt(trials)); null before the run has a noise figure, over a single trial, and when every trial's backend declared it noise-free")
     estimate: float = Field(description="what the run estimates the genome is worth (see the run's noise.estimate)")
     interval_95: tuple[float, float] | None = Field(
-        None, description="a 95 % interval for that worth: the estimate ± 1.96 standard errors; null where stderr is (one trial, or noise-free)"
+        None,
+        description="a 95 % interval for the genome's true mean: its mean ± Student's t (97.5 %, the run's trial noise's degrees of freedom) standard "
+        "errors; null where stderr is, and for a noise of 0. It assumes every genome's trials vary alike, and is not corrected for the best being "
+        "picked among many",
     )
     measured_by: list[Measurement] | None = Field(
         None, description="the reported best only: every real trial of the genome in the run, pooled over all its individuals as the estimate is"

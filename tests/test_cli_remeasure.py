@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import httpx
 
 from conftest import OPERATOR_TOKEN
@@ -45,10 +47,11 @@ def test_run_show_summarises_re_measurements_and_says_when_the_reported_best_mov
     shown = evohil("run", "show", str(run["id"]), "--server", live_server.url)
     assert shown.returncode == 0, shown.stderr
     low, high = measured["after"]["interval_95"]
-    assert low < measured["after"]["estimate"] < high
+    assert low < measured["after"]["mean"] < high
     assert (
         f"re-measured individual {measured['individual_id']}: 44, 0, 744 counts; its estimate {format_fitness(before['best']['estimate'])} over 1 trial "
-        f"before, {format_fitness(measured['after']['estimate'])} (95 %: {format_fitness(low)} to {format_fitness(high)}) over 4 trials after"
+        f"before, {format_fitness(measured['after']['estimate'])} over 4 trials (mean {format_fitness(measured['after']['mean'])}, 95 %: "
+        f"{format_fitness(low)} to {format_fitness(high)}) after"
     ) in shown.stdout
     assert "the reported best is now" not in shown.stdout  # it is still the genome re-measured
 
@@ -57,5 +60,5 @@ def test_run_show_summarises_re_measurements_and_says_when_the_reported_best_mov
     moved = op.run(run["id"])
     assert moved["best"]["genome"] != before["best"]["genome"] and moved["remeasured"][0]["values"] == [44.0, 0.0, 744.0, 0.0, 0.0, 0.0]
     shown = evohil("run", "show", str(run["id"]), "--server", live_server.url).stdout
-    assert "44, 0, 744, 0, 0, 0 counts" in shown and "over 7 trials after" in shown
+    assert "44, 0, 744, 0, 0, 0 counts" in shown and re.search(r"over 7 trials \(mean [^)]*, 95 %: [^)]*\) after", shown), shown
     assert f"the reported best is now another genome: individual {moved['best']['individual_id']}, {format_fitness(moved['best']['estimate'])} counts" in shown

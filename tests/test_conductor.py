@@ -18,7 +18,7 @@ from sqlalchemy import text
 from conftest import OPERATOR_TOKEN, STORES, LiveServer
 from evolution.bitstring_ga import BitStringGA
 from server.schemas import TrialResult, parse_run_config
-from server.service import conductor, queue
+from server.service import conductor, queue, run_rows
 from server.service import results
 from server.service import runs
 from server.service.robots import mark_robot_seen, register_robot
@@ -196,45 +196,63 @@ def test_one_conductor_at_a_time_a_run_claimed_elsewhere_is_left_to_its_claimant
 
 
 def test_a_runs_claim_has_one_waiter_at_most_and_a_request_that_finds_one_leaves_it_the_run(database_url, monkeypatch):
-    """Beside a slow conducting, each result's after-response conducting used to park a request thread on the claim (39 of 40)."""
+    """Beside a slow conducting, each result's after-response conducting used to park a request thread on the claim (39 of 40).
+
+    The holder has conducted and still holds the claim when a third request
+    marks the run due again, as a result would, and finds the waiter: it
+    leaves the run, and the mark is conducted all the same.
+    """
     db = _database(database_url)
+    in_conducting, let_go = threading.Event(), threading.Event()
+    threads: list[threading.Thread] = []
     try:
         robot_id, run_id = _robot_and_run(db, "r1", "rcx-wallfollower", GA_RUN)
         for _ in range(4):
             _measure_one(db, robot_id)
         assert conductor.is_due(db, run_id)
-        in_conducting, let_go = threading.Event(), threading.Event()
         real_conduct_run = conductor.conduct_run
+        conducted = []
 
         def slow_conduct_run(db_, run_id_):
-            if not in_conducting.is_set():
+            did = real_conduct_run(db_, run_id_)
+            conducted.append(did)
+            if not in_conducting.is_set():  # the first conducting is done; its thread keeps the claim a while
                 in_conducting.set()
                 assert let_go.wait(60), "the test never let the conducting go"
-            return real_conduct_run(db_, run_id_)
+            return did
 
         monkeypatch.setattr(conductor, "conduct_run", slow_conduct_run)
         here = conductor.Conductor(db)  # not started: the test calls it
         holder = threading.Thread(target=here.conduct, args=([run_id],))
+        threads.append(holder)
         holder.start()
         assert in_conducting.wait(30)
         waiter = threading.Thread(target=here.conduct, args=([run_id],))
+        threads.append(waiter)
         waiter.start()
         for _ in range(300):  # until the waiter is blocked on the claim
-            if here._claim_waiters.get(run_id):
+            if run_id in here._claim_waited:
                 break
             threading.Event().wait(0.01)
-        assert here._claim_waiters.get(run_id) == 1
+        assert run_id in here._claim_waited
+        assert not conductor.is_due(db, run_id) and _generation_of(db, run_id)[0] == 1  # the holder's conducting is committed
+        with db.write() as session:  # a new mark, after the holder's conducting: only a later reader of it can conduct it
+            run_rows.mark_due(session, session.get(Run, run_id))
         third = threading.Thread(target=here.conduct, args=([run_id],))
         third.start()
         third.join(10)
         assert not third.is_alive(), "a third request waited on the claim beside the waiter"
-        assert _generation_of(db, run_id)[0] == 0  # nothing was conducted yet: the holder is still in it
+        assert conductor.is_due(db, run_id) and conducted == [True]  # left to the waiter: not conducted by the third request
         let_go.set()
-        holder.join(30)
-        waiter.join(30)
+        for thread in threads:
+            thread.join(30)
+        assert not any(thread.is_alive() for thread in threads)
         assert not conductor.is_due(db, run_id) and _generation_of(db, run_id)[0] == 1
-        assert here._claim_waiters == {}
+        assert here._claim_waited == set() and conducted.count(True) == 2, conducted  # the first generation's, then the new mark's
     finally:
+        let_go.set()
+        for thread in threads:
+            thread.join(30)
         db.dispose()
 
 

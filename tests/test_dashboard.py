@@ -106,7 +106,7 @@ def test_the_page_shows_the_budget_the_racing_finale_and_the_estimate_beside_the
     best = run["best"]
     assert "by the racing finale's survivor" in dom
     assert f"over {best['trials']} real trials" in dom and f"best single trial {best['fitness']:.0f}" in dom
-    assert best["interval_95"] is not None and f"{best['estimate']:.4g} (95 %: " in dom  # not a bare "± stderr", which reads as 95 % and is 68 %
+    assert best["interval_95"] is not None and ", 95 %: " in dom  # not a bare "± stderr" beside the estimate, which reads as 95 % and is 68 %
     assert re.search(r'<p id="budget">real-trial budget: 24 of 24; racing finale decided, round 2 of 2, 1 genome\(s\) left <progress max="24" value="24"', dom), dom[:3000]
     if run["best_single_trial"]["genome"] != best["genome"]:
         assert f"The luckiest single trial, {run['best_single_trial']['fitness']:.0f}, was another genome" in dom

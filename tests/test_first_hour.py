@@ -145,7 +145,7 @@ def test_the_demo_ends_with_a_verdict_in_rotation_counts_the_robot_time_and_one_
     verdict = re.search(r"verdict: the evolved controller \(the reported best\) counts \d+ rotations on average over 20 fresh start poses, "
                         r"(better than|worse than|level with) the hand-designed wall-follower's 711", out)
     assert verdict, out[-1500:]
-    assert re.search(r"\(the run's estimate, \d+ real trial\(s\)(, 95 % interval -?\d+ to -?\d+)?\)", out), out[-1500:]
+    assert re.search(r"\(the run's estimate, \d+ real trial\(s\)(; their mean -?\d+, 95 % interval -?\d+ to -?\d+)?\)", out), out[-1500:]
     assert re.search(r"robot time: these 12 trials would take 11 min on a real RCX \(50 s trial \+ 5 s random walk each\)", out)
 
 
@@ -162,8 +162,8 @@ def test_the_verdict_says_plainly_when_the_evolved_controller_is_worse_than_the_
 def test_the_demo_gives_the_reported_best_its_95_percent_interval_where_the_run_has_one():
     from evohil.demo import _interval_words
 
-    assert _interval_words({"estimate": 468.0, "interval_95": [409.6, 526.4]}) == ", 95 % interval 410 to 526"
-    assert _interval_words({"estimate": 468.0, "interval_95": None}) == ""  # one trial: no interval, rather than a made-up one
+    assert _interval_words({"estimate": 468.0, "mean": 471.6, "interval_95": [409.6, 533.6]}) == "; their mean 472, 95 % interval 410 to 534"
+    assert _interval_words({"estimate": 468.0, "mean": 471.6, "interval_95": None}) == ""  # one trial: no interval, rather than a made-up one
 
 
 def test_the_readmes_rosenbrock_example_reaches_its_target_for_real(api):

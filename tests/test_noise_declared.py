@@ -77,7 +77,7 @@ def test_no_interval_over_one_trial_nor_on_noise_free_trials_and_one_over_noisy_
     measure_all(api, token, 2.0, {"noise_sd": 0.5})
     best = api.run(noisy["id"])["best"]
     assert best["trials"] == 3 and best["stderr"] is not None
-    assert best["interval_95"][0] < best["estimate"] < best["interval_95"][1]
+    assert best["interval_95"][0] < best["mean"] < best["interval_95"][1]
 
     quiet = api.create_run(**{**SPHERE, "target_fitness": None, "noise": "estimate"})
     measure_all(api, token, 3.0, {"noise_sd": 0.0})
@@ -85,6 +85,8 @@ def test_no_interval_over_one_trial_nor_on_noise_free_trials_and_one_over_noisy_
     measure_all(api, token, 3.0, {"noise_sd": 0.0})
     best = api.run(quiet["id"])["best"]
     assert best["trials"] == 3 and best["stderr"] is None and best["interval_95"] is None  # repeats of a noise-free function: nothing to be unsure of
+    [remeasured] = api.run(quiet["id"])["remeasured"]
+    assert remeasured["after"]["trials"] == 3 and remeasured["after"]["stderr"] is None and remeasured["after"]["interval_95"] is None
 
 
 def test_sim_function_declares_the_noise_it_adds():

@@ -80,11 +80,11 @@ def test_the_reported_best_is_the_best_shrunk_estimate_and_the_luckiest_trial_is
     assert shown["best_basis"] == "estimate" and best["genome"] == expected
     assert best["trials"] == len(pooled[expected]) and math.isclose(best["estimate"], shrunk[expected])
     assert math.isclose(best["mean"], sum(pooled[expected]) / len(pooled[expected])) and best["stderr"] > 0
-    # Its 95 % interval: the estimate ± Student's t on the run's pooled within-genome noise (its degrees of freedom).
+    # Its 95 % interval: its mean ± Student's t on the run's pooled within-genome noise (its degrees of freedom).
     dof = sum(len(v) - 1 for v in pooled.values())
     low, high = best["interval_95"]
     half = float(stdtrit(dof, 0.975)) * best["stderr"]
-    assert math.isclose(low, best["estimate"] - half) and math.isclose(high, best["estimate"] + half) and half > 1.96 * best["stderr"]
+    assert math.isclose(low, best["mean"] - half) and math.isclose(high, best["mean"] + half) and half > 1.96 * best["stderr"]
     luckiest = max(every)
     assert shown["best_single_trial"]["fitness"] == luckiest
     assert luckiest in pooled[shown["best_single_trial"]["genome"]]

@@ -143,7 +143,7 @@ class Conductor:
         """``on_conducted``: called with each conducting's seconds (the server's metrics)."""
         self._db, self._interval, self._on_conducted = db, interval_seconds, on_conducted
         self._run_locks: dict[int, threading.Lock] = {}
-        self._claim_waiters: dict[int, int] = {}  # threads blocked on a run's claim: at most one (see _claim)
+        self._claim_waited: set[int] = set()  # the runs whose claim a thread is blocked on (one at most per run: _claim)
         self._run_locks_guard = threading.Lock()
         self._wake, self._stop = threading.Event(), threading.Event()
         self._conducted = threading.Condition()  # notified after each conducting's commit (wait_for_conducting)
@@ -169,7 +169,13 @@ class Conductor:
             self._wake.set()  # the reaper, a tool: the thread takes them
 
     def conduct(self, run_ids: Iterable[int], wait: bool = True) -> None:
-        """Conduct these runs until none of them is due; ``wait``: for a claim this process holds, else skip the run."""
+        """Conduct these runs until none of them is due.
+
+        ``wait``: for a claim another thread of this process holds, unless a
+        thread already waits for it (which then conducts the run); else skip
+        the run.  So with requests at once a run may still be due on return:
+        its conducting is another thread's.
+        """
         for run_id in sorted(set(run_ids)):
             try:
                 self._conduct_until_quiet(run_id, wait)
@@ -214,7 +220,10 @@ class Conductor:
 
         ``wait`` waits for it, unless another thread already does.  That
         thread reads the run's due mark once it has the claim, so after this
-        caller's commit, and conducts what this caller would have.  Without
+        caller's commit, and conducts what this caller would have.  (On
+        PostgreSQL, should another server hold the run's advisory lock, that
+        server re-reads the mark after its conducting, as it would have for
+        this caller.)  Without
         this, every result of a run with a slow conducting parked a worker
         thread on the claim: beside a gp-bo run 39 of the 40 request threads
         waited there, and another run's leases queued for a thread
@@ -222,15 +231,15 @@ class Conductor:
         """
         with self._run_locks_guard:
             run_lock = self._run_locks.setdefault(run_id, threading.Lock())
-            wait = wait and not self._claim_waiters.get(run_id)
+            wait = wait and run_id not in self._claim_waited
             if wait:
-                self._claim_waiters[run_id] = 1
+                self._claim_waited.add(run_id)
         try:
             acquired = run_lock.acquire(blocking=wait)
         finally:
             if wait:
                 with self._run_locks_guard:
-                    del self._claim_waiters[run_id]
+                    self._claim_waited.discard(run_id)
         if not acquired:
             yield False
             return

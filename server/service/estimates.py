@@ -216,7 +216,7 @@ def reported_bests(session: Session, run: Run) -> tuple[str | None, ReportedBest
         return ReportedBest(estimates[key], best_trial, individual, noise_free(key))
 
     def noise_free(key: str) -> bool:
-        return all(declared_noise_sd(raw) == 0 for _individual, _fitness, raw in carriers[key])
+        return _noise_free(carriers[key])
 
     single = ReportedBest(estimates[single_key], max(measurements[single_key], key=lambda v: sign * v), luckiest_shown, noise_free(single_key))
     return basis, make(reported_key), single, make(estimate_key)
@@ -244,6 +244,16 @@ def _first_search_individual(session: Session, run_id: int, key: str) -> Individ
         .order_by(Individual.id)
         .limit(1)
     ).first()
+
+
+def noise_free_genomes(session: Session, run_id: int, keys: set[str]) -> dict[str, bool]:
+    """Whether every real trial of each genome came from a backend that declared it added no noise: no interval to show for it."""
+    carriers = _measured_by(session, run_id, keys)
+    return {key: _noise_free(carriers.get(key, [])) for key in keys}
+
+
+def _noise_free(carried: list[tuple[Individual, float, dict | None]]) -> bool:
+    return all(declared_noise_sd(raw) == 0 for _individual, _fitness, raw in carried)
 
 
 def _measured_by(session: Session, run_id: int, keys: set[str]) -> dict[str, list[tuple[Individual, float, dict | None]]]:

@@ -12,7 +12,7 @@ from evolution.fields import restore
 from evolution.registry import optimizer_class
 from evolution.surrogate import kendall_tau
 from server.service.batches import storing_progress
-from server.service.estimates import ReportedBest, reported_bests, run_estimates, trial_values
+from server.service.estimates import ReportedBest, noise_free_genomes, reported_bests, run_estimates, trial_values
 from server.service.individual_views import genome_measurements
 from server.service.run_rows import RunKind, run_kind
 from server.service.remeasurements import remeasurement_counts
@@ -81,7 +81,7 @@ def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.
         # An interval only where it means something (issue 28): not over one trial, nor on trials declared noise-free.
         stderr=stderr,
         estimate=e.estimate,
-        interval_95=interval_95(e.estimate, stderr, e.noise_dof),
+        interval_95=interval_95(e.mean, stderr, e.noise_dof),
         measured_by=measured_by,
     )
 
@@ -98,6 +98,7 @@ def remeasured_genomes(session: Session, run: Run, rk: RunKind) -> list[schemas.
         .where(Trial.run_id == run.id, Trial.state == TrialState.DONE, Individual.purpose == IndividualPurpose.VERIFY)
         .order_by(Trial.id)
     ).all()
+    noise_free = noise_free_genomes(session, run.id, {genome for _trial_id, genome, _fitness in rows})
     remeasured_ids = {trial_id for trial_id, _genome, _fitness in rows}
     without: dict[str, list[float]] = {}
     for trial_id, genome, value in trial_values(session, run):
@@ -113,33 +114,35 @@ def remeasured_genomes(session: Session, run: Run, rk: RunKind) -> list[schemas.
             individual_id=_named_individual(session, run.id, key),
             genome=rk.genome_value(key),
             values=measured,
-            before=_figures(before.get(key)),
-            after=_figures(after[key]),
+            before=_figures(before.get(key), noise_free[key]),
+            after=_figures(after[key], noise_free[key]),
         )
         for key, measured in values.items()
     ]
 
 
-def _figures(e) -> schemas.EstimateFigures | None:
+def _figures(e, noise_free: bool) -> schemas.EstimateFigures | None:
     if e is None:
         return None
-    stderr = e.stderr if e.trials >= 2 and math.isfinite(e.stderr) else None
-    return schemas.EstimateFigures(trials=e.trials, mean=e.mean, stderr=stderr, estimate=e.estimate, interval_95=interval_95(e.estimate, stderr, e.noise_dof))
+    stderr = e.stderr if e.trials >= 2 and not noise_free and math.isfinite(e.stderr) else None
+    return schemas.EstimateFigures(trials=e.trials, mean=e.mean, stderr=stderr, estimate=e.estimate, interval_95=interval_95(e.mean, stderr, e.noise_dof))
 
 
-def interval_95(estimate: float, stderr: float | None, noise_dof: int) -> tuple[float, float] | None:
-    """The estimate ± Student's t (97.5 %, the run's noise's degrees of freedom) standard errors.
+def interval_95(mean: float, stderr: float | None, noise_dof: int) -> tuple[float, float] | None:
+    """A genome's mean ± Student's t (97.5 %, the run's noise's degrees of freedom) standard errors: its true mean's 95 % interval.
 
-    A bare "± stderr" was a 68 % band, which people read as a 95 % one
-    (issue 26).  t and not 1.96: the noise is pooled over as few as three
-    repeats early in a run (evolution/noise.py), where t is 3.18.
+    Around the mean, not the estimate: stderr is the mean's (sigma over the
+    root of its trials); a shrunk or LWR estimate is another, biased number.
+    A bare "± stderr" beside the estimate was a 68 % band, which people read
+    as a 95 % one (issue 26).  t and not 1.96: the noise is pooled over as
+    few as three repeats early in a run (evolution/noise.py), where t is 3.18.
     """
-    if stderr is None or noise_dof < 1:
+    if stderr is None or stderr <= 0 or noise_dof < 1:  # a spread of 0 is no grounds for certainty
         return None
     from scipy.special import stdtrit  # Student's t quantile; scipy.special, not scipy.stats: 0.3 s to import, not 0.8
 
     half = float(stdtrit(noise_dof, 0.975)) * stderr
-    return estimate - half, estimate + half
+    return mean - half, mean + half
 
 
 def _named_individual(session: Session, run_id: int, key: str) -> int:

@@ -251,11 +251,11 @@ function inFlightTable(inFlight) {
 // How the reported best was chosen (RunView.best_basis), in the experimenter's words.
 const BASIS = { "single-trial": "its luckiest single trial (noise off)", estimate: "the best estimate", race: "the racing finale's survivor" };
 
-// "690 (95 %: 641 to 739) over 6 trials": what a genome is believed to be worth, and how sure that is.
+// "estimate 690 over 6 real trials (mean 702, 95 %: 641 to 763, ...)": what a genome is believed to be worth, and how sure that is.
 function estimateText(b) {
-  const spread = b.interval_95 ? ` (95 %: ${num(b.interval_95[0])} to ${num(b.interval_95[1])})`
-    : b.stderr === null || b.stderr === undefined ? "" : ` ± ${num(b.stderr)}`;  // a server from before the interval
-  return `estimate ${num(b.estimate)}${spread} over ${b.trials} real trial${b.trials === 1 ? "" : "s"} (mean ${num(b.mean)}, best single trial ${num(b.fitness)})`;
+  const spread = b.interval_95 ? `, 95 %: ${num(b.interval_95[0])} to ${num(b.interval_95[1])}`
+    : b.interval_95 === undefined && b.stderr !== null && b.stderr !== undefined ? `, ± ${num(b.stderr)}` : "";  // undefined: a server from before the interval
+  return `estimate ${num(b.estimate)} over ${b.trials} real trial${b.trials === 1 ? "" : "s"} (mean ${num(b.mean)}${spread}, best single trial ${num(b.fitness)})`;
 }
 
 function luckiestNote(run) {
