@@ -51,8 +51,8 @@ from gait_peers import HONEST_STREAM, HONEST_TRIALS, KIND, Rover, evohil_run, qu
 from sim_fallback.asguard.rover import VARIATIONS, RoverSettings  # noqa: E402
 
 # The gap between the model and the "real" rover: the lab's trial-to-trial variation, on a floor a quarter
-# slippier (friction 0.18-0.27 about 0.225, against the model's 0.24-0.36 about its 0.3) and with wheel servos a
-# fifth weaker (stiffness and damping x 0.8, each wheel's factor still spread by 10 %).
+# slippier (friction 0.18-0.27 about 0.225, against the model's fixed 0.3) and with wheel servos a fifth
+# weaker (stiffness and damping x 0.8, each wheel's factor spread by a standard deviation of 0.10).
 REALITY_GAP = dataclasses.replace(VARIATIONS["lab"], friction_range=(0.18, 0.27), motor_gain_mean=0.8)
 SIM_SEED_OFFSET = 5000  # the simulated run's own seed: its start is not the cold runs' start
 WARM = {  # name -> (evohil method, CMA-ES settings over the method's, besides x0 = sim_best)
@@ -82,8 +82,9 @@ def simulated_run(job: tuple[int, int]) -> dict:
     """The simulated run of a seed: its best gait, its distance in the model, and on the gapped rover."""
     seed, sim_trials = job
     model = Rover("distance", noisy=False)
-    best = evohil_run("cmaes", model, seed + SIM_SEED_OFFSET, [sim_trials])[sim_trials]
-    return {"seed": seed, "sim_best": [round(x, 5) for x in best], "in_the_model_m": round(model.fitness(best, 0), 4),
+    # Rounded as recorded, and measured so: the warm starts start from this very gait.
+    best = [round(x, 5) for x in evohil_run("cmaes", model, seed + SIM_SEED_OFFSET, [sim_trials])[sim_trials]]
+    return {"seed": seed, "sim_best": best, "in_the_model_m": round(model.fitness(best, 0), 4),
             "on_the_gapped_rover_m": round(honest(GappedRover(), best, seed), 4)}
 
 
@@ -127,7 +128,7 @@ def main() -> None:
     parser.add_argument("--json", help="write the figures here")
     parser.add_argument("--quick", action="store_true", help="2 seeds, budgets 10 and 25, 100 simulated trials")
     parser.add_argument("--seeds", type=int, default=10)
-    parser.add_argument("--first-seed", type=int, default=101, help="seeds FIRST .. FIRST+SEEDS-1, apart from those used to choose settings")
+    parser.add_argument("--first-seed", type=int, default=101, help="seeds FIRST .. FIRST+SEEDS-1 (101-110: apart from LWR's setting's seeds 1-20; the warm starts' sigma0 were tried on them)")
     parser.add_argument("--budgets", default="10,25,50,100,200")
     parser.add_argument("--sim-trials", type=int, default=200, help="the simulated run's trials (no robot time)")
     parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1))
