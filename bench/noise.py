@@ -85,6 +85,10 @@ VARIANTS: dict[str, dict] = {
     "smoothed_race_c16": {"noise": {**SMOOTHED_RACE, "race_candidates": 16}},
     "smoothed_race_f20": {"noise": {**SMOOTHED_RACE, "race_fraction": 0.2}},
     "smoothed_race_f40": {"noise": {**SMOOTHED_RACE, "race_fraction": 0.4}},
+    # issue 26: a noise model that fits the outcome (a trial works or wedges): the finale and the report by the 'outcome'
+    # estimate, P(working) shrunk toward the run's x the LWR of working trials; on the default's search, and on the seed's
+    "smoothed_race_outcome": {"noise": {**SMOOTHED_RACE, "estimate": "outcome"}},
+    "race_outcome": {"noise": {"race_fraction": 0.3, "estimate": "outcome"}},
 }
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
 TAU_GENOMES = 40  # measured genomes per run whose estimates are compared with the truth

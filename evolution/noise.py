@@ -39,7 +39,7 @@ from evolution.surrogate import Distance, LWRSurrogate
 
 MIN_NOISE_DOF = 3  # repeat measurements before the within-genome spread is believed
 
-Estimator = Literal["mean", "shrunk", "lwr"]
+Estimator = Literal["mean", "shrunk", "lwr", "outcome"]
 
 
 @dataclass(frozen=True)
@@ -53,9 +53,13 @@ class NoiseSettings:
     __pydantic_config__ = {"use_attribute_docstrings": True, "extra": "forbid"}
 
     estimate: Estimator = "shrunk"
-    """a genome's estimate from the real trials: 'mean' of its own, 'shrunk' toward the run's mean, or 'lwr' (the model on all real trials)"""
+    """a genome's estimate from the real trials: 'mean' of its own, 'shrunk' toward the run's mean, 'lwr' (the model on all real trials),
+    or 'outcome' (for kinds whose trials either work or fail: its chance of a trial that works, shrunk toward the run's, times
+    the LWR model of the trials that worked; issue 26)"""
     shrink_weight: Annotated[Number, Interval(ge=0.0, le=100.0)] = 2.0
     """w for 'shrunk': the run's mean counts as w trials"""
+    outcome_prior_trials: Annotated[Number, Interval(ge=0.0, le=1000.0)] = 4.0
+    """for 'outcome': the run's rate of trials that worked counts as this many of a genome's own trials"""
     report: Literal["single-trial", "estimate"] = "estimate"
     """the reported best: the luckiest single trial (the seed), or the best estimate"""
     select_on: Literal["trial", "pooled", "estimate"] = "trial"
@@ -82,8 +86,8 @@ class NoiseSettings:
     """how a robot's drift is taken out: divide by its speed relative to the fleet (ratio), or subtract its offset"""
 
     def __post_init__(self) -> None:
-        if self.estimate not in ("mean", "shrunk", "lwr"):
-            raise ValueError("estimate must be 'mean', 'shrunk' or 'lwr'")
+        if self.estimate not in ("mean", "shrunk", "lwr", "outcome"):
+            raise ValueError("estimate must be 'mean', 'shrunk', 'lwr' or 'outcome'")
         if self.report not in ("single-trial", "estimate"):
             raise ValueError("report must be 'single-trial' or 'estimate'")
         if self.select_on not in ("trial", "pooled", "estimate"):
@@ -172,10 +176,12 @@ def estimate_genomes(
     settings: NoiseSettings,
     space: GenomeSpace | None = None,
     distance: Distance | None = None,
+    failed_at_most: float | None = None,
 ) -> dict[str, GenomeEstimate]:
     """Every measured genome's estimate.  ``measurements``: key -> its real fitness values, keys in first-trial order.
 
-    ``space`` and ``distance`` are needed for the 'lwr' estimate only.
+    ``space`` and ``distance`` are needed for the 'lwr' and 'outcome' estimates only, ``failed_at_most``
+    (a trial at or below it failed: the kind's) for 'outcome' only.
     """
     measured = {k: [float(x) for x in v] for k, v in measurements.items() if len(v)}
     if not measured:
@@ -193,6 +199,8 @@ def estimate_genomes(
         model = LWRSurrogate.from_samples(distance, [space.from_key(k) for k, v in measured.items() for _ in v], every)
         predicted = model.predict([space.from_key(k) for k in measured])
         values_of = dict(zip(measured, (float(x) for x in predicted.mean)))
+    elif settings.estimate == "outcome":
+        values_of = _outcome_values(measured, settings.outcome_prior_trials, space, distance, failed_at_most)
     estimates = {}
     for order, (key, values) in enumerate(measured.items()):
         n = len(values)
@@ -200,12 +208,45 @@ def estimate_genomes(
         if settings.estimate == "shrunk":
             w = settings.shrink_weight
             value = (sum(values) + w * run_mean) / (n + w)
-        elif settings.estimate == "lwr":
+        elif settings.estimate in ("lwr", "outcome"):
             value = values_of.get(key, mean)
         else:
             value = mean
         estimates[key] = GenomeEstimate(key, n, mean, sigma / math.sqrt(n), value, order, dof)
     return estimates
+
+
+def _outcome_values(
+    measured: dict[str, list[float]], prior_trials: float, space: GenomeSpace | None, distance: Distance | None, failed_at_most: float | None
+) -> dict[str, float]:
+    """Each genome's P(a trial works) x what a working trial gives, plus the rest x what a failed one gives (issue 26).
+
+    A maze trial either follows the wall or wedges early near 0, and which
+    depends on the start pose more than on the genome.  A plain or LWR mean
+    lets one wedged trial sink a good genome; here its chance of working is
+    shrunk toward the run's (``prior_trials`` of them), and what it gives when
+    it works comes from the LWR model of the working trials alone, its
+    neighbours' included.
+    """
+    if space is None or distance is None or failed_at_most is None:
+        raise ValueError("the 'outcome' estimate needs the genome space, the kind's distance and its failed-trial threshold")
+    worked = {key: [x for x in values if x > failed_at_most] for key, values in measured.items()}
+    failed = [x for values in measured.values() for x in values if x <= failed_at_most]
+    trials = sum(len(values) for values in measured.values())
+    rate = sum(len(values) for values in worked.values()) / trials
+    failed_mean = sum(failed) / len(failed) if failed else 0.0
+    samples = [(key, x) for key, values in worked.items() for x in values]
+    if len(samples) >= 2:
+        model = LWRSurrogate.from_samples(distance, [space.from_key(key) for key, _x in samples], [x for _key, x in samples])
+        working_value = dict(zip(measured, (float(x) for x in model.predict([space.from_key(k) for k in measured]).mean)))
+    else:  # too few working trials to model: each genome's own, else the run's
+        run_working = sum(x for _key, x in samples) / len(samples) if samples else failed_mean
+        working_value = {key: (sum(v) / len(v) if v else run_working) for key, v in worked.items()}
+    values = {}
+    for key, own in measured.items():
+        p = (len(worked[key]) + prior_trials * rate) / (len(own) + prior_trials)
+        values[key] = p * working_value[key] + (1.0 - p) * failed_mean
+    return values
 
 
 def reported_order(estimates: dict[str, GenomeEstimate], direction: Direction) -> list[GenomeEstimate]:

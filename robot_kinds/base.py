@@ -99,6 +99,10 @@ class RobotKind(ABC):
         """
         return "off"
 
+    def failed_trial_at_most(self, options: Options) -> float | None:
+        """A trial whose fitness is at or below this failed outright (noise.estimate 'outcome'); None: the kind's trials do not split so."""
+        return None
+
     def parse_options(self, raw: Options | None) -> dict[str, Any]:
         if raw:
             raise ValueError(f"robot kind {self.name} takes no kind_options, got {', '.join(sorted(raw))}")

@@ -340,6 +340,10 @@ class RcxWallFollower(RobotKind):
     def fitness_range(self, options: Options) -> tuple[float, float]:
         return FITNESS_MIN, FITNESS_MAX
 
+    def failed_trial_at_most(self, options: Options) -> float:
+        # A wedged trial's tail wheel never gets more than WEDGED_MAX_COUNTS from zero, so it ends there or below.
+        return float(WEDGED_MAX_COUNTS)
+
     def fitness_unit(self, options: Options) -> str:
         return "counts"  # the tail wheel's rotation-sensor counts over the trial
 

@@ -175,3 +175,22 @@ def test_offset_calibration_and_robots_without_reference_trials():
     assert calibrate([RobotTrial(0, 0, 5.0, False)], "ratio", 5.0) == [5.0]
     with pytest.raises(ValueError, match="both reference_genome and calibrate_every"):
         NoiseSettings(calibrate_every=5)
+
+
+def test_the_outcome_estimate_shrinks_a_genomes_chance_of_working_and_models_what_working_trials_give():
+    """issue 26: a good genome whose one trial wedged is not sunk by it; a genome that wedges every time is."""
+    space = BitStrings(8)
+    keys = ["11110000", "11110001", "00001111", "00001110"]
+    measurements = {keys[0]: [800.0, 0.0], keys[1]: [780.0], keys[2]: [0.0, 0.0, 0.0], keys[3]: [300.0]}
+    settings = NoiseSettings(estimate="outcome", outcome_prior_trials=4.0)
+    found = estimate_genomes(measurements, settings, space, HammingDistance(8), failed_at_most=2.0)
+    rate = 3 / 7  # trials that worked, of all
+    p_good = (1 + 4 * rate) / (2 + 4)
+    p_wedger = (0 + 4 * rate) / (3 + 4)
+    assert p_wedger < p_good
+    lwr = estimate_genomes({k: [x for x in v if x > 2.0] for k, v in measurements.items() if any(x > 2.0 for x in v)},
+                           NoiseSettings(estimate="lwr"), space, HammingDistance(8))
+    assert found[keys[0]].estimate == pytest.approx(p_good * lwr[keys[0]].estimate)  # failed trials give 0 here
+    assert found[keys[0]].estimate > found[keys[2]].estimate and found[keys[0]].mean == 400.0
+    with pytest.raises(ValueError, match="failed-trial threshold"):
+        estimate_genomes(measurements, settings, space, HammingDistance(8))

@@ -59,10 +59,37 @@ def test_a_budget_smaller_than_the_first_batch_or_a_race_without_a_budget_is_ref
         ({"ga": {"population_size": 6, "generations": 5}, "noise": "race"}, "needs max_real_trials"),
         ({"noise": "loud"}, "noise"),
         ({"noise": {"race_fraction": 1.5}, "max_real_trials": 100}, "race_fraction"),
+        # the 'outcome' estimate needs a kind whose trials work or fail outright (issue 26): the test function's do not
+        ({"robot_kind": "function-nd", "optimizer": "cmaes", "noise": {"estimate": "outcome"}}, "declares no failed-trial threshold"),
+        ({"robot_kind": "biped-balance", "optimizer": "steady-state", "noise": {"estimate": "outcome"}}, "no distance for the LWR model"),
     ):
         response = api.client.post("/api/v1/runs", json=body, headers=api.operator)
         assert response.status_code == 422 and words in response.text, (body, response.text)
     assert api.sql("select count(*) from runs") == [(0,)]
+
+
+def test_an_outcome_run_reports_the_genome_the_outcome_model_ranks_first(api):
+    """issue 26's noise model that fits a trial that works or fails: the run service computes it as the pure core does."""
+    from evolution.direction import Direction
+    from evolution.noise import NoiseSettings, estimate_genomes, reported_order
+    from robot_kinds import get_kind
+
+    token = api.register_robot("r1")
+    run = api.create_run(ga={"population_size": 8, "generations": 4}, seed=6, noise={"estimate": "outcome", "remeasure_per_generation": 2})
+    trials = 0
+    while (response := api.lease(token)).status_code == 200:  # about a third of the trials wedge (0), as a start pose decides
+        lease = response.json()
+        wedged = int(hashlib.sha256(f"wedge/{trials}".encode()).hexdigest()[:2], 16) < 85
+        assert api.result(token, lease["lease_id"], 0.0 if wedged else noisy(lease["genome"], trials)).status_code == 200
+        trials += 1
+    shown = api.run(run["id"])
+    pooled = trials_by_genome(api, run["id"])
+    assert any(x <= 2.0 for v in pooled.values() for x in v) and any(x > 2.0 for v in pooled.values() for x in v)  # both outcomes to fit
+    kind = get_kind("rcx-wallfollower")
+    found = estimate_genomes(pooled, NoiseSettings(estimate="outcome"), kind.genome_space({}), kind.surrogate_distance({}), kind.failed_trial_at_most({}))
+    expected = reported_order(found, Direction.MAXIMIZE)[0]
+    assert shown["best_basis"] == "estimate" and shown["best"]["genome"] == expected.key
+    assert math.isclose(shown["best"]["estimate"], expected.estimate)
 
 
 def test_the_reported_best_is_the_best_shrunk_estimate_and_the_luckiest_trial_is_shown_beside_it(api):

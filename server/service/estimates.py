@@ -99,6 +99,8 @@ def run_estimates(
     kind = get_kind(run.robot_kind)
     if settings.estimate == "lwr":
         estimates = estimate_genomes(measurements, settings, kind.genome_space(options), kind.surrogate_distance(options))
+    elif settings.estimate == "outcome":
+        estimates = estimate_genomes(measurements, settings, kind.genome_space(options), kind.surrogate_distance(options), kind.failed_trial_at_most(options))
     else:
         estimates = estimate_genomes(measurements, settings)
     if key is not None:

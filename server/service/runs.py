@@ -135,8 +135,10 @@ def _check_pairing(kind: RobotKind, options: dict[str, Any], optimizer_type: typ
     if kind.surrogate_distance(options) is None:
         if config.surrogate.enabled:
             raise InvalidInput(f"robot kind {kind.name} has no distance for the LWR surrogate: surrogate.enabled must be false")
-        if config.noise.estimate == "lwr":
-            raise InvalidInput(f"robot kind {kind.name} has no distance for the LWR model: noise.estimate 'lwr' is not available, use 'mean' or 'shrunk'")
+        if config.noise.estimate in ("lwr", "outcome"):
+            raise InvalidInput(f"robot kind {kind.name} has no distance for the LWR model: noise.estimate {config.noise.estimate!r} is not available, use 'mean' or 'shrunk'")
+    if config.noise.estimate == "outcome" and kind.failed_trial_at_most(options) is None:
+        raise InvalidInput(f"robot kind {kind.name} declares no failed-trial threshold: noise.estimate 'outcome' is not available, use 'mean', 'shrunk' or 'lwr'")
     if optimizer_type.steady_state:
         # Both work on a generation asked at once; a steady-state optimizer asks one or two at a time.
         if config.surrogate.enabled:
