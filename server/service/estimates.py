@@ -97,9 +97,7 @@ def run_estimates(
     measurements = real_measurements(session, run) if measurements is None else measurements
     options = run.config.get("kind_options", {})
     kind = get_kind(run.robot_kind)
-    if settings.estimate == "lwr":
-        estimates = estimate_genomes(measurements, settings, kind.genome_space(options), kind.surrogate_distance(options))
-    elif settings.estimate == "outcome":
+    if settings.estimate in ("lwr", "outcome"):  # the models over the kind's genome distance ('outcome' also splits failed trials off)
         estimates = estimate_genomes(measurements, settings, kind.genome_space(options), kind.surrogate_distance(options), kind.failed_trial_at_most(options))
     else:
         estimates = estimate_genomes(measurements, settings)

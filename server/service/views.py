@@ -70,7 +70,7 @@ def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.
     if best is None:
         return None
     e = best.estimate
-    stderr = e.stderr if e.trials >= 2 and not best.noise_free and math.isfinite(e.stderr) else None
+    stderr, interval = _spread(e, best.noise_free)
     return schemas.BestIndividual(
         individual_id=best.individual.id,
         generation=best.individual.generation,
@@ -78,10 +78,9 @@ def best_view(rk: RunKind, best: ReportedBest | None, measured_by: list[schemas.
         fitness=best.best_trial,
         trials=e.trials,
         mean=e.mean,
-        # An interval only where it means something (issue 28): not over one trial, nor on trials declared noise-free.
         stderr=stderr,
         estimate=e.estimate,
-        interval_95=interval_95(e.mean, stderr, e.noise_dof),
+        interval_95=interval,
         measured_by=measured_by,
     )
 
@@ -124,8 +123,14 @@ def remeasured_genomes(session: Session, run: Run, rk: RunKind) -> list[schemas.
 def _figures(e, noise_free: bool) -> schemas.EstimateFigures | None:
     if e is None:
         return None
+    stderr, interval = _spread(e, noise_free)
+    return schemas.EstimateFigures(trials=e.trials, mean=e.mean, stderr=stderr, estimate=e.estimate, interval_95=interval)
+
+
+def _spread(e, noise_free: bool) -> tuple[float | None, tuple[float, float] | None]:
+    """A genome's shown standard error and 95 % interval: only where they mean something (issue 28), not over one trial nor on trials declared noise-free."""
     stderr = e.stderr if e.trials >= 2 and not noise_free and math.isfinite(e.stderr) else None
-    return schemas.EstimateFigures(trials=e.trials, mean=e.mean, stderr=stderr, estimate=e.estimate, interval_95=interval_95(e.mean, stderr, e.noise_dof))
+    return stderr, interval_95(e.mean, stderr, e.noise_dof)
 
 
 def interval_95(mean: float, stderr: float | None, noise_dof: int) -> tuple[float, float] | None:

@@ -253,8 +253,7 @@ const BASIS = { "single-trial": "its luckiest single trial (noise off)", estimat
 
 // "estimate 690 over 6 real trials (mean 702, 95 %: 641 to 763, ...)": what a genome is believed to be worth, and how sure that is.
 function estimateText(b) {
-  const spread = b.interval_95 ? `, 95 %: ${num(b.interval_95[0])} to ${num(b.interval_95[1])}`
-    : b.interval_95 === undefined && b.stderr !== null && b.stderr !== undefined ? `, ± ${num(b.stderr)}` : "";  // undefined: a server from before the interval
+  const spread = b.interval_95 ? `, 95 %: ${num(b.interval_95[0])} to ${num(b.interval_95[1])}` : "";  // the page comes with its server: it has interval_95
   return `estimate ${num(b.estimate)} over ${b.trials} real trial${b.trials === 1 ? "" : "s"} (mean ${num(b.mean)}${spread}, best single trial ${num(b.fitness)})`;
 }
 
