@@ -6,6 +6,7 @@ import argparse
 import datetime as dt
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -151,6 +152,30 @@ def cmd_run_archive(args: argparse.Namespace) -> int:
 def cmd_run_state(args: argparse.Namespace) -> int:
     run = _operator_client(args).change_state(args.run_id, args.action)
     print(f"run {run['id']} is {run['state']}")
+    return 0
+
+
+def cmd_sim_place(args: argparse.Namespace) -> int:
+    from sim_fallback.rcx.control import place
+
+    try:
+        x, y, heading = place(args.control, args.x_cm, args.y_cm, args.heading_deg)
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"error: the emulator at {args.control} did not place the robot: {exc}") from None
+    print(f"placed at x {x:g} cm, y {y:g} cm, facing {math.degrees(heading):g} deg")
+    return 0
+
+
+def cmd_run_pose_card(args: argparse.Namespace) -> int:
+    card = _operator_client(args).pose_card(args.run_id)
+    if args.json:
+        print(json.dumps(card, indent=2))
+        return 0
+    print(f"run {args.run_id}: pose card {card['seed']}, {len(card['marks'])} marks (x, y in cm; facing counter-clockwise from +x)")
+    print(f"{'mark':>4}  {'x cm':>7}  {'y cm':>7}  {'facing':>7}")
+    for mark in card["marks"]:
+        print(f"{mark['number']:>4}  {mark['x_cm']:>7.1f}  {mark['y_cm']:>7.1f}  {mark['heading_deg']:>6.0f}°")
+    print("each trial's mark: the page's 'on robots now' while the robot waits, and the daemon's log")
     return 0
 
 
@@ -517,6 +542,12 @@ def build_parser() -> argparse.ArgumentParser:
         operator_args(p)
         p.set_defaults(func=cmd_run_state, action=action)
 
+    p = run.add_parser("pose-card", help="start_pose.pose_card: the marked start poses to put on the arena floor, one line a mark")
+    run_id_arg(p)
+    p.add_argument("--json", action="store_true", help="print the API's answer (with the arena's walls) instead")
+    operator_args(p)
+    p.set_defaults(func=cmd_run_pose_card)
+
     p = run.add_parser(
         "remeasure",
         help="queue real trials of the run's reported best (or of --individual), on top of its budget; a finished run is measured too",
@@ -611,6 +642,12 @@ def build_parser() -> argparse.ArgumentParser:
     # Listed for --help only: main() hands `sim rcx ...` and `sim asguard ...` to the emulators' own parsers.
     sim.add_parser("rcx", help="RCX emulator on a new pseudo-terminal (its path is the first line printed); see evohil sim rcx --help")
     sim.add_parser("asguard", help="AsGuard CAN board emulator on MuJoCo, an SLCAN device on a pty or socket:// (first line printed); see evohil sim asguard --help")
+    p = sim.add_parser("place", help="put an emulated RCX's robot at a pose, as an operator's hands put a robot on a pose card's mark (evohil sim rcx --control)")
+    p.add_argument("control", help="the emulator's control socket (its --control SOCKET)")
+    p.add_argument("x_cm", type=float)
+    p.add_argument("y_cm", type=float)
+    p.add_argument("heading_deg", type=float, help="counter-clockwise from the arena's +x axis")
+    p.set_defaults(func=cmd_sim_place)
 
     p = sub.add_parser("kinds", help="the robot kinds: each one's fitness (direction, unit, range), trial length, kind_options and backends")
     p.add_argument("name", nargs="?", help="only this kind")

@@ -78,6 +78,9 @@ class OperatorClient:
     def generations(self, run_id: int) -> list[dict]:
         return self._call("GET", f"/api/v1/runs/{run_id}/generations")
 
+    def pose_card(self, run_id: int) -> dict:
+        return self._call("GET", f"/api/v1/runs/{run_id}/pose-card")
+
     def in_flight(self, run_id: int) -> list[dict]:
         return self._call("GET", f"/api/v1/runs/{run_id}/in-flight")
 

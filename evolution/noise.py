@@ -75,7 +75,11 @@ class NoiseSettings:
     """genomes entering the finale, best estimates first"""
     race_poses: Literal["own", "common"] = "own"
     """the finale's start poses: each trial its own ('own'), or the same ones for every survivor of a round ('common': paired
-    comparisons; they pair only where the start pose follows the trial seed, as on the simulators' seeded placement)"""
+    comparisons; they pair only where the start pose follows the trial seed: on the simulators' seeded placement, or on
+    a pose card, whose finale is always paired)"""
+    search_poses: Literal["own", "generation"] = "own"
+    """the search's start poses: each trial its own ('own'), or one for all of a generation's first trials ('generation': the
+    optimizer compares a generation's candidates on the same pose, and the next generation on another)"""
     race_rank: Literal["estimate", "race-trials"] = "estimate"
     """how the finale ranks its survivors: by the run's estimate, or by the mean of their own finale trials alone"""
     reference_genome: Any = None
@@ -99,6 +103,8 @@ class NoiseSettings:
             raise ValueError("calibration must be 'ratio' or 'offset'")
         if self.race_poses not in ("own", "common"):
             raise ValueError("race_poses must be 'own' or 'common'")
+        if self.search_poses not in ("own", "generation"):
+            raise ValueError("search_poses must be 'own' or 'generation'")
         if self.race_rank not in ("estimate", "race-trials"):
             raise ValueError("race_rank must be 'estimate' or 'race-trials'")
         if self.remeasure_pick not in ("best", "lucb"):

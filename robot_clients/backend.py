@@ -32,6 +32,14 @@ class StartPoseOrder:
 
     policy: str = "none"
     walk_seconds: float = 5.0
+    # start_pose.pose_card: the mark the operator puts the robot on ({number, x_cm, y_cm, heading_deg}), else None
+    mark: dict[str, float] | None = None
+
+    @property
+    def mark_text(self) -> str:
+        """The mark as the operator reads it: 'mark 3 (x -41.2 cm, y 23.3 cm, facing 123 deg)'."""
+        m = self.mark
+        return "" if m is None else f"mark {int(m['number'])} (x {m['x_cm']:g} cm, y {m['y_cm']:g} cm, facing {m['heading_deg']:g} deg)"
 
 
 @dataclass(frozen=True)

@@ -411,7 +411,7 @@ class RobotDaemon:
             trial_seed=lease["trial_seed"],
             decoded=lease.get("decoded", []),
             kind_options=lease.get("kind_options", {}),
-            start_pose=_start_pose_order(lease.get("start_pose") or {}),
+            start_pose=_start_pose_order(lease.get("start_pose") or {}, lease.get("start_mark")),
         )
         if trial.robot_kind not in self.backend.kinds:
             self._report(self._put_failure(trial.lease_id, f"backend {self.backend.name} cannot run kind {trial.robot_kind}"))
@@ -437,6 +437,8 @@ class RobotDaemon:
                 outcome = self.backend.run_trial(trial, progress, abort)
                 if waited is not None:
                     outcome.raw.update(start_pose_policy=policy, waited_for_placement_s=round(waited, 1))
+                    if trial.start_pose.mark is not None:
+                        outcome.raw["start_mark"] = int(trial.start_pose.mark["number"])
             except TrialAborted as exc:
                 report = self._put_failure(trial.lease_id, f"aborted: {exc}")
             except TrialFailed as exc:
@@ -467,8 +469,10 @@ class RobotDaemon:
         """Start-pose policy operator: heartbeat until someone confirms the robot is placed; the seconds it took."""
         started = time.monotonic()
         heart.awaiting_placement = True
-        heart.update(0.0, {"awaiting_placement": True})
-        log.warning("trial %d waits for the robot to be placed: put it in its start pose, then confirm on the page or with `evohil robot placed NAME`", trial.trial_id)
+        mark = trial.start_pose.mark
+        heart.update(0.0, {"awaiting_placement": True, **({"mark": int(mark["number"])} if mark else {})})
+        where = f"on {trial.start_pose.mark_text}" if mark else "in its start pose"
+        log.warning("trial %d waits for the robot to be placed: put it %s, then confirm on the page or with `evohil robot placed NAME`", trial.trial_id, where)
         while not heart.placed.wait(0.1):
             if abort.is_set():
                 raise TrialAborted("stopped while waiting for the robot to be placed")
@@ -534,9 +538,9 @@ class RobotDaemon:
             return
 
 
-def _start_pose_order(granted: dict[str, Any]) -> StartPoseOrder:
+def _start_pose_order(granted: dict[str, Any], mark: dict[str, Any] | None = None) -> StartPoseOrder:
     default = StartPoseOrder()  # a server from before start poses sends none: nothing happens between trials
-    return StartPoseOrder(str(granted.get("policy", default.policy)), float(granted.get("walk_seconds", default.walk_seconds)))
+    return StartPoseOrder(str(granted.get("policy", default.policy)), float(granted.get("walk_seconds", default.walk_seconds)), mark)
 
 
 def default_outbox_dir(token: str) -> Path:

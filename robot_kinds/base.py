@@ -37,6 +37,7 @@ Rules for a kind:
 
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any, ClassVar, Mapping
@@ -53,6 +54,36 @@ START_POSE_NONE = "none"  # nothing: the next trial starts where the last one en
 START_POSE_RANDOM_WALK = "random-walk"  # the robot drives a short random manoeuvre first (its backend must know how)
 START_POSE_OPERATOR = "operator"  # the daemon waits until someone confirms the robot is placed
 START_POSE_POLICIES = (START_POSE_NONE, START_POSE_RANDOM_WALK, START_POSE_OPERATOR)
+
+
+@dataclass(frozen=True)
+class PoseMark:
+    """One marked start pose of a pose card (issue 26): the operator puts the robot on mark ``number``, facing ``heading_deg``."""
+
+    number: int  # from 1, as printed on the card and on the floor
+    x_cm: float
+    y_cm: float
+    heading_deg: float  # counter-clockwise from the arena's +x axis
+
+    def as_dict(self) -> dict[str, float]:
+        return {"number": self.number, "x_cm": self.x_cm, "y_cm": self.y_cm, "heading_deg": self.heading_deg}
+
+    @classmethod
+    def from_dict(cls, mark: Mapping[str, Any]) -> "PoseMark":
+        return cls(int(mark["number"]), float(mark["x_cm"]), float(mark["y_cm"]), float(mark["heading_deg"]))
+
+    @property
+    def pose(self) -> tuple[float, float, float]:
+        """(x cm, y cm, heading rad), as the simulators take a start pose."""
+        return self.x_cm, self.y_cm, math.radians(self.heading_deg)
+
+
+def mark_of_trial(trial_seed: int, marks: int) -> int:
+    """The pose-card mark (from 1) a trial starts on: its trial seed picks it, so trials that share a seed share a mark.
+
+    The racing finale gives every survivor of a round the same seeds, so their comparison is paired on the card.
+    """
+    return trial_seed % marks + 1
 
 
 @dataclass(frozen=True)
@@ -101,6 +132,14 @@ class RobotKind(ABC):
 
     def failed_trial_at_most(self, options: Options) -> float | None:
         """A trial whose fitness is at or below this failed outright (noise.estimate 'outcome'); None: the kind's trials do not split so."""
+        return None
+
+    def pose_card(self, options: Options, marks: int, seed: int) -> tuple[PoseMark, ...] | None:
+        """``marks`` start poses in the kind's arena for the operator policy's pose card, the same for the same seed; None: the kind names no arena."""
+        return None
+
+    def arena(self, options: Options) -> dict[str, Any] | None:
+        """The kind's arena for drawing a pose card (walls as polygons in cm), or None."""
         return None
 
     def parse_options(self, raw: Options | None) -> dict[str, Any]:

@@ -10,7 +10,7 @@ from typing import Annotated, Any, Literal, Union
 from pydantic import AfterValidator, BaseModel, ConfigDict, Discriminator, Field, Strict, Tag, TypeAdapter, ValidationInfo, WithJsonSchema, create_model, field_validator, model_validator
 
 from robot_kinds import KINDS, get_kind
-from robot_kinds.base import START_POSE_NONE, START_POSE_POLICIES
+from robot_kinds.base import START_POSE_NONE, START_POSE_OPERATOR, START_POSE_POLICIES
 from evolution.fields import Count, Number
 from evolution.noise import NOISE_PRESETS, NoiseSettings
 from evolution.registry import OPTIMIZERS
@@ -85,6 +85,13 @@ class RobotRestriction(_Strict):
     names: list[RobotName] | None = Field(None, min_length=1, max_length=1000, description="only these robots, by name (null: any of the run's kind)")
 
 
+class PoseCard(_Strict):
+    """Marked start poses on the arena floor (issue 26): the same card for the same seed, whatever the run."""
+
+    marks: int = Field(ge=2, le=64, description="how many marks; each trial starts on the one its trial seed picks")
+    seed: int = Field(0, ge=0, le=2**31 - 1, description="which card: the same seed gives the same marks (a lab marks its floor once); the first N marks of a longer card are the card of N")
+
+
 class StartPose(_Strict):
     """What happens to the robot between two of the run's trials (README, "Start pose between trials")."""
 
@@ -95,6 +102,33 @@ class StartPose(_Strict):
         "operator: the daemon waits until someone confirms the robot is placed (the page, or evohil robot placed NAME)",
     )
     walk_seconds: Number = Field(5.0, ge=0.5, le=120, allow_inf_nan=False, description="random-walk only: how long the manoeuvre drives")
+    pose_card: PoseCard | None = Field(
+        None,
+        description="operator only: the robot starts every trial on one of these marked poses (GET /api/v1/runs/{id}/pose-card lists them), "
+        "and the racing finale puts every survivor of a round on the same marks, so that their comparison is paired",
+    )
+
+    @model_validator(mode="after")
+    def _pose_card_needs_an_operator(self) -> "StartPose":
+        if self.pose_card is not None and self.policy != START_POSE_OPERATOR:
+            raise ValueError(f"start_pose.pose_card needs policy {START_POSE_OPERATOR}: someone puts the robot on the mark, got policy {self.policy}")
+        return self
+
+
+class PoseMarkView(BaseModel):
+    number: int = Field(description="from 1, as printed on the card")
+    x_cm: float
+    y_cm: float
+    heading_deg: float = Field(description="counter-clockwise from the arena's +x axis")
+
+
+class PoseCardView(BaseModel):
+    """A run's pose card: where to put the marks, and the arena to draw them in."""
+
+    run_id: int
+    seed: int
+    marks: list[PoseMarkView]
+    arena: dict[str, Any] | None = Field(description="the kind's arena (outer wall, islands, cans in cm), to draw the card in; null if the kind names none")
 
 
 # ---- run configuration -----------------------------------------------------------------
@@ -167,6 +201,9 @@ class RunConfigBase(_Strict):
             raise ValueError(
                 f"start_pose.policy {self.start_pose.policy} is not carried out by the backends of robot kind {self.robot_kind}; it has: {', '.join(policies)}"
             )
+        card = self.start_pose.pose_card
+        if card is not None and get_kind(self.robot_kind).pose_card(self.kind_options, card.marks, card.seed) is None:
+            raise ValueError(f"start_pose.pose_card: robot kind {self.robot_kind} names no arena to draw the marks in")
         return self
 
     @model_validator(mode="after")
@@ -685,6 +722,7 @@ class LeaseGranted(BaseModel):
     lease_seconds: float
     heartbeat_seconds: float = Field(description="heartbeat at least this often to keep the lease")
     start_pose: StartPose = Field(default_factory=StartPose, description="the run's start-pose policy: what the daemon does before the trial")
+    start_mark: PoseMarkView | None = Field(None, description="start_pose.pose_card only: the mark to put the robot on for this trial")
 
 
 # What a robot may send as free-form JSON: small and shallow, because the

@@ -44,13 +44,13 @@ def run_trials(backend, specs) -> list:
 def test_every_lease_carries_its_runs_start_pose(api):
     token = api.register_robot("rcx-1")
     api.create_run(start_pose={"policy": "random-walk", "walk_seconds": 3})
-    assert api.lease_ok(token)["start_pose"] == {"policy": "random-walk", "walk_seconds": 3.0}
+    assert api.lease_ok(token)["start_pose"] == {"policy": "random-walk", "walk_seconds": 3.0, "pose_card": None}
     api.client.post("/api/v1/runs/1/cancel", headers=api.operator)
     plain = api.create_run()
-    assert plain["config"]["start_pose"] == {"policy": "random-walk", "walk_seconds": 5.0}  # the kind's choice: default_start_pose
+    assert plain["config"]["start_pose"] == {"policy": "random-walk", "walk_seconds": 5.0, "pose_card": None}  # the kind's choice: default_start_pose
     assert api.lease_ok(token)["start_pose"]["policy"] == "random-walk"
     other = api.client.post("/api/v1/runs", json={"robot_kind": "function-nd", "optimizer": "cmaes"}, headers=api.operator).json()
-    assert other["config"]["start_pose"] == {"policy": "none", "walk_seconds": 5.0}
+    assert other["config"]["start_pose"] == {"policy": "none", "walk_seconds": 5.0, "pose_card": None}
     kinds = {k["name"]: k for k in api.client.get("/api/v1/kinds", headers=api.operator).json()}
     assert (kinds["rcx-wallfollower"]["default_start_pose"], kinds["function-nd"]["default_start_pose"]) == ("random-walk", "none")
     assert kinds["function-nd"]["start_pose_policies"] == ["none", "operator"]

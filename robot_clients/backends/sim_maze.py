@@ -36,7 +36,7 @@ from functools import lru_cache
 from typing import Any
 
 from robot_kinds import rcx_wallfollower
-from robot_kinds.base import START_POSE_OPERATOR, START_POSE_RANDOM_WALK
+from robot_kinds.base import START_POSE_OPERATOR, START_POSE_RANDOM_WALK, PoseMark
 from robot_clients.backend import ProgressCallback, RobotBackend, TrialAborted, TrialFailed, TrialOutcome, TrialSpec
 from protocols.rcx.bridge_map import BridgeMap, load_bridge_map
 
@@ -140,6 +140,11 @@ class SimMazeBackend(RobotBackend):
         world = default_maze()
         policy = trial.start_pose.policy
         report: dict[str, Any] = {"placement": self.placement, "start_pose_policy": policy}
+        mark = trial.start_pose.mark if policy == START_POSE_OPERATOR else None
+        if mark is not None:  # the run's pose card: the operator puts the robot on this trial's mark, whatever the placement
+            placed = PoseMark.from_dict(mark)
+            report["start_mark"] = placed.number
+            return placed.pose, report
         if self.placement == "seeded":
             # The ideal operator places the robot last, right before the trial: a walk would change nothing it keeps.
             report["random_walk_skipped"] = policy == START_POSE_RANDOM_WALK

@@ -91,6 +91,7 @@ def lease_trial(
         lease_seconds=policy.lease_seconds,
         heartbeat_seconds=policy.heartbeat_seconds,
         start_pose=schemas.StartPose.model_validate(leased.start_pose),
+        start_mark=None if leased.start_mark is None else schemas.PoseMarkView(**leased.start_mark.as_dict()),
     )
 
 

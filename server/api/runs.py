@@ -309,6 +309,21 @@ def replay(run_id: RunId, db: DatabaseDep) -> schemas.TrialReplay:
 
 
 @router.get(
+    "/{run_id}/pose-card",
+    response_model=schemas.PoseCardView,
+    summary="The run's pose card: the marked start poses its robots are put on (start_pose.pose_card)",
+    responses={**ON_A_RUN, 404: {**ON_A_RUN[404], "description": "no such run, or the run has no pose card"}},
+)
+def pose_card(run_id: RunId, db: DatabaseDep) -> schemas.PoseCardView:
+    """Operator token only. Each mark's position and heading in the arena, to mark the floor once (the same card seed gives the same marks),
+    and the arena to draw them in. Each trial's lease names its mark (start_mark), and so does the page while the robot waits to be placed.
+    404 when the run does not exist or has no pose card.
+    """
+    with db.read() as session:
+        return views.pose_card_view(run_rows.get_run(session, run_id))
+
+
+@router.get(
     "/{run_id}/in-flight",
     response_model=list[schemas.TrialInFlight],
     summary="Trials on robots now, with their last heartbeated progress",

@@ -37,7 +37,7 @@ from server.schemas import LeaseRequest, TrialResult
 from server.service import held_leases, run_rows
 from server.service.errors import Conflict, Forbidden, NotFound
 from server.service.robots import RobotIdentity, robot_named
-from robot_kinds.base import START_POSE_OPERATOR
+from robot_kinds.base import START_POSE_OPERATOR, PoseMark
 from server.store.models import Individual, Lease, Run, RunRobot, Trial, TrialEvent
 from server.store.states import IndividualPurpose, LeaseState, RunState, TrialState
 from server.service.expiry import reap_expired_leases
@@ -71,6 +71,7 @@ class LeasedTrial:
     genome: str  # the stored genome text (run_kind.genome_value gives its JSON form)
     run_kind: run_rows.RunKind
     start_pose: dict  # the run config's start_pose, as stored ({} for runs from before it existed)
+    start_mark: PoseMark | None = None  # start_pose.pose_card: the mark the robot is put on for this trial
 
 
 @dataclass(frozen=True)
@@ -242,6 +243,7 @@ def lease_next_trial(
 def _leased_trial(session: Session, lease_id: int, trial, attempt: int, deadline: dt.datetime) -> LeasedTrial:
     """What the robot is sent for a lease; ``trial``: a row with the trial's id, run_id, individual_id, trial_seconds and trial_seed."""
     robot_kind, config, genome = session.execute(_WHAT_TO_RUN, {"p_individual_id": trial.individual_id}).one()
+    run_kind, start_pose = run_rows.run_kind_of(robot_kind, config), config.get("start_pose") or {}
     return LeasedTrial(
         lease_id=lease_id,
         trial_id=trial.id,
@@ -251,8 +253,9 @@ def _leased_trial(session: Session, lease_id: int, trial, attempt: int, deadline
         trial_seconds=trial.trial_seconds,
         trial_seed=trial.trial_seed,
         genome=genome,
-        run_kind=run_rows.run_kind_of(robot_kind, config),
-        start_pose=config.get("start_pose") or {},
+        run_kind=run_kind,
+        start_pose=start_pose,
+        start_mark=run_kind.start_mark(start_pose, trial.trial_seed),
     )
 
 

@@ -50,9 +50,10 @@ def _enqueue_race_round(session: Session, run: Run, race: RaceState) -> None:
     survivors, each = race.schedule[race.round]
     keys = [key for key in race.survivors[:survivors] for _ in range(each)]
     seeds = None
-    if noise_settings(run).race_poses == "common":
+    if noise_settings(run).race_poses == "common" or (run.config.get("start_pose") or {}).get("pose_card"):
         # Every survivor of the round starts from the same poses: their comparison is paired, and the
-        # pose's share of the noise (a wedge from a bad start) falls on all of them alike.
+        # pose's share of the noise (a wedge from a bad start) falls on all of them alike.  On a pose card
+        # the seeds pick the marks (robot_kinds.base.mark_of_trial), so the survivors share marks too.
         seeds = [trial_seed(run.seed, COMMON_POSE_GENERATION, race.round, j) for _key in race.survivors[:survivors] for j in range(each)]
     add_extra_trials(session, run, keys, IndividualPurpose.RACE, None, f"race-round-{race.round}", trial_seeds=seeds)
 

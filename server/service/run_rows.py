@@ -21,6 +21,7 @@ from sqlalchemy import exists, func, insert, select, update
 from sqlalchemy.orm import Session
 
 from robot_kinds import RobotKind, get_kind
+from robot_kinds.base import PoseMark, mark_of_trial
 from server import events
 from evolution.direction import Direction
 from evolution.fields import restore
@@ -57,6 +58,16 @@ class RunKind:
 
     def decode(self, key: str) -> list[dict]:
         return self.kind.decode(self.space.from_key(key), self.options)
+
+    def pose_card(self, start_pose: dict[str, Any]) -> tuple[PoseMark, ...] | None:
+        """The marks of a run's pose card (its stored start_pose), or None for a run without one."""
+        card = start_pose.get("pose_card")
+        return None if not card else self.kind.pose_card(self.options, int(card["marks"]), int(card.get("seed", 0)))
+
+    def start_mark(self, start_pose: dict[str, Any], seed: int) -> PoseMark | None:
+        """The mark a trial with this seed starts on, for a run with a pose card."""
+        card = self.pose_card(start_pose)
+        return None if card is None else card[mark_of_trial(seed, len(card)) - 1]
 
 
 def run_kind(run: Run) -> RunKind:
@@ -153,6 +164,8 @@ def add_extra_trials(
 # apart (their purpose says what they are); it stays because their trials' start poses are seeded
 # from it (trial_seed), and a new rule would change every re-measurement's pose from the benchmarks'.
 EXTRA_INDEX_BASE = 1_000_000
+# The index of a generation's shared start pose (noise.search_poses 'generation'): below the service-added ones, above any population.
+SHARED_POSE_INDEX = 999_999
 
 
 def give_up_queued_remeasurements(session: Session, run: Run, keep_awaiting_late_results: bool = False) -> int:
@@ -192,8 +205,14 @@ def enqueue_trial(
     return trial
 
 
-def _trial_row(run: Run, individual: Individual, copy: int, pinned_robot_id: int | None = None) -> dict[str, Any]:
-    """A queued trial's columns: one trial (enqueue_trial) or a batch of first trials (enqueue_first_trials)."""
+def _trial_row(run: Run, individual: Individual, copy: int, pinned_robot_id: int | None = None, generation_pose: bool | None = None) -> dict[str, Any]:
+    """A queued trial's columns: one trial (enqueue_trial) or a batch of first trials (enqueue_first_trials).
+
+    ``generation_pose``: noise.search_poses is 'generation' (None: read it from the run's settings).
+    """
+    if generation_pose is None:
+        generation_pose = noise_settings(run).search_poses == "generation"
+    shared = generation_pose and individual.purpose == IndividualPurpose.SEARCH
     return dict(
         pinned_robot_id=pinned_robot_id,
         run_id=run.id,
@@ -202,7 +221,8 @@ def _trial_row(run: Run, individual: Individual, copy: int, pinned_robot_id: int
         state=TrialState.QUEUED,
         attempt=0,
         max_attempts=run.config["max_trial_attempts"],
-        trial_seed=trial_seed(run.seed, individual.generation, individual.index_in_generation, copy),
+        # A generation's search trials on one pose (search_poses 'generation'): the optimizer compares them paired.
+        trial_seed=trial_seed(run.seed, individual.generation, SHARED_POSE_INDEX if shared else individual.index_in_generation, copy),
         trial_seconds=run.trial_seconds,
     )
 
@@ -210,7 +230,8 @@ def _trial_row(run: Run, individual: Individual, copy: int, pinned_robot_id: int
 def enqueue_first_trials(session: Session, run: Run, individuals: list[Individual]) -> None:
     """Each individual's first trial, in order, as one bulk insert: one flush a trial held the write lock 6 s for 10,000."""
     if individuals:
-        session.connection().execute(insert(Trial.__table__), [_trial_row(run, individual, copy=0) for individual in individuals])
+        generation_pose = noise_settings(run).search_poses == "generation"
+        session.connection().execute(insert(Trial.__table__), [_trial_row(run, individual, copy=0, generation_pose=generation_pose) for individual in individuals])
 
 
 def record_event(session: Session, run: Run, event: str, detail: dict | None = None, trial: Trial | None = None, lease_id: int | None = None) -> None:

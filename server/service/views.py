@@ -17,6 +17,7 @@ from server.service.individual_views import genome_measurements
 from server.service.run_rows import RunKind, run_kind
 from server.service.remeasurements import remeasurement_counts
 from server.service.robots import archived_filter
+from server.service.errors import NotFound
 from server.store.models import Individual, Lease, Run, Trial
 from server.store.states import RaceState, FitnessSource, IndividualPurpose, TrialState
 
@@ -238,3 +239,17 @@ def surrogate_status(session: Session, run: Run) -> schemas.SurrogateStatus:
 def list_runs(session: Session, archived: str = "exclude") -> list[schemas.RunView]:
     """Oldest first; ``archived``: exclude (the default list), include or only the archived runs."""
     return [run_view(session, run) for run in session.scalars(archived_filter(select(Run).order_by(Run.id), Run.archived_at, archived)).all()]
+
+
+def pose_card_view(run: Run) -> schemas.PoseCardView:
+    """The run's pose card with its arena; NotFound for a run without one."""
+    rk, start_pose = run_kind(run), run.config.get("start_pose") or {}
+    card = rk.pose_card(start_pose)
+    if card is None:
+        raise NotFound(f"run {run.id} has no pose card (its start_pose has no pose_card)")
+    return schemas.PoseCardView(
+        run_id=run.id,
+        seed=int(start_pose["pose_card"].get("seed", 0)),
+        marks=[schemas.PoseMarkView(**mark.as_dict()) for mark in card],
+        arena=rk.kind.arena(rk.options),
+    )

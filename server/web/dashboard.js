@@ -232,8 +232,8 @@ function inFlightTable(inFlight) {
   return el("table", { id: "in-flight" },
     el("thead", {}, el("tr", {}, ...["robot", "trial", "gen", "attempt", "progress", "", "reported", "heartbeat"].map((h) => el("th", {}, h)))),
     el("tbody", {}, ...inFlight.map((t) => {
-      const waiting = (t.progress || {}).awaiting_placement === true;
-      const extra = Object.entries(t.progress || {}).filter(([k]) => k !== "elapsed_s" && k !== "awaiting_placement").map(([k, v]) => `${k.replace(/_/g, " ")} ${v}`).join(", ");
+      const waiting = (t.progress || {}).awaiting_placement === true, mark = (t.progress || {}).mark;
+      const extra = Object.entries(t.progress || {}).filter(([k]) => k !== "elapsed_s" && k !== "awaiting_placement" && k !== "mark").map(([k, v]) => `${k.replace(/_/g, " ")} ${v}`).join(", ");
       // Start-pose policy operator: the daemon waits for someone to put the robot in place and say so here.
       const placed = waiting ? el("button", { class: "placed", "data-robot": t.robot, onclick: async () => {
         try { await api("POST", `/api/v1/robots/${encodeURIComponent(t.robot)}/placed`, { lease_id: t.lease_id }); refresh(); } catch (e) { $("#error").textContent = e.message; } } }, "robot placed") : null;
@@ -243,7 +243,7 @@ function inFlightTable(inFlight) {
       return el("tr", { "data-lease": t.lease_id },
         el("td", {}, t.robot), el("td", {}, t.trial_id), el("td", {}, t.generation + 1), el("td", {}, t.attempt), el("td", {}, bar),
         el("td", {}, t.elapsed_s === null ? "–" : `${fmt(t.elapsed_s, digits)}/${fmt(t.trial_seconds, digits)} s`),
-        el("td", {}, ...(waiting ? ["waiting to be placed ", placed] : [extra || "–"])),
+        el("td", {}, ...(waiting ? [mark === undefined ? "waiting to be placed " : el("span", { class: "place-on-mark" }, `waiting to be placed on mark ${mark} `), placed] : [extra || "–"])),
         el("td", { class: "muted" }, ago(t.last_heartbeat_at)));
     })));
 }
@@ -674,6 +674,45 @@ function withMazeNote(run) {
   return other ? el("div", {}, el("p", { class: "muted", id: "maze-replay-note" }, `The replay is of the best single trial, individual ${mazeCache.widget.individual}: the server keeps a path for a new best trial only, and the reported best, individual ${run.best.individual_id}, is chosen by its estimate.`), mazeCache.node) : mazeCache.node;
 }
 
+// ---- the operator's pose card (start_pose.pose_card): where the marks go on the floor, drawn in the arena, and as numbers.
+// It never changes for a run, so it is fetched once.
+const poseCardCache = { run: null, node: null };
+async function poseCardSection(run) {
+  if (!((run.config || {}).start_pose || {}).pose_card) return null;
+  if (poseCardCache.run === run.id) return poseCardCache.node;
+  const card = await api("GET", `/api/v1/runs/${run.id}/pose-card`).catch((e) => e);
+  if (card instanceof Error) return el("p", { class: "error" }, card.message);  // asked again next time
+  poseCardCache.run = run.id;
+  poseCardCache.node = poseCardNode(card);
+  return poseCardCache.node;
+}
+function poseCardNode(card) {
+  const rows = card.marks.map((m) => el("tr", {}, el("td", {}, m.number), el("td", {}, num(m.x_cm)), el("td", {}, num(m.y_cm)), el("td", {}, `${num(m.heading_deg)}°`)));
+  const table = el("table", { id: "pose-card-table" }, el("thead", {}, el("tr", {}, ...["mark", "x cm", "y cm", "facing"].map((h) => el("th", {}, h)))), el("tbody", {}, ...rows));
+  const parts = [el("h3", {}, `Pose card ${card.seed}: ${card.marks.length} marks`), el("p", { class: "muted" },
+    "Mark these poses on the arena floor once; each trial names its mark while the robot waits to be placed. Facing: counter-clockwise from the +x axis (to the right).")];
+  const maze = card.arena;
+  if (maze && (maze.outer || []).length) {
+    const xs = maze.outer.map((p) => p[0]), ys = maze.outer.map((p) => p[1]);
+    const pad = 10, x0 = Math.min(...xs) - pad, x1 = Math.max(...xs) + pad, y0 = Math.min(...ys) - pad, y1 = Math.max(...ys) + pad;
+    const svg = svgNode("svg", { viewBox: `${x0} ${-y1} ${x1 - x0} ${y1 - y0}`, width: "100%", id: "pose-card-map", "data-marks": card.marks.length });
+    const add = svgAdder(svg), pts = (poly) => poly.map((p) => `${p[0]},${-p[1]}`).join(" ");  // y up in the arena, down in SVG
+    add("polygon", { points: pts(maze.outer), fill: "#fff", stroke: "var(--fg)", "stroke-width": 1.5 });
+    for (const island of maze.islands || []) add("polygon", { points: pts(island), fill: "#d8dde3", stroke: "var(--fg)", "stroke-width": 1 });
+    for (const [cx, cy, r] of maze.cans || []) add("circle", { cx, cy: -cy, r, fill: "#d8dde3", stroke: "var(--fg)" });
+    for (const m of card.marks) {
+      const a = m.heading_deg * Math.PI / 180, x = m.x_cm, y = -m.y_cm;
+      const g = add("g", { class: "pose-mark", "data-mark": m.number });
+      g.appendChild(svgNode("circle", { cx: x, cy: y, r: 3, fill: "var(--accent)" }));
+      g.appendChild(svgNode("line", { x1: x, y1: y, x2: x + 9 * Math.cos(a), y2: y - 9 * Math.sin(a), stroke: "var(--accent)", "stroke-width": 1.5 }));
+      g.appendChild(svgNode("text", { x: x + 4, y: y - 4, "font-size": 7, fill: "var(--fg)" }, String(m.number)));
+      g.appendChild(svgNode("title", {}, `mark ${m.number}: x ${num(m.x_cm)} cm, y ${num(m.y_cm)} cm, facing ${num(m.heading_deg)}°`));
+    }
+    parts.push(el("div", { class: "pose-card-map" }, svg));
+  }
+  return el("details", { id: "pose-card", class: "maze-block" }, el("summary", {}, `pose card: ${card.marks.length} marks (show)`), ...parts, table);
+}
+
 // Which controls a run in this state accepts (server/store/states.py).
 const ALLOWED = { running: ["pause", "cancel"], paused: ["resume", "cancel"] };
 
@@ -799,14 +838,15 @@ function remeasureControls(run) {
       (remeasureNote && remeasureNote.run === run.id ? remeasureNote.text + "; " : "") + (soFar ? `re-measurements asked: ${soFar}` : "no re-measurements asked yet"), ...(withdraw ? [" ", withdraw] : [])));
 }
 
-function overview(run, generations, best, inFlight, kind, fsm, maze) {
+function overview(run, generations, best, inFlight, kind, fsm, maze, poseCard) {
   const counts = Object.entries(run.trials).filter(([, n]) => n).map(([s, n]) => `${n} ${s}`).join(", ") || "none";
   const s = run.surrogate;
   const surrogate = !s.enabled ? "off" : `on${s.adaptive ? " (adaptive k)" : ""}: ${s.predicted_individuals} predicted, ${s.reused_individuals} reused, Kendall τ ${s.rank_tau === null ? "n/a" : s.rank_tau.toFixed(2)} over ${s.rank_pairs} later-measured predictions`;
   const pose = (run.config && run.config.start_pose) || { policy: "none" };
   const restricted = run.config && run.config.robots ? run.config.robots : null;
   const who = !restricted ? "any robot of the kind" : [restricted.robot_class ? `${restricted.robot_class} robots` : null, restricted.names ? `only ${restricted.names.join(", ")}` : null].filter(Boolean).join(", ");
-  const between = pose.policy === "random-walk" ? `a ${num(pose.walk_seconds)} s random walk` : pose.policy === "operator" ? "the operator places the robot" : "nothing";
+  const card = pose.pose_card ? ` on one of the ${pose.pose_card.marks} marks of pose card ${pose.pose_card.seed || 0} (below)` : "";
+  const between = pose.policy === "random-walk" ? `a ${num(pose.walk_seconds)} s random walk` : pose.policy === "operator" ? `the operator places the robot${card}` : "nothing";
   const bestKey = run.direction === "minimize" ? "min" : "max";
   const genome = best ? el("code", { id: "best-genome" }, genomeText(best.genome)) : null;
   if (genome && typeof best.genome !== "string") genome.setAttribute("title", JSON.stringify(best.genome));  // full precision on hover
@@ -818,6 +858,7 @@ function overview(run, generations, best, inFlight, kind, fsm, maze) {
     el("p", { id: "robot-time" }, robotTimeText(run, generations)),
     el("p", {}, "surrogate: " + surrogate),
     el("p", { id: "run-robots" }, `measured by ${who}; between trials: ${between}`),
+    ...(poseCard ? [poseCard] : []),
     budgetBar(run),
     inFlightTable(inFlight),
     el("div", { class: "legend" }, ...legend),
@@ -1042,7 +1083,7 @@ async function renderDetail(run, runs) {
     : tab === "config" ? configView(run)
     : tab === "compare" ? await compareView(run, runs)
     : tab === "surrogate" ? await surrogateView(run)
-    : overview(run, generations, best, inFlight, kind, fsm, maze);
+    : overview(run, generations, best, inFlight, kind, fsm, maze, tab === "overview" ? await poseCardSection(run) : null);
   const focused = document.activeElement && document.activeElement.id && $("#detail").contains(document.activeElement) ? document.activeElement : null;
   // Only what a person types: a slider's position belongs to its widget, which keeps its own.
   const caret = focused && focused.tagName === "INPUT" && (focused.type === "text" || focused.type === "number") ? { value: focused.value } : null;

@@ -9,7 +9,7 @@ loop, speed-ups, trial randomness) for the modelling choices.
 """
 
 from .controllers import ALL_FORWARD_GENOME, ALL_REVERSE_GENOME, HAND_DESIGNED_GENOME, uniform_genome
-from .sim import MazeTrialResult, mean_rotation_count, perceive, random_start_pose, WalkPlan, random_walk, run_controller, simulate_trial, trial_conditions
+from .sim import MazeTrialResult, check_start_pose, mean_rotation_count, perceive, random_start_pose, WalkPlan, random_walk, run_controller, simulate_trial, trial_conditions
 from .world import MazeWorld, default_maze
 
 __all__ = [
@@ -23,6 +23,7 @@ __all__ = [
     "mean_rotation_count",
     "perceive",
     "random_start_pose",
+    "check_start_pose",
     "random_walk",
     "run_controller",
     "simulate_trial",

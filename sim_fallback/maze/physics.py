@@ -70,6 +70,11 @@ class MazeRobot:
     def pose(self) -> tuple[float, float, float]:
         return self.x, self.y, self.heading
 
+    def place(self, pose: tuple[float, float, float]) -> None:
+        """Lifted and put down at ``pose`` (an operator's hands): no contact carried over; the tail wheel did not roll."""
+        self.x, self.y, self.heading = (float(v) for v in pose)
+        self.stalled, self._touch = False, None
+
     # -- drive ---------------------------------------------------------------
     def _twist(self, left: int, right: int, pl: int, pr: int) -> tuple[float, float, float, float, float]:
         key = (left, right, pl, pr)

@@ -182,6 +182,11 @@ def _check_start_pose(world: MazeWorld, groups: _Groups, pose: tuple[float, floa
             raise ValueError(f"start pose {pose} puts the body into an obstacle")
 
 
+def check_start_pose(world: MazeWorld, pose: tuple[float, float, float]) -> None:
+    """ValueError if the robot's body at ``pose`` (x cm, y cm, heading rad) would be inside a wall or a can."""
+    _check_start_pose(world, _groups_for(world.cell_cm), pose)
+
+
 def random_start_pose(world: MazeWorld, rng: random.Random) -> tuple[float, float, float]:
     """Uniform position over the free space (body at least 1 cm clear of any
     obstacle), uniform heading."""

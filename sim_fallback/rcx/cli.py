@@ -18,6 +18,7 @@ from pathlib import Path
 
 from . import brick as bk
 from .faults import ByteFaults, ResetPlan
+from .control import serve_control
 from .server import RcxEmulator
 from sim_fallback.device_link import point_link_at
 
@@ -39,6 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--battery-mv", type=int, default=bk.DEFAULT_BATTERY_MV, help="battery voltage the brick reports, in mV (default %(default)s)")
     parser.add_argument("--preload", metavar="FILE.rcx",
                         help="start with this nqc-compiled program in slot 1, as a brick flashed earlier keeps it")
+    parser.add_argument("--control", metavar="SOCKET",
+                        help="also listen on this Unix socket for the operator's hands: `evohil sim place SOCKET X_CM Y_CM HEADING_DEG` puts the robot there (a pose card's mark)")
     parser.add_argument("--link", metavar="PATH", help="also make PATH a symlink to the pty (kept across restarts with the same PATH)")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     return parser
@@ -78,9 +81,15 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
+    control = serve_control(emulator, args.control) if args.control else None
     try:
         emulator.serve(stop)
     finally:
+        if control is not None:
+            control.shutdown()
+            control.server_close()
+            if os.path.exists(args.control):
+                os.unlink(args.control)
         emulator.close()
         if args.link and os.path.islink(args.link) and os.readlink(args.link) == path:
             os.unlink(args.link)  # unplugged: the name goes with the device (a killed emulator leaves it dangling)

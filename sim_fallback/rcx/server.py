@@ -98,6 +98,17 @@ class RcxEmulator:
     def robot(self) -> MazeRobot:
         return self.brick.body.robot  # type: ignore[attr-defined]
 
+    def place(self, pose: tuple[float, float, float]) -> tuple[float, float, float]:
+        """The operator's hands (start-pose policy operator, a pose card's mark): the robot now stands at ``pose``
+        (x cm, y cm, heading rad); ValueError, and the robot stays, if its body would be inside a wall or a can."""
+        from sim_fallback.maze import check_start_pose
+
+        robot = self.robot
+        check_start_pose(robot.world, pose)
+        with self._lock:  # not between two ticks of a control step
+            robot.place(pose)
+        return robot.pose
+
     # -- pty -----------------------------------------------------------------
     def open_pty(self) -> str:
         master, slave = os.openpty()
