@@ -82,10 +82,11 @@ def time_trials(rounds: int = 20) -> dict:
     return {"trial_seconds_median": round(statistics.median(walls), 4), "trial_cpu_seconds_median": round(statistics.median(cpus), 4), "rounds": rounds}
 
 
-def fresh_poses(kind: str, genome: dict, trial_seconds: float, poses: int = 10, push_scale: float = 1.0) -> dict:
+def fresh_poses(kind: str, genome: dict, trial_seconds: float, poses: int = 10, push_scale: float = 1.0, energy_weight: float = 0.0) -> dict:
     """The reported FSM re-measured from start poses it never saw (each link moved by up to FRESH_POSE_JITTER_RAD); the same poses every call."""
     results = [
-        simulate_trial(kind, genome, trial_seconds, seed=1000 + k, start_jitter_rad=FRESH_POSE_JITTER_RAD, push_scale=push_scale) for k in range(poses)
+        simulate_trial(kind, genome, trial_seconds, seed=1000 + k, start_jitter_rad=FRESH_POSE_JITTER_RAD, push_scale=push_scale, energy_weight=energy_weight)
+        for k in range(poses)
     ]
     values = [r.fitness for r in results]
     distance = sum(r.raw["distance_m"] for r in results)
@@ -99,6 +100,9 @@ def fresh_poses(kind: str, genome: dict, trial_seconds: float, poses: int = 10, 
         "energy_j_mean": round(statistics.mean(r.raw["energy_j"] for r in results), 2),
         # The seed's Table 1 basis (500 J over 4.15 m = 120 J/m): the energy the trials spent over the distance they walked.
         "joules_per_m": round(sum(r.raw["energy_j"] for r in results) / distance, 1) if distance > 0 else None,
+        # Balance: the seed's fitness (1 / integrated deviation) of the same trials, to compare set-ups that price energy with those that do not.
+        **({"inverse_deviation_mean": round(statistics.mean(biped.balance_fitness(r.raw["integrated_deviation_rad_s"], 0.0) for r in results), 4)}
+           if kind == biped.BALANCE_KIND else {}),
     }
 
 
@@ -156,7 +160,8 @@ def polish_parameters(kind: str, genome: dict, trial_seconds: float, evaluations
 
 
 def evolve(
-    kind: str, population: int, evaluations: int, seed: int, trial_seconds: float, structural_rate: float = 0.02, push_scale: float = 1.0, train_jitter_rad: float = 0.0
+    kind: str, population: int, evaluations: int, seed: int, trial_seconds: float, structural_rate: float = 0.02, push_scale: float = 1.0, train_jitter_rad: float = 0.0,
+    energy_weight: float = 0.0,
 ) -> dict:
     """One steady-state run, evaluated in order; every evaluation's fitness, raw summary, operator and state count.
 
@@ -172,7 +177,8 @@ def evolve(
         candidate = pending.pop(0)
         # Training poses from seeds 1,000,000 and up: apart from the reporting (1000+) and selection (2000+) poses.
         result = simulate_trial(
-            kind, candidate.genome, trial_seconds, seed=TRAINING_SEED_BASE + candidate.number, push_scale=push_scale, start_jitter_rad=train_jitter_rad
+            kind, candidate.genome, trial_seconds, seed=TRAINING_SEED_BASE + candidate.number, push_scale=push_scale, start_jitter_rad=train_jitter_rad,
+            energy_weight=energy_weight,
         )
         optimizer.tell([Evaluation(candidate.number, result.fitness)])
         log.append(
@@ -285,7 +291,7 @@ def walk_figures(population: int, evaluations: int, seed: int, polish_evaluation
     return figures
 
 
-def ablate_added_states(genome: dict, push_scale: float) -> dict:
+def ablate_added_states(genome: dict, push_scale: float, energy_weight: float = 0.0) -> dict:
     """Each state but the start one removed in turn (and all at once), re-run from the same fresh poses: the fitness each costs.
 
     The balancing FSMs start from one state, so every state but state 1 was
@@ -294,11 +300,11 @@ def ablate_added_states(genome: dict, push_scale: float) -> dict:
     """
     space = biped.BALANCE.genome_space({})
     fsm = space.parse(genome)
-    full = fresh_poses(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, push_scale=push_scale)["mean"]
+    full = fresh_poses(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, push_scale=push_scale, energy_weight=energy_weight)["mean"]
     reachable = set(reachable_states(fsm))
 
     def loss(ablated: Fsm) -> tuple[float, float]:
-        mean = fresh_poses(biped.BALANCE_KIND, space.to_json(ablated), biped.BALANCE_SECONDS, push_scale=push_scale)["mean"]
+        mean = fresh_poses(biped.BALANCE_KIND, space.to_json(ablated), biped.BALANCE_SECONDS, push_scale=push_scale, energy_weight=energy_weight)["mean"]
         return mean, round(100.0 * (full - mean) / full, 1)
 
     states = []
@@ -312,13 +318,16 @@ def ablate_added_states(genome: dict, push_scale: float) -> dict:
     return {"fresh_poses_mean": full, "added_states": len(fsm.states) - 1, "states": states, "all_added_removed": {"fresh_poses_mean": mean, "fitness_loss_percent": percent}}
 
 
-def balance_figures(population: int, evaluations: int, seed: int, structural_rate: float = 0.02, push_scale: float = 1.0, train_jitter_rad: float = 0.0) -> dict:
-    run = evolve(biped.BALANCE_KIND, population, evaluations, seed, biped.BALANCE_SECONDS, structural_rate, push_scale, train_jitter_rad)
+def balance_figures(
+    population: int, evaluations: int, seed: int, structural_rate: float = 0.02, push_scale: float = 1.0, train_jitter_rad: float = 0.0, energy_weight: float = 0.0
+) -> dict:
+    run = evolve(biped.BALANCE_KIND, population, evaluations, seed, biped.BALANCE_SECONDS, structural_rate, push_scale, train_jitter_rad, energy_weight)
     log = run["log"]
     initial_best = max(log[:population], key=lambda e: e["fitness"])
     final = max(log, key=lambda e: e["fitness"])
-    again = simulate_trial(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, push_scale=push_scale)
-    ablation = ablate_added_states(final["genome"], push_scale)
+    again = simulate_trial(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, push_scale=push_scale, energy_weight=energy_weight)
+    ablation = ablate_added_states(final["genome"], push_scale, energy_weight)
+    scored = {"push_scale": push_scale, "energy_weight": energy_weight}
     return {
         "population": population,
         "evaluations": len(log),
@@ -326,6 +335,7 @@ def balance_figures(population: int, evaluations: int, seed: int, structural_rat
         "structural_mutation_probability": structural_rate,
         "push_scale": push_scale,
         "train_jitter_rad": train_jitter_rad,
+        "energy_weight": energy_weight,
         "wall_seconds": run["wall_seconds"],
         "states_initial": initial_best["states"],
         "states_final": final["states"],
@@ -338,8 +348,8 @@ def balance_figures(population: int, evaluations: int, seed: int, structural_rat
         "initial_fallen": initial_best["fallen"],
         "final_fallen": final["fallen"],
         "final_operator": final["operator"],
-        "final_fresh_poses": fresh_poses(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, push_scale=push_scale),
-        "initial_fresh_poses": fresh_poses(biped.BALANCE_KIND, initial_best["genome"], biped.BALANCE_SECONDS, push_scale=push_scale),
+        "final_fresh_poses": fresh_poses(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, **scored),
+        "initial_fresh_poses": fresh_poses(biped.BALANCE_KIND, initial_best["genome"], biped.BALANCE_SECONDS, **scored),
         "ablation": ablation,
         "ablation_fitness_loss_percent": ablation["all_added_removed"]["fitness_loss_percent"],
         "best_so_far": best_so_far(log),
@@ -414,16 +424,20 @@ GOAL_BALANCE_LOSS_PERCENT = 20.0
 # Why evolution might rarely add a state that matters, each tried on its own: the seed's settings, structural
 # mutations five times as often, and pushes half as hard again (the energy budget then binds; see docs/benchmarks.md).
 # Then with every training trial from a jittered pose of its own (as walking's best set-up): one tuned posture
-# then no longer fits every trial; and structural mutations ten times the seed's.  Name -> (structural mutation
-# probability, push scale, training jitter in rad).
-BALANCE_VARIANTS: dict[str, tuple[float, float, float]] = {
-    "seed": (0.02, 1.0, 0.0),
-    "structural-0.10": (0.10, 1.0, 0.0),
-    "pushes-1.5x": (0.02, 1.5, 0.0),
-    "structural-0.10+pushes-1.5x": (0.10, 1.5, 0.0),
-    "jittered": (0.02, 1.0, 0.03),
-    "structural-0.10+jittered": (0.10, 1.0, 0.03),
-    "structural-0.20": (0.20, 1.0, 0.0),
+# then no longer fits every trial; and structural mutations ten times the seed's.  Then a fitness that prices the
+# actuators' energy (kind_options.energy_weight, rad s a joule): a soft quiet stance and a stiff recovery, which one
+# state cannot both be.  Name -> (structural mutation probability, push scale, training jitter in rad, energy weight).
+BALANCE_VARIANTS: dict[str, tuple[float, float, float, float]] = {
+    "seed": (0.02, 1.0, 0.0, 0.0),
+    "structural-0.10": (0.10, 1.0, 0.0, 0.0),
+    "pushes-1.5x": (0.02, 1.5, 0.0, 0.0),
+    "structural-0.10+pushes-1.5x": (0.10, 1.5, 0.0, 0.0),
+    "jittered": (0.02, 1.0, 0.03, 0.0),
+    "structural-0.10+jittered": (0.10, 1.0, 0.03, 0.0),
+    "structural-0.20": (0.20, 1.0, 0.0, 0.0),
+    "energy-5e-4": (0.02, 1.0, 0.0, 5e-4),
+    "energy-5e-4+structural-0.10": (0.10, 1.0, 0.0, 5e-4),
+    "energy-2e-3+structural-0.10": (0.10, 1.0, 0.0, 2e-3),
 }
 
 
@@ -441,6 +455,7 @@ def balance_summary(balances: list[dict]) -> dict:
         "structural_mutation_probability": balances[0]["structural_mutation_probability"],
         "push_scale": balances[0]["push_scale"],
         "train_jitter_rad": balances[0].get("train_jitter_rad", 0.0),
+        "energy_weight": balances[0].get("energy_weight", 0.0),
         "runs": runs,
         "runs_whose_best_fsm_has_more_states": sum(1 for b in balances if b["states_final"] > b["states_initial"]),
         "runs_whose_best_fsm_uses_more_states": len(uses_more),
@@ -515,7 +530,11 @@ def main() -> None:
 
 
 def _run_line(figures: dict, keys: tuple[str, ...]) -> dict:
-    return {"seed": figures["seed"], **{k: figures[k] for k in keys}, "fresh_poses_mean": figures["final_fresh_poses"]["mean"]}
+    fresh = figures["final_fresh_poses"]
+    line = {"seed": figures["seed"], **{k: figures[k] for k in keys}, "fresh_poses_mean": fresh["mean"]}
+    if figures.get("energy_weight"):  # the seed's measure of the same FSM beside the priced one
+        line["fresh_poses_inverse_deviation_mean"] = fresh["inverse_deviation_mean"]
+    return line
 
 
 if __name__ == "__main__":

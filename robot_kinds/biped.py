@@ -61,6 +61,15 @@ BALANCE_SCORING_FROM_S = 0.6
 # Fitness of test case 2 is 1 / (integrated deviation); this keeps a perfect
 # stand finite (1 / (rad s)).
 BALANCE_DEVIATION_FLOOR = 1e-3
+# kind_options.energy_weight (ours, issue 30): rad s of deviation each joule the actuators spend counts as.  The seed
+# prices no energy, so one stiff posture state can meet every push; priced, a quiet stance wants soft gains and a
+# recovery wants stiff ones, which a second state can give.  At 5e-4 a balancing FSM's ~160 J weigh about its deviation.
+BALANCE_ENERGY_WEIGHT_MAX = 0.01
+
+
+def balance_fitness(integrated_deviation_rad_s: float, energy_j: float, energy_weight: float = 0.0) -> float:
+    """Test case 2's fitness: seed 4.2's inverse of the integrated deviation, with each joule counted as ``energy_weight`` rad s of it."""
+    return 1.0 / (BALANCE_DEVIATION_FLOOR + integrated_deviation_rad_s + energy_weight * energy_j)
 
 # Ranges of the state variables (the seed names none but the initial ones).
 KP_RANGE = (-800.0, 0.0)
@@ -296,6 +305,17 @@ class BipedBalance(BipedKind):
 
     def fitness_unit(self, options: Options) -> str:
         return "1/(rad s)"  # 1 / the integrated RMS posture deviation
+
+    def parse_options(self, raw: Options | None) -> dict[str, Any]:
+        unknown = sorted(set(raw or {}) - {"energy_weight"})
+        if unknown:
+            raise ValueError(f"unknown kind_options {unknown} for {BALANCE_KIND}; known: ['energy_weight']")
+        if not raw:
+            return {}  # the seed's fitness
+        weight = raw["energy_weight"]
+        if isinstance(weight, bool) or not isinstance(weight, (int, float)) or not 0.0 <= weight <= BALANCE_ENERGY_WEIGHT_MAX:
+            raise ValueError(f"kind_options.energy_weight must be a number in [0, {BALANCE_ENERGY_WEIGHT_MAX}] (rad s a joule), got {weight!r}")
+        return {"energy_weight": float(weight)}
 
     def fitness_range(self, options: Options) -> tuple[float, float]:
         return 0.0, 1.0 / BALANCE_DEVIATION_FLOOR

@@ -229,6 +229,32 @@ def test_push_scale_multiplies_the_balance_pushes_and_zero_leaves_them_out():
             simulate_trial(kinds.BALANCE_KIND, genome, 3.6, push_scale=bad)
 
 
+def test_energy_weight_prices_the_actuators_joules_as_deviation_and_changes_nothing_else():
+    """biped-balance's kind_options.energy_weight (issue 30): 1 / (floor + deviation + weight x joules); 0 is the seed's fitness."""
+    from robot_clients.backend import TrialSpec
+    from robot_clients.backends import create_backend
+
+    genome = holding_genome(kinds.BALANCE_DESIRED_ANGLES)
+    plain = simulate_trial(kinds.BALANCE_KIND, genome, 3.6)
+    priced = simulate_trial(kinds.BALANCE_KIND, genome, 3.6, energy_weight=5e-4)
+    assert priced.raw == plain.raw and plain.raw["energy_j"] > 10  # the same trial, only scored otherwise
+    expected = 1.0 / (kinds.BALANCE_DEVIATION_FLOOR + plain.raw["integrated_deviation_rad_s"] + 5e-4 * plain.raw["energy_j"])
+    assert priced.fitness == pytest.approx(expected) and priced.fitness < plain.fitness
+    assert simulate_trial(kinds.BALANCE_KIND, genome, 3.6, energy_weight=0.0).fitness == plain.fitness
+    assert kinds.BALANCE.parse_options(None) == {} and kinds.BALANCE.parse_options({"energy_weight": 1e-3}) == {"energy_weight": 1e-3}
+    for bad in (-1e-4, 0.02, math.nan, True, "5e-4"):
+        with pytest.raises(ValueError, match="energy_weight"):
+            kinds.BALANCE.parse_options({"energy_weight": bad})
+    with pytest.raises(ValueError, match="unknown kind_options"):
+        kinds.BALANCE.parse_options({"energy": 1e-3})
+    with pytest.raises(ValueError, match="takes no kind_options"):
+        simulate_trial(kinds.WALK_KIND, genome, 3.6, energy_weight=1e-3)  # walking is scored by distance on a budget
+    # The simulated robot scores a run's trial as its kind_options say.
+    backend = create_backend("sim-biped", {})
+    spec = TrialSpec(1, 1, kinds.BALANCE_KIND, genome, 3.6, 0, kind_options={"energy_weight": 5e-4})
+    assert backend.run_trial(spec, lambda *_: None, threading.Event()).fitness == priced.fitness
+
+
 def test_balance_starts_with_both_feet_on_the_floor():
     body = BipedBody()
     body.place(BALANCE_START_ANGLES)

@@ -67,6 +67,7 @@ class SimBipedBackend(RobotBackend):
             result = simulate_trial(
                 trial.robot_kind, trial.genome, trial.trial_seconds, seed=trial.trial_seed, record=self.record,
                 progress=paced_progress, abort=abort, start_jitter_rad=self.start_jitter_rad,
+                energy_weight=float((trial.kind_options or {}).get("energy_weight", 0.0)),  # the server validated it (biped-balance's kind_options)
             )
         except TrialInterrupted:
             raise TrialAborted("trial aborted on request") from None

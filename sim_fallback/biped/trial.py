@@ -52,7 +52,7 @@ from robot_kinds import biped as kinds
 from robot_kinds.biped import (
     ACTUATORS,
     BALANCE_DESIRED_ANGLES,
-    BALANCE_DEVIATION_FLOOR,
+    balance_fitness,
     BALANCE_KIND,
     BALANCE_PERTURBATION_TIMES_S,
     BALANCE_PUSH_IMPULSES_NS,
@@ -247,9 +247,10 @@ class _Trial:
     """One trial in control steps: the loop of the module doc, and what it measured."""
 
     def __init__(
-        self, kind: str, fsm: Fsm, trial_seconds: float, record: bool, start_angles: Sequence[float] | None = None, push_scale: float = 1.0
+        self, kind: str, fsm: Fsm, trial_seconds: float, record: bool, start_angles: Sequence[float] | None = None, push_scale: float = 1.0,
+        energy_weight: float = 0.0,
     ) -> None:
-        self.kind, self.fsm, self.push_scale = kind, fsm, push_scale
+        self.kind, self.fsm, self.push_scale, self.energy_weight = kind, fsm, push_scale, energy_weight
         self.balance = kind == BALANCE_KIND
         self.controller = BipedController(fsm)
         self.body = BipedBody()
@@ -333,7 +334,7 @@ class _Trial:
             if self.end == "fall":  # the time left counts at a deviation worse than any standing
                 integral += FALL_DEVIATION_RAD * (self.total_steps - max(self.step, self.scoring_from)) * TIME_STEP_S
             raw.update(integrated_deviation_rad_s=integral, pushes=self.pushes, energy_exhausted_s=self.energy_exhausted_s)
-            fitness = 1.0 / (BALANCE_DEVIATION_FLOOR + integral)  # seed 4.2: the inverse of the integrated deviation
+            fitness = balance_fitness(integral, self.body.energy_j, self.energy_weight)
         else:
             fitness = raw["distance_m"]  # seed 4.1: the length walked on 500 J, within the time limit
         replay = self.recorder.as_dict(self.pushes) if self.recorder is not None else None
@@ -350,6 +351,7 @@ def simulate_trial(
     abort: threading.Event | None = None,
     start_jitter_rad: float = 0.0,
     push_scale: float = 1.0,
+    energy_weight: float = 0.0,
 ) -> BipedTrialResult:
     """One trial of an FSM genome (canonical JSON) on the biped; raises GenomeError for a bad genome, TrialInterrupted on ``abort``.
 
@@ -366,7 +368,8 @@ def simulate_trial(
     or only fits the one start it was evolved from.  ``seed`` changes nothing
     without it.  ``push_scale`` multiplies test case 2's impulses (the
     benchmark's question of whether harder pushes make added states pay);
-    the kind's trials use 1.
+    the kind's trials use 1.  ``energy_weight``: balance's kind_options.energy_weight
+    (robot_kinds.biped.balance_fitness), 0 for the seed's fitness.
     """
     if kind not in (WALK_KIND, BALANCE_KIND):
         raise ValueError(f"not a biped kind: {kind!r}")
@@ -382,7 +385,8 @@ def simulate_trial(
         nominal = BALANCE_START_ANGLES if kind == BALANCE_KIND else WALK_START_ANGLES
         jitter = np.random.default_rng(np.random.SeedSequence([seed & 0xFFFFFFFF, 0xB1]))
         start = tuple(a + float(jitter.uniform(-start_jitter_rad, start_jitter_rad)) for a in nominal)
-    trial = _Trial(kind, robot_kind.genome_space({}).parse(genome), trial_seconds, record, start, push_scale)
+    robot_kind.parse_options({"energy_weight": energy_weight} if energy_weight else None)  # its range, as a run's
+    trial = _Trial(kind, robot_kind.genome_space({}).parse(genome), trial_seconds, record, start, push_scale, energy_weight)
     trial.run(progress, abort)
     return trial.result()
 
