@@ -54,6 +54,8 @@ from server.service.local_robot import measure_queued_trials, measure_round_robi
 from server.service.robots import register_robot  # noqa: E402
 from server.store.db import Database  # noqa: E402
 from server.store.migrate import upgrade  # noqa: E402
+from robot_kinds import KINDS  # noqa: E402
+from robot_kinds.base import mark_of_trial  # noqa: E402
 from sim_fallback.maze import HAND_DESIGNED_GENOME, mean_rotation_count, simulate_trial  # noqa: E402
 from sim_fallback.maze.drift import DriftingRobot  # noqa: E402
 
@@ -89,6 +91,17 @@ VARIANTS: dict[str, dict] = {
     # estimate, P(working) shrunk toward the run's x the LWR of working trials; on the default's search, and on the seed's
     "smoothed_race_outcome": {"noise": {**SMOOTHED_RACE, "estimate": "outcome"}},
     "race_outcome": {"noise": {"race_fraction": 0.3, "estimate": "outcome"}},
+    # issue 26: the operator's pose card: every trial starts on one of N marked poses (its trial seed picks the mark), and
+    # the finale's survivors of a round on the same marks; the honest score stays on 20 fresh poses off the card
+    "smoothed_race_card8": {"noise": "smoothed-race", "start_pose": {"policy": "operator", "pose_card": {"marks": 8}}},
+    "smoothed_race_card20": {"noise": "smoothed-race", "start_pose": {"policy": "operator", "pose_card": {"marks": 20}}},
+    "race_lwr_card20": {"noise": {"race_fraction": 0.3, "estimate": "lwr"}, "start_pose": {"policy": "operator", "pose_card": {"marks": 20}}},
+    # issue 26, the search's side: a generation's candidates all start from one pose (common random numbers in the GA's
+    # selection), the next generation from another; on the seed's search with the LWR finale, and on the default
+    "race_lwr_paired": {"noise": {"race_fraction": 0.3, "estimate": "lwr", "search_poses": "generation"}},
+    "smoothed_race_paired": {"noise": {**SMOOTHED_RACE, "search_poses": "generation"}},
+    "race_lwr_card20_paired": {"noise": {"race_fraction": 0.3, "estimate": "lwr", "search_poses": "generation"},
+                               "start_pose": {"policy": "operator", "pose_card": {"marks": 20}}},
 }
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
 TAU_GENOMES = 40  # measured genomes per run whose estimates are compared with the truth
@@ -116,7 +129,7 @@ def run_once(job: tuple[str, int, int]) -> dict:
             if shown.best and (not curve or shown.best.genome != curve[-1][2]):
                 curve.append([shown.real_trials, score(shown.best.genome), shown.best.genome])
 
-        measure_queued_trials(db, robot_id, lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed).rotation_count, track)
+        measure_queued_trials(db, robot_id, trial_measure(config), track)
         with db.read() as s:
             run = run_rows.get_run(s, run_id)
             shown = views.run_view(s, run)
@@ -142,6 +155,16 @@ def run_once(job: tuple[str, int, int]) -> dict:
         "estimator_taus": taus,
         "oracle": oracle,
     }
+
+
+def trial_measure(config: dict):
+    """The simulated trial a run's robot measures: from the pose its trial seed draws (an ideal operator's fresh
+    placement), or, with a pose card, from the mark the seed picks (the motors still vary by the seed)."""
+    card = (config.get("start_pose") or {}).get("pose_card")
+    if not card:
+        return lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed).rotation_count
+    marks = KINDS["rcx-wallfollower"].pose_card({}, card["marks"], card.get("seed", 0))
+    return lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed, start_pose=marks[mark_of_trial(trial_seed, len(marks)) - 1].pose).rotation_count
 
 
 ORACLE = False  # --oracle: each run's best measured genome by its true worth (costs 40 simulated trials a genome)

@@ -689,7 +689,7 @@ async function poseCardSection(run) {
 function poseCardNode(card) {
   const rows = card.marks.map((m) => el("tr", {}, el("td", {}, m.number), el("td", {}, num(m.x_cm)), el("td", {}, num(m.y_cm)), el("td", {}, `${num(m.heading_deg)}°`)));
   const table = el("table", { id: "pose-card-table" }, el("thead", {}, el("tr", {}, ...["mark", "x cm", "y cm", "facing"].map((h) => el("th", {}, h)))), el("tbody", {}, ...rows));
-  const parts = [el("h3", {}, `Pose card ${card.seed}: ${card.marks.length} marks`), el("p", { class: "muted" },
+  const parts = [el("p", { class: "muted" },
     "Mark these poses on the arena floor once; each trial names its mark while the robot waits to be placed. Facing: counter-clockwise from the +x axis (to the right).")];
   const maze = card.arena;
   if (maze && (maze.outer || []).length) {
@@ -703,14 +703,14 @@ function poseCardNode(card) {
     for (const m of card.marks) {
       const a = m.heading_deg * Math.PI / 180, x = m.x_cm, y = -m.y_cm;
       const g = add("g", { class: "pose-mark", "data-mark": m.number });
-      g.appendChild(svgNode("circle", { cx: x, cy: y, r: 3, fill: "var(--accent)" }));
-      g.appendChild(svgNode("line", { x1: x, y1: y, x2: x + 9 * Math.cos(a), y2: y - 9 * Math.sin(a), stroke: "var(--accent)", "stroke-width": 1.5 }));
-      g.appendChild(svgNode("text", { x: x + 4, y: y - 4, "font-size": 7, fill: "var(--fg)" }, String(m.number)));
+      g.appendChild(svgNode("circle", { cx: x, cy: y, r: 2, fill: "var(--accent)" }));
+      g.appendChild(svgNode("line", { x1: x, y1: y, x2: x + 7 * Math.cos(a), y2: y - 7 * Math.sin(a), stroke: "var(--accent)", "stroke-width": 1.2 }));
+      g.appendChild(svgNode("text", { x: x + 2.5, y: y + 5.5, "font-size": 4.5, fill: "var(--fg)" }, String(m.number)));
       g.appendChild(svgNode("title", {}, `mark ${m.number}: x ${num(m.x_cm)} cm, y ${num(m.y_cm)} cm, facing ${num(m.heading_deg)}°`));
     }
     parts.push(el("div", { class: "pose-card-map" }, svg));
   }
-  return el("details", { id: "pose-card", class: "maze-block" }, el("summary", {}, `pose card: ${card.marks.length} marks (show)`), ...parts, table);
+  return el("details", { id: "pose-card", class: "maze-block" }, el("summary", {}, `pose card ${card.seed}: ${card.marks.length} marks`), ...parts, table);
 }
 
 // Which controls a run in this state accepts (server/store/states.py).
