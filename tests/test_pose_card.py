@@ -183,8 +183,9 @@ def test_the_daemon_names_the_mark_the_page_shows_it_and_the_trial_starts_there(
         dom = chromium("--dump-dom", f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}", profile=tmp_path / "profile").stdout
         assert f'<span class="place-on-mark">waiting to be placed on mark {number} </span>' in dom
         assert "between trials: the operator places the robot on one of the 6 marks of pose card 3 (below)" in dom
-        drawn = re.findall(r'<g class="pose-mark" data-mark="(\d+)">', dom)
+        drawn = re.findall(r'<g class="pose-mark(?: wanted)?" data-mark="(\d+)">', dom)
         assert drawn == [str(n) for n in range(1, 7)] and 'id="pose-card-map" data-marks="6"' in dom
+        assert re.findall(r'<g class="pose-mark wanted" data-mark="(\d+)">', dom) == [str(number)]  # the mark the robot waits on stands out
         assert len(re.findall(r"<tr><td>\d+</td><td>-?[\d.]+</td><td>-?[\d.]+</td><td>\d+°</td></tr>", dom)) == 6
         printed = subprocess.run(
             [sys.executable, "-m", "evohil", "run", "pose-card", str(run["id"]), "--server", live_server.url],

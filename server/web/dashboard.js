@@ -846,6 +846,10 @@ function overview(run, generations, best, inFlight, kind, fsm, maze, poseCard) {
   const restricted = run.config && run.config.robots ? run.config.robots : null;
   const who = !restricted ? "any robot of the kind" : [restricted.robot_class ? `${restricted.robot_class} robots` : null, restricted.names ? `only ${restricted.names.join(", ")}` : null].filter(Boolean).join(", ");
   const card = pose.pose_card ? ` on one of the ${pose.pose_card.marks} marks of pose card ${pose.pose_card.seed || 0} (below)` : "";
+  if (poseCard) {  // the marks robots wait to be put on now stand out on the card
+    const wanted = new Set(inFlight.filter((t) => (t.progress || {}).awaiting_placement === true).map((t) => t.progress.mark));
+    for (const g of poseCard.querySelectorAll(".pose-mark")) g.classList.toggle("wanted", wanted.has(Number(g.dataset.mark)));
+  }
   const between = pose.policy === "random-walk" ? `a ${num(pose.walk_seconds)} s random walk` : pose.policy === "operator" ? `the operator places the robot${card}` : "nothing";
   const bestKey = run.direction === "minimize" ? "min" : "max";
   const genome = best ? el("code", { id: "best-genome" }, genomeText(best.genome)) : null;
