@@ -151,6 +151,15 @@ def test_the_finale_puts_every_survivor_of_a_round_on_the_same_marks(api):
 # ---- the daemon, the simulated maze, the page and the CLI -----------------------------------
 
 
+def trials_waiting_to_be_placed(op: OperatorClient, run_id: int, seconds: float = 60) -> list[dict]:
+    """The run's trials in flight whose daemon says it waits for the robot to be placed, once there is one."""
+    deadline = time.monotonic() + seconds
+    while not (waiting := [t for t in op.in_flight(run_id) if (t.get("progress") or {}).get("awaiting_placement")]):
+        assert time.monotonic() < deadline, "the daemon never said it waits for placement"
+        time.sleep(0.1)
+    return waiting
+
+
 def test_the_simulated_maze_starts_an_operator_trial_on_its_mark_whatever_its_placement():
     mark = RCX.pose_card({}, 8, 0)[4]
     for placement in ("kept", "seeded"):
@@ -173,10 +182,7 @@ def test_the_daemon_names_the_mark_the_page_shows_it_and_the_trial_starts_there(
     caplog.set_level("WARNING", logger="robot_clients.daemon")
     runner.start()
     try:
-        deadline = time.monotonic() + 30
-        while not (waiting := [t for t in op.in_flight(run["id"]) if (t.get("progress") or {}).get("awaiting_placement")]):
-            assert time.monotonic() < deadline, "the daemon never said it waits for placement"
-            time.sleep(0.1)
+        waiting = trials_waiting_to_be_placed(op, run["id"])
         number = waiting[0]["progress"]["mark"]
         mark = RCX.pose_card({}, 6, 3)[number - 1]
         assert any(f"put it on mark {number} (x {mark.x_cm:g} cm" in r.getMessage() for r in caplog.records), [r.getMessage() for r in caplog.records]
@@ -255,10 +261,7 @@ def test_an_emulated_rcx_put_on_its_mark_measures_what_the_simulator_measures_fr
     runner = threading.Thread(target=daemon.run, kwargs={"max_trials": 1})
     runner.start()
     try:
-        deadline = time.monotonic() + 60
-        while not (waiting := [t for t in op.in_flight(run["id"]) if (t.get("progress") or {}).get("awaiting_placement")]):
-            assert time.monotonic() < deadline, "the daemon never said it waits for placement"
-            time.sleep(0.1)
+        waiting = trials_waiting_to_be_placed(op, run["id"])
         mark = RCX.pose_card({}, 6, 3)[waiting[0]["progress"]["mark"] - 1]
         hands = subprocess.run([sys.executable, "-m", "evohil", "sim", "place", control, str(mark.x_cm), str(mark.y_cm), str(mark.heading_deg)],
                                capture_output=True, text=True, timeout=60)
