@@ -102,7 +102,11 @@ VARIANTS: dict[str, dict] = {
     "smoothed_race_paired": {"noise": {**SMOOTHED_RACE, "search_poses": "generation"}},
     "race_lwr_card20_paired": {"noise": {"race_fraction": 0.3, "estimate": "lwr", "search_poses": "generation"},
                                "start_pose": {"policy": "operator", "pose_card": {"marks": 20}}},
+    # issue 26's "search or picking", one step further: the seed's GA told each genome's true worth (its mean over 20
+    # poses of their own) instead of a trial; what the search itself reaches in this many evaluations, with no noise
+    "off_noise_free": {"noise": "off", "measure": "noise-free"},
 }
+NOISE_FREE_SEED_BASE = 9_000_000  # the noise-free measure's poses: apart from the scoring, oracle and training ones
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
 TAU_GENOMES = 40  # measured genomes per run whose estimates are compared with the truth
 
@@ -113,7 +117,7 @@ def run_once(job: tuple[str, int, int]) -> dict:
         url = f"sqlite:///{tmp}/bench.db"
         upgrade(url)
         db = Database(url)
-        config = {"seed": seed, "ga": GA, "max_real_trials": budget, **VARIANTS[variant]}
+        config = {"seed": seed, "ga": GA, "max_real_trials": budget, **{k: v for k, v in VARIANTS[variant].items() if k != "measure"}}
         with db.write() as s:
             run_id = runs.create_run(s, parse_run_config(config), default_max_attempts=3).id
             robot_id = register_robot(s, "bench-sim", "rcx-wallfollower")[0].id
@@ -129,7 +133,7 @@ def run_once(job: tuple[str, int, int]) -> dict:
             if shown.best and (not curve or shown.best.genome != curve[-1][2]):
                 curve.append([shown.real_trials, score(shown.best.genome), shown.best.genome])
 
-        measure_queued_trials(db, robot_id, trial_measure(config), track)
+        measure_queued_trials(db, robot_id, trial_measure(config, VARIANTS[variant].get("measure")), track)
         with db.read() as s:
             run = run_rows.get_run(s, run_id)
             shown = views.run_view(s, run)
@@ -157,9 +161,13 @@ def run_once(job: tuple[str, int, int]) -> dict:
     }
 
 
-def trial_measure(config: dict):
+def trial_measure(config: dict, measure: str | None = None):
     """The simulated trial a run's robot measures: from the pose its trial seed draws (an ideal operator's fresh
-    placement), or, with a pose card, from the mark the seed picks (the motors still vary by the seed)."""
+    placement), or, with a pose card, from the mark the seed picks (the motors still vary by the seed).
+    ``measure`` "noise-free": no trial, the genome's mean over the same 20 poses every time (no robot can give it)."""
+    if measure == "noise-free":
+        truth = range(NOISE_FREE_SEED_BASE, NOISE_FREE_SEED_BASE + SCORE_POSES)
+        return lambda genome, _seed, _s: mean_rotation_count(genome, truth)
     card = (config.get("start_pose") or {}).get("pose_card")
     if not card:
         return lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed).rotation_count
