@@ -105,6 +105,10 @@ VARIANTS: dict[str, dict] = {
     # issue 26's "search or picking", one step further: the seed's GA told each genome's true worth (its mean over 20
     # poses of their own) instead of a trial; what the search itself reaches in this many evaluations, with no noise
     "off_noise_free": {"noise": "off", "measure": "noise-free"},
+    # ... and with the GA's settings moved, noise-free still: is the limit the seed's settings or the GA's budget?
+    "off_noise_free_elite1": {"noise": "off", "measure": "noise-free", "ga": {**GA, "elitism": 1}},
+    "off_noise_free_mut03": {"noise": "off", "measure": "noise-free", "ga": {**GA, "mutation_probability": 0.03}},
+    "off_noise_free_pop20": {"noise": "off", "measure": "noise-free", "ga": {**GA, "population_size": 20}},
 }
 NOISE_FREE_SEED_BASE = 9_000_000  # the noise-free measure's poses: apart from the scoring, oracle and training ones
 CURVE_EVERY = 5  # real trials between looks at the reported genome (each look rebuilds the estimates)
