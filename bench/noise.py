@@ -165,6 +165,12 @@ def run_once(job: tuple[str, int, int]) -> dict:
     }
 
 
+def default_variant() -> str:
+    """The variant that is rcx-wallfollower's default noise preset, as a run naming none gets it."""
+    preset = KINDS["rcx-wallfollower"].default_noise({})
+    return next(name for name, settings in VARIANTS.items() if settings == {"noise": preset})
+
+
 def trial_measure(config: dict, measure: str | None = None):
     """The simulated trial a run's robot measures: from the pose its trial seed draws (an ideal operator's fresh
     placement), or, with a pose card, from the mark the seed picks (the motors still vary by the seed).
@@ -489,6 +495,7 @@ def main() -> None:
         **summary,
         "estimator_tau_vs_truth_median": {k: round(statistics.median(t[k] for t in taus), 3) for k in taus[0]} if taus else None,
         "settings": VARIANTS,
+        "default_variant": default_variant(),
         "wall_seconds": round(time.perf_counter() - started, 1),
         "runs": [{k: r[k] for k in ("variant", "seed", "budget", "reported_genome", "real_trials", "honest", "reported_basis", "reported_trials")} for r in results],
         "drift": summarise_drift(drift_results) if drift_results else None,
