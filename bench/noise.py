@@ -181,7 +181,7 @@ def trial_measure(config: dict, measure: str | None = None):
     card = (config.get("start_pose") or {}).get("pose_card")
     if not card:
         return lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed).rotation_count
-    marks = KINDS["rcx-wallfollower"].pose_card({}, card["marks"], card.get("seed", 0))
+    marks = KINDS["rcx-wallfollower"].pose_card({}, card["marks"])
     return lambda genome, trial_seed, _s: simulate_trial(genome, seed=trial_seed, start_pose=marks[mark_of_trial(trial_seed, len(marks)) - 1].pose).rotation_count
 
 

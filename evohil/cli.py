@@ -171,7 +171,7 @@ def cmd_run_pose_card(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(card, indent=2))
         return 0
-    print(f"run {args.run_id}: pose card {card['seed']}, {len(card['marks'])} marks (x, y in cm; facing counter-clockwise from +x)")
+    print(f"run {args.run_id}: pose card, {len(card['marks'])} marks (x, y in cm; facing counter-clockwise from +x)")
     print(f"{'mark':>4}  {'x cm':>7}  {'y cm':>7}  {'facing':>7}")
     for mark in card["marks"]:
         print(f"{mark['number']:>4}  {mark['x_cm']:>7.1f}  {mark['y_cm']:>7.1f}  {mark['heading_deg']:>6.0f}°")
@@ -644,9 +644,9 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_parser("asguard", help="AsGuard CAN board emulator on MuJoCo, an SLCAN device on a pty or socket:// (first line printed); see evohil sim asguard --help")
     p = sim.add_parser("place", help="put an emulated RCX's robot at a pose, as an operator's hands put a robot on a pose card's mark (evohil sim rcx --control)")
     p.add_argument("control", help="the emulator's control socket (its --control SOCKET)")
-    p.add_argument("x_cm", type=float)
-    p.add_argument("y_cm", type=float)
-    p.add_argument("heading_deg", type=float, help="counter-clockwise from the arena's +x axis")
+    p.add_argument("x_cm", type=float, help="where, in the arena's frame (cm)")
+    p.add_argument("y_cm", type=float, help="where, in the arena's frame (cm)")
+    p.add_argument("heading_deg", type=float, help="facing, counter-clockwise from the arena's +x axis (degrees)")
     p.set_defaults(func=cmd_sim_place)
 
     p = sub.add_parser("kinds", help="the robot kinds: each one's fitness (direction, unit, range), trial length, kind_options and backends")

@@ -134,8 +134,8 @@ class RobotKind(ABC):
         """A trial whose fitness is at or below this failed outright (noise.estimate 'outcome'); None: the kind's trials do not split so."""
         return None
 
-    def pose_card(self, options: Options, marks: int, seed: int) -> tuple[PoseMark, ...] | None:
-        """``marks`` start poses in the kind's arena for the operator policy's pose card, the same for the same seed; None: the kind names no arena."""
+    def pose_card(self, options: Options, marks: int) -> tuple[PoseMark, ...] | None:
+        """The first ``marks`` start poses of the kind's pose card, the same in every run (a lab marks its floor once); None: the kind has none."""
         return None
 
     def arena(self, options: Options) -> dict[str, Any] | None:

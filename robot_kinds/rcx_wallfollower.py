@@ -45,13 +45,12 @@ they move the robot:
 
 from __future__ import annotations
 
+import copy
 import enum
-import functools
-import math
-import random
 from dataclasses import dataclass
 from typing import Any
 
+from robot_kinds import rcx_pose_card
 from robot_kinds.base import START_POSE_POLICIES, START_POSE_RANDOM_WALK, Options, PoseMark, ProgramExport, RobotKind
 from evolution.direction import Direction
 from evolution.genomes import BitStrings, GenomeError
@@ -368,28 +367,12 @@ class RcxWallFollower(RobotKind):
 
         return ProgramExport(rcx_nqc.MEDIA_TYPE, "nqc", rcx_nqc.export_nqc(genome, duration_s=duration_s, title=title))
 
-    def pose_card(self, options: Options, marks: int, seed: int) -> tuple[PoseMark, ...]:
-        return _pose_card(marks, seed)
+    def pose_card(self, options: Options, marks: int) -> tuple[PoseMark, ...]:
+        # One card for every run, drawn once in the seed's arena as the simulators place a robot afresh (rcx_pose_card.py).
+        return tuple(PoseMark(n, x, y, heading) for n, (x, y, heading) in enumerate(rcx_pose_card.MARKS[:marks], start=1))
 
     def arena(self, options: Options) -> dict[str, Any]:
-        from sim_fallback.maze.world import default_maze  # the seed's arena, as the simulators build it
-
-        return default_maze().description()
-
-
-@functools.lru_cache(maxsize=16)
-def _pose_card(marks: int, seed: int) -> tuple[PoseMark, ...]:
-    """Marks drawn on the seed's arena as the simulators' fresh placements are (anywhere free, 1 cm clear, any heading).
-
-    Drawn one after another from one generator, so the first 8 marks of a card of 20 are a card of 8.
-    Rounded to what an operator can place by hand: 0.1 cm, 1 degree.
-    """
-    from sim_fallback.maze import random_start_pose
-    from sim_fallback.maze.world import default_maze
-
-    world, rng = default_maze(), random.Random(f"evohil pose card {seed}")
-    poses = [random_start_pose(world, rng) for _ in range(marks)]
-    return tuple(PoseMark(n, round(x, 1), round(y, 1), float(round(math.degrees(th)) % 360)) for n, (x, y, th) in enumerate(poses, start=1))
+        return copy.deepcopy(rcx_pose_card.ARENA)  # the caller's to keep
 
 
 KIND = RcxWallFollower()

@@ -86,10 +86,9 @@ class RobotRestriction(_Strict):
 
 
 class PoseCard(_Strict):
-    """Marked start poses on the arena floor (issue 26): the same card for the same seed, whatever the run."""
+    """Marked start poses on the arena floor (issue 26): the kind's one card, the same in every run, so a lab marks its floor once."""
 
-    marks: int = Field(ge=2, le=64, description="how many marks; each trial starts on the one its trial seed picks")
-    seed: int = Field(0, ge=0, le=2**31 - 1, description="which card: the same seed gives the same marks (a lab marks its floor once); the first N marks of a longer card are the card of N")
+    marks: int = Field(ge=2, le=64, description="how many of the card's marks, from mark 1 (a card of 8 is the first 8 of a card of 20); each trial starts on the one its trial seed picks")
 
 
 class StartPose(_Strict):
@@ -126,7 +125,6 @@ class PoseCardView(BaseModel):
     """A run's pose card: where to put the marks, and the arena to draw them in."""
 
     run_id: int
-    seed: int
     marks: list[PoseMarkView]
     arena: dict[str, Any] | None = Field(description="the kind's arena (outer wall, islands, cans in cm), to draw the card in; null if the kind names none")
 
@@ -202,7 +200,7 @@ class RunConfigBase(_Strict):
                 f"start_pose.policy {self.start_pose.policy} is not carried out by the backends of robot kind {self.robot_kind}; it has: {', '.join(policies)}"
             )
         card = self.start_pose.pose_card
-        if card is not None and get_kind(self.robot_kind).pose_card(self.kind_options, card.marks, card.seed) is None:
+        if card is not None and get_kind(self.robot_kind).pose_card(self.kind_options, card.marks) is None:
             raise ValueError(f"start_pose.pose_card: robot kind {self.robot_kind} names no arena to draw the marks in")
         return self
 

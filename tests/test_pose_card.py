@@ -17,6 +17,7 @@ import subprocess
 import sys
 import threading
 import time
+from pathlib import Path
 
 import httpx
 import pytest
@@ -27,34 +28,40 @@ from robot_clients.backend import StartPoseOrder, TrialSpec
 from robot_clients.backends import create_backend
 from robot_kinds import get_kind
 from robot_kinds.base import PoseMark, mark_of_trial
-from sim_fallback.maze import HAND_DESIGNED_GENOME, default_maze, simulate_trial
+from sim_fallback.maze import HAND_DESIGNED_GENOME, check_start_pose, default_maze, simulate_trial
 
 on_both_stores = pytest.mark.parametrize("store", STORES, indirect=True)
 RCX = get_kind("rcx-wallfollower")
-CARD = {"policy": "operator", "pose_card": {"marks": 6, "seed": 3}}
+CARD = {"policy": "operator", "pose_card": {"marks": 6}}
 
 
 # ---- the card itself: the kind's, pure ----------------------------------------------------
 
 
-def test_a_card_is_the_same_for_the_same_seed_and_a_longer_card_extends_a_shorter_one():
-    card = RCX.pose_card({}, 20, 3)
+def test_a_longer_card_extends_a_shorter_one_and_every_mark_is_placeable_by_hand():
+    card = RCX.pose_card({}, 20)
     assert [m.number for m in card] == list(range(1, 21))
-    assert RCX.pose_card({}, 8, 3) == card[:8]  # a lab that marked 8 and adds 12 keeps its marks
-    assert RCX.pose_card({}, 20, 4) != card
+    assert RCX.pose_card({}, 8) == card[:8]  # a lab that marked 8 and adds 12 keeps its marks
     assert len({(m.x_cm, m.y_cm) for m in card}) == 20
     for m in card:  # what an operator can place by hand
         assert (round(m.x_cm, 1), round(m.y_cm, 1)) == (m.x_cm, m.y_cm) and m.heading_deg == round(m.heading_deg) and 0 <= m.heading_deg < 360
 
 
-def test_every_mark_is_a_start_pose_the_simulated_maze_accepts_and_a_trial_from_it_is_repeatable():
+def test_the_kind_s_card_and_arena_are_what_the_simulator_draws_and_every_mark_is_a_start_pose_it_accepts():
+    """The kind carries them as data (it sits beneath the simulators); scripts/make_rcx_pose_card.py writes it from the maze."""
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "scripts"))
+    from make_rcx_pose_card import MODULE, module_text
+
+    assert MODULE.read_text() == module_text(), "robot_kinds/rcx_pose_card.py is out of date: run python scripts/make_rcx_pose_card.py"
     world = default_maze()
+    assert RCX.arena({}) == world.description()
     x_min, y_min, x_max, y_max = world.start_region()
-    for m in RCX.pose_card({}, 64, 0):
+    for m in RCX.pose_card({}, 64):
         assert x_min <= m.x_cm <= x_max and y_min <= m.y_cm <= y_max
+        check_start_pose(world, m.pose)  # rounded to 0.1 cm and 1 degree, still clear of every wall and can
         assert PoseMark.from_dict(m.as_dict()) == m
         assert m.pose[2] == pytest.approx(math.radians(m.heading_deg))
-    mark = RCX.pose_card({}, 8, 0)[2]
+    mark = RCX.pose_card({}, 8)[2]
     first = simulate_trial(HAND_DESIGNED_GENOME, seed=11, start_pose=mark.pose)
     again = simulate_trial(HAND_DESIGNED_GENOME, seed=11, start_pose=mark.pose)
     assert first.start_pose == mark.pose and first.rotation_count == again.rotation_count
@@ -69,7 +76,7 @@ def test_the_trial_seed_picks_the_mark_uniformly():
 
 
 def test_kinds_without_an_arena_name_no_card():
-    assert get_kind("function-nd").pose_card({}, 8, 0) is None and get_kind("function-nd").arena({}) is None
+    assert get_kind("function-nd").pose_card({}, 8) is None and get_kind("function-nd").arena({}) is None
 
 
 # ---- through the API ----------------------------------------------------------------------
@@ -83,7 +90,7 @@ def test_each_lease_names_the_mark_its_trial_seed_picks_and_the_card_is_served_w
     card = api.client.get(f"/api/v1/runs/{run['id']}/pose-card", headers=api.operator)
     assert card.status_code == 200, card.text
     body = card.json()
-    assert body["seed"] == 3 and body["marks"] == [m.as_dict() for m in RCX.pose_card({}, 6, 3)]
+    assert body["marks"] == [m.as_dict() for m in RCX.pose_card({}, 6)]
     assert body["arena"]["outer"] and body["arena"]["cans"]  # the seed's maze, to draw the marks in
     leases = [api.lease_ok(token) for _ in range(4)]
     for lease in leases:
@@ -112,7 +119,6 @@ def test_a_run_without_a_card_has_no_mark_and_no_card(api):
         ({"robot_kind": "function-nd", "optimizer": "cmaes", "start_pose": {"policy": "operator", "pose_card": {"marks": 8}}}, "names no arena"),
         ({"start_pose": {"policy": "operator", "pose_card": {"marks": 1}}}, "marks"),
         ({"start_pose": {"policy": "operator", "pose_card": {"marks": 65}}}, "marks"),
-        ({"start_pose": {"policy": "operator", "pose_card": {"marks": 8, "seed": -1}}}, "seed"),
         ({"start_pose": {"policy": "operator", "pose_card": {"marks": 8, "where": "floor"}}}, "where"),
     ],
 )
@@ -130,7 +136,7 @@ def test_the_finale_puts_every_survivor_of_a_round_on_the_same_marks(api):
     api.register_robot("rcx-1")
     run = api.create_run(start_pose=CARD, ga={"population_size": 6, "generations": 100}, noise="race", max_real_trials=60)
     robot_id = api.sql("select id from robots where name = 'rcx-1'")[0][0]
-    card = RCX.pose_card({}, 6, 3)
+    card = RCX.pose_card({}, 6)
     on_its_mark = lambda genome, seed, _s: simulate_trial(genome, seed=seed, start_pose=card[mark_of_trial(seed, 6) - 1].pose).rotation_count  # noqa: E731
     measure_queued_trials(api.client.app.state.db, robot_id, on_its_mark)
     assert api.run(run["id"])["state"] == "completed"
@@ -161,7 +167,7 @@ def trials_waiting_to_be_placed(op: OperatorClient, run_id: int, seconds: float 
 
 
 def test_the_simulated_maze_starts_an_operator_trial_on_its_mark_whatever_its_placement():
-    mark = RCX.pose_card({}, 8, 0)[4]
+    mark = RCX.pose_card({}, 8)[4]
     for placement in ("kept", "seeded"):
         backend = create_backend("sim-maze", {"placement": placement, "record": "false"})
         trial = TrialSpec(1, 1, "rcx-wallfollower", HAND_DESIGNED_GENOME, 5.0, 1234, start_pose=StartPoseOrder("operator", 5.0, mark.as_dict()))
@@ -184,11 +190,11 @@ def test_the_daemon_names_the_mark_the_page_shows_it_and_the_trial_starts_there(
     try:
         waiting = trials_waiting_to_be_placed(op, run["id"])
         number = waiting[0]["progress"]["mark"]
-        mark = RCX.pose_card({}, 6, 3)[number - 1]
+        mark = RCX.pose_card({}, 6)[number - 1]
         assert any(f"put it on mark {number} (x {mark.x_cm:g} cm" in r.getMessage() for r in caplog.records), [r.getMessage() for r in caplog.records]
         dom = chromium("--dump-dom", f"{live_server.url}/#token={OPERATOR_TOKEN}&run={run['id']}", profile=tmp_path / "profile").stdout
         assert f'<span class="place-on-mark">waiting to be placed on mark {number} </span>' in dom
-        assert "between trials: the operator places the robot on one of the 6 marks of pose card 3 (below)" in dom
+        assert "between trials: the operator places the robot on one of the 6 marks of the pose card (below)" in dom
         drawn = re.findall(r'<g class="pose-mark(?: wanted)?" data-mark="(\d+)">', dom)
         assert drawn == [str(n) for n in range(1, 7)] and 'id="pose-card-map" data-marks="6"' in dom
         assert re.findall(r'<g class="pose-mark wanted" data-mark="(\d+)">', dom) == [str(number)]  # the mark the robot waits on stands out
@@ -199,7 +205,7 @@ def test_the_daemon_names_the_mark_the_page_shows_it_and_the_trial_starts_there(
         )
         assert printed.returncode == 0, printed.stderr
         lines = printed.stdout.splitlines()
-        assert lines[0] == f"run {run['id']}: pose card 3, 6 marks (x, y in cm; facing counter-clockwise from +x)"
+        assert lines[0] == f"run {run['id']}: pose card, 6 marks (x, y in cm; facing counter-clockwise from +x)"
         assert lines[1 + number].split() == [str(number), f"{mark.x_cm:.1f}", f"{mark.y_cm:.1f}", f"{mark.heading_deg:.0f}°"]
         placed = httpx.post(f"{live_server.url}/api/v1/robots/sim-1/placed", json={"lease_id": waiting[0]["lease_id"]}, headers={"Authorization": f"Bearer {OPERATOR_TOKEN}"})
         assert placed.status_code == 200, placed.text
@@ -224,7 +230,7 @@ def test_the_emulator_s_control_socket_places_the_robot_and_refuses_a_pose_in_a_
     emulator = RcxEmulator.for_maze(maze_seed=2)
     server = serve_control(emulator, str(tmp_path / "control"))
     try:
-        mark = RCX.pose_card({}, 8, 0)[0]
+        mark = RCX.pose_card({}, 8)[0]
         assert place(str(tmp_path / "control"), mark.x_cm, mark.y_cm, mark.heading_deg) == mark.pose == emulator.robot.pose
         can = default_maze().cans[0]
         with pytest.raises(ValueError, match="into an obstacle"):
@@ -262,7 +268,7 @@ def test_an_emulated_rcx_put_on_its_mark_measures_what_the_simulator_measures_fr
     runner.start()
     try:
         waiting = trials_waiting_to_be_placed(op, run["id"])
-        mark = RCX.pose_card({}, 6, 3)[waiting[0]["progress"]["mark"] - 1]
+        mark = RCX.pose_card({}, 6)[waiting[0]["progress"]["mark"] - 1]
         hands = subprocess.run([sys.executable, "-m", "evohil", "sim", "place", control, str(mark.x_cm), str(mark.y_cm), str(mark.heading_deg)],
                                capture_output=True, text=True, timeout=60)
         assert hands.returncode == 0 and hands.stdout.startswith(f"placed at x {mark.x_cm:g} cm, y {mark.y_cm:g} cm"), hands.stdout + hands.stderr

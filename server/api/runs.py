@@ -315,7 +315,7 @@ def replay(run_id: RunId, db: DatabaseDep) -> schemas.TrialReplay:
     responses={**ON_A_RUN, 404: {**ON_A_RUN[404], "description": "no such run, or the run has no pose card"}},
 )
 def pose_card(run_id: RunId, db: DatabaseDep) -> schemas.PoseCardView:
-    """Operator token only. Each mark's position and heading in the arena, to mark the floor once (the same card seed gives the same marks),
+    """Operator token only. Each mark's position and heading in the arena, to mark the floor once (the kind's card is the same in every run),
     and the arena to draw them in. Each trial's lease names its mark (start_mark), and so does the page while the robot waits to be placed.
     404 when the run does not exist or has no pose card.
     """

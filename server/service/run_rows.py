@@ -62,7 +62,7 @@ class RunKind:
     def pose_card(self, start_pose: dict[str, Any]) -> tuple[PoseMark, ...] | None:
         """The marks of a run's pose card (its stored start_pose), or None for a run without one."""
         card = start_pose.get("pose_card")
-        return None if not card else self.kind.pose_card(self.options, int(card["marks"]), int(card.get("seed", 0)))
+        return None if not card else self.kind.pose_card(self.options, int(card["marks"]))
 
     def start_mark(self, start_pose: dict[str, Any], seed: int) -> PoseMark | None:
         """The mark a trial with this seed starts on, for a run with a pose card."""

@@ -249,7 +249,6 @@ def pose_card_view(run: Run) -> schemas.PoseCardView:
         raise NotFound(f"run {run.id} has no pose card (its start_pose has no pose_card)")
     return schemas.PoseCardView(
         run_id=run.id,
-        seed=int(start_pose["pose_card"].get("seed", 0)),
         marks=[schemas.PoseMarkView(**mark.as_dict()) for mark in card],
         arena=rk.kind.arena(rk.options),
     )

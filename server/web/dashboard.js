@@ -710,7 +710,7 @@ function poseCardNode(card) {
     }
     parts.push(el("div", { class: "pose-card-map" }, svg));
   }
-  return el("details", { id: "pose-card", class: "maze-block" }, el("summary", {}, `pose card ${card.seed}: ${card.marks.length} marks`), ...parts, table);
+  return el("details", { id: "pose-card", class: "maze-block" }, el("summary", {}, `pose card: ${card.marks.length} marks`), ...parts, table);
 }
 
 // Which controls a run in this state accepts (server/store/states.py).
@@ -845,7 +845,7 @@ function overview(run, generations, best, inFlight, kind, fsm, maze, poseCard) {
   const pose = (run.config && run.config.start_pose) || { policy: "none" };
   const restricted = run.config && run.config.robots ? run.config.robots : null;
   const who = !restricted ? "any robot of the kind" : [restricted.robot_class ? `${restricted.robot_class} robots` : null, restricted.names ? `only ${restricted.names.join(", ")}` : null].filter(Boolean).join(", ");
-  const card = pose.pose_card ? ` on one of the ${pose.pose_card.marks} marks of pose card ${pose.pose_card.seed || 0} (below)` : "";
+  const card = pose.pose_card ? ` on one of the ${pose.pose_card.marks} marks of the pose card (below)` : "";
   if (poseCard) {  // the marks robots wait to be put on now stand out on the card
     const wanted = new Set(inFlight.filter((t) => (t.progress || {}).awaiting_placement === true).map((t) => t.progress.mark));
     for (const g of poseCard.querySelectorAll(".pose-mark")) g.classList.toggle("wanted", wanted.has(Number(g.dataset.mark)));
