@@ -609,16 +609,21 @@ async function fsmSections(run, best) {
 
 // ---- maze runs (sim-maze robots send their path): the best trial drawn from above, replayed with a slider.
 // raw.replay = {kind: "maze-path", maze: {outer, islands, cans}, body_cm: [length, width], t, x, y, heading} in cm and rad.
-function mazeReplayWidget(replay) {
-  const data = replay.replay, maze = data.maze || {}, n = (data.t || []).length;
+// The maze seen from above (outer wall, islands, cans; cm, y up), in an SVG with ``attrs``; add() draws on it.
+function arenaSvg(maze, attrs) {
   const outer = maze.outer || [], xs = outer.map((p) => p[0]), ys = outer.map((p) => p[1]);
   const pad = 10, x0 = Math.min(...xs) - pad, x1 = Math.max(...xs) + pad, y0 = Math.min(...ys) - pad, y1 = Math.max(...ys) + pad;
-  const svg = svgNode("svg", { viewBox: `${x0} ${-y1} ${x1 - x0} ${y1 - y0}`, width: "100%", id: "maze-replay", "data-trial": replay.trial_id, "data-poses": n });
+  const svg = svgNode("svg", { viewBox: `${x0} ${-y1} ${x1 - x0} ${y1 - y0}`, width: "100%", ...attrs });
   const add = svgAdder(svg);
   const pts = (poly) => poly.map((p) => `${p[0]},${-p[1]}`).join(" ");  // y up in the maze, down in SVG
   add("polygon", { points: pts(outer), fill: "#fff", stroke: "var(--fg)", "stroke-width": 1.5 });
   for (const island of maze.islands || []) add("polygon", { class: "maze-island", points: pts(island), fill: "#d8dde3", stroke: "var(--fg)", "stroke-width": 1 });
   for (const [cx, cy, r] of maze.cans || []) add("circle", { class: "maze-can", cx, cy: -cy, r, fill: "#d8dde3", stroke: "var(--fg)" });
+  return { svg, add };
+}
+function mazeReplayWidget(replay) {
+  const data = replay.replay, n = (data.t || []).length;
+  const { svg, add } = arenaSvg(data.maze || {}, { id: "maze-replay", "data-trial": replay.trial_id, "data-poses": n });
   const path = (data.x || []).map((x, i) => `${x},${-data.y[i]}`).join(" ");
   add("polyline", { id: "maze-path", points: path, fill: "none", stroke: "var(--accent)", "stroke-width": 0.8, "stroke-opacity": 0.7 });
   if (n) add("circle", { cx: data.x[0], cy: -data.y[0], r: 2.5, fill: "#1a7f37" }).appendChild(svgNode("title", {}, "where the trial started"));
@@ -693,13 +698,7 @@ function poseCardNode(card) {
     "Mark these poses on the arena floor once; each trial names its mark while the robot waits to be placed. Facing: counter-clockwise from the +x axis (to the right).")];
   const maze = card.arena;
   if (maze && (maze.outer || []).length) {
-    const xs = maze.outer.map((p) => p[0]), ys = maze.outer.map((p) => p[1]);
-    const pad = 10, x0 = Math.min(...xs) - pad, x1 = Math.max(...xs) + pad, y0 = Math.min(...ys) - pad, y1 = Math.max(...ys) + pad;
-    const svg = svgNode("svg", { viewBox: `${x0} ${-y1} ${x1 - x0} ${y1 - y0}`, width: "100%", id: "pose-card-map", "data-marks": card.marks.length });
-    const add = svgAdder(svg), pts = (poly) => poly.map((p) => `${p[0]},${-p[1]}`).join(" ");  // y up in the arena, down in SVG
-    add("polygon", { points: pts(maze.outer), fill: "#fff", stroke: "var(--fg)", "stroke-width": 1.5 });
-    for (const island of maze.islands || []) add("polygon", { points: pts(island), fill: "#d8dde3", stroke: "var(--fg)", "stroke-width": 1 });
-    for (const [cx, cy, r] of maze.cans || []) add("circle", { cx, cy: -cy, r, fill: "#d8dde3", stroke: "var(--fg)" });
+    const { svg, add } = arenaSvg(maze, { id: "pose-card-map", "data-marks": card.marks.length });
     for (const m of card.marks) {
       const a = m.heading_deg * Math.PI / 180, x = m.x_cm, y = -m.y_cm;
       const g = add("g", { class: "pose-mark", "data-mark": m.number });
