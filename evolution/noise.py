@@ -78,8 +78,9 @@ class NoiseSettings:
     comparisons; they pair only where the start pose follows the trial seed: on the simulators' seeded placement, or on
     a pose card, whose finale is always paired)"""
     search_poses: Literal["own", "generation"] = "own"
-    """the search's start poses: each trial its own ('own'), or one for all of a generation's first trials ('generation': the
-    optimizer compares a generation's candidates on the same pose, and the next generation on another)"""
+    """the search's start poses: each trial its own ('own'), or one for all of a generation's search trials ('generation': the
+    optimizer compares a generation's candidates on the same pose, and the next generation on another; a trial queued again
+    after a failure shares the pose of its generation's other trials of that copy number)"""
     race_rank: Literal["estimate", "race-trials"] = "estimate"
     """how the finale ranks its survivors: by the run's estimate, or by the mean of their own finale trials alone"""
     reference_genome: Any = None

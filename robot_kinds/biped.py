@@ -64,6 +64,7 @@ BALANCE_DEVIATION_FLOOR = 1e-3
 # kind_options.energy_weight (ours, issue 30): rad s of deviation each joule the actuators spend counts as.  The seed
 # prices no energy, so one stiff posture state can meet every push; priced, a quiet stance wants soft gains and a
 # recovery wants stiff ones, which a second state can give.  At 5e-4 a balancing FSM's ~160 J weigh about its deviation.
+# The joules are the whole trial's (from 0 s, up to the budget's cut), the deviation is scored from 0.6 s, as the seed's.
 BALANCE_ENERGY_WEIGHT_MAX = 0.01
 
 

@@ -643,6 +643,7 @@ class TrialInFlight(BaseModel):
     lease_deadline: dt.datetime
     elapsed_s: float | None = Field(None, description="trial seconds done, as the robot last reported")
     progress: dict[str, Any] | None = Field(None, description="the robot's last heartbeated progress, as sent")
+    start_mark: int | None = Field(None, description="start_pose.pose_card runs: the mark this trial starts on (its lease's start_mark), whatever the daemon reports")
 
 
 class TrialRecord(BaseModel):

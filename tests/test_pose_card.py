@@ -96,6 +96,9 @@ def test_each_lease_names_the_mark_its_trial_seed_picks_and_the_card_is_served_w
     for lease in leases:
         expected = body["marks"][mark_of_trial(lease["trial_seed"], 6) - 1]
         assert lease["start_mark"] == expected
+    # The page reads each trial's mark from the server, whatever the daemon heartbeats (an older one sends none).
+    in_flight = api.client.get(f"/api/v1/runs/{run['id']}/in-flight", headers=api.operator).json()
+    assert {t["lease_id"]: t["start_mark"] for t in in_flight} == {lease["lease_id"]: lease["start_mark"]["number"] for lease in leases}
     # Only an operator reads it; a robot's token does not.
     assert api.client.get(f"/api/v1/runs/{run['id']}/pose-card", headers=api.bearer(token)).status_code == 403
 
@@ -105,6 +108,7 @@ def test_a_run_without_a_card_has_no_mark_and_no_card(api):
     token = api.register_robot("rcx-1")
     run = api.create_run(start_pose={"policy": "operator"})
     assert api.lease_ok(token)["start_mark"] is None
+    assert [t["start_mark"] for t in api.client.get(f"/api/v1/runs/{run['id']}/in-flight", headers=api.operator).json()] == [None]
     missing = api.client.get(f"/api/v1/runs/{run['id']}/pose-card", headers=api.operator)
     assert missing.status_code == 404 and "has no pose card" in missing.json()["detail"]
     assert api.client.get("/api/v1/runs/99/pose-card", headers=api.operator).status_code == 404
@@ -235,12 +239,17 @@ def test_the_emulator_s_control_socket_places_the_robot_and_refuses_a_pose_in_a_
         can = default_maze().cans[0]
         with pytest.raises(ValueError, match="into an obstacle"):
             place(str(tmp_path / "control"), can.x, can.y, 0.0)
-        for bad in ({"place": {"x_cm": 1}}, {"place": {"x_cm": float("nan"), "y_cm": 0, "heading_deg": 0}}, {"move": 1}, [1, 2]):
+        for bad in ({"place": {"x_cm": 1}}, {"place": {"x_cm": float("nan"), "y_cm": 0, "heading_deg": 0}}, {"move": 1}, [1, 2],
+                    {"place": {"x_cm": 10**400, "y_cm": 0, "heading_deg": 0}}):
             assert "error" in request(str(tmp_path / "control"), bad), bad
         assert request(str(tmp_path / "control"), {"pose": None}) == {"pose": list(mark.pose)}  # nothing moved it
     finally:
         server.shutdown()
         server.server_close()
+    (tmp_path / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not a socket"):
+        serve_control(emulator, str(tmp_path / "notes.txt"))  # a mistyped path does not delete a file
+    assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
 needs_nqc = pytest.mark.skipif(__import__("shutil").which("nqc") is None, reason="nqc is not installed (apt-get install nqc; .ci/run does)")

@@ -11,7 +11,7 @@ from sqlalchemy import Select, func, select
 from sqlalchemy.orm import Session
 
 from server import schemas
-from server.service.run_rows import RunKind, get_run, run_kind_of
+from server.service.run_rows import RunKind, get_run, run_kind, run_kind_of
 from server.store.models import Individual, Lease, Robot, Run, Trial, TrialEvent
 from server.store.states import FitnessSource, IndividualPurpose, IndividualStatus, LeaseState, TrialState
 
@@ -65,7 +65,8 @@ def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationSt
 
 def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFlight]:
     """Active leases of a run, oldest first: what every robot is doing now."""
-    get_run(session, run_id)
+    run = get_run(session, run_id)
+    rk, start_pose = run_kind(run), run.config.get("start_pose") or {}
     rows = session.execute(
         select(Lease, Trial, Robot.name, Individual.generation)
         .join(Trial, Trial.id == Lease.trial_id)
@@ -93,6 +94,7 @@ def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFligh
                 # progress is the robot's free-form dict: only a finite number counts as elapsed time
                 elapsed_s=float(elapsed) if isinstance(elapsed, (int, float)) and not isinstance(elapsed, bool) and math.isfinite(elapsed) else None,
                 progress=lease.progress,
+                start_mark=None if (mark := rk.start_mark(start_pose, trial.trial_seed)) is None else mark.number,
             )
         )
     return in_flight

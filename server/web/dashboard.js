@@ -232,7 +232,7 @@ function inFlightTable(inFlight) {
   return el("table", { id: "in-flight" },
     el("thead", {}, el("tr", {}, ...["robot", "trial", "gen", "attempt", "progress", "", "reported", "heartbeat"].map((h) => el("th", {}, h)))),
     el("tbody", {}, ...inFlight.map((t) => {
-      const waiting = (t.progress || {}).awaiting_placement === true, mark = (t.progress || {}).mark;
+      const waiting = (t.progress || {}).awaiting_placement === true, mark = t.start_mark ?? undefined;  // the server's, for any daemon
       const extra = Object.entries(t.progress || {}).filter(([k]) => k !== "elapsed_s" && k !== "awaiting_placement" && k !== "mark").map(([k, v]) => `${k.replace(/_/g, " ")} ${v}`).join(", ");
       // Start-pose policy operator: the daemon waits for someone to put the robot in place and say so here.
       const placed = waiting ? el("button", { class: "placed", "data-robot": t.robot, onclick: async () => {
@@ -846,7 +846,7 @@ function overview(run, generations, best, inFlight, kind, fsm, maze, poseCard) {
   const who = !restricted ? "any robot of the kind" : [restricted.robot_class ? `${restricted.robot_class} robots` : null, restricted.names ? `only ${restricted.names.join(", ")}` : null].filter(Boolean).join(", ");
   const card = pose.pose_card ? ` on one of the ${pose.pose_card.marks} marks of the pose card (below)` : "";
   if (poseCard) {  // the marks robots wait to be put on now stand out on the card
-    const wanted = new Set(inFlight.filter((t) => (t.progress || {}).awaiting_placement === true).map((t) => t.progress.mark));
+    const wanted = new Set(inFlight.filter((t) => (t.progress || {}).awaiting_placement === true).map((t) => t.start_mark));
     for (const g of poseCard.querySelectorAll(".pose-mark")) g.classList.toggle("wanted", wanted.has(Number(g.dataset.mark)));
   }
   const between = pose.policy === "random-walk" ? `a ${num(pose.walk_seconds)} s random walk` : pose.policy === "operator" ? `the operator places the robot${card}` : "nothing";

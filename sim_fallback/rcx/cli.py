@@ -81,8 +81,9 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
-    control = serve_control(emulator, args.control) if args.control else None
+    control = None
     try:
+        control = serve_control(emulator, args.control) if args.control else None
         emulator.serve(stop)
     finally:
         if control is not None:

@@ -18,6 +18,7 @@ import math
 import os
 import socket
 import socketserver
+import stat
 import threading
 from typing import TYPE_CHECKING, Any
 
@@ -42,13 +43,15 @@ def answer(emulator: "RcxEmulator", line: bytes) -> dict[str, Any]:
                 raise ValueError("x_cm, y_cm and heading_deg must be finite numbers")
             emulator.place((numbers[0], numbers[1], math.radians(numbers[2])))
         return {"pose": list(emulator.robot.pose)}
-    except ValueError as exc:  # json.JSONDecodeError is one
+    except (ValueError, OverflowError) as exc:  # json.JSONDecodeError is a ValueError; an integer too large for a float overflows
         return {"error": str(exc)}
 
 
 def serve_control(emulator: "RcxEmulator", path: str) -> socketserver.UnixStreamServer:
     """Listen on a Unix socket at ``path`` in a thread of its own; ``shutdown()`` and ``server_close()`` it when done."""
     if os.path.exists(path):
+        if not stat.S_ISSOCK(os.stat(path).st_mode):
+            raise ValueError(f"{path} exists and is not a socket: not replacing it")
         os.unlink(path)  # a killed emulator's socket file stays behind
 
     class Handler(socketserver.StreamRequestHandler):
