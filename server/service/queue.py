@@ -243,7 +243,7 @@ def lease_next_trial(
 def _leased_trial(session: Session, lease_id: int, trial, attempt: int, deadline: dt.datetime) -> LeasedTrial:
     """What the robot is sent for a lease; ``trial``: a row with the trial's id, run_id, individual_id, trial_seconds and trial_seed."""
     robot_kind, config, genome = session.execute(_WHAT_TO_RUN, {"p_individual_id": trial.individual_id}).one()
-    run_kind, start_pose = run_rows.run_kind_of(robot_kind, config), config.get("start_pose") or {}
+    run_kind = run_rows.run_kind_of(robot_kind, config)
     return LeasedTrial(
         lease_id=lease_id,
         trial_id=trial.id,
@@ -254,8 +254,8 @@ def _leased_trial(session: Session, lease_id: int, trial, attempt: int, deadline
         trial_seed=trial.trial_seed,
         genome=genome,
         run_kind=run_kind,
-        start_pose=start_pose,
-        start_mark=run_kind.start_mark(start_pose, trial.trial_seed),
+        start_pose=config.get("start_pose") or {},
+        start_mark=run_kind.start_mark(trial.trial_seed),
     )
 
 

@@ -15,7 +15,7 @@ from server.service.estimates import noise_settings, run_estimates
 from server.store.models import Individual, Run, Trial
 from server.store.states import IndividualPurpose, RacePhase, RaceState, RunState, TrialState
 
-from server.service.run_rows import trial_seed, add_extra_trials, cancel_queued_trials, committed_trials, finish_run, give_up_queued_remeasurements, next_batch_bound, race_of, record_event, save_race, search_budget
+from server.service.run_rows import trial_seed, add_extra_trials, cancel_queued_trials, committed_trials, finish_run, give_up_queued_remeasurements, next_batch_bound, race_of, record_event, run_kind, save_race, search_budget
 
 
 def start_race(session: Session, run: Run, why: str) -> None:
@@ -50,7 +50,7 @@ def _enqueue_race_round(session: Session, run: Run, race: RaceState) -> None:
     survivors, each = race.schedule[race.round]
     keys = [key for key in race.survivors[:survivors] for _ in range(each)]
     seeds = None
-    if noise_settings(run).race_poses == "common" or (run.config.get("start_pose") or {}).get("pose_card"):
+    if noise_settings(run).race_poses == "common" or run_kind(run).pose_card_marks is not None:
         # Every survivor of the round starts from the same poses: their comparison is paired, and the
         # pose's share of the noise (a wedge from a bad start) falls on all of them alike.  On a pose card
         # the seeds pick the marks (robot_kinds.base.mark_of_trial), so the survivors share marks too.

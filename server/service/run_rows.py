@@ -47,6 +47,7 @@ class RunKind:
 
     kind: RobotKind
     options: dict[str, Any]
+    pose_card_marks: int | None = None  # start_pose.pose_card's marks, None for a run without a card
 
     @property
     def space(self) -> GenomeSpace:
@@ -59,14 +60,13 @@ class RunKind:
     def decode(self, key: str) -> list[dict]:
         return self.kind.decode(self.space.from_key(key), self.options)
 
-    def pose_card(self, start_pose: dict[str, Any]) -> tuple[PoseMark, ...] | None:
-        """The marks of a run's pose card (its stored start_pose), or None for a run without one."""
-        card = start_pose.get("pose_card")
-        return None if not card else self.kind.pose_card(self.options, int(card["marks"]))
+    def pose_card(self) -> tuple[PoseMark, ...] | None:
+        """The marks of the run's pose card, or None for a run without one."""
+        return None if self.pose_card_marks is None else self.kind.pose_card(self.options, self.pose_card_marks)
 
-    def start_mark(self, start_pose: dict[str, Any], seed: int) -> PoseMark | None:
+    def start_mark(self, seed: int) -> PoseMark | None:
         """The mark a trial with this seed starts on, for a run with a pose card."""
-        card = self.pose_card(start_pose)
+        card = self.pose_card()
         return None if card is None else card[mark_of_trial(seed, len(card)) - 1]
 
 
@@ -76,7 +76,8 @@ def run_kind(run: Run) -> RunKind:
 
 def run_kind_of(robot_kind: str, config: dict[str, Any]) -> RunKind:
     """The same from a run's stored columns (the lease path reads them with Core, without loading the run)."""
-    return RunKind(get_kind(robot_kind), config.get("kind_options", {}))
+    card = (config.get("start_pose") or {}).get("pose_card")
+    return RunKind(get_kind(robot_kind), config.get("kind_options", {}), None if not card else int(card["marks"]))
 
 
 def get_run(session: Session, run_id: int, *, for_update: bool = False) -> Run:

@@ -66,7 +66,7 @@ def generation_stats(session: Session, run_id: int) -> list[schemas.GenerationSt
 def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFlight]:
     """Active leases of a run, oldest first: what every robot is doing now."""
     run = get_run(session, run_id)
-    rk, start_pose = run_kind(run), run.config.get("start_pose") or {}
+    rk = run_kind(run)
     rows = session.execute(
         select(Lease, Trial, Robot.name, Individual.generation)
         .join(Trial, Trial.id == Lease.trial_id)
@@ -94,7 +94,7 @@ def trials_in_flight(session: Session, run_id: int) -> list[schemas.TrialInFligh
                 # progress is the robot's free-form dict: only a finite number counts as elapsed time
                 elapsed_s=float(elapsed) if isinstance(elapsed, (int, float)) and not isinstance(elapsed, bool) and math.isfinite(elapsed) else None,
                 progress=lease.progress,
-                start_mark=None if (mark := rk.start_mark(start_pose, trial.trial_seed)) is None else mark.number,
+                start_mark=None if (mark := rk.start_mark(trial.trial_seed)) is None else mark.number,
             )
         )
     return in_flight

@@ -243,8 +243,8 @@ def list_runs(session: Session, archived: str = "exclude") -> list[schemas.RunVi
 
 def pose_card_view(run: Run) -> schemas.PoseCardView:
     """The run's pose card with its arena; NotFound for a run without one."""
-    rk, start_pose = run_kind(run), run.config.get("start_pose") or {}
-    card = rk.pose_card(start_pose)
+    rk = run_kind(run)
+    card = rk.pose_card()
     if card is None:
         raise NotFound(f"run {run.id} has no pose card (its start_pose has no pose_card)")
     return schemas.PoseCardView(
