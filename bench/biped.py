@@ -54,7 +54,7 @@ import numpy as np  # noqa: E402
 from bench._common import machine, write_json  # noqa: E402
 from robot_kinds import biped  # noqa: E402
 from evolution.direction import Direction  # noqa: E402
-from evolution.fsm import Fsm, State, reachable_states, without_state  # noqa: E402
+from evolution.fsm import Fsm, State, Transition, reachable_states, without_state  # noqa: E402
 from evolution.optimizer import Evaluation  # noqa: E402
 from evolution.steady_state import SteadyStateConfig, SteadyStateFsm  # noqa: E402
 from sim_fallback.biped.trial import WALK_START_ANGLES, simulate_trial  # noqa: E402
@@ -318,6 +318,36 @@ def ablate_added_states(genome: dict, push_scale: float, energy_weight: float = 
     return {"fresh_poses_mean": full, "added_states": len(fsm.states) - 1, "states": states, "all_added_removed": {"fresh_poses_mean": mean, "fitness_loss_percent": percent}}
 
 
+def added_state_use(replay: dict) -> dict:
+    """How a balancing trial uses the states evolution added (every state but 1), from its 50 Hz replay.
+
+    Removing an added state can cost a lot without the state being structure the pushes call for: an FSM whose
+    state 1 hands over to state 2 during the lift, before any push, is one posture controller with its gains in
+    state 2 (a relabelling).  ``pattern`` tells them apart: "reacts to pushes" (entered from state 1 at or after
+    the first push), "before the pushes only" (entered from state 1 only before it; ``scored_time_in_added_states``
+    near 1 means it took over), or "unused".
+    """
+    t, state = replay["t"], replay["state"]
+    first_push = biped.BALANCE_PERTURBATION_TIMES_S[0]
+    entries = [tt for tt, a, b in zip(t[1:], state, state[1:]) if a == 1 and b != 1]
+    if state and state[0] != 1:
+        entries.insert(0, t[0])
+    scored = [s for tt, s in zip(t, state) if tt >= biped.BALANCE_SCORING_FROM_S]
+    if not entries:
+        pattern = "unused"
+    elif any(tt >= first_push for tt in entries):
+        pattern = "reacts to pushes"
+    else:
+        pattern = "before the pushes only"
+    return {
+        "first_entered_s": entries[0] if entries else None,
+        "entries_from_state_1": len(entries),
+        "entries_after_the_first_push": sum(1 for tt in entries if tt >= first_push),
+        "scored_time_in_added_states": round(sum(1 for s in scored if s != 1) / max(1, len(scored)), 3),
+        "pattern": pattern,
+    }
+
+
 def balance_figures(
     population: int, evaluations: int, seed: int, structural_rate: float = 0.02, push_scale: float = 1.0, train_jitter_rad: float = 0.0, energy_weight: float = 0.0
 ) -> dict:
@@ -325,7 +355,7 @@ def balance_figures(
     log = run["log"]
     initial_best = max(log[:population], key=lambda e: e["fitness"])
     final = max(log, key=lambda e: e["fitness"])
-    again = simulate_trial(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, push_scale=push_scale, energy_weight=energy_weight)
+    again = simulate_trial(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, record=True, push_scale=push_scale, energy_weight=energy_weight)
     ablation = ablate_added_states(final["genome"], push_scale, energy_weight)
     scored = {"push_scale": push_scale, "energy_weight": energy_weight}
     return {
@@ -343,6 +373,7 @@ def balance_figures(
         "states_used_final": len(again.raw["states_visited"]),
         "states_reachable_final": len(reachable_states(biped.BALANCE.genome_space({}).parse(final["genome"]))),
         "final_transitions_taken": again.raw["transitions_taken"],
+        "added_state_use": added_state_use(again.replay),
         "fitness_initial": round(initial_best["fitness"], 4),
         "fitness_final": round(final["fitness"], 4),
         "initial_fallen": initial_best["fallen"],
@@ -356,6 +387,96 @@ def balance_figures(
         "structure": structure_summary(log, population),
         "final_fsm": final["genome"],
     }
+
+
+# ---- the same GA with the structure given: does a push-recovery state pay on our model at all? ----------------
+# The balance runs above ask whether evolution adds a state that matters.  This asks the prior question: with the
+# structure given and held, does a second state that the pushes switch on and off beat one state, with the same
+# search (the seed's parametric mutations, no crossover, no structural mutation) and budget?  If it does not, no
+# rate of structural mutation can make added states pay, and what stands in the way is the model and its pushes.
+REACTIVE_TRIGGER_RAD = (0.05, 0.5)  # z6 > a enters the recovery state; z6 < b (b < a) returns to state 1
+STRUCTURES = ("one-state", "reactive-two-state")
+
+
+def reactive_two_state(fsm: Fsm, rng: np.random.Generator) -> Fsm:
+    """A one-state FSM made a stance state and a recovery state with the same values: state 1 -> 2 when the total
+    deviation z6 exceeds a, 2 -> 1 when it falls below b.  It behaves as the one state until evolution moves them apart."""
+    z6 = [c.name for c in biped.CONDITIONS].index("z6")
+    enter = float(rng.uniform(*REACTIVE_TRIGGER_RAD))
+    leave = float(rng.uniform(0.0, enter))
+    stance = fsm.states[0].variables
+    return Fsm((State(stance, (Transition(z6, ">", enter, 1),)), State(stance, (Transition(z6, "<", leave, 0),))))
+
+
+class ReactiveStartSteadyState(SteadyStateFsm):
+    """The seed's steady-state GA whose initial FSMs are made reactive two-state ones (``reactive_two_state``); the benchmark's only."""
+
+    def _initial_candidates(self) -> list:
+        rng = np.random.default_rng(np.random.SeedSequence([self.seed & 0xFFFFFFFF, 0x2E]))
+        out = []
+        for candidate in super()._initial_candidates():
+            genome = self.space.to_json(reactive_two_state(self.space.parse(candidate.genome), rng))
+            self._out[candidate.number] = (None, genome)  # what tell() files the result under
+            out.append(replace(candidate, genome=genome))
+        return out
+
+
+def structure_figures(structure: str, population: int, evaluations: int, seed: int, push_scale: float) -> dict:
+    """One GA run with the structure held (``STRUCTURES``); its best re-measured on the fresh poses, used and ablated."""
+    space = biped.BALANCE.genome_space({})
+    settings = SteadyStateConfig(population_size=population, max_evaluations=evaluations, structural_mutation_probability=0.0, crossover_probability=0.0)
+    optimizer = (ReactiveStartSteadyState if structure == "reactive-two-state" else SteadyStateFsm)(settings, space, Direction.MAXIMIZE, seed)
+    best, told, pending = None, 0, optimizer.ask(1)
+    while pending:
+        candidate = pending.pop(0)
+        fitness = simulate_trial(biped.BALANCE_KIND, candidate.genome, biped.BALANCE_SECONDS, seed=TRAINING_SEED_BASE + candidate.number, push_scale=push_scale).fitness
+        optimizer.tell([Evaluation(candidate.number, fitness)])
+        told += 1
+        if best is None or fitness > best[0]:
+            best = (fitness, candidate.genome)
+        if not pending:
+            pending = optimizer.ask(1)
+    fitness, genome = best
+    again = simulate_trial(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, record=True, push_scale=push_scale)
+    line = {
+        "structure": structure,
+        "seed": seed,
+        "push_scale": push_scale,
+        "evaluations": told,
+        "fitness_final": round(fitness, 4),
+        "final_fallen": again.raw["fallen"],
+        "final_fresh_poses": fresh_poses(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, push_scale=push_scale),
+        "final_fsm": genome,
+    }
+    if structure == "reactive-two-state":
+        line["added_state_use"] = added_state_use(again.replay)
+        line["ablation_fitness_loss_percent"] = ablate_added_states(genome, push_scale)["all_added_removed"]["fitness_loss_percent"]
+    return line
+
+
+def _structure(job: tuple[str, int, int, int, float]) -> dict:
+    return structure_figures(*job)
+
+
+def structures_section(lines: list[dict]) -> dict:
+    """Per push scale: each structure's runs and median on the fresh poses, and the reactive structure's gain over one state."""
+    out: dict = {}
+    for push in sorted({line["push_scale"] for line in lines}):
+        by = {name: [line for line in lines if line["push_scale"] == push and line["structure"] == name] for name in STRUCTURES}
+        medians = {name: statistics.median(r["final_fresh_poses"]["mean"] for r in runs) for name, runs in by.items()}
+        reactive = by["reactive-two-state"]
+        out[f"{push:g}"] = {
+            "push_scale": push,
+            **{name: {"runs": [{k: v for k, v in r.items() if k != "final_fsm"} for r in runs], "fresh_poses_mean_median": round(medians[name], 4),
+                      "falls": sum(r["final_fresh_poses"]["falls"] for r in runs)} for name, runs in by.items()},
+            "reactive_gain_percent": round(100.0 * (medians["reactive-two-state"] / medians["one-state"] - 1.0), 1),
+            "reactive_runs_using_the_recovery_state_after_a_push": sum(1 for r in reactive if r["added_state_use"]["pattern"] == "reacts to pushes"),
+            "reactive_runs_whose_recovery_state_costs_at_least_20_percent": sum(
+                1 for r in reactive if r["added_state_use"]["pattern"] != "unused" and r["ablation_fitness_loss_percent"] >= GOAL_BALANCE_LOSS_PERCENT
+            ),
+            "first_reactive_fsm": reactive[0]["final_fsm"],
+        }
+    return out
 
 
 def plot(figures: dict, path: str) -> None:
@@ -446,11 +567,13 @@ def balance_summary(balances: list[dict]) -> dict:
         {
             **_run_line(b, ("states_initial", "states_final", "states_reachable_final", "states_used_final", "fitness_initial", "fitness_final", "final_fallen")),
             "ablation_fitness_loss_percent": b["ablation_fitness_loss_percent"],
+            "added_state_pattern": b["added_state_use"]["pattern"],
         }
         for b in balances
     ]
     uses_more = [r for r in runs if r["states_used_final"] > r["states_initial"]]
     needed = [r for r in uses_more if r["ablation_fitness_loss_percent"] >= GOAL_BALANCE_LOSS_PERCENT]
+    reacting = [r for r in needed if r["added_state_pattern"] == "reacts to pushes"]
     return {
         "structural_mutation_probability": balances[0]["structural_mutation_probability"],
         "push_scale": balances[0]["push_scale"],
@@ -460,6 +583,8 @@ def balance_summary(balances: list[dict]) -> dict:
         "runs_whose_best_fsm_has_more_states": sum(1 for b in balances if b["states_final"] > b["states_initial"]),
         "runs_whose_best_fsm_uses_more_states": len(uses_more),
         "runs_whose_added_states_cost_at_least_20_percent": len(needed),
+        # The goal's count flatters where an added state only takes over from state 1 before any push (added_state_use).
+        "runs_whose_needed_added_states_react_to_pushes": len(reacting),
         "goal": {"runs_at_least": math.ceil(len(runs) / 2), "ablation_loss_percent_at_least": GOAL_BALANCE_LOSS_PERCENT, "met": 2 * len(needed) >= len(runs)},
     }
 
@@ -474,7 +599,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--json", help="write the figures here")
     parser.add_argument("--plot", help="draw best fitness and the best FSM's state count over evaluations here (PNG)")
-    parser.add_argument("--sections", default="walk,balance", help="which test cases to run, comma-separated (walk, balance)")
+    parser.add_argument("--sections", default="walk,balance", help="which sections to run, comma-separated: walk, balance (the seed's test cases), structures")
     parser.add_argument("--merge", help="a previous --json output: its sections not run now are kept (each section takes tens of minutes)")
     parser.add_argument("--walk-population", type=int, default=400, help="the seed's 400")
     parser.add_argument("--walk-evaluations", type=int, default=30000)
@@ -485,11 +610,14 @@ def main() -> None:
     parser.add_argument("--balance-evaluations", type=int, default=2000)
     parser.add_argument("--balance-seeds", type=int, default=8)
     parser.add_argument("--balance-variants", default=",".join(BALANCE_VARIANTS), help=f"balancing set-ups to evolve, comma-separated: {', '.join(BALANCE_VARIANTS)} (seed must be one)")
+    parser.add_argument("--structure-push-scales", default="1,1.5", help="section structures: the push scales at which one state and a reactive two-state FSM are compared")
+    parser.add_argument("--structure-seeds", type=int, default=8, help="section structures: GA runs per structure and push scale (population and evaluations as balance's)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="evolutions run side by side in processes")
     args = parser.parse_args()
     sections = {name.strip() for name in args.sections.split(",") if name.strip()}
-    if not sections <= {"walk", "balance"}:
-        parser.error(f"--sections takes walk and balance, got {args.sections!r}")
+    if not sections <= {"walk", "balance", "structures"}:
+        parser.error(f"--sections takes walk, balance and structures, got {args.sections!r}")
+    structure_pushes = [float(p) for p in args.structure_push_scales.split(",") if p.strip()] if "structures" in sections else []
     variants = [v.strip() for v in args.balance_variants.split(",") if v.strip()] if "balance" in sections else []
     chosen = set(variants)
     adding = "balance" in sections and "seed" not in chosen  # more variants beside a merged run's
@@ -512,8 +640,14 @@ def main() -> None:
             name: [pool.submit(_balance, (args.balance_population, args.balance_evaluations, seed, *BALANCE_VARIANTS[name])) for seed in range(1, args.balance_seeds + 1)]
             for name in variants
         }
+        structure_jobs = [
+            pool.submit(_structure, (name, args.balance_population, args.balance_evaluations, seed, push))
+            for push in structure_pushes for name in STRUCTURES for seed in range(1, args.structure_seeds + 1)
+        ]
         if walk_jobs:
             figures["walk"] = walk_section([job.result() for job in walk_jobs])
+        if structure_jobs:
+            figures["structures"] = structures_section([job.result() for job in structure_jobs])
         if balance_jobs:
             results = {name: [job.result() for job in jobs] for name, jobs in balance_jobs.items()}
             if "seed" in results:
