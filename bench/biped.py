@@ -3,6 +3,7 @@
     python bench/biped.py --json OUT.json [--plot docs/biped.png] [--sections walk,balance] [--merge EARLIER.json]
         [--walk-population 400 --walk-evaluations 30000 --walk-seeds 3 --walk-polish-evaluations 1500 --walk-train-jitter 0]
         [--balance-population 40 --balance-evaluations 2000 --balance-seeds 8 --balance-variants seed,structural-0.10,...]
+        [--structure-push-scales 1,1.5 --structure-seeds 8]
 
 * ``trial_seconds_median``: wall time of one simulated 6 s walking trial
   (median of 20; goal <= 0.3 s).
@@ -25,6 +26,13 @@
   (reachable, entered), fitness before and after, and the ablation of the
   added states (``ablation_fitness_loss_percent``); per set-up
   ``runs_whose_best_fsm_uses_more_states`` and the goal's verdict.
+  ``added_state_use`` says whether the added states react to a push or
+  only took over from state 1 before the first one, which the ablation
+  cannot tell apart.
+* ``structures`` (``--sections structures``): the same GA with the structure
+  held, one state against a reactive pair (``reactive_two_state``), at
+  ``--structure-push-scales``: whether a recovery state pays on our model
+  at all, before asking whether evolution adds one.
 
 Evaluations run in this process, one after another, through the same
 optimizer object the server uses (evolution/steady_state.py; one robot on
@@ -318,32 +326,43 @@ def ablate_added_states(genome: dict, push_scale: float, energy_weight: float = 
     return {"fresh_poses_mean": full, "added_states": len(fsm.states) - 1, "states": states, "all_added_removed": {"fresh_poses_mean": mean, "fitness_loss_percent": percent}}
 
 
-def added_state_use(replay: dict) -> dict:
-    """How a balancing trial uses the states evolution added (every state but 1), from its 50 Hz replay.
+CHATTER_DWELL_S = 0.02  # added states held this briefly on average are time-sharing gains with state 1, not reacting
 
-    Removing an added state can cost a lot without the state being structure the pushes call for: an FSM whose
+
+def added_state_use(replay: dict) -> dict:
+    """How a balancing trial uses the states evolution added (every state but 1), from its replay's exact state changes.
+
+    Removing an added state can cost a lot without the state being structure the pushes call for.  An FSM whose
     state 1 hands over to state 2 during the lift, before any push, is one posture controller with its gains in
-    state 2 (a relabelling).  ``pattern`` tells them apart: "reacts to pushes" (entered from state 1 at or after
-    the first push), "before the pushes only" (entered from state 1 only before it; ``scored_time_in_added_states``
-    near 1 means it took over), or "unused".
+    state 2 (a relabelling); one that switches states every few 5 ms steps applies a blend of their gains.
+    ``pattern`` tells them apart: "chatters" (a visit to the added states lasts under CHATTER_DWELL_S on average),
+    else "reacts to pushes" (entered from state 1 at or after the first push), "before the pushes only" (entered
+    only before it; ``scored_time_in_added_states`` near 1 means it took over), or "unused".
     """
-    t, state = replay["t"], replay["state"]
+    changes = replay["state_changes"]
     first_push = biped.BALANCE_PERTURBATION_TIMES_S[0]
-    entries = [tt for tt, a, b in zip(t[1:], state, state[1:]) if a == 1 and b != 1]
-    if state and state[0] != 1:
-        entries.insert(0, t[0])
-    scored = [s for tt, s in zip(t, state) if tt >= biped.BALANCE_SCORING_FROM_S]
-    if not entries:
+    end = max(replay["t"][-1], changes[-1][0])  # the replay's last instant is the trial's end (or its fall)
+    spans = [(t, next_t, s) for (t, s), (next_t, _) in zip(changes, [*changes[1:], [end, 0]])]  # (from, to, state)
+    entries = [t for (t, s), (_, before) in zip(changes[1:], changes) if before == 1 and s != 1]
+    in_added = [(t0, t1) for t0, t1, s in spans if s != 1]
+    scoring_from = biped.BALANCE_SCORING_FROM_S
+    scored_added = sum(max(0.0, t1 - max(t0, scoring_from)) for t0, t1 in in_added)
+    visits = len(entries)
+    mean_visit_s = sum(t1 - t0 for t0, t1 in in_added) / visits if visits else None
+    if not visits:
         pattern = "unused"
-    elif any(tt >= first_push for tt in entries):
+    elif mean_visit_s < CHATTER_DWELL_S:
+        pattern = "chatters"
+    elif any(t >= first_push for t in entries):
         pattern = "reacts to pushes"
     else:
         pattern = "before the pushes only"
     return {
         "first_entered_s": entries[0] if entries else None,
-        "entries_from_state_1": len(entries),
-        "entries_after_the_first_push": sum(1 for tt in entries if tt >= first_push),
-        "scored_time_in_added_states": round(sum(1 for s in scored if s != 1) / max(1, len(scored)), 3),
+        "entries_from_state_1": visits,
+        "entries_after_the_first_push": sum(1 for t in entries if t >= first_push),
+        "mean_visit_s": round(mean_visit_s, 4) if mean_visit_s is not None else None,
+        "scored_time_in_added_states": round(scored_added / max(1e-9, end - scoring_from), 3),
         "pattern": pattern,
     }
 

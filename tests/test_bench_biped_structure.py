@@ -13,10 +13,9 @@ from sim_fallback.biped.trial import simulate_trial
 
 
 def replay(states_by_time: list[tuple[float, int]]) -> dict:
-    """A 50 Hz replay's time and state columns: each (from_s, state) holds until the next."""
-    t = [round(0.02 * k, 6) for k in range(round(biped.BALANCE_SECONDS / 0.02))]
-    state = [next(s for start, s in reversed(states_by_time) if tt >= start) for tt in t]
-    return {"t": t, "state": state}
+    """A replay's time column and exact state changes: each (from_s, state) holds until the next."""
+    t = [round(0.02 * k, 6) for k in range(round(biped.BALANCE_SECONDS / 0.02) + 1)]
+    return {"t": t, "state_changes": [[start, state] for start, state in states_by_time]}
 
 
 def test_an_fsm_that_never_leaves_state_1_uses_no_added_state():
@@ -33,6 +32,28 @@ def test_a_state_that_takes_over_during_the_lift_is_told_apart_from_one_the_push
     assert reacting["pattern"] == "reacts to pushes"
     assert reacting["entries_from_state_1"] == 3 and reacting["entries_after_the_first_push"] == 2
     assert 0.0 < reacting["scored_time_in_added_states"] < 0.5
+
+
+def test_an_fsm_switching_states_every_control_step_chatters_whatever_50_hz_shows():
+    """Switching 1 -> 2 -> 1 each 5 ms step blends two states' gains; sampled every 20 ms it would look like state 1 alone."""
+    every_step = [(round(0.005 * k, 6), 1 + k % 2) for k in range(720)]
+    use = added_state_use(replay(every_step))
+    assert use["pattern"] == "chatters" and use["entries_from_state_1"] == 360 and use["mean_visit_s"] == 0.005
+    assert 0.45 < use["scored_time_in_added_states"] < 0.55
+
+
+def test_the_trial_records_every_state_change_of_a_chattering_fsm():
+    """The replay's state_changes hold what its 50 Hz state column cannot: z6 > 0 holds in both states, so they swap every step."""
+    space = biped.BALANCE.genome_space({})
+    stance = list(biped.reference_state(biped.BALANCE_DESIRED_ANGLES))
+    genome = {"states": [{"variables": stance, "transitions": [{"variable": "z6", "op": ">", "constant": 0.0, "target": 2}]},
+                         {"variables": stance, "transitions": [{"variable": "z6", "op": ">", "constant": 0.0, "target": 1}]}]}
+    space.parse(genome)
+    result = simulate_trial(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, record=True)
+    changes = result.replay["state_changes"]
+    assert changes[:3] == [[0.0, 1], [0.0, 2], [0.005, 1]] and len(changes) == result.raw["transitions_taken"] + 1
+    assert set(result.replay["state"]) == {1}  # every 4th step is in state 1: the aliasing the exact changes avoid
+    assert added_state_use(result.replay)["pattern"] == "chatters"
 
 
 def test_the_reactive_two_state_start_balances_exactly_as_its_one_state():

@@ -217,6 +217,9 @@ class _Recorder:
     t: list[float] = field(default_factory=list)
     angles: dict[str, list[float]] = field(default_factory=lambda: {link: [] for link in LINKS})
     state: list[int] = field(default_factory=list)
+    # Every change of the active state at control-step resolution, [t_s, 1-based state], from [0, 1]: an FSM that
+    # switches every 5 ms step (time-sharing its states' gains) looks like one state at 50 Hz.
+    state_changes: list[list[float]] = field(default_factory=lambda: [[0.0, 1]])
     hip_x: list[float] = field(default_factory=list)
     hip_z: list[float] = field(default_factory=list)
 
@@ -233,6 +236,7 @@ class _Recorder:
             "t": self.t,
             "angles": self.angles,
             "state": self.state,
+            "state_changes": self.state_changes,
             "hip_x": self.hip_x,
             "hip_z": self.hip_z,
             "pushes": pushes,
@@ -286,6 +290,8 @@ class _Trial:
             if progress is not None and step and step % progress_every == 0:
                 progress(step * dt)
             torques = step_controller(angles, rates)
+            if recorder is not None and torques.state != state:
+                recorder.state_changes.append([round(step * dt, 6), torques.state + 1])  # active from this step on
             state = torques.state
             self.visited[state] = None
             control_step(torques.requested)
