@@ -326,10 +326,11 @@ def ablate_added_states(genome: dict, push_scale: float, energy_weight: float = 
     return {"fresh_poses_mean": full, "added_states": len(fsm.states) - 1, "states": states, "all_added_removed": {"fresh_poses_mean": mean, "fitness_loss_percent": percent}}
 
 
+ADDED_STATE_PATTERNS = ("reacts to pushes", "before the pushes only", "chatters", "unused")
 CHATTER_DWELL_S = 0.02  # added states held this briefly on average are time-sharing gains with state 1, not reacting
 
 
-def added_state_use(replay: dict) -> dict:
+def added_state_use(replay: dict, duration_s: float) -> dict:
     """How a balancing trial uses the states evolution added (every state but 1), from its replay's exact state changes.
 
     Removing an added state can cost a lot without the state being structure the pushes call for.  An FSM whose
@@ -337,11 +338,13 @@ def added_state_use(replay: dict) -> dict:
     state 2 (a relabelling); one that switches states every few 5 ms steps applies a blend of their gains.
     ``pattern`` tells them apart: "chatters" (a visit to the added states lasts under CHATTER_DWELL_S on average),
     else "reacts to pushes" (entered from state 1 at or after the first push), "before the pushes only" (entered
-    only before it; ``scored_time_in_added_states`` near 1 means it took over), or "unused".
+    only before it; ``scored_time_in_added_states`` near 1 means it took over), or "unused".  The replay must
+    hold ``state_changes`` (simulate_trial's record_state_changes); ``duration_s`` is the trial's, a fall's included.
+    A reaction is any entry after the first push, and chattering is judged on the mean visit: both are coarse.
     """
     changes = replay["state_changes"]
     first_push = biped.BALANCE_PERTURBATION_TIMES_S[0]
-    end = max(replay["t"][-1], changes[-1][0])  # the replay's last instant is the trial's end (or its fall)
+    end = duration_s
     spans = [(t, next_t, s) for (t, s), (next_t, _) in zip(changes, [*changes[1:], [end, 0]])]  # (from, to, state)
     entries = [t for (t, s), (_, before) in zip(changes[1:], changes) if before == 1 and s != 1]
     in_added = [(t0, t1) for t0, t1, s in spans if s != 1]
@@ -351,7 +354,7 @@ def added_state_use(replay: dict) -> dict:
     mean_visit_s = sum(t1 - t0 for t0, t1 in in_added) / visits if visits else None
     if not visits:
         pattern = "unused"
-    elif mean_visit_s < CHATTER_DWELL_S:
+    elif mean_visit_s < CHATTER_DWELL_S - 1e-9:  # a visit of exactly 4 steps is no chatter, whatever the float sum
         pattern = "chatters"
     elif any(t >= first_push for t in entries):
         pattern = "reacts to pushes"
@@ -362,7 +365,7 @@ def added_state_use(replay: dict) -> dict:
         "entries_from_state_1": visits,
         "entries_after_the_first_push": sum(1 for t in entries if t >= first_push),
         "mean_visit_s": round(mean_visit_s, 4) if mean_visit_s is not None else None,
-        "scored_time_in_added_states": round(scored_added / max(1e-9, end - scoring_from), 3),
+        "scored_time_in_added_states": round(scored_added / max(1e-9, end - scoring_from), 3),  # of the scored time the robot stood
         "pattern": pattern,
     }
 
@@ -374,7 +377,9 @@ def balance_figures(
     log = run["log"]
     initial_best = max(log[:population], key=lambda e: e["fitness"])
     final = max(log, key=lambda e: e["fitness"])
-    again = simulate_trial(biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, record=True, push_scale=push_scale, energy_weight=energy_weight)
+    again = simulate_trial(
+        biped.BALANCE_KIND, final["genome"], biped.BALANCE_SECONDS, record=True, record_state_changes=True, push_scale=push_scale, energy_weight=energy_weight
+    )
     ablation = ablate_added_states(final["genome"], push_scale, energy_weight)
     scored = {"push_scale": push_scale, "energy_weight": energy_weight}
     return {
@@ -392,7 +397,7 @@ def balance_figures(
         "states_used_final": len(again.raw["states_visited"]),
         "states_reachable_final": len(reachable_states(biped.BALANCE.genome_space({}).parse(final["genome"]))),
         "final_transitions_taken": again.raw["transitions_taken"],
-        "added_state_use": added_state_use(again.replay),
+        "added_state_use": added_state_use(again.replay, again.raw["duration_s"]),
         "fitness_initial": round(initial_best["fitness"], 4),
         "fitness_final": round(final["fitness"], 4),
         "initial_fallen": initial_best["fallen"],
@@ -456,7 +461,7 @@ def structure_figures(structure: str, population: int, evaluations: int, seed: i
         if not pending:
             pending = optimizer.ask(1)
     fitness, genome = best
-    again = simulate_trial(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, record=True, push_scale=push_scale)
+    again = simulate_trial(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, record=True, record_state_changes=True, push_scale=push_scale)
     line = {
         "structure": structure,
         "seed": seed,
@@ -468,7 +473,7 @@ def structure_figures(structure: str, population: int, evaluations: int, seed: i
         "final_fsm": genome,
     }
     if structure == "reactive-two-state":
-        line["added_state_use"] = added_state_use(again.replay)
+        line["added_state_use"] = added_state_use(again.replay, again.raw["duration_s"])
         line["ablation_fitness_loss_percent"] = ablate_added_states(genome, push_scale)["all_added_removed"]["fitness_loss_percent"]
     return line
 
@@ -490,6 +495,7 @@ def structures_section(lines: list[dict]) -> dict:
                       "falls": sum(r["final_fresh_poses"]["falls"] for r in runs)} for name, runs in by.items()},
             "reactive_gain_percent": round(100.0 * (medians["reactive-two-state"] / medians["one-state"] - 1.0), 1),
             "reactive_runs_using_the_recovery_state_after_a_push": sum(1 for r in reactive if r["added_state_use"]["pattern"] == "reacts to pushes"),
+            "reactive_run_patterns": {name: sum(1 for r in reactive if r["added_state_use"]["pattern"] == name) for name in ADDED_STATE_PATTERNS},
             "reactive_runs_whose_recovery_state_costs_at_least_20_percent": sum(
                 1 for r in reactive if r["added_state_use"]["pattern"] != "unused" and r["ablation_fitness_loss_percent"] >= GOAL_BALANCE_LOSS_PERCENT
             ),
@@ -587,6 +593,7 @@ def balance_summary(balances: list[dict]) -> dict:
             **_run_line(b, ("states_initial", "states_final", "states_reachable_final", "states_used_final", "fitness_initial", "fitness_final", "final_fallen")),
             "ablation_fitness_loss_percent": b["ablation_fitness_loss_percent"],
             "added_state_pattern": b["added_state_use"]["pattern"],
+            "added_state_use": b["added_state_use"],
         }
         for b in balances
     ]
@@ -604,6 +611,7 @@ def balance_summary(balances: list[dict]) -> dict:
         "runs_whose_added_states_cost_at_least_20_percent": len(needed),
         # The goal's count flatters where an added state only takes over from state 1 before any push (added_state_use).
         "runs_whose_needed_added_states_react_to_pushes": len(reacting),
+        "needed_added_state_patterns": {name: sum(1 for r in needed if r["added_state_pattern"] == name) for name in ADDED_STATE_PATTERNS[:-1]},
         "goal": {"runs_at_least": math.ceil(len(runs) / 2), "ablation_loss_percent_at_least": GOAL_BALANCE_LOSS_PERCENT, "met": 2 * len(needed) >= len(runs)},
     }
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from bench.biped import ReactiveStartSteadyState, added_state_use, reactive_two_state
 from evolution.direction import Direction
@@ -12,23 +13,22 @@ from robot_kinds import biped
 from sim_fallback.biped.trial import simulate_trial
 
 
-def replay(states_by_time: list[tuple[float, int]]) -> dict:
-    """A replay's time column and exact state changes: each (from_s, state) holds until the next."""
-    t = [round(0.02 * k, 6) for k in range(round(biped.BALANCE_SECONDS / 0.02) + 1)]
-    return {"t": t, "state_changes": [[start, state] for start, state in states_by_time]}
+def use(states_by_time: list[tuple[float, int]]) -> dict:
+    """added_state_use of a full-length trial whose state changes are these: each (from_s, state) holds until the next."""
+    return added_state_use({"state_changes": [[start, state] for start, state in states_by_time]}, biped.BALANCE_SECONDS)
 
 
 def test_an_fsm_that_never_leaves_state_1_uses_no_added_state():
-    use = added_state_use(replay([(0.0, 1)]))
-    assert use["pattern"] == "unused" and use["first_entered_s"] is None and use["scored_time_in_added_states"] == 0.0
+    unused = use([(0.0, 1)])
+    assert unused["pattern"] == "unused" and unused["first_entered_s"] is None and unused["scored_time_in_added_states"] == 0.0
 
 
 def test_a_state_that_takes_over_during_the_lift_is_told_apart_from_one_the_pushes_call_for():
-    takeover = added_state_use(replay([(0.0, 1), (0.04, 2)]))
+    takeover = use([(0.0, 1), (0.04, 2)])
     assert takeover["pattern"] == "before the pushes only"
     assert takeover["first_entered_s"] == 0.04 and takeover["entries_after_the_first_push"] == 0 and takeover["scored_time_in_added_states"] == 1.0
     # entered at the start, handed back, then entered again by the first push (0.8 s) and the third (2.0 s)
-    reacting = added_state_use(replay([(0.0, 1), (0.02, 2), (0.5, 1), (0.82, 2), (1.1, 1), (2.02, 2), (2.4, 1)]))
+    reacting = use([(0.0, 1), (0.02, 2), (0.5, 1), (0.82, 2), (1.1, 1), (2.02, 2), (2.4, 1)])
     assert reacting["pattern"] == "reacts to pushes"
     assert reacting["entries_from_state_1"] == 3 and reacting["entries_after_the_first_push"] == 2
     assert 0.0 < reacting["scored_time_in_added_states"] < 0.5
@@ -37,9 +37,12 @@ def test_a_state_that_takes_over_during_the_lift_is_told_apart_from_one_the_push
 def test_an_fsm_switching_states_every_control_step_chatters_whatever_50_hz_shows():
     """Switching 1 -> 2 -> 1 each 5 ms step blends two states' gains; sampled every 20 ms it would look like state 1 alone."""
     every_step = [(round(0.005 * k, 6), 1 + k % 2) for k in range(720)]
-    use = added_state_use(replay(every_step))
-    assert use["pattern"] == "chatters" and use["entries_from_state_1"] == 360 and use["mean_visit_s"] == 0.005
-    assert 0.45 < use["scored_time_in_added_states"] < 0.55
+    chattering = use(every_step)
+    assert chattering["pattern"] == "chatters" and chattering["entries_from_state_1"] == 360 and chattering["mean_visit_s"] == 0.005
+    assert 0.45 < chattering["scored_time_in_added_states"] < 0.55
+    # visits of exactly four steps (20 ms) are no chatter, though 0.005 summed four times is not 0.02 in floats
+    four_steps = use([(round(0.005 * k, 6), 1 + (k // 4) % 2) for k in range(0, 720, 4)])
+    assert four_steps["pattern"] == "reacts to pushes" and four_steps["mean_visit_s"] == 0.02
 
 
 def test_the_trial_records_every_state_change_of_a_chattering_fsm():
@@ -49,11 +52,15 @@ def test_the_trial_records_every_state_change_of_a_chattering_fsm():
     genome = {"states": [{"variables": stance, "transitions": [{"variable": "z6", "op": ">", "constant": 0.0, "target": 2}]},
                          {"variables": stance, "transitions": [{"variable": "z6", "op": ">", "constant": 0.0, "target": 1}]}]}
     space.parse(genome)
-    result = simulate_trial(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, record=True)
+    result = simulate_trial(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, record=True, record_state_changes=True)
     changes = result.replay["state_changes"]
     assert changes[:3] == [[0.0, 1], [0.0, 2], [0.005, 1]] and len(changes) == result.raw["transitions_taken"] + 1
     assert set(result.replay["state"]) == {1}  # every 4th step is in state 1: the aliasing the exact changes avoid
-    assert added_state_use(result.replay)["pattern"] == "chatters"
+    assert added_state_use(result.replay, result.raw["duration_s"])["pattern"] == "chatters"
+    # A daemon posts the replay with its result (64 KB at most), so the changes are left out unless asked for.
+    assert "state_changes" not in simulate_trial(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, record=True).replay
+    with pytest.raises(ValueError, match="record=True"):
+        simulate_trial(biped.BALANCE_KIND, genome, biped.BALANCE_SECONDS, record_state_changes=True)
 
 
 def test_the_reactive_two_state_start_balances_exactly_as_its_one_state():

@@ -217,9 +217,11 @@ class _Recorder:
     t: list[float] = field(default_factory=list)
     angles: dict[str, list[float]] = field(default_factory=lambda: {link: [] for link in LINKS})
     state: list[int] = field(default_factory=list)
-    # Every change of the active state at control-step resolution, [t_s, 1-based state], from [0, 1]: an FSM that
-    # switches every 5 ms step (time-sharing its states' gains) looks like one state at 50 Hz.
-    state_changes: list[list[float]] = field(default_factory=lambda: [[0.0, 1]])
+    # With record_state_changes only (the benchmark's; a daemon posts the replay, and a chattering FSM's changes
+    # would fill the result's 64 KB): every change of the active state at control-step resolution, [t_s, 1-based
+    # state], from [0, 1].  An FSM that switches every 5 ms step (time-sharing its states' gains) looks like one
+    # state at 50 Hz.  (The 50 Hz ``state`` column is the state before each sampled step's controller call.)
+    state_changes: list[list[float]] | None = None
     hip_x: list[float] = field(default_factory=list)
     hip_z: list[float] = field(default_factory=list)
 
@@ -236,7 +238,7 @@ class _Recorder:
             "t": self.t,
             "angles": self.angles,
             "state": self.state,
-            "state_changes": self.state_changes,
+            **({"state_changes": self.state_changes} if self.state_changes is not None else {}),
             "hip_x": self.hip_x,
             "hip_z": self.hip_z,
             "pushes": pushes,
@@ -290,7 +292,7 @@ class _Trial:
             if progress is not None and step and step % progress_every == 0:
                 progress(step * dt)
             torques = step_controller(angles, rates)
-            if recorder is not None and torques.state != state:
+            if recorder is not None and recorder.state_changes is not None and torques.state != state:
                 recorder.state_changes.append([round(step * dt, 6), torques.state + 1])  # active from this step on
             state = torques.state
             self.visited[state] = None
@@ -358,6 +360,7 @@ def simulate_trial(
     start_jitter_rad: float = 0.0,
     push_scale: float = 1.0,
     energy_weight: float = 0.0,
+    record_state_changes: bool = False,
 ) -> BipedTrialResult:
     """One trial of an FSM genome (canonical JSON) on the biped; raises GenomeError for a bad genome, TrialInterrupted on ``abort``.
 
@@ -376,6 +379,8 @@ def simulate_trial(
     benchmark's question of whether harder pushes make added states pay);
     the kind's trials use 1.  ``energy_weight``: balance's kind_options.energy_weight
     (robot_kinds.biped.balance_fitness), 0 for the seed's fitness.
+    ``record_state_changes`` (with ``record``): the replay also holds
+    ``state_changes``, every change of the active state, [t_s, state].
     """
     if kind not in (WALK_KIND, BALANCE_KIND):
         raise ValueError(f"not a biped kind: {kind!r}")
@@ -392,7 +397,11 @@ def simulate_trial(
         jitter = np.random.default_rng(np.random.SeedSequence([seed & 0xFFFFFFFF, 0xB1]))
         start = tuple(a + float(jitter.uniform(-start_jitter_rad, start_jitter_rad)) for a in nominal)
     robot_kind.parse_options({"energy_weight": energy_weight} if energy_weight else None)  # its range, as a run's
+    if record_state_changes and not record:
+        raise ValueError("record_state_changes needs record=True: the changes are part of the replay")
     trial = _Trial(kind, robot_kind.genome_space({}).parse(genome), trial_seconds, record, start, push_scale, energy_weight)
+    if record_state_changes:
+        trial.recorder.state_changes = [[0.0, 1]]
     trial.run(progress, abort)
     return trial.result()
 
