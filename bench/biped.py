@@ -415,9 +415,10 @@ def balance_figures(
 
 # ---- the same GA with the structure given: does a push-recovery state pay on our model at all? ----------------
 # The balance runs above ask whether evolution adds a state that matters.  This asks the prior question: with the
-# structure given and held, does a second state that the pushes switch on and off beat one state, with the same
-# search (the seed's parametric mutations, no crossover, no structural mutation) and budget?  If it does not, no
-# rate of structural mutation can make added states pay, and what stands in the way is the model and its pushes.
+# structure given and the state count held, does a second state that the pushes switch on and off beat one state,
+# with the same search (the seed's parametric mutations, no crossover, no structural mutation) and budget?  If it
+# does not, a higher rate of structural mutation is unlikely to make added states pay: the model and its pushes
+# stand in the way.  (Parametric mutation can still redraw a trigger's variable, operator or target.)
 REACTIVE_TRIGGER_RAD = (0.05, 0.5)  # z6 > a enters the recovery state; z6 < b (b < a) returns to state 1
 STRUCTURES = ("one-state", "reactive-two-state")
 
@@ -446,7 +447,7 @@ class ReactiveStartSteadyState(SteadyStateFsm):
 
 
 def structure_figures(structure: str, population: int, evaluations: int, seed: int, push_scale: float) -> dict:
-    """One GA run with the structure held (``STRUCTURES``); its best re-measured on the fresh poses, used and ablated."""
+    """One GA run with the state count held (``STRUCTURES``); its best re-measured on the fresh poses, used and ablated."""
     space = biped.BALANCE.genome_space({})
     settings = SteadyStateConfig(population_size=population, max_evaluations=evaluations, structural_mutation_probability=0.0, crossover_probability=0.0)
     optimizer = (ReactiveStartSteadyState if structure == "reactive-two-state" else SteadyStateFsm)(settings, space, Direction.MAXIMIZE, seed)
@@ -609,7 +610,7 @@ def balance_summary(balances: list[dict]) -> dict:
         "runs_whose_best_fsm_has_more_states": sum(1 for b in balances if b["states_final"] > b["states_initial"]),
         "runs_whose_best_fsm_uses_more_states": len(uses_more),
         "runs_whose_added_states_cost_at_least_20_percent": len(needed),
-        # The goal's count flatters where an added state only takes over from state 1 before any push (added_state_use).
+        # The goal's count flatters where an added state only takes over from state 1 before any push, or chatters (added_state_use).
         "runs_whose_needed_added_states_react_to_pushes": len(reacting),
         "needed_added_state_patterns": {name: sum(1 for r in needed if r["added_state_pattern"] == name) for name in ADDED_STATE_PATTERNS[:-1]},
         "goal": {"runs_at_least": math.ceil(len(runs) / 2), "ablation_loss_percent_at_least": GOAL_BALANCE_LOSS_PERCENT, "met": 2 * len(needed) >= len(runs)},
