@@ -368,11 +368,13 @@ class RcxWallFollower(RobotKind):
         return ProgramExport(rcx_nqc.MEDIA_TYPE, "nqc", rcx_nqc.export_nqc(genome, duration_s=duration_s, title=title))
 
     def pose_card(self, options: Options, marks: int) -> tuple[PoseMark, ...]:
-        # One card for every run, drawn once in the seed's arena as the simulators place a robot afresh (rcx_pose_card.py).
-        return tuple(PoseMark(n, x, y, heading) for n, (x, y, heading) in enumerate(rcx_pose_card.MARKS[:marks], start=1))
+        return _POSE_CARD[:marks]  # a lease asks for its mark: built once, not per request
 
     def arena(self, options: Options) -> dict[str, Any]:
         return copy.deepcopy(rcx_pose_card.ARENA)  # the caller's to keep
 
+
+# One card for every run, drawn once in the seed's arena as the simulators place a robot afresh (rcx_pose_card.py).
+_POSE_CARD = tuple(PoseMark(n, x, y, heading) for n, (x, y, heading) in enumerate(rcx_pose_card.MARKS, start=1))
 
 KIND = RcxWallFollower()
